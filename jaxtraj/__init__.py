@@ -1,0 +1,35 @@
+"""jaxtraj: batch studies of the three-stage move of
+"Three-Stage Tracking Control for the LED Wafer Transporting Robot", in JAX.
+
+The public API is re-exported here; see ``README.md`` for the map from the
+paper's sections to the modules.
+"""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+try:
+    __version__ = _version("jaxtraj")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"
+
+from jaxtraj import status as status
+from jaxtraj.profile import (
+    DEFAULT_SHAPE as DEFAULT_SHAPE,
+    Knots as Knots,
+    Peaks as Peaks,
+    Profile as Profile,
+    Sample as Sample,
+    cruise_velocity as cruise_velocity,
+    cubic as cubic,
+    evaluate as evaluate,
+    knots_of as knots_of,
+    knots_status as knots_status,
+    peak_acceleration as peak_acceleration,
+    peaks as peaks,
+    quintic as quintic,
+    split_knots as split_knots,
+    split_status as split_status,
+    three_stage as three_stage,
+    three_stage_split as three_stage_split,
+    trapezoid as trapezoid,
+)

@@ -1,0 +1,86 @@
+"""Host-side input checks shared by the kernels and the study layer.
+
+A kernel is traced under ``jit``/``vmap``, where nothing can be raised; these
+helpers check values that are concrete (Python or NumPy numbers, concrete JAX
+arrays) and skip traced ones, so that a direct call with a bad value fails at
+once with a message naming the field, its value and what is allowed, while a
+traced batch reports infeasible rows through a status flag instead.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+
+def is_traced(value) -> bool:
+    """True when ``value`` is a JAX tracer (inside jit, vmap or grad)."""
+    return isinstance(value, jax.core.Tracer)
+
+
+def _describe(lo, hi, lo_open, hi_open) -> str:
+    if lo is not None and hi is not None:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        return f"a finite number in {left}{lo:g}, {hi:g}{right}"
+    if lo is not None:
+        return f"a finite number {'>' if lo_open else '>='} {lo:g}"
+    if hi is not None:
+        return f"a finite number {'<' if hi_open else '<='} {hi:g}"
+    return "a finite number"
+
+
+def check_real(
+    name: str,
+    value,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> None:
+    """Raise ``ValueError`` unless every element of a concrete ``value`` is
+    finite and within the given bounds. Traced values are not checked."""
+    if is_traced(value):
+        return
+    arr = np.asarray(value, dtype=float)
+    allowed = _describe(lo, hi, lo_open, hi_open)
+    bad = ~np.isfinite(arr)
+    if lo is not None:
+        bad |= (arr <= lo) if lo_open else (arr < lo)
+    if hi is not None:
+        bad |= (arr >= hi) if hi_open else (arr > hi)
+    if np.any(bad):
+        shown = arr[bad].flat[0] if arr.ndim else float(arr)
+        raise ValueError(f"{name} = {_fmt(shown)}: must be {allowed}")
+
+
+def check_order(names: tuple[str, ...], values: tuple, strict: tuple[bool, ...]) -> None:
+    """Raise ``ValueError`` unless concrete ``values`` are ordered.
+
+    ``strict[i]`` says whether ``values[i] < values[i + 1]`` (True) or
+    ``values[i] <= values[i + 1]`` (False) is required.
+    """
+    if any(is_traced(v) for v in values):
+        return
+    arrs = [np.asarray(v, dtype=float) for v in values]
+    for i, is_strict in enumerate(strict):
+        a, b = arrs[i], arrs[i + 1]
+        bad = (a >= b) if is_strict else (a > b)
+        if np.any(bad):
+            rel = "<" if is_strict else "<="
+            chain = f" {rel} ".join(names)
+            av = np.broadcast_to(a, bad.shape)[bad].flat[0] if bad.ndim else float(a)
+            bv = np.broadcast_to(b, bad.shape)[bad].flat[0] if bad.ndim else float(b)
+            raise ValueError(
+                f"{names[i]} = {_fmt(av)}, {names[i + 1]} = {_fmt(bv)}: knots must satisfy {chain}"
+            )
+
+
+def _fmt(x) -> str:
+    x = float(x)
+    if math.isnan(x) or math.isinf(x):
+        return str(x)
+    return f"{x:.6g}"

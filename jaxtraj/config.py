@@ -1,0 +1,269 @@
+"""Study files: strict TOML validation before anything compiles.
+
+A study file (``studies/<name>.toml``) names the study kind (``study = ...``),
+its precision and its parameters. Each study kind declares a schema of
+:class:`Field` entries (nested dicts for TOML tables); :func:`validate` checks a
+parsed file against it and returns the resolved configuration with defaults
+filled in. Every error is a :class:`ConfigError` (a ``ValueError``) naming the
+file, the dotted key, the value and what is allowed; an unknown key names the
+nearest valid one.
+
+A ``[quick]`` table holds overrides for ``--quick`` runs (smaller axes, for
+CI); it is validated against the same schema.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ConfigError", "Field", "Axis", "validate", "load", "axis_values", "REQUIRED"]
+
+
+class ConfigError(ValueError):
+    """A study file or option that fails validation."""
+
+
+class _Required:
+    def __repr__(self) -> str:
+        return "REQUIRED"
+
+
+REQUIRED = _Required()
+
+
+@dataclass(frozen=True)
+class Field:
+    """One configuration key.
+
+    ``kind`` is ``"float"``, ``"int"``, ``"str"``, ``"bool"`` or ``"axis"``
+    (a sweep axis: ``{start, stop, num}`` for an inclusive linear grid, or
+    ``{values = [...]}``; its values obey ``lo``/``hi``).
+    """
+
+    kind: str
+    default: Any = REQUIRED
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple | None = None
+    doc: str = ""
+    max_num: int = 100_000_000
+
+    def allowed(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        noun = {"float": "a finite number", "int": "an integer", "str": "a string",
+                "bool": "true or false", "axis": "axis values"}[self.kind]
+        if self.lo is not None and self.hi is not None:
+            left = "(" if self.lo_open else "["
+            right = ")" if self.hi_open else "]"
+            return f"{noun} in {left}{self.lo:g}, {self.hi:g}{right}"
+        if self.lo is not None:
+            return f"{noun} {'>' if self.lo_open else '>='} {self.lo:g}"
+        if self.hi is not None:
+            return f"{noun} {'<' if self.hi_open else '<='} {self.hi:g}"
+        return noun
+
+
+@dataclass(frozen=True)
+class Axis:
+    """A validated sweep axis: an inclusive linear grid or explicit values."""
+
+    start: float | None = None
+    stop: float | None = None
+    num: int | None = None
+    values: tuple[float, ...] | None = None
+
+    def __len__(self) -> int:
+        return len(self.values) if self.values is not None else int(self.num)
+
+    def to_dict(self) -> dict:
+        if self.values is not None:
+            return {"values": list(self.values)}
+        return {"start": self.start, "stop": self.stop, "num": self.num}
+
+
+def axis_values(axis: Axis, dtype=np.float64) -> np.ndarray:
+    """The axis as a 1-D NumPy array."""
+    if axis.values is not None:
+        return np.asarray(axis.values, dtype=dtype)
+    return np.linspace(axis.start, axis.stop, axis.num, dtype=dtype)
+
+
+def _in_range(f: Field, x: float) -> bool:
+    if f.lo is not None and (x <= f.lo if f.lo_open else x < f.lo):
+        return False
+    if f.hi is not None and (x >= f.hi if f.hi_open else x > f.hi):
+        return False
+    return True
+
+
+def _fail(source: str, key: str, value, must: str):
+    raise ConfigError(f"{source}: {key} = {value!r}: must be {must}")
+
+
+def _number(source, key, value, f: Field, kind: str):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(source, key, value, f.allowed() if kind == f.kind else "a finite number")
+    if kind == "int" and not isinstance(value, int):
+        _fail(source, key, value, f.allowed())
+    if not math.isfinite(value):
+        _fail(source, key, value, f.allowed())
+    return value
+
+
+def _check_field(source: str, key: str, value, f: Field):
+    if f.kind in ("float", "int"):
+        x = _number(source, key, value, f, f.kind)
+        if not _in_range(f, x):
+            _fail(source, key, value, f.allowed())
+        return float(x) if f.kind == "float" else int(x)
+    if f.kind == "str":
+        if not isinstance(value, str):
+            _fail(source, key, value, f.allowed())
+        if f.choices is not None and value not in f.choices:
+            _fail(source, key, value, f.allowed())
+        return value
+    if f.kind == "bool":
+        if not isinstance(value, bool):
+            _fail(source, key, value, "true or false")
+        return value
+    if f.kind == "axis":
+        return _check_axis(source, key, value, f)
+    raise AssertionError(f.kind)
+
+
+_AXIS_FORMS = "a table {start = .., stop = .., num = ..} or {values = [..]}"
+
+
+def _check_axis(source: str, key: str, value, f: Field) -> Axis:
+    value_f = Field("float", lo=f.lo, hi=f.hi, lo_open=f.lo_open, hi_open=f.hi_open)
+    if isinstance(value, list):
+        value = {"values": value}
+    if not isinstance(value, dict):
+        _fail(source, key, value, _AXIS_FORMS)
+    keys = set(value)
+    if "values" in keys:
+        if keys != {"values"}:
+            extra = sorted(keys - {"values"})[0]
+            _fail(source, f"{key}.{extra}", value[extra], "absent when 'values' is given")
+        vals = value["values"]
+        if not isinstance(vals, list) or not vals:
+            _fail(source, f"{key}.values", vals, "a non-empty list of numbers")
+        out = []
+        for i, v in enumerate(vals):
+            x = _number(source, f"{key}.values[{i}]", v, value_f, "float")
+            if not _in_range(value_f, x):
+                _fail(source, f"{key}.values[{i}]", v, value_f.allowed())
+            out.append(float(x))
+        if len(set(out)) != len(out):
+            dup = next(x for x in out if out.count(x) > 1)
+            _fail(source, f"{key}.values", dup, "distinct values (this one is repeated)")
+        return Axis(values=tuple(out))
+    for k in sorted(keys - {"start", "stop", "num"}):
+        near = difflib.get_close_matches(k, ["start", "stop", "num", "values"], n=1)
+        hint = f" (did you mean '{near[0]}'?)" if near else ""
+        raise ConfigError(f"{source}: unknown key '{key}.{k}'{hint}; an axis is {_AXIS_FORMS}")
+    for k in ("start", "stop", "num"):
+        if k not in value:
+            raise ConfigError(f"{source}: {key}.{k} is missing; an axis is {_AXIS_FORMS}")
+    start = _number(source, f"{key}.start", value["start"], value_f, "float")
+    stop = _number(source, f"{key}.stop", value["stop"], value_f, "float")
+    for k, x in (("start", start), ("stop", stop)):
+        if not _in_range(value_f, x):
+            _fail(source, f"{key}.{k}", value[k], value_f.allowed())
+    num = value["num"]
+    if isinstance(num, bool) or not isinstance(num, int) or not 1 <= num <= f.max_num:
+        _fail(source, f"{key}.num", num, f"an integer in [1, {f.max_num}]")
+    if num > 1 and not start < stop:
+        _fail(source, f"{key}.stop", stop, f"greater than {key}.start = {start!r}")
+    return Axis(start=float(start), stop=float(stop), num=num)
+
+
+def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bool = False) -> dict:
+    """Check ``raw`` against ``schema``; return it with defaults filled in.
+
+    Args:
+      raw: parsed TOML table.
+      schema: key -> :class:`Field` or nested schema dict.
+      source: the file name, used in messages.
+      prefix: dotted path of ``raw`` inside the file.
+      partial: accept missing required keys and fill no defaults (for the
+        ``[quick]`` overrides).
+    """
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{source}: {prefix.rstrip('.') or 'file'} must be a table")
+    out: dict = {}
+    for key, value in raw.items():
+        dotted = prefix + key
+        if key not in schema:
+            near = difflib.get_close_matches(key, list(schema), n=1, cutoff=0.5)
+            hint = f" (did you mean '{prefix}{near[0]}'?)" if near else ""
+            valid = ", ".join(prefix + k for k in schema)
+            raise ConfigError(f"{source}: unknown key '{dotted}'{hint}; valid keys: {valid}")
+        spec = schema[key]
+        if isinstance(spec, dict):
+            if not isinstance(value, dict):
+                _fail(source, dotted, value, "a table")
+            out[key] = validate(value, spec, source, dotted + ".", partial)
+        else:
+            out[key] = _check_field(source, dotted, value, spec)
+    if partial:
+        return out
+    for key, spec in schema.items():
+        if key in out:
+            continue
+        if isinstance(spec, dict):
+            out[key] = validate({}, spec, source, prefix + key + ".")
+        elif spec.default is REQUIRED:
+            raise ConfigError(f"{source}: {prefix}{key} is missing: must be {spec.allowed()}")
+        else:
+            out[key] = spec.default
+    return out
+
+
+def merge(base: dict, override: dict) -> dict:
+    """``base`` with the (validated, partial) ``override`` applied."""
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_toml(path: Path) -> dict:
+    """Parse a TOML file; a syntax error becomes a :class:`ConfigError`."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such study file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load(raw: dict, schema: dict, source: str, quick: bool = False) -> dict:
+    """Validate a whole study file; with ``quick`` apply its ``[quick]`` table."""
+    raw = dict(raw)
+    quick_raw = raw.pop("quick", {})
+    cfg = validate(raw, schema, source)
+    if not isinstance(quick_raw, dict):
+        _fail(source, "quick", quick_raw, "a table of overrides")
+    override = validate(quick_raw, schema, source, "quick.", partial=True)
+    return merge(cfg, override) if quick else cfg
+
+
+def to_plain(cfg: Any) -> Any:
+    """The configuration as JSON-ready builtins (axes as tables)."""
+    if isinstance(cfg, dict):
+        return {k: to_plain(v) for k, v in cfg.items()}
+    if isinstance(cfg, Axis):
+        return cfg.to_dict()
+    return cfg

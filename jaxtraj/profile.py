@@ -1,0 +1,545 @@
+r"""Trajectory profiles of Section 2 of the paper, eqs (1)-(17).
+
+The paper plans a rest-to-rest move from position 0 at time 0 to the distance
+``y3`` at the duration ``x3`` in three stages: a quintic acceleration stage
+(eq. 10) up to the knot ``(x1, y1)``, a linear cruise (eq. 11) to ``(x2, y2)``
+and a quintic deceleration stage (eq. 12) to ``(x3, y3)``. The ends are at rest
+(zero velocity and acceleration, eqs. 13-14), the acceleration is zero at both
+knots, and the velocity at both knots equals the cruise velocity of eq. (17),
+``(y2 - y1) / (x2 - x1)``. The code says ``t`` for the paper's ``x`` and
+``position`` for its ``y``.
+
+Every family is a :class:`Profile`: a piecewise polynomial of degree <= 5 whose
+coefficients are stored per segment in *normalised* time ``s = (t - t_i) / h_i``
+in ``[0, 1]``. Coefficients then have the magnitude of the distance whatever the
+duration, which keeps durations from 1e-3 s to 1e3 s accurate in float32 (raw
+time monomials are ill-conditioned for very short or long moves).
+
+Besides the three-stage move (:func:`three_stage`, :func:`three_stage_split`)
+the module offers the single-segment cubic of eqs. (2)-(6), the single-segment
+quintic (eq. 7 with rest at both ends) and the trapezoidal velocity profile
+that the paper's introduction names as the classical choice.
+
+Exact peaks (:func:`peaks`, :func:`peak_acceleration`) come from the
+polynomials' critical points, not from sampling. They are differentiable with
+respect to the parameters almost everywhere: the critical points are computed
+under ``stop_gradient``, which is exact because the derivative of the extremal
+value with respect to the location of an interior extremum is zero (envelope
+theorem), and it keeps root-finding branches out of the gradient.
+
+All functions are pure and written for one profile; ``vmap`` them for batches.
+Values that are concrete (not traced) are checked at call time and a bad one
+raises ``ValueError``; in a traced batch use :func:`split_status` or
+:func:`knots_status` to flag infeasible rows.
+
+Negative distance: every family is linear in the distance, so a negative
+distance gives the mirrored move (positions, velocities, accelerations and
+jerks change sign; peaks, which are magnitudes, are unchanged). In the knots
+form the knot positions must then lie in ``[distance, 0]`` in mirrored order.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtraj import status as _status
+from jaxtraj._checks import check_order, check_real
+
+__all__ = [
+    "Profile",
+    "Sample",
+    "Peaks",
+    "Knots",
+    "three_stage",
+    "three_stage_split",
+    "split_knots",
+    "cubic",
+    "quintic",
+    "trapezoid",
+    "evaluate",
+    "peaks",
+    "peak_acceleration",
+    "cruise_velocity",
+    "knots_of",
+    "split_status",
+    "knots_status",
+    "check_move",
+    "check_split",
+    "check_knots",
+    "DEFAULT_SHAPE",
+    "MONOTONE_SHAPE",
+]
+
+#: ramp shape of the symmetric ramp: the acceleration stage covers half the
+#: distance it would cover at the cruise velocity, y1 = v * x1 / 2.
+DEFAULT_SHAPE = 0.5
+#: position is monotone (velocity never negative) for shape >= 0.4; below that
+#: the carriage first moves backwards. The shape's allowed range is (0, 1].
+MONOTONE_SHAPE = 0.4
+_SHAPE_MAX = 1.0
+_NCOEF = 6
+
+
+class Profile(NamedTuple):
+    """A piecewise polynomial move in normalised time.
+
+    Attributes:
+      breaks: ``(n + 1,)`` segment boundaries in seconds, ``breaks[0] = 0``,
+        ``breaks[-1]`` = the duration. A segment may have zero length (the
+        cruise of the three-stage move at split ratio 0.5).
+      coeffs: ``(n, 6)`` coefficients ``c_k`` of
+        ``position = sum_k c_k s**k`` with ``s = (t - breaks[i]) / h_i``.
+    """
+
+    breaks: jax.Array
+    coeffs: jax.Array
+
+
+class Sample(NamedTuple):
+    """Position and its first three time derivatives, shaped like the times."""
+
+    position: jax.Array
+    velocity: jax.Array
+    acceleration: jax.Array
+    jerk: jax.Array
+
+
+class Peaks(NamedTuple):
+    """Exact maxima of |velocity|, |acceleration| and |jerk| over the move.
+
+    A value is ``inf`` where the next-lower derivative jumps (the cubic's and
+    the trapezoid's acceleration jump at rest, so their jerk is impulsive).
+    """
+
+    velocity: jax.Array
+    acceleration: jax.Array
+    jerk: jax.Array
+
+
+class Knots(NamedTuple):
+    """The paper's knots (x1, y1, x2, y2): end of the acceleration stage and
+    start of the deceleration stage, in seconds and millimetres."""
+
+    t1: jax.Array
+    p1: jax.Array
+    t2: jax.Array
+    p2: jax.Array
+
+
+# --------------------------------------------------------------------------
+# polynomial helpers (coefficients on the last axis, ascending powers)
+
+
+def _deriv(c: jax.Array, order: int) -> jax.Array:
+    """Coefficients of the ``order``-th derivative in s, padded to length 6."""
+    for _ in range(order):
+        k = jnp.arange(1, c.shape[-1], dtype=c.dtype)
+        c = jnp.concatenate([c[..., 1:] * k, jnp.zeros_like(c[..., :1])], axis=-1)
+    return c
+
+
+def _horner(c: jax.Array, s: jax.Array) -> jax.Array:
+    out = c[..., -1]
+    for k in range(c.shape[-1] - 2, -1, -1):
+        out = out * s + c[..., k]
+    return out
+
+
+def _float(x) -> jax.Array:
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+# --------------------------------------------------------------------------
+# families
+
+
+def _ramp_up(h, p_end, v_end):
+    """Quintic of eqs. (15)-(16) in normalised time: rest at s = 0, position
+    ``p_end``, velocity ``v_end`` and zero acceleration at s = 1."""
+    Y, V = p_end, v_end * h
+    zero = jnp.zeros_like(Y)
+    return jnp.stack([zero, zero, zero, 10 * Y - 4 * V, 7 * V - 15 * Y, 6 * Y - 3 * V])
+
+
+def _ramp_down(h, p_start, v_start, p_end):
+    """Deceleration quintic (eq. 12): position ``p_start``, velocity
+    ``v_start`` and zero acceleration at s = 0, rest at ``p_end`` at s = 1."""
+    V = v_start * h
+    d = p_end - p_start - V
+    zero = jnp.zeros_like(d)
+    return jnp.stack([p_start, V, zero, 10 * d + 4 * V, -15 * d - 7 * V, 6 * d + 3 * V])
+
+
+def _line(h, p_start, v):
+    zero = jnp.zeros_like(p_start)
+    return jnp.stack([p_start, v * h, zero, zero, zero, zero])
+
+
+def _three_stage(knots: Knots, duration, distance, velocity) -> Profile:
+    t1, p1, t2, p2 = knots
+    breaks = jnp.stack([jnp.zeros_like(t1), t1, t2, duration])
+    coeffs = jnp.stack(
+        [
+            _ramp_up(t1, p1, velocity),
+            _line(t2 - t1, p1, velocity),
+            _ramp_down(duration - t2, p2, velocity, distance),
+        ]
+    )
+    return Profile(breaks, coeffs)
+
+
+def check_move(duration, distance) -> None:
+    """Raise ``ValueError`` for a concrete non-positive or non-finite duration
+    or a non-finite distance (traced values pass)."""
+    check_real("duration", duration, lo=0.0, lo_open=True)
+    check_real("distance", distance)
+
+
+def check_split(duration, distance, split, shape=DEFAULT_SHAPE) -> None:
+    """The checks of :func:`three_stage_split`, without building the profile."""
+    check_move(duration, distance)
+    check_real("split", split, lo=0.0, hi=0.5, lo_open=True)
+    check_real("shape", shape, lo=0.0, hi=_SHAPE_MAX, lo_open=True)
+
+
+def check_knots(knots: Knots, duration, distance) -> None:
+    """The checks of :func:`three_stage`, without building the profile."""
+    check_move(duration, distance)
+    t1, p1, t2, p2 = knots
+    for n, v in (("knots.t1", t1), ("knots.p1", p1), ("knots.t2", t2), ("knots.p2", p2)):
+        check_real(n, v)
+    check_order(("0", "knots.t1", "knots.t2", "duration"), (0.0, t1, t2, duration), (True,) * 3)
+    if not _is_traced_any(distance, p1, p2):
+        # the position chain runs along the direction of the move
+        if np.all(np.asarray(distance, dtype=float) < 0):
+            names, values = ("distance", "knots.p2", "knots.p1", "0"), (distance, p2, p1, 0.0)
+        else:
+            names, values = ("0", "knots.p1", "knots.p2", "distance"), (0.0, p1, p2, distance)
+        check_order(names, values, (False,) * 3)
+
+
+def three_stage(knots: Knots, duration, distance) -> Profile:
+    r"""The paper's three-stage move from its free knots (x1, y1, x2, y2).
+
+    Eqs. (10)-(17): quintic acceleration stage from rest at 0 to ``(t1, p1)``,
+    cruise at ``v = (p2 - p1) / (t2 - t1)`` (eq. 17) to ``(t2, p2)``, quintic
+    deceleration stage to rest at ``(duration, distance)``.
+
+    Args:
+      knots: :class:`Knots` with ``0 < t1 < t2 < duration`` and positions
+        ``0 <= p1 <= p2 <= distance`` (mirrored for a negative distance).
+      duration: move time x3 in seconds, > 0.
+      distance: move length y3 in millimetres, finite.
+
+    Returns:
+      The :class:`Profile` (three segments).
+
+    Example:
+      >>> from jaxtraj.profile import Knots, three_stage, peak_acceleration
+      >>> p = three_stage(Knots(0.42, 15.95, 1.58, 104.05), 2.0, 120.0)
+      >>> round(float(peak_acceleration(p)), 1)
+      271.2
+    """
+    check_knots(knots, duration, distance)
+    t1, p1, t2, p2 = (_float(k) for k in knots)
+    duration, distance = _float(duration), _float(distance)
+    dt = t2 - t1
+    velocity = (p2 - p1) / jnp.where(dt > 0, dt, 1.0)
+    return _three_stage(Knots(t1, p1, t2, p2), duration, distance, velocity)
+
+
+def _is_traced_any(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def split_knots(duration, distance, split, shape=DEFAULT_SHAPE) -> tuple[Knots, jax.Array]:
+    r"""Knots and cruise velocity of the symmetric three-stage move.
+
+    The acceleration and deceleration stages both last ``split * duration``
+    (the paper's w = x1 / x3) and each covers ``shape * v * t1`` of the
+    distance, where ``v`` is the cruise velocity. The distance condition
+    ``2 * shape * v * t1 + v * (duration - 2 * t1) = distance`` gives
+
+    .. math:: v = \frac{y_3}{x_3 - 2 x_1 (1 - \sigma)}.
+
+    ``shape = 0.5`` is the symmetric ramp (y1 = v * x1 / 2). At ``split = 0.5``
+    the cruise vanishes and ``v`` stays finite.
+
+    Returns:
+      ``(Knots(t1, p1, t2, p2), v)``.
+    """
+    duration, distance = _float(duration), _float(distance)
+    split, shape = _float(split), _float(shape)
+    t1 = split * duration
+    velocity = distance / (duration - 2.0 * t1 * (1.0 - shape))
+    ramp = shape * velocity * t1
+    return Knots(t1, ramp, duration - t1, distance - ramp), velocity
+
+
+def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE) -> Profile:
+    r"""The symmetric three-stage move, parametrised by the split ratio.
+
+    Args:
+      duration: move time x3 in seconds, > 0.
+      distance: move length y3 in millimetres, finite (negative: mirrored move).
+      split: share w = x1 / x3 of the duration spent accelerating, in (0, 0.5].
+        At 0.5 the cruise stage has zero length.
+      shape: ramp shape sigma in (0, 1]: the acceleration stage covers
+        ``sigma * v * x1`` (default 0.5, the symmetric ramp). Position is
+        monotone for sigma >= 0.4 (:data:`MONOTONE_SHAPE`).
+
+    Returns:
+      The :class:`Profile` (three segments; see :func:`split_knots`).
+
+    Example:
+      >>> from jaxtraj.profile import three_stage_split, peak_acceleration
+      >>> round(float(peak_acceleration(three_stage_split(2.0, 120.0, 0.21))), 1)
+      271.2
+    """
+    check_split(duration, distance, split, shape)
+    knots, velocity = split_knots(duration, distance, split, shape)
+    return _three_stage(knots, _float(duration), _float(distance), velocity)
+
+
+def cubic(duration, distance) -> Profile:
+    r"""Single-segment cubic of eqs. (2)-(6): rest-to-rest in position and
+    velocity only, ``y = y3 (3 s^2 - 2 s^3)``. Its acceleration jumps at both
+    ends, so its peak jerk is ``inf``."""
+    check_move(duration, distance)
+    duration, distance = _float(duration), _float(distance)
+    z = jnp.zeros_like(distance)
+    coeffs = jnp.stack([z, z, 3 * distance, -2 * distance, z, z])[None]
+    return Profile(jnp.stack([jnp.zeros_like(duration), duration]), coeffs)
+
+
+def quintic(duration, distance) -> Profile:
+    r"""Single-segment quintic (eq. 7) at rest at both ends (zero velocity and
+    acceleration): ``y = y3 (10 s^3 - 15 s^4 + 6 s^5)``, the minimum-jerk move."""
+    check_move(duration, distance)
+    duration, distance = _float(duration), _float(distance)
+    z = jnp.zeros_like(distance)
+    coeffs = jnp.stack([z, z, z, 10 * distance, -15 * distance, 6 * distance])[None]
+    return Profile(jnp.stack([jnp.zeros_like(duration), duration]), coeffs)
+
+
+def trapezoid(duration, distance, split=1.0 / 3.0) -> Profile:
+    r"""Trapezoidal velocity profile: constant acceleration for
+    ``split * duration``, cruise, constant deceleration for the same time.
+
+    Cruise velocity ``v = distance / (duration * (1 - split))``, acceleration
+    ``v / (split * duration)``. The acceleration jumps at four instants, so the
+    peak jerk is ``inf``. ``split`` in (0, 0.5].
+    """
+    check_move(duration, distance)
+    check_real("split", split, lo=0.0, hi=0.5, lo_open=True)
+    duration, distance, split = _float(duration), _float(distance), _float(split)
+    ta = split * duration
+    v = distance / (duration - ta)
+    z = jnp.zeros_like(distance)
+    ramp = v * ta / 2
+    coeffs = jnp.stack(
+        [
+            jnp.stack([z, z, ramp, z, z, z]),
+            _line(duration - 2 * ta, ramp, v),
+            jnp.stack([distance - ramp, v * ta, -ramp, z, z, z]),
+        ]
+    )
+    breaks = jnp.stack([jnp.zeros_like(ta), ta, duration - ta, duration])
+    return Profile(breaks, coeffs)
+
+
+# --------------------------------------------------------------------------
+# evaluation
+
+
+def evaluate(profile: Profile, t) -> Sample:
+    """Position, velocity, acceleration and jerk at times ``t`` (any shape).
+
+    Before 0 and after the duration the move is at rest at its end states
+    (velocity, acceleration and jerk zero). At an interior break the segment
+    that starts there is used; at the duration the last segment's left limit.
+    """
+    breaks, coeffs = profile
+    t = jnp.asarray(t, dtype=coeffs.dtype)
+    duration = breaks[-1]
+    tc = jnp.clip(t, breaks[0], duration)
+    # number of interior breaks at or before t: never selects a zero-length
+    # segment, because t >= its start implies t >= its (equal) end
+    idx = jnp.sum(tc[..., None] >= breaks[1:-1], axis=-1)
+    start = breaks[idx]
+    h = breaks[idx + 1] - start
+    h = jnp.where(h > 0, h, 1.0)
+    s = (tc - start) / h
+    c = coeffs[idx]
+    inside = (t >= breaks[0]) & (t <= duration)
+    out = [_horner(c, s)]
+    for order in (1, 2, 3):
+        val = _horner(_deriv(c, order), s) / h**order
+        out.append(jnp.where(inside, val, 0.0))
+    return Sample(*out)
+
+
+def cruise_velocity(profile: Profile) -> jax.Array:
+    """Velocity at the end of the first segment (the cruise velocity of a
+    three-stage or trapezoidal move, the peak velocity at split 0.5)."""
+    return evaluate(profile, profile.breaks[1]).velocity
+
+
+def knots_of(profile: Profile) -> Knots:
+    """The knots (x1, y1, x2, y2) of a three-segment profile."""
+    return Knots(profile.breaks[1], profile.coeffs[1, 0], profile.breaks[2], profile.coeffs[2, 0])
+
+
+# --------------------------------------------------------------------------
+# exact peaks
+
+
+def _quadratic_roots(c0, c1, c2):
+    """Real roots of c0 + c1 s + c2 s^2, NaN where absent; stable for c2 -> 0."""
+    disc = c1 * c1 - 4.0 * c2 * c0
+    real = disc >= 0
+    sq = jnp.sqrt(jnp.where(real, disc, 0.0))
+    q = -0.5 * (c1 + jnp.where(c1 >= 0, sq, -sq))
+    r1 = jnp.where((c2 != 0) & real, q / jnp.where(c2 != 0, c2, 1.0), jnp.nan)
+    r2 = jnp.where((q != 0) & real, c0 / jnp.where(q != 0, q, 1.0), jnp.nan)
+    return jnp.stack([r1, r2], axis=-1)
+
+
+def _in_unit(r):
+    """Candidates in [0, 1]; a missing root becomes 0, which is a candidate anyway."""
+    return jnp.where(jnp.isfinite(r) & (r >= 0) & (r <= 1), r, 0.0)
+
+
+def _cubic_unit_roots(c):
+    """Points in [0, 1] that include every root of the cubic ``c[..., :4]``.
+
+    The cubic is monotone between consecutive critical points (roots of its
+    derivative, a quadratic), so bisection in each of the three intervals
+    finds the root it may hold; an interval without a sign change returns an
+    interior point, which is harmless as an extra candidate.
+    """
+    crit = _in_unit(_quadratic_roots(c[..., 1], 2 * c[..., 2], 3 * c[..., 3]))
+    zero, one = jnp.zeros_like(crit[..., :1]), jnp.ones_like(crit[..., :1])
+    pts = jnp.sort(jnp.concatenate([zero, crit, one], axis=-1), axis=-1)
+    lo, hi = pts[..., :-1], pts[..., 1:]
+    c = c[..., None, :]
+    f_lo = _horner(c, lo)
+    iters = 48 if c.dtype == jnp.float64 else 26
+
+    def body(_, carry):
+        lo, hi, f_lo = carry
+        mid = 0.5 * (lo + hi)
+        f_mid = _horner(c, mid)
+        same = jnp.sign(f_mid) == jnp.sign(f_lo)
+        return jnp.where(same, mid, lo), jnp.where(same, hi, mid), jnp.where(same, f_mid, f_lo)
+
+    lo, hi, _ = jax.lax.fori_loop(0, iters, body, (lo, hi, f_lo))
+    return 0.5 * (lo + hi)
+
+
+def _candidates(c, order):
+    """Points in [0, 1] where |d^order p / ds^order| may peak on a segment."""
+    c = jax.lax.stop_gradient(c)
+    nxt = _deriv(c, order + 1)
+    if order == 1:
+        inner = _cubic_unit_roots(nxt)
+    elif order == 2:
+        inner = _in_unit(_quadratic_roots(nxt[..., 0], nxt[..., 1], nxt[..., 2]))
+    else:
+        lin = nxt[..., 1]
+        inner = _in_unit(-nxt[..., 0] / jnp.where(lin != 0, lin, 1.0))[..., None]
+        inner = jnp.where((lin != 0)[..., None], inner, 0.0)
+    ends = jnp.broadcast_to(jnp.array([0.0, 1.0], c.dtype), inner.shape[:-1] + (2,))
+    return jnp.concatenate([ends, inner], axis=-1)
+
+
+def _segment_peak(profile: Profile, order: int) -> jax.Array:
+    breaks, coeffs = profile
+    h = jnp.diff(breaks)
+    live = h > 0
+    hs = jnp.where(live, h, 1.0)
+    s = _candidates(coeffs, order)
+    vals = jnp.abs(_horner(_deriv(coeffs, order)[:, None, :], s)) / hs[:, None] ** order
+    return jnp.max(jnp.where(live[:, None], vals, 0.0))
+
+
+def _jumps(profile: Profile, order: int, scale) -> jax.Array:
+    """Whether derivative ``order`` jumps anywhere, the rest states before and
+    after the move included. Zero-length segments are passed through."""
+    breaks, coeffs = profile
+    h = jnp.diff(breaks)
+    d = _deriv(coeffs, order)
+    tol = jnp.sqrt(jnp.finfo(coeffs.dtype).eps) * (scale + jnp.finfo(coeffs.dtype).tiny)
+    prev = jnp.zeros((), coeffs.dtype)
+    jump = jnp.zeros((), bool)
+    for i in range(coeffs.shape[0]):
+        live = h[i] > 0
+        hi = jnp.where(live, h[i], 1.0)
+        start = d[i, 0] / hi**order
+        end = jnp.sum(d[i]) / hi**order
+        jump = jump | (live & (jnp.abs(start - prev) > tol))
+        prev = jnp.where(live, end, prev)
+    return jump | (jnp.abs(prev) > tol)
+
+
+def peak_acceleration(profile: Profile) -> jax.Array:
+    """Exact max |acceleration| over the move (``inf`` if the velocity jumps).
+
+    This is the objective of the subsection search (Section 3, eq. 18)."""
+    acc = _segment_peak(profile, 2)
+    vel = _segment_peak(profile, 1)
+    return jnp.where(_jumps(profile, 1, vel), jnp.inf, acc)
+
+
+def peaks(profile: Profile) -> Peaks:
+    """Exact max |velocity|, |acceleration| and |jerk| over the move.
+
+    Computed from each segment's critical points (closed form for the
+    acceleration and jerk, bracketed bisection for the velocity) in normalised
+    time. A peak is ``inf`` where the next-lower derivative jumps, including
+    the jumps from rest at the start and to rest at the end.
+    """
+    vel = _segment_peak(profile, 1)
+    acc = _segment_peak(profile, 2)
+    jerk = _segment_peak(profile, 3)
+    acc = jnp.where(_jumps(profile, 1, vel), jnp.inf, acc)
+    jerk = jnp.where(_jumps(profile, 2, acc), jnp.inf, jerk)
+    return Peaks(vel, acc, jerk)
+
+
+# --------------------------------------------------------------------------
+# batch feasibility
+
+
+def split_status(duration, distance, split, shape=DEFAULT_SHAPE) -> jax.Array:
+    """Status code (see :mod:`jaxtraj.status`) of a split-form parameter row,
+    for use inside a traced batch where :func:`three_stage_split` cannot raise."""
+    duration, distance, split, shape = map(_float, (duration, distance, split, shape))
+    ok = (
+        jnp.isfinite(duration)
+        & (duration > 0)
+        & jnp.isfinite(distance)
+        & (split > 0)
+        & (split <= 0.5)
+        & (shape > 0)
+        & (shape <= _SHAPE_MAX)
+    )
+    return jnp.where(ok, _status.OK, _status.INFEASIBLE).astype(jnp.int32)
+
+
+def knots_status(knots: Knots, duration, distance) -> jax.Array:
+    """Status code of a knots-form parameter row (see :func:`three_stage`)."""
+    t1, p1, t2, p2 = map(_float, knots)
+    duration, distance = _float(duration), _float(distance)
+    sgn = jnp.where(distance < 0, -1.0, 1.0)
+    q1, q2, qd = sgn * p1, sgn * p2, sgn * distance
+    finite = jnp.all(jnp.isfinite(jnp.stack([t1, p1, t2, p2, duration, distance])))
+    ok = finite & (0 < t1) & (t1 < t2) & (t2 < duration) & (0 <= q1) & (q1 <= q2) & (q2 <= qd)
+    return jnp.where(ok, _status.OK, _status.INFEASIBLE).astype(jnp.int32)

@@ -1,0 +1,20 @@
+"""Status codes that a batch row carries instead of raising.
+
+Inside ``jit(vmap(...))`` nothing can raise, so every kernel that can meet an
+infeasible or non-finite case returns one of these codes beside its metrics.
+Rows whose status is not ``OK`` get NaN metrics and are excluded (and counted)
+by the statistics of the study layer; the other rows of the batch are untouched.
+"""
+
+OK = 0
+#: parameters outside the kernel's domain (split ratio, knots out of order, ...)
+INFEASIBLE = 1
+#: a metric came out non-finite although the inputs were in the domain
+NONFINITE = 2
+
+NAMES = {OK: "ok", INFEASIBLE: "infeasible", NONFINITE: "nonfinite"}
+
+
+def name(code: int) -> str:
+    """The readable name of a status code (``"ok"``, ``"infeasible"``, ...)."""
+    return NAMES.get(int(code), f"unknown({int(code)})")

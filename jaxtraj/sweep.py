@@ -1,0 +1,158 @@
+"""The sweep runner: named parameter axes -> one compiled, vmapped call.
+
+A study describes a batch as named columns (one row per parameter set) and a
+kernel written for one row. :func:`run` applies ``jit(vmap(kernel))`` once, at
+this outermost call, compiles it ahead of time for one fixed chunk shape, and
+feeds the batch through it chunk by chunk (the ragged last chunk is padded to
+the same shape, and the pad rows dropped), so that a sweep compiles exactly
+once whatever its length or chunking. Parameters that are the same for every
+row (``fixed``) are passed as traced arrays, never as static Python floats, so
+that a new value does not recompile either.
+
+The result is a tidy :class:`pandas.DataFrame`: the parameter columns followed
+by the kernel's metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+__all__ = ["grid", "run", "python_loop", "SweepResult", "float_dtype"]
+
+
+class SweepResult(NamedTuple):
+    """A finished sweep: its table and how long compiling and running took."""
+
+    table: pd.DataFrame
+    compile_s: float
+    run_s: float
+    chunk: int
+    n_chunks: int
+
+
+def float_dtype(precision: str):
+    """The JAX float dtype for ``"float64"`` or ``"float32"``.
+
+    float64 needs ``jax_enable_x64``; without it JAX silently computes in
+    float32, so asking for float64 with x64 off is an error here rather than a
+    quiet downgrade (the study runner enables x64 explicitly first).
+    """
+    if precision == "float64":
+        if not jax.config.jax_enable_x64:
+            raise ValueError(
+                "precision = 'float64' needs jax_enable_x64: call "
+                "jax.config.update('jax_enable_x64', True) first (the study runner does)"
+            )
+        return jnp.float64
+    if precision == "float32":
+        return jnp.float32
+    raise ValueError(f"precision = {precision!r}: must be one of 'float64', 'float32'")
+
+
+def grid(axes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Cartesian product of named 1-D axes, the last axis varying fastest."""
+    if not axes:
+        raise ValueError("axes: at least one sweep axis is needed")
+    for name, values in axes.items():
+        if np.ndim(values) != 1 or len(values) == 0:
+            raise ValueError(f"axes.{name}: must be a non-empty 1-D array")
+    mesh = np.meshgrid(*axes.values(), indexing="ij")
+    return {name: m.reshape(-1) for name, m in zip(axes, mesh)}
+
+
+def _as_batch(rows: dict, dtype) -> dict[str, np.ndarray]:
+    out = {}
+    for name, col in rows.items():
+        col = np.asarray(col)
+        out[name] = col.astype(np.int32) if np.issubdtype(col.dtype, np.integer) else col.astype(dtype)
+    return out
+
+
+def run(
+    kernel: Callable[[dict, dict], dict],
+    rows: dict[str, np.ndarray],
+    fixed: dict | None = None,
+    *,
+    chunk: int = 4096,
+    precision: str = "float64",
+    progress: bool = True,
+    desc: str = "sweep",
+) -> SweepResult:
+    """Evaluate ``kernel`` on every row of a batch.
+
+    Args:
+      kernel: ``kernel(row, fixed) -> metrics``, for one row: ``row`` and
+        ``fixed`` map names to scalars, ``metrics`` maps names to scalars.
+      rows: parameter columns of equal length (see :func:`grid`).
+      fixed: parameters shared by all rows (traced, not static).
+      chunk: rows per compiled call; the batch is cut into chunks of exactly
+        this size (the last one padded), or one chunk if it is shorter.
+      precision: ``"float64"`` or ``"float32"`` for float columns.
+      progress: show a tqdm bar over the chunks.
+
+    Returns:
+      :class:`SweepResult` with one table row per input row.
+    """
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
+    dtype = float_dtype(precision)
+    rows = _as_batch(rows, dtype)
+    lengths = {len(c) for c in rows.values()}
+    if len(lengths) != 1:
+        raise ValueError(f"rows: columns must have equal lengths, got {sorted(lengths)}")
+    n = lengths.pop()
+    if n == 0:
+        raise ValueError("rows: the batch is empty")
+    fixed = {k: jnp.asarray(v, dtype=dtype) for k, v in (fixed or {}).items()}
+    size = min(chunk, n)
+    n_chunks = -(-n // size)
+
+    batched = jax.jit(jax.vmap(kernel, in_axes=(0, None)))
+    example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
+    t0 = time.perf_counter()
+    compiled = batched.lower(example, fixed).compile()
+    compile_s = time.perf_counter() - t0
+
+    outputs: list[dict] = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=n, desc=desc, unit="row", disable=not progress, leave=False)
+    for start in range(0, n, size):
+        stop = min(start + size, n)
+        piece = {}
+        for k, col in rows.items():
+            part = col[start:stop]
+            if stop - start < size:  # pad with the last row: same shape, same compile
+                part = np.concatenate([part, np.repeat(part[-1:], size - (stop - start))])
+            piece[k] = part
+        out = jax.device_get(compiled(piece, fixed))
+        outputs.append({k: np.asarray(v)[: stop - start] for k, v in out.items()})
+        bar.update(stop - start)
+    bar.close()
+    run_s = time.perf_counter() - t0
+
+    metrics = {k: np.concatenate([o[k] for o in outputs]) for k in outputs[0]}
+    table = pd.DataFrame({**rows, **metrics})
+    return SweepResult(table, compile_s, run_s, size, n_chunks)
+
+
+def python_loop(kernel: Callable[[dict, dict], dict], rows: dict, fixed: dict | None = None,
+                precision: str = "float64") -> pd.DataFrame:
+    """The same table by a plain Python loop over rows (a reference for tests)."""
+    dtype = float_dtype(precision)
+    rows = _as_batch(rows, dtype)
+    fixed = {k: jnp.asarray(v, dtype=dtype) for k, v in (fixed or {}).items()}
+    n = len(next(iter(rows.values())))
+    recs = []
+    for i in range(n):
+        out = kernel({k: jnp.asarray(v[i]) for k, v in rows.items()}, fixed)
+        recs.append({k: np.asarray(v).item() for k, v in out.items()})
+    metrics = {k: np.array([r[k] for r in recs]) for k in recs[0]}
+    return pd.DataFrame({**rows, **metrics})
+

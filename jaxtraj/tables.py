@@ -1,0 +1,91 @@
+"""Tables of a study: CSV, Parquet and Markdown, written atomically.
+
+Every file is written to a temporary name in the same folder and renamed into
+place, so that a crash never leaves a truncated Parquet file ("magic bytes not
+found") or half a CSV behind. Markdown is for reading in a report: long tables
+are shown as evenly spaced rows with a note saying so; the CSV and Parquet
+files always hold every row.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["write_table", "to_markdown", "atomic_write_bytes", "atomic_write_text", "summarise"]
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _cell(x, digits: int) -> str:
+    if isinstance(x, (float, np.floating)):
+        if math.isnan(x):
+            return "NaN"
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return f"{x:.{digits}g}"
+    return str(x).replace("|", "\\|")
+
+
+def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: list[str] | None = None) -> str:
+    """A GitHub-flavoured Markdown table of ``df`` (at most ``max_rows`` rows,
+    evenly spaced, first and last included), followed by ``notes``."""
+    n = len(df)
+    if n > max_rows:
+        idx = np.unique(np.linspace(0, n - 1, max_rows).round().astype(int))
+        shown = df.iloc[idx]
+    else:
+        shown = df
+    cols = [str(c) for c in df.columns]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, row in shown.iterrows():
+        lines.append("| " + " | ".join(_cell(v, digits) for v in row.tolist()) + " |")
+    if n > max_rows:
+        lines.append("")
+        lines.append(f"Showing {len(shown)} of {n} rows, evenly spaced; the CSV and Parquet files hold all rows.")
+    if n == 0:
+        lines.append("")
+        lines.append("(no rows)")
+    for note in notes or []:
+        lines.append("")
+        lines.append(note)
+    return "\n".join(lines) + "\n"
+
+
+def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | None = None,
+                max_rows: int = 40) -> list[str]:
+    """Write ``df`` as ``name.csv``, ``name.parquet`` and ``name.md`` in
+    ``folder``; return the file names written."""
+    folder = Path(folder)
+    atomic_write_text(folder / f"{name}.csv", df.to_csv(index=False))
+    atomic_write_bytes(folder / f"{name}.parquet", df.to_parquet(index=False))
+    atomic_write_text(folder / f"{name}.md", to_markdown(df, max_rows=max_rows, notes=notes))
+    return [f"{name}.csv", f"{name}.parquet", f"{name}.md"]
+
+
+def summarise(df: pd.DataFrame, status_col: str = "status") -> dict:
+    """How many rows a table has, and how many are flagged (status != 0)."""
+    flagged = int((df[status_col] != 0).sum()) if status_col in df else 0
+    return {"rows": int(len(df)), "flagged": flagged}
