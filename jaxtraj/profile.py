@@ -168,11 +168,13 @@ def _ramp_up(h, p_end, v_end):
     return jnp.stack([zero, zero, zero, 10 * Y - 4 * V, 7 * V - 15 * Y, 6 * Y - 3 * V])
 
 
-def _ramp_down(h, p_start, v_start, p_end):
+def _ramp_down(h, p_start, v_start, remaining):
     """Deceleration quintic (eq. 12): position ``p_start``, velocity
-    ``v_start`` and zero acceleration at s = 0, rest at ``p_end`` at s = 1."""
+    ``v_start`` and zero acceleration at s = 0, rest after ``remaining`` more
+    millimetres at s = 1. Taking the remaining distance rather than the end
+    position avoids the cancellation ``distance - p_start`` for short ramps."""
     V = v_start * h
-    d = p_end - p_start - V
+    d = remaining - V
     zero = jnp.zeros_like(d)
     return jnp.stack([p_start, V, zero, 10 * d + 4 * V, -15 * d - 7 * V, 6 * d + 3 * V])
 
@@ -182,14 +184,16 @@ def _line(h, p_start, v):
     return jnp.stack([p_start, v * h, zero, zero, zero, zero])
 
 
-def _three_stage(knots: Knots, duration, distance, velocity) -> Profile:
+def _three_stage(knots: Knots, duration, distance, velocity, remaining=None) -> Profile:
     t1, p1, t2, p2 = knots
+    if remaining is None:
+        remaining = distance - p2
     breaks = jnp.stack([jnp.zeros_like(t1), t1, t2, duration])
     coeffs = jnp.stack(
         [
             _ramp_up(t1, p1, velocity),
             _line(t2 - t1, p1, velocity),
-            _ramp_down(duration - t2, p2, velocity, distance),
+            _ramp_down(duration - t2, p2, velocity, remaining),
         ]
     )
     return Profile(breaks, coeffs)
@@ -305,7 +309,8 @@ def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE) -> Profile
     """
     check_split(duration, distance, split, shape)
     knots, velocity = split_knots(duration, distance, split, shape)
-    return _three_stage(knots, _float(duration), _float(distance), velocity)
+    # the deceleration ramp covers the same distance as the acceleration ramp
+    return _three_stage(knots, _float(duration), _float(distance), velocity, remaining=knots.p1)
 
 
 def cubic(duration, distance) -> Profile:

@@ -75,6 +75,29 @@ def _as_batch(rows: dict, dtype) -> dict[str, np.ndarray]:
     return out
 
 
+# compiled executables by (kernel, chunk shape, column dtypes, fixed dtypes):
+# a later sweep of the same kernel with new values or another length reuses it
+_CACHE: dict = {}
+_CACHE_MAX = 64
+
+
+def _compiled(kernel, size: int, rows: dict, fixed: dict):
+    key = (
+        kernel,
+        size,
+        tuple((k, str(v.dtype)) for k, v in rows.items()),
+        tuple((k, str(v.dtype), v.shape) for k, v in fixed.items()),
+        bool(jax.config.jax_enable_x64),
+    )
+    if key not in _CACHE:
+        if len(_CACHE) >= _CACHE_MAX:
+            _CACHE.pop(next(iter(_CACHE)))
+        batched = jax.jit(jax.vmap(kernel, in_axes=(0, None)))
+        example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
+        _CACHE[key] = batched.lower(example, fixed).compile()
+    return _CACHE[key]
+
+
 def run(
     kernel: Callable[[dict, dict], dict],
     rows: dict[str, np.ndarray],
@@ -98,7 +121,8 @@ def run(
       progress: show a tqdm bar over the chunks.
 
     Returns:
-      :class:`SweepResult` with one table row per input row.
+      :class:`SweepResult` with one table row per input row. ``compile_s`` is
+      close to 0 when an executable of the same kernel and chunk shape was cached.
     """
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
@@ -114,10 +138,8 @@ def run(
     size = min(chunk, n)
     n_chunks = -(-n // size)
 
-    batched = jax.jit(jax.vmap(kernel, in_axes=(0, None)))
-    example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
     t0 = time.perf_counter()
-    compiled = batched.lower(example, fixed).compile()
+    compiled = _compiled(kernel, size, rows, fixed)
     compile_s = time.perf_counter() - t0
 
     outputs: list[dict] = []
