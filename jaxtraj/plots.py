@@ -60,7 +60,14 @@ def peaks_vs_split(split, peak_velocity, peak_acceleration, peak_jerk, marks=(),
         ax.plot(split[finite], np.asarray(y)[finite], lw=1.5)
         ax.set_ylabel(f"{label} [{unit}]")
         ax.grid(True, alpha=0.3)
-    axes[1].set_yscale("log")
+    # linear acceleration axis around the interesting range, so that the
+    # paper's points can be read; the steep small-w end is clipped (and said so)
+    a = np.asarray(peak_acceleration)[finite]
+    top = 3.0 * float(np.min(a))
+    axes[1].set_ylim(0.9 * float(np.min(a)), top)
+    if np.max(a) > top:
+        axes[1].text(0.01, 0.95, f"axis clipped at {top:.4g}; max {np.max(a):.4g}", transform=axes[1].transAxes,
+                     va="top", fontsize=8)
     axes[2].set_yscale("log")
     for label, w, a, style in marks:
         axes[1].plot([w], [a], style, ms=8, label=label)

@@ -404,6 +404,25 @@ def knots_of(profile: Profile) -> Knots:
 
 # --------------------------------------------------------------------------
 # exact peaks
+#
+# Written with one Python list entry per coefficient and per segment (both
+# static and small), so that under vmap every operation is elementwise on the
+# batch axis: XLA vectorises that axis instead of tiny (3, 6) inner arrays.
+
+
+def _plist(coeffs: jax.Array, i: int) -> list:
+    return [coeffs[i, k] for k in range(coeffs.shape[1])]
+
+
+def _pderiv(c: list) -> list:
+    return [k * c[k] for k in range(1, len(c))]
+
+
+def _pval(c: list, s):
+    out = c[-1]
+    for ck in reversed(c[:-1]):
+        out = out * s + ck
+    return out
 
 
 def _quadratic_roots(c0, c1, c2):
@@ -414,7 +433,7 @@ def _quadratic_roots(c0, c1, c2):
     q = -0.5 * (c1 + jnp.where(c1 >= 0, sq, -sq))
     r1 = jnp.where((c2 != 0) & real, q / jnp.where(c2 != 0, c2, 1.0), jnp.nan)
     r2 = jnp.where((q != 0) & real, c0 / jnp.where(q != 0, q, 1.0), jnp.nan)
-    return jnp.stack([r1, r2], axis=-1)
+    return r1, r2
 
 
 def _in_unit(r):
@@ -422,73 +441,109 @@ def _in_unit(r):
     return jnp.where(jnp.isfinite(r) & (r >= 0) & (r <= 1), r, 0.0)
 
 
-def _cubic_unit_roots(c):
-    """Points in [0, 1] that include every root of the cubic ``c[..., :4]``.
+def _cubic_unit_roots(c: list) -> list:
+    """Points in [0, 1] that include every root of the cubic ``c`` (4 coefficients).
 
     The cubic is monotone between consecutive critical points (roots of its
     derivative, a quadratic), so bisection in each of the three intervals
     finds the root it may hold; an interval without a sign change returns an
     interior point, which is harmless as an extra candidate.
     """
-    crit = _in_unit(_quadratic_roots(c[..., 1], 2 * c[..., 2], 3 * c[..., 3]))
-    zero, one = jnp.zeros_like(crit[..., :1]), jnp.ones_like(crit[..., :1])
-    pts = jnp.sort(jnp.concatenate([zero, crit, one], axis=-1), axis=-1)
-    lo, hi = pts[..., :-1], pts[..., 1:]
-    c = c[..., None, :]
-    f_lo = _horner(c, lo)
-    iters = 48 if c.dtype == jnp.float64 else 26
+    r1, r2 = (_in_unit(r) for r in _quadratic_roots(c[1], 2 * c[2], 3 * c[3]))
+    a, b = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
+    lo = [jnp.zeros_like(a), a, b]
+    hi = [a, b, jnp.ones_like(b)]
+    f_lo = [_pval(c, x) for x in lo]
+    iters = 48 if c[0].dtype == jnp.float64 else 26
 
     def body(_, carry):
         lo, hi, f_lo = carry
-        mid = 0.5 * (lo + hi)
-        f_mid = _horner(c, mid)
-        same = jnp.sign(f_mid) == jnp.sign(f_lo)
-        return jnp.where(same, mid, lo), jnp.where(same, hi, mid), jnp.where(same, f_mid, f_lo)
+        new = ([], [], [])
+        for l_, h_, f_ in zip(lo, hi, f_lo):
+            mid = 0.5 * (l_ + h_)
+            f_mid = _pval(c, mid)
+            same = jnp.sign(f_mid) == jnp.sign(f_)
+            new[0].append(jnp.where(same, mid, l_))
+            new[1].append(jnp.where(same, h_, mid))
+            new[2].append(jnp.where(same, f_mid, f_))
+        return new
 
     lo, hi, _ = jax.lax.fori_loop(0, iters, body, (lo, hi, f_lo))
-    return 0.5 * (lo + hi)
+    return [0.5 * (l_ + h_) for l_, h_ in zip(lo, hi)]
 
 
-def _candidates(c, order):
-    """Points in [0, 1] where |d^order p / ds^order| may peak on a segment."""
-    c = jax.lax.stop_gradient(c)
-    nxt = _deriv(c, order + 1)
+def _candidates(c: list, order: int) -> list:
+    """Points in [0, 1] where |d^order p / ds^order| may peak on a segment.
+
+    Critical points move with the parameters, but the derivative of the
+    extremal value with respect to their location is zero (envelope theorem),
+    so they are computed without gradient: exact, and no root-finding branch
+    can put a NaN into a gradient."""
+    c = [jax.lax.stop_gradient(x) for x in c]
+    nxt = c
+    for _ in range(order + 1):
+        nxt = _pderiv(nxt)
     if order == 1:
-        inner = _cubic_unit_roots(nxt)
+        inner = _cubic_unit_roots(nxt[:4])
     elif order == 2:
-        inner = _in_unit(_quadratic_roots(nxt[..., 0], nxt[..., 1], nxt[..., 2]))
+        inner = [_in_unit(r) for r in _quadratic_roots(nxt[0], nxt[1], nxt[2])]
     else:
-        lin = nxt[..., 1]
-        inner = _in_unit(-nxt[..., 0] / jnp.where(lin != 0, lin, 1.0))[..., None]
-        inner = jnp.where((lin != 0)[..., None], inner, 0.0)
-    ends = jnp.broadcast_to(jnp.array([0.0, 1.0], c.dtype), inner.shape[:-1] + (2,))
-    return jnp.concatenate([ends, inner], axis=-1)
+        lin = nxt[1]
+        inner = [jnp.where(lin != 0, _in_unit(-nxt[0] / jnp.where(lin != 0, lin, 1.0)), 0.0)]
+    zero = jnp.zeros_like(c[0])
+    return [zero, zero + 1.0, *inner]
 
 
 def _segment_peak(profile: Profile, order: int) -> jax.Array:
     breaks, coeffs = profile
-    h = jnp.diff(breaks)
-    live = h > 0
-    hs = jnp.where(live, h, 1.0)
-    s = _candidates(coeffs, order)
-    vals = jnp.abs(_horner(_deriv(coeffs, order)[:, None, :], s)) / hs[:, None] ** order
-    return jnp.max(jnp.where(live[:, None], vals, 0.0))
-
-
-def _jumps(profile: Profile, order: int, scale) -> jax.Array:
-    """Whether derivative ``order`` jumps anywhere, the rest states before and
-    after the move included. Zero-length segments are passed through."""
-    breaks, coeffs = profile
-    h = jnp.diff(breaks)
-    d = _deriv(coeffs, order)
-    tol = jnp.sqrt(jnp.finfo(coeffs.dtype).eps) * (scale + jnp.finfo(coeffs.dtype).tiny)
-    prev = jnp.zeros((), coeffs.dtype)
-    jump = jnp.zeros((), bool)
+    out = jnp.zeros((), coeffs.dtype)
     for i in range(coeffs.shape[0]):
-        live = h[i] > 0
-        hi = jnp.where(live, h[i], 1.0)
-        start = d[i, 0] / hi**order
-        end = jnp.sum(d[i]) / hi**order
+        h = breaks[i + 1] - breaks[i]
+        live = h > 0
+        c = _plist(coeffs, i)
+        d = c
+        for _ in range(order):
+            d = _pderiv(d)
+        vals = [jnp.abs(_pval(d, s)) for s in _candidates(c, order)]
+        m = vals[0]
+        for v in vals[1:]:
+            m = jnp.maximum(m, v)
+        out = jnp.maximum(out, jnp.where(live, m / jnp.where(live, h, 1.0) ** order, 0.0))
+    return out
+
+
+def _ends(profile: Profile, order: int) -> list:
+    """(live, start, end) of derivative ``order`` on every segment, in time units."""
+    breaks, coeffs = profile
+    out = []
+    for i in range(coeffs.shape[0]):
+        h = breaks[i + 1] - breaks[i]
+        live = h > 0
+        d = _plist(coeffs, i)
+        for _ in range(order):
+            d = _pderiv(d)
+        hs = jnp.where(live, h, 1.0) ** order
+        end = d[0]
+        for x in d[1:]:
+            end = end + x
+        out.append((live, d[0] / hs, end / hs))
+    return out
+
+
+def _jumps(profile: Profile, order: int, scale=None) -> jax.Array:
+    """Whether derivative ``order`` jumps anywhere, the rest states before and
+    after the move included. Zero-length segments are passed through. The
+    tolerance is sqrt(eps) times ``scale`` (default: the largest end value)."""
+    ends = _ends(profile, order)
+    dtype = profile.coeffs.dtype
+    if scale is None:
+        scale = jnp.zeros((), dtype)
+        for live, a, b in ends:
+            scale = jnp.maximum(scale, jnp.where(live, jnp.maximum(jnp.abs(a), jnp.abs(b)), 0.0))
+    tol = jnp.sqrt(jnp.finfo(dtype).eps) * (scale + jnp.finfo(dtype).tiny)
+    prev = jnp.zeros((), dtype)
+    jump = jnp.zeros((), bool)
+    for live, start, end in ends:
         jump = jump | (live & (jnp.abs(start - prev) > tol))
         prev = jnp.where(live, end, prev)
     return jump | (jnp.abs(prev) > tol)
@@ -499,8 +554,7 @@ def peak_acceleration(profile: Profile) -> jax.Array:
 
     This is the objective of the subsection search (Section 3, eq. 18)."""
     acc = _segment_peak(profile, 2)
-    vel = _segment_peak(profile, 1)
-    return jnp.where(_jumps(profile, 1, vel), jnp.inf, acc)
+    return jnp.where(_jumps(profile, 1), jnp.inf, acc)
 
 
 def peaks(profile: Profile) -> Peaks:
@@ -514,8 +568,8 @@ def peaks(profile: Profile) -> Peaks:
     vel = _segment_peak(profile, 1)
     acc = _segment_peak(profile, 2)
     jerk = _segment_peak(profile, 3)
-    acc = jnp.where(_jumps(profile, 1, vel), jnp.inf, acc)
     jerk = jnp.where(_jumps(profile, 2, acc), jnp.inf, jerk)
+    acc = jnp.where(_jumps(profile, 1, vel), jnp.inf, acc)
     return Peaks(vel, acc, jerk)
 
 

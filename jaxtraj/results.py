@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -23,7 +24,7 @@ import jax
 import numpy as np
 
 import jaxtraj
-from jaxtraj.tables import atomic_write_text
+from jaxtraj.tables import atomic_write_text, umask
 
 __all__ = ["config_hash", "check_target", "StagingDir", "environment", "git_commit"]
 
@@ -69,6 +70,7 @@ class StagingDir:
         self.target = Path(target)
         self.target.parent.mkdir(parents=True, exist_ok=True)
         self.path = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.tmp-", dir=self.target.parent))
+        os.chmod(self.path, 0o777 & ~umask())
 
     def commit(self) -> Path:
         old = None

@@ -87,6 +87,14 @@ def load_study(name_or_path: str, quick: bool = False) -> tuple[Study, dict, Pat
     return study, cfg, path
 
 
+def _display_path(path: Path) -> str:
+    """``path`` relative to the working folder when it lies inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def set_precision(precision: str) -> None:
     """Enable x64 explicitly when float64 is asked for (recorded in the manifest)."""
     if precision == "float64":
@@ -117,7 +125,7 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
         manifest = {
             "study": study.name,
             "title": cfg["title"],
-            "source": str(path),
+            "source": _display_path(path),
             "quick": quick,
             "config": plain,
             "config_hash": fingerprint,

@@ -218,7 +218,9 @@ def run(cfg: dict, progress: bool = True):
             (f"paper, w = {pp['split']:g}", pp["split"], pp["peak_acceleration"], "rx"),
             (f"paper, w = {pp['optimised_split']:g}", pp["optimised_split"],
              pp["optimised_peak_acceleration"], "r+"),
-            (f"jaxtraj, w = {pp['split']:g}", pp["split"], a0, "ko"),
+            (f"jaxtraj, w = {pp['split']:g}", pp["split"], a0, "k."),
+            (f"jaxtraj, w = {pp['optimised_split']:g}", pp["optimised_split"],
+             float(paper_df["jaxtraj"][1]), "k."),
         ],
         title=f"Three-stage move, x3 = {move['duration']:g} s, y3 = {move['distance']:g} mm",
     )

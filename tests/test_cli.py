@@ -1,0 +1,171 @@
+"""The command line and the study runner end to end: output, one-line errors
+with exit status 2, results folders that are never lost by accident."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from jaxtraj import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _main(capsys, *argv):
+    rc = cli.main(list(argv))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _proc(*argv, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "jaxtraj.cli", *argv], capture_output=True, text=True,
+                          cwd=cwd, timeout=300)
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.startswith("jaxtraj ")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    helptext = capsys.readouterr().out
+    for cmd in ("profile", "study", "list", "bench"):
+        assert cmd in helptext
+
+
+def test_profile_json_paper_case(capsys):
+    rc, out, _ = _main(capsys, "profile", "--duration", "2", "--distance", "120", "--split", "0.21", "--json")
+    assert rc == 0
+    d = json.loads(out)
+    for key in ("peak_velocity", "peak_acceleration", "peak_jerk", "cruise_velocity", "knots"):
+        assert key in d
+    assert d["peak_acceleration"] == pytest.approx(1.5 * 120 / (4 * 0.21 * 0.79), rel=1e-12)
+    assert d["cruise_velocity"] == pytest.approx(120 / (2 * 0.79), rel=1e-12)
+    assert d["knots"]["t1"] == pytest.approx(0.42) and d["knots"]["t2"] == pytest.approx(1.58)
+
+
+def test_profile_knots_form_and_families(capsys):
+    rc, out, _ = _main(capsys, "profile", "--knots", "0.42", "15.95", "1.58", "104.05", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["cruise_velocity"] == pytest.approx((104.05 - 15.95) / 1.16, rel=1e-12)
+    rc, out, _ = _main(capsys, "profile", "--family", "cubic", "--json")
+    d = json.loads(out)
+    assert d["peak_jerk"] is None and d["cruise_velocity"] is None  # impulsive jerk, no cruise
+    assert d["peak_acceleration"] == pytest.approx(180.0)
+    rc, out, _ = _main(capsys, "profile", "--split", "0.3")
+    assert rc == 0 and "peak acceleration" in out and "cruise velocity" in out
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["profile", "--split", "0.7"], "split = 0.7: must be a finite number in (0, 0.5]"),
+        (["profile", "--duration", "0"], "duration = 0: must be a finite number > 0"),
+        (["profile", "--duration", "nan"], "duration = nan"),
+        (["profile", "--distance", "inf"], "distance = inf"),
+        (["profile", "--knots", "1.5", "10", "1.0", "100"], "knots.t1 = 1.5, knots.t2 = 1"),
+        (["profile", "--split", "abc"], "invalid float value: 'abc'"),
+        (["study", "nope"], "study = 'nope': no studies/nope.toml"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+    ],
+)
+def test_bad_input_one_line_exit_2_no_traceback(argv, needle):
+    r = _proc(*argv)
+    assert r.returncode == 2, r.stderr
+    assert needle in r.stderr
+    assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stdout == ""
+
+
+def test_list(capsys):
+    rc, out, _ = _main(capsys, "list")
+    assert rc == 0 and "split_sweep" in out
+
+
+def _small_study(tmp_path, num=40, name="mini.toml"):
+    p = tmp_path / name
+    p.write_text(
+        'study = "split_sweep"\n[move]\nduration = 2.0\ndistance = 120.0\n'
+        f"[sweep]\nsplit = {{ start = 0.01, stop = 0.5, num = {num} }}\nchunk = 16\n"
+        "[figure]\nsamples = 51\n"
+    )
+    return p
+
+
+def test_study_writes_tables_figures_manifest(tmp_path, capsys):
+    out = tmp_path / "res"
+    rc, text, _ = _main(capsys, "study", str(_small_study(tmp_path)), "--out", str(out), "--no-progress")
+    assert rc == 0 and "paper 270" in text
+    names = {p.name for p in out.iterdir()}
+    for stem in ("peaks_vs_split", "paper_comparison", "families"):
+        assert {f"{stem}.csv", f"{stem}.parquet", f"{stem}.md"} <= names
+    assert {"peaks_vs_split.png", "fig4_profile_w0.21.png", "families.png", "manifest.json"} <= names
+    m = json.loads((out / "manifest.json").read_text())
+    for key in ("config", "config_hash", "jaxtraj", "git", "jax", "backend", "devices", "precision", "timings_s"):
+        assert key in m
+    assert m["precision"] == {"requested": "float64", "jax_enable_x64": True}
+    assert m["timings_s"]["compile"] > 0 and m["timings_s"]["run"] >= 0
+    df = pd.read_parquet(out / "peaks_vs_split.parquet")
+    assert len(df) == 40 and (df["status"] == 0).all()
+    pc = pd.read_csv(out / "paper_comparison.csv")
+    assert pc["paper"][0] == 270 and pc["jaxtraj"][0] == pytest.approx(271.2477, abs=1e-3)
+    assert not list(tmp_path.glob(".res.*")), "staging folders left behind"
+
+
+def test_results_of_another_config_are_refused_and_kept(tmp_path, capsys):
+    out = tmp_path / "res"
+    assert _main(capsys, "study", str(_small_study(tmp_path)), "--out", str(out), "--no-progress")[0] == 0
+    before = (out / "peaks_vs_split.csv").read_bytes()
+    # the same config may regenerate its own folder
+    assert _main(capsys, "study", str(_small_study(tmp_path)), "--out", str(out), "--no-progress")[0] == 0
+    other = _small_study(tmp_path, num=41, name="other.toml")
+    rc, _, err = _main(capsys, "study", str(other), "--out", str(out), "--no-progress")
+    assert rc == 2 and "holds results of another configuration" in err
+    assert (out / "peaks_vs_split.csv").read_bytes() == before
+    rc, _, _ = _main(capsys, "study", str(other), "--out", str(out), "--no-progress", "--force")
+    assert rc == 0 and len(pd.read_csv(out / "peaks_vs_split.csv")) == 41
+    # a folder of foreign files is refused too
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    rc, _, err = _main(capsys, "study", str(other), "--out", str(foreign), "--no-progress")
+    assert rc == 2 and "files without a jaxtraj manifest" in err
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_bad_config_fails_before_compiling(tmp_path, capsys, monkeypatch):
+    p = tmp_path / "bad.toml"
+    p.write_text('study = "split_sweep"\n[sweep]\nsplit = { start = 0.01, stop = 0.9, num = 4 }\n')
+    import jaxtraj.sweep
+
+    def boom(*a, **k):
+        raise AssertionError("compiled despite a bad config")
+
+    monkeypatch.setattr(jaxtraj.sweep, "_compiled", boom)
+    rc, _, err = _main(capsys, "study", str(p), "--out", str(tmp_path / "x"))
+    assert rc == 2 and "sweep.split.stop = 0.9" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_shipped_study_quick_form_runs(tmp_path, capsys):
+    rc, text, _ = _main(capsys, "study", "split_sweep", "--quick", "--out", str(tmp_path / "q"), "--no-progress")
+    assert rc == 0
+    m = json.loads((tmp_path / "q" / "manifest.json").read_text())
+    assert m["quick"] is True and m["counts"]["rows"] == 500
+
+
+def test_bench_small(tmp_path, capsys):
+    rc, text, _ = _main(capsys, "bench", "peaks", "--n", "2000", "--repeats", "2", "--loop-n", "50",
+                        "--out", str(tmp_path))
+    assert rc == 0 and "evaluations/s" in text
+    r = json.loads((tmp_path / "peaks.json").read_text())
+    # the baselines compute the same numbers
+    assert r["max_relative_difference"]["numpy_vectorised"] < 1e-10
+    assert r["max_relative_difference"]["python_loop"] < 1e-8
+    assert r["evaluations_per_s"]["jax"] > 0

@@ -1,0 +1,117 @@
+"""Strict validation of study files: every error names the file, the key, the
+value and what is allowed, before anything compiles."""
+
+import math
+from pathlib import Path
+
+import pytest
+
+from jaxtraj import config as C
+from jaxtraj.study import STUDIES, list_studies, load_study
+from jaxtraj.study.split_sweep import SCHEMA as SPLIT_SCHEMA
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BASE = """
+study = "split_sweep"
+[move]
+duration = 2.0
+distance = 120.0
+[sweep]
+split = { start = 0.01, stop = 0.5, num = 100 }
+"""
+
+
+def _write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _load(tmp_path, text, quick=False):
+    return load_study(str(_write(tmp_path, text)), quick=quick)
+
+
+def test_base_loads_with_defaults(tmp_path):
+    study, cfg, path = _load(tmp_path, BASE)
+    assert study.name == "split_sweep"
+    assert cfg["precision"] == "float64"
+    assert cfg["move"]["shape"] == 0.5
+    assert cfg["sweep"]["chunk"] == 4096
+    assert len(cfg["sweep"]["split"]) == 100
+
+
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        (BASE.replace("[move]", "[move]\nduraton = 3.0"), r"unknown key 'move.duraton' \(did you mean 'move.duration'\?\)"),
+        ("precison = 'float32'\n" + BASE, r"unknown key 'precison' \(did you mean 'precision'\?\)"),
+        (BASE.replace("duration = 2.0", 'duration = "2"'), r"move.duration = '2': must be a finite number > 0"),
+        (BASE.replace("duration = 2.0", "duration = -1.0"), r"move.duration = -1.0: must be a finite number > 0"),
+        (BASE.replace("duration = 2.0", "duration = nan"), r"move.duration = nan"),
+        (BASE.replace("distance = 120.0", "distance = inf"), r"move.distance = inf: must be a finite number"),
+        (BASE.replace("duration = 2.0", "duration = true"), r"move.duration = True"),
+        (BASE.replace("stop = 0.5", "stop = 0.6"), r"sweep.split.stop = 0.6: must be a finite number in \(0, 0.5\]"),
+        (BASE.replace("start = 0.01", "start = 0.0"), r"sweep.split.start = 0.0: must be a finite number in \(0, 0.5\]"),
+        (BASE.replace("num = 100", "num = 0"), r"sweep.split.num = 0: must be an integer in \[1, "),
+        (BASE.replace("num = 100", "num = 10.5"), r"sweep.split.num = 10.5"),
+        (BASE.replace("start = 0.01", "start = 0.4").replace("stop = 0.5", "stop = 0.3"),
+         r"sweep.split.stop = 0.3: must be greater than sweep.split.start = 0.4"),
+        (BASE.replace("num = 100", "nun = 100"), r"unknown key 'sweep.split.nun' \(did you mean 'num'\?\)"),
+        (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", "split = []"),
+         r"sweep.split.values = \[\]: must be a non-empty list"),
+        (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", "split = [0.1, 0.2, 0.1]"),
+         r"sweep.split.values = 0.1: must be distinct values"),
+        (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", "split = [0.1, 0.9]"),
+         r"sweep.split.values\[1\] = 0.9"),
+        (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", "split = 0.2"),
+         r"sweep.split = 0.2: must be a table"),
+        (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", ""), r"sweep.split is missing"),
+        ("precision = 'float16'\n" + BASE, r"precision = 'float16': must be one of 'float64', 'float32'"),
+        (BASE.replace('study = "split_sweep"', 'study = "split_swep"'),
+         r"study = 'split_swep' \(did you mean 'split_sweep'\?\)"),
+        (BASE + "\n[quick]\nsweep = { chunk = 0 }\n", r"quick.sweep.chunk = 0: must be an integer in \[1, "),
+        (BASE + "\n[quick]\nsweep = { chunks = 5 }\n", r"unknown key 'quick.sweep.chunks' \(did you mean 'quick.sweep.chunk'\?\)"),
+        ("move = 3\n" + BASE.replace("[move]", "[moved]"), r"move = 3: must be a table"),
+        (BASE.replace("[move]", "[moved]"), r"unknown key 'moved' \(did you mean 'move'\?\)"),
+        (BASE + "\nthis is not toml", r"not valid TOML"),
+    ],
+)
+def test_errors_name_file_key_value_and_allowed(tmp_path, text, match):
+    with pytest.raises(C.ConfigError, match=match) as exc:
+        _load(tmp_path, text)
+    assert str(tmp_path / "s.toml") in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_quick_overrides_apply_only_with_quick(tmp_path):
+    text = BASE + "\n[quick]\nsweep = { split = { start = 0.1, stop = 0.5, num = 7 } }\n"
+    _, full, _ = _load(tmp_path, text)
+    _, quick, _ = _load(tmp_path, text, quick=True)
+    assert len(full["sweep"]["split"]) == 100 and len(quick["sweep"]["split"]) == 7
+    assert quick["move"] == full["move"]
+
+
+def test_axis_values_linspace_and_list():
+    ax = C._check_axis("f", "a", {"start": 0.1, "stop": 0.5, "num": 5}, SPLIT_SCHEMA["sweep"]["split"])
+    assert C.axis_values(ax).tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4, 0.5])
+    ax = C._check_axis("f", "a", [0.3, 0.2], SPLIT_SCHEMA["sweep"]["split"])
+    assert C.axis_values(ax).tolist() == [0.3, 0.2]
+    assert math.isclose(C.axis_values(C.Axis(start=0.2, stop=0.2, num=1))[0], 0.2)
+
+
+def test_missing_file_and_unknown_study_name():
+    with pytest.raises(C.ConfigError, match="no such study file"):
+        load_study("does/not/exist.toml")
+    with pytest.raises(C.ConfigError, match=r"study = 'nope': no studies/nope.toml; available: .*split_sweep"):
+        load_study("nope")
+
+
+def test_every_shipped_study_validates_full_and_quick():
+    found = list_studies()
+    assert found, "no study files found"
+    for name, _, path in found:
+        for quick in (False, True):
+            study, cfg, _ = load_study(str(path), quick=quick)
+            assert study.name in STUDIES
+    assert (ROOT / "studies" / "split_sweep.toml").is_file()

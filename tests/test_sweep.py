@@ -1,0 +1,94 @@
+"""The sweep runner: chunked = unchunked = a Python loop; one compile per
+kernel and chunk shape; infeasible rows flagged without touching the others."""
+
+import math
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtraj import status
+from jaxtraj import sweep as S
+from jaxtraj.study import split_sweep
+
+FIXED = {"duration": 2.0, "distance": 120.0, "shape": 0.5}
+
+
+def test_grid_is_cartesian_last_axis_fastest():
+    g = S.grid({"a": np.array([1.0, 2.0]), "b": np.array([10.0, 20.0, 30.0])})
+    assert g["a"].tolist() == [1, 1, 1, 2, 2, 2]
+    assert g["b"].tolist() == [10, 20, 30, 10, 20, 30]
+    with pytest.raises(ValueError, match="axes.b: must be a non-empty 1-D array"):
+        S.grid({"a": np.array([1.0]), "b": np.array([])})
+
+
+def test_chunked_equals_unchunked_and_python_loop():
+    ws = np.linspace(0.01, 0.5, 53)  # ragged against chunk 8
+    a = S.run(split_sweep.kernel, {"split": ws}, FIXED, chunk=8, progress=False)
+    b = S.run(split_sweep.kernel, {"split": ws}, FIXED, chunk=1000, progress=False)
+    assert a.n_chunks == 7 and a.chunk == 8 and b.n_chunks == 1
+    assert len(a.table) == 53
+    np.testing.assert_array_equal(a.table.to_numpy(), b.table.to_numpy())
+    loop = S.python_loop(split_sweep.kernel, {"split": ws[:9]}, FIXED)
+    for col in ("peak_velocity", "peak_acceleration", "peak_jerk"):
+        np.testing.assert_allclose(a.table[col].to_numpy()[:9], loop[col].to_numpy(), rtol=1e-13)
+    # and the closed form of the symmetric ramp, 1.5 D / (T^2 w (1 - w))
+    np.testing.assert_allclose(a.table["peak_acceleration"], 1.5 * 120 / (4 * ws * (1 - ws)), rtol=1e-12)
+
+
+def test_compiles_once_across_chunks_values_and_lengths():
+    traces = []
+
+    def kernel(row, fixed):
+        traces.append(1)  # runs only while tracing
+        return split_sweep.kernel(row, fixed)
+
+    S.run(kernel, {"split": np.linspace(0.01, 0.5, 50)}, FIXED, chunk=16, progress=False)
+    S.run(kernel, {"split": np.linspace(0.02, 0.4, 37)}, {**FIXED, "distance": 7.0}, chunk=16, progress=False)
+    S.run(kernel, {"split": np.linspace(0.02, 0.4, 90)}, {**FIXED, "duration": 3.5}, chunk=16, progress=False)
+    assert len(traces) == 1
+
+
+def test_infeasible_and_nan_rows_are_flagged_and_others_untouched():
+    clean = np.array([0.1, 0.2, 0.3, 0.5])
+    dirty = np.array([0.1, -0.2, 0.2, math.nan, 0.3, 0.7, 0.5])
+    a = S.run(split_sweep.kernel, {"split": clean}, FIXED, chunk=3, progress=False).table
+    b = S.run(split_sweep.kernel, {"split": dirty}, FIXED, chunk=3, progress=False).table
+    assert b["status"].tolist() == [0, 1, 0, 1, 0, 1, 0]
+    bad = b[b["status"] != status.OK]
+    assert bad["peak_acceleration"].isna().all() and bad["peak_jerk"].isna().all()
+    good = b[b["status"] == status.OK].reset_index(drop=True)
+    np.testing.assert_array_equal(good.drop(columns="split").to_numpy(), a.drop(columns="split").to_numpy())
+
+
+def test_zero_distance_rows_are_zero_and_ratio_undefined():
+    t = S.run(split_sweep.kernel, {"split": np.array([0.2, 0.4])}, {**FIXED, "distance": 0.0},
+              progress=False).table
+    assert (t["peak_acceleration"] == 0).all() and (t["status"] == 0).all()
+    assert t["acceleration_per_bound"].isna().all()
+
+
+def test_float32_sweep_stays_float32():
+    t = S.run(split_sweep.kernel, {"split": np.linspace(0.05, 0.5, 10)}, FIXED, precision="float32",
+              progress=False).table
+    assert t["peak_acceleration"].dtype == np.float32 and t["split"].dtype == np.float32
+    np.testing.assert_allclose(t["peak_acceleration"], 1.5 * 120 / (4 * t["split"] * (1 - t["split"])), rtol=2e-6)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="chunk = 0: must be an integer >= 1"):
+        S.run(split_sweep.kernel, {"split": np.array([0.2])}, FIXED, chunk=0)
+    with pytest.raises(ValueError, match="columns must have equal lengths"):
+        S.run(split_sweep.kernel, {"split": np.array([0.2]), "x": np.array([1.0, 2.0])}, FIXED)
+    with pytest.raises(ValueError, match="precision = 'float16'"):
+        S.run(split_sweep.kernel, {"split": np.array([0.2])}, FIXED, precision="float16")
+
+
+def test_float64_without_x64_is_an_error_not_a_downgrade():
+    code = ("import jax; from jaxtraj.sweep import float_dtype\n"
+            "try:\n    float_dtype('float64')\nexcept ValueError as e:\n    print('ERR', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "ERR precision = 'float64' needs jax_enable_x64" in out.stdout, out.stderr
+    assert jnp.zeros(1).dtype == jnp.float64  # in this process x64 is on (conftest)
