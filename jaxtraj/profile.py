@@ -81,7 +81,6 @@ DEFAULT_SHAPE = 0.5
 #: the carriage first moves backwards. The shape's allowed range is (0, 1].
 MONOTONE_SHAPE = 0.4
 _SHAPE_MAX = 1.0
-_NCOEF = 6
 
 
 class Profile(NamedTuple):
@@ -131,21 +130,19 @@ class Knots(NamedTuple):
 
 
 # --------------------------------------------------------------------------
-# polynomial helpers (coefficients on the last axis, ascending powers)
+# polynomial helpers: a polynomial is a Python list of arrays (ascending
+# powers), so that under vmap every operation is elementwise on the batch axis
+# and XLA vectorises that axis instead of tiny (3, 6) inner arrays
 
 
-def _deriv(c: jax.Array, order: int) -> jax.Array:
-    """Coefficients of the ``order``-th derivative in s, padded to length 6."""
-    for _ in range(order):
-        k = jnp.arange(1, c.shape[-1], dtype=c.dtype)
-        c = jnp.concatenate([c[..., 1:] * k, jnp.zeros_like(c[..., :1])], axis=-1)
-    return c
+def _pderiv(c: list) -> list:
+    return [k * c[k] for k in range(1, len(c))]
 
 
-def _horner(c: jax.Array, s: jax.Array) -> jax.Array:
-    out = c[..., -1]
-    for k in range(c.shape[-1] - 2, -1, -1):
-        out = out * s + c[..., k]
+def _pval(c: list, s):
+    out = c[-1]
+    for ck in reversed(c[:-1]):
+        out = out * s + ck
     return out
 
 
@@ -382,12 +379,13 @@ def evaluate(profile: Profile, t) -> Sample:
     h = breaks[idx + 1] - start
     h = jnp.where(h > 0, h, 1.0)
     s = (tc - start) / h
-    c = coeffs[idx]
+    rows = coeffs[idx]
+    c = [rows[..., k] for k in range(coeffs.shape[1])]
     inside = (t >= breaks[0]) & (t <= duration)
-    out = [_horner(c, s)]
+    out = [_pval(c, s)]
     for order in (1, 2, 3):
-        val = _horner(_deriv(c, order), s) / h**order
-        out.append(jnp.where(inside, val, 0.0))
+        c = _pderiv(c)
+        out.append(jnp.where(inside, _pval(c, s) / h**order, 0.0))
     return Sample(*out)
 
 
@@ -403,26 +401,11 @@ def knots_of(profile: Profile) -> Knots:
 
 
 # --------------------------------------------------------------------------
-# exact peaks
-#
-# Written with one Python list entry per coefficient and per segment (both
-# static and small), so that under vmap every operation is elementwise on the
-# batch axis: XLA vectorises that axis instead of tiny (3, 6) inner arrays.
+# exact peaks (segments unrolled too: their number is static and small)
 
 
 def _plist(coeffs: jax.Array, i: int) -> list:
     return [coeffs[i, k] for k in range(coeffs.shape[1])]
-
-
-def _pderiv(c: list) -> list:
-    return [k * c[k] for k in range(1, len(c))]
-
-
-def _pval(c: list, s):
-    out = c[-1]
-    for ck in reversed(c[:-1]):
-        out = out * s + ck
-    return out
 
 
 def _quadratic_roots(c0, c1, c2):
