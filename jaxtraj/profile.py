@@ -226,7 +226,7 @@ def check_knots(knots: Knots, duration, distance) -> None:
         check_order(names, values, (False,) * 3)
 
 
-def three_stage(knots: Knots, duration, distance) -> Profile:
+def three_stage(knots: Knots, duration, distance, check: bool = True) -> Profile:
     r"""The paper's three-stage move from its free knots (x1, y1, x2, y2).
 
     Eqs. (10)-(17): quintic acceleration stage from rest at 0 to ``(t1, p1)``,
@@ -238,6 +238,9 @@ def three_stage(knots: Knots, duration, distance) -> Profile:
         ``0 <= p1 <= p2 <= distance`` (mirrored for a negative distance).
       duration: move time x3 in seconds, > 0.
       distance: move length y3 in millimetres, finite.
+      check: run the host-side checks on concrete values (optimisers pass
+        False for trial points, which may be infeasible; flag those with
+        :func:`knots_status`). Traced values are never checked.
 
     Returns:
       The :class:`Profile` (three segments).
@@ -248,7 +251,8 @@ def three_stage(knots: Knots, duration, distance) -> Profile:
       >>> round(float(peak_acceleration(p)), 1)
       271.2
     """
-    check_knots(knots, duration, distance)
+    if check:
+        check_knots(knots, duration, distance)
     t1, p1, t2, p2 = (_float(k) for k in knots)
     duration, distance = _float(duration), _float(distance)
     dt = t2 - t1
@@ -284,7 +288,7 @@ def split_knots(duration, distance, split, shape=DEFAULT_SHAPE) -> tuple[Knots, 
     return Knots(t1, ramp, duration - t1, distance - ramp), velocity
 
 
-def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE) -> Profile:
+def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE, check: bool = True) -> Profile:
     r"""The symmetric three-stage move, parametrised by the split ratio.
 
     Args:
@@ -295,6 +299,7 @@ def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE) -> Profile
       shape: ramp shape sigma in (0, 1]: the acceleration stage covers
         ``sigma * v * x1`` (default 0.5, the symmetric ramp). Position is
         monotone for sigma >= 0.4 (:data:`MONOTONE_SHAPE`).
+      check: run the host-side checks on concrete values (see :func:`three_stage`).
 
     Returns:
       The :class:`Profile` (three segments; see :func:`split_knots`).
@@ -304,7 +309,8 @@ def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE) -> Profile
       >>> round(float(peak_acceleration(three_stage_split(2.0, 120.0, 0.21))), 1)
       271.2
     """
-    check_split(duration, distance, split, shape)
+    if check:
+        check_split(duration, distance, split, shape)
     knots, velocity = split_knots(duration, distance, split, shape)
     # the deceleration ramp covers the same distance as the acceleration ramp
     return _three_stage(knots, _float(duration), _float(distance), velocity, remaining=knots.p1)
@@ -516,13 +522,17 @@ def _ends(profile: Profile, order: int) -> list:
 def _jumps(profile: Profile, order: int, scale=None) -> jax.Array:
     """Whether derivative ``order`` jumps anywhere, the rest states before and
     after the move included. Zero-length segments are passed through. The
-    tolerance is sqrt(eps) times ``scale`` (default: the largest end value)."""
+    tolerance is sqrt(eps) times the largest of ``scale``, the end values and
+    displacement / duration^order."""
     ends = _ends(profile, order)
     dtype = profile.coeffs.dtype
-    if scale is None:
-        scale = jnp.zeros((), dtype)
-        for live, a, b in ends:
-            scale = jnp.maximum(scale, jnp.where(live, jnp.maximum(jnp.abs(a), jnp.abs(b)), 0.0))
+    # the move's own magnitude, displacement / duration^order, keeps the
+    # tolerance meaningful when every end value is (nearly) zero
+    breaks, coeffs = profile
+    move = jnp.abs(jnp.sum(coeffs[-1]) - coeffs[0, 0]) / (breaks[-1] - breaks[0]) ** order
+    scale = move if scale is None else jnp.maximum(scale, move)
+    for live, a, b in ends:
+        scale = jnp.maximum(scale, jnp.where(live, jnp.maximum(jnp.abs(a), jnp.abs(b)), 0.0))
     tol = jnp.sqrt(jnp.finfo(dtype).eps) * (scale + jnp.finfo(dtype).tiny)
     prev = jnp.zeros((), dtype)
     jump = jnp.zeros((), bool)

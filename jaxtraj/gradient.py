@@ -1,0 +1,176 @@
+r"""Gradient-based variant of the acceleration optimisation (not in the paper).
+
+The same objective as the subsection search (:mod:`jaxtraj.objective`),
+minimised by optax, Adam or L-BFGS (with optax's zoom line search).
+
+How the non-smooth parts are handled:
+
+* **The max.** The objective is the exact peak |acceleration| of
+  :func:`jaxtraj.profile.peak_acceleration`: a maximum over segments and
+  critical points. Its gradient, which JAX computes through the envelope
+  theorem (critical points under ``stop_gradient``), is the gradient of the
+  active peak: exact almost everywhere, a subgradient on the kinks where two
+  peaks tie. No smoothing temperature is needed on the symmetric form, where
+  the two stages' peaks are equal by construction; on the knots form the
+  accel/decel tie is a genuine kink, where Adam (with a decaying step) copes
+  better than L-BFGS, whose line search can stall there.
+* **The box and ordering.** The optimiser sees unbounded variables ``z``;
+  ``u = (1 - cos z) / 2`` maps them onto the unit cube and
+  ``x = form.from_unit(u)`` onto the feasible set (box, ordered knots,
+  minimum cruise), so every iterate is feasible and no projection is needed.
+  Unlike a sigmoid, this bounded map reaches the bounds at finite ``z``
+  (u = 1 at z = pi, with zero slope), so an optimum on a bound (the split
+  ratio 0.5 of the unconstrained problem) is an ordinary stationary point
+  rather than a point at infinity.
+* **Caps on velocity and jerk.** An exact L1 penalty
+  (:func:`jaxtraj.objective.penalised`); the best iterate is kept by the
+  lexicographic merit, so a feasible iterate always wins over an infeasible
+  one and the result is never worse than the start.
+* **Non-finite steps.** A step whose loss or gradient is not finite is not
+  applied; it is counted in ``skipped``, and after ``max_skipped`` in a row the
+  run stops (its row keeps the best point and is flagged by the caller).
+
+Like the search, :func:`minimize` is written for one problem and one start;
+vmap it. ``evaluations`` counts value-and-gradient evaluations (L-BFGS: one per
+iteration plus its line-search steps).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from jaxtraj.objective import OptResult, _path_init, _path_push
+
+__all__ = ["minimize", "OPTIMIZERS"]
+
+OPTIMIZERS = ("adam", "lbfgs")
+
+
+class _State(NamedTuple):
+    z: jax.Array
+    opt_state: object
+    best_x: jax.Array
+    best: jax.Array
+    start: jax.Array
+    it: jax.Array
+    evals: jax.Array
+    skipped: jax.Array
+    run_skipped: jax.Array
+    done: jax.Array
+    converged: jax.Array
+    path: tuple
+
+
+def _unit(z):
+    return 0.5 * (1.0 - jnp.cos(z))
+
+
+def _from_unit_inv(u):
+    return jnp.arccos(jnp.clip(1.0 - 2.0 * u, -1.0, 1.0))
+
+
+def minimize(
+    loss: Callable,
+    to_x: Callable,
+    u0,
+    optimizer: str = "adam",
+    max_iter: int = 500,
+    learning_rate: float = 0.3,
+    decay: float = 0.99,
+    tol: float = 1e-9,
+    max_skipped: int = 5,
+    path_len: int = 0,
+) -> OptResult:
+    r"""Minimise ``loss(x)`` over ``x = to_x(u)``, ``u`` in the open unit cube.
+
+    Args:
+      loss: ``loss(x) -> (value, rank)``: the (penalised) value to descend and
+        the merit that ranks iterates (see :func:`jaxtraj.objective.penalised`).
+      to_x: the map from the unit cube onto the feasible set.
+      u0: starting point in the unit cube (shape ``(n,)``).
+      optimizer: ``"adam"`` or ``"lbfgs"`` (static).
+      max_iter: iteration cap (static).
+      learning_rate: Adam's initial step in ``z``; it decays by ``decay`` per
+        step so that the iterates settle. Unused by L-BFGS (line search).
+      tol: stop when the largest change of ``z`` in a step is below ``tol``
+        (Adam), or the gradient norm or the change of the value is (L-BFGS).
+      max_skipped: stop after this many non-finite steps in a row.
+      path_len: accepted points to record for plots (static).
+
+    Returns:
+      :class:`jaxtraj.objective.OptResult`; ``x`` is the best iterate by rank.
+    """
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer = {optimizer!r}: must be one of {', '.join(OPTIMIZERS)}")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
+        raise ValueError(f"max_iter = {max_iter!r}: must be an integer >= 1")
+
+    def z_loss(z):
+        return loss(to_x(_unit(z)))
+
+    z0 = _from_unit_inv(jnp.asarray(u0))
+    x0 = to_x(_unit(z0))
+    (_, r0) = z_loss(z0)
+    vg = jax.value_and_grad(z_loss, has_aux=True)
+
+    if optimizer == "adam":
+        opt = optax.adam(optax.exponential_decay(learning_rate, 1, decay))
+    else:
+        opt = optax.lbfgs()
+        value_fn = lambda z: z_loss(z)[0]  # noqa: E731
+
+    i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    state = _State(z0, opt.init(z0), x0, r0, r0, i32(0), i32(1), i32(0), i32(0), jnp.asarray(False),
+                   jnp.asarray(False), _path_init(x0, r0, path_len))
+
+    def step(s: _State) -> _State:
+        (value, _), grad = vg(s.z)
+        finite = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad))
+        grad = jnp.where(finite, grad, 0.0)
+        if optimizer == "adam":
+            updates, new_opt = opt.update(grad, s.opt_state, s.z)
+            extra = 0
+        else:
+            updates, new_opt = opt.update(grad, s.opt_state, s.z, value=jnp.where(finite, value, 0.0), grad=grad,
+                                          value_fn=value_fn)
+            extra = jnp.asarray(optax.tree_utils.tree_get(new_opt, "num_linesearch_steps"), jnp.int32)
+        z_new = s.z + updates
+        ok = finite & jnp.all(jnp.isfinite(z_new))
+        z_new = jnp.where(ok, z_new, s.z)
+        new_opt = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_opt, s.opt_state)
+        x_new = to_x(_unit(z_new))
+        (v_new, r_new) = z_loss(z_new)  # ranks the new iterate (bookkeeping, not counted)
+        better = ok & (r_new < s.best)
+        evals = s.evals + 1 + extra
+        run_skipped = jnp.where(ok, 0, s.run_skipped + 1)
+        change = jnp.max(jnp.abs(z_new - s.z))
+        if optimizer == "adam":
+            conv = ok & (change < tol)
+        else:
+            conv = ok & ((jnp.linalg.norm(grad) < tol) | (change < tol) |
+                         (jnp.abs(v_new - value) <= tol * jnp.maximum(jnp.abs(value), 1e-300)))
+        it = s.it + 1
+        done = conv | (it >= max_iter) | (run_skipped >= max_skipped)
+        return _State(
+            z_new,
+            new_opt,
+            jnp.where(better, x_new, s.best_x),
+            jnp.where(better, r_new, s.best),
+            s.start,
+            it,
+            evals,
+            s.skipped + jnp.where(ok, 0, 1),
+            run_skipped,
+            done,
+            conv,
+            jax.tree.map(lambda a, b: jnp.where(better, a, b), _path_push(s.path, x_new, r_new, evals, path_len),
+                         s.path),
+        )
+
+    s = jax.lax.while_loop(lambda s: ~s.done, step, state)
+    px, pf, pe, pn = s.path
+    return OptResult(s.best_x, s.best, s.start, s.evals, s.it, s.converged, s.skipped, px, pf, pe, pn)
