@@ -11,6 +11,12 @@ two baselines measured in the same run:
   hand without this package), on ``--loop-n`` rows and quoted per row.
 
 It prints the figures and writes ``peaks.json`` and ``peaks.md`` to ``--out``.
+
+``jaxtraj bench optimize`` runs ``--starts`` random starts of each method
+(subsection search, Adam, L-BFGS; symmetric form) to convergence on the
+paper's case in one compiled call each, beside ``scipy.optimize.minimize``
+(Nelder-Mead, same box, same starts, NumPy objective) on ``--scipy-starts`` of
+them, and writes ``optimize.json`` and ``optimize.md``.
 """
 
 from __future__ import annotations
@@ -86,6 +92,99 @@ def _median_time(fn, repeats):
 
 
 def main(args) -> int:
+    if args.what == "optimize":
+        return main_optimize(args)
+    return main_peaks(args)
+
+
+def main_optimize(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    from scipy.optimize import minimize as sp_minimize
+
+    from jaxtraj import grid as Gd
+    from jaxtraj import objective as O
+    from jaxtraj import optimize as Opt
+    from jaxtraj.results import environment
+    from jaxtraj.tables import atomic_write_text
+
+    if args.starts < 1 or args.scipy_starts < 1 or args.repeats < 1:
+        raise ValueError(f"--starts = {args.starts}, --scipy-starts = {args.scipy_starts}, --repeats = "
+                         f"{args.repeats}: must be >= 1")
+    prob = O.make_problem(T, D)
+    best = float(jax.jit(Gd.optimum)(prob).value)
+    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(0), k))(jnp.arange(args.starts))
+    u0 = jax.vmap(lambda k: Opt.start_point(k, O.SYMMETRIC, prob)[0])(keys)
+    lo, hi = (np.asarray(b) for b in O.SYMMETRIC.box(prob))
+    rows, report = [], {"n_starts": args.starts, "grid_optimum": best, "methods": {}}
+    for method in Opt.METHODS:
+        f = jax.jit(jax.vmap(lambda u: Opt.solve(method, O.SYMMETRIC, prob, u)))
+        t0 = time.perf_counter()
+        compiled = f.lower(u0).compile()
+        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(compiled(u0))
+        med, _ = _median_time(lambda: jax.block_until_ready(compiled(u0)), args.repeats)
+        r = jax.device_get(compiled(u0))
+        evals = int(np.sum(r.evaluations))
+        succ = float(np.mean(r.value <= best * 1.001))
+        report["methods"][method] = {"compile_s": compile_s, "median_s": med, "evaluations": evals,
+                                     "evaluations_per_s": evals / med, "starts_per_s": args.starts / med,
+                                     "success_rate": succ, "median_evaluations": float(np.median(r.evaluations))}
+        rows.append((f"jaxtraj {method}", args.starts, med, evals / med, args.starts / med,
+                     float(np.median(r.evaluations)), succ))
+    m = min(args.scipy_starts, args.starts)
+    x0 = np.asarray(jax.vmap(lambda u: O.SYMMETRIC.from_unit(u, prob))(u0[:m]))
+
+    def f_np(x):
+        return float(_numpy_vectorised(np.asarray([x[0]]), np.asarray([x[1]]))[0])
+
+    def run_scipy():
+        out = []
+        for x in x0:
+            out.append(sp_minimize(f_np, x, method="Nelder-Mead", bounds=list(zip(lo, hi)),
+                                   options={"xatol": 1e-6, "fatol": 1e-9}))
+        return out
+
+    t0 = time.perf_counter()
+    res = run_scipy()
+    sp_s = time.perf_counter() - t0
+    sp_evals = int(sum(r.nfev for r in res))
+    sp_succ = float(np.mean([r.fun <= best * 1.001 for r in res]))
+    report["methods"]["scipy_nelder_mead"] = {"median_s": sp_s, "starts": m, "evaluations": sp_evals,
+                                              "evaluations_per_s": sp_evals / sp_s, "starts_per_s": m / sp_s,
+                                              "success_rate": sp_succ,
+                                              "median_evaluations": float(np.median([r.nfev for r in res]))}
+    rows.append((f"scipy Nelder-Mead ({m:,} starts, one run)", m, sp_s, sp_evals / sp_s, m / sp_s,
+                 float(np.median([r.nfev for r in res])), sp_succ))
+    report["environment"] = environment()
+    lines = [
+        "# Benchmark: acceleration optimisation to convergence (paper's case, symmetric form, float64)",
+        "",
+        f"{args.starts:,} random starts per jaxtraj method in one compiled call (median of {args.repeats} runs, "
+        f"compile apart); SciPy on the first {m:,} of the same starts. Grid optimum {best:.6g} mm/s^2; success = "
+        f"within 0.1 % of it. Backend {report['environment']['backend']}.",
+        "",
+        "| method | starts | time [s] | evaluations/s | starts/s | median evaluations per start | success |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, n, t_, eps, sps, me, sc in rows:
+        lines.append(f"| {name} | {n:,} | {t_:.4g} | {eps:.3g} | {sps:.3g} | {me:.0f} | {100 * sc:.1f} % |")
+    sp_rate = m / sp_s
+    lines += ["", "Speed-up in starts per second over SciPy: " + ", ".join(
+        f"{meth} {report['methods'][meth]['starts_per_s'] / sp_rate:.3g}x" for meth in Opt.METHODS) + ".",
+        "", "Command: `jaxtraj bench optimize" + ("" if args.starts == 10_000 else f" --starts {args.starts}") + "`"]
+    text = "\n".join(lines) + "\n"
+    print(text, end="")
+    out = Path(args.out)
+    atomic_write_text(out / "optimize.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "optimize.md", text)
+    print(f"written to {out}/optimize.json and optimize.md")
+    return 0
+
+
+def main_peaks(args) -> int:
     import jax
 
     if args.precision == "float64":

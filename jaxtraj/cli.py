@@ -101,6 +101,128 @@ def _cmd_profile(args) -> int:
     return 0
 
 
+def _cmd_optimize(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxtraj import grid as Gd
+    from jaxtraj import objective as O
+    from jaxtraj import optimize as Opt
+    from jaxtraj import search as S
+
+    # every check on the host, before anything compiles
+    prob = O.make_problem(args.duration, args.distance, vmax=args.vmax, jmax=args.jmax, min_cruise=args.min_cruise)
+    if args.distance == 0:
+        raise ValueError("distance = 0: a zero move has nothing to optimise")
+    if args.starts < 1:
+        raise ValueError(f"--starts = {args.starts}: must be an integer >= 1")
+    if args.seed < 0:
+        raise ValueError(f"--seed = {args.seed}: must be an integer >= 0")
+    S.check_steps(args.steps)
+    if args.method == "grid" and args.form != "symmetric":
+        raise ValueError(f"--form = {args.form!r}: the grid covers the symmetric form only")
+    Gd.check_feasible(prob)
+    velocity, jerk = O.needs(prob)
+    form = O.FORMS[args.form]
+    method = args.optimizer if args.method == "gradient" else args.method
+
+    if method == "grid":
+        g = jax.jit(Gd.optimum, static_argnames=("velocity", "jerk"))(prob, velocity=velocity, jerk=jerk)
+        x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
+        n_ok, converged = 1, 1
+    else:
+        opts = Opt.Options(steps=tuple(args.steps))
+
+        @jax.jit
+        def many(keys):
+            def one(k):
+                u0, _ = Opt.start_point(k, form, prob)
+                r = Opt.solve(method, form, prob, u0, opts, velocity, jerk)
+                return r, Opt.describe(form, r.x, prob)["status"]
+
+            return jax.vmap(one)(keys)
+
+        keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(args.seed), k))(jnp.arange(args.starts))
+        r, st = jax.device_get(many(keys))
+        value = np.where(st == 0, r.value, np.inf)
+        best = int(np.argmin(value))
+        x = r.x[best]
+        evaluations, per_start = int(np.sum(r.evaluations)), r.evaluations
+        n_ok, converged = int(np.sum(st == 0)), int(np.sum(r.converged))
+    d = {k: float(v) for k, v in jax.device_get(jax.jit(lambda x: Opt.describe(form, x, prob))(jnp.asarray(x))).items()}
+    out = {
+        "method": args.method if args.method != "gradient" else f"gradient ({args.optimizer})",
+        "form": args.form,
+        "duration": args.duration,
+        "distance": args.distance,
+        "constraints": {"vmax": args.vmax, "jmax": args.jmax, "min_cruise": args.min_cruise},
+        "peak_acceleration": d["peak_acceleration"],
+        "peak_velocity": d["peak_velocity"],
+        "peak_jerk": d["peak_jerk"],
+        "split": d["split"],
+        "shape": d["shape"],
+        "knots": {"t1": d["t1"], "p1": d["p1"], "t2": d["t2"], "p2": d["p2"]},
+        "cruise_velocity": d["cruise_velocity"],
+        "status": _status_name(int(d["status"])),
+        "evaluations": evaluations,
+        "median_evaluations_per_start": float(np.median(per_start)),
+        "starts": 1 if method == "grid" else args.starts,
+        "feasible_starts": n_ok,
+        "converged_starts": converged,
+        "seed": args.seed,
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{out['method']} on the {args.form} form: {args.distance:g} mm in {args.duration:g} s"
+          + "".join(f", {k} = {v:g}" for k, v in out["constraints"].items() if v is not None))
+    print(f"  peak acceleration {out['peak_acceleration']:.6g} mm/s^2 (status {out['status']})")
+    print(f"  split {out['split']:.6g}, shape {out['shape']:.6g}; knots (t1, p1, t2, p2) = "
+          f"({d['t1']:.6g}, {d['p1']:.6g}, {d['t2']:.6g}, {d['p2']:.6g})")
+    print(f"  peak velocity {out['peak_velocity']:.6g} mm/s, peak jerk {out['peak_jerk']:.6g} mm/s^3")
+    print(f"  {out['starts']} starts, {evaluations} objective evaluations "
+          f"(median {out['median_evaluations_per_start']:.0f} per start), {converged} converged")
+    return 0
+
+
+def _status_name(code: int) -> str:
+    from jaxtraj import status
+
+    return status.name(code)
+
+
+def _cmd_mintime(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxtraj import bounds as B
+
+    m = B.min_duration(args.distance, args.amax, args.vmax, args.jmax)
+    out = {
+        "duration": m.duration,
+        "split": m.split,
+        "shape": m.shape,
+        "peak_velocity": m.peak_velocity,
+        "peak_acceleration": m.peak_acceleration,
+        "peak_jerk": m.peak_jerk,
+        "bang_bang_duration": B.bang_bang_duration(args.distance, args.amax, args.vmax),
+        "scurve_duration_same_peak_jerk": B.scurve_duration(args.distance, args.amax, m.peak_jerk, args.vmax),
+    }
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"shortest three-stage move of {args.distance:g} mm with |a| <= {args.amax:g}"
+          + (f", |v| <= {args.vmax:g}" if args.vmax else "") + (f", |j| <= {args.jmax:g}" if args.jmax else ""))
+    print(f"  duration {m.duration:.6g} s at split {m.split:.6g}, shape {m.shape:.6g}")
+    print(f"  peaks: velocity {m.peak_velocity:.6g}, acceleration {m.peak_acceleration:.6g}, jerk {m.peak_jerk:.6g}")
+    print(f"  bounds: bang-bang {out['bang_bang_duration']:.6g} s, S-curve with the same peak jerk "
+          f"{out['scurve_duration_same_peak_jerk']:.6g} s")
+    return 0
+
+
 def _cmd_study(args) -> int:
     from jaxtraj.study import run_study
 
@@ -143,6 +265,31 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--json", action="store_true", help="print one JSON object")
     pr.set_defaults(func=_cmd_profile)
 
+    op = sub.add_parser("optimize", help="minimise the peak acceleration (subsection search, gradient or grid)")
+    op.add_argument("--duration", type=float, default=2.0, help="move time x3 [s] (default 2)")
+    op.add_argument("--distance", type=float, default=120.0, help="move length y3 [mm] (default 120)")
+    op.add_argument("--method", choices=("search", "gradient", "grid"), default="search")
+    op.add_argument("--optimizer", choices=("adam", "lbfgs"), default="lbfgs", help="for --method gradient")
+    op.add_argument("--form", choices=("symmetric", "knots"), default="symmetric",
+                    help="symmetric: (split, shape); knots: the paper's (x1, y1, x2, y2)")
+    op.add_argument("--starts", type=int, default=100, help="random starts (default 100)")
+    op.add_argument("--seed", type=int, default=0)
+    op.add_argument("--steps", type=float, nargs="+", default=[0.1, 0.01, 0.001],
+                    help="relative step lengths of the search (default 0.1 0.01 0.001)")
+    op.add_argument("--vmax", type=float, default=None, help="velocity cap [mm/s]")
+    op.add_argument("--jmax", type=float, default=None, help="jerk cap [mm/s^3]")
+    op.add_argument("--min-cruise", type=float, default=None, help="shortest cruise [s]")
+    op.add_argument("--json", action="store_true", help="print one JSON object")
+    op.set_defaults(func=_cmd_optimize)
+
+    mt = sub.add_parser("mintime", help="shortest three-stage move within acceleration (velocity, jerk) limits")
+    mt.add_argument("--distance", type=float, default=120.0, help="move length [mm] (default 120)")
+    mt.add_argument("--amax", type=float, required=True, help="acceleration limit [mm/s^2]")
+    mt.add_argument("--vmax", type=float, default=None, help="velocity limit [mm/s]")
+    mt.add_argument("--jmax", type=float, default=None, help="jerk limit [mm/s^3]")
+    mt.add_argument("--json", action="store_true", help="print one JSON object")
+    mt.set_defaults(func=_cmd_mintime)
+
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
     st.add_argument("name", help="study name or path to a .toml file")
     st.add_argument("--out", type=Path, default=None, help="output folder (default results/NAME)")
@@ -155,10 +302,13 @@ def build_parser() -> argparse.ArgumentParser:
     ls.set_defaults(func=_cmd_list)
 
     be = sub.add_parser("bench", help="benchmarks that print figures")
-    be.add_argument("what", choices=("peaks",), help="peaks: exact peak-acceleration evaluations per second")
+    be.add_argument("what", choices=("peaks", "optimize"),
+                    help="peaks: exact peak-acceleration evaluations per second; optimize: methods to convergence")
     be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
     be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     be.add_argument("--loop-n", type=int, default=2000, help="parameter sets for the plain-Python baseline")
+    be.add_argument("--starts", type=int, default=10_000, help="optimize: random starts per method (default 10^4)")
+    be.add_argument("--scipy-starts", type=int, default=1000, help="optimize: starts for the SciPy baseline")
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
     be.add_argument("--out", type=Path, default=Path("results/bench"), help="folder for the figures")
     be.set_defaults(func=_cmd_bench)

@@ -42,9 +42,10 @@ REQUIRED = _Required()
 class Field:
     """One configuration key.
 
-    ``kind`` is ``"float"``, ``"int"``, ``"str"``, ``"bool"`` or ``"axis"``
+    ``kind`` is ``"float"``, ``"int"``, ``"str"``, ``"bool"``, ``"axis"``
     (a sweep axis: ``{start, stop, num}`` for an inclusive linear grid, or
-    ``{values = [...]}``; its values obey ``lo``/``hi``).
+    ``{values = [...]}``; its values obey ``lo``/``hi``) or ``"str_list"``
+    (a non-empty list of distinct strings from ``choices``).
     """
 
     kind: str
@@ -59,9 +60,10 @@ class Field:
 
     def allowed(self) -> str:
         if self.choices is not None:
-            return "one of " + ", ".join(repr(c) for c in self.choices)
+            what = "a non-empty list of distinct values from " if self.kind == "str_list" else "one of "
+            return what + ", ".join(repr(c) for c in self.choices)
         noun = {"float": "a finite number", "int": "an integer", "str": "a string",
-                "bool": "true or false", "axis": "axis values"}[self.kind]
+                "bool": "true or false", "axis": "axis values", "str_list": "a list of strings"}[self.kind]
         if self.lo is not None and self.hi is not None:
             left = "(" if self.lo_open else "["
             right = ")" if self.hi_open else "]"
@@ -138,6 +140,13 @@ def _check_field(source: str, key: str, value, f: Field):
         return value
     if f.kind == "axis":
         return _check_axis(source, key, value, f)
+    if f.kind == "str_list":
+        if not isinstance(value, list) or not value or len(set(map(str, value))) != len(value):
+            _fail(source, key, value, f.allowed())
+        for i, v in enumerate(value):
+            if not isinstance(v, str) or (f.choices is not None and v not in f.choices):
+                _fail(source, f"{key}[{i}]", v, f.allowed())
+        return tuple(value)
     raise AssertionError(f.kind)
 
 
@@ -266,4 +275,6 @@ def to_plain(cfg: Any) -> Any:
         return {k: to_plain(v) for k, v in cfg.items()}
     if isinstance(cfg, Axis):
         return cfg.to_dict()
+    if isinstance(cfg, tuple):
+        return list(cfg)
     return cfg

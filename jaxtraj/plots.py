@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from jaxtraj.tables import atomic_write_bytes  # noqa: E402
 
-__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves"]
+__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence"]
 
 
 def save(fig, path: Path, dpi: int = 120) -> str:
@@ -105,4 +105,73 @@ def profile_curves(t, curves: dict, title: str = "", knots=()):
     axes[-1].set_xlabel("time [s]")
     if title:
         axes[0].set_title(title)
+    return fig
+
+
+_METHOD_STYLE = {"search": ("k", "o"), "adam": ("tab:blue", "s"), "lbfgs": ("tab:orange", "^")}
+
+
+def landscape(splits, shapes, values, paths: dict, marks=(), title=""):
+    """The objective over (split ratio, ramp shape) as a heatmap (log colour
+    scale), with optimiser paths and marked points.
+
+    ``paths`` maps a method to ``(path_x[k, L, 2], path_len[k])``; ``marks`` is
+    a sequence of ``(label, split, shape, style)``.
+    """
+    V = np.asarray(values, dtype=float)
+    finite = np.isfinite(V)
+    if not finite.any():
+        return placeholder(title or "landscape", "no finite objective value on this grid")
+    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    Vf = np.where(finite, V, np.nan)
+    mesh = ax.pcolormesh(splits, shapes, np.log10(Vf).T, shading="auto", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label="log10 peak |acceleration|")
+    lv = np.nanmin(Vf) * np.array([1.01, 1.05, 1.2, 1.5, 2, 3, 5])
+    cs = ax.contour(splits, shapes, Vf.T, levels=lv, colors="w", linewidths=0.6)
+    ax.clabel(cs, fmt="%.0f", fontsize=7)
+    for method, (px, pn) in paths.items():
+        color, marker = _METHOD_STYLE.get(method, ("m", "x"))
+        px, pn = np.asarray(px), np.asarray(pn)
+        for k in range(px.shape[0]):
+            n = int(pn[k])
+            ax.plot(px[k, :n, 0], px[k, :n, 1], "-", color=color, lw=1, alpha=0.8,
+                    label=method if k == 0 else None)
+            ax.plot(px[k, 0, 0], px[k, 0, 1], marker, color=color, ms=4)
+    for label, w, s, style in marks:
+        if style == "w*":
+            ax.plot([w], [s], "*", color="w", ms=14, mec="k", label=label)
+        else:
+            ax.plot([w], [s], style, ms=10, mew=2, label=label)
+    ax.set_xlabel("split ratio w = x1 / x3")
+    ax.set_ylabel("ramp shape sigma (y1 = sigma v x1)")
+    ax.legend(fontsize=7, loc="lower left")
+    if title:
+        ax.set_title(title)
+    return fig
+
+
+def convergence(traces: dict, best: float, title: str = "Convergence on the paper's case"):
+    """Gap to ``best`` against objective evaluations, per method.
+
+    ``traces`` maps a method to ``(path_value[k, L], path_evals[k, L], path_len[k])``.
+    """
+    if not traces:
+        return placeholder(title, "no trace to draw")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for method, (pv, pe, pn) in traces.items():
+        color, _ = _METHOD_STYLE.get(method, ("m", "x"))
+        pv, pe, pn = np.asarray(pv), np.asarray(pe), np.asarray(pn)
+        for k in range(pv.shape[0]):
+            n = int(pn[k])
+            gap = np.maximum((pv[k, :n] - best) / best, 1e-16)
+            ax.step(pe[k, :n], gap, where="post", color=color, lw=1, alpha=0.8, label=method if k == 0 else None)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.axhline(1e-3, color="0.5", ls=":", lw=1)
+    ax.text(1.05, 1.2e-3, "0.1 %", fontsize=7, color="0.4")
+    ax.set_xlabel("objective evaluations")
+    ax.set_ylabel("relative gap to the grid optimum (best so far)")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title)
     return fig

@@ -34,7 +34,7 @@ def test_version_and_help(capsys):
         cli.main(["--help"])
     assert e.value.code == 0
     helptext = capsys.readouterr().out
-    for cmd in ("profile", "study", "list", "bench"):
+    for cmd in ("profile", "optimize", "mintime", "study", "list", "bench"):
         assert cmd in helptext
 
 
@@ -169,3 +169,59 @@ def test_bench_small(tmp_path, capsys):
     assert r["max_relative_difference"]["numpy_vectorised"] < 1e-10
     assert r["max_relative_difference"]["python_loop"] < 1e-8
     assert r["evaluations_per_s"]["jax"] > 0
+
+
+def test_optimize_json(capsys):
+    rc, out, _ = _main(capsys, "optimize", "--duration", "2", "--distance", "120", "--starts", "16", "--json")
+    assert rc == 0
+    d = json.loads(out)
+    for key in ("peak_acceleration", "knots", "split", "evaluations", "method"):
+        assert key in d
+    assert d["method"] == "search" and d["status"] == "ok"
+    assert d["peak_acceleration"] == pytest.approx(172.8, rel=1e-3)
+    assert d["split"] == pytest.approx(0.5, abs=1e-3)
+    rc, out, _ = _main(capsys, "optimize", "--method", "grid", "--vmax", "80", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["peak_velocity"] <= 80.0 * (1 + 1e-12)
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["optimize", "--vmax", "50"], "vmax = 50: the velocity cap cannot be met"),
+        (["optimize", "--jmax", "100"], "jmax = 100: the jerk cap cannot be met"),
+        (["optimize", "--steps", "0.1", "0"], "steps[1] = 0"),
+        (["optimize", "--starts", "0"], "--starts = 0: must be an integer >= 1"),
+        (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),
+        (["mintime", "--amax", "-3"], "amax = -3"),
+    ],
+)
+def test_optimize_bad_input_exit_2(argv, needle):
+    r = _proc(*argv)
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_mintime_json(capsys):
+    rc, out, _ = _main(capsys, "mintime", "--distance", "120", "--amax", "200", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["peak_acceleration"] == pytest.approx(200.0, rel=1e-9)
+    assert d["bang_bang_duration"] < d["scurve_duration_same_peak_jerk"] < d["duration"]
+
+
+def test_search_vs_gradient_quick_study(tmp_path, capsys):
+    rc, text, _ = _main(capsys, "study", "search_vs_gradient", "--quick", "--out", str(tmp_path / "s"),
+                        "--no-progress")
+    assert rc == 0
+    out = tmp_path / "s"
+    for stem in ("by_move", "by_method", "timings", "paper_comparison", "bounds", "paper_case_runs"):
+        assert (out / f"{stem}.parquet").is_file()
+    for fig in ("landscape.png", "convergence.png", "fig4_fig5_optimum.png"):
+        assert (out / fig).is_file()
+    bm = pd.read_parquet(out / "by_move.parquet")
+    sym = bm[(bm["form"] == "symmetric") & (bm["instance"] == "paper")]
+    assert set(sym["method"]) == {"search", "adam", "lbfgs"}
+    assert (sym["gap_to_grid_pct"] < 0.1).all()
+    assert (bm["worse_than_start"] == 0).all()
+    pc = pd.read_csv(out / "paper_comparison.csv")
+    assert pc["jaxtraj"][0] == pytest.approx(271.2477, abs=1e-3)

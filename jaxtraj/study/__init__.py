@@ -27,9 +27,9 @@ __all__ = ["Study", "StudyOutput", "run_study", "find_study", "list_studies", "S
 
 
 def _registry() -> dict[str, Study]:
-    from jaxtraj.study import split_sweep
+    from jaxtraj.study import search_vs_gradient, split_sweep
 
-    return {s.name: s for s in (split_sweep.STUDY,)}
+    return {s.name: s for s in (split_sweep.STUDY, search_vs_gradient.STUDY)}
 
 
 STUDIES = _registry()
@@ -84,6 +84,9 @@ def load_study(name_or_path: str, quick: bool = False) -> tuple[Study, dict, Pat
         )
     study = STUDIES[kind]
     cfg = _config.load(raw, study.schema, str(path), quick=quick)
+    if study.check is not None:
+        set_precision(cfg["precision"])
+        study.check(cfg, str(path))
     return study, cfg, path
 
 

@@ -28,6 +28,8 @@ class Study:
     description: str
     schema: dict
     run: Callable[[dict, bool], StudyOutput]
+    #: optional checks across keys, ``check(cfg, source)``, raising ConfigError
+    check: Callable[[dict, str], None] | None = None
 
 
 def common_schema(name: str) -> dict:

@@ -1,0 +1,145 @@
+r"""Minimum time of the three-stage family, and the physical bounds it is held to.
+
+By the scaling of the profiles (velocity ~ y3/x3, acceleration ~ y3/x3^2,
+jerk ~ y3/x3^3 at fixed split and shape), the shortest duration in which a
+three-stage move of shape ``(split, shape)`` meets the limits is
+
+.. math:: x_3 = \max\Big(\sqrt{c_a |y_3| / a_{max}},\; c_v |y_3| / v_{max},\;
+                        \sqrt[3]{c_j |y_3| / j_{max}}\Big),
+
+with ``c_a, c_v, c_j`` its peaks for a unit move in unit time.
+:func:`min_duration` minimises that over the symmetric form on the refined
+grid of :mod:`jaxtraj.grid`. (A minimum cruise duration is not a limit here:
+it would make the box depend on the unknown duration.)
+
+The bounds, for the same move (closed forms, NumPy):
+
+* :func:`bang_bang_duration`: the fastest move with ``|a| <= amax`` (and
+  ``|v| <= vmax``): full acceleration, then full deceleration (with a cruise at
+  ``vmax`` when it is reached). For a given time the least peak acceleration
+  of any move is ``4 |y3| / x3^2``.
+* :func:`scurve_duration`: the fastest move with ``|j| <= jmax`` too, the
+  seven-segment jerk-limited S-curve that time-optimal generators such as
+  Ruckig produce for a rest-to-rest move.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxtraj import grid as _grid
+from jaxtraj import objective as O
+from jaxtraj import profile as P
+from jaxtraj._checks import check_real
+
+__all__ = ["MinTime", "min_duration", "bang_bang_duration", "scurve_duration", "scurve_peak_acceleration"]
+
+
+class MinTime(NamedTuple):
+    duration: float
+    split: float
+    shape: float
+    peak_velocity: float
+    peak_acceleration: float
+    peak_jerk: float
+
+
+@jax.jit
+def _min_time_grid(amax, vmax, jmax, distance):
+    unit = O.make_problem(1.0, 1.0, dtype=amax.dtype)
+    D = jnp.abs(distance)
+
+    def duration(x):
+        pk = P.peaks(O.SYMMETRIC.profile(x, unit))
+        return jnp.maximum(jnp.maximum(jnp.sqrt(pk.acceleration * D / amax), pk.velocity * D / vmax),
+                           jnp.cbrt(pk.jerk * D / jmax))
+
+    g = _grid.optimum(unit, 101, 4, fn=duration)
+    return g.x, g.value
+
+
+def min_duration(distance, amax, vmax=None, jmax=None) -> MinTime:
+    """Shortest duration of a three-stage move of ``distance`` within the limits.
+
+    Args:
+      distance: y3 [mm], finite, non-zero.
+      amax: acceleration limit [mm/s^2], > 0.
+      vmax, jmax: optional velocity [mm/s] and jerk [mm/s^3] limits, > 0.
+
+    Returns:
+      :class:`MinTime` with the duration, the split ratio and ramp shape that
+      achieve it, and the resulting peaks (each at or below its limit).
+    """
+    check_real("distance", distance)
+    if float(distance) == 0:
+        raise ValueError("distance = 0: a zero move takes no time; give a non-zero distance")
+    check_real("amax", amax, lo=0.0, lo_open=True)
+    for name, v in (("vmax", vmax), ("jmax", jmax)):
+        if v is not None:
+            check_real(name, v, lo=0.0, lo_open=True)
+    dt = jnp.result_type(float)
+    arr = lambda v: jnp.asarray(jnp.inf if v is None else v, dt)  # noqa: E731
+    x, T = _min_time_grid(arr(amax), arr(vmax), arr(jmax), arr(distance))
+    T = float(T)
+    pk = P.peaks(P.three_stage_split(T, float(distance), float(x[0]), float(x[1])))
+    return MinTime(T, float(x[0]), float(x[1]), float(pk.velocity), float(pk.acceleration), float(pk.jerk))
+
+
+def bang_bang_duration(distance, amax, vmax=None) -> float:
+    """Fastest rest-to-rest time with ``|a| <= amax`` (and ``|v| <= vmax``)."""
+    D, a = abs(float(distance)), float(amax)
+    if vmax is None or vmax * vmax / a >= D:
+        return 2.0 * math.sqrt(D / a)
+    v = float(vmax)
+    return D / v + v / a
+
+
+def _accel_phase(v, a, j):
+    """Duration of the jerk-limited rise from rest to velocity v."""
+    if v >= a * a / j:
+        return v / a + a / j
+    return 2.0 * math.sqrt(v / j)
+
+
+def scurve_duration(distance, amax, jmax, vmax=None) -> float:
+    """Fastest rest-to-rest time with ``|j| <= jmax``, ``|a| <= amax`` (and
+    ``|v| <= vmax``): the seven-segment S-curve.
+
+    The peak velocity ``v`` is the largest that the distance allows
+    (``v * t_a(v) <= |distance|``, ``t_a`` the rise time) or ``vmax``; the
+    duration is ``t_a(v) + |distance| / v``.
+    """
+    D, a, j = abs(float(distance)), float(amax), float(jmax)
+    if D == 0:
+        return 0.0
+    # largest v with v * t_a(v) = D, acceleration limit reached or not
+    v = 0.5 * a * (-a / j + math.sqrt((a / j) ** 2 + 4.0 * D / a))
+    if v < a * a / j:
+        v = (D * math.sqrt(j) / 2.0) ** (2.0 / 3.0)
+    if vmax is not None:
+        v = min(v, float(vmax))
+    return _accel_phase(v, a, j) + D / v
+
+
+def scurve_peak_acceleration(distance, duration, jmax) -> float:
+    """Least acceleration limit with which an S-curve of jerk limit ``jmax``
+    does the move in ``duration`` (bisection on the monotone duration);
+    ``inf`` when even an unlimited acceleration is too slow."""
+    D, T, j = abs(float(distance)), float(duration), float(jmax)
+    if scurve_duration(D, 1e30, j) > T:
+        return math.inf
+    lo, hi = 4.0 * D / T**2 * (1 - 1e-12), 1e30
+    for _ in range(200):
+        mid = math.sqrt(lo * hi) if hi / lo > 1 + 1e-13 else 0.5 * (lo + hi)
+        if scurve_duration(D, mid, j) > T:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-13 * hi:
+            break
+    return hi
+

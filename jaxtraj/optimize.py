@@ -1,0 +1,91 @@
+"""One entry point for the acceleration optimisation of Section 3.
+
+:func:`solve` runs one method (the paper's subsection search, or the optax
+gradient variant with Adam or L-BFGS) from one start on one problem, in either
+form; :func:`describe` turns its result into the quantities a report needs
+(knots, split ratio, ramp shape, exact peaks, status). Both are written for
+one instance; the study layer vmaps them over starts and problems.
+
+Starts are drawn in the unit cube and mapped onto the feasible set by the
+form (:meth:`jaxtraj.objective.Form.from_unit`), so that every method of a
+comparison starts from the same points (common random numbers): the key of
+start ``k`` is ``fold_in(root_key, k)``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxtraj import gradient as _gradient
+from jaxtraj import objective as O
+from jaxtraj import profile as P
+from jaxtraj import search as _search
+from jaxtraj import status as _status
+
+__all__ = ["METHODS", "Options", "solve", "describe", "start_point"]
+
+#: method names: the search, and the gradient variant with each optimiser
+METHODS = ("search", "adam", "lbfgs")
+
+
+class Options(NamedTuple):
+    """Static settings of the methods (hashable, so that a jitted kernel can
+    close over them)."""
+
+    steps: tuple = _search.DEFAULT_STEPS
+    max_sweeps: int = 200
+    adam_iters: int = 500
+    adam_lr: float = 0.3
+    adam_decay: float = 0.99
+    lbfgs_iters: int = 100
+
+
+def start_point(key, form: O.Form, prob: O.Problem):
+    """A uniform start in the unit cube, and its point in the form's variables."""
+    u = jax.random.uniform(key, (len(form.names),), dtype=prob.duration.dtype, minval=0.0, maxval=1.0)
+    return u, form.from_unit(u, prob)
+
+
+def solve(method: str, form: O.Form, prob: O.Problem, u0, opts: Options = Options(), velocity: bool = False,
+          jerk: bool = False, path_len: int = 0) -> O.OptResult:
+    """Run ``method`` from the unit-cube start ``u0``; see :data:`METHODS`."""
+    if method == "search":
+        lo, hi = form.box(prob)
+        return _search.minimize(lambda x: O.merit(form, x, prob, velocity, jerk), form.from_unit(u0, prob), lo, hi,
+                                steps=opts.steps, max_sweeps=opts.max_sweeps, path_len=path_len)
+    if method in _gradient.OPTIMIZERS:
+        iters = opts.adam_iters if method == "adam" else opts.lbfgs_iters
+        return _gradient.minimize(lambda x: O.penalised(form, x, prob, velocity, jerk),
+                                  lambda u: form.from_unit(u, prob), u0, optimizer=method, max_iter=iters,
+                                  learning_rate=opts.adam_lr, decay=opts.adam_decay, path_len=path_len)
+    raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
+
+
+def describe(form: O.Form, x, prob: O.Problem) -> dict:
+    """Knots, split ratio, ramp shape, exact peaks, violation and status of ``x``."""
+    prof = form.profile(x, prob)
+    kn = P.knots_of(prof)
+    pk = P.peaks(prof)
+    v = P.cruise_velocity(prof)
+    ev = O.evaluate(form, x, prob)
+    finite = jnp.isfinite(pk.acceleration) & jnp.isfinite(pk.velocity) & jnp.isfinite(pk.jerk)
+    st = jnp.where(~ev.ordered | (ev.violation > 1e-9), _status.INFEASIBLE,
+                   jnp.where(finite, _status.OK, _status.NONFINITE)).astype(jnp.int32)
+    ramp_t = jnp.where(kn.t1 > 0, kn.t1, 1.0)
+    return {
+        "t1": kn.t1,
+        "p1": kn.p1,
+        "t2": kn.t2,
+        "p2": kn.p2,
+        "split": kn.t1 / prob.duration,
+        "shape": kn.p1 / jnp.where(v * ramp_t != 0, v * ramp_t, 1.0),
+        "cruise_velocity": v,
+        "peak_velocity": pk.velocity,
+        "peak_acceleration": pk.acceleration,
+        "peak_jerk": pk.jerk,
+        "violation": ev.violation,
+        "status": st,
+    }

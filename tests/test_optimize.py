@@ -1,0 +1,285 @@
+"""Acceleration optimisation (Section 3): the subsection search and the optax
+gradient variant against the refined grid, closed forms, constraints,
+scale invariance, minimum time and the S-curve bound (against ruckig)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxtraj import bounds as B
+from jaxtraj import gradient as G
+from jaxtraj import grid as Gd
+from jaxtraj import objective as O
+from jaxtraj import optimize as Opt
+from jaxtraj import profile as P
+from jaxtraj import search as S
+from jaxtraj import status
+
+T0, D0 = 2.0, 120.0
+_grid = jax.jit(Gd.optimum, static_argnames=("n", "refine", "velocity", "jerk"))
+
+
+# ---------------------------------------------------------------- the search on known functions
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(0.5, 5.0))
+def test_search_converges_within_last_step_on_unimodal_1d(xstar, x0, p):
+    # |x - x*|^p is unimodal on [0, 1] for any p > 0
+    f = lambda x: jnp.abs(x[0] - xstar) ** p  # noqa: E731
+    r = S.minimize(f, jnp.array([x0]), jnp.array([0.0]), jnp.array([1.0]))
+    assert bool(r.converged)
+    assert abs(float(r.x[0]) - xstar) <= 0.001 + 1e-12
+    assert float(r.value) <= float(r.start_value)
+
+
+def test_search_respects_box_and_rejects_infinite_points():
+    # minimiser outside the box: ends on the bound; inf region is never entered
+    f = lambda x: jnp.where(x[1] > 0.6, jnp.inf, (x[0] - 2.0) ** 2 + (x[1] - 0.9) ** 2)  # noqa: E731
+    r = S.minimize(f, jnp.array([0.2, 0.1]), jnp.array([0.0, 0.0]), jnp.array([1.0, 1.0]))
+    assert float(r.x[0]) == pytest.approx(1.0, abs=1e-12)
+    assert 0.599 - 1e-12 <= float(r.x[1]) <= 0.6
+    assert np.isfinite(float(r.value))
+
+
+def test_search_path_records_accepted_points():
+    f = lambda x: (x[0] - 0.3) ** 2 + (x[1] - 0.7) ** 2  # noqa: E731
+    r = S.minimize(f, jnp.array([0.9, 0.1]), jnp.zeros(2), jnp.ones(2), path_len=100)
+    n = int(r.path_len)
+    assert 2 < n <= 100
+    vals = np.asarray(r.path_value[:n])
+    assert np.all(np.diff(vals) < 0)  # each accepted point improves
+    assert np.asarray(r.path_evals[:n]).tolist() == sorted(np.asarray(r.path_evals[:n]).tolist())
+
+
+@pytest.mark.parametrize("bad,match", [
+    ((0.1, 0.0), r"steps\[1\] = 0: must be a finite step length in \(0, 1\]"),
+    ((0.1, -0.01), r"steps\[1\] = -0.01"),
+    ((0.01, 0.1), r"must be strictly descending"),
+    ((), r"must be a non-empty list"),
+    ((math.nan,), r"steps\[0\] = nan"),
+])
+def test_bad_steps(bad, match):
+    with pytest.raises(ValueError, match=match):
+        S.subsection_search(bad)
+
+
+def test_bad_method_options():
+    with pytest.raises(ValueError, match="max_sweeps = 0"):
+        S.subsection_search(max_sweeps=0)
+    with pytest.raises(ValueError, match="optimizer = 'sgd'"):
+        G.minimize(lambda x: (x[0], x[0]), lambda u: u, jnp.array([0.5]), optimizer="sgd")
+    with pytest.raises(ValueError, match="method = 'nelder'"):
+        Opt.solve("nelder", O.SYMMETRIC, O.make_problem(T0, D0), jnp.array([0.5, 0.5]))
+
+
+def test_gradient_skips_nonfinite_steps_and_returns_finite_best():
+    # the loss is NaN beyond x = 0.7 on the way to its minimiser at 0.9
+    def loss(x):
+        v = jnp.where(x[0] > 0.7, jnp.nan, (x[0] - 0.9) ** 2)
+        return v, jnp.where(jnp.isfinite(v), v, jnp.inf)
+
+    r = G.minimize(loss, lambda u: u, jnp.array([0.2]), optimizer="adam", max_iter=300, log_scale=False)
+    assert int(r.skipped) > 0
+    assert np.isfinite(float(r.value)) and float(r.x[0]) <= 0.7
+    assert float(r.value) <= float(r.start_value)
+
+
+# ---------------------------------------------------------------- the grid reference
+
+
+def test_grid_optimum_of_the_paper_case_closed_form():
+    g = _grid(O.make_problem(T0, D0))
+    # observed: the optimum is split 0.5, shape 6/11, peak 144/25 * y3 / x3^2
+    # (at shape 6/11 the ramp's acceleration is y3 (8s - 13s^2 + 5s^3) 4/x3^2, peaking at s = 0.4)
+    assert float(g.value) == pytest.approx(144 / 25 * D0 / T0**2, rel=1e-9)
+    assert float(g.x[0]) == pytest.approx(0.5, abs=1e-12)
+    assert float(g.x[1]) == pytest.approx(6 / 11, abs=1e-6)
+    a = float(P.peak_acceleration(P.three_stage_split(T0, D0, 0.5, 6 / 11)))
+    assert a == pytest.approx(172.8, rel=1e-12)
+
+
+def test_grid_refinement_matches_a_dense_unrefined_grid():
+    prob = O.make_problem(T0, D0, vmax=80.0)
+    fine = jax.jit(Gd.landscape, static_argnums=(1, 2))(prob, 1201, True)
+    dense_min = float(np.min(np.asarray(fine[2])))
+    g = _grid(prob, velocity=True)
+    # the refined grid is at least as good as a 1201^2 grid, and not far below it
+    assert float(g.value) <= dense_min * (1 + 1e-12)
+    assert float(g.value) >= dense_min * (1 - 1e-3)
+
+
+def test_knots_form_never_beats_the_symmetric_grid():
+    prob = O.make_problem(T0, D0)
+    g = float(_grid(prob).value)
+    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(3), k))(jnp.arange(64))
+
+    def one(k):
+        u0, _ = Opt.start_point(k, O.KNOTS, prob)
+        return Opt.solve("lbfgs", O.KNOTS, prob, u0).value
+
+    vals = np.asarray(jax.jit(jax.vmap(one))(keys))
+    assert np.all(vals >= g * (1 - 1e-9))
+
+
+# ---------------------------------------------------------------- methods reach the grid optimum
+
+
+def _instances(n, seed=0):
+    rng = np.random.default_rng(seed)
+    T = 10 ** rng.uniform(-1, 1, n)
+    D = 10 ** rng.uniform(0, 3, n) * rng.choice([-1, 1], n)
+    vmax = np.where(rng.uniform(size=n) < 0.5, np.inf, rng.uniform(1.1, 1.6, n) * np.abs(D) / T)
+    return T, D, vmax
+
+
+def _best_of(method, T, D, vmax, starts, velocity):
+    def one(T, D, vmax, k):
+        prob = O.Problem(T, D, vmax, jnp.inf * jnp.ones_like(T), jnp.zeros_like(T))
+        u0, _ = Opt.start_point(jax.random.fold_in(jax.random.PRNGKey(0), k), O.SYMMETRIC, prob)
+        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=velocity)
+        d = Opt.describe(O.SYMMETRIC, r.x, prob)
+        return r.value, r.start_value, d["status"], d["peak_velocity"]
+
+    k = jnp.arange(starts)
+    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, 0, 0, None))
+    return [np.asarray(a) for a in jax.jit(f)(jnp.asarray(T), jnp.asarray(D), jnp.asarray(vmax), k)]
+
+
+@pytest.mark.parametrize("method", Opt.METHODS)
+def test_methods_reach_grid_optimum_paper_case_and_random_instances(method):
+    T, D, vmax = _instances(24)
+    T, D, vmax = np.r_[T0, T], np.r_[D0, D], np.r_[np.inf, vmax]  # the paper's case first
+    for capped in (False, True):
+        sel = np.isfinite(vmax) == capped
+        val, start, st_, vpk = _best_of(method, T[sel], D[sel], vmax[sel], 8, capped)
+        for i, (t, d, v) in enumerate(zip(T[sel], D[sel], vmax[sel])):
+            g = float(_grid(O.make_problem(t, d, vmax=None if math.isinf(v) else v), velocity=capped).value)
+            ok = st_[i] == status.OK
+            assert ok.any()
+            best = val[i][ok].min()
+            assert best <= g * (1 + 1e-3), (method, t, d, v, best, g)
+            # never worse than the start; caps hold exactly where flagged ok
+            assert np.all(val[i] <= start[i])
+            if capped:
+                assert np.all(vpk[i][ok] <= v * (1 + 1e-12))
+    assert (~np.isfinite(vmax)).sum() >= 10 and np.isfinite(vmax).sum() >= 10
+
+
+def test_optimal_shape_is_scale_invariant():
+    ref = _grid(O.make_problem(T0, D0))
+    for T, D in ((0.01, 3.0), (50.0, 1e5), (1.0, -7.0)):
+        g = _grid(O.make_problem(T, D))
+        np.testing.assert_allclose(np.asarray(g.x), np.asarray(ref.x), atol=1e-9)
+        assert float(g.value) * T**2 / abs(D) == pytest.approx(float(ref.value) * T0**2 / D0, rel=1e-9)
+    # the search from the same unit-cube start ends at the same shape at any
+    # scale (paths may part where rounding breaks a tie between equal values)
+    u0 = jnp.array([0.3, 0.8])
+    a = Opt.solve("search", O.SYMMETRIC, O.make_problem(T0, D0), u0)
+    b = Opt.solve("search", O.SYMMETRIC, O.make_problem(0.3, 4.5), u0)
+    np.testing.assert_allclose(np.asarray(a.x), np.asarray(b.x), atol=2e-3)
+    assert float(a.value) * T0**2 / D0 == pytest.approx(float(b.value) * 0.3**2 / 4.5, rel=1e-5)
+
+
+@pytest.mark.parametrize("method", Opt.METHODS)
+def test_constraints_hold_at_the_returned_optimum(method):
+    prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
+    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(1), k))(jnp.arange(16))
+
+    def one(k):
+        u0, _ = Opt.start_point(k, O.SYMMETRIC, prob)
+        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=True, jerk=True)
+        return r.value, Opt.describe(O.SYMMETRIC, r.x, prob)
+
+    val, d = jax.device_get(jax.jit(jax.vmap(one))(keys))
+    ok = d["status"] == status.OK
+    assert ok.sum() >= 12
+    assert np.all(d["peak_velocity"][ok] <= 80.0 * (1 + 1e-12))
+    assert np.all(d["peak_jerk"][ok] <= 3000.0 * (1 + 1e-12))
+    assert np.all(d["t2"][ok] - d["t1"][ok] >= 0.5 - 1e-12)
+    g = float(_grid(prob, velocity=True, jerk=True).value)
+    assert val[ok].min() <= g * (1 + 1e-3)
+
+
+def test_infeasible_caps_are_errors_naming_the_smallest_value():
+    with pytest.raises(ValueError, match=r"vmax = 55: the velocity cap cannot be met.*smallest feasible value .*60\.4"):
+        Gd.check_feasible(O.make_problem(T0, D0, vmax=55.0))
+    with pytest.raises(ValueError, match=r"jmax = 100: the jerk cap cannot be met.*smallest feasible value is 720"):
+        Gd.check_feasible(O.make_problem(T0, D0, jmax=100.0))
+    with pytest.raises(ValueError, match="each cap can be met alone but not both at once"):
+        Gd.check_feasible(O.make_problem(T0, D0, vmax=61.0, jmax=800.0))
+    Gd.check_feasible(O.make_problem(T0, D0, vmax=80.0))  # feasible: no error
+    for kw, match in ((dict(vmax=0.0), "vmax = 0"), (dict(jmax=-1.0), "jmax = -1"),
+                      (dict(min_cruise=2.5), r"min_cruise = 2.5: must be a finite number in \[0, 1.96\]")):
+        with pytest.raises(ValueError, match=match):
+            O.make_problem(T0, D0, **kw)
+
+
+def test_zero_cruise_velocity_knots_have_finite_peaks():
+    # regression: all end velocities zero once flagged a spurious velocity jump
+    prob = O.make_problem(T0, D0)
+    x = O.KNOTS.from_unit(0.5 * (1 - jnp.cos(jnp.array([1.0, 1.0, 1.0, 0.0]))), prob)  # p2 == p1: cruise at rest
+    assert float(x[1]) == float(x[3])
+    a = float(P.peak_acceleration(O.KNOTS.profile(x, prob)))
+    dense = np.max(np.abs(np.asarray(P.evaluate(O.KNOTS.profile(x, prob), np.linspace(0, T0, 200001)).acceleration)))
+    assert a == pytest.approx(dense, rel=1e-6)
+
+
+def test_vmapped_search_equals_python_loop():
+    prob = O.make_problem(T0, D0)
+    us = jax.random.uniform(jax.random.PRNGKey(5), (5, 2))
+    batched = jax.jit(jax.vmap(lambda u: Opt.solve("search", O.SYMMETRIC, prob, u)))(us)
+    for i in range(5):
+        one = Opt.solve("search", O.SYMMETRIC, prob, us[i])
+        # equal up to the last bit that XLA's batched fusion may round differently
+        np.testing.assert_allclose(np.asarray(one.x), np.asarray(batched.x[i]), rtol=0, atol=1e-12)
+        assert abs(int(one.evaluations) - int(batched.evaluations[i])) <= 1
+
+
+# ---------------------------------------------------------------- minimum time and bounds
+
+
+def test_min_duration_meets_the_limit_and_nothing_shorter_does():
+    m = B.min_duration(D0, 200.0)
+    assert m.peak_acceleration == pytest.approx(200.0, rel=1e-9)
+    # closed form from the optimum: T = sqrt(5.76 D / amax)
+    assert m.duration == pytest.approx(math.sqrt(5.76 * D0 / 200.0), rel=1e-9)
+    shorter = _grid(O.make_problem(0.99 * m.duration, D0))
+    assert float(shorter.value) > 200.0
+    mv = B.min_duration(D0, 200.0, vmax=80.0, jmax=2000.0)
+    assert mv.peak_velocity <= 80.0 * (1 + 1e-9) and mv.peak_jerk <= 2000.0 * (1 + 1e-9)
+    assert mv.peak_acceleration <= 200.0 * (1 + 1e-9)
+    assert mv.duration > m.duration
+    with pytest.raises(ValueError, match="amax = 0"):
+        B.min_duration(D0, 0.0)
+
+
+def test_bang_bang_closed_forms():
+    assert B.bang_bang_duration(120.0, 200.0) == pytest.approx(2 * math.sqrt(0.6))
+    # with a cruise at vmax: D/v + v/a
+    assert B.bang_bang_duration(120.0, 200.0, vmax=50.0) == pytest.approx(120 / 50 + 50 / 200)
+    assert B.bang_bang_duration(120.0, 200.0, vmax=1e3) == pytest.approx(2 * math.sqrt(0.6))
+
+
+@pytest.mark.parametrize("D,a,j,v", [(120, 200, 720, None), (120, 200, 5000, None), (120, 200, 100, None),
+                                     (120, 200, 720, 70.0), (1.0, 3.0, 1e4, None), (1e4, 50.0, 20.0, 400.0)])
+def test_scurve_equals_ruckig(D, a, j, v):
+    ruckig = pytest.importorskip("ruckig")  # a test extra: installed by `pip install -e .[test]`
+    otg, inp, traj = ruckig.Ruckig(1), ruckig.InputParameter(1), ruckig.Trajectory(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [float(D)], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v or 1e12], [a], [j]
+    otg.calculate(inp, traj)
+    assert B.scurve_duration(D, a, j, v) == pytest.approx(traj.duration, rel=1e-9)
+
+
+def test_scurve_peak_acceleration_inverts_the_duration():
+    a = B.scurve_peak_acceleration(120.0, 2.0, 1000.0)
+    assert B.scurve_duration(120.0, a, 1000.0) == pytest.approx(2.0, rel=1e-9)
+    assert a > 4 * 120.0 / 4.0  # above the bang-bang bound
+    assert math.isinf(B.scurve_peak_acceleration(120.0, 0.5, 10.0))  # jerk too low for that time
