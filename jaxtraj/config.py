@@ -57,6 +57,7 @@ class Field:
     choices: tuple | None = None
     doc: str = ""
     max_num: int = 100_000_000
+    allow_empty: bool = False  # an axis given as [] (no values)
 
     def allowed(self) -> str:
         if self.choices is not None:
@@ -165,7 +166,7 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
             extra = sorted(keys - {"values"})[0]
             _fail(source, f"{key}.{extra}", value[extra], "absent when 'values' is given")
         vals = value["values"]
-        if not isinstance(vals, list) or not vals:
+        if not isinstance(vals, list) or (not vals and not f.allow_empty):
             _fail(source, f"{key}.values", vals, "a non-empty list of numbers")
         out = []
         for i, v in enumerate(vals):

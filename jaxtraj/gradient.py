@@ -116,6 +116,10 @@ def minimize(
         raise ValueError(f"optimizer = {optimizer!r}: must be one of {', '.join(OPTIMIZERS)}")
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
         raise ValueError(f"max_iter = {max_iter!r}: must be an integer >= 1")
+    if not isinstance(u0, jax.core.Tracer):
+        u = jnp.asarray(u0)
+        if not bool(jnp.all(jnp.isfinite(u) & (u >= 0) & (u <= 1))):
+            raise ValueError(f"u0 = {u.tolist()}: the start must lie in the unit cube [0, 1]^{u.shape[-1]}")
 
     def z_loss(z):
         value, rank = loss(to_x(_unit(z)))

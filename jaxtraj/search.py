@@ -42,7 +42,7 @@ import numpy as np
 from jaxtraj._checks import is_traced
 from jaxtraj.objective import OptResult, _path_init, _path_push
 
-__all__ = ["SearchState", "Minimizer", "subsection_search", "minimize", "DEFAULT_STEPS", "check_steps"]
+__all__ = ["SearchState", "Minimizer", "subsection_search", "minimize", "DEFAULT_STEPS", "check_steps", "check_start"]
 
 DEFAULT_STEPS = (0.1, 0.01, 0.001)
 
@@ -87,6 +87,19 @@ def check_steps(steps) -> None:
             raise ValueError(f"steps[{i}] = {v:g}: must be a finite step length in (0, 1] (relative to the range)")
     if np.any(np.diff(arr) >= 0):
         raise ValueError(f"steps = {arr.tolist()}: must be strictly descending")
+
+
+def check_start(x0, lo, hi, names=None) -> None:
+    """Raise ``ValueError`` when a concrete start lies outside the box."""
+    if any(is_traced(v) for v in (x0, lo, hi)):
+        return
+    x0, lo, hi = (np.asarray(v, dtype=float) for v in (x0, lo, hi))
+    for i in range(x0.shape[-1]):
+        name = names[i] if names else f"x0[{i}]"
+        if not (np.isfinite(x0[..., i]).all() and (x0[..., i] >= lo[..., i]).all() and (x0[..., i] <= hi[..., i]).all()):
+            bad = np.asarray(x0[..., i]).flat[0]
+            raise ValueError(f"{name} = {bad:.6g}: the start must lie in the box [{np.asarray(lo[..., i]).flat[0]:.6g}, "
+                             f"{np.asarray(hi[..., i]).flat[0]:.6g}]")
 
 
 def subsection_search(steps=DEFAULT_STEPS, max_sweeps: int = 200, path_len: int = 0) -> Minimizer:
@@ -171,8 +184,8 @@ def minimize(f: Callable, x0, lo, hi, steps=DEFAULT_STEPS, max_sweeps: int = 200
     Args:
       f: objective of one point ``x`` (shape ``(n,)``), returning a scalar;
         ``inf`` marks an infeasible point.
-      x0: starting point (clipped into the box; the study layer rejects
-        starts outside it before compiling).
+      x0: starting point inside the box (a concrete start outside it is a
+        ``ValueError``; a traced one is clipped into it).
       lo, hi: the box, shape ``(n,)``; step lengths are relative to ``hi - lo``.
       steps: descending relative step lengths (the paper: 0.1, 0.01, 0.001).
       max_sweeps: cap on the sweeps over the variables (static).
@@ -189,6 +202,7 @@ def minimize(f: Callable, x0, lo, hi, steps=DEFAULT_STEPS, max_sweeps: int = 200
       True
     """
     opt = subsection_search(steps, max_sweeps, path_len)
+    check_start(x0, lo, hi)
     lo, hi = jnp.asarray(lo), jnp.asarray(hi)
     state = opt.init(f, jnp.asarray(x0, lo.dtype), lo, hi)
     state = jax.lax.while_loop(lambda s: ~opt.done(s), lambda s: opt.update(f, s, lo, hi), state)

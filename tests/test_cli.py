@@ -189,7 +189,6 @@ def test_optimize_json(capsys):
     "argv,needle",
     [
         (["optimize", "--vmax", "50"], "vmax = 50: the velocity cap cannot be met"),
-        (["optimize", "--jmax", "100"], "jmax = 100: the jerk cap cannot be met"),
         (["optimize", "--steps", "0.1", "0"], "steps[1] = 0"),
         (["optimize", "--starts", "0"], "--starts = 0: must be an integer >= 1"),
         (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),

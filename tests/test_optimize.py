@@ -69,6 +69,16 @@ def test_bad_steps(bad, match):
         S.subsection_search(bad)
 
 
+def test_starts_outside_the_box_are_errors():
+    f = lambda x: jnp.sum(x**2)  # noqa: E731
+    with pytest.raises(ValueError, match=r"x0\[1\] = 1.5: the start must lie in the box \[0, 1\]"):
+        S.minimize(f, jnp.array([0.5, 1.5]), jnp.zeros(2), jnp.ones(2))
+    with pytest.raises(ValueError, match=r"x0\[0\] = nan"):
+        S.minimize(f, jnp.array([jnp.nan, 0.5]), jnp.zeros(2), jnp.ones(2))
+    with pytest.raises(ValueError, match=r"u0 = \[-0.1, 0.5\]: the start must lie in the unit cube"):
+        G.minimize(lambda x: (jnp.sum(x**2), jnp.sum(x**2)), lambda u: u, jnp.array([-0.1, 0.5]))
+
+
 def test_bad_method_options():
     with pytest.raises(ValueError, match="max_sweeps = 0"):
         S.subsection_search(max_sweeps=0)

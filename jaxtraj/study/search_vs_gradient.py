@@ -48,7 +48,7 @@ SCHEMA = {
     "instances": {
         "durations": Field("axis", lo=0.0, lo_open=True, doc="x3 values [s]"),
         "distances": Field("axis", doc="y3 values [mm]"),
-        "vmax_ratios": Field("axis", lo=1.0, lo_open=True,
+        "vmax_ratios": Field("axis", lo=1.0, lo_open=True, allow_empty=True,
                              doc="velocity caps as multiples of distance/duration; every move also runs uncapped"),
     },
     "methods": {
@@ -465,8 +465,9 @@ def check(cfg: dict, source: str) -> None:
     if np.any(axis_values(cfg["instances"]["distances"]) == 0) or cfg["paper"]["distance"] == 0:
         raise ConfigError(f"{source}: instances.distances = 0: must be non-zero (a zero move has nothing to optimise)")
     # the smallest cap the family meets is a fixed multiple of distance/duration
-    ratio = _smallest_vmax_ratio()
-    for r in axis_values(cfg["instances"]["vmax_ratios"]):
+    ratios = axis_values(cfg["instances"]["vmax_ratios"])
+    ratio = _smallest_vmax_ratio() if len(ratios) else 0.0
+    for r in ratios:
         if r < ratio:
             raise ConfigError(f"{source}: instances.vmax_ratios = {r:g}: the velocity cap cannot be met; the smallest "
                               f"feasible ratio to distance/duration is {ratio:.6g}")
