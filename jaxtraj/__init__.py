@@ -12,7 +12,20 @@ try:
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
+from jaxtraj import bounds as bounds
+from jaxtraj import gradient as gradient
+from jaxtraj import grid as grid
+from jaxtraj import objective as objective
+from jaxtraj import search as search
 from jaxtraj import status as status
+from jaxtraj.objective import (
+    KNOTS as KNOTS,
+    SYMMETRIC as SYMMETRIC,
+    OptResult as OptResult,
+    Problem as Problem,
+    make_problem as make_problem,
+)
+from jaxtraj.optimize import describe as describe, solve as solve, start_point as start_point
 from jaxtraj.profile import (
     DEFAULT_SHAPE as DEFAULT_SHAPE,
     Knots as Knots,

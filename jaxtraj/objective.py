@@ -271,22 +271,19 @@ def merit(form: Form, x, prob: Problem, velocity: bool = False, jerk: bool = Fal
     """Lexicographic merit: the peak acceleration where feasible; behind every
     feasible value, the violation where a cap is broken; ``inf`` where the
     knots are out of order. Never NaN for a finite ``x``."""
-    ev = evaluate(form, x, prob, velocity, jerk)
-    scale = _scale(prob)
-    val = jnp.where(ev.violation > 0, scale * (_BARRIER + ev.violation), ev.acceleration)
-    val = jnp.where(ev.ordered & jnp.isfinite(val), val, jnp.inf)
-    return val
+    return _lexicographic(evaluate(form, x, prob, velocity, jerk), prob)
+
+
+def _lexicographic(ev: Evaluation, prob: Problem) -> jax.Array:
+    val = jnp.where(ev.violation > 0, _scale(prob) * (_BARRIER + ev.violation), ev.acceleration)
+    return jnp.where(ev.ordered & jnp.isfinite(val), val, jnp.inf)
 
 
 def penalised(form: Form, x, prob: Problem, velocity: bool = False, jerk: bool = False):
     """Exact L1 penalty for the gradient variant, and the lexicographic merit
     as auxiliary output: ``(a + PENALTY * scale * violation, merit)``."""
     ev = evaluate(form, x, prob, velocity, jerk)
-    scale = _scale(prob)
-    loss = ev.acceleration + PENALTY * scale * ev.violation
-    lex = jnp.where(ev.violation > 0, scale * (_BARRIER + ev.violation), ev.acceleration)
-    lex = jnp.where(ev.ordered & jnp.isfinite(lex), lex, jnp.inf)
-    return loss, lex
+    return ev.acceleration + PENALTY * _scale(prob) * ev.violation, _lexicographic(ev, prob)
 
 
 class OptResult(NamedTuple):
@@ -302,10 +299,10 @@ class OptResult(NamedTuple):
       converged: whether the method's own stopping rule ended the run (rather
         than its iteration cap).
       skipped: non-finite steps skipped (gradient variant; 0 for the search).
-      path_x, path_value, path_evals: the first accepted points (``path_len``
-        rows; unused rows repeat the last), with their merit and evaluation
-        count, for plots.
-      path_len: how many path rows are filled.
+      path_x, path_value, path_evals: the start and the first accepted points
+        (a buffer of the static ``path_len`` rows; rows past ``path_len`` are
+        unused), with their merit and the evaluation count, for plots.
+      path_len: how many path rows are filled (traced).
     """
 
     x: jax.Array

@@ -115,3 +115,17 @@ def test_every_shipped_study_validates_full_and_quick():
             study, cfg, _ = load_study(str(path), quick=quick)
             assert study.name in STUDIES
     assert (ROOT / "studies" / "split_sweep.toml").is_file()
+
+
+def test_search_vs_gradient_cross_key_checks(tmp_path):
+    base = (ROOT / "studies" / "search_vs_gradient.toml").read_text().split("[quick]")[0]
+    bad = base.replace("vmax_ratios = [1.25]", "vmax_ratios = [1.001]")
+    with pytest.raises(C.ConfigError, match=r"instances.vmax_ratios = 1.001: the velocity cap cannot be met; the "
+                                            r"smallest feasible ratio to distance/duration is 1.00"):
+        _load(tmp_path, bad)
+    bad = base.replace("steps = [0.1, 0.01, 0.001]", "steps = [0.01, 0.1]")
+    with pytest.raises(C.ConfigError, match=r"methods.steps = \[0.01, 0.1\]: must be strictly descending"):
+        _load(tmp_path, bad)
+    bad = base.replace('names = ["search", "adam", "lbfgs"]', 'names = ["search", "bfgs"]')
+    with pytest.raises(C.ConfigError, match=r"methods.names\[1\] = 'bfgs': must be a non-empty list of distinct"):
+        _load(tmp_path, bad)

@@ -291,9 +291,10 @@ def _paper_table(cfg, grid_row):
             hi = mid
     v_200, w_200, s_200 = hi, *_best_at(T, D, vmax=hi)[1:]
 
-    def row(q, split, shape, paper, ours, note):
-        return {"quantity": q, "split": split, "shape": shape, "paper": paper, "jaxtraj": ours,
-                "difference_pct": 100 * (ours - paper) / paper if paper == paper and paper else math.nan, "note": note}
+    def row(q, split, shape, paper, ours, note, unit="mm/s^2"):
+        diff = 100 * (ours - paper) / paper if unit == "mm/s^2" and paper else math.nan
+        return {"quantity": q, "unit": unit, "split": split, "shape": shape, "paper": paper, "jaxtraj": ours,
+                "difference_pct": diff, "note": note}
 
     nan = math.nan
     rows = [
@@ -304,17 +305,17 @@ def _paper_table(cfg, grid_row):
         row("optimum of the three-stage family", opt_w, opt_s, a_paper1, opt_v,
             "grid optimum (search and gradient agree); at split 0.5 the cruise vanishes"),
         row("reduction from the w = 0.21 profile [%]", opt_w, opt_s, 100 * (1 - a_paper1 / a_paper0),
-            100 * (1 - opt_v / a0), "paper: 270 -> 200; jaxtraj: 271.25 -> the optimum"),
+            100 * (1 - opt_v / a0), "paper: 270 -> 200; jaxtraj: 271.25 -> the optimum", unit="%"),
         row("split at which the symmetric ramp gives the paper's value", w_sym, 0.5, w1, w_sym,
-            "solves 1.5 y3 / (x3^2 w (1 - w)) = 200"),
+            "solves 1.5 y3 / (x3^2 w (1 - w)) = 200", unit="split"),
         row("split at which the best ramp shape gives the paper's value", w_best, nan, w1, w_best,
-            "split capped, shape free"),
+            "split capped, shape free", unit="split"),
         row("optimum with the cruise held >= (1 - 2 x 0.305) x3", w1, s1_best, a_paper1, a1_best,
             f"a minimum cruise of {c1:.3g} s makes w = {w1:g} the optimal split, at this value"),
         row(f"optimum with vmax = cruise velocity at w = {w1:g} ({v1:.4g} mm/s)", w_cap, s_cap, a_paper1, a_cap,
             "a velocity cap moves the optimum to this split, not to 0.305"),
         row(f"velocity cap whose optimum is the paper's value: vmax = {v_200:.4g} mm/s", w_200, s_200, w1, w_200,
-            "the split of that optimum (compare with the paper's 0.305)"),
+            "the split of that optimum (compare with the paper's 0.305)", unit="split"),
     ]
     notes = [
         f"Move: x3 = {T:g} s, y3 = {D:g} mm. 'split' is w = x1/x3, 'shape' sigma sets y1 = sigma v x1 "
@@ -398,14 +399,14 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         f"success_rate: share of starts ending within {100 * SUCCESS_REL:g} % of the best known value (the grid "
         "optimum or a better run). gap_to_grid_pct: best run against the grid optimum (negative: better than the grid).",
         "form 'symmetric' searches (split, shape); 'knots' the paper's (x1, y1, x2, y2). Evaluations: objective "
-        "evaluations (value-and-gradient for adam and lbfgs). flagged: runs with status != 0, left out of best and "
-        "success. worse_than_start counts runs that ended above their start (always 0 by construction).",
+        "evaluations (value-and-gradient for adam and lbfgs). flagged: runs with status != 0 (an infeasible or "
+        "non-finite end, or a non-finite gradient step skipped on the way: RELIABILITY case 27), left out of best "
+        "and success. worse_than_start counts runs that ended above their start (always 0 by construction).",
     ])
     out.tables["by_method"] = (_method_table(summary), ["Aggregated over all moves of `by_move`."])
-    timings["grid_s_all_moves"] = t_grid
     out.tables["timings"] = (timings, [
         "Wall time of one compiled, vmapped call over all moves of a group (capped or uncapped) and all starts; "
-        "compile time apart. Machine and devices in manifest.json."])
+        f"compile time apart. The grid optima of all moves took {t_grid:.2f} s. Machine and devices in manifest.json."])
     paper_runs = runs[runs["instance_id"] == 0]
     out.tables["paper_case_runs"] = (paper_runs.drop(columns=["seed"]), ["Every run on the paper's case."])
 
