@@ -1,0 +1,174 @@
+r"""The DC servo of Section 4.1 (eqs. 19-27, 37, Table 1) and its discretisation.
+
+Physical model (eqs. 19-22): rotor circuit ``e = L dI/dt + R I + Ae w``,
+torque ``F = Am I``, torque balance ``Bm dw/dt + fm w = F - Fc``. With the
+inductance neglected (eq. 23) the velocity obeys ``Hm dw/dt + w = N1 e - N2 Fc``
+with (eq. 24)
+
+.. math:: H_m = \frac{R B_m}{R f_m + A_m A_e},\quad
+          N_1 = \frac{A_m}{R f_m + A_m A_e},\quad
+          N_2 = \frac{R}{R f_m + A_m A_e},
+
+so ``G(s) = N1 / (Hm s + 1)`` from voltage to velocity (eq. 26) and
+``N1 / (s (Hm s + 1))`` to position (eq. 27).
+
+**Defaults.** Table 1 gives Am = 0.926 N m/A, Bm = 53.321e-4 kg m^2 and
+fm = 9.361e-5 N m s/rad but neither R nor Ae. They are chosen so that eq. (24)
+gives the paper's N1 = 1.95 and Hm = 0.0236 exactly (eq. 37):
+``R = Hm Am / (N1 Bm)`` = 2.1019 ohm and ``Ae = 1/N1 - R fm / Am`` =
+0.51261 V s/rad. The inductance defaults to 0 (the paper's first-order
+model). The paper applies G(s) to the carriage position in millimetres
+directly, so the default lead-screw pitch is 2 pi mm per revolution (1 mm per
+radian); set ``pitch`` for a real screw.
+
+**State space** (position first, millimetres and mm/s; input the voltage,
+and the load torque Fc as a second, disturbance input):
+
+* first order (``L = 0``): ``x = [p, v]``;
+* with the inductance (``L > 0``): ``x = [p, w, I]`` (eq. 22's electrical part).
+
+**Discretisation** of ``dx/dt = A x + B u`` with the input held over each
+sample: exact zero-order hold by the matrix exponential of the augmented
+matrix ``[[A, B], [0, 0]] dt``, Tustin (bilinear) and forward Euler, with the
+conventions of ``scipy.signal.cont2discrete``. All are pure JAX and
+differentiable with respect to the plant parameters and the sample time.
+
+Not yet here (issue 4 continues): the flexible mode between motor and arm,
+random load torque, the PID, the closed loop and its stability margins.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from jaxtraj._checks import check_real, is_traced
+
+__all__ = ["ServoParams", "paper_servo", "first_order", "state_space", "Discrete", "discretize", "METHODS"]
+
+METHODS = ("zoh", "tustin", "euler")
+
+_AM, _BM, _FM = 0.926, 53.321e-4, 9.361e-5
+_N1, _HM = 1.95, 0.0236
+_R = _HM * _AM / (_N1 * _BM)
+_AE = 1.0 / _N1 - _R * _FM / _AM
+
+
+class ServoParams(NamedTuple):
+    """Physical parameters of the servo (SI, except the pitch in mm/rev).
+
+    Attributes:
+      R: rotor resistance [ohm], > 0.
+      L: rotor inductance [H], >= 0 (0: first-order model, eq. 23).
+      Am: torque constant [N m / A], > 0.
+      Ae: EMF constant [V s / rad], >= 0.
+      Bm: rotor inertia [kg m^2], > 0.
+      fm: viscous friction [N m s / rad], >= 0.
+      pitch: carriage travel per motor revolution [mm], > 0.
+    """
+
+    R: jax.Array
+    L: jax.Array
+    Am: jax.Array
+    Ae: jax.Array
+    Bm: jax.Array
+    fm: jax.Array
+    pitch: jax.Array
+
+
+def paper_servo(L: float = 0.0, pitch: float = 2.0 * math.pi) -> ServoParams:
+    """Table 1 of the paper, with R and Ae chosen so that N1 = 1.95 and
+    Hm = 0.0236 (eq. 37); see the module docstring."""
+    return ServoParams(_R, L, _AM, _AE, _BM, _FM, pitch)
+
+
+def check_params(p: ServoParams) -> None:
+    """Raise ``ValueError`` for concrete parameters out of their ranges."""
+    for name in ("R", "Am", "Bm", "pitch"):
+        check_real(f"plant.{name}", getattr(p, name), lo=0.0, lo_open=True)
+    for name in ("L", "Ae", "fm"):
+        check_real(f"plant.{name}", getattr(p, name), lo=0.0)
+
+
+def first_order(p: ServoParams):
+    """``(Hm, N1, N2)`` of eq. (24)."""
+    den = p.R * p.fm + p.Am * p.Ae
+    return p.R * p.Bm / den, p.Am / den, p.R / den
+
+
+def state_space(p: ServoParams, inductance: bool = False):
+    """Continuous ``(A, B)`` with inputs ``[voltage, load torque]``.
+
+    ``inductance`` (static) keeps the electrical state (eq. 22); otherwise the
+    first-order model of eq. (23) is used whatever ``p.L`` is.
+    """
+    p = ServoParams(*(jnp.asarray(v, jnp.result_type(float)) for v in p))
+    g = p.pitch / (2.0 * jnp.pi)  # mm per rad
+    z = jnp.zeros_like(p.R)
+    if not inductance:
+        Hm, N1, N2 = first_order(p)
+        A = jnp.array([[z, 1.0 + z], [z, -1.0 / Hm]])
+        B = jnp.array([[z, z], [g * N1 / Hm, -g * N2 / Hm]])
+        return A, B
+    A = jnp.array(
+        [
+            [z, g, z],
+            [z, -p.fm / p.Bm, p.Am / p.Bm],
+            [z, -p.Ae / p.L, -p.R / p.L],
+        ]
+    )
+    B = jnp.array([[z, z], [z, -1.0 / p.Bm], [1.0 / p.L, z]])
+    return A, B
+
+
+class Discrete(NamedTuple):
+    """``x[k+1] = Ad x[k] + Bd u[k]``, ``u`` held over ``[k dt, (k+1) dt)``."""
+
+    Ad: jax.Array
+    Bd: jax.Array
+
+
+def _check_dt(dt, A, method) -> None:
+    check_real("dt", dt, lo=0.0, lo_open=True)
+    # the zero-order hold is exact at any dt; the approximations are not
+    if method == "zoh" or is_traced(dt) or is_traced(A):
+        return
+    eig = jnp.linalg.eigvals(jnp.asarray(A))
+    fastest = float(jnp.max(jnp.abs(eig)))
+    if fastest * float(dt) > 0.5:
+        warnings.warn(
+            f"dt = {float(dt):g}: the plant's fastest mode has time constant {1 / fastest:.3g} s; "
+            "dt is coarse for it (Euler may be unstable, Tustin warps it)",
+            stacklevel=3,
+        )
+
+
+def discretize(A, B, dt, method: str = "zoh") -> Discrete:
+    """Discretise ``(A, B)`` with sample time ``dt`` (``method`` static).
+
+    ``"zoh"``: exact for an input held over each sample; ``"tustin"``: the
+    bilinear transform (``scipy.signal.cont2discrete(..., "bilinear")``);
+    ``"euler"``: forward Euler. A concrete ``dt`` that is not positive and
+    finite raises ``ValueError``; one that is coarse for the fastest mode
+    warns for Tustin and Euler (the hold is exact at any ``dt``).
+    """
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
+    _check_dt(dt, A, method)
+    A, B = jnp.asarray(A), jnp.asarray(B)
+    dt = jnp.asarray(dt, A.dtype)
+    n, m = A.shape[0], B.shape[1]
+    eye = jnp.eye(n, dtype=A.dtype)
+    if method == "zoh":
+        M = jnp.zeros((n + m, n + m), A.dtype).at[:n, :n].set(A * dt).at[:n, n:].set(B * dt)
+        E = jsl.expm(M)
+        return Discrete(E[:n, :n], E[:n, n:])
+    if method == "tustin":
+        ima = eye - 0.5 * dt * A
+        return Discrete(jnp.linalg.solve(ima, eye + 0.5 * dt * A), jnp.linalg.solve(ima, dt * B))
+    return Discrete(eye + dt * A, dt * B)
