@@ -12,7 +12,10 @@ INFEASIBLE = 1
 #: a metric came out non-finite although the inputs were in the domain
 NONFINITE = 2
 
-NAMES = {OK: "ok", INFEASIBLE: "infeasible", NONFINITE: "nonfinite"}
+#: a closed-loop run whose state grew without bound (an unstable gain set)
+DIVERGED = 3
+
+NAMES = {OK: "ok", INFEASIBLE: "infeasible", NONFINITE: "nonfinite", DIVERGED: "diverged"}
 
 
 def name(code: int) -> str:

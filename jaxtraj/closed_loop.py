@@ -1,0 +1,153 @@
+r"""Closed-loop tracking (Section 4.2, Fig. 6): one ``lax.scan`` over time.
+
+Loop timing (``DESIGN.md``): at step ``k`` (time ``t_k = k dt``, never
+accumulated) the sensor reads the state ``x_k``, the controller computes
+``u_k`` from ``e_k = r_k - y_k``, and ``u_k`` is held over ``[t_k, t_{k+1})``:
+``x_{k+1} = Ad x_k + Bd [u_k, Fc]`` (zero-order hold; ``Fc`` a constant load
+torque). The reference ``r_k`` is the planned position of a
+:class:`jaxtraj.profile.Profile`; the planned velocity and acceleration feed
+the optional feedforward. The sensor is exact, or an encoder with Gaussian
+noise of standard deviation ``noise`` [mm] drawn for all steps at once from
+the key (the EKF issue plugs its sensor and estimator into the same step).
+
+``record="trajectory"`` keeps the time series; ``record="metrics"`` keeps
+running sums only, so memory does not grow with the horizon. Metrics:
+RMS, maximum and final tracking error; overshoot and settling time after the
+move ends; peak |u|; share of steps saturated; peak carriage acceleration;
+control effort ``sum(u^2) dt``; and a status (non-finite or diverged runs are
+flagged, not raised, so a batch goes on).
+
+Not yet here (issue 4 continues): closed-loop poles and stability margins,
+the flexible mode and its residual vibration, the ``pid_gains`` study and the
+``simulate`` CLI.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxtraj import pid as _pid
+from jaxtraj import profile as P
+from jaxtraj import status as _status
+
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate"]
+
+
+class LoopOptions(NamedTuple):
+    """Traced settings of one closed-loop run (``n_steps`` is static)."""
+
+    dt: float = 1e-3
+    n_steps: int = 2500
+    load: float = 0.0  # constant load torque Fc [N m]
+    noise: float = 0.0  # encoder noise standard deviation [mm]
+    settle_band: float = 0.01  # settling band [mm]
+    diverge: float = 1e3  # |position| beyond diverge * |distance| (and 1 mm): diverged
+
+
+class Metrics(NamedTuple):
+    rms_error: jax.Array
+    max_error: jax.Array
+    final_error: jax.Array
+    overshoot: jax.Array
+    settling_time: jax.Array
+    peak_control: jax.Array
+    saturated_share: jax.Array
+    peak_acceleration: jax.Array
+    control_effort: jax.Array
+    status: jax.Array
+
+
+class Trajectory(NamedTuple):
+    """Time on the leading axis."""
+
+    t: jax.Array
+    reference: jax.Array
+    position: jax.Array
+    velocity: jax.Array
+    control: jax.Array
+    error: jax.Array
+
+
+def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PIDOptions = _pid.PIDOptions(),
+             opts: LoopOptions = LoopOptions(), key=None, record: str = "metrics"):
+    """Run the loop for ``opts.n_steps`` steps; see the module docstring.
+
+    ``Ad``, ``Bd`` are the discretised plant (position first, velocity
+    second; inputs voltage and load torque). Returns :class:`Metrics`, or
+    ``(Metrics, Trajectory)`` with ``record="trajectory"``.
+    """
+    if record not in ("metrics", "trajectory"):
+        raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
+    dt = jnp.asarray(opts.dt, Ad.dtype)
+    n = int(opts.n_steps)
+    ctrl = _pid.pid_controller(gains, dt, pid_opts)
+    duration = profile.breaks[-1]
+    distance = jnp.sum(profile.coeffs[-1]) - profile.coeffs[0, 0]
+    k = jnp.arange(n)
+    t = k * dt  # never accumulated
+    ref = P.evaluate(profile, t)
+    if key is None:
+        noise = jnp.zeros((n,), Ad.dtype)
+    else:
+        noise = jnp.asarray(opts.noise, Ad.dtype) * jax.random.normal(key, (n,), Ad.dtype)
+    load = jnp.asarray(opts.load, Ad.dtype)
+    limit = opts.diverge * jnp.maximum(jnp.abs(distance), 1.0)
+    after = t > duration
+
+    def step(carry, inp):
+        x, cs, acc = carry
+        r, v_ref, a_ref, w, t_k, is_after = inp
+        y = x[0] + w
+        e_true = r - x[0]
+        cs, u, sat = ctrl.update(cs, r, y, v_ref, a_ref)
+        x_new = Ad @ x + Bd @ jnp.stack([u, load])
+        a_k = (x_new[1] - x[1]) / dt
+        over = jnp.where(distance >= 0, x[0] - distance, distance - x[0])
+        acc = {
+            "sq": acc["sq"] + e_true**2,
+            "max": jnp.maximum(acc["max"], jnp.abs(e_true)),
+            "over": jnp.where(is_after, jnp.maximum(acc["over"], over), acc["over"]),
+            "settle": jnp.where(is_after & (jnp.abs(e_true) > opts.settle_band), t_k + dt, acc["settle"]),
+            "umax": jnp.maximum(acc["umax"], jnp.abs(u)),
+            "nsat": acc["nsat"] + sat,
+            "amax": jnp.maximum(acc["amax"], jnp.abs(a_k)),
+            "effort": acc["effort"] + u**2 * dt,
+            "bad": acc["bad"] | ~jnp.all(jnp.isfinite(x_new)) | (jnp.abs(x_new[0]) > limit),
+            "last": e_true,
+        }
+        out = (x[0], x[1], u, e_true) if record == "trajectory" else None
+        return (x_new, cs, acc), out
+
+    z = jnp.zeros((), Ad.dtype)
+    acc0 = {"sq": z, "max": z, "over": z, "settle": duration + z, "umax": z, "nsat": jnp.zeros((), jnp.int32),
+            "amax": z, "effort": z, "bad": jnp.zeros((), bool), "last": z}
+    x0 = jnp.zeros((Ad.shape[0],), Ad.dtype)
+    (_, _, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), acc0),
+                                     (ref.position, ref.velocity, ref.acceleration, noise, t, after))
+    finite = jnp.isfinite(acc["sq"]) & ~acc["bad"]
+    st = jnp.where(acc["bad"], _status.DIVERGED, _status.OK)
+    st = jnp.where(finite | acc["bad"], st, _status.NONFINITE).astype(jnp.int32)
+    nan = jnp.nan
+
+    def m(v):
+        return jnp.where(st == _status.OK, v, nan)
+
+    metrics = Metrics(
+        rms_error=m(jnp.sqrt(acc["sq"] / n)),
+        max_error=m(acc["max"]),
+        final_error=m(acc["last"]),
+        overshoot=m(acc["over"]),
+        settling_time=m(acc["settle"] - duration),
+        peak_control=m(acc["umax"]),
+        saturated_share=m(acc["nsat"] / n),
+        peak_acceleration=m(acc["amax"]),
+        control_effort=m(acc["effort"]),
+        status=st,
+    )
+    if record == "metrics":
+        return metrics
+    pos, vel, u, e = outs
+    return metrics, Trajectory(t, ref.position, pos, vel, u, e)

@@ -1,0 +1,146 @@
+"""PID (eqs. 34-36) and the closed loop: a plain NumPy simulation of the same
+discrete loop to 1e-9, incremental = positional while unsaturated, the output
+band, anti-windup, vmap = loop, divergence flagged, bad input."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtraj import closed_loop as CL
+from jaxtraj import pid as PID
+from jaxtraj import plant as Pl
+from jaxtraj import profile as P
+from jaxtraj import status
+
+DT = 1e-3
+PROF = P.three_stage_split(2.0, 120.0, 0.21)
+A, B = Pl.state_space(Pl.paper_servo())
+DISC = Pl.discretize(A, B, DT)
+GAINS = PID.PIDGains(jnp.asarray(2.0), jnp.asarray(5.0), jnp.asarray(0.02))
+OPTS = CL.LoopOptions(dt=DT, n_steps=2500)
+_sim = jax.jit(CL.simulate, static_argnames=("pid_opts", "opts", "record"))
+
+
+def _numpy_loop(gains, form="incremental", u_min=-np.inf, u_max=np.inf, n=2500, tf=0.0):
+    """The same loop written plainly: positional or incremental PID, ZOH plant."""
+    Ad, Bd = np.asarray(DISC.Ad), np.asarray(DISC.Bd)
+    kp, ki, kd = (float(g) for g in gains)
+    t = np.arange(n) * DT
+    r = np.asarray(P.evaluate(PROF, t).position)
+    x = np.zeros(2)
+    integral = e1 = d_prev = u_prev = 0.0
+    es, us = [], []
+    for k in range(n):
+        e = r[k] - x[0]
+        d = (tf * d_prev + kd * (e - e1)) / (tf + DT)
+        if form == "positional":
+            integral += ki * DT * e
+            u = kp * e + integral + d
+        else:
+            u = u_prev + kp * (e - e1) + ki * DT * e + (d - d_prev)
+        u = min(max(u, u_min), u_max)
+        u_prev, e1, d_prev = u, e, d
+        x = Ad @ x + Bd @ np.array([u, 0.0])
+        es.append(e)
+        us.append(u)
+    return np.array(es), np.array(us)
+
+
+@pytest.mark.parametrize("form", PID.FORMS)
+def test_closed_loop_equals_plain_numpy_loop(form):
+    m, tr = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, PID.PIDOptions(form=form, tf=0.002), OPTS, record="trajectory")
+    e, u = _numpy_loop(GAINS, form, tf=0.002)
+    np.testing.assert_allclose(np.asarray(tr.error), e, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(tr.control), u, rtol=0, atol=1e-9)
+    assert float(m.rms_error) == pytest.approx(math.sqrt(np.mean(e**2)), rel=1e-9)
+    assert float(m.max_error) == pytest.approx(np.max(np.abs(e)), rel=1e-9)
+    assert float(m.peak_control) == pytest.approx(np.max(np.abs(u)), rel=1e-9)
+    assert float(m.control_effort) == pytest.approx(np.sum(u**2) * DT, rel=1e-9)
+    assert int(m.status) == status.OK
+
+
+def test_incremental_equals_positional_while_unsaturated():
+    a = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, PID.PIDOptions(form="positional"), OPTS, record="trajectory")[1]
+    b = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, PID.PIDOptions(form="incremental"), OPTS, record="trajectory")[1]
+    np.testing.assert_allclose(np.asarray(a.control), np.asarray(b.control), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("form", PID.FORMS)
+@pytest.mark.parametrize("aw", PID.ANTIWINDUP)
+def test_output_never_leaves_the_band(form, aw):
+    o = PID.PIDOptions(form=form, antiwindup=aw, u_min=-1.0, u_max=1.5, kb=50.0)
+    g = PID.PIDGains(jnp.asarray(20.0), jnp.asarray(50.0), jnp.asarray(0.1))
+    m, tr = _sim(PROF, DISC.Ad, DISC.Bd, g, o, OPTS, record="trajectory")
+    u = np.asarray(tr.control)
+    assert u.min() >= -1.0 and u.max() <= 1.5
+    assert float(m.saturated_share) > 0
+
+
+@pytest.mark.parametrize("form,aw", [("positional", "clamp"), ("positional", "backcalc"), ("incremental", "clamp")])
+def test_antiwindup_lowers_overshoot_after_saturation(form, aw):
+    g = PID.PIDGains(jnp.asarray(5.0), jnp.asarray(40.0), jnp.asarray(0.0))
+    opts = CL.LoopOptions(dt=DT, n_steps=4000)
+    lim = dict(u_min=-36.0, u_max=36.0)  # the cruise needs about 39 V: saturates for most of the move
+    wound = _sim(PROF, DISC.Ad, DISC.Bd, g, PID.PIDOptions(form=form, antiwindup="none", **lim), opts)
+    saved = _sim(PROF, DISC.Ad, DISC.Bd, g, PID.PIDOptions(form=form, antiwindup=aw, kb=20.0, **lim), opts)
+    assert float(wound.saturated_share) > 0.3
+    assert float(saved.overshoot) < 0.5 * float(wound.overshoot), (float(saved.overshoot), float(wound.overshoot))
+
+
+def test_vmap_over_gains_equals_python_loop():
+    kps = jnp.array([0.5, 2.0, 8.0])
+    kis = jnp.array([0.0, 5.0, 20.0])
+    kds = jnp.array([0.0, 0.02, 0.05])
+    f = lambda kp, ki, kd: _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), PID.PIDOptions(), OPTS)  # noqa: E731
+    batched = jax.jit(jax.vmap(f))(kps, kis, kds)
+    for i in range(3):
+        one = f(kps[i], kis[i], kds[i])
+        for a, b in zip(batched, one):
+            np.testing.assert_allclose(np.asarray(a[i]), np.asarray(b), rtol=1e-12, atol=1e-15)
+
+
+def test_unstable_gains_are_flagged_and_the_batch_goes_on():
+    # a huge proportional gain with this sample time is unstable
+    kps = jnp.array([2.0, 5e4])
+    f = lambda kp: _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(kp, jnp.asarray(0.0), jnp.asarray(0.0)),  # noqa: E731
+                        PID.PIDOptions(), OPTS)
+    m = jax.jit(jax.vmap(f))(kps)
+    assert np.asarray(m.status).tolist() == [status.OK, status.DIVERGED]
+    assert np.isfinite(float(m.rms_error[0])) and math.isnan(float(m.rms_error[1]))
+
+
+def test_encoder_noise_uses_the_key_and_feedforward_tracks_better():
+    opts = dict(pid_opts=PID.PIDOptions(), record="metrics")
+    noisy = CL.LoopOptions(dt=DT, n_steps=2500, noise=0.05)
+    a = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, opts=noisy, key=jax.random.PRNGKey(0), **opts)
+    b = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, opts=noisy, key=jax.random.PRNGKey(0), **opts)
+    c = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, opts=noisy, key=jax.random.PRNGKey(1), **opts)
+    assert float(a.rms_error) == float(b.rms_error) != float(c.rms_error)
+    Hm, N1, _ = Pl.first_order(Pl.paper_servo())
+    kv, ka = PID.inverse_model_feedforward(Hm, N1)
+    base = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, PID.PIDOptions(), OPTS)
+    ff = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, PID.PIDOptions(kv=float(kv), ka=float(ka)), OPTS)
+    assert float(ff.rms_error) < 0.2 * float(base.rms_error)
+
+
+@pytest.mark.parametrize("gains,opts,match", [
+    (PID.PIDGains(math.nan, 1.0, 0.0), PID.PIDOptions(), "gains.kp = nan"),
+    (PID.PIDGains(1.0, math.inf, 0.0), PID.PIDOptions(), "gains.ki = inf"),
+    (PID.PIDGains(1.0, 1.0, 0.0), PID.PIDOptions(u_min=2.0, u_max=1.0), "u_min = 2, u_max = 1: the saturation band"),
+    (PID.PIDGains(1.0, 1.0, 0.0), PID.PIDOptions(tf=-1.0), "tf = -1"),
+    (PID.PIDGains(1.0, 1.0, 0.0), PID.PIDOptions(form="velocity"), "form = 'velocity'"),
+    (PID.PIDGains(1.0, 1.0, 0.0), PID.PIDOptions(antiwindup="reset"), "antiwindup = 'reset'"),
+])
+def test_bad_gains_and_options(gains, opts, match):
+    with pytest.raises(ValueError, match=match):
+        PID.check_gains(gains, opts, DT)
+    with pytest.raises(ValueError, match="dt = 0"):
+        PID.check_gains(PID.PIDGains(1.0, 1.0, 0.0), PID.PIDOptions(), 0.0)
+
+
+def test_integer_gains_become_floats():
+    m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(10, 20, 0), PID.PIDOptions(), OPTS)
+    assert int(m.status) == status.OK and np.isfinite(float(m.rms_error))
