@@ -17,9 +17,12 @@ move ends; peak |u|; share of steps saturated; peak carriage acceleration;
 control effort ``sum(u^2) dt``; and a status (non-finite or diverged runs are
 flagged, not raised, so a batch goes on).
 
-Not yet here (issue 4 continues): closed-loop poles and stability margins,
-the flexible mode and its residual vibration, the ``pid_gains`` study and the
-``simulate`` CLI.
+:func:`stability` gives the closed-loop poles, spectral radius and a stable
+flag of each gain set without simulating.
+
+Not yet here (issue 4 continues): gain and phase margins, the flexible mode
+and its residual vibration, the ``pid_gains`` study, the ``simulate`` CLI and
+the benchmark.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate"]
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "Stability", "stability", "controller_state_space"]
 
 
 class LoopOptions(NamedTuple):
@@ -151,3 +154,50 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
         return metrics
     pos, vel, u, e = outs
     return metrics, Trajectory(t, ref.position, pos, vel, u, e)
+
+
+class Stability(NamedTuple):
+    """Closed-loop poles of the sampled loop, without simulating."""
+
+    poles: jax.Array  # complex, (n_plant + 3,)
+    spectral_radius: jax.Array
+    stable: jax.Array
+
+
+def controller_state_space(gains: _pid.PIDGains, dt, tf=0.0):
+    """``(Ac, Bc, Cc, Dc)`` of the positional PID (derivative on the error,
+    filter ``tf``), state ``[I_{k-1}, e_{k-1}, D_{k-1}]``: ``u_k = Cc xc_k + Dc e_k``.
+    The incremental form has the same transfer function while unsaturated."""
+    kp, ki, kd = (jnp.asarray(g, jnp.result_type(float)) for g in gains)
+    dt = jnp.asarray(dt, kp.dtype)
+    den = jnp.asarray(tf, kp.dtype) + dt
+    a = tf / den
+    z = jnp.zeros_like(kp)
+    # without integral action the integrator state stays 0 and its mode is
+    # uncontrollable; give it a pole at 0 rather than a spurious one at 1
+    Ac = jnp.array([[jnp.where(ki == 0, 0.0, 1.0) + z, z, z], [z, z, z], [z, -kd / den, a + z]])
+    Bc = jnp.stack([ki * dt, 1.0 + z, kd / den])
+    Cc = jnp.stack([1.0 + z, -kd / den, a + z])
+    Dc = kp + ki * dt + kd / den
+    return Ac, Bc, Cc, Dc
+
+
+def stability(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0) -> Stability:
+    """Poles of the loop ``e = r - x[0]``, ``u = PID(e)`` held by the ZOH.
+
+    With the plant ``x+ = Ad x + b u`` (``b`` the voltage column) and the
+    controller of :func:`controller_state_space`, the closed-loop matrix is
+    ``[[Ad - b Dc c, b Cc], [-Bc c, Ac]]`` with ``c = [1, 0, ...]``. The
+    realisation is not minimal: besides the poles of ``1 + C(z) G(z) = 0`` it
+    has poles at 0, which do not change the spectral radius. Uses a general
+    eigenvalue solver (CPU only in JAX; not differentiable).
+    """
+    Ac, Bc, Cc, Dc = controller_state_space(gains, dt, tf)
+    n = Ad.shape[0]
+    b = Bd[:, 0]
+    c = jnp.zeros((n,), Ad.dtype).at[0].set(1.0)
+    top = jnp.concatenate([Ad - Dc * jnp.outer(b, c), jnp.outer(b, Cc)], axis=1)
+    bottom = jnp.concatenate([-jnp.outer(Bc, c), Ac], axis=1)
+    poles = jnp.linalg.eigvals(jnp.concatenate([top, bottom], axis=0))
+    radius = jnp.max(jnp.abs(poles))
+    return Stability(poles, radius, radius < 1.0)

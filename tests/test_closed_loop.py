@@ -144,3 +144,24 @@ def test_bad_gains_and_options(gains, opts, match):
 def test_integer_gains_become_floats():
     m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(10, 20, 0), PID.PIDOptions(), OPTS)
     assert int(m.status) == status.OK and np.isfinite(float(m.rms_error))
+
+
+@pytest.mark.parametrize("kp,ki,kd,tf", [(2.0, 5.0, 0.02, 0.0), (20.0, 50.0, 0.1, 0.002), (5e4, 0.0, 0.0, 0.0),
+                                         (3.0, 0.0, 0.01, 0.001), (400.0, 2000.0, 0.0, 0.0)])
+def test_closed_loop_poles_equal_python_control(kp, ki, kd, tf):
+    control = pytest.importorskip("control")  # a test extra: installed by `pip install -e .[test]`
+    st = CL.stability(DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), DT, tf)
+    Gp = control.ss(np.asarray(DISC.Ad), np.asarray(DISC.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
+    Cz = (control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT)
+          + control.tf([kd, -kd], [tf + DT, -tf], DT))
+    ref = np.asarray(control.poles(control.feedback(Cz * Gp, 1)))
+    got = np.asarray(st.poles)
+    ref = ref[np.abs(ref) > 1e-9]  # python-control keeps or drops the poles at 0 by its own realisation
+    for p in ref:  # every pole of 1 + C G = 0 is ours
+        assert np.min(np.abs(got - p)) < 1e-7, (p, got)
+    extra = [g for g in got if np.min(np.abs(ref - g)) > 1e-7] if len(ref) else list(got)
+    assert all(abs(g) < 1e-9 for g in extra), extra  # and the rest lie at 0
+    assert float(st.spectral_radius) == pytest.approx(np.max(np.abs(ref)), rel=1e-9)
+    # stable exactly when a simulation stays bounded
+    m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), PID.PIDOptions(tf=tf), OPTS)
+    assert bool(st.stable) == (int(m.status) == status.OK)
