@@ -223,6 +223,80 @@ def _cmd_mintime(args) -> int:
     return 0
 
 
+def _cmd_simulate(args) -> int:
+    import math
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from jaxtraj import closed_loop as CL
+    from jaxtraj import pid as PID
+    from jaxtraj import plant as Pl
+    from jaxtraj import profile as P
+
+    # every check on the host, before anything compiles
+    P.check_split(args.duration, args.distance, args.split, args.shape)
+    if not (args.dt < args.duration):
+        raise ValueError(f"--dt = {args.dt:g}: must be below the move's duration ({args.duration:g} s)")
+    if not (args.settle >= 0 and math.isfinite(args.settle)):
+        raise ValueError(f"--settle = {args.settle:g}: must be a finite number >= 0")
+    if not args.u_limit > 0:
+        raise ValueError(f"--u-limit = {args.u_limit:g}: must be a voltage > 0")
+    params = Pl.paper_servo(L=args.inductance)
+    Pl.check_params(params)
+    kv, ka = 0.0, 0.0
+    if args.feedforward:
+        Hm, N1, _ = Pl.first_order(params)
+        kv, ka = (float(v) for v in PID.inverse_model_feedforward(Hm, N1, params.pitch))
+    popts = PID.PIDOptions(form=args.form, derivative=args.derivative, antiwindup=args.antiwindup, tf=args.tf,
+                           u_min=-args.u_limit, u_max=args.u_limit, kb=args.kb, kv=kv, ka=ka)
+    gains = PID.PIDGains(args.kp, args.ki, args.kd)
+    PID.check_gains(gains, popts, args.dt)
+    if args.noise < 0 or not math.isfinite(args.noise):
+        raise ValueError(f"--noise = {args.noise:g}: must be a finite standard deviation >= 0")
+    n_steps = int(math.ceil((args.duration + args.settle) / args.dt))
+    lopts = CL.LoopOptions(dt=args.dt, n_steps=n_steps, noise=args.noise, load=args.load)
+    A, B = Pl.state_space(params, inductance=args.inductance > 0)
+    disc = Pl.discretize(A, B, args.dt, args.discretization)
+
+    @jax.jit
+    def run(key):
+        prof = P.three_stage_split(args.duration, args.distance, args.split, args.shape)
+        g = PID.PIDGains(*(jnp.asarray(v, jnp.float64) for v in gains))
+        return CL.simulate(prof, disc.Ad, disc.Bd, g, popts, lopts, key=key)
+
+    m = jax.device_get(run(jax.random.PRNGKey(args.seed)))
+    st = CL.stability(disc.Ad, disc.Bd, PID.PIDGains(*(jnp.asarray(float(v)) for v in gains)), args.dt, args.tf)
+    out = {k: float(v) for k, v in m._asdict().items() if k != "status"}
+    out = {k: (v if math.isfinite(v) else None) for k, v in out.items()}
+    out.update({
+        "status": _status_name(int(m.status)),
+        "spectral_radius": float(st.spectral_radius),
+        "stable": bool(st.stable),
+        "form": args.form,
+        "gains": {"kp": args.kp, "ki": args.ki, "kd": args.kd},
+        "dt": args.dt,
+        "steps": n_steps,
+        "split": args.split,
+        "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
+    })
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{args.form} PID (kp {args.kp:g}, ki {args.ki:g}, kd {args.kd:g}) tracking the three-stage move "
+          f"(w = {args.split:g}) of {args.distance:g} mm in {args.duration:g} s, dt = {args.dt:g} s, {n_steps} steps")
+    print(f"  status {out['status']}; closed-loop spectral radius {out['spectral_radius']:.6f} "
+          f"({'stable' if out['stable'] else 'unstable'})")
+    for key, unit in (("rms_error", "mm"), ("max_error", "mm"), ("final_error", "mm"), ("overshoot", "mm"),
+                      ("settling_time", "s after the move"), ("peak_control", "V"), ("saturated_share", ""),
+                      ("peak_acceleration", "mm/s^2"), ("control_effort", "V^2 s")):
+        v = out[key]
+        print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
+    return 0
+
+
 def _cmd_study(args) -> int:
     from jaxtraj.study import run_study
 
@@ -289,6 +363,31 @@ def build_parser() -> argparse.ArgumentParser:
     mt.add_argument("--jmax", type=float, default=None, help="jerk limit [mm/s^3]")
     mt.add_argument("--json", action="store_true", help="print one JSON object")
     mt.set_defaults(func=_cmd_mintime)
+
+    si = sub.add_parser("simulate", help="one closed loop: the PID tracking the three-stage move on the servo")
+    si.add_argument("--duration", type=float, default=2.0, help="move time x3 [s] (default 2)")
+    si.add_argument("--distance", type=float, default=120.0, help="move length y3 [mm] (default 120)")
+    si.add_argument("--split", type=float, default=0.21, help="split ratio w (default 0.21)")
+    si.add_argument("--shape", type=float, default=jaxtraj.DEFAULT_SHAPE, help="ramp shape (default 0.5)")
+    si.add_argument("--kp", type=float, default=50.0, help="proportional gain [V/mm] (default 50)")
+    si.add_argument("--ki", type=float, default=200.0, help="integral gain [V/(mm s)] (default 200)")
+    si.add_argument("--kd", type=float, default=0.2, help="derivative gain [V s/mm] (default 0.2)")
+    si.add_argument("--form", choices=("incremental", "positional"), default="incremental")
+    si.add_argument("--derivative", choices=("error", "measurement"), default="error")
+    si.add_argument("--tf", type=float, default=0.0, help="derivative filter time constant [s] (default 0: none)")
+    si.add_argument("--u-limit", type=float, default=float("inf"), help="voltage limit |u| <= U (default none)")
+    si.add_argument("--antiwindup", choices=("none", "clamp", "backcalc"), default="none")
+    si.add_argument("--kb", type=float, default=10.0, help="back-calculation gain [1/s]")
+    si.add_argument("--feedforward", action="store_true", help="add the inverse-model velocity/acceleration feedforward")
+    si.add_argument("--dt", type=float, default=1e-3, help="sample time [s] (default 1e-3)")
+    si.add_argument("--settle", type=float, default=0.5, help="time simulated after the move [s] (default 0.5)")
+    si.add_argument("--discretization", choices=("zoh", "tustin", "euler"), default="zoh")
+    si.add_argument("--inductance", type=float, default=0.0, help="rotor inductance [H] (default 0: first order)")
+    si.add_argument("--load", type=float, default=0.0, help="constant load torque [N m]")
+    si.add_argument("--noise", type=float, default=0.0, help="encoder noise standard deviation [mm]")
+    si.add_argument("--seed", type=int, default=0, help="noise seed")
+    si.add_argument("--json", action="store_true", help="print one JSON object")
+    si.set_defaults(func=_cmd_simulate)
 
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
     st.add_argument("name", help="study name or path to a .toml file")

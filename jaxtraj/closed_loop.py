@@ -145,7 +145,7 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
         overshoot=m(acc["over"]),
         settling_time=m(acc["settle"] - duration),
         peak_control=m(acc["umax"]),
-        saturated_share=m(acc["nsat"] / n),
+        saturated_share=m(acc["nsat"].astype(Ad.dtype) / n),
         peak_acceleration=m(acc["amax"]),
         control_effort=m(acc["effort"]),
         status=st,

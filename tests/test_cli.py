@@ -34,7 +34,7 @@ def test_version_and_help(capsys):
         cli.main(["--help"])
     assert e.value.code == 0
     helptext = capsys.readouterr().out
-    for cmd in ("profile", "optimize", "mintime", "study", "list", "bench"):
+    for cmd in ("profile", "optimize", "mintime", "simulate", "study", "list", "bench"):
         assert cmd in helptext
 
 
@@ -224,3 +224,32 @@ def test_search_vs_gradient_quick_study(tmp_path, capsys):
     assert (bm["worse_than_start"] == 0).all()
     pc = pd.read_csv(out / "paper_comparison.csv")
     assert pc["jaxtraj"][0] == pytest.approx(271.2477, abs=1e-3)
+
+
+def test_simulate_json(capsys):
+    rc, out, _ = _main(capsys, "simulate", "--split", "0.21", "--kp", "50", "--ki", "200", "--kd", "0.2", "--json")
+    d = json.loads(out)
+    assert rc == 0
+    for key in ("rms_error", "max_error", "final_error", "peak_control", "status"):
+        assert key in d
+    assert d["status"] == "ok" and d["stable"] and 0 < d["rms_error"] < d["max_error"] < 1.0
+    rc, out, _ = _main(capsys, "simulate", "--form", "positional", "--u-limit", "36", "--antiwindup", "clamp",
+                       "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["peak_control"] <= 36.0 and d["saturated_share"] > 0
+    rc, out, _ = _main(capsys, "simulate", "--kp", "5e4", "--ki", "0", "--kd", "0", "--json")
+    d = json.loads(out)
+    assert d["status"] == "diverged" and not d["stable"] and d["rms_error"] is None
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["simulate", "--dt", "3"], "--dt = 3: must be below the move's duration (2 s)"),
+    (["simulate", "--dt", "0"], "dt = 0: must be a finite number > 0"),
+    (["simulate", "--kp", "nan"], "gains.kp = nan: must be a finite number"),
+    (["simulate", "--u-limit", "-1"], "--u-limit = -1: must be a voltage > 0"),
+    (["simulate", "--split", "0.6"], "split = 0.6"),
+])
+def test_simulate_bad_input_exit_2(argv, needle):
+    r = _proc(*argv)
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
