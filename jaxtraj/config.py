@@ -84,6 +84,7 @@ class Axis:
     stop: float | None = None
     num: int | None = None
     values: tuple[float, ...] | None = None
+    log: bool = False  # geometric instead of linear spacing
 
     def __len__(self) -> int:
         return len(self.values) if self.values is not None else int(self.num)
@@ -91,13 +92,15 @@ class Axis:
     def to_dict(self) -> dict:
         if self.values is not None:
             return {"values": list(self.values)}
-        return {"start": self.start, "stop": self.stop, "num": self.num}
+        return {"start": self.start, "stop": self.stop, "num": self.num, **({"log": True} if self.log else {})}
 
 
 def axis_values(axis: Axis, dtype=np.float64) -> np.ndarray:
     """The axis as a 1-D NumPy array."""
     if axis.values is not None:
         return np.asarray(axis.values, dtype=dtype)
+    if axis.log:
+        return np.geomspace(axis.start, axis.stop, axis.num, dtype=dtype)
     return np.linspace(axis.start, axis.stop, axis.num, dtype=dtype)
 
 
@@ -151,7 +154,7 @@ def _check_field(source: str, key: str, value, f: Field):
     raise AssertionError(f.kind)
 
 
-_AXIS_FORMS = "a table {start = .., stop = .., num = ..} or {values = [..]}"
+_AXIS_FORMS = "a table {start = .., stop = .., num = .., log = false} or {values = [..]}"
 
 
 def _check_axis(source: str, key: str, value, f: Field) -> Axis:
@@ -178,8 +181,8 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
             dup = next(x for x in out if out.count(x) > 1)
             _fail(source, f"{key}.values", dup, "distinct values (this one is repeated)")
         return Axis(values=tuple(out))
-    for k in sorted(keys - {"start", "stop", "num"}):
-        near = difflib.get_close_matches(k, ["start", "stop", "num", "values"], n=1)
+    for k in sorted(keys - {"start", "stop", "num", "log"}):
+        near = difflib.get_close_matches(k, ["start", "stop", "num", "values", "log"], n=1)
         hint = f" (did you mean '{near[0]}'?)" if near else ""
         raise ConfigError(f"{source}: unknown key '{key}.{k}'{hint}; an axis is {_AXIS_FORMS}")
     for k in ("start", "stop", "num"):
@@ -195,7 +198,12 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
         _fail(source, f"{key}.num", num, f"an integer in [1, {f.max_num}]")
     if num > 1 and not start < stop:
         _fail(source, f"{key}.stop", stop, f"greater than {key}.start = {start!r}")
-    return Axis(start=float(start), stop=float(stop), num=num)
+    log = value.get("log", False)
+    if not isinstance(log, bool):
+        _fail(source, f"{key}.log", log, "true or false")
+    if log and not start > 0:
+        _fail(source, f"{key}.start", start, "> 0 for a log-spaced axis")
+    return Axis(start=float(start), stop=float(stop), num=num, log=log)
 
 
 def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bool = False) -> dict:

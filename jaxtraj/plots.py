@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from jaxtraj.tables import atomic_write_bytes  # noqa: E402
 
-__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence"]
+__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence", "heatmap"]
 
 
 def save(fig, path: Path, dpi: int = 120) -> str:
@@ -174,4 +174,27 @@ def convergence(traces: dict, best: float, title: str = "Convergence on the pape
     ax.grid(True, alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(title)
+    return fig
+
+
+def heatmap(x, y, values, xlabel="", ylabel="", label="", title="", mark=None):
+    """``values[len(y), len(x)]`` as a log-colour heatmap; NaN cells blank."""
+    V = np.asarray(values, dtype=float)
+    if not np.isfinite(V).any():
+        return placeholder(title or "heatmap", "no finite value to draw (every cell flagged)")
+    fig, ax = plt.subplots(figsize=(7, 5))
+    mesh = ax.pcolormesh(x, y, np.log10(np.where(V > 0, V, np.nan)), shading="auto", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label=f"log10 {label}")
+    if mark is not None:
+        ax.plot([mark[0]], [mark[1]], "w*", ms=14, mec="k", label="best")
+        ax.legend(fontsize=8)
+    ax.set_xscale("log" if np.min(x) > 0 else "linear")
+    ax.set_yscale("log" if np.min(y) > 0 else "linear")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=9)
+    n_bad = int((~np.isfinite(V)).sum())
+    if n_bad:
+        ax.text(0.01, 0.01, f"{n_bad} cells flagged (blank)", transform=ax.transAxes, fontsize=8, color="w")
     return fig

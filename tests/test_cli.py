@@ -253,3 +253,17 @@ def test_simulate_bad_input_exit_2(argv, needle):
     r = _proc(*argv)
     assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_pid_gains_quick_study(tmp_path, capsys):
+    rc, _, _ = _main(capsys, "study", "pid_gains", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
+    assert rc == 0
+    out = tmp_path / "p"
+    g = pd.read_parquet(out / "gains.parquet")
+    assert len(g) == 2 * 4 * 3 * 3 and set(g["status"]) <= {0, 3}
+    # a loop stable by its poles never diverges in the simulation
+    assert not ((g["stable"]) & (g["status"] != 0)).any()
+    b = pd.read_csv(out / "best_gains.csv")
+    assert set(b["best_by"]) == {"rms_error", "max_error"} and (b["rms_error"] > 0).all()
+    for fig in ("fig6_pid_tracking.png", "rms_heatmap_w0.21.png", "rms_heatmap_w0.5.png"):
+        assert (out / fig).is_file()

@@ -1,0 +1,170 @@
+"""Study ``pid_gains``: the paper's servo tracking its plans with a discrete PID
+over a grid of gains (Section 4, Fig. 6).
+
+For the paper's plant (eq. 37) and two plans of the paper's move, the w = 0.21
+profile and the optimised one of the acceleration study, every (Kp, Ki, Kd)
+of a grid runs the closed loop in one compiled, vmapped call; each row also
+gets its closed-loop spectral radius. Tables give the best gains by RMS and by
+maximum tracking error; figures show RMS error over (Kp, Kd) at the best Ki,
+and planned against tracked position, velocity and acceleration for the best
+gains (the paper's Fig. 6, PID part).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from jaxtraj import closed_loop as CL
+from jaxtraj import pid as PID
+from jaxtraj import plant as Pl
+from jaxtraj import plots, profile, status
+from jaxtraj.config import Field, axis_values
+from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.sweep import grid as make_grid
+from jaxtraj.sweep import run as run_sweep
+
+NAME = "pid_gains"
+
+SCHEMA = {
+    "move": {
+        "duration": Field("float", 2.0, lo=0.0, lo_open=True),
+        "distance": Field("float", 120.0),
+        "splits": Field("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
+        "shapes": Field("axis", lo=0.0, hi=1.0, lo_open=True, doc="ramp shape of each plan (same length)"),
+    },
+    "loop": {
+        "dt": Field("float", 1e-3, lo=0.0, lo_open=True),
+        "settle": Field("float", 0.5, lo=0.0, doc="time simulated after the move [s]"),
+        "form": Field("str", "incremental", choices=PID.FORMS),
+        "discretization": Field("str", "zoh", choices=Pl.METHODS),
+    },
+    "gains": {
+        "kp": Field("axis", lo=0.0),
+        "ki": Field("axis", lo=0.0),
+        "kd": Field("axis", lo=0.0),
+        "chunk": Field("int", 4096, lo=1, hi=10_000_000),
+    },
+}
+
+
+def _fixed_plant(cfg):
+    A, B = Pl.state_space(Pl.paper_servo())
+    return Pl.discretize(A, B, cfg["loop"]["dt"], cfg["loop"]["discretization"])
+
+
+def _make_kernel(cfg):
+    disc = _fixed_plant(cfg)
+    n_steps = int(math.ceil((cfg["move"]["duration"] + cfg["loop"]["settle"]) / cfg["loop"]["dt"]))
+    lopts = CL.LoopOptions(dt=cfg["loop"]["dt"], n_steps=n_steps)
+    popts = PID.PIDOptions(form=cfg["loop"]["form"])
+    T, D = cfg["move"]["duration"], cfg["move"]["distance"]
+
+    def kernel(row, fixed):
+        prof = profile.three_stage_split(T, D, row["split"], row["shape"], check=False)
+        g = PID.PIDGains(row["kp"], row["ki"], row["kd"])
+        m = CL.simulate(prof, disc.Ad, disc.Bd, g, popts, lopts)
+        st = CL.stability(disc.Ad, disc.Bd, g, cfg["loop"]["dt"])
+        return {**m._asdict(), "spectral_radius": st.spectral_radius, "stable": st.stable}
+
+    return kernel, disc, lopts, popts
+
+
+def check(cfg: dict, source: str) -> None:
+    from jaxtraj.config import ConfigError
+
+    if len(cfg["move"]["splits"]) != len(cfg["move"]["shapes"]):
+        raise ConfigError(f"{source}: move.shapes: must have as many values as move.splits "
+                          f"({len(cfg['move']['shapes'])} vs {len(cfg['move']['splits'])})")
+    if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
+        raise ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+
+
+def run(cfg: dict, progress: bool = True) -> StudyOutput:
+    out = StudyOutput()
+    kernel, disc, lopts, popts = _make_kernel(cfg)
+    splits, shapes = axis_values(cfg["move"]["splits"]), axis_values(cfg["move"]["shapes"])
+    g = make_grid({"plan": np.arange(len(splits), dtype=np.int32), "kp": axis_values(cfg["gains"]["kp"]),
+                   "ki": axis_values(cfg["gains"]["ki"]), "kd": axis_values(cfg["gains"]["kd"])})
+    rows = {"split": splits[g["plan"]], "shape": shapes[g["plan"]], "kp": g["kp"], "ki": g["ki"], "kd": g["kd"]}
+    res = run_sweep(kernel, rows, chunk=cfg["gains"]["chunk"], precision=cfg["precision"], progress=progress,
+                    desc=NAME)
+    df = res.table
+    n_gain_sets = len(df) // len(splits)
+    steps = len(df) * lopts.n_steps
+    out.tables["gains"] = (df, [
+        f"{n_gain_sets} gain sets x {len(splits)} plans, {lopts.n_steps} steps of {cfg['loop']['dt']:g} s each, "
+        f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant. status: 0 ok, 3 diverged (metrics NaN). "
+        "spectral_radius < 1 (stable): the sampled closed loop is stable by its poles. A loop unstable by its "
+        "poles that has not yet grown past 1000 x the distance by the end of the run keeps status 0 but "
+        "stable = false; the share on which the two agree is in manifest.json (counts).",
+        f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
+        f"compile {res.compile_s:.2f} s.",
+    ])
+    best_rows = []
+    for (w, s), grp in df.groupby(["split", "shape"], sort=False):
+        ok = grp[grp["status"] == status.OK]
+        for by in ("rms_error", "max_error"):
+            b = ok.loc[ok[by].idxmin()]
+            best_rows.append({"split": w, "shape": s, "best_by": by, "kp": b["kp"], "ki": b["ki"], "kd": b["kd"],
+                              "rms_error": b["rms_error"], "max_error": b["max_error"],
+                              "final_error": b["final_error"], "peak_control": b["peak_control"],
+                              "spectral_radius": b["spectral_radius"], "stable_share": float((grp["status"] == 0).mean()),
+                              "diverged": int((grp["status"] == status.DIVERGED).sum())})
+    best = pd.DataFrame(best_rows)
+    out.tables["best_gains"] = (best, [
+        "Best gains of the grid per plan, by RMS and by maximum tracking error over the move and the settling "
+        "time after it. In this ideal loop (exact sensor, no computation delay, no voltage limit) tracking "
+        "improves with the gains until the loop turns unstable, so the best gains sit at the grid's high-gain "
+        "edge: the grid bounds this optimum, it does not locate an interior one. Sensor noise (the EKF issue) or "
+        "a voltage limit changes that; the peak control stays near the plan's own need (about 39 V)."])
+    # the stability flag must agree with the simulation's divergence status
+    agree = float(((df["spectral_radius"] < 1) == (df["status"] == status.OK)).mean())
+
+    for (w, s), grp in df.groupby(["split", "shape"], sort=False):
+        b = best[(best["split"] == w) & (best["best_by"] == "rms_error")].iloc[0]
+        sl = grp[grp["ki"] == b["ki"]]
+        piv = sl.pivot_table(index="kp", columns="kd", values="rms_error")
+        out.figures[f"rms_heatmap_w{w:g}"] = plots.heatmap(
+            piv.columns.to_numpy(), piv.index.to_numpy(), piv.to_numpy(), xlabel="Kd [V s/mm]",
+            ylabel="Kp [V/mm]", label="RMS tracking error [mm]",
+            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g} (NaN: diverged)",
+            mark=(b["kd"], b["kp"]))
+
+    T, D = cfg["move"]["duration"], cfg["move"]["distance"]
+    sim = jax.jit(CL.simulate, static_argnames=("pid_opts", "opts", "record"))
+    t = None
+    panels = {}
+    for _, b in best[best["best_by"] == "rms_error"].iterrows():
+        prof = profile.three_stage_split(T, D, float(b["split"]), float(b["shape"]))
+        gains = PID.PIDGains(*(jnp.asarray(float(b[k])) for k in ("kp", "ki", "kd")))
+        _, tr = sim(prof, disc.Ad, disc.Bd, gains, popts, lopts, record="trajectory")
+        t = np.asarray(tr.t)
+        plan = profile.evaluate(prof, t)
+        vel = np.asarray(tr.velocity)
+        acc = np.gradient(vel, t)
+        panels[f"planned, w = {b['split']:g}"] = (np.asarray(plan.position), np.asarray(plan.velocity),
+                                                  np.asarray(plan.acceleration))
+        panels[f"PID-tracked, w = {b['split']:g} (Kp {b['kp']:.3g}, Ki {b['ki']:.3g}, Kd {b['kd']:.3g})"] = (
+            np.asarray(tr.position), vel, acc)
+    out.figures["fig6_pid_tracking"] = plots.profile_curves(
+        t, panels, title="Paper Fig. 6 (PID part): planned vs tracked, best gains by RMS error")
+
+    out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
+    out.counts = {"rows": int(len(df)), "diverged": int((df["status"] == status.DIVERGED).sum()),
+                  "stability_agrees_with_simulation": agree}
+    out.summary = [f"{len(df)} closed loops ({n_gain_sets} gain sets x {len(splits)} plans): compile "
+                   f"{res.compile_s:.2f} s, run {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); "
+                   f"{out.counts['diverged']} diverged; poles agree with the simulation on {100 * agree:.2f} %"]
+    for _, b in best.iterrows():
+        out.summary.append(f"  w = {b['split']:g}, best by {b['best_by']}: Kp {b['kp']:.4g}, Ki {b['ki']:.4g}, "
+                           f"Kd {b['kd']:.4g}: RMS {b['rms_error']:.4g} mm, max {b['max_error']:.4g} mm")
+    return out
+
+
+STUDY = Study(NAME, "PID gain sweep on the paper's servo tracking the w = 0.21 and the optimised plan (Sec. 4, Fig. 6)",
+              {**common_schema(NAME), **SCHEMA}, run, check)
