@@ -94,7 +94,82 @@ def _median_time(fn, repeats):
 def main(args) -> int:
     if args.what == "optimize":
         return main_optimize(args)
+    if args.what == "loop":
+        return main_loop(args)
     return main_peaks(args)
+
+
+def main_loop(args) -> int:
+    """Closed-loop PID steps per second against batch size, beside
+    python-control's ``forced_response`` run per gain set."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import control
+    import jax.numpy as jnp
+
+    from jaxtraj import closed_loop as CL
+    from jaxtraj import pid as PID
+    from jaxtraj import plant as Pl
+    from jaxtraj import profile as P
+    from jaxtraj.results import environment
+    from jaxtraj.tables import atomic_write_text
+
+    dt, n_steps = 1e-3, 2500
+    A, B = Pl.state_space(Pl.paper_servo())
+    d = Pl.discretize(A, B, dt)
+    prof = P.three_stage_split(T, D, 0.21)
+    lopts = CL.LoopOptions(dt=dt, n_steps=n_steps)
+    popts = PID.PIDOptions(form="positional")
+    rng = np.random.default_rng(0)
+
+    def gains(n):
+        return (jnp.asarray(10 ** rng.uniform(0, 2.5, n)), jnp.asarray(10 ** rng.uniform(0, 3, n)),
+                jnp.asarray(10 ** rng.uniform(-3, -0.5, n)))
+
+    f = jax.jit(jax.vmap(lambda kp, ki, kd: CL.simulate(prof, d.Ad, d.Bd, PID.PIDGains(kp, ki, kd), popts,
+                                                        lopts).rms_error))
+    rows, report = [], {"steps_per_run": n_steps, "batches": {}}
+    for n in args.batches:
+        g = gains(n)
+        t0 = time.perf_counter()
+        c = f.lower(*g).compile()
+        comp = time.perf_counter() - t0
+        c(*g).block_until_ready()
+        med, _ = _median_time(lambda: c(*g).block_until_ready(), args.repeats)
+        rate = n * n_steps / med
+        report["batches"][str(n)] = {"compile_s": comp, "median_s": med, "steps_per_s": rate}
+        rows.append((f"jaxtraj, batch {n:,}", med, rate))
+    # python-control: the same linear loop, one forced_response per gain set
+    m = args.loop_n
+    g = [np.asarray(x) for x in gains(m)]
+    t = np.arange(n_steps) * dt
+    r = np.asarray(P.evaluate(prof, t).position)
+    Gp = control.ss(np.asarray(d.Ad), np.asarray(d.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), dt)
+    t0 = time.perf_counter()
+    for i in range(m):
+        kp, ki, kd = g[0][i], g[1][i], g[2][i]
+        Cz = control.tf([kp], [1], dt) + control.tf([ki * dt, 0], [1, -1], dt) + control.tf([kd, -kd], [dt, 0], dt)
+        control.forced_response(control.feedback(Cz * Gp, 1), T=t, U=r)
+    pc_s = time.perf_counter() - t0
+    pc_rate = m * n_steps / pc_s
+    report["python_control"] = {"gain_sets": m, "seconds": pc_s, "steps_per_s": pc_rate}
+    rows.append((f"python-control forced_response, per gain set ({m} sets)", pc_s, pc_rate))
+    report["environment"] = environment()
+    lines = ["# Benchmark: closed-loop PID steps per second (paper's servo, ZOH 1 ms, 2,500 steps, float64)", "",
+             f"Positional PID tracking the w = 0.21 move, metrics only (no per-step output kept); median of "
+             f"{args.repeats} runs, compile apart. Backend {report['environment']['backend']}.", "",
+             "| what | time [s] | steps/s | vs python-control |", "|---|---|---|---|"]
+    for name, t_, rate in rows:
+        lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / pc_rate:.3g}x |")
+    lines += ["", "Command: `jaxtraj bench loop`"]
+    text = "\n".join(lines) + "\n"
+    print(text, end="")
+    out = Path(args.out)
+    atomic_write_text(out / "loop.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "loop.md", text)
+    print(f"written to {out}/loop.json and loop.md")
+    return 0
 
 
 def main_optimize(args) -> int:

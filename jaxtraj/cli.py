@@ -401,13 +401,16 @@ def build_parser() -> argparse.ArgumentParser:
     ls.set_defaults(func=_cmd_list)
 
     be = sub.add_parser("bench", help="benchmarks that print figures")
-    be.add_argument("what", choices=("peaks", "optimize"),
-                    help="peaks: exact peak-acceleration evaluations per second; optimize: methods to convergence")
+    be.add_argument("what", choices=("peaks", "optimize", "loop"),
+                    help="peaks: exact peak-acceleration evaluations per second; optimize: methods to convergence; "
+                         "loop: closed-loop PID steps per second")
     be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
     be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     be.add_argument("--loop-n", type=int, default=2000, help="parameter sets for the plain-Python baseline")
     be.add_argument("--starts", type=int, default=10_000, help="optimize: random starts per method (default 10^4)")
     be.add_argument("--scipy-starts", type=int, default=1000, help="optimize: starts for the SciPy baseline")
+    be.add_argument("--batches", type=int, nargs="+", default=[1, 100, 10_000, 100_000],
+                    help="loop: batch sizes (default 1 100 10000 100000)")
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
     be.add_argument("--out", type=Path, default=Path("results/bench"), help="folder for the figures")
     be.set_defaults(func=_cmd_bench)

@@ -267,3 +267,11 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     assert set(b["best_by"]) == {"rms_error", "max_error"} and (b["rms_error"] > 0).all()
     for fig in ("fig6_pid_tracking.png", "rms_heatmap_w0.21.png", "rms_heatmap_w0.5.png"):
         assert (out / fig).is_file()
+
+
+def test_bench_loop_small(tmp_path, capsys):
+    rc, text, _ = _main(capsys, "bench", "loop", "--batches", "1", "8", "--repeats", "1", "--loop-n", "2",
+                        "--out", str(tmp_path))
+    assert rc == 0 and "steps/s" in text
+    r = json.loads((tmp_path / "loop.json").read_text())
+    assert set(r["batches"]) == {"1", "8"} and r["python_control"]["steps_per_s"] > 0
