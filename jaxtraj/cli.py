@@ -268,13 +268,17 @@ def _cmd_simulate(args) -> int:
         return CL.simulate(prof, disc.Ad, disc.Bd, g, popts, lopts, key=key)
 
     m = jax.device_get(run(jax.random.PRNGKey(args.seed)))
-    st = CL.stability(disc.Ad, disc.Bd, PID.PIDGains(*(jnp.asarray(float(v)) for v in gains)), args.dt, args.tf)
+    g64 = PID.PIDGains(*(jnp.asarray(float(v)) for v in gains))
+    st = CL.stability(disc.Ad, disc.Bd, g64, args.dt, args.tf)
+    mg = jax.device_get(jax.jit(CL.margins)(disc.Ad, disc.Bd, g64, args.dt, args.tf))
     out = {k: float(v) for k, v in m._asdict().items() if k != "status"}
     out = {k: (v if math.isfinite(v) else None) for k, v in out.items()}
     out.update({
         "status": _status_name(int(m.status)),
         "spectral_radius": float(st.spectral_radius),
         "stable": bool(st.stable),
+        "gain_margin": float(mg.gain_margin) if math.isfinite(float(mg.gain_margin)) else None,
+        "phase_margin_deg": float(mg.phase_margin) if math.isfinite(float(mg.phase_margin)) else None,
         "form": args.form,
         "gains": {"kp": args.kp, "ki": args.ki, "kd": args.kd},
         "dt": args.dt,
@@ -288,7 +292,9 @@ def _cmd_simulate(args) -> int:
     print(f"{args.form} PID (kp {args.kp:g}, ki {args.ki:g}, kd {args.kd:g}) tracking the three-stage move "
           f"(w = {args.split:g}) of {args.distance:g} mm in {args.duration:g} s, dt = {args.dt:g} s, {n_steps} steps")
     print(f"  status {out['status']}; closed-loop spectral radius {out['spectral_radius']:.6f} "
-          f"({'stable' if out['stable'] else 'unstable'})")
+          f"({'stable' if out['stable'] else 'unstable'}); gain margin "
+          f"{'inf' if out['gain_margin'] is None else format(out['gain_margin'], '.4g')}, phase margin "
+          f"{'inf' if out['phase_margin_deg'] is None else format(out['phase_margin_deg'], '.4g')} deg")
     for key, unit in (("rms_error", "mm"), ("max_error", "mm"), ("final_error", "mm"), ("overshoot", "mm"),
                       ("settling_time", "s after the move"), ("peak_control", "V"), ("saturated_share", ""),
                       ("peak_acceleration", "mm/s^2"), ("control_effort", "V^2 s")):

@@ -18,11 +18,12 @@ control effort ``sum(u^2) dt``; and a status (non-finite or diverged runs are
 flagged, not raised, so a batch goes on).
 
 :func:`stability` gives the closed-loop poles, spectral radius and a stable
-flag of each gain set without simulating.
+flag of each gain set without simulating, and :func:`margins` the open
+loop's gain and phase margins (both checked against python-control).
 
-Not yet here (issue 4 continues): gain and phase margins, the flexible mode
-and its residual vibration, the ``pid_gains`` study, the ``simulate`` CLI and
-the benchmark.
+Not yet here (issue 4 continues): the flexible mode between motor and arm and
+its residual vibration, step and random load torques, margins inside the
+gain sweep (they cost a frequency sweep per gain set).
 """
 
 from __future__ import annotations
@@ -36,7 +37,8 @@ from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "Stability", "stability", "controller_state_space"]
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "Stability", "stability", "controller_state_space",
+           "Margins", "margins", "open_loop"]
 
 
 class LoopOptions(NamedTuple):
@@ -201,3 +203,69 @@ def stability(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0) -> Stability:
     poles = jnp.linalg.eigvals(jnp.concatenate([top, bottom], axis=0))
     radius = jnp.max(jnp.abs(poles))
     return Stability(poles, radius, radius < 1.0)
+
+
+class Margins(NamedTuple):
+    """Classical margins of the sampled open loop ``L(z) = C(z) G(z)``."""
+
+    gain_margin: jax.Array  # 1 / |L| at the phase crossover (inf: none)
+    phase_margin: jax.Array  # degrees, 180 + arg L at the gain crossover (inf: none)
+    phase_crossover: jax.Array  # rad/s (nan: none)
+    gain_crossover: jax.Array  # rad/s (nan: none)
+
+
+def open_loop(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0):
+    """``L(w) = C(e^{jw dt}) G(e^{jw dt})``, a function of frequency ``w`` [rad/s]."""
+    kp, ki, kd = (jnp.asarray(g, jnp.result_type(float)) for g in gains)
+    n = Ad.shape[0]
+    b = Bd[:, 0].astype(jnp.complex128 if Ad.dtype == jnp.float64 else jnp.complex64)
+    eye = jnp.eye(n, dtype=b.dtype)
+
+    def L(w):
+        z = jnp.exp(1j * w * dt)
+        G = jnp.linalg.solve(z * eye - Ad.astype(b.dtype), b)[0]
+        C = kp + ki * dt * z / (z - 1) + kd * (z - 1) / ((tf + dt) * z - tf)
+        return C * G
+
+    return L
+
+
+def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096) -> Margins:
+    """Gain and phase margins: crossings found on a log grid of ``n_grid``
+    frequencies up to Nyquist, then refined by 60 bisection steps. Where
+    several crossings exist the smallest margin is reported, as
+    ``control.stability_margins`` does."""
+    L = open_loop(Ad, Bd, gains, dt, tf)
+    dtype = Ad.dtype
+    nyq = jnp.pi / dt
+    w = jnp.geomspace(nyq * 1e-6, nyq * (1 - 1e-9), n_grid).astype(dtype)
+    Lw = jax.vmap(L)(w)
+    # phase crossover: Im L changes sign with Re L < 0; gain crossover: |L| - 1 changes sign
+    im, mag = jnp.imag(Lw), jnp.abs(Lw) - 1.0
+
+    def refine(f, lo, hi):
+        flo = f(lo)
+
+        def body(_, c):
+            lo, hi, flo = c
+            mid = 0.5 * (lo + hi)
+            fm = f(mid)
+            same = jnp.sign(fm) == jnp.sign(flo)
+            return jnp.where(same, mid, lo), jnp.where(same, hi, mid), jnp.where(same, fm, flo)
+
+        lo, hi, _ = jax.lax.fori_loop(0, 60, body, (lo, hi, flo))
+        return 0.5 * (lo + hi)
+
+    def crossings(vals, f, select):
+        s = jnp.sign(vals)
+        idx = (s[:-1] * s[1:]) < 0
+        wc = jax.vmap(lambda lo, hi: refine(f, lo, hi))(w[:-1], w[1:])
+        ok = idx & select(wc)
+        return wc, ok
+
+    wpc, okp = crossings(im, lambda x: jnp.imag(L(x)), lambda wc: jnp.real(jax.vmap(L)(wc)) < 0)
+    gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)
+    wgc, okg = crossings(mag, lambda x: jnp.abs(L(x)) - 1.0, lambda wc: jnp.ones_like(wc, bool))
+    pm_all = jnp.where(okg, jnp.degrees(jnp.angle(jax.vmap(L)(wgc))) % 360.0 - 180.0, jnp.inf)
+    ip, ig = jnp.argmin(gm_all), jnp.argmin(jnp.abs(pm_all))
+    return Margins(gm_all[ip], pm_all[ig], jnp.where(okp.any(), wpc[ip], jnp.nan), jnp.where(okg.any(), wgc[ig], jnp.nan))

@@ -165,3 +165,19 @@ def test_closed_loop_poles_equal_python_control(kp, ki, kd, tf):
     # stable exactly when a simulation stays bounded
     m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), PID.PIDOptions(tf=tf), OPTS)
     assert bool(st.stable) == (int(m.status) == status.OK)
+
+
+@pytest.mark.filterwarnings("ignore:stability_margins")  # python-control's own method switch
+@pytest.mark.parametrize("kp,ki,kd,tf", [(2.0, 0.0, 0.02, 0.0), (50.0, 0.0, 0.2, 0.0), (20.0, 50.0, 0.1, 0.002),
+                                         (50.0, 200.0, 0.2, 0.0), (200.0, 1000.0, 1.0, 0.0)])
+def test_margins_equal_python_control(kp, ki, kd, tf):
+    control = pytest.importorskip("control")
+    mg = jax.jit(CL.margins)(DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), DT, tf)
+    Gp = control.ss(np.asarray(DISC.Ad), np.asarray(DISC.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
+    Cz = (control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT)
+          + control.tf([kd, -kd], [tf + DT, -tf], DT))
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(Cz * Gp)
+    assert float(mg.gain_margin) == pytest.approx(gm, rel=1e-7)
+    assert float(mg.phase_margin) == pytest.approx(pm, rel=1e-7)
+    assert float(mg.phase_crossover) == pytest.approx(wpc, rel=1e-7)
+    assert float(mg.gain_crossover) == pytest.approx(wgc, rel=1e-7)
