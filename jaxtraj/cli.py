@@ -258,7 +258,12 @@ def _cmd_simulate(args) -> int:
         raise ValueError(f"--noise = {args.noise:g}: must be a finite standard deviation >= 0")
     n_steps = int(math.ceil((args.duration + args.settle) / args.dt))
     lopts = CL.LoopOptions(dt=args.dt, n_steps=n_steps, noise=args.noise, load=args.load)
-    A, B = Pl.state_space(params, inductance=args.inductance > 0)
+    mode = None
+    if args.mode_freq is not None:
+        if args.inductance > 0:
+            raise ValueError("--mode-freq: the flexible mode is modelled on the first-order servo; drop --inductance")
+        mode = Pl.FlexMode(args.mode_freq, args.mode_damping)
+    A, B = Pl.state_space(params, inductance=args.inductance > 0, mode=mode)
     disc = Pl.discretize(A, B, args.dt, args.discretization)
 
     @jax.jit
@@ -297,7 +302,8 @@ def _cmd_simulate(args) -> int:
           f"{'inf' if out['phase_margin_deg'] is None else format(out['phase_margin_deg'], '.4g')} deg")
     for key, unit in (("rms_error", "mm"), ("max_error", "mm"), ("final_error", "mm"), ("overshoot", "mm"),
                       ("settling_time", "s after the move"), ("peak_control", "V"), ("saturated_share", ""),
-                      ("peak_acceleration", "mm/s^2"), ("control_effort", "V^2 s")):
+                      ("peak_acceleration", "mm/s^2"), ("control_effort", "V^2 s"),
+                      ("residual_vibration", "mm (arm tip, after the move)")):
         v = out[key]
         print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
     return 0
@@ -390,6 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--discretization", choices=("zoh", "tustin", "euler"), default="zoh")
     si.add_argument("--inductance", type=float, default=0.0, help="rotor inductance [H] (default 0: first order)")
     si.add_argument("--load", type=float, default=0.0, help="constant load torque [N m]")
+    si.add_argument("--mode-freq", type=float, default=None, help="flexible arm mode frequency [Hz] (default none)")
+    si.add_argument("--mode-damping", type=float, default=0.02, help="flexible mode damping ratio (default 0.02)")
     si.add_argument("--noise", type=float, default=0.0, help="encoder noise standard deviation [mm]")
     si.add_argument("--seed", type=int, default=0, help="noise seed")
     si.add_argument("--json", action="store_true", help="print one JSON object")

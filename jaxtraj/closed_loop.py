@@ -14,16 +14,17 @@ the key (the EKF issue plugs its sensor and estimator into the same step).
 running sums only, so memory does not grow with the horizon. Metrics:
 RMS, maximum and final tracking error; overshoot and settling time after the
 move ends; peak |u|; share of steps saturated; peak carriage acceleration;
-control effort ``sum(u^2) dt``; and a status (non-finite or diverged runs are
-flagged, not raised, so a batch goes on).
+control effort ``sum(u^2) dt``; the residual vibration of the arm tip after
+the move (with :class:`jaxtraj.plant.FlexMode`; the encoder still reads the
+carriage); and a status (non-finite or diverged runs are flagged, not raised,
+so a batch goes on).
 
 :func:`stability` gives the closed-loop poles, spectral radius and a stable
 flag of each gain set without simulating, and :func:`margins` the open
 loop's gain and phase margins (both checked against python-control).
 
-Not yet here (issue 4 continues): the flexible mode between motor and arm and
-its residual vibration, step and random load torques, margins inside the
-gain sweep (they cost a frequency sweep per gain set).
+Not yet here (issue 4 continues): step and random load torques, margins
+inside the gain sweep (they cost a frequency sweep per gain set).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class Metrics(NamedTuple):
     saturated_share: jax.Array
     peak_acceleration: jax.Array
     control_effort: jax.Array
+    residual_vibration: jax.Array  # max |arm tip - distance| after the move (NaN without a flexible mode)
     status: jax.Array
 
 
@@ -101,6 +103,8 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
     load = jnp.asarray(opts.load, Ad.dtype)
     limit = opts.diverge * jnp.maximum(jnp.abs(distance), 1.0)
     after = t > duration
+    flexible = Ad.shape[0] == 4  # plant.state_space(..., mode=FlexMode): the arm tip is state 3
+    tip = 2 if flexible else 0
 
     def step(carry, inp):
         x, cs, acc = carry
@@ -120,6 +124,7 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
             "nsat": acc["nsat"] + sat,
             "amax": jnp.maximum(acc["amax"], jnp.abs(a_k)),
             "effort": acc["effort"] + u**2 * dt,
+            "resid": jnp.where(is_after, jnp.maximum(acc["resid"], jnp.abs(x[tip] - distance)), acc["resid"]),
             "bad": acc["bad"] | ~jnp.all(jnp.isfinite(x_new)) | (jnp.abs(x_new[0]) > limit),
             "last": e_true,
         }
@@ -128,7 +133,7 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
 
     z = jnp.zeros((), Ad.dtype)
     acc0 = {"sq": z, "max": z, "over": z, "settle": duration + z, "umax": z, "nsat": jnp.zeros((), jnp.int32),
-            "amax": z, "effort": z, "bad": jnp.zeros((), bool), "last": z}
+            "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "last": z}
     x0 = jnp.zeros((Ad.shape[0],), Ad.dtype)
     (_, _, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), acc0),
                                      (ref.position, ref.velocity, ref.acceleration, noise, t, after))
@@ -150,6 +155,7 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
         saturated_share=m(acc["nsat"].astype(Ad.dtype) / n),
         peak_acceleration=m(acc["amax"]),
         control_effort=m(acc["effort"]),
+        residual_vibration=m(acc["resid"]) if flexible else jnp.full_like(acc["resid"], nan),
         status=st,
     )
     if record == "metrics":

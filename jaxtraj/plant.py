@@ -33,8 +33,10 @@ matrix ``[[A, B], [0, 0]] dt``, Tustin (bilinear) and forward Euler, with the
 conventions of ``scipy.signal.cont2discrete``. All are pure JAX and
 differentiable with respect to the plant parameters and the sample time.
 
-Not yet here (issue 4 continues): the flexible mode between motor and arm,
-random load torque, the PID, the closed loop and its stability margins.
+A lightly damped flexible mode between the carriage and the arm tip
+(:class:`FlexMode`) adds two states, so that studies can measure the residual
+vibration that the paper's smooth profile is meant to avoid. Not yet here:
+step and random load torques (the load is a constant input).
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ import jax.scipy.linalg as jsl
 
 from jaxtraj._checks import check_real, is_traced
 
-__all__ = ["ServoParams", "paper_servo", "first_order", "state_space", "Discrete", "discretize", "METHODS"]
+__all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "state_space", "Discrete", "discretize",
+           "METHODS"]
 
 METHODS = ("zoh", "tustin", "euler")
 
@@ -57,6 +60,19 @@ _AM, _BM, _FM = 0.926, 53.321e-4, 9.361e-5
 _N1, _HM = 1.95, 0.0236
 _R = _HM * _AM / (_N1 * _BM)
 _AE = 1.0 / _N1 - _R * _FM / _AM
+
+
+class FlexMode(NamedTuple):
+    """A lightly damped mode between the driven carriage and the arm tip.
+
+    The arm tip ``q`` follows the carriage ``p`` through a spring-damper,
+    ``q'' = wn^2 (p - q) + 2 zeta wn (p' - q')``, with ``wn = 2 pi freq``. The
+    arm's reaction on the motor is neglected (a light arm on a stiff screw),
+    so the motor side is unchanged and the encoder still reads ``p``.
+    """
+
+    freq: jax.Array  # natural frequency [Hz], > 0
+    damping: jax.Array  # damping ratio, >= 0
 
 
 class ServoParams(NamedTuple):
@@ -101,19 +117,32 @@ def first_order(p: ServoParams):
     return p.R * p.Bm / den, p.Am / den, p.R / den
 
 
-def state_space(p: ServoParams, inductance: bool = False):
+def state_space(p: ServoParams, inductance: bool = False, mode: FlexMode | None = None):
     """Continuous ``(A, B)`` with inputs ``[voltage, load torque]``.
 
     ``inductance`` (static) keeps the electrical state (eq. 22); otherwise the
-    first-order model of eq. (23) is used whatever ``p.L`` is.
+    first-order model of eq. (23) is used whatever ``p.L`` is. ``mode`` adds
+    the arm tip's position and velocity as states 3 and 4 (first-order model
+    only): ``x = [p, v, q, q']``.
     """
     p = ServoParams(*(jnp.asarray(v, jnp.result_type(float)) for v in p))
     g = p.pitch / (2.0 * jnp.pi)  # mm per rad
     z = jnp.zeros_like(p.R)
+    if mode is not None and inductance:
+        raise ValueError("mode: the flexible mode is modelled on the first-order servo; use inductance=False")
     if not inductance:
         Hm, N1, N2 = first_order(p)
         A = jnp.array([[z, 1.0 + z], [z, -1.0 / Hm]])
         B = jnp.array([[z, z], [g * N1 / Hm, -g * N2 / Hm]])
+        if mode is None:
+            return A, B
+        check_real("mode.freq", mode.freq, lo=0.0, lo_open=True)
+        check_real("mode.damping", mode.damping, lo=0.0)
+        wn = 2.0 * jnp.pi * jnp.asarray(mode.freq, A.dtype)
+        c = 2.0 * jnp.asarray(mode.damping, A.dtype) * wn
+        k = wn**2
+        A = jnp.array([[z, 1.0 + z, z, z], [z, -1.0 / Hm, z, z], [z, z, z, 1.0 + z], [k, c, -k, -c]])
+        B = jnp.concatenate([B, jnp.zeros((2, 2), B.dtype)], axis=0)
         return A, B
     A = jnp.array(
         [

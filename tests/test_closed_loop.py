@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.signal import cont2discrete
 
 from jaxtraj import closed_loop as CL
 from jaxtraj import pid as PID
@@ -181,3 +182,24 @@ def test_margins_equal_python_control(kp, ki, kd, tf):
     assert float(mg.phase_margin) == pytest.approx(pm, rel=1e-7)
     assert float(mg.phase_crossover) == pytest.approx(wpc, rel=1e-7)
     assert float(mg.gain_crossover) == pytest.approx(wgc, rel=1e-7)
+
+
+def test_flexible_mode_residual_vibration_smooth_profile_rings_less():
+    mode = Pl.FlexMode(8.0, 0.02)
+    A4, B4 = Pl.state_space(Pl.paper_servo(), mode=mode)
+    ref = cont2discrete((np.asarray(A4), np.asarray(B4), np.eye(4), np.zeros((4, 2))), DT)
+    d4 = Pl.discretize(A4, B4, DT)
+    np.testing.assert_allclose(np.asarray(d4.Ad), ref[0], atol=1e-12)
+    # the motor side is the paper's servo unchanged
+    np.testing.assert_allclose(np.asarray(A4[:2, :2]), np.asarray(A[:2, :2]), rtol=1e-15)
+    g = PID.PIDGains(50.0, 200.0, 0.2)
+    o = CL.LoopOptions(dt=DT, n_steps=3000)
+    smooth = _sim(PROF, d4.Ad, d4.Bd, g, PID.PIDOptions(), o)
+    trap = _sim(P.trapezoid(2.0, 120.0, 0.21), d4.Ad, d4.Bd, g, PID.PIDOptions(), o)
+    # the trapezoid's acceleration jumps excite the arm more than the three-stage move does
+    assert float(smooth.residual_vibration) < 0.8 * float(trap.residual_vibration)
+    assert math.isnan(float(_sim(PROF, DISC.Ad, DISC.Bd, g, PID.PIDOptions(), OPTS).residual_vibration))
+    with pytest.raises(ValueError, match="mode.freq = 0"):
+        Pl.state_space(Pl.paper_servo(), mode=Pl.FlexMode(0.0, 0.02))
+    with pytest.raises(ValueError, match="first-order servo"):
+        Pl.state_space(Pl.paper_servo(L=1e-3), inductance=True, mode=mode)
