@@ -274,15 +274,23 @@ def _cmd_simulate(args) -> int:
 
     m = jax.device_get(run(jax.random.PRNGKey(args.seed)))
     g64 = PID.PIDGains(*(jnp.asarray(float(v)) for v in gains))
-    st = CL.stability(disc.Ad, disc.Bd, g64, args.dt, args.tf)
-    mg = jax.device_get(jax.jit(CL.margins)(disc.Ad, disc.Bd, g64, args.dt, args.tf))
+    # the flexible mode is driven by the carriage but does not act back on it,
+    # so the loop the encoder closes is the carriage block alone
+    n = 2 if mode is not None else disc.Ad.shape[0]
+    Ad_loop, Bd_loop = disc.Ad[:n, :n], disc.Bd[:n]
+    st = CL.stability(Ad_loop, Bd_loop, g64, args.dt, args.tf)
+    if n == 2:
+        mg = jax.device_get(jax.jit(CL.margins)(Ad_loop, Bd_loop, g64, args.dt, args.tf))
+    else:
+        # margins of the three-state (inductance) loop hung in a JAX 0.10.2 CPU compile here; not offered yet
+        mg = CL.Margins(float("nan"), float("nan"), float("nan"), float("nan"))
     out = {k: float(v) for k, v in m._asdict().items() if k != "status"}
     out = {k: (v if math.isfinite(v) else None) for k, v in out.items()}
     out.update({
         "status": _status_name(int(m.status)),
         "spectral_radius": float(st.spectral_radius),
         "stable": bool(st.stable),
-        "gain_margin": float(mg.gain_margin) if math.isfinite(float(mg.gain_margin)) else None,
+        "gain_margin": float(mg.gain_margin) if math.isfinite(float(mg.gain_margin)) else None,  # None: inf or n/a
         "phase_margin_deg": float(mg.phase_margin) if math.isfinite(float(mg.phase_margin)) else None,
         "form": args.form,
         "gains": {"kp": args.kp, "ki": args.ki, "kd": args.kd},

@@ -240,7 +240,9 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096) -> Mar
     """Gain and phase margins: crossings found on a log grid of ``n_grid``
     frequencies up to Nyquist, then refined by 60 bisection steps. Where
     several crossings exist the smallest margin is reported, as
-    ``control.stability_margins`` does."""
+    ``control.stability_margins`` does. Checked for the first-order servo
+    (two states); with the three-state (inductance) plant a compile of this
+    function did not finish in this JAX build (0.10.2, CPU), an open issue."""
     L = open_loop(Ad, Bd, gains, dt, tf)
     dtype = Ad.dtype
     nyq = jnp.pi / dt

@@ -275,3 +275,16 @@ def test_bench_loop_small(tmp_path, capsys):
     assert rc == 0 and "steps/s" in text
     r = json.loads((tmp_path / "loop.json").read_text())
     assert set(r["batches"]) == {"1", "8"} and r["python_control"]["steps_per_s"] > 0
+
+
+@pytest.mark.parametrize("extra", [["--mode-freq", "8"], ["--inductance", "0.002"]])
+def test_simulate_flexible_and_inductance(extra):
+    r = subprocess.run([sys.executable, "-m", "jaxtraj.cli", "simulate", "--json", *extra], capture_output=True,
+                       text=True, cwd=ROOT, timeout=240)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["status"] == "ok" and d["stable"]
+    if "--mode-freq" in extra:
+        assert d["residual_vibration"] > 0 and d["gain_margin"] == pytest.approx(97.42, rel=1e-3)
+    else:
+        assert d["residual_vibration"] is None and d["gain_margin"] is None
