@@ -82,6 +82,19 @@ def _python_loop(w, shape):
     return out
 
 
+def _write_report(out_dir, stem: str, report: dict, lines: list) -> int:
+    """Print the Markdown report and write it with its JSON beside it."""
+    from jaxtraj.tables import atomic_write_text
+
+    text = "\n".join(lines) + "\n"
+    print(text, end="")
+    out = Path(out_dir)
+    atomic_write_text(out / f"{stem}.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / f"{stem}.md", text)
+    print(f"written to {out}/{stem}.json and {stem}.md")
+    return 0
+
+
 def _median_time(fn, repeats):
     times = []
     for _ in range(repeats):
@@ -113,7 +126,6 @@ def main_loop(args) -> int:
     from jaxtraj import plant as Pl
     from jaxtraj import profile as P
     from jaxtraj.results import environment
-    from jaxtraj.tables import atomic_write_text
 
     dt, n_steps = 1e-3, 2500
     A, B = Pl.state_space(Pl.paper_servo())
@@ -163,13 +175,7 @@ def main_loop(args) -> int:
     for name, t_, rate in rows:
         lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / pc_rate:.3g}x |")
     lines += ["", "Command: `jaxtraj bench loop`"]
-    text = "\n".join(lines) + "\n"
-    print(text, end="")
-    out = Path(args.out)
-    atomic_write_text(out / "loop.json", json.dumps(report, indent=2) + "\n")
-    atomic_write_text(out / "loop.md", text)
-    print(f"written to {out}/loop.json and loop.md")
-    return 0
+    return _write_report(args.out, "loop", report, lines)
 
 
 def main_optimize(args) -> int:
@@ -183,7 +189,6 @@ def main_optimize(args) -> int:
     from jaxtraj import objective as O
     from jaxtraj import optimize as Opt
     from jaxtraj.results import environment
-    from jaxtraj.tables import atomic_write_text
 
     if args.starts < 1 or args.scipy_starts < 1 or args.repeats < 1:
         raise ValueError(f"--starts = {args.starts}, --scipy-starts = {args.scipy_starts}, --repeats = "
@@ -250,13 +255,7 @@ def main_optimize(args) -> int:
     lines += ["", "Speed-up in starts per second over SciPy: " + ", ".join(
         f"{meth} {report['methods'][meth]['starts_per_s'] / sp_rate:.3g}x" for meth in Opt.METHODS) + ".",
         "", "Command: `jaxtraj bench optimize" + ("" if args.starts == 10_000 else f" --starts {args.starts}") + "`"]
-    text = "\n".join(lines) + "\n"
-    print(text, end="")
-    out = Path(args.out)
-    atomic_write_text(out / "optimize.json", json.dumps(report, indent=2) + "\n")
-    atomic_write_text(out / "optimize.md", text)
-    print(f"written to {out}/optimize.json and optimize.md")
-    return 0
+    return _write_report(args.out, "optimize", report, lines)
 
 
 def main_peaks(args) -> int:
@@ -268,7 +267,6 @@ def main_peaks(args) -> int:
 
     from jaxtraj import profile
     from jaxtraj.results import environment
-    from jaxtraj.tables import atomic_write_text
 
     if args.n < 1 or args.repeats < 1 or args.loop_n < 1:
         raise ValueError(f"--n = {args.n}, --repeats = {args.repeats}, --loop-n = {args.loop_n}: must be >= 1")
@@ -335,11 +333,5 @@ def main_peaks(args) -> int:
         "Command: `jaxtraj bench peaks" + ("" if args.n == 1_000_000 else f" --n {args.n}") +
         ("" if args.precision == "float64" else f" --precision {args.precision}") + "`",
     ]
-    text = "\n".join(lines) + "\n"
-    print(text, end="")
-    out = Path(args.out)
     stem = "peaks" if args.precision == "float64" else f"peaks_{args.precision}"
-    atomic_write_text(out / f"{stem}.json", json.dumps(report, indent=2) + "\n")
-    atomic_write_text(out / f"{stem}.md", text)
-    print(f"written to {out}/{stem}.json and {stem}.md")
-    return 0
+    return _write_report(args.out, stem, report, lines)
