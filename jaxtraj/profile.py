@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import status as _status
-from jaxtraj._checks import check_order, check_real
+from jaxtraj._checks import check_order, check_real, is_traced
 
 __all__ = [
     "Profile",
@@ -217,7 +217,7 @@ def check_knots(knots: Knots, duration, distance) -> None:
     for n, v in (("knots.t1", t1), ("knots.p1", p1), ("knots.t2", t2), ("knots.p2", p2)):
         check_real(n, v)
     check_order(("0", "knots.t1", "knots.t2", "duration"), (0.0, t1, t2, duration), (True,) * 3)
-    if not _is_traced_any(distance, p1, p2):
+    if not any(is_traced(x) for x in (distance, p1, p2)):
         # the position chain runs along the direction of the move
         if np.all(np.asarray(distance, dtype=float) < 0):
             names, values = ("distance", "knots.p2", "knots.p1", "0"), (distance, p2, p1, 0.0)
@@ -258,10 +258,6 @@ def three_stage(knots: Knots, duration, distance, check: bool = True) -> Profile
     dt = t2 - t1
     velocity = (p2 - p1) / jnp.where(dt > 0, dt, 1.0)
     return _three_stage(Knots(t1, p1, t2, p2), duration, distance, velocity)
-
-
-def _is_traced_any(*xs) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
 def split_knots(duration, distance, split, shape=DEFAULT_SHAPE) -> tuple[Knots, jax.Array]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["write_table", "to_markdown", "atomic_write_bytes", "atomic_write_text", "summarise"]
+__all__ = ["write_table", "to_markdown", "atomic_write_bytes", "atomic_write_text", "umask"]
 
 
 def umask() -> int:
@@ -93,8 +93,3 @@ def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | No
     atomic_write_text(folder / f"{name}.md", to_markdown(df, max_rows=max_rows, notes=notes))
     return [f"{name}.csv", f"{name}.parquet", f"{name}.md"]
 
-
-def summarise(df: pd.DataFrame, status_col: str = "status") -> dict:
-    """How many rows a table has, and how many are flagged (status != 0)."""
-    flagged = int((df[status_col] != 0).sum()) if status_col in df else 0
-    return {"rows": int(len(df)), "flagged": flagged}
