@@ -8,7 +8,10 @@ torque). The reference ``r_k`` is the planned position of a
 :class:`jaxtraj.profile.Profile`; the planned velocity and acceleration feed
 the optional feedforward. The sensor is exact, or an encoder with Gaussian
 noise of standard deviation ``noise`` [mm] drawn for all steps at once from
-the key (the EKF issue plugs its sensor and estimator into the same step).
+the key. :func:`track` takes the sensor and estimator as a pluggable
+:class:`jaxtraj.feedback.Feedback` (range/azimuth measurement, or the EKF of
+:mod:`jaxtraj.ekf`), which reads ``x_k`` and gives the controller its
+feedback ``y_k``, and is advanced with ``u_k``.
 
 ``record="trajectory"`` keeps the time series; ``record="metrics"`` keeps
 running sums only, so memory does not grow with the horizon. Metrics:
@@ -34,11 +37,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxtraj import feedback as _fb
 from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "Stability", "stability", "controller_state_space",
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "track", "Stability", "stability", "controller_state_space",
            "Margins", "margins", "open_loop"]
 
 
@@ -76,19 +80,40 @@ class Trajectory(NamedTuple):
     velocity: jax.Array
     control: jax.Array
     error: jax.Array
+    feedback: jax.Array  # what the controller was fed (measured or estimated position)
 
 
 def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PIDOptions = _pid.PIDOptions(),
              opts: LoopOptions = LoopOptions(), key=None, record: str = "metrics"):
-    """Run the loop for ``opts.n_steps`` steps; see the module docstring.
+    """Run the loop for ``opts.n_steps`` steps with the encoder sensor; see
+    the module docstring.
 
     ``Ad``, ``Bd`` are the discretised plant (position first, velocity
     second; inputs voltage and load torque). Returns :class:`Metrics`, or
     ``(Metrics, Trajectory)`` with ``record="trajectory"``.
     """
+    m, _, tr = _loop(profile, Ad, Bd, gains, pid_opts, opts, _fb.encoder(opts.noise), key, record)
+    return m if record == "metrics" else (m, tr)
+
+
+def track(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, feedback: _fb.Feedback,
+          pid_opts: _pid.PIDOptions = _pid.PIDOptions(), opts: LoopOptions = LoopOptions(), key=None,
+          record: str = "metrics"):
+    """The loop with a pluggable sensor and estimator (:mod:`jaxtraj.feedback`):
+    returns ``(Metrics, estimation)``, or ``(Metrics, estimation, Trajectory)``
+    with ``record="trajectory"``; ``estimation`` maps the feedback path's
+    metric names (e.g. :data:`jaxtraj.feedback.ESTIMATION_METRICS`) to
+    scalars. A diverged estimator sets the status to ``DIVERGED``. With
+    ``key=None`` the noise is zero."""
+    m, est, tr = _loop(profile, Ad, Bd, gains, pid_opts, opts, feedback, key, record)
+    return (m, est) if record == "metrics" else (m, est, tr)
+
+
+def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
     if record not in ("metrics", "trajectory"):
         raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
-    dt = jnp.asarray(opts.dt, Ad.dtype)
+    dtype = Ad.dtype
+    dt = jnp.asarray(opts.dt, dtype)
     n = int(opts.n_steps)
     ctrl = _pid.pid_controller(gains, dt, pid_opts)
     duration = profile.breaks[-1]
@@ -97,21 +122,24 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
     t = k * dt  # never accumulated
     ref = P.evaluate(profile, t)
     if key is None:
-        noise = jnp.zeros((n,), Ad.dtype)
+        shape = jax.eval_shape(lambda: fb.draw(jax.random.PRNGKey(0), n, dtype))
+        noise = jnp.zeros(shape.shape, shape.dtype)
     else:
-        noise = jnp.asarray(opts.noise, Ad.dtype) * jax.random.normal(key, (n,), Ad.dtype)
-    load = jnp.asarray(opts.load, Ad.dtype)
+        noise = fb.draw(key, n, dtype)
+    load = jnp.asarray(opts.load, dtype)
     limit = opts.diverge * jnp.maximum(jnp.abs(distance), 1.0)
     after = t > duration
     flexible = Ad.shape[0] == 4  # plant.state_space(..., mode=FlexMode): the arm tip is state 3
     tip = 2 if flexible else 0
+    fs0, sums0 = fb.init(dtype)
 
     def step(carry, inp):
-        x, cs, acc = carry
+        x, cs, fs, sums, acc = carry
         r, v_ref, a_ref, w, t_k, is_after = inp
-        y = x[0] + w
+        fs, y, terms = fb.read(fs, x, w)
         e_true = r - x[0]
         cs, u, sat = ctrl.update(cs, r, y, v_ref, a_ref)
+        fs = fb.advance(fs, u)
         x_new = Ad @ x + Bd @ jnp.stack([u, load])
         a_k = (x_new[1] - x[1]) / dt
         over = jnp.where(distance >= 0, x[0] - distance, distance - x[0])
@@ -128,18 +156,21 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
             "bad": acc["bad"] | ~jnp.all(jnp.isfinite(x_new)) | (jnp.abs(x_new[0]) > limit),
             "last": e_true,
         }
-        out = (x[0], x[1], u, e_true) if record == "trajectory" else None
-        return (x_new, cs, acc), out
+        sums = {name: sums[name] + terms[name] for name in sums}
+        out = (x[0], x[1], u, e_true, y) if record == "trajectory" else None
+        return (x_new, cs, fs, sums, acc), out
 
-    z = jnp.zeros((), Ad.dtype)
+    z = jnp.zeros((), dtype)
     acc0 = {"sq": z, "max": z, "over": z, "settle": duration + z, "umax": z, "nsat": jnp.zeros((), jnp.int32),
             "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "last": z}
-    x0 = jnp.zeros((Ad.shape[0],), Ad.dtype)
-    (_, _, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), acc0),
-                                     (ref.position, ref.velocity, ref.acceleration, noise, t, after))
-    finite = jnp.isfinite(acc["sq"]) & ~acc["bad"]
-    st = jnp.where(acc["bad"], _status.DIVERGED, _status.OK)
-    st = jnp.where(finite | acc["bad"], st, _status.NONFINITE).astype(jnp.int32)
+    x0 = jnp.zeros((Ad.shape[0],), dtype)
+    (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
+                                              (ref.position, ref.velocity, ref.acceleration, noise, t, after))
+    est, est_bad = fb.finish(sums, jnp.asarray(n, dtype))
+    bad = acc["bad"] | est_bad
+    finite = jnp.isfinite(acc["sq"]) & ~bad
+    st = jnp.where(bad, _status.DIVERGED, _status.OK)
+    st = jnp.where(finite | bad, st, _status.NONFINITE).astype(jnp.int32)
     nan = jnp.nan
 
     def m(v):
@@ -152,16 +183,18 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
         overshoot=m(acc["over"]),
         settling_time=m(acc["settle"] - duration),
         peak_control=m(acc["umax"]),
-        saturated_share=m(acc["nsat"].astype(Ad.dtype) / n),
+        saturated_share=m(acc["nsat"].astype(dtype) / n),
         peak_acceleration=m(acc["amax"]),
         control_effort=m(acc["effort"]),
         residual_vibration=m(acc["resid"]) if flexible else jnp.full_like(acc["resid"], nan),
         status=st,
     )
-    if record == "metrics":
-        return metrics
-    pos, vel, u, e = outs
-    return metrics, Trajectory(t, ref.position, pos, vel, u, e)
+    # estimation metrics stay visible for a flagged run: they are how a diverged filter is diagnosed
+    tr = None
+    if record == "trajectory":
+        pos, vel, u, e, y = outs
+        tr = Trajectory(t, ref.position, pos, vel, u, e, y)
+    return metrics, est, tr
 
 
 class Stability(NamedTuple):

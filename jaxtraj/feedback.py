@@ -1,0 +1,171 @@
+r"""What the PID is fed: the sensor and estimator part of the loop step
+(Section 4.2, Remark 4: PID on the measurement vs PID on the EKF estimate).
+
+A :class:`Feedback` is a set of pure functions that the closed loop calls at
+every step ``k``:
+
+* ``draw(key, n, dtype)``: the standard-normal noise of all ``n`` steps at
+  once (one key, no per-step splitting);
+* ``init(dtype) -> (state, sums)``: the estimator state and zeroed per-run sums;
+* ``read(state, x_k, w_k) -> (state, y_k, terms)``: sense the true plant
+  state ``x_k`` with noise ``w_k`` and return what the controller sees;
+  ``terms`` are per-step quantities the loop adds up;
+* ``advance(state, u_k) -> state``: the time update once ``u_k`` is known;
+* ``finish(sums, n) -> (metrics, bad)``: per-run estimation metrics and a
+  flag for a diverged estimator.
+
+Three paths: :func:`encoder` (exact, or with Gaussian position noise: issue 4's
+sensor), :func:`measurement` (range/azimuth sensor, the position recovered
+from each measurement directly) and :func:`ekf` (the same sensor through the
+extended Kalman filter, optionally model-based). ``measurement`` and ``ekf``
+with the same sensor draw identical noise from the same key, so the two paths
+of one seed see the same realisation (common random numbers) and their
+difference is a paired comparison.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxtraj import ekf as E
+from jaxtraj._checks import check_real
+
+__all__ = ["Feedback", "EKFConfig", "encoder", "measurement", "ekf", "check_ekf_config", "ESTIMATION_METRICS", "PATHS"]
+
+PATHS = ("measurement", "ekf")
+
+#: the estimation metrics every range/azimuth path reports (NaN where not defined)
+ESTIMATION_METRICS = ("est_rms_position", "est_rms_velocity", "nees", "nees_exceed", "nis", "nis_exceed",
+                      "skipped_updates")
+
+
+class Feedback(NamedTuple):
+    name: str
+    draw: Callable
+    init: Callable
+    read: Callable
+    advance: Callable
+    finish: Callable
+
+
+def encoder(noise_std=0.0) -> Feedback:
+    """An encoder reading the carriage position with Gaussian noise [mm]."""
+
+    def draw(key, n, dtype):
+        return jax.random.normal(key, (n,), dtype)
+
+    def init(dtype):
+        return (), {}
+
+    def read(state, x, w):
+        return state, x[0] + jnp.asarray(noise_std, x.dtype) * w, {}
+
+    return Feedback("encoder", draw, init, read, lambda s, u: s, lambda sums, n: ({}, jnp.zeros((), bool)))
+
+
+def _draw2(key, n, dtype):
+    return jax.random.normal(key, (n, 2), dtype)
+
+
+def _sense(sensor: E.Sensor, x, w):
+    """The noisy measurement ``[range, azimuth]`` of the true carriage state."""
+    h = E.observe(sensor, x[:2])
+    z = h + jnp.stack([jnp.asarray(sensor.range_std, x.dtype) * w[0], jnp.asarray(sensor.azimuth_std, x.dtype) * w[1]])
+    # the sensor reports angles in [-pi, pi): noise can carry one across the cut
+    return jnp.stack([z[0], E.wrap_angle(z[1])])
+
+
+def _zeros(dtype, names):
+    return {k: jnp.zeros((), dtype) for k in names}
+
+
+def measurement(sensor: E.Sensor) -> Feedback:
+    """The PID fed the position recovered from each range/azimuth measurement."""
+
+    def init(dtype):
+        return (), _zeros(dtype, ("pos_sq",))
+
+    def read(state, x, w):
+        y = E.position_from_measurement(sensor, _sense(sensor, x, w))
+        return state, y, {"pos_sq": (y - x[0]) ** 2}
+
+    def finish(sums, n):
+        nan = jnp.full_like(sums["pos_sq"], jnp.nan)
+        m = {"est_rms_position": jnp.sqrt(sums["pos_sq"] / n), "est_rms_velocity": nan, "nees": nan,
+             "nees_exceed": nan, "nis": nan, "nis_exceed": nan, "skipped_updates": jnp.zeros_like(nan)}
+        return m, jnp.zeros((), bool)
+
+    return Feedback("measurement", _draw2, init, read, lambda s, u: s, finish)
+
+
+class EKFConfig(NamedTuple):
+    """Traced settings of the filter path."""
+
+    q: float  # velocity process noise variance per step [(mm/s)^2]
+    P0: jax.Array  # (2, 2) initial covariance of [position, velocity]
+    x0: jax.Array = (0.0, 0.0)  # initial estimate (the move starts at rest at 0)
+    nees_limit: float = 100.0  # time-averaged NEES above this: the filter is flagged diverged
+
+
+def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
+    """The PID fed the EKF's position estimate.
+
+    ``model=None`` is the paper's constant-velocity prediction (eq. 31);
+    ``model=(Ad, b)`` predicts with the discretised two-state servo and the
+    known control voltage ``u`` (``b`` the voltage column of ``Bd``).
+    The filter starts from ``cfg.x0`` with covariance ``cfg.P0`` as the
+    prior of step 0. A run is flagged (``bad``) when its covariance turns
+    non-finite or its time-averaged NEES exceeds ``cfg.nees_limit`` (the
+    consistent value is 2).
+    """
+    names = ("pos_sq", "vel_sq", "nees", "nees_exc", "nis", "nis_exc", "skipped", "nonfinite")
+
+    def init(dtype):
+        x0 = jnp.asarray(cfg.x0, dtype)
+        return E.EKFState(x0, jnp.asarray(cfg.P0, dtype)), _zeros(dtype, names)
+
+    def read(state, x, w):
+        z = _sense(sensor, x, w)
+        post, info = E.update_range_azimuth(state, z, sensor)
+        truth = x[:2]
+        e2 = (post.x - truth) ** 2
+        ne = E.nees(post, truth)
+        terms = {"pos_sq": e2[0], "vel_sq": e2[1], "nees": ne, "nees_exc": (ne > E.CHI2_99_2DOF).astype(x.dtype),
+                 "nis": jnp.where(info.skipped, 0.0, info.nis),
+                 "nis_exc": (info.nis > E.CHI2_99_2DOF).astype(x.dtype),
+                 "skipped": info.skipped.astype(x.dtype),
+                 "nonfinite": (~jnp.all(jnp.isfinite(post.P))).astype(x.dtype)}
+        return post, post.x[0], terms
+
+    def advance(state, u):
+        dtype = state.P.dtype
+        if model is None:
+            F, Q = E.cv_model(jnp.asarray(dt, dtype), cfg.q)
+            Bu = 0.0
+        else:
+            Ad, b = model
+            F = jnp.asarray(Ad, dtype)
+            _, Q = E.cv_model(jnp.asarray(dt, dtype), cfg.q)
+            Bu = jnp.asarray(b, dtype) * u
+        return E.predict(state, F, Q, Bu)
+
+    def finish(sums, n):
+        used = jnp.maximum(n - sums["skipped"], 1.0)
+        m = {"est_rms_position": jnp.sqrt(sums["pos_sq"] / n), "est_rms_velocity": jnp.sqrt(sums["vel_sq"] / n),
+             "nees": sums["nees"] / n, "nees_exceed": sums["nees_exc"] / n, "nis": sums["nis"] / used,
+             "nis_exceed": sums["nis_exc"] / used, "skipped_updates": sums["skipped"]}
+        bad = (sums["nonfinite"] > 0) | ~jnp.isfinite(m["nees"]) | (m["nees"] > cfg.nees_limit)
+        return m, bad
+
+    return Feedback("ekf" if model is None else "ekf_model", _draw2, init, read, advance, finish)
+
+
+def check_ekf_config(cfg: EKFConfig) -> None:
+    """Host-side check of the filter settings (before compiling)."""
+    check_real("filter.q", cfg.q, lo=0.0)
+    E.check_covariance("filter.P0", cfg.P0)
+    check_real("filter.x0", cfg.x0)
+    check_real("filter.nees_limit", cfg.nees_limit, lo=0.0, lo_open=True)
