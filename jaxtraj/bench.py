@@ -1,4 +1,4 @@
-"""Benchmark: exact peak-acceleration evaluations per second.
+"""Benchmarks that print figures (peaks, optimize, loop, montecarlo).
 
 ``jaxtraj bench peaks`` times ``jit(vmap(peak_acceleration o three_stage_split))``
 over ``--n`` random split ratios and ramp shapes of the paper's move in one
@@ -17,6 +17,11 @@ It prints the figures and writes ``peaks.json`` and ``peaks.md`` to ``--out``.
 paper's case in one compiled call each, beside ``scipy.optimize.minimize``
 (Nelder-Mead, same box, same starts, NumPy objective) on ``--scipy-starts`` of
 them, and writes ``optimize.json`` and ``optimize.md``.
+
+``jaxtraj bench loop`` times the closed-loop PID against batch size beside
+python-control's ``forced_response``; ``jaxtraj bench montecarlo`` the closed
+loop with the EKF over seeds, float64 and float32, beside a per-seed Python
+loop with filterpy (:func:`filterpy_loop`).
 """
 
 from __future__ import annotations
@@ -104,7 +109,69 @@ def _median_time(fn, repeats):
     return statistics.median(times), times
 
 
+def filterpy_loop(reference, Ad, Bd, gains, sensor, q, P0, noise, dt):
+    """One closed loop with the EKF, written the way a user would today: a
+    per-step Python loop with filterpy's ``ExtendedKalmanFilter`` and an
+    incremental PID (no derivative filter, no limits), on the standard-normal
+    ``noise`` (steps x 2) that jaxtraj draws. Returns the true positions, the
+    estimates and the voltages. It is the benchmark's baseline, and a test
+    checks that :func:`jaxtraj.closed_loop.track` equals it."""
+    import math
+
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    Ad, Bd = np.asarray(Ad, float), np.asarray(Bd, float)
+    kp, ki, kd = (float(g) for g in gains)
+    sx, sy, heading = float(sensor.x), float(sensor.y), float(sensor.heading)
+    sr, sa = float(sensor.range_std), float(sensor.azimuth_std)
+
+    def wrap(a):
+        return (a + math.pi) % (2 * math.pi) - math.pi
+
+    def hx(s):
+        dx, dy = s[0, 0] - sx, -sy
+        return np.array([[math.hypot(dx, dy)], [wrap(math.atan2(dy, dx) - heading)]])
+
+    def H(s):
+        dx, dy = s[0, 0] - sx, -sy
+        r2 = dx * dx + dy * dy
+        return np.array([[dx / math.sqrt(r2), 0.0], [-dy / r2, 0.0]])
+
+    def resid(a, b):
+        d = a - b
+        d[1, 0] = wrap(d[1, 0])
+        return d
+
+    f = ExtendedKalmanFilter(dim_x=2, dim_z=2)
+    f.x = np.zeros((2, 1))
+    f.P = np.array(P0, float)
+    f.R = np.diag([sr**2, sa**2])
+    f.F = np.array([[1.0, dt], [0.0, 1.0]])
+    f.Q = np.diag([0.0, q])
+    n = len(reference)
+    x = np.zeros(Ad.shape[0])
+    u = e1 = d1 = 0.0
+    pos, est, us = np.empty(n), np.empty(n), np.empty(n)
+    for k in range(n):
+        z = hx(x[:2].reshape(2, 1)) + np.array([[sr * noise[k, 0]], [sa * noise[k, 1]]])
+        z[1, 0] = wrap(z[1, 0])
+        f.update(z, H, hx, residual=resid)
+        y = f.x[0, 0]
+        e = reference[k] - y
+        d = kd * (e - e1) / dt
+        u = u + kp * (e - e1) + ki * dt * e + (d - d1)
+        e1, d1 = e, d
+        pos[k], est[k], us[k] = x[0], y, u
+        f.predict()
+        x = Ad @ x + Bd[:, 0] * u
+    return pos, est, us
+
+
 def main(args) -> int:
+    if getattr(args, "batches", None) is None:
+        args.batches = [10_000] if args.what == "montecarlo" else [1, 100, 10_000, 100_000]
+    if args.what == "montecarlo":
+        return main_montecarlo(args)
     if args.what == "optimize":
         return main_optimize(args)
     if args.what == "loop":
@@ -176,6 +243,77 @@ def main_loop(args) -> int:
         lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / pc_rate:.3g}x |")
     lines += ["", "Command: `jaxtraj bench loop`"]
     return _write_report(args.out, "loop", report, lines)
+
+
+def main_montecarlo(args) -> int:
+    """Closed-loop Monte Carlo with the EKF (profile + plant + PID + EKF,
+    2,500 steps per seed) in steps per second, float64 and float32, beside a
+    per-seed Python loop with filterpy (:func:`filterpy_loop`)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from jaxtraj import closed_loop as CL
+    from jaxtraj import ekf as E
+    from jaxtraj import feedback as FB
+    from jaxtraj import montecarlo as MC
+    from jaxtraj import pid as PID
+    from jaxtraj import plant as Pl
+    from jaxtraj import profile as P
+    from jaxtraj.results import environment
+
+    dt, n_steps = 1e-3, 2500
+    A, B = Pl.state_space(Pl.paper_servo())
+    sensor = E.Sensor()
+    q, P0 = 0.0736, np.diag([0.0025, 1.0])
+    rows, report = [], {"steps_per_run": n_steps, "runs": {}}
+    for precision in ("float64", "float32"):
+        dtype = jnp.float64 if precision == "float64" else jnp.float32
+        d = Pl.discretize(A.astype(dtype), B.astype(dtype), dt)
+        prof = P.three_stage_split(jnp.asarray(T, dtype), jnp.asarray(D, dtype), jnp.asarray(0.21, dtype))
+        fb = FB.ekf(sensor, dt, FB.EKFConfig(q=q, P0=jnp.asarray(P0, dtype)))
+        gains = PID.PIDGains(*(jnp.asarray(v, dtype) for v in (50.0, 200.0, 0.2)))
+        lopts = CL.LoopOptions(dt=dt, n_steps=n_steps)
+
+        def one(seed, d=d, prof=prof, fb=fb, gains=gains, lopts=lopts):
+            m, est = CL.track(prof, d.Ad, d.Bd, gains, fb, PID.PIDOptions(), lopts, MC.seed_key(0, seed))
+            return m.rms_error, est["est_rms_position"]
+
+        for n in args.batches:
+            seeds = jnp.arange(n, dtype=jnp.int32)
+            f = jax.jit(jax.vmap(one))
+            t0 = time.perf_counter()
+            c = f.lower(seeds).compile()
+            comp = time.perf_counter() - t0
+            jax.block_until_ready(c(seeds))
+            med, _ = _median_time(lambda: jax.block_until_ready(c(seeds)), args.repeats)
+            rate = n * n_steps / med
+            report["runs"][f"{precision}/{n}"] = {"compile_s": comp, "median_s": med, "steps_per_s": rate}
+            rows.append((f"jaxtraj {precision}, {n:,} seeds", med, rate))
+    # filterpy: the same loop per seed in Python
+    d = Pl.discretize(A, B, dt)
+    prof = P.three_stage_split(T, D, 0.21)
+    ref = np.asarray(P.evaluate(prof, np.arange(n_steps) * dt).position)
+    m = args.loop_n
+    noises = [np.asarray(jax.random.normal(MC.seed_key(0, s), (n_steps, 2))) for s in range(m)]
+    t0 = time.perf_counter()
+    for s in range(m):
+        filterpy_loop(ref, d.Ad, d.Bd, (50.0, 200.0, 0.2), sensor, q, P0, noises[s], dt)
+    fp_s = time.perf_counter() - t0
+    fp_rate = m * n_steps / fp_s
+    report["filterpy"] = {"seeds": m, "seconds": fp_s, "steps_per_s": fp_rate}
+    rows.append((f"filterpy + Python loop, per seed ({m} seeds, float64)", fp_s, fp_rate))
+    report["environment"] = environment()
+    lines = ["# Benchmark: closed-loop Monte Carlo with the EKF (paper's servo, 1 ms, 2,500 steps per seed)", "",
+             "Profile + ZOH plant + incremental PID + range/azimuth EKF (constant-velocity model) per step, the PID "
+             f"fed the EKF estimate, metrics only; median of {args.repeats} runs, compile apart. Backend "
+             f"{report['environment']['backend']}.", "",
+             "| what | time [s] | steps/s | vs filterpy loop |", "|---|---|---|---|"]
+    for name, t_, rate in rows:
+        lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / fp_rate:.3g}x |")
+    lines += ["", "Command: `jaxtraj bench montecarlo`"]
+    return _write_report(args.out, "montecarlo", report, lines)
 
 
 def main_optimize(args) -> int:

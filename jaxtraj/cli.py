@@ -232,6 +232,9 @@ def _cmd_simulate(args) -> int:
     import jax.numpy as jnp
 
     from jaxtraj import closed_loop as CL
+    from jaxtraj import ekf as E
+    from jaxtraj import feedback as FB
+    from jaxtraj import montecarlo as MC
     from jaxtraj import pid as PID
     from jaxtraj import plant as Pl
     from jaxtraj import profile as P
@@ -266,16 +269,44 @@ def _cmd_simulate(args) -> int:
     A, B = Pl.state_space(params, inductance=args.inductance > 0, mode=mode)
     disc = Pl.discretize(A, B, args.dt, args.discretization)
 
+    fb = FB.encoder(args.noise)
+    if args.feedback != "encoder":
+        import math as _m
+
+        sensor = E.Sensor(args.sensor_x, args.sensor_y, -_m.pi / 2 if args.sensor_y > 0 else _m.pi / 2,
+                          args.range_std, args.azimuth_std)
+        try:
+            E.check_sensor(sensor)
+        except ValueError as exc:  # name the options, not the fields
+            raise ValueError(str(exc).replace("sensor.range_std", "--range-std").replace(
+                "sensor.azimuth_std", "--azimuth-std").replace("sensor.x", "--sensor-x").replace(
+                "sensor.y", "--sensor-y")) from None
+        if not (args.q >= 0 and math.isfinite(args.q)):
+            raise ValueError(f"--q = {args.q:g}: must be a finite variance >= 0")
+        fcfg = FB.EKFConfig(q=args.q, P0=jnp.diag(jnp.array([0.0025, 1.0])))
+        if args.feedback == "measurement":
+            fb = FB.measurement(sensor)
+        elif args.feedback == "ekf":
+            fb = FB.ekf(sensor, args.dt, fcfg)
+        else:
+            if disc.Ad.shape[0] != 2:
+                raise ValueError("--feedback ekf-model: the model-based filter uses the two-state servo; "
+                                 "drop --inductance and --mode-freq")
+            fb = FB.ekf(sensor, args.dt, fcfg, model=(disc.Ad, disc.Bd[:, 0]))
+    if args.seed < 0 or args.seed >= 2**31:
+        raise ValueError(f"--seed = {args.seed}: must be an integer in [0, 2**31)")
+
     @jax.jit
     def run(key):
         prof = P.three_stage_split(args.duration, args.distance, args.split, args.shape)
         g = PID.PIDGains(*(jnp.asarray(v, jnp.float64) for v in gains))
-        return CL.simulate(prof, disc.Ad, disc.Bd, g, popts, lopts, key=key)
+        return CL.track(prof, disc.Ad, disc.Bd, g, fb, popts, lopts, key=key)
 
-    m = jax.device_get(run(jax.random.PRNGKey(args.seed)))
+    m, est = jax.device_get(run(MC.seed_key(0, args.seed)))
     g64 = PID.PIDGains(*(jnp.asarray(float(v)) for v in gains))
     # the flexible mode is driven by the carriage but does not act back on it,
-    # so the loop the encoder closes is the carriage block alone
+    # so the loop the sensor closes is the carriage block alone (stability and
+    # margins are those of the loop with an exact sensor: the EKF's own dynamics are not in them)
     n = 2 if mode is not None else disc.Ad.shape[0]
     Ad_loop, Bd_loop = disc.Ad[:n, :n], disc.Bd[:n]
     st = CL.stability(Ad_loop, Bd_loop, g64, args.dt, args.tf)
@@ -285,8 +316,10 @@ def _cmd_simulate(args) -> int:
         # margins of the three-state (inductance) loop hung in a JAX 0.10.2 CPU compile here; not offered yet
         mg = CL.Margins(float("nan"), float("nan"), float("nan"), float("nan"))
     out = {k: float(v) for k, v in m._asdict().items() if k != "status"}
+    out.update({k: float(v) for k, v in est.items()})
     out = {k: (v if math.isfinite(v) else None) for k, v in out.items()}
     out.update({
+        "feedback": args.feedback,
         "status": _status_name(int(m.status)),
         "spectral_radius": float(st.spectral_radius),
         "stable": bool(st.stable),
@@ -314,6 +347,14 @@ def _cmd_simulate(args) -> int:
                       ("residual_vibration", "mm (arm tip, after the move)")):
         v = out[key]
         print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
+    if est:
+        print(f"  feedback: {args.feedback} (range/azimuth sensor at ({args.sensor_x:g}, {args.sensor_y:g}) mm, "
+              f"noise {args.range_std:g} mm / {args.azimuth_std:g} rad, seed {args.seed}); the poles and margins "
+              "above are the loop's with an exact sensor, without the filter's dynamics")
+        for key, unit in (("est_rms_position", "mm"), ("est_rms_velocity", "mm/s"), ("nees", "(consistent: 2)"),
+                          ("nis", "(consistent: 2)"), ("skipped_updates", "")):
+            v = out[key]
+            print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
     return 0
 
 
@@ -321,7 +362,7 @@ def _cmd_study(args) -> int:
     from jaxtraj.study import run_study
 
     target, output = run_study(args.name, out=args.out, quick=args.quick, force=args.force,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, seeds=args.seeds)
     for line in output.summary:
         print(line)
     print(f"results written to {target}/")
@@ -407,7 +448,17 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--mode-freq", type=float, default=None, help="flexible arm mode frequency [Hz] (default none)")
     si.add_argument("--mode-damping", type=float, default=0.02, help="flexible mode damping ratio (default 0.02)")
     si.add_argument("--noise", type=float, default=0.0, help="encoder noise standard deviation [mm]")
-    si.add_argument("--seed", type=int, default=0, help="noise seed")
+    si.add_argument("--feedback", choices=("encoder", "measurement", "ekf", "ekf-model"), default="encoder",
+                    help="what the PID is fed: the encoder (default; --noise), the position recovered from the "
+                         "range/azimuth measurement, the EKF estimate, or the model-based EKF estimate")
+    si.add_argument("--range-std", type=float, default=0.05, help="range noise std [mm] (default 0.05)")
+    si.add_argument("--azimuth-std", type=float, default=3e-4, help="azimuth noise std [rad] (default 3e-4)")
+    si.add_argument("--sensor-x", type=float, default=60.0, help="sensor position along the axis [mm] (default 60)")
+    si.add_argument("--sensor-y", type=float, default=150.0, help="sensor offset from the axis [mm] (default 150)")
+    si.add_argument("--q", type=float, default=0.0736,
+                    help="EKF velocity process noise variance per step [(mm/s)^2] (default 0.0736)")
+    si.add_argument("--seed", type=int, default=0, help="noise seed (key fold_in(PRNGKey(0), seed), as in the "
+                                                        "montecarlo study)")
     si.add_argument("--json", action="store_true", help="print one JSON object")
     si.set_defaults(func=_cmd_simulate)
 
@@ -417,22 +468,23 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--quick", action="store_true", help="the study's small [quick] form (default out results/NAME_quick)")
     st.add_argument("--force", action="store_true", help="replace an output folder that holds other results")
     st.add_argument("--no-progress", action="store_true", help="no progress bar")
+    st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies: number of noise seeds")
     st.set_defaults(func=_cmd_study)
 
     ls = sub.add_parser("list", help="list the study files")
     ls.set_defaults(func=_cmd_list)
 
     be = sub.add_parser("bench", help="benchmarks that print figures")
-    be.add_argument("what", choices=("peaks", "optimize", "loop"),
+    be.add_argument("what", choices=("peaks", "optimize", "loop", "montecarlo"),
                     help="peaks: exact peak-acceleration evaluations per second; optimize: methods to convergence; "
-                         "loop: closed-loop PID steps per second")
+                         "loop: closed-loop PID steps per second; montecarlo: closed loop with the EKF over seeds")
     be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
     be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     be.add_argument("--loop-n", type=int, default=2000, help="parameter sets for the plain-Python baseline")
     be.add_argument("--starts", type=int, default=10_000, help="optimize: random starts per method (default 10^4)")
     be.add_argument("--scipy-starts", type=int, default=1000, help="optimize: starts for the SciPy baseline")
-    be.add_argument("--batches", type=int, nargs="+", default=[1, 100, 10_000, 100_000],
-                    help="loop: batch sizes (default 1 100 10000 100000)")
+    be.add_argument("--batches", type=int, nargs="+", default=None,
+                    help="loop: batch sizes (default 1 100 10000 100000); montecarlo: seed counts (default 10000)")
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
     be.add_argument("--out", type=Path, default=Path("results/bench"), help="folder for the figures")
     be.set_defaults(func=_cmd_bench)

@@ -45,7 +45,8 @@ class Field:
     ``kind`` is ``"float"``, ``"int"``, ``"str"``, ``"bool"``, ``"axis"``
     (a sweep axis: ``{start, stop, num}`` for an inclusive linear grid, or
     ``{values = [...]}``; its values obey ``lo``/``hi``) or ``"str_list"``
-    (a non-empty list of distinct strings from ``choices``).
+    (a non-empty list of distinct strings from ``choices``) or ``"matrix"``
+    (a square list of lists of finite numbers, e.g. a covariance).
     """
 
     kind: str
@@ -64,7 +65,8 @@ class Field:
             what = "a non-empty list of distinct values from " if self.kind == "str_list" else "one of "
             return what + ", ".join(repr(c) for c in self.choices)
         noun = {"float": "a finite number", "int": "an integer", "str": "a string",
-                "bool": "true or false", "axis": "axis values", "str_list": "a list of strings"}[self.kind]
+                "bool": "true or false", "axis": "axis values", "str_list": "a list of strings",
+                "matrix": "a square matrix (list of rows) of finite numbers"}[self.kind]
         if self.lo is not None and self.hi is not None:
             left = "(" if self.lo_open else "["
             right = ")" if self.hi_open else "]"
@@ -151,6 +153,16 @@ def _check_field(source: str, key: str, value, f: Field):
             if not isinstance(v, str) or (f.choices is not None and v not in f.choices):
                 _fail(source, f"{key}[{i}]", v, f.allowed())
         return tuple(value)
+    if f.kind == "matrix":
+        must = "a square matrix given as a list of equal-length rows of finite numbers"
+        if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value) \
+                or any(len(r) != len(value) for r in value):
+            _fail(source, key, value, must)
+        for i, r in enumerate(value):
+            for j, v in enumerate(r):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    _fail(source, f"{key}[{i}][{j}]", v, "a finite number")
+        return tuple(tuple(float(v) for v in r) for r in value)
     raise AssertionError(f.kind)
 
 

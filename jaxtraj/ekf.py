@@ -105,6 +105,7 @@ class UpdateInfo(NamedTuple):
     S: jax.Array  # (m, m) innovation covariance
     nis: jax.Array
     skipped: jax.Array  # bool: update not applied (zero range, S not PD or not finite)
+    failed: jax.Array  # bool: skipped although the geometry was valid (S not PD, non-finite result)
 
 
 def wrap_angle(a):
@@ -228,7 +229,7 @@ def update(state: EKFState, z, hx, H, R, residual: Callable = jnp.subtract, vali
     nis = jnp.sum(r * _mv(Si, r))
     good = ok & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(P_new))
     out = EKFState(jnp.where(good, x_new, state.x), jnp.where(good, P_new, P))
-    return out, UpdateInfo(r, S, jnp.where(good, nis, jnp.nan), ~good)
+    return out, UpdateInfo(r, S, jnp.where(good, nis, jnp.nan), ~good, valid & ~good)
 
 
 def update_range_azimuth(state: EKFState, z, sensor: Sensor):
@@ -252,7 +253,7 @@ def update_range_azimuth(state: EKFState, z, sensor: Sensor):
     R = jnp.stack([jnp.asarray(sensor.range_std, x0.dtype) ** 2, jnp.asarray(sensor.azimuth_std, x0.dtype) ** 2])
     d = z - hx
     r = jnp.stack([d[0], wrap_angle(d[1])])
-    s, nis, skipped = state, jnp.zeros((), x0.dtype), jnp.zeros((), bool)
+    s, nis, skipped, failed = state, jnp.zeros((), x0.dtype), jnp.zeros((), bool), jnp.zeros((), bool)
     for i in range(2):
         Hi = H[i:i + 1]
         # the linearised residual at the current (partly updated) estimate
@@ -260,8 +261,9 @@ def update_range_azimuth(state: EKFState, z, sensor: Sensor):
         s, info = update(s, ri[None], jnp.zeros((1,), x0.dtype), Hi, R[i].reshape(1, 1), valid=ok)
         nis = nis + jnp.where(info.skipped, 0.0, info.nis)
         skipped = skipped | info.skipped
+        failed = failed | info.failed
     S = _symmetrise(_mm(H, _mm(state.P, H.T)) + jnp.diag(R))
-    return s, UpdateInfo(r, S, jnp.where(skipped, jnp.nan, nis), skipped)
+    return s, UpdateInfo(r, S, jnp.where(skipped, jnp.nan, nis), skipped, failed)
 
 
 def nees(state: EKFState, truth):

@@ -118,10 +118,12 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
     known control voltage ``u`` (``b`` the voltage column of ``Bd``).
     The filter starts from ``cfg.x0`` with covariance ``cfg.P0`` as the
     prior of step 0. A run is flagged (``bad``) when its covariance turns
-    non-finite or its time-averaged NEES exceeds ``cfg.nees_limit`` (the
-    consistent value is 2).
+    non-finite, an update fails (innovation covariance not positive definite
+    or a non-finite result, with a valid geometry), or its time-averaged NEES
+    exceeds ``cfg.nees_limit`` (the consistent value is 2). Updates skipped
+    at zero range are counted (``skipped_updates``), not flagged.
     """
-    names = ("pos_sq", "vel_sq", "nees", "nees_exc", "nis", "nis_exc", "skipped", "nonfinite")
+    names = ("pos_sq", "vel_sq", "nees", "nees_exc", "nis", "nis_exc", "skipped", "failed", "nonfinite")
 
     def init(dtype):
         x0 = jnp.asarray(cfg.x0, dtype)
@@ -136,7 +138,7 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
         terms = {"pos_sq": e2[0], "vel_sq": e2[1], "nees": ne, "nees_exc": (ne > E.CHI2_99_2DOF).astype(x.dtype),
                  "nis": jnp.where(info.skipped, 0.0, info.nis),
                  "nis_exc": (info.nis > E.CHI2_99_2DOF).astype(x.dtype),
-                 "skipped": info.skipped.astype(x.dtype),
+                 "skipped": info.skipped.astype(x.dtype), "failed": info.failed.astype(x.dtype),
                  "nonfinite": (~jnp.all(jnp.isfinite(post.P))).astype(x.dtype)}
         return post, post.x[0], terms
 
@@ -157,7 +159,7 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
         m = {"est_rms_position": jnp.sqrt(sums["pos_sq"] / n), "est_rms_velocity": jnp.sqrt(sums["vel_sq"] / n),
              "nees": sums["nees"] / n, "nees_exceed": sums["nees_exc"] / n, "nis": sums["nis"] / used,
              "nis_exceed": sums["nis_exc"] / used, "skipped_updates": sums["skipped"]}
-        bad = (sums["nonfinite"] > 0) | ~jnp.isfinite(m["nees"]) | (m["nees"] > cfg.nees_limit)
+        bad = (sums["nonfinite"] > 0) | (sums["failed"] > 0) | ~jnp.isfinite(m["nees"]) | (m["nees"] > cfg.nees_limit)
         return m, bad
 
     return Feedback("ekf" if model is None else "ekf_model", _draw2, init, read, advance, finish)

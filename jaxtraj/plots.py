@@ -19,7 +19,8 @@ import numpy as np  # noqa: E402
 
 from jaxtraj.tables import atomic_write_bytes  # noqa: E402
 
-__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence", "heatmap"]
+__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence", "heatmap", "bands",
+           "histogram"]
 
 
 def save(fig, path: Path, dpi: int = 120) -> str:
@@ -197,4 +198,44 @@ def heatmap(x, y, values, xlabel="", ylabel="", label="", title="", mark=None):
     n_bad = int((~np.isfinite(V)).sum())
     if n_bad:
         ax.text(0.01, 0.01, f"{n_bad} cells flagged (blank)", transform=ax.transAxes, fontsize=8, color="w")
+    return fig
+
+
+def bands(t, series: dict, ylabel: str = "", title: str = ""):
+    """Percentile bands over seeds against time: ``series`` maps a label to
+    ``(p5, median, p95)`` arrays shaped like ``t``."""
+    finite = {k: v for k, v in series.items() if np.isfinite(np.asarray(v[1])).any()}
+    if not finite:
+        return placeholder(title or "bands", "no run left to draw (all flagged or none)")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, (lo, mid, hi) in finite.items():
+        (line,) = ax.plot(t, mid, lw=1.2, label=f"{label} (median)")
+        ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.25, lw=0, label=f"{label} (p5-p95)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    return fig
+
+
+def histogram(samples: dict, xlabel: str = "", title: str = "", bins: int = 60):
+    """Overlaid histograms of the finite values of each labelled sample."""
+    clean = {k: np.asarray(v, float)[np.isfinite(np.asarray(v, float))] for k, v in samples.items()}
+    clean = {k: v for k, v in clean.items() if v.size}
+    if not clean:
+        return placeholder(title or "histogram", "no finite value to draw (all runs flagged or none)")
+    lo = min(v.min() for v in clean.values())
+    hi = max(v.max() for v in clean.values())
+    edges = np.linspace(lo, hi if hi > lo else lo + 1.0, bins + 1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, v in clean.items():
+        ax.hist(v, bins=edges, alpha=0.5, label=f"{label} (n = {v.size})")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("seeds")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
     return fig

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -288,3 +289,92 @@ def test_simulate_flexible_and_inductance(extra):
         assert d["residual_vibration"] > 0 and d["gain_margin"] == pytest.approx(97.42, rel=1e-3)
     else:
         assert d["residual_vibration"] is None and d["gain_margin"] is None
+
+
+def test_montecarlo_quick_study(tmp_path, capsys):
+    out = tmp_path / "mc"
+    rc, text, _ = _main(capsys, "study", "montecarlo", "--quick", "--out", str(out), "--no-progress")
+    assert rc == 0 and "ekf - measurement RMS error" in text
+    runs = pd.read_parquet(out / "runs.parquet")
+    n_seeds, paths = 48, ("measurement", "ekf", "ekf_model")
+    assert len(runs) == 2 * 2 * n_seeds and runs.groupby(["plan", "gain_set"])["seed"].nunique().eq(n_seeds).all()
+    st = pd.read_csv(out / "statistics.csv")
+    assert set(st["path"]) == set(paths)
+    # flagged seeds are excluded and counted, never averaged in
+    for _, r in st[st["metric"] == "rms_error"].iterrows():
+        assert r["n"] + r["excluded"] == n_seeds and r["flagged"] <= r["excluded"]
+        assert (r["n"] == 0) == np.isnan(r["mean"])
+        if r["n"] > 1:
+            assert r["ci_lo"] < r["mean"] < r["ci_hi"] and r["p5"] <= r["median"] <= r["p95"]
+    pr = pd.read_csv(out / "paired.csv")
+    assert set(pr["comparison"]) == {"ekf - measurement", "ekf_model - measurement"}
+    cons = pd.read_csv(out / "consistency.csv")
+    assert set(cons["path"]) == {"ekf", "ekf_model"} and (cons["band_lo"] < 2).all() and (cons["band_hi"] > 2).all()
+    sens = pd.read_csv(out / "sensitivity.csv")
+    assert list(sens["factor"]) == ["range_std", "range_std", "azimuth_std", "q"]
+    for fig in ("fig6_tracking.png", "error_bands.png", "rms_histogram.png"):
+        assert (out / fig).is_file()
+    # `simulate --seed K` is row K of the study (same fold_in key)
+    rc, js, _ = _main(capsys, "simulate", "--feedback", "ekf", "--seed", "5", "--settle", "0.1", "--json")
+    d = json.loads(js)
+    row = runs[(runs["plan"] == 0) & (runs["gain_set"] == 0) & (runs["seed"] == 5)].iloc[0]
+    assert d["rms_error"] == pytest.approx(row["ekf_rms_error"], rel=1e-12)
+    assert d["est_rms_position"] == pytest.approx(row["ekf_est_rms_position"], rel=1e-12)
+
+
+@pytest.mark.parametrize("feedback", ["measurement", "ekf", "ekf-model"])
+def test_simulate_feedback_json(capsys, feedback):
+    rc, out, _ = _main(capsys, "simulate", "--feedback", feedback, "--seed", "3", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["status"] == "ok" and d["feedback"] == feedback
+    assert 0 < d["est_rms_position"] < 0.1 and d["rms_error"] > 0
+    if feedback == "measurement":
+        assert d["nees"] is None and d["est_rms_velocity"] is None
+    else:
+        assert d["nees"] > 0 and d["skipped_updates"] == 0
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["simulate", "--feedback", "ekf", "--range-std", "-1"], "--range-std = -1: must be a finite number > 0"),
+    (["simulate", "--feedback", "ekf", "--sensor-y", "0"], "--sensor-y = 0: the sensor must be off the axis"),
+    (["simulate", "--feedback", "ekf", "--q", "nan"], "--q = nan: must be a finite variance >= 0"),
+    (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback ekf-model: the model-based"),
+    (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2**31)"),
+    (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 100000000]"),
+    (["study", "pid_gains", "--seeds", "10"], "only a Monte Carlo study takes --seeds"),
+])
+def test_montecarlo_bad_input_exit_2(capsys, argv, needle):
+    # in-process (the subprocess tests above show the same path prints no traceback)
+    rc, _, err = _main(capsys, *argv)
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("edit,needle", [
+    ("[filter]\np0 = [[1.0, 0.5], [0.1, 1.0]]\n", "filter.p0 = [[1.0, 0.5], [0.1, 1.0]]: must be symmetric"),
+    ("[filter]\np0 = [[1.0, 2.0], [2.0, 1.0]]\n", "must be positive definite"),
+    ("[filter]\np0 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n", "filter.p0: must be 2 x 2"),
+    ("[filter]\nq = -1.0\n", "filter.q = -1.0: must be a finite number >= 0"),
+    ("[sensor]\ny = 0.0\n", "sensor.y = 0: the sensor must be off the axis"),
+    ("[sensor]\nrange_std = 0.0\n", "sensor.range_std = 0.0: must be a finite number > 0"),
+    ("[seeds]\ncount = 0\n", "seeds.count = 0: must be an integer in [1, 1e+08]"),
+    ("[gains]\nkp = [1.0, 2.0]\nki = [1.0]\nkd = [1.0]\n", "gains.kp, gains.ki, gains.kd: must have equal lengths"),
+])
+def test_montecarlo_bad_config_exit_2(tmp_path, capsys, edit, needle):
+    base = (ROOT / "studies" / "montecarlo.toml").read_text()
+    section = edit.split("\n")[0]
+    # replace the named keys inside their section of the shipped file
+    lines, out, cur = base.splitlines(), [], None
+    keys = {ln.split("=")[0].strip() for ln in edit.splitlines()[1:] if "=" in ln}
+    for ln in lines:
+        if ln.startswith("["):
+            cur = ln.split("]")[0] + "]"
+        if cur == section and "=" in ln and ln.split("=")[0].strip() in keys:
+            continue
+        out.append(ln)
+        if ln.startswith(section):
+            out.extend(edit.splitlines()[1:])
+    p = tmp_path / "mc.toml"
+    p.write_text("\n".join(out) + "\n")
+    rc, _, err = _main(capsys, "study", str(p), "--out", str(tmp_path / "o"))
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "o").exists()

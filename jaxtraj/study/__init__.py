@@ -27,9 +27,9 @@ __all__ = ["Study", "StudyOutput", "run_study", "find_study", "list_studies", "S
 
 
 def _registry() -> dict[str, Study]:
-    from jaxtraj.study import pid_gains, search_vs_gradient, split_sweep
+    from jaxtraj.study import montecarlo, pid_gains, search_vs_gradient, split_sweep
 
-    return {s.name: s for s in (split_sweep.STUDY, search_vs_gradient.STUDY, pid_gains.STUDY)}
+    return {s.name: s for s in (split_sweep.STUDY, search_vs_gradient.STUDY, pid_gains.STUDY, montecarlo.STUDY)}
 
 
 STUDIES = _registry()
@@ -69,8 +69,11 @@ def list_studies() -> list[tuple[str, str, Path]]:
     return list(out.values())
 
 
-def load_study(name_or_path: str, quick: bool = False) -> tuple[Study, dict, Path]:
-    """Find, parse and validate a study file; nothing is compiled."""
+def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None) -> tuple[Study, dict, Path]:
+    """Find, parse and validate a study file; nothing is compiled.
+
+    ``seeds`` overrides ``seeds.count`` of a study that has one (the CLI's
+    ``--seeds``)."""
     path = find_study(name_or_path)
     raw = _config.read_toml(path)
     kind = raw.get("study")
@@ -84,6 +87,13 @@ def load_study(name_or_path: str, quick: bool = False) -> tuple[Study, dict, Pat
         )
     study = STUDIES[kind]
     cfg = _config.load(raw, study.schema, str(path), quick=quick)
+    if seeds is not None:
+        if "count" not in cfg.get("seeds", {}):
+            raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has no noise seeds; "
+                                      "only a Monte Carlo study takes --seeds")
+        if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= 100_000_000:
+            raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 100000000]")
+        cfg["seeds"] = {**cfg["seeds"], "count": seeds}
     if study.check is not None:
         set_precision(cfg["precision"])
         study.check(cfg, str(path))
@@ -105,9 +115,9 @@ def set_precision(precision: str) -> None:
 
 
 def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, force: bool = False,
-              progress: bool = True) -> tuple[Path, StudyOutput]:
+              progress: bool = True, seeds: int | None = None) -> tuple[Path, StudyOutput]:
     """Run a study and write ``results/<name>/`` (or ``out``); return the folder."""
-    study, cfg, path = load_study(name_or_path, quick)
+    study, cfg, path = load_study(name_or_path, quick, seeds)
     stem = path.stem + ("_quick" if quick else "")
     target = Path(out) if out is not None else Path("results") / stem
     plain = _config.to_plain(cfg)

@@ -1,0 +1,353 @@
+"""Study ``montecarlo``: PID on the raw range/azimuth measurement vs PID on the
+EKF estimate, over thousands of noise seeds (Section 4.2, Remark 4, Fig. 6).
+
+The paper claims that tracking with the Kalman filter is better than with PID
+alone, from one simulation. Here every (plan, gain set, seed) runs the
+paper's servo (eq. 37) in closed loop three times on the same noise
+realisation (common random numbers): the PID fed the position recovered from
+each measurement ("measurement"), fed the paper's constant-velocity EKF
+estimate ("ekf"), and fed the model-based EKF estimate ("ekf_model", beyond
+the paper: its prediction uses the discretised servo and the known voltage).
+Tables give per-path statistics with confidence intervals, the paired
+differences, the filters' NEES/NIS consistency, and how the EKF's advantage
+changes with range noise, azimuth noise and process noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from jaxtraj import closed_loop as CL
+from jaxtraj import ekf as E
+from jaxtraj import feedback as FB
+from jaxtraj import montecarlo as MC
+from jaxtraj import pid as PID
+from jaxtraj import plant as Pl
+from jaxtraj import plots, profile, status
+from jaxtraj.config import ConfigError, Field, axis_values
+from jaxtraj.study.base import Study, StudyOutput, common_schema
+
+NAME = "montecarlo"
+
+SCHEMA = {
+    "move": {
+        "duration": Field("float", 2.0, lo=0.0, lo_open=True),
+        "distance": Field("float", 120.0),
+        "splits": Field("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
+        "shapes": Field("axis", lo=0.0, hi=1.0, lo_open=True, doc="ramp shape of each plan (same length)"),
+    },
+    "loop": {
+        "dt": Field("float", 1e-3, lo=0.0, lo_open=True),
+        "settle": Field("float", 0.5, lo=0.0, doc="time simulated after the move [s]"),
+        "form": Field("str", "incremental", choices=PID.FORMS),
+    },
+    "gains": {  # gain sets, element by element; the first is the main one
+        "kp": Field("axis", lo=0.0),
+        "ki": Field("axis", lo=0.0),
+        "kd": Field("axis", lo=0.0),
+    },
+    "sensor": {
+        "x": Field("float", 60.0, doc="sensor position along the axis [mm]"),
+        "y": Field("float", 150.0, doc="sensor offset from the axis [mm], not 0"),
+        "heading": Field("float", -math.pi / 2, doc="boresight direction [rad]"),
+        "range_std": Field("float", 0.05, lo=0.0, lo_open=True, doc="[mm]"),
+        "azimuth_std": Field("float", 3e-4, lo=0.0, lo_open=True, doc="[rad]"),
+    },
+    "filter": {
+        "q": Field("float", 0.0736, lo=0.0, doc="velocity process noise variance per step [(mm/s)^2]"),
+        "p0": Field("matrix", ((0.0025, 0.0), (0.0, 1.0)), doc="initial covariance of [position, velocity]"),
+        "nees_limit": Field("float", 100.0, lo=0.0, lo_open=True),
+        "model_based": Field("bool", True, doc="also run the model-based EKF path"),
+    },
+    "seeds": {
+        "count": Field("int", 10_000, lo=1, hi=100_000_000),
+        "first": Field("int", 0, lo=0, hi=2**31 - 1),
+        "root": Field("int", 0, lo=0, hi=2**31 - 1),
+        "chunk": Field("int", 2048, lo=1, hi=10_000_000),
+        "trajectories": Field("int", 200, lo=1, hi=100_000, doc="seeds kept as time series for the bands"),
+    },
+    "sensitivity": {  # one factor at a time, multipliers of the defaults, first plan and gain set
+        "seeds": Field("int", 1000, lo=1, hi=100_000_000),
+        "range_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
+        "azimuth_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
+        "q": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
+    },
+}
+
+METRICS = ("rms_error", "max_error", "final_error", "peak_control", "control_effort", "est_rms_position",
+           "est_rms_velocity", "nees", "nees_exceed", "nis", "nis_exceed", "skipped_updates")
+PAIRED = ("rms_error", "max_error", "final_error", "peak_control", "control_effort", "est_rms_position")
+FACTORS = ("range_std", "azimuth_std", "q")
+
+
+def _paths(cfg) -> tuple[str, ...]:
+    return ("measurement", "ekf", "ekf_model") if cfg["filter"]["model_based"] else ("measurement", "ekf")
+
+
+def _plant(cfg):
+    A, B = Pl.state_space(Pl.paper_servo())
+    return Pl.discretize(A, B, cfg["loop"]["dt"])
+
+
+def _loop_opts(cfg):
+    n_steps = int(math.ceil((cfg["move"]["duration"] + cfg["loop"]["settle"]) / cfg["loop"]["dt"]))
+    return CL.LoopOptions(dt=cfg["loop"]["dt"], n_steps=n_steps)
+
+
+def _feedbacks(cfg, disc, row):
+    """The feedback paths of one row (noise levels traced from the row)."""
+    s = cfg["sensor"]
+    sensor = E.Sensor(s["x"], s["y"], s["heading"], row["range_std"], row["azimuth_std"])
+    fc = FB.EKFConfig(q=row["q"], P0=jnp.asarray(cfg["filter"]["p0"]), nees_limit=cfg["filter"]["nees_limit"])
+    out = {"measurement": FB.measurement(sensor), "ekf": FB.ekf(sensor, cfg["loop"]["dt"], fc)}
+    if cfg["filter"]["model_based"]:
+        out["ekf_model"] = FB.ekf(sensor, cfg["loop"]["dt"], fc, model=(disc.Ad, disc.Bd[:, 0]))
+    return out
+
+
+def _make_kernel(cfg):
+    disc = _plant(cfg)
+    lopts = _loop_opts(cfg)
+    popts = PID.PIDOptions(form=cfg["loop"]["form"])
+    T, D = cfg["move"]["duration"], cfg["move"]["distance"]
+
+    def kernel(key, row, fixed):
+        prof = profile.three_stage_split(T, D, row["split"], row["shape"], check=False)
+        g = PID.PIDGains(row["kp"], row["ki"], row["kd"])
+        out = {}
+        for path, fb in _feedbacks(cfg, disc, row).items():
+            m, est = CL.track(prof, disc.Ad, disc.Bd, g, fb, popts, lopts, key)
+            out.update({f"{path}_{k}": v for k, v in {**m._asdict(), **est}.items()})
+        return out
+
+    return kernel, disc, lopts, popts
+
+
+def check(cfg: dict, source: str) -> None:
+    mv, g = cfg["move"], cfg["gains"]
+    if len(mv["splits"]) != len(mv["shapes"]):
+        raise ConfigError(f"{source}: move.shapes: must have as many values as move.splits "
+                          f"({len(mv['shapes'])} vs {len(mv['splits'])})")
+    if not len(g["kp"]) == len(g["ki"]) == len(g["kd"]):
+        raise ConfigError(f"{source}: gains.kp, gains.ki, gains.kd: must have equal lengths (one gain set per "
+                          f"element), got {len(g['kp'])}, {len(g['ki'])}, {len(g['kd'])}")
+    if not cfg["loop"]["dt"] < mv["duration"]:
+        raise ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+    s = cfg["sensor"]
+    try:
+        E.check_sensor(E.Sensor(s["x"], s["y"], s["heading"], s["range_std"], s["azimuth_std"]))
+        E.check_covariance("filter.p0", np.asarray(cfg["filter"]["p0"]))
+    except ValueError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    if np.asarray(cfg["filter"]["p0"]).shape != (2, 2):
+        raise ConfigError(f"{source}: filter.p0: must be 2 x 2 (position, velocity), got "
+                          f"{np.asarray(cfg['filter']['p0']).shape}")
+    sd = cfg["seeds"]
+    if sd["first"] + sd["count"] > 2**31:
+        raise ConfigError(f"{source}: seeds.count = {sd['count']}: seeds.first + seeds.count must be <= 2**31")
+
+
+def _seeds(cfg, count=None):
+    first = cfg["seeds"]["first"]
+    return np.arange(first, first + (count or cfg["seeds"]["count"]), dtype=np.int64)
+
+
+def _rows(cfg, plans, gains, mult=(1.0, 1.0, 1.0)):
+    """Parameter rows (before the seed product) for the given plan and gain indices."""
+    splits, shapes = axis_values(cfg["move"]["splits"]), axis_values(cfg["move"]["shapes"])
+    kp, ki, kd = (axis_values(cfg["gains"][k]) for k in ("kp", "ki", "kd"))
+    pi, gi = np.meshgrid(np.asarray(plans), np.asarray(gains), indexing="ij")
+    pi, gi = pi.ravel(), gi.ravel()
+    n = len(pi)
+    s = cfg["sensor"]
+    return {"plan": pi.astype(np.int32), "gain_set": gi.astype(np.int32), "split": splits[pi], "shape": shapes[pi],
+            "kp": kp[gi], "ki": ki[gi], "kd": kd[gi],
+            "range_std": np.full(n, s["range_std"] * mult[0]), "azimuth_std": np.full(n, s["azimuth_std"] * mult[1]),
+            "q": np.full(n, cfg["filter"]["q"] * mult[2])}
+
+
+def run(cfg: dict, progress: bool = True) -> StudyOutput:
+    out = StudyOutput()
+    kernel, disc, lopts, popts = _make_kernel(cfg)
+    paths = _paths(cfg)
+    n_plans, n_gains = len(cfg["move"]["splits"]), len(cfg["gains"]["kp"])
+    seeds = _seeds(cfg)
+    sd = cfg["seeds"]
+    res = MC.run(kernel, seeds, _rows(cfg, range(n_plans), range(n_gains)), root=sd["root"], chunk=sd["chunk"],
+                 precision=cfg["precision"], progress=progress, desc=NAME)
+    df = res.table
+    by = ["split", "shape", "kp", "ki", "kd"]
+    steps = len(df) * lopts.n_steps * len(paths)
+    out.tables["runs"] = (df, [
+        f"One row per (plan, gain set, seed): {len(seeds)} seeds x {n_plans} plans x {n_gains} gain sets, "
+        f"{lopts.n_steps} steps of {cfg['loop']['dt']:g} s, paths {', '.join(paths)} on the same noise per seed. "
+        "status: 0 ok, 2 non-finite, 3 diverged (loop beyond 1000 x the distance, or the filter's time-averaged "
+        f"NEES above {cfg['filter']['nees_limit']:g} or its covariance non-finite); a flagged path's tracking "
+        "metrics are NaN, its estimation metrics are kept for diagnosis.",
+        f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
+        f"compile {res.compile_s:.2f} s."])
+    stats = MC.statistics(df, paths, METRICS, by)
+    out.tables["statistics"] = (stats, [
+        "Per plan, gain set, feedback path and metric, over the seeds whose path is OK: mean, standard deviation, "
+        "median, p5, p95 and the 95 % Student-t confidence interval of the mean. 'flagged' seeds (diverged or "
+        "non-finite) are excluded from the statistics and counted; 'excluded' adds seeds whose metric is not "
+        "defined (e.g. the velocity error of the measurement path). Units: mm, V, V^2 s; NEES/NIS dimensionless "
+        "(consistent value 2), *_exceed the share of steps above the chi-square(2) 99 % quantile (consistent "
+        "value 0.01)."])
+    pair = MC.paired(df, "measurement", tuple(p for p in paths if p != "measurement"), PAIRED, by)
+    out.tables["paired"] = (pair, [
+        "Seed-by-seed difference (filter path - measurement path) on the seeds where both are OK: mean and 95 % "
+        "CI, 'relative' = mean difference / measurement-path mean, 'share_better' the share of seeds where the "
+        "filter path is lower. Negative = the EKF-fed loop does better. The two paths of a seed see the same "
+        "noise (common random numbers)."])
+    lo, hi = MC.nees_band(len(seeds))
+    cons = []
+    for (key, grp) in df.groupby(by, sort=False):
+        for path in paths:
+            if path == "measurement":
+                continue
+            ok = grp[f"{path}_status"].to_numpy() == status.OK
+            rec = dict(zip(by, key))
+            rec["path"] = path
+            for stat in ("nees", "nis"):
+                s = MC.summarise(grp[f"{path}_{stat}"], ok)
+                exceed = grp.loc[ok, f"{path}_{stat}_exceed"]
+                rec.update({f"{stat}_mean": s["mean"], f"{stat}_ci_lo": s["ci_lo"], f"{stat}_ci_hi": s["ci_hi"],
+                            f"{stat}_exceed": float(exceed.mean()) if ok.any() else math.nan})
+            rec["band_lo"], rec["band_hi"] = lo, hi
+            rec["nees_consistent"] = bool(lo <= rec["nees_mean"] <= hi)
+            rec["nis_consistent"] = bool(lo <= rec["nis_mean"] <= hi)
+            rec["seeds"], rec["diverged"] = int(ok.sum()), int((~ok).sum())
+            cons.append(rec)
+    out.tables["consistency"] = (pd.DataFrame(cons), [
+        f"Filter consistency over the seeds of each case whose filter path is OK ('seeds'; 'diverged' were flagged: "
+        "time-averaged NEES above the limit or a non-finite covariance, their raw values are in runs). *_mean is the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
+        "consistent filter gives 2. band_lo/band_hi: the two-sided 95 % chi-square band of an N-run average at "
+        "one step (chi2(2N)/N, N the seed count); averaging over time as well only narrows the spread, so a mean outside the band is "
+        "inconsistent. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
+        "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
+        "so in closed loop it is not the true model; the model-based filter's prediction is."])
+
+    sens = _sensitivity(cfg, kernel, paths, progress)
+    if sens is not None:
+        out.tables["sensitivity"] = sens
+
+    figs, fig_notes = _figures(cfg, disc, lopts, popts, df, paths)
+    out.figures.update(figs)
+    out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
+    out.counts = {"rows": int(len(df)), **{f"{p}_flagged": int((df[f"{p}_status"] != status.OK).sum()) for p in paths}}
+    out.summary = [f"{len(df)} seeds x cases, {len(paths)} feedback paths each: compile {res.compile_s:.2f} s, run "
+                   f"{res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); flagged: "
+                   + ", ".join(f"{p} {out.counts[p + '_flagged']}" for p in paths)]
+    for _, r in pair[pair["metric"] == "rms_error"].iterrows():
+        case = f"  w = {r['split']:g}, Kp {r['kp']:.4g} Ki {r['ki']:.4g} Kd {r['kd']:.4g}: {r['comparison']} "
+        if r["pairs"] == 0:
+            out.summary.append(case + f"RMS error: no pairs (flagged on all {r['excluded']} seeds)")
+            continue
+        out.summary.append(case + f"RMS error {r['mean_diff']:+.4g} mm [{r['ci_lo']:+.4g}, {r['ci_hi']:+.4g}] "
+                           f"({100 * r['relative']:+.1f} % of {r['base_mean']:.4g} mm, {r['pairs']} pairs)")
+    out.summary += fig_notes
+    return out
+
+
+def _sensitivity(cfg, kernel, paths, progress):
+    sc = cfg["sensitivity"]
+    cases = [(f, m) for f in FACTORS for m in axis_values(sc[f])]
+    if not cases:
+        return None
+    rows = []
+    for f, m in cases:
+        mult = tuple(m if f == g else 1.0 for g in FACTORS)
+        rows.append(_rows(cfg, [0], [0], mult))
+    batch = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+    batch["case"] = np.arange(len(cases), dtype=np.int32)
+    res = MC.run(kernel, _seeds(cfg, sc["seeds"]), batch, root=cfg["seeds"]["root"], chunk=cfg["seeds"]["chunk"],
+                 precision=cfg["precision"], progress=progress, desc=f"{NAME} sensitivity")
+    df = res.table
+    recs = []
+    for i, (f, m) in enumerate(cases):
+        grp = df[df["case"] == i]
+        base = {"factor": f, "multiplier": float(m), "value": float(grp[f].iloc[0])}
+        for path in paths:
+            ok = grp[f"{path}_status"].to_numpy() == status.OK
+            s = MC.summarise(grp[f"{path}_rms_error"], ok)
+            base[f"{path}_rms_error"] = s["mean"]
+            base[f"{path}_flagged"] = int((~ok).sum())
+        pr = MC.paired(grp, "measurement", tuple(p for p in paths if p != "measurement"), ("rms_error",), [])
+        for _, r in pr.iterrows():
+            tag = r["comparison"].split(" - ")[0]
+            base[f"{tag}_minus_measurement"] = r["mean_diff"]
+            base[f"{tag}_ci_lo"], base[f"{tag}_ci_hi"] = r["ci_lo"], r["ci_hi"]
+            base[f"{tag}_relative"] = r["relative"]
+        recs.append(base)
+    s = cfg["sensor"]
+    notes = [f"How the filters' advantage in RMS tracking error changes with one noise level at a time (others at "
+             f"their defaults: range_std {s['range_std']:g} mm, azimuth_std {s['azimuth_std']:g} rad, q "
+             f"{cfg['filter']['q']:g} (mm/s)^2; for q only the filters' assumed process noise changes, the truth "
+             f"is the servo). First plan (w = {axis_values(cfg['move']['splits'])[0]:g}) and first gain set, "
+             f"{sc['seeds']} seeds per row (the same seeds in every row). *_minus_measurement: paired mean "
+             "difference in RMS error [mm] with 95 % CI; *_relative: that over the measurement-path mean; "
+             "*_flagged: seeds diverged (excluded)."]
+    return pd.DataFrame(recs), notes
+
+
+def _figures(cfg, disc, lopts, popts, df, paths):
+    """Fig. 6 for one seed, p5-p95 error bands over seeds, RMS histograms
+    (first plan and gain set)."""
+    figs, notes = {}, []
+    T, D = cfg["move"]["duration"], cfg["move"]["distance"]
+    w0, s0 = (float(axis_values(cfg["move"][k])[0]) for k in ("splits", "shapes"))
+    g0 = [float(axis_values(cfg["gains"][k])[0]) for k in ("kp", "ki", "kd")]
+    s = cfg["sensor"]
+    row = {"range_std": s["range_std"], "azimuth_std": s["azimuth_std"], "q": cfg["filter"]["q"]}
+    fbs = _feedbacks(cfg, disc, row)
+    n_traj = min(cfg["seeds"]["trajectories"], cfg["seeds"]["count"])
+    seeds = _seeds(cfg, n_traj)
+    keys = jax.vmap(lambda sd: MC.seed_key(cfg["seeds"]["root"], sd))(jnp.asarray(seeds, jnp.int32))
+    prof = profile.three_stage_split(T, D, w0, s0)
+    gains = PID.PIDGains(*(jnp.asarray(v) for v in g0))
+
+    trajs = {}
+    for path, fb in fbs.items():
+        f = jax.jit(jax.vmap(lambda k, fb=fb: CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, lopts, k,
+                                                      record="trajectory")))
+        m, _, tr = jax.device_get(f(keys))
+        trajs[path] = (m, tr)
+    t = np.asarray(trajs["measurement"][1].t[0])
+    plan = profile.evaluate(prof, t)
+    title_case = f"w = {w0:g}, Kp {g0[0]:g} Ki {g0[1]:g} Kd {g0[2]:g}"
+
+    panels = {"planned": (np.asarray(plan.position), np.asarray(plan.velocity), np.asarray(plan.acceleration))}
+    for path, (m, tr) in trajs.items():
+        if m.status[0] != status.OK:
+            notes.append(f"  fig6: the {path} path diverged on seed {seeds[0]}; not drawn")
+            continue
+        vel = np.asarray(tr.velocity[0])
+        panels[f"{path}-fed PID"] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
+    figs["fig6_tracking"] = plots.profile_curves(
+        t, panels, title=f"Paper Fig. 6: planned vs measurement-fed vs EKF-fed (seed {seeds[0]}, {title_case})")
+
+    series = {}
+    for path, (m, tr) in trajs.items():
+        ok = np.asarray(m.status) == status.OK
+        if not ok.any():
+            continue
+        e = np.asarray(tr.error)[ok]
+        series[f"{path} ({ok.sum()} seeds)"] = tuple(np.percentile(e, [5, 50, 95], axis=0))
+    figs["error_bands"] = plots.bands(t, series, ylabel="tracking error r - x [mm]",
+                                      title=f"Tracking error over {n_traj} seeds, p5-p95 ({title_case})")
+
+    first = df[(df["plan"] == 0) & (df["gain_set"] == 0)]
+    figs["rms_histogram"] = plots.histogram(
+        {p: first.loc[first[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in paths},
+        xlabel="RMS tracking error [mm]", title=f"RMS tracking error over {len(first)} seeds ({title_case})")
+    return figs, notes
+
+
+STUDY = Study(NAME, "Monte Carlo over noise seeds: PID on the range/azimuth measurement vs on the EKF estimate "
+              "(Sec. 4.2, Fig. 6)", {**common_schema(NAME), **SCHEMA}, run, check)

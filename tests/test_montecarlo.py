@@ -1,0 +1,182 @@
+"""Monte Carlo over seeds and the EKF in the closed loop: the loop equals a
+plain filterpy loop to 1e-9; keys by fold_in (chunked = one call, order does
+not matter); common random numbers; statistics against scipy; flagged seeds
+counted and excluded; bad seeds refused."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+
+from jaxtraj import bench
+from jaxtraj import closed_loop as CL
+from jaxtraj import ekf as E
+from jaxtraj import feedback as FB
+from jaxtraj import montecarlo as MC
+from jaxtraj import pid as PID
+from jaxtraj import plant as Pl
+from jaxtraj import profile as P
+from jaxtraj import status
+
+DT = 1e-3
+A, B = Pl.state_space(Pl.paper_servo())
+DISC = Pl.discretize(A, B, DT)
+PROF = P.three_stage_split(2.0, 120.0, 0.21)
+GAINS = PID.PIDGains(jnp.asarray(50.0), jnp.asarray(200.0), jnp.asarray(0.2))
+SENSOR = E.Sensor()
+CFG = FB.EKFConfig(q=0.0736, P0=jnp.diag(jnp.array([0.0025, 1.0])))
+
+
+def test_closed_loop_with_ekf_equals_a_filterpy_loop():
+    """profile -> range/azimuth sensor -> EKF -> incremental PID -> ZOH plant,
+    against the benchmark's plain loop with filterpy on the same noise."""
+    n = 2500
+    key = MC.seed_key(0, 7)
+    opts = CL.LoopOptions(dt=DT, n_steps=n)
+    fb = FB.ekf(SENSOR, DT, CFG)
+    m, est, tr = jax.jit(lambda k: CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, fb, PID.PIDOptions(), opts, k,
+                                            record="trajectory"))(key)
+    noise = np.asarray(fb.draw(key, n, jnp.float64))
+    ref = np.asarray(P.evaluate(PROF, np.arange(n) * DT).position)
+    pos, y, u = bench.filterpy_loop(ref, DISC.Ad, DISC.Bd, (50.0, 200.0, 0.2), SENSOR, CFG.q, np.asarray(CFG.P0),
+                                    noise, DT)
+    np.testing.assert_allclose(np.asarray(tr.position), pos, rtol=0, atol=1e-9)  # mm
+    np.testing.assert_allclose(np.asarray(tr.feedback), y, rtol=0, atol=1e-9)  # mm
+    np.testing.assert_allclose(np.asarray(tr.control), u, rtol=1e-9, atol=1e-9)  # V
+    assert int(m.status) == status.OK
+    assert float(m.rms_error) == pytest.approx(math.sqrt(np.mean((ref - pos) ** 2)), rel=1e-9)
+    assert float(est["est_rms_position"]) == pytest.approx(math.sqrt(np.mean((y - pos) ** 2)), rel=1e-7)
+
+
+def test_measurement_and_ekf_paths_see_the_same_noise():
+    key = MC.seed_key(3, 11)
+    a = FB.measurement(SENSOR).draw(key, 100, jnp.float64)
+    b = FB.ekf(SENSOR, DT, CFG).draw(key, 100, jnp.float64)
+    np.testing.assert_array_equal(a, b)
+    # and the measurement path feeds the PID the position recovered from that noise
+    opts = CL.LoopOptions(dt=DT, n_steps=100)
+    _, _, tr = CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, FB.measurement(SENSOR), PID.PIDOptions(), opts, key,
+                        record="trajectory")
+    z = jax.vmap(lambda p, w: E.observe(SENSOR, jnp.stack([p, 0.0])) + jnp.array([0.05, 3e-4]) * w)(tr.position, a)
+    np.testing.assert_allclose(tr.feedback, jax.vmap(lambda zz: E.position_from_measurement(SENSOR, zz))(z),
+                               rtol=0, atol=1e-12)
+
+
+def _kernel(key, row, fixed):
+    sensor = SENSOR._replace(range_std=row["range_std"])
+    opts = CL.LoopOptions(dt=DT, n_steps=300)
+    out = {}
+    for name, fb in (("measurement", FB.measurement(sensor)), ("ekf", FB.ekf(sensor, DT, CFG))):
+        m, est = CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, fb, PID.PIDOptions(), opts, key)
+        out.update({f"{name}_{k}": v for k, v in {**m._asdict(), **est}.items()})
+    return out
+
+
+def test_chunked_equals_one_call_and_order_does_not_matter():
+    seeds = np.arange(20)
+    one = MC.run(_kernel, seeds, {"range_std": [0.05]}, chunk=64, progress=False).table
+    chunked = MC.run(_kernel, seeds, {"range_std": [0.05]}, chunk=7, progress=False).table
+    pd.testing.assert_frame_equal(one, chunked, check_exact=False, rtol=1e-13, atol=0)
+    shuffled = MC.run(_kernel, seeds[::-1].copy(), {"range_std": [0.05]}, chunk=7, progress=False).table
+    pd.testing.assert_frame_equal(one, shuffled.iloc[::-1].reset_index(drop=True), check_exact=False, rtol=1e-13,
+                                  atol=0)
+    # another root gives other noise
+    other = MC.run(_kernel, seeds, {"range_std": [0.05]}, root=1, chunk=64, progress=False).table
+    assert not np.allclose(one["measurement_rms_error"], other["measurement_rms_error"])
+    np.testing.assert_array_equal(MC.seed_key(5, 9), jax.random.fold_in(jax.random.PRNGKey(5), 9))
+
+
+def test_a_nan_seed_is_flagged_and_leaves_the_others_alone():
+    seeds = np.arange(12)
+    clean = MC.run(_kernel, seeds, {"range_std": [0.05]}, chunk=8, progress=False).table
+    mixed = MC.run(_kernel, seeds, {"range_std": [0.05, float("nan")]}, chunk=8, progress=False).table
+    good = mixed[mixed["range_std"] == 0.05].reset_index(drop=True)
+    pd.testing.assert_frame_equal(clean, good, check_exact=False, rtol=1e-13, atol=0)
+    bad = mixed[mixed["range_std"].isna()]
+    assert len(bad) == 12
+    assert (bad["measurement_status"] != status.OK).all() and (bad["ekf_status"] != status.OK).all()
+    st = MC.statistics(mixed, ("measurement", "ekf"), ("rms_error",), by=[])
+    for _, r in st.iterrows():
+        assert r["n"] == 12 and r["flagged"] == 12 and r["excluded"] == 12 and math.isfinite(r["mean"])
+        assert r["mean"] == pytest.approx(clean[f"{r['path']}_rms_error"].mean(), rel=1e-12)
+
+
+def test_paired_difference_with_common_random_numbers():
+    """The paired CI equals scipy's t interval of the differences, and it is
+    far narrower than the one of two independent means would be."""
+    seeds = np.arange(40)
+    df = MC.run(_kernel, seeds, {"range_std": [0.05]}, chunk=40, progress=False).table
+    pr = MC.paired(df, "measurement", ("ekf",), ("rms_error",), by=[]).iloc[0]
+    d = (df["ekf_rms_error"] - df["measurement_rms_error"]).to_numpy()
+    lo, hi = sps.t.interval(0.95, len(d) - 1, loc=d.mean(), scale=sps.sem(d))
+    assert pr["pairs"] == 40 and pr["mean_diff"] == pytest.approx(d.mean(), rel=1e-12)
+    assert pr["ci_lo"] == pytest.approx(lo, rel=1e-9) and pr["ci_hi"] == pytest.approx(hi, rel=1e-9)
+    assert pr["share_better"] == pytest.approx(np.mean(d < 0))
+    independent = math.sqrt(df["ekf_rms_error"].var() + df["measurement_rms_error"].var())
+    assert d.std(ddof=1) < 0.5 * independent
+
+
+def test_summarise_against_numpy_and_scipy():
+    rng = np.random.default_rng(0)
+    v = rng.normal(3.0, 2.0, 500)
+    v[7] = np.nan  # a non-finite value among OK rows: excluded and counted
+    ok = np.ones(500, bool)
+    ok[:10] = False
+    s = MC.summarise(v, ok)
+    used = v[10:]
+    assert s["n"] == 490 and s["excluded"] == 10
+    assert s["mean"] == pytest.approx(used.mean(), rel=1e-12)
+    assert s["std"] == pytest.approx(used.std(ddof=1), rel=1e-12)
+    assert (s["p5"], s["median"], s["p95"]) == pytest.approx(tuple(np.percentile(used, [5, 50, 95])), rel=1e-12)
+    lo, hi = sps.t.interval(0.95, len(used) - 1, loc=used.mean(), scale=sps.sem(used))
+    assert s["ci_lo"] == pytest.approx(lo, rel=1e-9) and s["ci_hi"] == pytest.approx(hi, rel=1e-9)
+    s["nan"] = MC.summarise(v, np.zeros(500, bool))
+    assert s["nan"]["n"] == 0 and s["nan"]["excluded"] == 500 and math.isnan(s["nan"]["mean"])
+
+
+@pytest.mark.parametrize("df", [1, 2, 5, 10, 11, 20, 30, 100, 1000, 10**5])
+def test_t_quantile(df):
+    assert MC.t_quantile_975(df) == pytest.approx(sps.t.ppf(0.975, df), rel=1e-5)
+
+
+@pytest.mark.parametrize("k", [30, 40, 200, 2000, 20000])
+def test_chi2_quantile_and_nees_band(k):
+    for p in (0.025, 0.975):
+        assert MC.chi2_quantile(p, k) == pytest.approx(sps.chi2.ppf(p, k), rel=1e-3)
+    lo, hi = MC.nees_band(k)  # k seeds: 2 k degrees of freedom
+    assert lo == pytest.approx(sps.chi2.ppf(0.025, 2 * k) / k, rel=5e-4)
+    assert hi == pytest.approx(sps.chi2.ppf(0.975, 2 * k) / k, rel=5e-4)
+
+
+@pytest.mark.parametrize("seeds,match", [
+    ([], "must be a non-empty"),
+    ([1, 2, 2], "seed 2 appears 2 times"),
+    ([-1, 3], "seed -1 is out of range"),
+    ([0.5, 1.0], "must be integers"),
+])
+def test_bad_seeds(seeds, match):
+    with pytest.raises(ValueError, match=match):
+        MC.check_seeds(np.asarray(seeds))
+
+
+def test_bad_root():
+    with pytest.raises(ValueError, match="root = -1"):
+        MC.run(_kernel, [0], {"range_std": [0.05]}, root=-1)
+
+
+def test_diverged_filter_is_flagged_not_raised():
+    """The paper's constant-velocity EKF in a stiff loop: its lag destabilises
+    the loop; the row is flagged DIVERGED and the run goes on."""
+    stiff = PID.PIDGains(jnp.asarray(1000.0), jnp.asarray(10000.0), jnp.asarray(3.0))
+    opts = CL.LoopOptions(dt=DT, n_steps=2500)
+    m, est = jax.jit(lambda k: CL.track(PROF, DISC.Ad, DISC.Bd, stiff, FB.ekf(SENSOR, DT, CFG), PID.PIDOptions(),
+                                        opts, k))(MC.seed_key(0, 0))
+    assert int(m.status) == status.DIVERGED and math.isnan(float(m.rms_error))
+    m2, est2 = jax.jit(lambda k: CL.track(PROF, DISC.Ad, DISC.Bd, stiff,
+                                          FB.ekf(SENSOR, DT, CFG, model=(DISC.Ad, DISC.Bd[:, 0])),
+                                          PID.PIDOptions(), opts, k))(MC.seed_key(0, 0))
+    assert int(m2.status) == status.OK and 0.5 < float(est2["nees"]) < 2.0
