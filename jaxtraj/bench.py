@@ -170,6 +170,11 @@ def filterpy_loop(reference, Ad, Bd, gains, sensor, q, P0, noise, dt):
 def main(args) -> int:
     if getattr(args, "batches", None) is None:
         args.batches = [10_000] if args.what == "montecarlo" else [1, 100, 10_000, 100_000]
+    if getattr(args, "loop_n", None) is None:
+        args.loop_n = 20 if args.what == "montecarlo" else 2000
+    if args.loop_n < 1 or args.repeats < 1 or min(args.batches) < 1:
+        raise ValueError(f"--loop-n = {args.loop_n}, --repeats = {args.repeats}, --batches = {args.batches}: "
+                         "must be >= 1")
     if args.what == "montecarlo":
         return main_montecarlo(args)
     if args.what == "optimize":

@@ -63,7 +63,8 @@ import numpy as np
 
 from jaxtraj._checks import check_real, is_traced
 
-__all__ = ["Sensor", "EKFState", "UpdateInfo", "observe", "jacobian", "position_from_measurement", "wrap_angle",
+__all__ = ["Sensor", "EKFState", "UpdateInfo", "observe", "observe_position", "jacobian", "update_scalars",
+           "predict_scalars", "nees_scalars", "position_from_measurement", "wrap_angle",
            "cv_model", "default_q", "predict", "update", "update_range_azimuth", "nees", "check_sensor",
            "check_covariance", "CHI2_99_2DOF", "chi2_2dof_quantile"]
 
@@ -232,6 +233,80 @@ def update(state: EKFState, z, hx, H, R, residual: Callable = jnp.subtract, vali
     return out, UpdateInfo(r, S, jnp.where(good, nis, jnp.nan), ~good, valid & ~good)
 
 
+def observe_position(sensor: Sensor, position):
+    """``(range, azimuth)`` of the carriage at ``position`` (eq. 32 as a
+    function of the position alone: the velocity is not observed)."""
+    dx, dy, ok = _geometry(sensor, position)
+    rng = jnp.where(ok, jnp.sqrt(dx * dx + dy * dy), 0.0)
+    az = jnp.where(ok, wrap_angle(jnp.arctan2(dy, dx) - sensor.heading), 0.0)
+    return jnp.stack([rng, az])
+
+
+def _scalar_update(x, P, r, h, R, valid):
+    """One scalar measurement with ``H = [h, 0]`` on ``x = (p, v)``, ``P =
+    (a, b, c)`` for ``[[a, b], [b, c]]``: Kalman gain and Joseph form in
+    closed form (symmetric by construction)."""
+    p, v = x
+    a, b, c = P
+    s = h * h * a + R
+    ok = valid & (s > 0) & jnp.isfinite(s)
+    si = 1.0 / jnp.where(ok, s, 1.0)
+    k0, k1 = a * h * si, b * h * si
+    g0, g1 = 1.0 - k0 * h, -k1 * h
+    t = g1 * a + b
+    new_x = (p + k0 * r, v + k1 * r)
+    new_P = (g0 * g0 * a + R * k0 * k0, g0 * t + R * k0 * k1, g1 * t + g1 * b + c + R * k1 * k1)
+    good = ok & jnp.isfinite(new_x[0]) & jnp.isfinite(new_x[1]) & jnp.isfinite(new_P[0]) \
+        & jnp.isfinite(new_P[1]) & jnp.isfinite(new_P[2])
+    x_out = tuple(jnp.where(good, n, o) for n, o in zip(new_x, x))
+    P_out = tuple(jnp.where(good, n, o) for n, o in zip(new_P, P))
+    return x_out, P_out, jnp.where(good, r * r * si, 0.0), good
+
+
+def update_scalars(x, P, z, sensor: Sensor):
+    """The range/azimuth update on scalars: ``x = (p, v)``, ``P = (a, b, c)``
+    (``[[a, b], [b, c]]``). Returns ``(x, P, nis, skipped, failed)``; see
+    :func:`update_range_azimuth`, which is this function on arrays."""
+    p0 = x[0]
+    hx = observe_position(sensor, p0)
+    dh = jax.jacfwd(lambda q: observe_position(sensor, q))(p0)  # eq. (33); the velocity column is 0
+    _, _, valid = _geometry(sensor, p0)
+    dtype = jnp.result_type(p0)
+    R = (jnp.asarray(sensor.range_std, dtype) ** 2, jnp.asarray(sensor.azimuth_std, dtype) ** 2)
+    r = (z[0] - hx[0], wrap_angle(z[1] - hx[1]))
+    nis, skipped, failed = jnp.zeros((), dtype), jnp.zeros((), bool), jnp.zeros((), bool)
+    for i in range(2):
+        # the linearised residual at the current (partly updated) estimate
+        ri = r[i] - dh[i] * (x[0] - p0)
+        x, P, nis_i, good = _scalar_update(x, P, ri, dh[i], R[i], valid)
+        nis = nis + nis_i
+        skipped = skipped | ~good
+        failed = failed | (valid & ~good)
+    return x, P, jnp.where(skipped, jnp.nan, nis), skipped, failed
+
+
+def predict_scalars(x, P, F, q, Bu=(0.0, 0.0)):
+    """``x <- F x + Bu``, ``P <- F P F^T + diag(0, q)`` on scalars
+    (``F = ((f00, f01), (f10, f11))``)."""
+    (f00, f01), (f10, f11) = F
+    p, v = x
+    a, b, c = P
+    x = (f00 * p + f01 * v + Bu[0], f10 * p + f11 * v + Bu[1])
+    P = (f00 * (f00 * a + f01 * b) + f01 * (f00 * b + f01 * c),
+         f10 * (f00 * a + f01 * b) + f11 * (f00 * b + f01 * c),
+         f10 * (f10 * a + f11 * b) + f11 * (f10 * b + f11 * c) + q)
+    return x, P
+
+
+def nees_scalars(x, P, truth):
+    """``e^T P^{-1} e`` on scalars (NaN where P is not PD)."""
+    a, b, c = P
+    ep, ev = truth[0] - x[0], truth[1] - x[1]
+    det = a * c - b * b
+    ok = (a > 0) & (det > 0)
+    return jnp.where(ok, (c * ep * ep - 2 * b * ep * ev + a * ev * ev) / jnp.where(ok, det, 1.0), jnp.nan)
+
+
 def update_range_azimuth(state: EKFState, z, sensor: Sensor):
     """The update of eqs. (32)-(33): Jacobian by ``jax.jacfwd`` at the prior,
     azimuth residual wrapped, skipped (and flagged) at zero range.
@@ -243,27 +318,20 @@ def update_range_azimuth(state: EKFState, z, sensor: Sensor):
     nearly singular (``H`` has rank one) and its determinant cancels to zero
     in float32, whereas each scalar ``s_i = H_i P H_i^T + R_ii`` stays
     positive. The NIS is the sum of the normalised sequential innovations,
-    equal to ``r^T S^{-1} r`` of the joint update.
+    equal to ``r^T S^{-1} r`` of the joint update. The arithmetic is
+    :func:`update_scalars` (closed form, what the closed loop runs).
     """
-    h = lambda s: observe(sensor, s)  # noqa: E731
-    x0 = state.x
-    hx = h(x0)
-    H = jax.jacfwd(h)(x0)
-    _, _, ok = _geometry(sensor, x0[0])
-    R = jnp.stack([jnp.asarray(sensor.range_std, x0.dtype) ** 2, jnp.asarray(sensor.azimuth_std, x0.dtype) ** 2])
-    d = z - hx
-    r = jnp.stack([d[0], wrap_angle(d[1])])
-    s, nis, skipped, failed = state, jnp.zeros((), x0.dtype), jnp.zeros((), bool), jnp.zeros((), bool)
-    for i in range(2):
-        Hi = H[i:i + 1]
-        # the linearised residual at the current (partly updated) estimate
-        ri = r[i] - jnp.sum(Hi[0] * (s.x - x0))
-        s, info = update(s, ri[None], jnp.zeros((1,), x0.dtype), Hi, R[i].reshape(1, 1), valid=ok)
-        nis = nis + jnp.where(info.skipped, 0.0, info.nis)
-        skipped = skipped | info.skipped
-        failed = failed | info.failed
-    S = _symmetrise(_mm(H, _mm(state.P, H.T)) + jnp.diag(R))
-    return s, UpdateInfo(r, S, jnp.where(skipped, jnp.nan, nis), skipped, failed)
+    P = state.P
+    x, (a, b, c), nis, skipped, failed = update_scalars(
+        (state.x[0], state.x[1]), (P[0, 0], 0.5 * (P[0, 1] + P[1, 0]), P[1, 1]), z, sensor)
+    hx = observe(sensor, state.x)
+    H = jax.jacfwd(lambda s: observe(sensor, s))(state.x)
+    dtype = P.dtype
+    R = jnp.diag(jnp.stack([jnp.asarray(sensor.range_std, dtype) ** 2, jnp.asarray(sensor.azimuth_std, dtype) ** 2]))
+    r = jnp.stack([z[0] - hx[0], wrap_angle(z[1] - hx[1])])
+    S = _symmetrise(_mm(H, _mm(P, H.T)) + R)
+    post = EKFState(jnp.stack(x), jnp.stack([jnp.stack([a, b]), jnp.stack([b, c])]))
+    return post, UpdateInfo(r, S, nis, skipped, failed)
 
 
 def nees(state: EKFState, truth):

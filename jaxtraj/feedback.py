@@ -127,32 +127,33 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
 
     def init(dtype):
         x0 = jnp.asarray(cfg.x0, dtype)
-        return E.EKFState(x0, jnp.asarray(cfg.P0, dtype)), _zeros(dtype, names)
+        P0 = jnp.asarray(cfg.P0, dtype)
+        # scalars (p, v) and (a, b, c) of [[a, b], [b, c]]: the closed-form 2x2 algebra XLA runs fast
+        return ((x0[0], x0[1]), (P0[0, 0], 0.5 * (P0[0, 1] + P0[1, 0]), P0[1, 1])), _zeros(dtype, names)
 
     def read(state, x, w):
         z = _sense(sensor, x, w)
-        post, info = E.update_range_azimuth(state, z, sensor)
-        truth = x[:2]
-        e2 = (post.x - truth) ** 2
-        ne = E.nees(post, truth)
-        terms = {"pos_sq": e2[0], "vel_sq": e2[1], "nees": ne, "nees_exc": (ne > E.CHI2_99_2DOF).astype(x.dtype),
-                 "nis": jnp.where(info.skipped, 0.0, info.nis),
-                 "nis_exc": (info.nis > E.CHI2_99_2DOF).astype(x.dtype),
-                 "skipped": info.skipped.astype(x.dtype), "failed": info.failed.astype(x.dtype),
-                 "nonfinite": (~jnp.all(jnp.isfinite(post.P))).astype(x.dtype)}
-        return post, post.x[0], terms
+        xs, Ps, nis, skipped, failed = E.update_scalars(state[0], state[1], z, sensor)
+        ep, ev = xs[0] - x[0], xs[1] - x[1]
+        ne = E.nees_scalars(xs, Ps, (x[0], x[1]))
+        one = jnp.ones((), x.dtype)
+        terms = {"pos_sq": ep * ep, "vel_sq": ev * ev, "nees": ne, "nees_exc": jnp.where(ne > E.CHI2_99_2DOF, one, 0.0),
+                 "nis": jnp.where(skipped, 0.0, nis), "nis_exc": jnp.where(nis > E.CHI2_99_2DOF, one, 0.0),
+                 "skipped": jnp.where(skipped, one, 0.0), "failed": jnp.where(failed, one, 0.0),
+                 "nonfinite": jnp.where(jnp.isfinite(Ps[0]) & jnp.isfinite(Ps[1]) & jnp.isfinite(Ps[2]), 0.0, one)}
+        return (xs, Ps), xs[0], terms
 
     def advance(state, u):
-        dtype = state.P.dtype
+        xs, Ps = state
+        dtype = xs[0].dtype
+        q = jnp.asarray(cfg.q, dtype)
         if model is None:
-            F, Q = E.cv_model(jnp.asarray(dt, dtype), cfg.q)
-            Bu = 0.0
-        else:
-            Ad, b = model
-            F = jnp.asarray(Ad, dtype)
-            _, Q = E.cv_model(jnp.asarray(dt, dtype), cfg.q)
-            Bu = jnp.asarray(b, dtype) * u
-        return E.predict(state, F, Q, Bu)
+            F = ((1.0, jnp.asarray(dt, dtype)), (0.0, 1.0))
+            return E.predict_scalars(xs, Ps, F, q)
+        Ad, b = model
+        Ad, b = jnp.asarray(Ad, dtype), jnp.asarray(b, dtype)
+        F = ((Ad[0, 0], Ad[0, 1]), (Ad[1, 0], Ad[1, 1]))
+        return E.predict_scalars(xs, Ps, F, q, (b[0] * u, b[1] * u))
 
     def finish(sums, n):
         used = jnp.maximum(n - sums["skipped"], 1.0)

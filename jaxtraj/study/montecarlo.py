@@ -225,8 +225,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             rec["seeds"], rec["diverged"] = int(ok.sum()), int((~ok).sum())
             cons.append(rec)
     out.tables["consistency"] = (pd.DataFrame(cons), [
-        f"Filter consistency over the seeds of each case whose filter path is OK ('seeds'; 'diverged' were flagged: "
-        "time-averaged NEES above the limit or a non-finite covariance, their raw values are in runs). *_mean is the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
+        "Filter consistency over the seeds of each case whose filter path is OK ('seeds'; 'diverged' were flagged: "
+        "time-averaged NEES above the limit or a non-finite covariance, their raw values are in runs). *_mean is "
+        "the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
         "consistent filter gives 2. band_lo/band_hi: the two-sided 95 % chi-square band of an N-run average at "
         "one step (chi2(2N)/N, N the seed count); averaging over time as well only narrows the spread, so a mean outside the band is "
         "inconsistent. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
@@ -286,7 +287,7 @@ def _sensitivity(cfg, kernel, paths, progress):
             base[f"{tag}_relative"] = r["relative"]
         recs.append(base)
     s = cfg["sensor"]
-    notes = [f"How the filters' advantage in RMS tracking error changes with one noise level at a time (others at "
+    notes = ["How the filters' advantage in RMS tracking error changes with one noise level at a time (others at "
              f"their defaults: range_std {s['range_std']:g} mm, azimuth_std {s['azimuth_std']:g} rad, q "
              f"{cfg['filter']['q']:g} (mm/s)^2; for q only the filters' assumed process noise changes, the truth "
              f"is the servo). First plan (w = {axis_values(cfg['move']['splits'])[0]:g}) and first gain set, "
