@@ -312,7 +312,8 @@ def test_montecarlo_quick_study(tmp_path, capsys):
     assert set(cons["path"]) == {"ekf", "ekf_model"} and (cons["band_lo"] < 2).all() and (cons["band_hi"] > 2).all()
     sens = pd.read_csv(out / "sensitivity.csv")
     assert list(sens["factor"]) == ["range_std", "range_std", "azimuth_std", "q"]
-    for fig in ("fig6_tracking.png", "error_bands.png", "rms_histogram.png"):
+    for fig in ("fig6_tracking.png", "error_bands_gains0.png", "error_bands_gains1.png", "rms_histogram_gains0.png",
+                "rms_histogram_gains1.png"):
         assert (out / fig).is_file()
     # `simulate --seed K` is row K of the study (same fold_in key)
     rc, js, _ = _main(capsys, "simulate", "--feedback", "ekf", "--seed", "5", "--settle", "0.1", "--json")

@@ -298,12 +298,11 @@ def _sensitivity(cfg, kernel, paths, progress):
 
 
 def _figures(cfg, disc, lopts, popts, df, paths):
-    """Fig. 6 for one seed, p5-p95 error bands over seeds, RMS histograms
-    (first plan and gain set)."""
+    """Fig. 6 for one seed (first gain set), and per gain set p5-p95 error
+    bands over seeds and RMS histograms (first plan)."""
     figs, notes = {}, []
     T, D = cfg["move"]["duration"], cfg["move"]["distance"]
     w0, s0 = (float(axis_values(cfg["move"][k])[0]) for k in ("splits", "shapes"))
-    g0 = [float(axis_values(cfg["gains"][k])[0]) for k in ("kp", "ki", "kd")]
     s = cfg["sensor"]
     row = {"range_std": s["range_std"], "azimuth_std": s["azimuth_std"], "q": cfg["filter"]["q"]}
     fbs = _feedbacks(cfg, disc, row)
@@ -311,42 +310,44 @@ def _figures(cfg, disc, lopts, popts, df, paths):
     seeds = _seeds(cfg, n_traj)
     keys = jax.vmap(lambda sd: MC.seed_key(cfg["seeds"]["root"], sd))(jnp.asarray(seeds, jnp.int32))
     prof = profile.three_stage_split(T, D, w0, s0)
-    gains = PID.PIDGains(*(jnp.asarray(v) for v in g0))
 
-    trajs = {}
-    for path, fb in fbs.items():
-        f = jax.jit(jax.vmap(lambda k, fb=fb: CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, lopts, k,
-                                                      record="trajectory")))
+    def traj(fb, gains):
+        f = jax.jit(jax.vmap(lambda k: CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, lopts, k,
+                                                record="trajectory")))
         m, _, tr = jax.device_get(f(keys))
-        trajs[path] = (m, tr)
-    t = np.asarray(trajs["measurement"][1].t[0])
-    plan = profile.evaluate(prof, t)
-    title_case = f"w = {w0:g}, Kp {g0[0]:g} Ki {g0[1]:g} Kd {g0[2]:g}"
+        return m, tr
 
-    panels = {"planned": (np.asarray(plan.position), np.asarray(plan.velocity), np.asarray(plan.acceleration))}
-    for path, (m, tr) in trajs.items():
-        if m.status[0] != status.OK:
-            notes.append(f"  fig6: the {path} path diverged on seed {seeds[0]}; not drawn")
-            continue
-        vel = np.asarray(tr.velocity[0])
-        panels[f"{path}-fed PID"] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
-    figs["fig6_tracking"] = plots.profile_curves(
-        t, panels, title=f"Paper Fig. 6: planned vs measurement-fed vs EKF-fed (seed {seeds[0]}, {title_case})")
-
-    series = {}
-    for path, (m, tr) in trajs.items():
-        ok = np.asarray(m.status) == status.OK
-        if not ok.any():
-            continue
-        e = np.asarray(tr.error)[ok]
-        series[f"{path} ({ok.sum()} seeds)"] = tuple(np.percentile(e, [5, 50, 95], axis=0))
-    figs["error_bands"] = plots.bands(t, series, ylabel="tracking error r - x [mm]",
-                                      title=f"Tracking error over {n_traj} seeds, p5-p95 ({title_case})")
-
-    first = df[(df["plan"] == 0) & (df["gain_set"] == 0)]
-    figs["rms_histogram"] = plots.histogram(
-        {p: first.loc[first[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in paths},
-        xlabel="RMS tracking error [mm]", title=f"RMS tracking error over {len(first)} seeds ({title_case})")
+    for gi in range(len(cfg["gains"]["kp"])):
+        g = [float(axis_values(cfg["gains"][k])[gi]) for k in ("kp", "ki", "kd")]
+        gains = PID.PIDGains(*(jnp.asarray(v) for v in g))
+        trajs = {path: traj(fb, gains) for path, fb in fbs.items()}
+        t = np.asarray(trajs["measurement"][1].t[0])
+        case = f"w = {w0:g}, Kp {g[0]:g} Ki {g[1]:g} Kd {g[2]:g}"
+        if gi == 0:
+            plan = profile.evaluate(prof, t)
+            panels = {"planned": (np.asarray(plan.position), np.asarray(plan.velocity),
+                                  np.asarray(plan.acceleration))}
+            for path, (m, tr) in trajs.items():
+                if m.status[0] != status.OK:
+                    notes.append(f"  fig6: the {path} path diverged on seed {seeds[0]}; not drawn")
+                    continue
+                vel = np.asarray(tr.velocity[0])
+                panels[f"{path}-fed PID"] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
+            figs["fig6_tracking"] = plots.profile_curves(
+                t, panels, title=f"Paper Fig. 6: planned vs measurement-fed vs EKF-fed (seed {seeds[0]}, {case})")
+        series = {}
+        for path, (m, tr) in trajs.items():
+            ok = np.asarray(m.status) == status.OK
+            if ok.any():
+                series[f"{path} ({ok.sum()} seeds)"] = tuple(np.percentile(np.asarray(tr.error)[ok], [5, 50, 95],
+                                                                           axis=0))
+        figs[f"error_bands_gains{gi}"] = plots.bands(
+            t, series, ylabel="tracking error r - x [mm]",
+            title=f"Tracking error over {n_traj} seeds, p5-p95 ({case}; flagged seeds left out)")
+        sel = df[(df["plan"] == 0) & (df["gain_set"] == gi)]
+        figs[f"rms_histogram_gains{gi}"] = plots.histogram(
+            {p: sel.loc[sel[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in paths},
+            xlabel="RMS tracking error [mm]", title=f"RMS tracking error over {len(sel)} seeds ({case})")
     return figs, notes
 
 
