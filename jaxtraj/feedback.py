@@ -5,7 +5,8 @@ A :class:`Feedback` is a set of pure functions that the closed loop calls at
 every step ``k``:
 
 * ``draw(key, n, dtype)``: the standard-normal noise of all ``n`` steps at
-  once (one key, no per-step splitting);
+  once (one key, no per-step splitting), drawn in float32 and cast, so that a
+  seed's noise is the same in a float32 and a float64 run;
 * ``init(dtype) -> (state, sums)``: the estimator state and zeroed per-run sums;
 * ``read(state, x_k, w_k) -> (state, y_k, terms)``: sense the true plant
   state ``x_k`` with noise ``w_k`` and return what the controller sees;
@@ -51,11 +52,17 @@ class Feedback(NamedTuple):
     finish: Callable
 
 
+def _normal(key, shape, dtype):
+    # drawn in float32 whatever the loop's precision, so that a float32 and a
+    # float64 run of one seed see the same noise (and float32 bits are half the cost)
+    return jax.random.normal(key, shape, jnp.float32).astype(dtype)
+
+
 def encoder(noise_std=0.0) -> Feedback:
     """An encoder reading the carriage position with Gaussian noise [mm]."""
 
     def draw(key, n, dtype):
-        return jax.random.normal(key, (n,), dtype)
+        return _normal(key, (n,), dtype)
 
     def init(dtype):
         return (), {}
@@ -67,7 +74,7 @@ def encoder(noise_std=0.0) -> Feedback:
 
 
 def _draw2(key, n, dtype):
-    return jax.random.normal(key, (n, 2), dtype)
+    return _normal(key, (n, 2), dtype)
 
 
 def _sense(sensor: E.Sensor, x, w):

@@ -180,3 +180,40 @@ def test_diverged_filter_is_flagged_not_raised():
                                           FB.ekf(SENSOR, DT, CFG, model=(DISC.Ad, DISC.Bd[:, 0])),
                                           PID.PIDOptions(), opts, k))(MC.seed_key(0, 0))
     assert int(m2.status) == status.OK and 0.5 < float(est2["nees"]) < 2.0
+
+
+def test_float32_agrees_with_float64_on_the_same_noise():
+    """A seed's noise is drawn in float32 for both precisions, so the two runs
+    are comparable seed by seed: RMS errors agree to 1e-3, NEES to 1e-2."""
+    out = {}
+    for dtype in (jnp.float64, jnp.float32):
+        d = Pl.discretize(A, B, DT)
+        Ad, Bd = d.Ad.astype(dtype), d.Bd.astype(dtype)
+        prof = P.three_stage_split(jnp.asarray(2.0, dtype), jnp.asarray(120.0, dtype), jnp.asarray(0.21, dtype))
+        g = PID.PIDGains(*(jnp.asarray(v, dtype) for v in (50.0, 200.0, 0.2)))
+        cfg = FB.EKFConfig(q=0.0736, P0=jnp.diag(jnp.array([0.0025, 1.0], dtype)))
+        res = {}
+        for name, fb in (("measurement", FB.measurement(SENSOR)), ("ekf", FB.ekf(SENSOR, DT, cfg)),
+                         ("ekf_model", FB.ekf(SENSOR, DT, cfg, model=(Ad, Bd[:, 0])))):
+            f = jax.jit(jax.vmap(lambda s, fb=fb: CL.track(prof, Ad, Bd, g, fb, PID.PIDOptions(),
+                                                           CL.LoopOptions(dt=DT, n_steps=2500), MC.seed_key(0, s))))
+            m, est = f(jnp.arange(8, dtype=jnp.int32))
+            assert m.rms_error.dtype == dtype
+            res[name] = (np.asarray(m.rms_error, float), np.asarray(est["nees"], float), np.asarray(m.status))
+        out[dtype] = res
+    for name in out[jnp.float64]:
+        r64, n64, s64 = out[jnp.float64][name]
+        r32, n32, s32 = out[jnp.float32][name]
+        np.testing.assert_array_equal(s32, s64)
+        np.testing.assert_allclose(r32, r64, rtol=1e-3)
+        if name != "measurement":
+            np.testing.assert_allclose(n32, n64, rtol=1e-2)
+
+
+def test_study_plant_runs_in_the_study_precision():
+    from jaxtraj.study import montecarlo as study_mc
+    from jaxtraj.study import pid_gains
+
+    cfg = {"loop": {"dt": 1e-3, "discretization": "zoh"}, "precision": "float32"}
+    assert study_mc._plant(cfg).Ad.dtype == jnp.float32
+    assert pid_gains._fixed_plant(cfg).Bd.dtype == jnp.float32

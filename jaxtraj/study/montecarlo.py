@@ -31,6 +31,7 @@ from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj.config import ConfigError, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.sweep import float_dtype
 
 NAME = "montecarlo"
 
@@ -90,8 +91,11 @@ def _paths(cfg) -> tuple[str, ...]:
 
 
 def _plant(cfg):
+    """The discretised servo, computed in float64 and run in the study's precision."""
     A, B = Pl.state_space(Pl.paper_servo())
-    return Pl.discretize(A, B, cfg["loop"]["dt"])
+    d = Pl.discretize(A, B, cfg["loop"]["dt"])
+    dtype = float_dtype(cfg["precision"])
+    return d._replace(Ad=d.Ad.astype(dtype), Bd=d.Bd.astype(dtype))
 
 
 def _loop_opts(cfg):

@@ -25,6 +25,7 @@ from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
 from jaxtraj.sweep import run as run_sweep
 
@@ -53,8 +54,11 @@ SCHEMA = {
 
 
 def _fixed_plant(cfg):
+    """The discretised servo, computed in float64 and run in the study's precision."""
     A, B = Pl.state_space(Pl.paper_servo())
-    return Pl.discretize(A, B, cfg["loop"]["dt"], cfg["loop"]["discretization"])
+    d = Pl.discretize(A, B, cfg["loop"]["dt"], cfg["loop"]["discretization"])
+    dtype = float_dtype(cfg["precision"])
+    return d._replace(Ad=d.Ad.astype(dtype), Bd=d.Bd.astype(dtype))
 
 
 def _make_kernel(cfg):
