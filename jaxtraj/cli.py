@@ -260,7 +260,12 @@ def _cmd_simulate(args) -> int:
     if args.noise < 0 or not math.isfinite(args.noise):
         raise ValueError(f"--noise = {args.noise:g}: must be a finite standard deviation >= 0")
     n_steps = int(math.ceil((args.duration + args.settle) / args.dt))
-    lopts = CL.LoopOptions(dt=args.dt, n_steps=n_steps, noise=args.noise, load=args.load)
+    for name, v, lo in (("--load", args.load, None), ("--load-step", args.load_step, None),
+                        ("--load-step-time", args.load_step_time, 0.0), ("--load-noise", args.load_noise, 0.0)):
+        if not math.isfinite(v) or (lo is not None and v < lo):
+            raise ValueError(f"{name} = {v:g}: must be a finite number" + (f" >= {lo:g}" if lo is not None else ""))
+    lopts = CL.LoopOptions(dt=args.dt, n_steps=n_steps, noise=args.noise, load=args.load, load_step=args.load_step,
+                           load_step_time=args.load_step_time, load_noise=args.load_noise)
     mode = None
     if args.mode_freq is not None:
         if args.inductance > 0:
@@ -445,6 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--discretization", choices=("zoh", "tustin", "euler"), default="zoh")
     si.add_argument("--inductance", type=float, default=0.0, help="rotor inductance [H] (default 0: first order)")
     si.add_argument("--load", type=float, default=0.0, help="constant load torque [N m]")
+    si.add_argument("--load-step", type=float, default=0.0, help="load torque step [N m] (at --load-step-time)")
+    si.add_argument("--load-step-time", type=float, default=0.0, help="time of the load step [s]")
+    si.add_argument("--load-noise", type=float, default=0.0, help="white random load torque std per step [N m]")
     si.add_argument("--mode-freq", type=float, default=None, help="flexible arm mode frequency [Hz] (default none)")
     si.add_argument("--mode-damping", type=float, default=0.02, help="flexible mode damping ratio (default 0.02)")
     si.add_argument("--noise", type=float, default=0.0, help="encoder noise standard deviation [mm]")

@@ -3,8 +3,8 @@ r"""Closed-loop tracking (Section 4.2, Fig. 6): one ``lax.scan`` over time.
 Loop timing (``DESIGN.md``): at step ``k`` (time ``t_k = k dt``, never
 accumulated) the sensor reads the state ``x_k``, the controller computes
 ``u_k`` from ``e_k = r_k - y_k``, and ``u_k`` is held over ``[t_k, t_{k+1})``:
-``x_{k+1} = Ad x_k + Bd [u_k, Fc]`` (zero-order hold; ``Fc`` a constant load
-torque). The reference ``r_k`` is the planned position of a
+``x_{k+1} = Ad x_k + Bd [u_k, Fc_k]`` (zero-order hold; ``Fc_k`` the load
+torque: constant, a step, and white random torque, :func:`load_torque`). The reference ``r_k`` is the planned position of a
 :class:`jaxtraj.profile.Profile`; the planned velocity and acceleration feed
 the optional feedforward. The sensor is exact, or an encoder with Gaussian
 noise of standard deviation ``noise`` [mm] drawn for all steps at once from
@@ -26,8 +26,6 @@ so a batch goes on).
 flag of each gain set without simulating, and :func:`margins` the open
 loop's gain and phase margins (both checked against python-control).
 
-Not yet here (issue 4 continues): step and random load torques, margins
-inside the gain sweep (they cost a frequency sweep per gain set).
 """
 
 from __future__ import annotations
@@ -42,7 +40,7 @@ from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "track", "Stability", "stability", "controller_state_space",
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "track", "load_torque", "LOAD_STREAM", "Stability", "stability", "controller_state_space",
            "Margins", "margins", "open_loop"]
 
 
@@ -52,6 +50,9 @@ class LoopOptions(NamedTuple):
     dt: float = 1e-3
     n_steps: int = 2500
     load: float = 0.0  # constant load torque Fc [N m]
+    load_step: float = 0.0  # a load torque step [N m] added from load_step_time on
+    load_step_time: float = 0.0  # [s]
+    load_noise: float = 0.0  # white random load torque, standard deviation per step [N m] (needs a key)
     noise: float = 0.0  # encoder noise standard deviation [mm]
     settle_band: float = 0.01  # settling band [mm]
     diverge: float = 1e3  # |position| beyond diverge * |distance| (and 1 mm): diverged
@@ -109,6 +110,23 @@ def track(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, feedback: _fb.Feedba
     return (m, est) if record == "metrics" else (m, est, tr)
 
 
+#: the random load torque's noise comes from fold_in(key, LOAD_STREAM), independent of the sensor's
+LOAD_STREAM = 0x10AD
+
+
+def load_torque(opts: LoopOptions, t, key=None):
+    """The load torque [N m] at the sample times ``t``, held over each step:
+    the constant ``load``, plus ``load_step`` from ``load_step_time`` on,
+    plus white Gaussian torque of standard deviation ``load_noise`` drawn
+    from ``fold_in(key, LOAD_STREAM)`` (zero without a key)."""
+    dtype = t.dtype
+    fc = jnp.asarray(opts.load, dtype) + jnp.where(t >= opts.load_step_time, jnp.asarray(opts.load_step, dtype), 0.0)
+    if key is None or (isinstance(opts.load_noise, (int, float)) and opts.load_noise == 0):
+        return fc  # no draw: random numbers are a large share of a loop step's cost
+    w = jax.random.normal(jax.random.fold_in(key, LOAD_STREAM), t.shape, jnp.float32).astype(dtype)
+    return fc + jnp.asarray(opts.load_noise, dtype) * w
+
+
 def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
     if record not in ("metrics", "trajectory"):
         raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
@@ -126,7 +144,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         noise = jnp.zeros(shape.shape, shape.dtype)
     else:
         noise = fb.draw(key, n, dtype)
-    load = jnp.asarray(opts.load, dtype)
+    load = load_torque(opts, t, key)
     limit = opts.diverge * jnp.maximum(jnp.abs(distance), 1.0)
     after = t > duration
     flexible = Ad.shape[0] == 4  # plant.state_space(..., mode=FlexMode): the arm tip is state 3
@@ -135,12 +153,12 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
 
     def step(carry, inp):
         x, cs, fs, sums, acc = carry
-        r, v_ref, a_ref, w, t_k, is_after = inp
+        r, v_ref, a_ref, w, fc, t_k, is_after = inp
         fs, y, terms = fb.read(fs, x, w)
         e_true = r - x[0]
         cs, u, sat = ctrl.update(cs, r, y, v_ref, a_ref)
         fs = fb.advance(fs, u)
-        x_new = Ad @ x + Bd @ jnp.stack([u, load])
+        x_new = Ad @ x + Bd @ jnp.stack([u, fc])
         a_k = (x_new[1] - x[1]) / dt
         over = jnp.where(distance >= 0, x[0] - distance, distance - x[0])
         acc = {
@@ -165,7 +183,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "last": z}
     x0 = jnp.zeros((Ad.shape[0],), dtype)
     (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
-                                              (ref.position, ref.velocity, ref.acceleration, noise, t, after))
+                                              (ref.position, ref.velocity, ref.acceleration, noise, load, t, after))
     est, est_bad = fb.finish(sums, jnp.asarray(n, dtype))
     bad = acc["bad"] | est_bad
     finite = jnp.isfinite(acc["sq"]) & ~bad

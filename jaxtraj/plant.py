@@ -35,8 +35,9 @@ differentiable with respect to the plant parameters and the sample time.
 
 A lightly damped flexible mode between the carriage and the arm tip
 (:class:`FlexMode`) adds two states, so that studies can measure the residual
-vibration that the paper's smooth profile is meant to avoid. Not yet here:
-step and random load torques (the load is a constant input).
+vibration that the paper's smooth profile is meant to avoid. The load torque
+is the second input; :func:`jaxtraj.closed_loop.load_torque` makes it
+constant, a step or random.
 """
 
 from __future__ import annotations

@@ -203,3 +203,50 @@ def test_flexible_mode_residual_vibration_smooth_profile_rings_less():
         Pl.state_space(Pl.paper_servo(), mode=Pl.FlexMode(0.0, 0.02))
     with pytest.raises(ValueError, match="first-order servo"):
         Pl.state_space(Pl.paper_servo(L=1e-3), inductance=True, mode=mode)
+
+
+def _plain_loop_with_load(gains, load, n):
+    """Incremental PID (no filter), ZOH plant, exact sensor, a given load sequence."""
+    Ad, Bd = np.asarray(DISC.Ad), np.asarray(DISC.Bd)
+    kp, ki, kd = (float(g) for g in gains)
+    r = np.asarray(P.evaluate(PROF, np.arange(n) * DT).position)
+    x, u, e1, d1 = np.zeros(2), 0.0, 0.0, 0.0
+    es = []
+    for k in range(n):
+        e = r[k] - x[0]
+        d = kd * (e - e1) / DT
+        u = u + kp * (e - e1) + ki * DT * e + (d - d1)
+        e1, d1 = e, d
+        x = Ad @ x + Bd @ np.array([u, load[k]])
+        es.append(e)
+    return np.array(es)
+
+
+def test_load_step_steady_state_error_closed_form():
+    """After a load step Fc the P-controlled servo rests where the voltage
+    cancels the torque: e = N2 Fc / (N1 Kp) (eq. 23 at rest); with integral
+    action the error goes to zero."""
+    Hm, N1, N2 = (float(v) for v in Pl.first_order(Pl.paper_servo()))
+    fc, kp = 0.05, 20.0
+    opts = CL.LoopOptions(dt=DT, n_steps=6000, load_step=fc, load_step_time=3.0)
+    m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(jnp.asarray(kp), jnp.asarray(0.0), jnp.asarray(0.05)),
+             PID.PIDOptions(), opts)
+    assert float(m.final_error) == pytest.approx(N2 * fc / (N1 * kp), rel=1e-6)
+    m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(jnp.asarray(kp), jnp.asarray(200.0), jnp.asarray(0.05)),
+             PID.PIDOptions(), opts)
+    assert abs(float(m.final_error)) < 1e-3 * N2 * fc / (N1 * kp)
+
+
+def test_random_and_step_load_equal_a_plain_loop():
+    n, key = 2500, jax.random.PRNGKey(4)
+    opts = CL.LoopOptions(dt=DT, n_steps=n, load=0.01, load_step=-0.03, load_step_time=1.0, load_noise=0.02)
+    t = jnp.arange(n) * DT
+    fc = np.asarray(CL.load_torque(opts, t, key))
+    assert fc[:1000].mean() == pytest.approx(0.01, abs=3 * 0.02 / math.sqrt(1000))
+    assert fc[1000:].mean() == pytest.approx(-0.02, abs=3 * 0.02 / math.sqrt(1500))
+    assert np.std(fc[1000:]) == pytest.approx(0.02, rel=0.1)
+    _, tr = _sim(PROF, DISC.Ad, DISC.Bd, GAINS, PID.PIDOptions(), opts, key=key, record="trajectory")
+    np.testing.assert_allclose(np.asarray(tr.error), _plain_loop_with_load(GAINS, fc, n), rtol=0, atol=1e-9)
+    # without a key only the deterministic part acts
+    np.testing.assert_allclose(CL.load_torque(opts, t), np.where(np.asarray(t) >= 1.0, -0.02, 0.01), rtol=0,
+                               atol=1e-15)
