@@ -315,11 +315,7 @@ def _cmd_simulate(args) -> int:
     n = 2 if mode is not None else disc.Ad.shape[0]
     Ad_loop, Bd_loop = disc.Ad[:n, :n], disc.Bd[:n]
     st = CL.stability(Ad_loop, Bd_loop, g64, args.dt, args.tf)
-    if n == 2:
-        mg = jax.device_get(jax.jit(CL.margins)(Ad_loop, Bd_loop, g64, args.dt, args.tf))
-    else:
-        # margins of the three-state (inductance) loop hung in a JAX 0.10.2 CPU compile here; not offered yet
-        mg = CL.Margins(float("nan"), float("nan"), float("nan"), float("nan"))
+    mg = jax.device_get(jax.jit(CL.margins)(Ad_loop, Bd_loop, g64, args.dt, args.tf))
     out = {k: float(v) for k, v in m._asdict().items() if k != "status"}
     out.update({k: float(v) for k, v in est.items()})
     out = {k: (v if math.isfinite(v) else None) for k, v in out.items()}

@@ -271,29 +271,48 @@ class Margins(NamedTuple):
     gain_crossover: jax.Array  # rad/s (nan: none)
 
 
+def _det(M):
+    """Determinant of a small square matrix by cofactor expansion (closed
+    form: no LU, which XLA compiles slowly for complex batched matrices)."""
+    n = M.shape[0]
+    if n == 1:
+        return M[0, 0]
+    if n == 2:
+        return M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    total = 0.0
+    for j in range(n):
+        minor = jnp.concatenate([M[1:, :j], M[1:, j + 1:]], axis=1)
+        total = total + (-1) ** j * M[0, j] * _det(minor)
+    return total
+
+
 def open_loop(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0):
-    """``L(w) = C(e^{jw dt}) G(e^{jw dt})``, a function of frequency ``w`` [rad/s]."""
+    """``L(w) = C(e^{jw dt}) G(e^{jw dt})``, a function of frequency ``w`` [rad/s].
+    ``G(z) = [1, 0, ..] (zI - Ad)^{-1} b`` by Cramer's rule (plants of up to a
+    few states)."""
     kp, ki, kd = (jnp.asarray(g, jnp.result_type(float)) for g in gains)
     n = Ad.shape[0]
-    b = Bd[:, 0].astype(jnp.complex128 if Ad.dtype == jnp.float64 else jnp.complex64)
-    eye = jnp.eye(n, dtype=b.dtype)
+    cdt = jnp.complex128 if Ad.dtype == jnp.float64 else jnp.complex64
+    b = Bd[:, 0].astype(cdt)
+    eye = jnp.eye(n, dtype=cdt)
 
     def L(w):
         z = jnp.exp(1j * w * dt)
-        G = jnp.linalg.solve(z * eye - Ad.astype(b.dtype), b)[0]
+        M = z * eye - Ad.astype(cdt)
+        G = _det(M.at[:, 0].set(b)) / _det(M)
         C = kp + ki * dt * z / (z - 1) + kd * (z - 1) / ((tf + dt) * z - tf)
         return C * G
 
     return L
 
 
-def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096) -> Margins:
+def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_crossings: int = 8) -> Margins:
     """Gain and phase margins: crossings found on a log grid of ``n_grid``
-    frequencies up to Nyquist, then refined by 60 bisection steps. Where
-    several crossings exist the smallest margin is reported, as
-    ``control.stability_margins`` does. Checked for the first-order servo
-    (two states); with the three-state (inductance) plant a compile of this
-    function did not finish in this JAX build (0.10.2, CPU), an open issue."""
+    frequencies up to Nyquist, the first ``max_crossings`` of each kind then
+    refined by 60 bisection steps. Where several crossings exist the smallest
+    margin is reported, as ``control.stability_margins`` does (checked
+    against it, also for the three-state plant with the inductance). Cheap
+    enough to run for every gain set of a sweep."""
     L = open_loop(Ad, Bd, gains, dt, tf)
     dtype = Ad.dtype
     nyq = jnp.pi / dt
@@ -317,10 +336,11 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096) -> Mar
 
     def crossings(vals, f, select):
         s = jnp.sign(vals)
-        idx = (s[:-1] * s[1:]) < 0
-        wc = jax.vmap(lambda lo, hi: refine(f, lo, hi))(w[:-1], w[1:])
-        ok = idx & select(wc)
-        return wc, ok
+        change = (s[:-1] * s[1:]) < 0
+        (idx,) = jnp.nonzero(change, size=max_crossings, fill_value=0)
+        found = jnp.arange(max_crossings) < jnp.sum(change)
+        wc = jax.vmap(lambda i: refine(f, w[i], w[i + 1]))(idx)
+        return wc, found & select(wc)
 
     wpc, okp = crossings(im, lambda x: jnp.imag(L(x)), lambda wc: jnp.real(jax.vmap(L)(wc)) < 0)
     gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)

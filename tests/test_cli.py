@@ -265,9 +265,28 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     # a loop stable by its poles never diverges in the simulation
     assert not ((g["stable"]) & (g["status"] != 0)).any()
     b = pd.read_csv(out / "best_gains.csv")
-    assert set(b["best_by"]) == {"rms_error", "max_error"} and (b["rms_error"] > 0).all()
+    assert {"rms_error", "max_error"} <= set(b["best_by"]) and (b["rms_error"] > 0).all()
+    robust = b[b["best_by"].str.contains("GM >= 2")]
+    assert ((robust["gain_margin"] >= 2) & (robust["phase_margin"] >= 30)).all()
+    # the margins of a row are those of the sampled open loop (checked against python-control elsewhere)
+    import jax
+    from jaxtraj import closed_loop as CL, pid as PID, plant as Pl
+    r = g[(g["status"] == 0)].iloc[5]
+    A, B = Pl.state_space(Pl.paper_servo())
+    d = Pl.discretize(A, B, 1e-3)
+    mg = jax.jit(CL.margins)(d.Ad, d.Bd, PID.PIDGains(r["kp"], r["ki"], r["kd"]), 1e-3)
+    assert r["gain_margin"] == pytest.approx(float(mg.gain_margin), rel=1e-12)
+    assert r["phase_margin"] == pytest.approx(float(mg.phase_margin), rel=1e-12)
     for fig in ("fig6_pid_tracking.png", "rms_heatmap_w0.21.png", "rms_heatmap_w0.5.png"):
         assert (out / fig).is_file()
+
+
+def test_pid_gains_voltage_limited_variant(tmp_path, capsys):
+    rc, _, _ = _main(capsys, "study", "pid_gains_limited", "--quick", "--out", str(tmp_path / "l"), "--no-progress")
+    assert rc == 0
+    g = pd.read_parquet(tmp_path / "l" / "gains.parquet")
+    ok = g[g["status"] == 0]
+    assert (ok["peak_control"] <= 48.0 + 1e-9).all() and (ok["saturated_share"] > 0).any()
 
 
 def test_bench_loop_small(tmp_path, capsys):
@@ -287,8 +306,8 @@ def test_simulate_flexible_and_inductance(extra):
     assert d["status"] == "ok" and d["stable"]
     if "--mode-freq" in extra:
         assert d["residual_vibration"] > 0 and d["gain_margin"] == pytest.approx(97.42, rel=1e-3)
-    else:
-        assert d["residual_vibration"] is None and d["gain_margin"] is None
+    else:  # the three-state loop's margins (checked against python-control in test_closed_loop)
+        assert d["residual_vibration"] is None and d["gain_margin"] == pytest.approx(45.95, rel=1e-3)
 
 
 def test_montecarlo_quick_study(tmp_path, capsys):

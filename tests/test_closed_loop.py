@@ -184,6 +184,23 @@ def test_margins_equal_python_control(kp, ki, kd, tf):
     assert float(mg.gain_crossover) == pytest.approx(wgc, rel=1e-7)
 
 
+@pytest.mark.filterwarnings("ignore:stability_margins")
+def test_margins_of_the_three_state_plant_equal_python_control():
+    """With the inductance (x = [p, w, I]); G(z) by Cramer's rule."""
+    control = pytest.importorskip("control")
+    A3, B3 = Pl.state_space(Pl.paper_servo(L=0.002), inductance=True)
+    d = Pl.discretize(A3, B3, DT)
+    kp, ki, kd = 50.0, 200.0, 0.2
+    mg = jax.jit(CL.margins)(d.Ad, d.Bd, PID.PIDGains(kp, ki, kd), DT)
+    Gp = control.ss(np.asarray(d.Ad), np.asarray(d.Bd)[:, :1], np.array([[1.0, 0.0, 0.0]]), np.zeros((1, 1)), DT)
+    Cz = control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT) + control.tf([kd, -kd], [DT, 0], DT)
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(Cz * Gp)
+    assert float(mg.gain_margin) == pytest.approx(gm, rel=1e-6)
+    assert float(mg.phase_margin) == pytest.approx(pm, rel=1e-6)
+    assert float(mg.phase_crossover) == pytest.approx(wpc, rel=1e-6)
+    assert float(mg.gain_crossover) == pytest.approx(wgc, rel=1e-6)
+
+
 def test_flexible_mode_residual_vibration_smooth_profile_rings_less():
     mode = Pl.FlexMode(8.0, 0.02)
     A4, B4 = Pl.state_space(Pl.paper_servo(), mode=mode)

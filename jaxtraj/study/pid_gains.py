@@ -43,6 +43,8 @@ SCHEMA = {
         "settle": Field("float", 0.5, lo=0.0, doc="time simulated after the move [s]"),
         "form": Field("str", "incremental", choices=PID.FORMS),
         "discretization": Field("str", "zoh", choices=Pl.METHODS),
+        "u_limit": Field("float", 0.0, lo=0.0, doc="voltage limit |u| <= u_limit [V]; 0: none (the paper)"),
+        "antiwindup": Field("str", "none", choices=PID.ANTIWINDUP, doc="with a voltage limit"),
     },
     "gains": {
         "kp": Field("axis", lo=0.0),
@@ -61,11 +63,18 @@ def _fixed_plant(cfg):
     return d._replace(Ad=d.Ad.astype(dtype), Bd=d.Bd.astype(dtype))
 
 
+def _pid_options(cfg):
+    lim = cfg["loop"]["u_limit"]
+    if lim > 0:
+        return PID.PIDOptions(form=cfg["loop"]["form"], u_min=-lim, u_max=lim, antiwindup=cfg["loop"]["antiwindup"])
+    return PID.PIDOptions(form=cfg["loop"]["form"])
+
+
 def _make_kernel(cfg):
     disc = _fixed_plant(cfg)
     n_steps = int(math.ceil((cfg["move"]["duration"] + cfg["loop"]["settle"]) / cfg["loop"]["dt"]))
     lopts = CL.LoopOptions(dt=cfg["loop"]["dt"], n_steps=n_steps)
-    popts = PID.PIDOptions(form=cfg["loop"]["form"])
+    popts = _pid_options(cfg)
     T, D = cfg["move"]["duration"], cfg["move"]["distance"]
 
     def kernel(row, fixed):
@@ -73,7 +82,9 @@ def _make_kernel(cfg):
         g = PID.PIDGains(row["kp"], row["ki"], row["kd"])
         m = CL.simulate(prof, disc.Ad, disc.Bd, g, popts, lopts)
         st = CL.stability(disc.Ad, disc.Bd, g, cfg["loop"]["dt"])
-        return {**m._asdict(), "spectral_radius": st.spectral_radius, "stable": st.stable}
+        mg = CL.margins(disc.Ad, disc.Bd, g, cfg["loop"]["dt"])
+        return {**m._asdict(), "spectral_radius": st.spectral_radius, "stable": st.stable,
+                "gain_margin": mg.gain_margin, "phase_margin": mg.phase_margin}
 
     return kernel, disc, lopts, popts
 
@@ -100,32 +111,54 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     df = res.table
     n_gain_sets = len(df) // len(splits)
     steps = len(df) * lopts.n_steps
+    lim = cfg["loop"]["u_limit"]
+    limit_text = (f"voltage limit +-{lim:g} V (anti-windup {cfg['loop']['antiwindup']})" if lim > 0
+                  else "no voltage limit")
     out.tables["gains"] = (df, [
         f"{n_gain_sets} gain sets x {len(splits)} plans, {lopts.n_steps} steps of {cfg['loop']['dt']:g} s each, "
-        f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant. status: 0 ok, 3 diverged (metrics NaN). "
-        "spectral_radius < 1 (stable): the sampled closed loop is stable by its poles. A loop unstable by its "
-        "poles that has not yet grown past 1000 x the distance by the end of the run keeps status 0 but "
-        "stable = false; the share on which the two agree is in manifest.json (counts).",
+        f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant, {limit_text}. status: 0 ok, 3 diverged "
+        "(metrics NaN). spectral_radius < 1 (stable): the sampled closed loop is stable by its poles. A loop "
+        "unstable by its poles that has not yet grown past 1000 x the distance by the end of the run keeps status 0 "
+        "but stable = false; the share on which the two agree is in manifest.json (counts). gain_margin (1/|L| at "
+        "the phase crossover, inf: none) and phase_margin [deg] of the sampled open loop L = C G; poles and margins "
+        "are those of the linear loop (no saturation).",
         f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
-        f"compile {res.compile_s:.2f} s.",
+        f"compile {res.compile_s:.2f} s (with the poles and margins of every gain set).",
     ])
     best_rows = []
+    robust = "rms_error, GM >= 2 and PM >= 30 deg"
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
         ok = grp[grp["status"] == status.OK]
-        for by in ("rms_error", "max_error"):
-            b = ok.loc[ok[by].idxmin()]
+        margin_ok = ok[(ok["gain_margin"] >= 2.0) & (ok["phase_margin"] >= 30.0)]
+        for by, pool, col in (("rms_error", ok, "rms_error"), ("max_error", ok, "max_error"),
+                              (robust, margin_ok, "rms_error")):
+            if pool.empty:
+                continue
+            b = pool.loc[pool[col].idxmin()]
             best_rows.append({"split": w, "shape": s, "best_by": by, "kp": b["kp"], "ki": b["ki"], "kd": b["kd"],
                               "rms_error": b["rms_error"], "max_error": b["max_error"],
                               "final_error": b["final_error"], "peak_control": b["peak_control"],
-                              "spectral_radius": b["spectral_radius"], "stable_share": float((grp["status"] == 0).mean()),
+                              "saturated_share": b["saturated_share"], "spectral_radius": b["spectral_radius"],
+                              "gain_margin": b["gain_margin"], "phase_margin": b["phase_margin"],
+                              "stable_share": float((grp["status"] == 0).mean()),
                               "diverged": int((grp["status"] == status.DIVERGED).sum())})
     best = pd.DataFrame(best_rows)
-    out.tables["best_gains"] = (best, [
-        "Best gains of the grid per plan, by RMS and by maximum tracking error over the move and the settling "
-        "time after it. In this ideal loop (exact sensor, no computation delay, no voltage limit) tracking "
-        "improves with the gains until the loop turns unstable, so the best gains sit at the grid's high-gain "
-        "edge: the grid bounds this optimum, it does not locate an interior one. Sensor noise (the EKF issue) or "
-        "a voltage limit changes that; the peak control stays near the plan's own need (about 39 V)."])
+    if lim > 0:
+        best_note = (f"Best gains of the grid per plan with the voltage limited to +-{lim:g} V (anti-windup "
+                     f"{cfg['loop']['antiwindup']}), by RMS and by maximum tracking error over the move and the "
+                     "settling time after it, and by RMS among gain sets with a gain margin of at least 2 (6 dB) "
+                     "and a phase margin of at least 30 deg. Compare with results/pid_gains/ (no limit): the "
+                     "limit caps what high gains can do once the demand exceeds the supply.")
+    else:
+        best_note = ("Best gains of the grid per plan, by RMS and by maximum tracking error over the move and the "
+                     "settling time after it, and by RMS among gain sets with a gain margin of at least 2 (6 dB) "
+                     "and a phase margin of at least 30 deg (a control engineer's minimum). In this ideal loop "
+                     "(exact sensor, no computation delay, no voltage limit) tracking improves with the gains "
+                     "until the loop turns unstable, so the best gains by error alone sit at the grid's high-gain "
+                     "edge with thin margins: the grid bounds this optimum, it does not locate an interior one. "
+                     "Sensor noise (results/montecarlo/) or a voltage limit (results/pid_gains_limited/) changes "
+                     "that; the peak control stays near the plan's own need (about 39 V).")
+    out.tables["best_gains"] = (best, [best_note])
     # the stability flag must agree with the simulation's divergence status
     agree = float(((df["spectral_radius"] < 1) == (df["status"] == status.OK)).mean())
 
