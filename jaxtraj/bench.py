@@ -100,6 +100,14 @@ def _write_report(out_dir, stem: str, report: dict, lines: list) -> int:
     return 0
 
 
+def _rate_table(rows, base_rate, base_name) -> list[str]:
+    """Markdown rows ``(what, seconds, steps/s)`` with the ratio to a baseline."""
+    lines = [f"| what | time [s] | steps/s | vs {base_name} |", "|---|---|---|---|"]
+    for name, t_, rate in rows:
+        lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / base_rate:.3g}x |")
+    return lines
+
+
 def _median_time(fn, repeats):
     times = []
     for _ in range(repeats):
@@ -243,10 +251,7 @@ def main_loop(args) -> int:
     lines = ["# Benchmark: closed-loop PID steps per second (paper's servo, ZOH 1 ms, 2,500 steps, float64)", "",
              f"Positional PID tracking the w = 0.21 move, metrics only (no per-step output kept); median of "
              f"{args.repeats} runs, compile apart. Backend {report['environment']['backend']}.", "",
-             "| what | time [s] | steps/s | vs python-control |", "|---|---|---|---|"]
-    for name, t_, rate in rows:
-        lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / pc_rate:.3g}x |")
-    lines += ["", "Command: `jaxtraj bench loop`"]
+             *_rate_table(rows, pc_rate, "python-control"), "", "Command: `jaxtraj bench loop`"]
     return _write_report(args.out, "loop", report, lines)
 
 
@@ -314,10 +319,7 @@ def main_montecarlo(args) -> int:
              "Profile + ZOH plant + incremental PID + range/azimuth EKF (constant-velocity model) per step, the PID "
              f"fed the EKF estimate, metrics only; median of {args.repeats} runs, compile apart. Backend "
              f"{report['environment']['backend']}.", "",
-             "| what | time [s] | steps/s | vs filterpy loop |", "|---|---|---|---|"]
-    for name, t_, rate in rows:
-        lines.append(f"| {name} | {t_:.4g} | {rate:.3g} | {rate / fp_rate:.3g}x |")
-    lines += ["", "Command: `jaxtraj bench montecarlo`"]
+             *_rate_table(rows, fp_rate, "filterpy loop"), "", "Command: `jaxtraj bench montecarlo`"]
     return _write_report(args.out, "montecarlo", report, lines)
 
 

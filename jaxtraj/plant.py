@@ -52,7 +52,7 @@ import jax.scipy.linalg as jsl
 
 from jaxtraj._checks import check_real, is_traced
 
-__all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "state_space", "Discrete", "discretize",
+__all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "transfer_functions", "state_space", "Discrete", "discretize",
            "METHODS"]
 
 METHODS = ("zoh", "tustin", "euler")
@@ -116,6 +116,17 @@ def first_order(p: ServoParams):
     """``(Hm, N1, N2)`` of eq. (24)."""
     den = p.R * p.fm + p.Am * p.Ae
     return p.R * p.Bm / den, p.Am / den, p.R / den
+
+
+def transfer_functions(p: ServoParams):
+    """Eqs. (26)-(27) as ``(num, den)`` coefficient arrays (highest power
+    first, as ``scipy.signal``): the velocity ``Omega(s)/E(s) = N1 / (Hm s +
+    1)`` [rad/s per V] and the angle ``P(s)/E(s) = N1 / (s (Hm s + 1))``
+    [rad per V]. Multiply by ``pitch / (2 pi)`` for millimetres."""
+    Hm, N1, _ = first_order(ServoParams(*(jnp.asarray(v, jnp.result_type(float)) for v in p)))
+    one, zero = jnp.ones_like(Hm), jnp.zeros_like(Hm)
+    return {"velocity": (jnp.stack([N1]), jnp.stack([Hm, one])),
+            "position": (jnp.stack([N1]), jnp.stack([Hm, one, zero]))}
 
 
 def state_space(p: ServoParams, inductance: bool = False, mode: FlexMode | None = None):

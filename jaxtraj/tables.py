@@ -4,7 +4,8 @@ Every file is written to a temporary name in the same folder and renamed into
 place, so that a crash never leaves a truncated Parquet file ("magic bytes not
 found") or half a CSV behind. Markdown is for reading in a report: long tables
 are shown as evenly spaced rows with a note saying so; the CSV and Parquet
-files always hold every row.
+files always hold every row. Tables above :data:`CSV_MAX_CELLS` cells (the
+raw run tables of the big studies) get no CSV, which says so in its Markdown.
 """
 
 from __future__ import annotations
@@ -83,13 +84,26 @@ def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: li
     return "\n".join(lines) + "\n"
 
 
+#: tables with more cells than this are written as Parquet and Markdown only: as
+#: CSV the raw run tables of the Monte Carlo study would be ~30 MB of text
+CSV_MAX_CELLS = 1_000_000
+
+
 def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | None = None,
                 max_rows: int = 40) -> list[str]:
-    """Write ``df`` as ``name.csv``, ``name.parquet`` and ``name.md`` in
-    ``folder``; return the file names written."""
+    """Write ``df`` as ``name.csv`` (up to :data:`CSV_MAX_CELLS` cells),
+    ``name.parquet`` and ``name.md`` in ``folder``; return the file names
+    written."""
     folder = Path(folder)
-    atomic_write_text(folder / f"{name}.csv", df.to_csv(index=False))
+    files = []
+    notes = list(notes or [])
+    if df.size <= CSV_MAX_CELLS:
+        atomic_write_text(folder / f"{name}.csv", df.to_csv(index=False))
+        files.append(f"{name}.csv")
+    else:
+        notes.append(f"No CSV: {df.size:,} cells (more than {CSV_MAX_CELLS:,}); read {name}.parquet "
+                     f"(pandas.read_parquet).")
     atomic_write_bytes(folder / f"{name}.parquet", df.to_parquet(index=False))
     atomic_write_text(folder / f"{name}.md", to_markdown(df, max_rows=max_rows, notes=notes))
-    return [f"{name}.csv", f"{name}.parquet", f"{name}.md"]
+    return files + [f"{name}.parquet", f"{name}.md"]
 

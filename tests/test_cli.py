@@ -261,7 +261,14 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     assert rc == 0
     out = tmp_path / "p"
     g = pd.read_parquet(out / "gains.parquet")
-    assert len(g) == 2 * 4 * 3 * 3 and set(g["status"]) <= {0, 3}
+    assert len(g) == 2 * 2 * 4 * 3 * 3 and set(g["status"]) <= {0, 3}  # plans x inertia sets x gains
+    assert set(g["inertia_scale"]) == {0.7, 1.0}
+    rob = pd.read_csv(out / "robust_gains.csv")
+    assert len(rob) == 2 and (rob["diverged"] == 0).all() and (rob["plant_sets"] == 2).all()
+    assert (rob["worst_rms_error"] >= rob["nominal_rms_error"]).all()
+    for _, r in rob.iterrows():  # the worst case is the max over the plant sets of that gain set
+        sel = g[(g["split"] == r["split"]) & (g["kp"] == r["kp"]) & (g["ki"] == r["ki"]) & (g["kd"] == r["kd"])]
+        assert r["worst_rms_error"] == pytest.approx(sel["rms_error"].max(), rel=1e-12)
     # a loop stable by its poles never diverges in the simulation
     assert not ((g["stable"]) & (g["status"] != 0)).any()
     b = pd.read_csv(out / "best_gains.csv")
@@ -271,7 +278,7 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     # the margins of a row are those of the sampled open loop (checked against python-control elsewhere)
     import jax
     from jaxtraj import closed_loop as CL, pid as PID, plant as Pl
-    r = g[(g["status"] == 0)].iloc[5]
+    r = g[(g["status"] == 0) & (g["inertia_scale"] == 1.0)].iloc[5]
     A, B = Pl.state_space(Pl.paper_servo())
     d = Pl.discretize(A, B, 1e-3)
     mg = jax.jit(CL.margins)(d.Ad, d.Bd, PID.PIDGains(r["kp"], r["ki"], r["kd"]), 1e-3)
@@ -295,6 +302,14 @@ def test_bench_loop_small(tmp_path, capsys):
     assert rc == 0 and "steps/s" in text
     r = json.loads((tmp_path / "loop.json").read_text())
     assert set(r["batches"]) == {"1", "8"} and r["python_control"]["steps_per_s"] > 0
+
+
+def test_bench_montecarlo_small(tmp_path, capsys):
+    rc, text, _ = _main(capsys, "bench", "montecarlo", "--batches", "4", "--repeats", "1", "--loop-n", "1",
+                        "--out", str(tmp_path))
+    assert rc == 0 and "filterpy" in text
+    r = json.loads((tmp_path / "montecarlo.json").read_text())
+    assert set(r["runs"]) == {"float64/4", "float32/4"} and r["filterpy"]["steps_per_s"] > 0
 
 
 @pytest.mark.parametrize("extra", [["--mode-freq", "8"], ["--inductance", "0.002"]])

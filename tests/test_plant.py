@@ -132,3 +132,49 @@ def test_coarse_sample_time_warns():
         warnings.simplefilter("error")
         Pl.discretize(*Pl.state_space(Pl.paper_servo()), 1e-3, "euler")  # first order: fine
         Pl.discretize(A, B, 1e-3, "zoh")  # the hold is exact at any dt
+
+
+def test_transfer_functions_eq_26_27_equal_the_state_space():
+    """scipy's ss2tf of the first-order state space (angle, with pitch 2 pi mm:
+    1 mm per rad) equals eq. (27); eq. (26) is its velocity part. Paper's
+    numbers: 82.63 / (s + 42.37) (eq. 37)."""
+    from scipy.signal import ss2tf
+
+    p = Pl.paper_servo()
+    tfs = Pl.transfer_functions(p)
+    A, B = Pl.state_space(p)
+    num, den = ss2tf(np.asarray(A), np.asarray(B)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)))
+    n27, d27 = (np.asarray(v) for v in tfs["position"])
+    np.testing.assert_allclose(num[0][-1] / den[-2], n27[0] / d27[1], rtol=1e-12)  # static gain of s P(s)
+    np.testing.assert_allclose(den / den[0], d27 / d27[0], rtol=1e-12, atol=1e-12)
+    n26, d26 = (np.asarray(v) for v in tfs["velocity"])
+    assert n26[0] / d26[0] == pytest.approx(82.63, abs=0.01) and d26[1] / d26[0] == pytest.approx(42.37, abs=0.01)
+
+
+def test_closed_loop_vmapped_over_plant_parameter_sets():
+    """10,000 (inertia, torque constant, gain) rows in one compiled call: the
+    plant is built and discretised inside the kernel; rows equal a loop."""
+    from jaxtraj import closed_loop as CL, pid as PID, profile as P
+
+    prof = P.three_stage_split(2.0, 120.0, 0.21)
+    base = Pl.paper_servo()
+    opts = CL.LoopOptions(dt=1e-3, n_steps=300)
+
+    def one(bm_scale, am_scale, kp):
+        p = base._replace(Bm=base.Bm * bm_scale, Am=base.Am * am_scale)
+        d = Pl.discretize(*Pl.state_space(p), 1e-3)
+        return CL.simulate(prof, d.Ad, d.Bd, PID.PIDGains(kp, 200.0, 0.2), PID.PIDOptions(), opts).rms_error
+
+    rng = np.random.default_rng(1)
+    n = 10_000
+    rows = [jnp.asarray(rng.uniform(0.7, 1.3, n)), jnp.asarray(rng.uniform(0.8, 1.2, n)),
+            jnp.asarray(10 ** rng.uniform(1, 2, n))]
+    batched = np.asarray(jax.jit(jax.vmap(one))(*rows))
+    assert np.isfinite(batched).all()
+    single = jax.jit(one)
+    for i in (0, 17, 4242, 9999):
+        assert batched[i] == pytest.approx(float(single(*(r[i] for r in rows))), rel=1e-12)
+    # heavier inertia, same gains: slower servo, larger lag error
+    a = float(single(0.7, 1.0, 50.0))
+    b = float(single(1.3, 1.0, 50.0))
+    assert b > a

@@ -92,3 +92,19 @@ def test_float64_without_x64_is_an_error_not_a_downgrade():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert "ERR precision = 'float64' needs jax_enable_x64" in out.stdout, out.stderr
     assert jnp.zeros(1).dtype == jnp.float64  # in this process x64 is on (conftest)
+
+
+def test_big_tables_get_parquet_and_markdown_but_no_csv(tmp_path, monkeypatch):
+    import pandas as pd
+
+    from jaxtraj import tables
+
+    monkeypatch.setattr(tables, "CSV_MAX_CELLS", 100)
+    small = pd.DataFrame({"a": np.arange(10), "b": np.arange(10.0)})
+    big = pd.DataFrame({"a": np.arange(60), "b": np.arange(60.0)})
+    assert tables.write_table(tmp_path, "small", small) == ["small.csv", "small.parquet", "small.md"]
+    assert tables.write_table(tmp_path, "big", big) == ["big.parquet", "big.md"]
+    assert not (tmp_path / "big.csv").exists()
+    assert "No CSV: 120 cells" in (tmp_path / "big.md").read_text()
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "big.parquet"), big)
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "small.csv"), small)

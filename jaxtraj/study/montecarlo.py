@@ -30,23 +30,14 @@ from jaxtraj import pid as PID
 from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj.config import ConfigError, Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.study.base import Study, StudyOutput, check_plans, common_schema, plans_schema
 from jaxtraj.sweep import float_dtype
 
 NAME = "montecarlo"
 
+_PLANS = plans_schema(PID.FORMS)
 SCHEMA = {
-    "move": {
-        "duration": Field("float", 2.0, lo=0.0, lo_open=True),
-        "distance": Field("float", 120.0),
-        "splits": Field("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
-        "shapes": Field("axis", lo=0.0, hi=1.0, lo_open=True, doc="ramp shape of each plan (same length)"),
-    },
-    "loop": {
-        "dt": Field("float", 1e-3, lo=0.0, lo_open=True),
-        "settle": Field("float", 0.5, lo=0.0, doc="time simulated after the move [s]"),
-        "form": Field("str", "incremental", choices=PID.FORMS),
-    },
+    **_PLANS,
     "gains": {  # gain sets, element by element; the first is the main one
         "kp": Field("axis", lo=0.0),
         "ki": Field("axis", lo=0.0),
@@ -133,15 +124,11 @@ def _make_kernel(cfg):
 
 
 def check(cfg: dict, source: str) -> None:
-    mv, g = cfg["move"], cfg["gains"]
-    if len(mv["splits"]) != len(mv["shapes"]):
-        raise ConfigError(f"{source}: move.shapes: must have as many values as move.splits "
-                          f"({len(mv['shapes'])} vs {len(mv['splits'])})")
+    check_plans(cfg, source)
+    g = cfg["gains"]
     if not len(g["kp"]) == len(g["ki"]) == len(g["kd"]):
         raise ConfigError(f"{source}: gains.kp, gains.ki, gains.kd: must have equal lengths (one gain set per "
                           f"element), got {len(g['kp'])}, {len(g['ki'])}, {len(g['kd'])}")
-    if not cfg["loop"]["dt"] < mv["duration"]:
-        raise ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
     s = cfg["sensor"]
     try:
         E.check_sensor(E.Sensor(s["x"], s["y"], s["heading"], s["range_std"], s["azimuth_std"]))

@@ -23,28 +23,27 @@ from jaxtraj import closed_loop as CL
 from jaxtraj import pid as PID
 from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
-from jaxtraj.config import Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.config import Axis, Field, axis_values
+from jaxtraj.study.base import Study, StudyOutput, check_plans, common_schema, plans_schema
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
 from jaxtraj.sweep import run as run_sweep
 
 NAME = "pid_gains"
 
+_PLANS = plans_schema(PID.FORMS)
 SCHEMA = {
-    "move": {
-        "duration": Field("float", 2.0, lo=0.0, lo_open=True),
-        "distance": Field("float", 120.0),
-        "splits": Field("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
-        "shapes": Field("axis", lo=0.0, hi=1.0, lo_open=True, doc="ramp shape of each plan (same length)"),
-    },
+    "move": _PLANS["move"],
     "loop": {
-        "dt": Field("float", 1e-3, lo=0.0, lo_open=True),
-        "settle": Field("float", 0.5, lo=0.0, doc="time simulated after the move [s]"),
-        "form": Field("str", "incremental", choices=PID.FORMS),
+        **_PLANS["loop"],
         "discretization": Field("str", "zoh", choices=Pl.METHODS),
         "u_limit": Field("float", 0.0, lo=0.0, doc="voltage limit |u| <= u_limit [V]; 0: none (the paper)"),
         "antiwindup": Field("str", "none", choices=PID.ANTIWINDUP, doc="with a voltage limit"),
+    },
+    "plant": {  # plant-parameter sets, multipliers of the paper's values (swept with the gains); include 1.0,
+        # the nominal plant of the best-gain tables and the figures
+        "inertia_scale": Field("axis", Axis(values=(1.0,)), lo=0.0, lo_open=True, doc="rotor inertia Bm"),
+        "torque_scale": Field("axis", Axis(values=(1.0,)), lo=0.0, lo_open=True, doc="torque constant Am"),
     },
     "gains": {
         "kp": Field("axis", lo=0.0),
@@ -76,46 +75,68 @@ def _make_kernel(cfg):
     lopts = CL.LoopOptions(dt=cfg["loop"]["dt"], n_steps=n_steps)
     popts = _pid_options(cfg)
     T, D = cfg["move"]["duration"], cfg["move"]["distance"]
+    base = Pl.paper_servo()
+    dt, method = cfg["loop"]["dt"], cfg["loop"]["discretization"]
 
     def kernel(row, fixed):
         prof = profile.three_stage_split(T, D, row["split"], row["shape"], check=False)
         g = PID.PIDGains(row["kp"], row["ki"], row["kd"])
-        m = CL.simulate(prof, disc.Ad, disc.Bd, g, popts, lopts)
-        st = CL.stability(disc.Ad, disc.Bd, g, cfg["loop"]["dt"])
-        mg = CL.margins(disc.Ad, disc.Bd, g, cfg["loop"]["dt"])
+        # the plant of this row, built and discretised inside the vmapped kernel
+        p = base._replace(Bm=base.Bm * row["inertia_scale"], Am=base.Am * row["torque_scale"])
+        d = Pl.discretize(*Pl.state_space(p), dt, method)
+        Ad, Bd = d.Ad.astype(row["kp"].dtype), d.Bd.astype(row["kp"].dtype)
+        m = CL.simulate(prof, Ad, Bd, g, popts, lopts)
+        st = CL.stability(Ad, Bd, g, dt)
+        mg = CL.margins(Ad, Bd, g, dt)
         return {**m._asdict(), "spectral_radius": st.spectral_radius, "stable": st.stable,
                 "gain_margin": mg.gain_margin, "phase_margin": mg.phase_margin}
 
     return kernel, disc, lopts, popts
 
 
-def check(cfg: dict, source: str) -> None:
-    from jaxtraj.config import ConfigError
+def _robust(full: pd.DataFrame) -> pd.DataFrame:
+    keys = ["split", "shape", "kp", "ki", "kd"]
+    nominal = full.assign(_d=(full["inertia_scale"] - 1).abs() + (full["torque_scale"] - 1).abs())
+    agg = full.groupby(keys, sort=False).agg(worst_rms_error=("rms_error", "max"), worst_max_error=("max_error", "max"),
+                                            diverged=("status", lambda s: int((s != status.OK).sum())),
+                                            plant_sets=("status", "size")).reset_index()
+    nom = nominal.loc[nominal.groupby(keys, sort=False)["_d"].idxmin(), keys + ["rms_error"]]
+    agg = agg.merge(nom.rename(columns={"rms_error": "nominal_rms_error"}), on=keys)
+    eligible = agg[agg["diverged"] == 0]
+    rows = [grp.loc[grp["worst_rms_error"].idxmin()] for _, grp in eligible.groupby(["split", "shape"], sort=False)]
+    return pd.DataFrame(rows).reset_index(drop=True)
 
-    if len(cfg["move"]["splits"]) != len(cfg["move"]["shapes"]):
-        raise ConfigError(f"{source}: move.shapes: must have as many values as move.splits "
-                          f"({len(cfg['move']['shapes'])} vs {len(cfg['move']['splits'])})")
-    if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
-        raise ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+
+def check(cfg: dict, source: str) -> None:
+    check_plans(cfg, source)
 
 
 def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out = StudyOutput()
     kernel, disc, lopts, popts = _make_kernel(cfg)
     splits, shapes = axis_values(cfg["move"]["splits"]), axis_values(cfg["move"]["shapes"])
-    g = make_grid({"plan": np.arange(len(splits), dtype=np.int32), "kp": axis_values(cfg["gains"]["kp"]),
+    g = make_grid({"plan": np.arange(len(splits), dtype=np.int32),
+                   "inertia_scale": axis_values(cfg["plant"]["inertia_scale"]),
+                   "torque_scale": axis_values(cfg["plant"]["torque_scale"]), "kp": axis_values(cfg["gains"]["kp"]),
                    "ki": axis_values(cfg["gains"]["ki"]), "kd": axis_values(cfg["gains"]["kd"])})
-    rows = {"split": splits[g["plan"]], "shape": shapes[g["plan"]], "kp": g["kp"], "ki": g["ki"], "kd": g["kd"]}
+    rows = {"split": splits[g["plan"]], "shape": shapes[g["plan"]], "inertia_scale": g["inertia_scale"],
+            "torque_scale": g["torque_scale"], "kp": g["kp"], "ki": g["ki"], "kd": g["kd"]}
     res = run_sweep(kernel, rows, chunk=cfg["gains"]["chunk"], precision=cfg["precision"], progress=progress,
                     desc=NAME)
     df = res.table
-    n_gain_sets = len(df) // len(splits)
+    inertia, torque = (axis_values(cfg["plant"][k]) for k in ("inertia_scale", "torque_scale"))
+    n_plants = len(inertia) * len(torque)
+    n_gain_sets = len(df) // (len(splits) * n_plants)
     steps = len(df) * lopts.n_steps
+    # the nominal plant (scales nearest 1) for the best-gain tables and the figures
+    nom_i, nom_t = inertia[np.argmin(np.abs(inertia - 1))], torque[np.argmin(np.abs(torque - 1))]
+    full, df = df, df[(df["inertia_scale"] == nom_i) & (df["torque_scale"] == nom_t)]
     lim = cfg["loop"]["u_limit"]
     limit_text = (f"voltage limit +-{lim:g} V (anti-windup {cfg['loop']['antiwindup']})" if lim > 0
                   else "no voltage limit")
-    out.tables["gains"] = (df, [
-        f"{n_gain_sets} gain sets x {len(splits)} plans, {lopts.n_steps} steps of {cfg['loop']['dt']:g} s each, "
+    out.tables["gains"] = (full, [
+        f"{n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets (inertia_scale, torque_scale: "
+        f"multipliers of the paper's Bm and Am), {lopts.n_steps} steps of {cfg['loop']['dt']:g} s each, "
         f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant, {limit_text}. status: 0 ok, 3 diverged "
         "(metrics NaN). spectral_radius < 1 (stable): the sampled closed loop is stable by its poles. A loop "
         "unstable by its poles that has not yet grown past 1000 x the distance by the end of the run keeps status 0 "
@@ -158,9 +179,17 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                      "edge with thin margins: the grid bounds this optimum, it does not locate an interior one. "
                      "Sensor noise (results/montecarlo/) or a voltage limit (results/pid_gains_limited/) changes "
                      "that; the peak control stays near the plan's own need (about 39 V).")
+    if n_plants > 1:
+        best_note += (f" Rows of the nominal plant (inertia_scale {nom_i:g}, torque_scale {nom_t:g}); "
+                      "robust_gains takes every plant set into account.")
     out.tables["best_gains"] = (best, [best_note])
+    if n_plants > 1:
+        out.tables["robust_gains"] = (_robust(full), [
+            f"Per plan, the gain set whose worst RMS error over all {n_plants} plant sets (inertia_scale x "
+            "torque_scale) is smallest; a gain set that diverges on any plant set is not eligible. worst_rms_error "
+            "and worst_max_error over the plant sets, nominal_rms_error on the nominal plant."])
     # the stability flag must agree with the simulation's divergence status
-    agree = float(((df["spectral_radius"] < 1) == (df["status"] == status.OK)).mean())
+    agree = float(((full["spectral_radius"] < 1) == (full["status"] == status.OK)).mean())
 
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
         b = best[(best["split"] == w) & (best["best_by"] == "rms_error")].iloc[0]
@@ -192,9 +221,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         t, panels, title="Paper Fig. 6 (PID part): planned vs tracked, best gains by RMS error")
 
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
-    out.counts = {"rows": int(len(df)), "diverged": int((df["status"] == status.DIVERGED).sum()),
+    out.counts = {"rows": int(len(full)), "diverged": int((full["status"] == status.DIVERGED).sum()),
                   "stability_agrees_with_simulation": agree}
-    out.summary = [f"{len(df)} closed loops ({n_gain_sets} gain sets x {len(splits)} plans): compile "
+    out.summary = [f"{len(full)} closed loops ({n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets): compile "
                    f"{res.compile_s:.2f} s, run {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); "
                    f"{out.counts['diverged']} diverged; poles agree with the simulation on {100 * agree:.2f} %"]
     for _, b in best.iterrows():
