@@ -13,9 +13,14 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 from jaxtraj import bounds as bounds
+from jaxtraj import closed_loop as closed_loop
+from jaxtraj import ekf as ekf
+from jaxtraj import feedback as feedback
 from jaxtraj import gradient as gradient
 from jaxtraj import grid as grid
 from jaxtraj import objective as objective
+from jaxtraj import pid as pid
+from jaxtraj import plant as plant
 from jaxtraj import search as search
 from jaxtraj import status as status
 from jaxtraj.objective import (

@@ -485,7 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
     be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     be.add_argument("--loop-n", type=int, default=None,
-                    help="parameter sets (montecarlo: seeds) for the plain-Python baseline (default 2000; montecarlo 20)")
+                    help="parameter sets (montecarlo: seeds) for the plain-Python baseline "
+                         "(default 2000; montecarlo 20)")
     be.add_argument("--starts", type=int, default=10_000, help="optimize: random starts per method (default 10^4)")
     be.add_argument("--scipy-starts", type=int, default=1000, help="optimize: starts for the SciPy baseline")
     be.add_argument("--batches", type=int, nargs="+", default=None,

@@ -4,7 +4,8 @@ Loop timing (``DESIGN.md``): at step ``k`` (time ``t_k = k dt``, never
 accumulated) the sensor reads the state ``x_k``, the controller computes
 ``u_k`` from ``e_k = r_k - y_k``, and ``u_k`` is held over ``[t_k, t_{k+1})``:
 ``x_{k+1} = Ad x_k + Bd [u_k, Fc_k]`` (zero-order hold; ``Fc_k`` the load
-torque: constant, a step, and white random torque, :func:`load_torque`). The reference ``r_k`` is the planned position of a
+torque: constant, a step, and white random torque, :func:`load_torque`).
+The reference ``r_k`` is the planned position of a
 :class:`jaxtraj.profile.Profile`; the planned velocity and acceleration feed
 the optional feedforward. The sensor is exact, or an encoder with Gaussian
 noise of standard deviation ``noise`` [mm] drawn for all steps at once from
@@ -25,7 +26,6 @@ so a batch goes on).
 :func:`stability` gives the closed-loop poles, spectral radius and a stable
 flag of each gain set without simulating, and :func:`margins` the open
 loop's gain and phase margins (both checked against python-control).
-
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "track", "load_torque", "LOAD_STREAM", "Stability", "stability", "controller_state_space",
-           "Margins", "margins", "open_loop"]
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "track", "load_torque", "LOAD_STREAM", "Stability",
+           "stability", "controller_state_space", "Margins", "margins", "open_loop"]
 
 
 class LoopOptions(NamedTuple):

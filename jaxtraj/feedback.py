@@ -34,9 +34,7 @@ import jax.numpy as jnp
 from jaxtraj import ekf as E
 from jaxtraj._checks import check_real
 
-__all__ = ["Feedback", "EKFConfig", "encoder", "measurement", "ekf", "check_ekf_config", "ESTIMATION_METRICS", "PATHS"]
-
-PATHS = ("measurement", "ekf")
+__all__ = ["Feedback", "EKFConfig", "encoder", "measurement", "ekf", "check_ekf_config", "ESTIMATION_METRICS"]
 
 #: the estimation metrics every range/azimuth path reports (NaN where not defined)
 ESTIMATION_METRICS = ("est_rms_position", "est_rms_velocity", "nees", "nees_exceed", "nis", "nis_exceed",

@@ -52,8 +52,8 @@ import jax.scipy.linalg as jsl
 
 from jaxtraj._checks import check_real, is_traced
 
-__all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "transfer_functions", "state_space", "Discrete", "discretize",
-           "METHODS"]
+__all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "transfer_functions", "state_space", "Discrete",
+           "discretize", "METHODS"]
 
 METHODS = ("zoh", "tustin", "euler")
 

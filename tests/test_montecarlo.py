@@ -59,8 +59,10 @@ def test_measurement_and_ekf_paths_see_the_same_noise():
     np.testing.assert_array_equal(a, b)
     # and the measurement path feeds the PID the position recovered from that noise
     opts = CL.LoopOptions(dt=DT, n_steps=100)
-    _, _, tr = CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, FB.measurement(SENSOR), PID.PIDOptions(), opts, key,
-                        record="trajectory")
+    _, est, tr = CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, FB.measurement(SENSOR), PID.PIDOptions(), opts, key,
+                          record="trajectory")
+    _, est_ekf = CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, FB.ekf(SENSOR, DT, CFG), PID.PIDOptions(), opts, key)
+    assert set(est) == set(est_ekf) == set(FB.ESTIMATION_METRICS)
     z = jax.vmap(lambda p, w: E.observe(SENSOR, jnp.stack([p, 0.0])) + jnp.array([0.05, 3e-4]) * w)(tr.position, a)
     np.testing.assert_allclose(tr.feedback, jax.vmap(lambda zz: E.position_from_measurement(SENSOR, zz))(z),
                                rtol=0, atol=1e-12)
@@ -217,3 +219,14 @@ def test_study_plant_runs_in_the_study_precision():
     cfg = {"loop": {"dt": 1e-3, "discretization": "zoh"}, "precision": "float32"}
     assert study_mc._plant(cfg).Ad.dtype == jnp.float32
     assert pid_gains._fixed_plant(cfg).Bd.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("cfg,match", [
+    (CFG._replace(q=-1.0), "filter.q = -1: must be a finite number >= 0"),
+    (CFG._replace(P0=jnp.array([[1.0, 2.0], [2.0, 1.0]])), "filter.P0 = .*must be positive definite"),
+    (CFG._replace(nees_limit=float("inf")), "filter.nees_limit = inf"),
+])
+def test_bad_ekf_config(cfg, match):
+    with pytest.raises(ValueError, match=match):
+        FB.check_ekf_config(cfg)
+    FB.check_ekf_config(CFG)  # the good one passes

@@ -220,7 +220,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "time-averaged NEES above the limit or a non-finite covariance, their raw values are in runs). *_mean is "
         "the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
         "consistent filter gives 2. band_lo/band_hi: the two-sided 95 % chi-square band of an N-run average at "
-        "one step (chi2(2N)/N, N the seed count); averaging over time as well only narrows the spread, so a mean outside the band is "
+        "one step (chi2(2N)/N, N the seed count); averaging over time as well only narrows the spread, so a mean "
+        "outside the band is "
         "inconsistent. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
         "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
         "so in closed loop it is not the true model; the model-based filter's prediction is."])
