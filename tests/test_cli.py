@@ -413,3 +413,22 @@ def test_montecarlo_bad_config_exit_2(tmp_path, capsys, edit, needle):
     rc, _, err = _main(capsys, "study", str(p), "--out", str(tmp_path / "o"))
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o").exists()
+
+
+def test_paper_quick_study(tmp_path, capsys):
+    rc, text, _ = _main(capsys, "study", "paper", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
+    assert rc == 0 and "reproduced" in text
+    c = pd.read_csv(tmp_path / "p" / "paper_claims.csv")
+    first = c.iloc[0]
+    assert first["paper"] == 270 and first["jaxtraj"] == pytest.approx(271.2477, abs=1e-3)
+    assert first["verdict"] == "reproduced"  # within the 1 % tolerance
+    assert c.iloc[1]["verdict"] == "not reproduced" and c.iloc[1]["jaxtraj"] == pytest.approx(212.289, abs=1e-3)
+    track = c[c["claim"].str.startswith("the Kalman filter")]
+    assert len(track) == 4
+    moderate = track[track["claim"].str.contains("Kp 50 ")]
+    stiff = track[track["claim"].str.contains("Kp 300 ")]
+    # the paper's EKF helps at moderate gains (about -7 %) and diverges at stiff ones
+    assert (moderate["verdict"] == "holds").all() and moderate["jaxtraj"].between(-10, -5).all()
+    assert stiff["verdict"].str.startswith("fails: the filter-fed loop diverged").all()
+    for fig in ("fig4_profile.png", "fig5_profile.png", "fig6_tracking.png"):
+        assert (tmp_path / "p" / fig).is_file()

@@ -27,9 +27,10 @@ __all__ = ["Study", "StudyOutput", "run_study", "find_study", "list_studies", "S
 
 
 def _registry() -> dict[str, Study]:
-    from jaxtraj.study import montecarlo, pid_gains, search_vs_gradient, split_sweep
+    from jaxtraj.study import montecarlo, paper, pid_gains, search_vs_gradient, split_sweep
 
-    return {s.name: s for s in (split_sweep.STUDY, search_vs_gradient.STUDY, pid_gains.STUDY, montecarlo.STUDY)}
+    return {s.name: s for s in (paper.STUDY, split_sweep.STUDY, search_vs_gradient.STUDY, pid_gains.STUDY,
+                                montecarlo.STUDY)}
 
 
 STUDIES = _registry()

@@ -1,0 +1,155 @@
+"""Study ``paper``: the paper's Section 5 case in one run, every number it
+reports beside jaxtraj's, with a verdict computed from the two.
+
+For x3 = 2 s, y3 = 120 mm the paper reports 270 mm/s^2 at w = 0.21 (Fig. 4),
+200 mm/s^2 at w = 0.305 after the subsection search (Fig. 5, -26 %), and that
+tracking with the Kalman filter is better than with the PID alone (Remark 4,
+Fig. 6). This study recomputes the first three with the exact peak and the
+refined grid (as ``search_vs_gradient`` does, whose paper-comparison table it
+shares), and tests the last one with the ``montecarlo`` study's kernels on the
+paper's two plans (w = 0.21 and its w = 0.305), over noise seeds, at the
+configured gain sets. A numeric claim is "reproduced" when jaxtraj's value is
+within ``tolerance`` of the paper's (the paper rounds to two or three
+digits); the tracking claim "holds" when the 95 % CI of the paired RMS
+difference lies below zero.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pandas as pd
+
+from jaxtraj import grid as Gd
+from jaxtraj import objective as O
+from jaxtraj import plots, profile
+from jaxtraj.config import Axis, Field
+from jaxtraj.study import montecarlo as MCS
+from jaxtraj.study import search_vs_gradient as SVG
+from jaxtraj.study.base import Study, StudyOutput, common_schema
+
+NAME = "paper"
+
+SCHEMA = {
+    "paper": SVG.SCHEMA["paper"],
+    "tolerance": Field("float", 0.01, lo=0.0, lo_open=True, hi=1.0, doc="relative: a claim within it is reproduced"),
+    "gains": MCS.SCHEMA["gains"],
+    "sensor": MCS.SCHEMA["sensor"],
+    "filter": MCS.SCHEMA["filter"],
+    "seeds": MCS.SCHEMA["seeds"],
+}
+
+
+def _tracking_cfg(cfg: dict) -> dict:
+    """The montecarlo study's configuration for the paper's two plans."""
+    pp = cfg["paper"]
+    return {
+        "study": MCS.NAME, "title": cfg["title"], "description": "", "precision": cfg["precision"],
+        "move": {"duration": pp["duration"], "distance": pp["distance"],
+                 "splits": Axis(values=(pp["split"], pp["optimised_split"])), "shapes": Axis(values=(0.5, 0.5))},
+        "loop": {"dt": 1e-3, "settle": 0.5, "form": "incremental"},
+        "gains": cfg["gains"], "sensor": cfg["sensor"], "filter": cfg["filter"], "seeds": cfg["seeds"],
+        "sensitivity": {"seeds": 1, "range_std": Axis(values=()), "azimuth_std": Axis(values=()),
+                        "q": Axis(values=())},
+    }
+
+
+def check(cfg: dict, source: str) -> None:
+    MCS.check(_tracking_cfg(cfg), source)
+
+
+def _verdict_number(paper: float, ours: float, tol: float) -> str:
+    if not (math.isfinite(paper) and math.isfinite(ours)):
+        return "n/a"
+    return "reproduced" if abs(ours - paper) <= tol * abs(paper) else "not reproduced"
+
+
+def _verdict_tracking(r) -> str:
+    if r["pairs"] == 0:
+        return f"fails: the filter-fed loop diverged on all {r['excluded']} seeds"
+    if r["ci_hi"] < 0:
+        return "holds"
+    if r["ci_lo"] > 0:
+        return "fails: the filter-fed loop tracks worse"
+    return "not significant"
+
+
+def run(cfg: dict, progress: bool = True) -> StudyOutput:
+    out = StudyOutput()
+    pp, tol = cfg["paper"], cfg["tolerance"]
+    T, D = pp["duration"], pp["distance"]
+
+    # Sec. 3 and Figs. 4-5: the peaks, the family's optimum, the paper-comparison table
+    prob = O.make_problem(T, D)
+    g = jax.jit(lambda p: Gd.optimum(p, 101, 4))(prob)
+    grid_row = {"grid_split": float(g.x[0]), "grid_shape": float(g.x[1]), "grid_value": float(g.value)}
+    comp, comp_notes, vals = SVG._paper_table(cfg, grid_row)
+    out.tables["paper_comparison"] = (comp, comp_notes)
+
+    claims = []
+    for i, what in ((0, "peak acceleration at w = 0.21 (Fig. 4)"),
+                    (1, f"peak acceleration at w = {pp['optimised_split']:g}, symmetric ramp (Fig. 5)"),
+                    (2, f"least peak acceleration at w = {pp['optimised_split']:g}, any ramp shape"),
+                    (4, "reduction by the optimisation [%]")):
+        r = comp.iloc[i]
+        claims.append({"claim": what, "paper": r["paper"], "jaxtraj": r["jaxtraj"],
+                       "difference_pct": 100 * (r["jaxtraj"] - r["paper"]) / r["paper"],
+                       "verdict": _verdict_number(r["paper"], r["jaxtraj"], tol), "evidence": r["note"]})
+    opt_w, opt_s, opt_v = vals["opt"]
+    claims.append({"claim": "split ratio of the optimum", "paper": pp["optimised_split"], "jaxtraj": opt_w,
+                   "difference_pct": 100 * (opt_w - pp["optimised_split"]) / pp["optimised_split"],
+                   "verdict": _verdict_number(pp["optimised_split"], opt_w, tol),
+                   "evidence": f"refined grid: {opt_v:.2f} mm/s^2 at shape {opt_s:.4f}; search and gradient agree "
+                               "(results/search_vs_gradient/)"})
+
+    # Sec. 4.2, Remark 4, Fig. 6: PID on the EKF estimate vs on the measurement
+    mc_cfg = _tracking_cfg(cfg)
+    mc = MCS.run(mc_cfg, progress)
+    paired, _ = mc.tables["paired"]
+    rms = paired[(paired["metric"] == "rms_error") & (paired["comparison"] == "ekf - measurement")]
+    for _, r in rms.iterrows():
+        claims.append({
+            "claim": (f"the Kalman filter tracks better than the PID alone: RMS error, w = {r['split']:g}, "
+                      f"Kp {r['kp']:g} Ki {r['ki']:g} Kd {r['kd']:g}"),
+            "paper": math.nan, "jaxtraj": 100 * r["relative"], "difference_pct": math.nan,
+            "verdict": _verdict_tracking(r),
+            "evidence": (f"paired over {r['pairs']} seeds: {r['mean_diff']:+.4g} mm [{r['ci_lo']:+.4g}, "
+                         f"{r['ci_hi']:+.4g}] of {r['base_mean']:.4g} mm (jaxtraj column: relative change [%]); "
+                         "the paper gives no number" if r["pairs"] else
+                         "the EKF's lag destabilises this stiffer loop: every seed flagged (NEES above its limit "
+                         "or the loop out of bounds), none paired; the model-based EKF does not diverge "
+                         "(results/montecarlo/)")})
+    out.tables["paper_claims"] = (pd.DataFrame(claims), [
+        f"Every claim of the paper's Sec. 5 case (x3 = {T:g} s, y3 = {D:g} mm) beside jaxtraj's value. Numeric "
+        f"claims are 'reproduced' within {100 * tol:g} % of the paper's value. The tracking claim is tested "
+        f"over {cfg['seeds']['count']} noise seeds per case with the paper's constant-velocity EKF, paired on "
+        "common noise against the PID fed the raw range/azimuth measurement (results/montecarlo/ has the full "
+        "study, the model-based filter and the sensitivity to the noise levels).",
+        "Nothing is tuned to reach the paper's values; where they are not reproduced, paper_comparison says "
+        "what would be needed."])
+    out.tables["tracking"] = (paired, mc.tables["paired"][1])
+
+    t = np.linspace(0.0, T, 801)
+    ev = jax.jit(profile.evaluate)
+    for stem, w, fig in (("fig4_profile", pp["split"], "Fig. 4"), ("fig5_profile", pp["optimised_split"], "Fig. 5")):
+        prof = profile.three_stage_split(T, D, w)
+        smp = ev(prof, t)
+        kn = profile.knots_of(prof)
+        out.figures[stem] = plots.profile_curves(
+            t, {f"w = {w:g}": (np.asarray(smp.position), np.asarray(smp.velocity), np.asarray(smp.acceleration))},
+            title=f"Paper {fig}: three-stage move, w = {w:g} (peak acceleration "
+                  f"{float(profile.peak_acceleration(prof)):.2f} mm/s$^2$)", knots=(float(kn.t1), float(kn.t2)))
+    out.figures["fig6_tracking"] = mc.figures["fig6_tracking"]
+    out.timings = {k: v for k, v in mc.timings.items()}
+    out.counts = {"seeds": int(cfg["seeds"]["count"]), **mc.counts}
+    out.summary = [f"the paper's case, {T:g} s / {D:g} mm:"]
+    for c in claims:
+        val = f"{c['jaxtraj']:.4g}" + ("" if math.isnan(c["paper"]) else f" (paper {c['paper']:.4g})")
+        out.summary.append(f"  {c['claim']}: {val}: {c['verdict']}")
+    return out
+
+
+STUDY = Study(NAME, "The paper's Sec. 5 case in one run: every reported number beside jaxtraj's, with verdicts",
+              {**common_schema(NAME), **SCHEMA}, run, check)
