@@ -171,7 +171,8 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "amax": jnp.maximum(acc["amax"], jnp.abs(a_k)),
             "effort": acc["effort"] + u**2 * dt,
             "resid": jnp.where(is_after, jnp.maximum(acc["resid"], jnp.abs(x[tip] - distance)), acc["resid"]),
-            "bad": acc["bad"] | ~jnp.all(jnp.isfinite(x_new)) | (jnp.abs(x_new[0]) > limit),
+            "bad": acc["bad"] | (jnp.abs(x_new[0]) > limit),
+            "nonfinite": acc["nonfinite"] | ~jnp.all(jnp.isfinite(x_new)),
             "last": e_true,
         }
         sums = {name: sums[name] + terms[name] for name in sums}
@@ -180,15 +181,17 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
 
     z = jnp.zeros((), dtype)
     acc0 = {"sq": z, "max": z, "over": z, "settle": duration + z, "umax": z, "nsat": jnp.zeros((), jnp.int32),
-            "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "last": z}
+            "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "nonfinite": jnp.zeros((), bool),
+            "last": z}
     x0 = jnp.zeros((Ad.shape[0],), dtype)
     (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
                                               (ref.position, ref.velocity, ref.acceleration, noise, load, t, after))
     est, est_bad = fb.finish(sums, jnp.asarray(n, dtype))
+    # diverged: the loop left its bound (before any overflow) or the estimator diverged;
+    # non-finite: NaN or inf without either (e.g. a NaN parameter in the row)
     bad = acc["bad"] | est_bad
-    finite = jnp.isfinite(acc["sq"]) & ~bad
-    st = jnp.where(bad, _status.DIVERGED, _status.OK)
-    st = jnp.where(finite | bad, st, _status.NONFINITE).astype(jnp.int32)
+    nonfinite = acc["nonfinite"] | ~jnp.isfinite(acc["sq"])
+    st = jnp.where(bad, _status.DIVERGED, jnp.where(nonfinite, _status.NONFINITE, _status.OK)).astype(jnp.int32)
     nan = jnp.nan
 
     def m(v):
@@ -309,9 +312,10 @@ def open_loop(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0):
 def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_crossings: int = 8) -> Margins:
     """Gain and phase margins: crossings found on a log grid of ``n_grid``
     frequencies up to Nyquist, the first ``max_crossings`` of each kind then
-    refined by 60 bisection steps. Where several crossings exist the smallest
-    margin is reported, as ``control.stability_margins`` does (checked
-    against it, also for the three-state plant with the inductance). Cheap
+    refined by 60 bisection steps. Where several crossings exist the margin
+    reported is the one ``control.stability_margins`` reports (the gain
+    margin nearest 1 on a log scale, the smallest absolute phase margin;
+    checked against it, also for the three-state plant with the inductance). Cheap
     enough to run for every gain set of a sweep."""
     L = open_loop(Ad, Bd, gains, dt, tf)
     dtype = Ad.dtype
@@ -346,5 +350,6 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_cr
     gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)
     wgc, okg = crossings(mag, lambda x: jnp.abs(L(x)) - 1.0, lambda wc: jnp.ones_like(wc, bool))
     pm_all = jnp.where(okg, jnp.degrees(jnp.angle(jax.vmap(L)(wgc))) % 360.0 - 180.0, jnp.inf)
-    ip, ig = jnp.argmin(gm_all), jnp.argmin(jnp.abs(pm_all))
+    # python-control's choice: the gain margin closest to 1 on a log scale, the smallest |phase margin|
+    ip, ig = jnp.argmin(jnp.abs(jnp.log(gm_all))), jnp.argmin(jnp.abs(pm_all))
     return Margins(gm_all[ip], pm_all[ig], jnp.where(okp.any(), wpc[ip], jnp.nan), jnp.where(okg.any(), wgc[ig], jnp.nan))

@@ -58,9 +58,11 @@ def t_quantile_975(df: int) -> float:
 
 
 def chi2_quantile(p: float, k: float) -> float:
-    """Chi-square quantile by the Wilson-Hilferty approximation: relative
-    error below 1e-3 for ``k >= 30`` (0.75 % at ``k = 10``, in the lower
-    tail), and a NEES band over N seeds needs ``k = 2 N``."""
+    """Chi-square quantile by the Wilson-Hilferty approximation. At the
+    2.5 % and 97.5 % quantiles of a 95 % band the relative error is below
+    1e-3 for ``k >= 30`` (0.75 % at ``k = 10``); further in the tail it is
+    larger (0.3 % at 0.5 %, ``k = 30``). A NEES band over N seeds needs
+    ``k = 2 N``."""
     z = _normal_quantile(p)
     c = 2.0 / (9.0 * k)
     return k * (1.0 - c + z * math.sqrt(c)) ** 3

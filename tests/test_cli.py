@@ -343,7 +343,11 @@ def test_montecarlo_quick_study(tmp_path, capsys):
     pr = pd.read_csv(out / "paired.csv")
     assert set(pr["comparison"]) == {"ekf - measurement", "ekf_model - measurement"}
     cons = pd.read_csv(out / "consistency.csv")
-    assert set(cons["path"]) == {"ekf", "ekf_model"} and (cons["band_lo"] < 2).all() and (cons["band_hi"] > 2).all()
+    assert set(cons["path"]) == {"ekf", "ekf_model"}
+    ok_rows = cons[cons["seeds"] > 0]
+    assert (ok_rows["band_lo"] < 2).all() and (ok_rows["band_hi"] > 2).all()
+    # a case with flagged seeds is never called consistent (the NEES of the rest is cut at the limit)
+    assert not cons.loc[cons["diverged"] > 0, ["nees_consistent", "nis_consistent"]].to_numpy().any()
     sens = pd.read_csv(out / "sensitivity.csv")
     assert list(sens["factor"]) == ["range_std", "range_std", "azimuth_std", "q"]
     for fig in ("fig6_tracking.png", "error_bands_gains0.png", "error_bands_gains1.png", "rms_histogram_gains0.png",

@@ -113,6 +113,15 @@ def test_unstable_gains_are_flagged_and_the_batch_goes_on():
     assert np.isfinite(float(m.rms_error[0])) and math.isnan(float(m.rms_error[1]))
 
 
+def test_nan_parameter_is_flagged_nonfinite_not_diverged():
+    """A NaN gain inside a batch never leaves a bound (NaN compares false):
+    status 2 (non-finite), metrics NaN, the other rows untouched."""
+    f = lambda kp: CL.simulate(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(kp, 5.0, 0.02), PID.PIDOptions(), OPTS)  # noqa: E731
+    m = jax.jit(jax.vmap(f))(jnp.array([2.0, jnp.nan]))
+    assert np.asarray(m.status).tolist() == [status.OK, status.NONFINITE]
+    assert np.isfinite(float(m.rms_error[0])) and np.isnan(float(m.rms_error[1]))
+
+
 def test_encoder_noise_uses_the_key_and_feedforward_tracks_better():
     opts = dict(pid_opts=PID.PIDOptions(), record="metrics")
     noisy = CL.LoopOptions(dt=DT, n_steps=2500, noise=0.05)

@@ -230,3 +230,10 @@ def test_bad_ekf_config(cfg, match):
     with pytest.raises(ValueError, match=match):
         FB.check_ekf_config(cfg)
     FB.check_ekf_config(CFG)  # the good one passes
+
+
+def test_model_based_filter_needs_the_two_state_servo():
+    A3, B3 = Pl.state_space(Pl.paper_servo(L=0.002), inductance=True)
+    d3 = Pl.discretize(A3, B3, DT)
+    with pytest.raises(ValueError, match=r"model: the model-based filter predicts the two-state servo"):
+        FB.ekf(SENSOR, DT, CFG, model=(d3.Ad, d3.Bd[:, 0]))

@@ -73,7 +73,8 @@ SCHEMA = {
 
 METRICS = ("rms_error", "max_error", "final_error", "peak_control", "control_effort", "est_rms_position",
            "est_rms_velocity", "nees", "nees_exceed", "nis", "nis_exceed", "skipped_updates")
-PAIRED = ("rms_error", "max_error", "final_error", "peak_control", "control_effort", "est_rms_position")
+# lower is better for each (final_error is signed: its statistics are in `statistics`, not paired)
+PAIRED = ("rms_error", "max_error", "peak_control", "control_effort", "est_rms_position")
 FACTORS = ("range_std", "azimuth_std", "q")
 
 
@@ -141,6 +142,9 @@ def check(cfg: dict, source: str) -> None:
     sd = cfg["seeds"]
     if sd["first"] + sd["count"] > 2**31:
         raise ConfigError(f"{source}: seeds.count = {sd['count']}: seeds.first + seeds.count must be <= 2**31")
+    if sd["first"] + cfg["sensitivity"]["seeds"] > 2**31:
+        raise ConfigError(f"{source}: sensitivity.seeds = {cfg['sensitivity']['seeds']}: seeds.first + "
+                          "sensitivity.seeds must be <= 2**31")
 
 
 def _seeds(cfg, count=None):
@@ -196,7 +200,6 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "CI, 'relative' = mean difference / measurement-path mean, 'share_better' the share of seeds where the "
         "filter path is lower. Negative = the EKF-fed loop does better. The two paths of a seed see the same "
         "noise (common random numbers)."])
-    lo, hi = MC.nees_band(len(seeds))
     cons = []
     for (key, grp) in df.groupby(by, sort=False):
         for path in paths:
@@ -210,19 +213,23 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                 exceed = grp.loc[ok, f"{path}_{stat}_exceed"]
                 rec.update({f"{stat}_mean": s["mean"], f"{stat}_ci_lo": s["ci_lo"], f"{stat}_ci_hi": s["ci_hi"],
                             f"{stat}_exceed": float(exceed.mean()) if ok.any() else math.nan})
+            n_ok = int(ok.sum())
+            lo, hi = MC.nees_band(n_ok) if n_ok else (math.nan, math.nan)
             rec["band_lo"], rec["band_hi"] = lo, hi
-            rec["nees_consistent"] = bool(lo <= rec["nees_mean"] <= hi)
-            rec["nis_consistent"] = bool(lo <= rec["nis_mean"] <= hi)
-            rec["seeds"], rec["diverged"] = int(ok.sum()), int((~ok).sum())
+            # flagged seeds are cut off above the NEES limit, so a mean over the rest can only look
+            # consistent when none was flagged
+            rec["nees_consistent"] = bool(n_ok == len(grp) and lo <= rec["nees_mean"] <= hi)
+            rec["nis_consistent"] = bool(n_ok == len(grp) and lo <= rec["nis_mean"] <= hi)
+            rec["seeds"], rec["diverged"] = n_ok, int((~ok).sum())
             cons.append(rec)
     out.tables["consistency"] = (pd.DataFrame(cons), [
         "Filter consistency over the seeds of each case whose filter path is OK ('seeds'; 'diverged' were flagged: "
         "time-averaged NEES above the limit or a non-finite covariance, their raw values are in runs). *_mean is "
         "the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
         "consistent filter gives 2. band_lo/band_hi: the two-sided 95 % chi-square band of an N-run average at "
-        "one step (chi2(2N)/N, N the seed count); averaging over time as well only narrows the spread, so a mean "
+        "one step (chi2(2N)/N, N the OK seeds); averaging over time as well only narrows the spread, so a mean "
         "outside the band is "
-        "inconsistent. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
+        "inconsistent; *_consistent is false whenever a seed was flagged. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
         "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
         "so in closed loop it is not the true model; the model-based filter's prediction is."])
 

@@ -66,9 +66,11 @@ def _verdict_number(paper: float, ours: float, tol: float) -> str:
     return "reproduced" if abs(ours - paper) <= tol * abs(paper) else "not reproduced"
 
 
-def _verdict_tracking(r) -> str:
+def _verdict_tracking(r, flagged: dict) -> str:
     if r["pairs"] == 0:
-        return f"fails: the filter-fed loop diverged on all {r['excluded']} seeds"
+        if flagged["ekf"] == r["excluded"] and flagged["measurement"] < r["excluded"]:
+            return f"fails: the filter-fed loop diverged on all {r['excluded']} seeds"
+        return "n/a: no seed with both loops OK"
     if r["ci_hi"] < 0:
         return "holds"
     if r["ci_lo"] > 0:
@@ -108,19 +110,26 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     mc_cfg = _tracking_cfg(cfg)
     mc = MCS.run(mc_cfg, progress)
     paired, _ = mc.tables["paired"]
+    runs, _ = mc.tables["runs"]
     rms = paired[(paired["metric"] == "rms_error") & (paired["comparison"] == "ekf - measurement")]
     for _, r in rms.iterrows():
+        case = runs[(runs["split"] == r["split"]) & (runs["kp"] == r["kp"]) & (runs["ki"] == r["ki"])
+                    & (runs["kd"] == r["kd"])]
+        flagged = {p: int((case[f"{p}_status"] != 0).sum()) for p in ("measurement", "ekf", "ekf_model")
+                   if f"{p}_status" in case}
+        if r["pairs"]:
+            evidence = (f"paired over {r['pairs']} seeds: {r['mean_diff']:+.4g} mm [{r['ci_lo']:+.4g}, "
+                        f"{r['ci_hi']:+.4g}] of {r['base_mean']:.4g} mm (jaxtraj column: relative change [%]); "
+                        "the paper gives no number")
+        else:
+            evidence = (f"no seed with both loops OK: flagged (diverged or non-finite) on {flagged['ekf']} of "
+                        f"{len(case)} seeds with the paper's EKF, {flagged['measurement']} with the raw measurement"
+                        + (f", {flagged['ekf_model']} with the model-based EKF" if "ekf_model" in flagged else ""))
         claims.append({
             "claim": (f"the Kalman filter tracks better than the PID alone: RMS error, w = {r['split']:g}, "
                       f"Kp {r['kp']:g} Ki {r['ki']:g} Kd {r['kd']:g}"),
             "paper": math.nan, "jaxtraj": 100 * r["relative"], "difference_pct": math.nan,
-            "verdict": _verdict_tracking(r),
-            "evidence": (f"paired over {r['pairs']} seeds: {r['mean_diff']:+.4g} mm [{r['ci_lo']:+.4g}, "
-                         f"{r['ci_hi']:+.4g}] of {r['base_mean']:.4g} mm (jaxtraj column: relative change [%]); "
-                         "the paper gives no number" if r["pairs"] else
-                         "the EKF's lag destabilises this stiffer loop: every seed flagged (NEES above its limit "
-                         "or the loop out of bounds), none paired; the model-based EKF does not diverge "
-                         "(results/montecarlo/)")})
+            "verdict": _verdict_tracking(r, flagged), "evidence": evidence})
     out.tables["paper_claims"] = (pd.DataFrame(claims), [
         f"Every claim of the paper's Sec. 5 case (x3 = {T:g} s, y3 = {D:g} mm) beside jaxtraj's value. Numeric "
         f"claims are 'reproduced' within {100 * tol:g} % of the paper's value. The tracking claim is tested "
