@@ -194,6 +194,26 @@ def test_margins_equal_python_control(kp, ki, kd, tf):
 
 
 @pytest.mark.filterwarnings("ignore:stability_margins")
+def test_margins_with_several_phase_crossings_pick_as_python_control():
+    """Kp 1, Ki 44.6, Kd 0.886 has two phase crossovers (GM 0.029 and 28.07):
+    python-control reports the one nearest 1 on a log scale, and so do we."""
+    control = pytest.importorskip("control")
+    kp, ki, kd = 1.0, 44.613441420561614, 0.8858667904100823
+    mg = jax.jit(CL.margins)(DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), DT)
+    Gp = control.ss(np.asarray(DISC.Ad), np.asarray(DISC.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
+    Cz = control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT) + control.tf([kd, -kd], [DT, 0], DT)
+    gm, pm, _, wpc, wgc, _ = control.stability_margins(Cz * Gp)
+    assert float(mg.gain_margin) == pytest.approx(gm, rel=1e-6) and gm == pytest.approx(28.07, rel=1e-3)
+    assert float(mg.phase_crossover) == pytest.approx(wpc, rel=1e-6)
+    # here python-control falls back to its frequency-grid method, whose gain crossover is off (|L| = 0.9964
+    # there): ours sits where |L| = 1 to 1e-9, and the phase margin is the angle there
+    L = CL.open_loop(DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), DT)(mg.gain_crossover)
+    assert abs(abs(complex(L)) - 1.0) < 1e-9
+    assert float(mg.phase_margin) == pytest.approx(np.degrees(np.angle(complex(L))) % 360 - 180, abs=1e-9)
+    assert float(mg.phase_margin) == pytest.approx(pm, rel=1e-2)
+
+
+@pytest.mark.filterwarnings("ignore:stability_margins")
 def test_margins_of_the_three_state_plant_equal_python_control():
     """With the inductance (x = [p, w, I]); G(z) by Cramer's rule."""
     control = pytest.importorskip("control")

@@ -166,7 +166,8 @@ def _rows(cfg, plans, gains, mult=(1.0, 1.0, 1.0)):
             "q": np.full(n, cfg["filter"]["q"] * mult[2])}
 
 
-def run(cfg: dict, progress: bool = True) -> StudyOutput:
+def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
+    """The study; ``figures="fig6"`` draws Fig. 6 only (for the paper study)."""
     out = StudyOutput()
     kernel, disc, lopts, popts = _make_kernel(cfg)
     paths = _paths(cfg)
@@ -237,7 +238,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     if sens is not None:
         out.tables["sensitivity"] = sens
 
-    figs, fig_notes = _figures(cfg, disc, lopts, popts, df, paths)
+    figs, fig_notes = _figures(cfg, disc, lopts, popts, df, paths, only_fig6=figures == "fig6")
     out.figures.update(figs)
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(df)), **{f"{p}_flagged": int((df[f"{p}_status"] != status.OK).sum()) for p in paths}}
@@ -296,7 +297,7 @@ def _sensitivity(cfg, kernel, paths, progress):
     return pd.DataFrame(recs), notes
 
 
-def _figures(cfg, disc, lopts, popts, df, paths):
+def _figures(cfg, disc, lopts, popts, df, paths, only_fig6=False):
     """Fig. 6 for one seed (first gain set), and per gain set p5-p95 error
     bands over seeds and RMS histograms (first plan)."""
     figs, notes = {}, []
@@ -316,7 +317,7 @@ def _figures(cfg, disc, lopts, popts, df, paths):
         m, _, tr = jax.device_get(f(keys))
         return m, tr
 
-    for gi in range(len(cfg["gains"]["kp"])):
+    for gi in range(1 if only_fig6 else len(cfg["gains"]["kp"])):
         g = [float(axis_values(cfg["gains"][k])[gi]) for k in ("kp", "ki", "kd")]
         gains = PID.PIDGains(*(jnp.asarray(v) for v in g))
         trajs = {path: traj(fb, gains) for path, fb in fbs.items()}
@@ -334,6 +335,8 @@ def _figures(cfg, disc, lopts, popts, df, paths):
                 panels[f"{path}-fed PID"] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
             figs["fig6_tracking"] = plots.profile_curves(
                 t, panels, title=f"Paper Fig. 6: planned vs measurement-fed vs EKF-fed (seed {seeds[0]}, {case})")
+        if only_fig6:
+            break
         series = {}
         for path, (m, tr) in trajs.items():
             ok = np.asarray(m.status) == status.OK

@@ -108,7 +108,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
     # Sec. 4.2, Remark 4, Fig. 6: PID on the EKF estimate vs on the measurement
     mc_cfg = _tracking_cfg(cfg)
-    mc = MCS.run(mc_cfg, progress)
+    mc = MCS.run(mc_cfg, progress, figures="fig6")
     paired, _ = mc.tables["paired"]
     runs, _ = mc.tables["runs"]
     rms = paired[(paired["metric"] == "rms_error") & (paired["comparison"] == "ekf - measurement")]
