@@ -128,9 +128,9 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
     exceeds ``cfg.nees_limit`` (the consistent value is 2). Updates skipped
     at zero range are counted (``skipped_updates``), not flagged.
     """
-    if model is not None and (tuple(model[0].shape) != (2, 2) or tuple(model[1].shape) != (2,)):
+    if model is not None and (jnp.shape(model[0]) != (2, 2) or jnp.shape(model[1]) != (2,)):
         raise ValueError(f"model: the model-based filter predicts the two-state servo [position, velocity]; got Ad "
-                         f"of shape {tuple(model[0].shape)} and b of shape {tuple(model[1].shape)} (use "
+                         f"of shape {jnp.shape(model[0])} and b of shape {jnp.shape(model[1])} (use "
                          "plant.state_space without inductance or flexible mode)")
     names = ("pos_sq", "vel_sq", "nees", "nees_exc", "nis", "nis_exc", "skipped", "failed", "nonfinite")
 
