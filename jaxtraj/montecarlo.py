@@ -136,10 +136,12 @@ def _with_key(kernel):
 
 
 def run(kernel: Callable, seeds, rows: dict | None = None, fixed: dict | None = None, *, root: int = 0,
-        chunk: int = 2048, precision: str = "float64", progress: bool = True, desc: str = "montecarlo") -> SweepResult:
+        chunk: int = 2048, precision: str = "float64", progress: bool = True, desc: str = "montecarlo",
+        devices=None) -> SweepResult:
     """Run ``kernel(key, row, fixed) -> metrics`` for every seed (and every
     row of ``rows`` when given: the batch is their Cartesian product, seeds
-    varying fastest). ``key`` is :func:`seed_key` of the row's root and seed."""
+    varying fastest). ``key`` is :func:`seed_key` of the row's root and seed.
+    ``devices`` shards the batch as in :func:`jaxtraj.sweep.run`."""
     seeds = check_seeds(seeds)
     if isinstance(root, bool) or not isinstance(root, (int, np.integer)) or not 0 <= root < 2**31:
         raise ValueError(f"root = {root!r}: must be an integer in [0, 2**31)")
@@ -155,7 +157,7 @@ def run(kernel: Callable, seeds, rows: dict | None = None, fixed: dict | None = 
         batch["seed"] = seeds
     batch["root"] = np.full(len(batch["seed"]), root, np.int32)
     return _run_sweep(_with_key(kernel), batch, fixed, chunk=chunk, precision=precision, progress=progress,
-                      desc=desc)
+                      desc=desc, devices=devices)
 
 
 def summarise(values, ok) -> dict:

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 __all__ = ["grid", "run", "python_loop", "SweepResult", "float_dtype"]
@@ -81,18 +82,42 @@ _CACHE: dict = {}
 _CACHE_MAX = 64
 
 
-def _compiled(kernel, size: int, rows: dict, fixed: dict):
+def _devices(devices) -> list:
+    """The devices a sweep shards its batch over: all local ones (``None``),
+    the first ``n`` (an int), or the given list."""
+    local = jax.local_devices()
+    if devices is None:
+        return local
+    if isinstance(devices, int) and not isinstance(devices, bool):
+        if not 1 <= devices <= len(local):
+            raise ValueError(f"devices = {devices}: must be an integer in [1, {len(local)}] (the local devices)")
+        return local[:devices]
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices: at least one device is needed")
+    return devices
+
+
+def _compiled(kernel, size: int, rows: dict, fixed: dict, devices: list):
     key = (
         kernel,
         size,
         tuple((k, str(v.dtype)) for k, v in rows.items()),
         tuple((k, str(v.dtype), v.shape) for k, v in fixed.items()),
         bool(jax.config.jax_enable_x64),
+        tuple(d.id for d in devices),
     )
     if key not in _CACHE:
         if len(_CACHE) >= _CACHE_MAX:
             _CACHE.pop(next(iter(_CACHE)))
-        batched = jax.jit(jax.vmap(kernel, in_axes=(0, None)))
+        vm = jax.vmap(kernel, in_axes=(0, None))
+        if len(devices) > 1:
+            # the batch axis split over the devices, the fixed parameters replicated
+            mesh = Mesh(np.array(devices), ("batch",))
+            batch, rep = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+            batched = jax.jit(vm, in_shardings=(batch, rep), out_shardings=batch)
+        else:
+            batched = jax.jit(vm)
         example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
         _CACHE[key] = batched.lower(example, fixed).compile()
     return _CACHE[key]
@@ -107,6 +132,7 @@ def run(
     precision: str = "float64",
     progress: bool = True,
     desc: str = "sweep",
+    devices=None,
 ) -> SweepResult:
     """Evaluate ``kernel`` on every row of a batch.
 
@@ -119,6 +145,9 @@ def run(
         this size (the last one padded), or one chunk if it is shorter.
       precision: ``"float64"`` or ``"float32"`` for float columns.
       progress: show a tqdm bar over the chunks.
+      devices: shard each chunk's batch axis over these devices (default:
+        all local devices; an int takes the first n). The chunk is rounded up
+        to a multiple of their number. Results do not depend on it.
 
     Returns:
       :class:`SweepResult` with one table row per input row. ``compile_s`` is
@@ -135,11 +164,13 @@ def run(
     if n == 0:
         raise ValueError("rows: the batch is empty")
     fixed = {k: jnp.asarray(v, dtype=dtype) for k, v in (fixed or {}).items()}
+    devs = _devices(devices)
     size = min(chunk, n)
+    size = -(-size // len(devs)) * len(devs)  # every device gets the same share
     n_chunks = -(-n // size)
 
     t0 = time.perf_counter()
-    compiled = _compiled(kernel, size, rows, fixed)
+    compiled = _compiled(kernel, size, rows, fixed, devs)
     compile_s = time.perf_counter() - t0
 
     outputs: list[dict] = []

@@ -108,3 +108,16 @@ def test_big_tables_get_parquet_and_markdown_but_no_csv(tmp_path, monkeypatch):
     assert "No CSV: 120 cells" in (tmp_path / "big.md").read_text()
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "big.parquet"), big)
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "small.csv"), small)
+
+
+def test_bad_devices():
+    def k(row, fixed):
+        return {"y": row["x"] * 2}
+
+    import jax
+
+    n = len(jax.local_devices())
+    with pytest.raises(ValueError, match=rf"devices = {n + 1}: must be an integer in \[1, {n}\]"):
+        S.run(k, {"x": np.arange(4.0)}, devices=n + 1, progress=False)
+    with pytest.raises(ValueError, match="devices: at least one device"):
+        S.run(k, {"x": np.arange(4.0)}, devices=[], progress=False)
