@@ -276,9 +276,7 @@ def _cmd_simulate(args) -> int:
 
     fb = FB.encoder(args.noise)
     if args.feedback != "encoder":
-        import math as _m
-
-        sensor = E.Sensor(args.sensor_x, args.sensor_y, -_m.pi / 2 if args.sensor_y > 0 else _m.pi / 2,
+        sensor = E.Sensor(args.sensor_x, args.sensor_y, -math.pi / 2 if args.sensor_y > 0 else math.pi / 2,
                           args.range_std, args.azimuth_std)
         try:
             E.check_sensor(sensor)

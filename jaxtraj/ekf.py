@@ -128,10 +128,7 @@ def _geometry(sensor: Sensor, position):
 def observe(sensor: Sensor, s):
     """``h(s) = [range, azimuth]`` of eq. (32) for the state ``s = [p, v]``
     (a zero range gives ``[0, 0]``, flagged by the caller)."""
-    dx, dy, ok = _geometry(sensor, s[0])
-    rng = jnp.where(ok, jnp.sqrt(dx * dx + dy * dy), 0.0)
-    az = jnp.where(ok, wrap_angle(jnp.arctan2(dy, dx) - sensor.heading), 0.0)
-    return jnp.stack([rng, az])
+    return observe_position(sensor, s[0])
 
 
 def jacobian(sensor: Sensor, s):

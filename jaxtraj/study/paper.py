@@ -151,7 +151,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             title=f"Paper {fig}: three-stage move, w = {w:g} (peak acceleration "
                   f"{float(profile.peak_acceleration(prof)):.2f} mm/s$^2$)", knots=(float(kn.t1), float(kn.t2)))
     out.figures["fig6_tracking"] = mc.figures["fig6_tracking"]
-    out.timings = {k: v for k, v in mc.timings.items()}
+    out.timings = dict(mc.timings)
     out.counts = {"seeds": int(cfg["seeds"]["count"]), **mc.counts}
     out.summary = [f"the paper's case, {T:g} s / {D:g} mm:"]
     for c in claims:
