@@ -1,6 +1,6 @@
 r"""Closed-loop tracking (Section 4.2, Fig. 6): one ``lax.scan`` over time.
 
-Loop timing (``DESIGN.md``): at step ``k`` (time ``t_k = k dt``, never
+Loop timing (``docs/conventions.md``): at step ``k`` (time ``t_k = k dt``, never
 accumulated) the sensor reads the state ``x_k``, the controller computes
 ``u_k`` from ``e_k = r_k - y_k``, and ``u_k`` is held over ``[t_k, t_{k+1})``:
 ``x_{k+1} = Ad x_k + Bd [u_k, Fc_k]`` (zero-order hold; ``Fc_k`` the load

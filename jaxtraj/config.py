@@ -19,7 +19,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -59,6 +59,8 @@ class Field:
     doc: str = ""
     max_num: int = 100_000_000
     allow_empty: bool = False  # an axis given as [] (no values)
+    unit: str = ""  # e.g. "mm", "s", "V/mm"; "" for a dimensionless value
+    flag: str | None = None  # the CLI flag of a spec field, where it has one
 
     def allowed(self) -> str:
         if self.choices is not None:
@@ -115,7 +117,14 @@ def _in_range(f: Field, x: float) -> bool:
 
 
 def _fail(source: str, key: str, value, must: str):
-    raise ConfigError(f"{source}: {key} = {value!r}: must be {must}")
+    raise ConfigError(f"{source + ': ' if source else ''}{key} = {_show(value)}: must be {must}")
+
+
+def _show(value) -> str:
+    # floats as the user typed them (nan, inf, 0.001), the rest as repr
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else str(value)
+    return repr(value)
 
 
 def _number(source, key, value, f: Field, kind: str):
@@ -218,7 +227,8 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
     return Axis(start=float(start), stop=float(stop), num=num, log=log)
 
 
-def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bool = False) -> dict:
+def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bool = False,
+             display: Callable[[str], str] | None = None) -> dict:
     """Check ``raw`` against ``schema``; return it with defaults filled in.
 
     Args:
@@ -228,6 +238,8 @@ def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bo
       prefix: dotted path of ``raw`` inside the file.
       partial: accept missing required keys and fill no defaults (for the
         ``[quick]`` overrides).
+      display: how a dotted key is named in messages (the CLI names its
+        flags, ``--kp``, where a study file names ``controller.kp``).
     """
     if not isinstance(raw, dict):
         raise ConfigError(f"{source}: {prefix.rstrip('.') or 'file'} must be a table")
@@ -243,16 +255,16 @@ def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bo
         if isinstance(spec, dict):
             if not isinstance(value, dict):
                 _fail(source, dotted, value, "a table")
-            out[key] = validate(value, spec, source, dotted + ".", partial)
+            out[key] = validate(value, spec, source, dotted + ".", partial, display)
         else:
-            out[key] = _check_field(source, dotted, value, spec)
+            out[key] = _check_field(source, display(dotted) if display else dotted, value, spec)
     if partial:
         return out
     for key, spec in schema.items():
         if key in out:
             continue
         if isinstance(spec, dict):
-            out[key] = validate({}, spec, source, prefix + key + ".")
+            out[key] = validate({}, spec, source, prefix + key + ".", display=display)
         elif spec.default is REQUIRED:
             raise ConfigError(f"{source}: {prefix}{key} is missing: must be {spec.allowed()}")
         else:

@@ -20,7 +20,7 @@ and wrapped to ``[-pi, pi)``:
 
 The Jacobian of eq. (33) is taken by ``jax.jacfwd`` (:func:`jacobian` is the
 analytic one, equal in the tests). Choices made where the paper is silent,
-each a trap its users would otherwise meet (``RELIABILITY.md``):
+each a trap its users would otherwise meet (``docs/faults.md``):
 
 * the covariance update is the Joseph form ``(I - K H) P (I - K H)^T + K R
   K^T``, symmetrised after every update, which stays positive definite in

@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from jaxtraj.tables import atomic_write_bytes  # noqa: E402
 
-__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence", "heatmap", "bands",
+__all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence", "heatmap", "bands", "sweep", "tornado",
            "histogram"]
 
 
@@ -238,4 +238,109 @@ def histogram(samples: dict, xlabel: str = "", title: str = "", bins: int = 60):
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
+    return fig
+
+
+def _label(name: str, unit: str) -> str:
+    return f"{name} [{unit}]" if unit else name
+
+
+def _scale_of(values) -> str:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return "log" if v.size > 1 and v.min() > 0 and v.max() / v.min() > 100 else "linear"
+
+
+def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label):
+    """One heatmap panel over a rectangular grid; flagged (NaN) cells hatched grey."""
+    finite = V[np.isfinite(V)]
+    log = finite.size > 1 and finite.min() > 0 and finite.max() / finite.min() > 100
+    shown = np.log10(np.where(V > 0, V, np.nan)) if log else V
+    ax.set_facecolor("0.8")
+    mesh = ax.pcolormesh(x, y, np.ma.masked_invalid(shown), shading="auto", cmap="viridis")
+    if (~np.isfinite(V)).any():
+        ax.pcolor(x, y, np.ma.masked_where(np.isfinite(V), np.ones_like(V)), hatch="///", alpha=0.0,
+                  shading="auto")
+    fig.colorbar(mesh, ax=ax, label=("log10 " if log else "") + label)
+    ax.set_xscale(_scale_of(x))
+    ax.set_yscale(_scale_of(y))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+
+
+def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_panels: int = 12):
+    """A metric over a sweep's axes: a line for one axis, a heatmap for two,
+    small multiples (one heatmap of the last two axes per value of the
+    others) beyond. Flagged rows (NaN) are left out of lines and hatched grey
+    in heatmaps; a placeholder says when nothing is finite."""
+    import pandas as pd
+
+    y_all = np.asarray(table[metric], dtype=float)
+    if not np.isfinite(y_all).any():
+        return placeholder(title or metric, f"no finite value of {metric} (every row flagged)")
+    label = _label(metric, units.get(metric, ""))
+    if len(axes) == 1:
+        a = axes[0]
+        order = np.argsort(np.asarray(table[a], dtype=float), kind="stable")
+        x, y = np.asarray(table[a], dtype=float)[order], y_all[order]
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        ok = np.isfinite(y)
+        ax.plot(x[ok], y[ok], "-", color="C0", lw=1.5, marker="." if ok.sum() <= 60 else None)
+        ax.set_xscale(_scale_of(x))
+        ax.set_yscale(_scale_of(y[ok]))
+        ax.set_xlabel(_label(a, units.get(a, "")))
+        ax.set_ylabel(label)
+        n_bad = int((~ok).sum())
+        if n_bad:
+            ax.text(0.01, 0.01, f"{n_bad} flagged rows left out", transform=ax.transAxes, fontsize=8)
+        ax.grid(alpha=0.3)
+        if title:
+            ax.set_title(title, fontsize=9)
+        fig.tight_layout()
+        return fig
+    ya, xa = axes[-2], axes[-1]
+    outer = axes[:-2]
+    groups = [((), table)] if not outer else list(table.groupby(outer, sort=True))
+    shown = groups[:max_panels]
+    ncol = min(3, len(shown))
+    nrow = -(-len(shown) // ncol)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(5.2 * ncol, 4.0 * nrow), squeeze=False)
+    for ax, (key, grp) in zip(axs.flat, shown):
+        piv = pd.pivot_table(grp, index=ya, columns=xa, values=metric, aggfunc="first", dropna=False)
+        _grid_panel(ax, fig, piv.columns.to_numpy(float), piv.index.to_numpy(float), piv.to_numpy(float),
+                    _label(xa, units.get(xa, "")), _label(ya, units.get(ya, "")), label)
+        if outer:
+            key = key if isinstance(key, tuple) else (key,)
+            ax.set_title(", ".join(f"{a} = {k:.4g}" for a, k in zip(outer, key)), fontsize=8)
+    for ax in list(axs.flat)[len(shown):]:
+        ax.set_axis_off()
+    sup = title + (f" (first {max_panels} of {len(groups)} panels)" if len(groups) > max_panels else "")
+    if sup:
+        fig.suptitle(sup, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def tornado(records: list, metric: str, unit: str = "", title: str = ""):
+    """One-at-a-time sensitivity: for each parameter a bar from the metric at
+    its low value to the metric at its high value, around the base value;
+    parameters sorted by the bar's length."""
+    recs = [r for r in records if np.isfinite(r["low_metric"]) and np.isfinite(r["high_metric"])]
+    if not recs:
+        return placeholder(title or metric, f"no finite one-at-a-time value of {metric}")
+    base = recs[0]["base_metric"]
+    recs = sorted(recs, key=lambda r: abs(r["high_metric"] - r["low_metric"]))
+    fig, ax = plt.subplots(figsize=(7, 0.5 * len(recs) + 1.5))
+    for i, r in enumerate(recs):
+        lo, hi = r["low_metric"] - base, r["high_metric"] - base
+        ax.barh(i, lo, color="C0", label="parameter low" if i == 0 else None)
+        ax.barh(i, hi, color="C3", label="parameter high" if i == 0 else None)
+    ax.set_yticks(range(len(recs)))
+    ax.set_yticklabels([f"{r['parameter']} [{r['low']:.3g}, {r['high']:.3g}]" for r in recs], fontsize=8)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlabel(f"change of {_label(metric, unit)} from {base:.4g}")
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
     return fig

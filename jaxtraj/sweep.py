@@ -76,6 +76,12 @@ def _as_batch(rows: dict, dtype) -> dict[str, np.ndarray]:
     return out
 
 
+def _as_fixed(fixed: dict | None, dtype) -> dict:
+    # traced, never static: a new value does not recompile; integers (seeds) stay integers
+    return {k: jnp.asarray(v, dtype=jnp.int32 if isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+                           else dtype) for k, v in (fixed or {}).items()}
+
+
 # compiled executables by (kernel, chunk shape, column dtypes, fixed dtypes):
 # a later sweep of the same kernel with new values or another length reuses it
 _CACHE: dict = {}
@@ -163,7 +169,7 @@ def run(
     n = lengths.pop()
     if n == 0:
         raise ValueError("rows: the batch is empty")
-    fixed = {k: jnp.asarray(v, dtype=dtype) for k, v in (fixed or {}).items()}
+    fixed = _as_fixed(fixed, dtype)
     devs = _devices(devices)
     size = min(chunk, n)
     size = -(-size // len(devs)) * len(devs)  # every device gets the same share
@@ -200,7 +206,7 @@ def python_loop(kernel: Callable[[dict, dict], dict], rows: dict, fixed: dict | 
     """The same table by a plain Python loop over rows (a reference for tests)."""
     dtype = float_dtype(precision)
     rows = _as_batch(rows, dtype)
-    fixed = {k: jnp.asarray(v, dtype=dtype) for k, v in (fixed or {}).items()}
+    fixed = _as_fixed(fixed, dtype)
     n = len(next(iter(rows.values())))
     recs = []
     for i in range(n):

@@ -89,12 +89,28 @@ def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: li
 CSV_MAX_CELLS = 1_000_000
 
 
+def _parquet(df: pd.DataFrame, units: dict) -> bytes:
+    """Parquet bytes with each column's unit in its field metadata (``unit``)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    fields = [f.with_metadata({**(f.metadata or {}), b"unit": units[f.name].encode()}) if f.name in units else f
+              for f in table.schema]
+    table = table.cast(pa.schema(fields, metadata=table.schema.metadata))
+    buf = pa.BufferOutputStream()
+    pq.write_table(table, buf)
+    return buf.getvalue().to_pybytes()
+
+
 def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | None = None,
-                max_rows: int = 40) -> list[str]:
+                max_rows: int = 40, units: dict | None = None) -> list[str]:
     """Write ``df`` as ``name.csv`` (up to :data:`CSV_MAX_CELLS` cells),
     ``name.parquet`` and ``name.md`` in ``folder``; return the file names
-    written."""
+    written. ``units`` (column -> unit) go into the Parquet schema's field
+    metadata and the Markdown header (``rms_error [mm]``)."""
     folder = Path(folder)
+    units = {c: u for c, u in (units or {}).items() if u and c in df.columns}
     files = []
     notes = list(notes or [])
     if df.size <= CSV_MAX_CELLS:
@@ -103,7 +119,8 @@ def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | No
     else:
         notes.append(f"No CSV: {df.size:,} cells (more than {CSV_MAX_CELLS:,}); read {name}.parquet "
                      f"(pandas.read_parquet).")
-    atomic_write_bytes(folder / f"{name}.parquet", df.to_parquet(index=False))
-    atomic_write_text(folder / f"{name}.md", to_markdown(df, max_rows=max_rows, notes=notes))
+    atomic_write_bytes(folder / f"{name}.parquet", _parquet(df, units) if units else df.to_parquet(index=False))
+    shown = df.rename(columns={c: f"{c} [{u}]" for c, u in units.items()})
+    atomic_write_text(folder / f"{name}.md", to_markdown(shown, max_rows=max_rows, notes=notes))
     return files + [f"{name}.parquet", f"{name}.md"]
 

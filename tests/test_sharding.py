@@ -1,4 +1,4 @@
-"""Past one machine (DESIGN.md): a sweep's batch sharded over two forced host
+"""Past one machine (docs/architecture.md): a sweep's batch sharded over two forced host
 devices gives the same table as one device, for a plain sweep (with fixed
 parameters) and for a Monte Carlo run with the EKF in the loop."""
 

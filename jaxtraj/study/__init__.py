@@ -21,19 +21,39 @@ from jaxtraj import config as _config
 from jaxtraj import results as _results
 from jaxtraj.tables import write_table
 from jaxtraj.plots import save as save_figure
-from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.study.base import REGISTRY, Study, StudyOutput, common_schema, register
 
-__all__ = ["Study", "StudyOutput", "run_study", "find_study", "list_studies", "STUDIES", "common_schema"]
-
-
-def _registry() -> dict[str, Study]:
-    from jaxtraj.study import montecarlo, paper, pid_gains, search_vs_gradient, split_sweep
-
-    return {s.name: s for s in (paper.STUDY, split_sweep.STUDY, search_vs_gradient.STUDY, pid_gains.STUDY,
-                                montecarlo.STUDY)}
+__all__ = ["Study", "StudyOutput", "register", "run_study", "load_study", "find_study", "list_studies", "describe",
+           "STUDIES", "REGISTRY", "common_schema"]
 
 
-STUDIES = _registry()
+def _builtin() -> None:
+    # importing a study module registers its kind (jaxtraj.study.base.register)
+    from jaxtraj.study import montecarlo, paper, pid_gains, search_vs_gradient, sensitivity, split_sweep  # noqa: F401
+    from jaxtraj.study import sweep  # noqa: F401
+
+
+def _entry_points() -> None:
+    """Kinds of other packages: entry points in the group ``jaxtraj.studies``."""
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="jaxtraj.studies"):
+        try:
+            obj = ep.load()
+        except Exception as exc:  # a broken plug-in must not take the built-in kinds down
+            raise _config.ConfigError(f"entry point {ep.name!r} ({ep.value}): could not be loaded: {exc}") from None
+        if isinstance(obj, Study) and obj.name not in REGISTRY:
+            register(obj)
+
+
+_builtin()
+STUDIES = REGISTRY  # the registered kinds by name (kept under its old name)
+
+
+def _kind(name: str) -> Study | None:
+    if name not in REGISTRY:
+        _entry_points()
+    return REGISTRY.get(name)
 
 
 def _study_dirs() -> list[Path]:
@@ -78,16 +98,19 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
     path = find_study(name_or_path)
     raw = _config.read_toml(path)
     kind = raw.get("study")
-    if kind not in STUDIES:
+    study = _kind(kind) if isinstance(kind, str) else None
+    if study is None:
         import difflib
 
-        near = difflib.get_close_matches(str(kind), list(STUDIES), n=1)
+        near = difflib.get_close_matches(str(kind), list(REGISTRY), n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         raise _config.ConfigError(
-            f"{path}: study = {kind!r}{hint}: must be one of {', '.join(repr(s) for s in STUDIES)}"
+            f"{path}: study = {kind!r}{hint}: must be one of {', '.join(repr(s) for s in REGISTRY)}"
         )
-    study = STUDIES[kind]
-    cfg = _config.load(raw, study.schema, str(path), quick=quick)
+    if study.parse is not None:
+        cfg = study.parse(raw, str(path), quick)
+    else:
+        cfg = _config.load(raw, study.schema, str(path), quick=quick)
     if seeds is not None:
         if "count" not in cfg.get("seeds", {}):
             raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has no noise seeds; "
@@ -133,8 +156,8 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
     stage = _results.StagingDir(target)
     try:
         files = []
-        for name, (df, notes) in output.tables.items():
-            files += write_table(stage.path, name, df, notes=notes)
+        for name, (df, notes, *units) in output.tables.items():
+            files += write_table(stage.path, name, df, notes=notes, units=units[0] if units else None)
         figures = [save_figure(fig, stage.path / f"{stem_}.png") for stem_, fig in output.figures.items()]
         manifest = {
             "study": study.name,
@@ -159,3 +182,41 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
         stage.discard()
         raise
     return target, output
+
+
+def describe(kind: str | None = None) -> list[str]:
+    """Lines for ``jaxtraj study --describe [KIND]``: every key of a kind with
+    its unit, range, default and doc; the spec fields for the spec-based kinds."""
+    from jaxtraj import specs as S
+
+    if kind is None:
+        lines = ["Study kinds (jaxtraj study --describe KIND for the keys of one):"]
+        lines += [f"  {name:20s} {s.description}" for name, s in REGISTRY.items()]
+        return lines
+    study = _kind(kind)
+    if study is None:
+        import difflib
+
+        near = difflib.get_close_matches(kind, list(REGISTRY), n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise _config.ConfigError(f"--describe {kind!r}{hint}: must be one of {', '.join(REGISTRY)}")
+    lines = [f"study = {kind!r}: {study.description}", ""]
+    if study.describe is not None:
+        lines += study.describe() + ["", "Spec fields ([at], axes and wrt take these dotted names; axes and wrt "
+                                         "take the float ones):"]
+        for r in S.describe():
+            unit = f" [{r['unit']}]" if r["unit"] else ""
+            lines.append(f"  {r['field']}{unit}: {r['type']}, {r['allowed']}, default {r['default']!r}. {r['doc']}")
+        return lines
+
+    def walk(schema, prefix):
+        for k, f in schema.items():
+            if isinstance(f, dict):
+                walk(f, f"{prefix}{k}.")
+            elif isinstance(f, _config.Field):
+                d = "required" if f.default is _config.REQUIRED else f"default {_config.to_plain(f.default)!r}"
+                unit = f" [{f.unit}]" if f.unit else ""
+                lines.append(f"  {prefix}{k}{unit}: {f.allowed()}, {d}" + (f". {f.doc}" if f.doc else ""))
+
+    walk(study.schema, "")
+    return lines

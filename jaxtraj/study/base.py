@@ -7,13 +7,14 @@ from typing import Callable
 
 from jaxtraj import config as _config
 
-__all__ = ["Study", "StudyOutput", "common_schema", "plans_schema", "check_plans"]
+__all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans"]
 
 
 @dataclass
 class StudyOutput:
-    """What a study hands back: tables (name -> (DataFrame, notes)), figures
-    (file stem -> Figure), timings in seconds and lines for the console."""
+    """What a study hands back: tables (name -> (DataFrame, notes) or
+    (DataFrame, notes, {column: unit})), figures (file stem -> Figure),
+    timings in seconds and lines for the console."""
 
     tables: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
@@ -24,12 +25,57 @@ class StudyOutput:
 
 @dataclass(frozen=True)
 class Study:
+    """A study kind.
+
+    Attributes:
+      name: the ``study = ...`` value of its files.
+      description: one line for ``jaxtraj list`` and ``--describe``.
+      schema: key -> :class:`jaxtraj.config.Field` (nested dicts for tables),
+        validated by :func:`jaxtraj.config.load` unless ``parse`` is given.
+      run: ``run(cfg, progress) -> StudyOutput``.
+      check: optional checks across keys, ``check(cfg, source)``, raising
+        :class:`jaxtraj.config.ConfigError`.
+      parse: optional ``parse(raw, source, quick) -> cfg`` replacing the
+        schema validation (the spec-based kinds validate through
+        :mod:`jaxtraj.specs`).
+      describe: optional ``describe() -> lines`` for ``study --describe``.
+    """
+
     name: str
     description: str
     schema: dict
     run: Callable[[dict, bool], StudyOutput]
-    #: optional checks across keys, ``check(cfg, source)``, raising ConfigError
     check: Callable[[dict, str], None] | None = None
+    parse: Callable[[dict, str, bool], dict] | None = None
+    describe: Callable[[], list] | None = None
+
+
+#: the registered study kinds by name (see :func:`register`)
+REGISTRY: dict[str, Study] = {}
+
+
+def register(study: Study) -> Study:
+    """Register a study kind, so that study files naming it run.
+
+    A user's package registers its own kind by calling this at import time,
+    or by an entry point in the group ``jaxtraj.studies`` whose object is a
+    :class:`Study` (loaded when jaxtraj looks a kind up)::
+
+        from jaxtraj.study import Study, StudyOutput, register
+
+        def run(cfg, progress):
+            ...
+            return StudyOutput(tables={"mine": (df, ["notes"])})
+
+        register(Study("mine", "what it does", {"study": ..., ...}, run))
+
+    Registering a name twice replaces the first (a user's kind may override a
+    built-in one on purpose).
+    """
+    if not isinstance(study, Study):
+        raise TypeError(f"register: expected a jaxtraj.study.Study, got {type(study).__name__}")
+    REGISTRY[study.name] = study
+    return study
 
 
 def common_schema(name: str) -> dict:

@@ -30,7 +30,7 @@ from jaxtraj import pid as PID
 from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj.config import ConfigError, Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, check_plans, common_schema, plans_schema
+from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
 from jaxtraj.sweep import float_dtype
 
 NAME = "montecarlo"
@@ -353,5 +353,5 @@ def _figures(cfg, disc, lopts, popts, df, paths, only_fig6=False):
     return figs, notes
 
 
-STUDY = Study(NAME, "Monte Carlo over noise seeds: PID on the range/azimuth measurement vs on the EKF estimate "
-              "(Sec. 4.2, Fig. 6)", {**common_schema(NAME), **SCHEMA}, run, check)
+STUDY = register(Study(NAME, "Monte Carlo over noise seeds: PID on the range/azimuth measurement vs on the EKF estimate "
+              "(Sec. 4.2, Fig. 6)", {**common_schema(NAME), **SCHEMA}, run, check))

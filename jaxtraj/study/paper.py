@@ -28,7 +28,7 @@ from jaxtraj import plots, profile
 from jaxtraj.config import Axis, Field
 from jaxtraj.study import montecarlo as MCS
 from jaxtraj.study import search_vs_gradient as SVG
-from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.study.base import Study, StudyOutput, register, common_schema
 
 NAME = "paper"
 
@@ -160,5 +160,5 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     return out
 
 
-STUDY = Study(NAME, "The paper's Sec. 5 case in one run: every reported number beside jaxtraj's, with verdicts",
-              {**common_schema(NAME), **SCHEMA}, run, check)
+STUDY = register(Study(NAME, "The paper's Sec. 5 case in one run: every reported number beside jaxtraj's, with verdicts",
+              {**common_schema(NAME), **SCHEMA}, run, check))

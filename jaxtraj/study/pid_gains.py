@@ -24,7 +24,7 @@ from jaxtraj import pid as PID
 from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj.config import Axis, Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, check_plans, common_schema, plans_schema
+from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
 from jaxtraj.sweep import run as run_sweep
@@ -232,5 +232,5 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     return out
 
 
-STUDY = Study(NAME, "PID gain sweep on the paper's servo tracking the w = 0.21 and the optimised plan (Sec. 4, Fig. 6)",
-              {**common_schema(NAME), **SCHEMA}, run, check)
+STUDY = register(Study(NAME, "PID gain sweep on the paper's servo tracking the w = 0.21 and the optimised plan (Sec. 4, Fig. 6)",
+              {**common_schema(NAME), **SCHEMA}, run, check))

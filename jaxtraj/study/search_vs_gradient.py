@@ -29,7 +29,7 @@ from jaxtraj import objective as O
 from jaxtraj import optimize as Opt
 from jaxtraj import plots, profile, status
 from jaxtraj.config import Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.study.base import Study, StudyOutput, register, common_schema
 from jaxtraj.sweep import run as run_sweep
 
 NAME = "search_vs_gradient"
@@ -481,5 +481,5 @@ def _smallest_vmax_ratio() -> float:
     return float(g.value)
 
 
-STUDY = Study(NAME, "subsection search vs optax gradient vs grid, and the paper's optimised value (Sec. 3, Figs. 4-5)",
-              {**common_schema(NAME), **SCHEMA}, run, check)
+STUDY = register(Study(NAME, "subsection search vs optax gradient vs grid, and the paper's optimised value (Sec. 3, Figs. 4-5)",
+              {**common_schema(NAME), **SCHEMA}, run, check))

@@ -17,7 +17,7 @@ import pandas as pd
 
 from jaxtraj import plots, profile, status
 from jaxtraj.config import Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, common_schema
+from jaxtraj.study.base import Study, StudyOutput, register, common_schema
 from jaxtraj.sweep import run as run_sweep
 
 NAME = "split_sweep"
@@ -252,5 +252,5 @@ def run(cfg: dict, progress: bool = True):
     return out
 
 
-STUDY = Study(NAME, "peaks of the three-stage move against the split ratio (paper Sec. 5, Fig. 4)",
-              {**common_schema(NAME), **SCHEMA}, run)
+STUDY = register(Study(NAME, "peaks of the three-stage move against the split ratio (paper Sec. 5, Fig. 4)",
+              {**common_schema(NAME), **SCHEMA}, run))

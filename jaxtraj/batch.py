@@ -1,0 +1,176 @@
+"""Spec rows through the builder and the sweep engine: the layer under the
+``sweep`` and ``sensitivity`` study kinds, ``simulate`` and the tracking studies.
+
+A batch is a base :class:`jaxtraj.specs.Specs` and columns of values of its
+float fields (``{"controller.kp": array, ...}``). :func:`run` splits the rows
+by the static part of their specs (:func:`jaxtraj.build.static_of`: the number
+of steps when the duration or the sample time varies, the plant's state
+dimension, ...), builds one kernel per static part, and runs each group
+through :func:`jaxtraj.sweep.run` (or :func:`jaxtraj.montecarlo.run` for the
+Monte Carlo outputs), one compile per group. The table keeps the rows' order.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from jaxtraj import build as B
+from jaxtraj import montecarlo as MC
+from jaxtraj import specs as S
+from jaxtraj import sweep as _sweep
+from jaxtraj.config import ConfigError
+
+__all__ = ["cross", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
+
+#: fields whose value changes the static part of a spec (see build.static_of)
+STATIC_FIELDS = ("move.duration", "loop.settle", "loop.dt", "plant.inductance", "plant.mode_freq", "move.vmax",
+                 "move.jmax", "sensor.noise", "loop.load_noise")
+
+#: units of the metrics the builder's kernels return (by the column's last name)
+UNITS = {
+    "rms_error": "mm", "max_error": "mm", "final_error": "mm", "overshoot": "mm", "settling_time": "s",
+    "peak_control": "V", "saturated_share": "", "peak_acceleration": "mm/s^2", "control_effort": "V^2 s",
+    "residual_vibration": "mm", "cruise_velocity": "mm/s", "peak_velocity": "mm/s", "peak_jerk": "mm/s^3",
+    "t1": "s", "p1": "mm", "t2": "s", "p2": "mm", "split": "", "shape": "", "evaluations": "",
+    "spectral_radius": "", "gain_margin": "", "phase_margin": "deg", "est_rms_position": "mm",
+    "est_rms_velocity": "mm/s", "nees": "", "nis": "", "nees_exceed": "", "nis_exceed": "", "skipped_updates": "",
+    "status": "", "stable": "", "ekf_advantage": "mm",
+}
+
+
+def unit_of(column: str) -> str:
+    """The unit of a column: a spec field's declared unit, or its metric's."""
+    if column in S.FIELDS:
+        return S.FIELDS[column].unit
+    parts = column.split(".")
+    if parts[-1] in ("relative", "flagged", "n", "pairs"):
+        return ""
+    for p in reversed(parts):
+        if p in UNITS:
+            return UNITS[p]
+    return ""
+
+
+def cross(axes: dict[str, np.ndarray], zipped: list[list[str]] = ()) -> dict[str, np.ndarray]:
+    """Rows of the axes: crossed, except that each group in ``zipped`` moves
+    together (its axes of equal length); the last axis varies fastest."""
+    groups: list[list[str]] = []
+    seen = set()
+    for name in axes:
+        if name in seen:
+            continue
+        grp = next((list(g) for g in zipped if name in g), [name])
+        groups.append(grp)
+        seen.update(grp)
+    sizes = [len(axes[g[0]]) for g in groups]
+    idx = np.meshgrid(*[np.arange(n) for n in sizes], indexing="ij")
+    out = {}
+    for grp, ix in zip(groups, idx):
+        for name in grp:
+            out[name] = np.asarray(axes[name])[ix.reshape(-1)]
+    return {name: out[name] for name in axes}
+
+
+class BatchResult(NamedTuple):
+    table: pd.DataFrame
+    compile_s: float
+    run_s: float
+    compiles: int
+
+
+def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
+    """Row indices by static part; every distinct static combination checked."""
+    n = len(next(iter(rows.values())))
+    keys = [k for k in rows if k in STATIC_FIELDS]
+    if not keys:
+        return {B.static_of(base): np.arange(n)}
+    combos = np.stack([np.asarray(rows[k], float) for k in keys], axis=1)
+    uniq, inverse = np.unique(combos, axis=0, return_inverse=True)
+    out: dict = {}
+    for i, vals in enumerate(uniq):
+        specs = S.replace(base, dict(zip(keys, (float(x) for x in vals))))
+        if tracking:
+            S.check(specs, source)
+        st = B.static_of(specs)
+        if not tracking:  # peaks and optima neither simulate nor draw
+            st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
+        idx = np.nonzero(inverse.reshape(-1) == i)[0]
+        out[st] = np.concatenate([out[st], idx]) if st in out else idx
+    return out
+
+
+def _check_rows(base: S.Specs, rows: dict, source: str) -> None:
+    """One axis at a time at each of its values: the checks across fields."""
+    for k, col in rows.items():
+        for x in np.unique(np.asarray(col, float)):
+            S.check(S.replace(base, {k: float(x)}), source)
+
+
+def _fixed(base: S.Specs, rows: dict) -> dict:
+    return {k: v for k, v in B.values_of(base).items() if k not in rows}
+
+
+def run(base: S.Specs, rows: dict, outputs: B.Outputs, *, precision: str = "float64", chunk: int = 4096,
+        progress: bool = True, desc: str = "sweep", source: str = "") -> BatchResult:
+    """The deterministic outputs of every row (see :func:`jaxtraj.build.kernel`)."""
+    tracking = outputs.tracking or outputs.poles or outputs.margins
+    _check_rows(base, rows, source)
+    return _run_groups(base, rows, tracking, source, lambda st, r, fixed: _sweep.run(
+        B.kernel(st, outputs), r, fixed, chunk=chunk, precision=precision, progress=progress, desc=desc))
+
+
+def run_seeds(base: S.Specs, rows: dict, paths: tuple[str, ...], *, precision: str = "float64",
+              chunk: int = 2048, progress: bool = True, desc: str = "montecarlo", source: str = "",
+              count: int | None = None) -> BatchResult:
+    """Every row on every seed of ``base.seeds`` (``count`` of them from
+    ``seeds.first`` when given), every feedback path of ``paths`` on the same
+    noise: one table row per (row, seed), seeds varying fastest."""
+    for p in paths:
+        if p not in S.FEEDBACKS:
+            raise ConfigError(f"{source + ': ' if source else ''}paths: {p!r} must be one of "
+                              + ", ".join(S.FEEDBACKS))
+    if not rows:
+        rows = {"move.duration": np.array([base.move.duration])}
+    _check_rows(base, rows, source)
+    sd = base.seeds
+    seeds = np.arange(sd.first, sd.first + (count or sd.count), dtype=np.int64)
+    fixed_seeds = lambda st, r, fixed: MC.run(  # noqa: E731
+        B.seed_kernel(st._replace(feedback="encoder"), tuple(paths)), seeds, r,
+        {k: v for k, v in fixed.items() if not k.startswith("seeds.")}, root=sd.root, chunk=chunk,
+        precision=precision, progress=progress, desc=desc)
+    res = _run_groups(base, rows, True, source, fixed_seeds, repeat=len(seeds))
+    return res
+
+
+def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResult:
+    rows = {k: np.asarray(v) for k, v in rows.items()}
+    n = len(next(iter(rows.values())))
+    groups = _groups(base, rows, source, tracking)
+    fixed = _fixed(base, rows)
+    parts, compile_s, run_s = [], 0.0, 0.0
+    for st, idx in groups.items():
+        r = {k: v[idx] for k, v in rows.items()}
+        res = go(st, r, fixed)
+        t = res.table
+        # the table's own row order within the group, then back to the batch's order
+        t.insert(0, "_row", np.repeat(idx, repeat) if repeat > 1 else idx)
+        parts.append(t)
+        compile_s += res.compile_s
+        run_s += res.run_s
+    table = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+    order = ["_row"] + (["seed"] if "seed" in table else [])
+    table = table.sort_values(order, kind="stable").drop(columns=["_row"]).reset_index(drop=True)
+    if "root" in table:
+        table = table.drop(columns=["root"])
+    assert len(table) == n * repeat
+    return BatchResult(table, compile_s, run_s, len(groups))
+
+
+def finite_or_none(x):
+    """A float for JSON: ``None`` where it is not finite."""
+    x = float(x)
+    return x if math.isfinite(x) else None

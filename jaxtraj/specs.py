@@ -1,0 +1,353 @@
+r"""Typed specs: every parameter of a study, declared once.
+
+A study is made of seven specs, each an immutable NamedTuple (a pytree):
+
+* :class:`Move` (Sec. 2, eqs 10-17): duration, distance, split, shape, profile
+  family, the plan tracked (``"split"``, ``"optimum"`` or a path to an
+  ``optimize --json`` file) and the caps the optimum must meet;
+* :class:`Plant` (Sec. 4.1, Table 1, eq 37): multipliers of the paper's
+  servo parameters, inductance, flexible arm mode, discretisation;
+* :class:`Controller` (Sec. 4.2, eqs 34-36): PID form, gains, derivative
+  filter, voltage limit, anti-windup, feedforward;
+* :class:`Sensor` (Sec. 4.2, eqs 28-33): what the PID is fed (encoder,
+  range/azimuth measurement, EKF, model-based EKF), the sensor's place and
+  noise;
+* :class:`Filter`: the EKF's process noise, prior and divergence limit;
+* :class:`Loop`: sample time, settling time, load torques;
+* :class:`Seeds`: noise seeds of a Monte Carlo run.
+
+:data:`GROUPS` declares each field once (type, unit, allowed range, default,
+one-line doc, CLI flag). The three doors, a study file (:func:`parse`),
+command-line flags (:func:`parse` with ``display=flag_name``) and Python
+keyword arguments (:func:`make`), all go through :func:`parse`, so the same
+bad value gets the same message everywhere, naming the key a study file uses
+(``controller.kp``) or the flag the user typed (``--kp``). Checks across
+fields (:func:`check`) run after, still on the host before anything compiles.
+
+Float fields are what a sweep may vary (an axis) or differentiate (a
+sensitivity); :mod:`jaxtraj.build` passes them to the kernel as traced
+arrays. Strings, booleans and matrices are static choices.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+
+from jaxtraj import config as _config
+from jaxtraj.config import ConfigError, Field
+
+__all__ = ["GROUPS", "FIELDS", "Specs", "Move", "Plant", "Controller", "Sensor", "Filter", "Loop", "Seeds",
+           "parse", "make", "check", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
+           "FEEDBACKS", "PLANS", "FAMILIES", "SWEEPABLE"]
+
+FEEDBACKS = ("encoder", "measurement", "ekf", "ekf_model")
+PLANS = ("split", "optimum")  # or a path to an `optimize --json` file
+FAMILIES = ("three-stage", "cubic", "quintic", "trapezoid")
+_FORMS = ("incremental", "positional")
+_ANTIWINDUP = ("none", "clamp", "backcalc")
+_DERIVATIVES = ("error", "measurement")
+_DISCRETIZATIONS = ("zoh", "tustin", "euler")
+
+F = Field
+_POS = dict(lo=0.0, lo_open=True)
+_NONNEG = dict(lo=0.0)
+
+#: group -> field -> declaration. The single place a parameter is declared.
+GROUPS: dict[str, dict[str, Field]] = {
+    "move": {
+        "duration": F("float", 2.0, **_POS, unit="s", doc="move time x3"),
+        "distance": F("float", 120.0, unit="mm", doc="move length y3 (negative: the mirrored move; 0: rest)"),
+        "split": F("float", 0.21, lo=0.0, hi=0.5, lo_open=True, doc="split ratio w = x1/x3 of the plan "
+                   "(share of the move spent accelerating)"),
+        "shape": F("float", 0.5, lo=0.0, hi=1.0, lo_open=True, doc="ramp shape sigma: y1 = sigma v x1 "
+                   "(0.5: symmetric ramp; position monotone for sigma >= 0.4)"),
+        "family": F("str", "three-stage", choices=FAMILIES, doc="profile family (split and shape apply to the "
+                    "three-stage move; the trapezoid takes the split)"),
+        "plan": F("str", "split", doc="the plan tracked: 'split' (move.split, move.shape), 'optimum' (the "
+                  "least peak acceleration of this move, by the subsection search) or the path of an "
+                  "'optimize --json' file"),
+        "vmax": F("float", 0.0, **_NONNEG, unit="mm/s", doc="velocity cap of the optimum (0: none)"),
+        "jmax": F("float", 0.0, **_NONNEG, unit="mm/s^3", doc="jerk cap of the optimum (0: none)"),
+        "min_cruise": F("float", 0.0, **_NONNEG, unit="s", doc="shortest cruise of the optimum"),
+    },
+    "plant": {
+        "inertia_scale": F("float", 1.0, **_POS, doc="rotor inertia Bm, multiple of Table 1's"),
+        "torque_scale": F("float", 1.0, **_POS, doc="torque constant Am, multiple of Table 1's"),
+        "friction_scale": F("float", 1.0, **_NONNEG, doc="viscous friction fm, multiple of Table 1's"),
+        "inductance": F("float", 0.0, **_NONNEG, unit="H", doc="rotor inductance (0: the first-order model of "
+                        "eq. 23; > 0: the electrical state of eq. 22)"),
+        "mode_freq": F("float", 0.0, **_NONNEG, unit="Hz", doc="flexible arm mode frequency (0: none)"),
+        "mode_damping": F("float", 0.02, **_NONNEG, doc="flexible arm mode damping ratio"),
+        "discretization": F("str", "zoh", choices=_DISCRETIZATIONS, doc="zero-order hold (exact), Tustin or "
+                            "forward Euler"),
+    },
+    "controller": {
+        "form": F("str", "incremental", choices=_FORMS, doc="PID form (eq. 35 positional, eq. 36 incremental)"),
+        "kp": F("float", 50.0, **_NONNEG, unit="V/mm", doc="proportional gain"),
+        "ki": F("float", 200.0, **_NONNEG, unit="V/(mm s)", doc="integral gain"),
+        "kd": F("float", 0.2, **_NONNEG, unit="V s/mm", doc="derivative gain"),
+        "tf": F("float", 0.0, **_NONNEG, unit="s", doc="derivative filter time constant (0: none)"),
+        "derivative": F("str", "error", choices=_DERIVATIVES, doc="differentiate the error or the measurement"),
+        "u_limit": F("float", 0.0, **_NONNEG, unit="V", doc="voltage limit |u| <= u_limit (0: none, the paper)"),
+        "antiwindup": F("str", "none", choices=_ANTIWINDUP, doc="anti-windup with a voltage limit"),
+        "kb": F("float", 10.0, **_NONNEG, unit="1/s", doc="back-calculation gain (antiwindup = 'backcalc')"),
+        "feedforward": F("bool", False, doc="add the inverse-model velocity and acceleration feedforward"),
+    },
+    "sensor": {
+        "feedback": F("str", "encoder", choices=FEEDBACKS, doc="what the PID is fed: the encoder, the position "
+                      "recovered from each range/azimuth measurement, the EKF estimate (eqs 28-33) or the "
+                      "model-based EKF estimate"),
+        "noise": F("float", 0.0, **_NONNEG, unit="mm", doc="encoder noise standard deviation"),
+        "x": F("float", 60.0, unit="mm", flag="--sensor-x", doc="range/azimuth sensor position along the axis"),
+        "y": F("float", 150.0, unit="mm", flag="--sensor-y", doc="range/azimuth sensor offset from the axis (not 0)"),
+        "heading": F("float", None, unit="rad", doc="boresight direction (default: square-on to the axis, "
+                     "-pi/2 for y > 0)"),
+        "range_std": F("float", 0.05, **_POS, unit="mm", doc="range noise standard deviation"),
+        "azimuth_std": F("float", 3e-4, **_POS, unit="rad", doc="azimuth noise standard deviation"),
+    },
+    "filter": {
+        "q": F("float", 0.0736, **_NONNEG, unit="(mm/s)^2", doc="velocity process noise variance per step"),
+        "p0": F("matrix", ((0.0025, 0.0), (0.0, 1.0)), unit="mm^2, (mm/s)^2", flag="--p0",
+                doc="initial covariance of [position, velocity]"),
+        "nees_limit": F("float", 100.0, **_POS, doc="time-averaged NEES above this flags the filter diverged"),
+    },
+    "loop": {
+        "dt": F("float", 1e-3, **_POS, unit="s", doc="sample time"),
+        "settle": F("float", 0.5, **_NONNEG, unit="s", doc="time simulated after the move"),
+        "load": F("float", 0.0, unit="N m", doc="constant load torque"),
+        "load_step": F("float", 0.0, unit="N m", doc="load torque step (from loop.load_step_time on)"),
+        "load_step_time": F("float", 0.0, **_NONNEG, unit="s", doc="time of the load torque step"),
+        "load_noise": F("float", 0.0, **_NONNEG, unit="N m", doc="white random load torque, std per step"),
+    },
+    "seeds": {
+        "count": F("int", 1000, lo=1, hi=2**31 - 1, doc="noise seeds of a Monte Carlo metric"),
+        "first": F("int", 0, lo=0, hi=2**31 - 1, flag="--seed", doc="first seed (a single run uses this one)"),
+        "root": F("int", 0, lo=0, hi=2**31 - 1, doc="root key: seed k's key is fold_in(PRNGKey(root), k)"),
+    },
+}
+
+#: dotted name -> declaration
+FIELDS: dict[str, Field] = {f"{g}.{k}": f for g, fields in GROUPS.items() for k, f in fields.items()}
+#: the fields a sweep may vary or a sensitivity differentiate (traced by the builder)
+SWEEPABLE = tuple(k for k, f in FIELDS.items() if f.kind == "float")
+
+
+def _spec_type(group: str):
+    fields = GROUPS[group]
+    cls = NamedTuple(group.capitalize(), [(k, Any) for k in fields])
+    cls.__new__.__defaults__ = tuple(f.default for f in fields.values())
+    cls.__doc__ = f"The ``{group}`` spec: " + "; ".join(
+        f"``{k}`` [{f.unit}]" if f.unit else f"``{k}``" for k, f in fields.items())
+    return cls
+
+
+Move = _spec_type("move")
+Plant = _spec_type("plant")
+Controller = _spec_type("controller")
+Sensor = _spec_type("sensor")
+Filter = _spec_type("filter")
+Loop = _spec_type("loop")
+Seeds = _spec_type("seeds")
+_TYPES = {"move": Move, "plant": Plant, "controller": Controller, "sensor": Sensor, "filter": Filter,
+          "loop": Loop, "seeds": Seeds}
+
+
+class Specs(NamedTuple):
+    """Everything one instance of a study is made of."""
+
+    move: Any = Move()
+    plant: Any = Plant()
+    controller: Any = Controller()
+    sensor: Any = Sensor()
+    filter: Any = Filter()
+    loop: Any = Loop()
+    seeds: Any = Seeds()
+
+
+def field(dotted: str, source: str = "") -> Field:
+    """The declaration of ``group.name``; an unknown name raises with the nearest one."""
+    if dotted in FIELDS:
+        return FIELDS[dotted]
+    import difflib
+
+    near = difflib.get_close_matches(dotted, list(FIELDS), n=1, cutoff=0.5)
+    hint = f" (did you mean '{near[0]}'?)" if near else ""
+    raise ConfigError(f"{source + ': ' if source else ''}unknown spec field '{dotted}'{hint}; fields are "
+                      "group.name with group one of " + ", ".join(GROUPS))
+
+
+def flag_name(dotted: str) -> str:
+    """The command-line flag of a field (``controller.kp`` -> ``--kp``)."""
+    f = FIELDS.get(dotted)
+    if f is not None and f.flag:
+        return f.flag
+    return "--" + dotted.split(".", 1)[1].replace("_", "-")
+
+
+def get(specs: Specs, dotted: str):
+    group, name = dotted.split(".", 1)
+    return getattr(getattr(specs, group), name)
+
+
+def replace(specs: Specs, values: dict) -> Specs:
+    """``specs`` with ``{dotted: value}`` set (no validation: use :func:`make` for that)."""
+    groups = {g: getattr(specs, g)._asdict() for g in GROUPS}
+    for dotted, v in values.items():
+        group, name = dotted.split(".", 1)
+        groups[group][name] = v
+    return Specs(**{g: _TYPES[g](**d) for g, d in groups.items()})
+
+
+def flat(specs: Specs) -> dict:
+    """``{dotted: value}`` of every field."""
+    return {f"{g}.{k}": v for g in GROUPS for k, v in getattr(specs, g)._asdict().items()}
+
+
+def to_raw(specs: Specs) -> dict:
+    """The specs as a nested dict of plain values (a study file's tables)."""
+    return {g: {k: ([list(r) for r in v] if isinstance(v, tuple) else v)
+                for k, v in getattr(specs, g)._asdict().items() if v is not None} for g in GROUPS}
+
+
+def _nest(raw: dict, source: str) -> dict:
+    """Accept dotted keys at the top (``{"controller.kp": 80}``) besides nested tables."""
+    out: dict = {}
+    for k, v in raw.items():
+        if "." in k:
+            group, name = k.split(".", 1)
+            out.setdefault(group, {})
+            if not isinstance(out[group], dict):
+                raise ConfigError(f"{source + ': ' if source else ''}{group}: must be a table")
+            out[group][name] = v
+        else:
+            if isinstance(v, dict) and isinstance(out.get(k), dict):
+                out[k] = {**out[k], **v}
+            else:
+                out[k] = v
+    return out
+
+
+def parse(raw: dict, source: str = "", display: Callable[[str], str] | None = None, base: Specs | None = None,
+          checks: bool = True) -> Specs:
+    """Validate a nested (or dotted) dict of spec values into :class:`Specs`.
+
+    Args:
+      raw: ``{group: {name: value}}`` or ``{"group.name": value}``; fields not
+        given take ``base``'s value (the declared defaults without ``base``).
+      source: the file or door named in messages (``""`` for the CLI).
+      display: how a field is named in messages (the CLI passes
+        :func:`flag_name`).
+      base: the specs that ``raw`` overrides.
+      checks: also run the checks across fields (:func:`check`).
+
+    Raises:
+      ConfigError: naming the field (or flag), its value and what is allowed;
+        an unknown key names the nearest valid one.
+    """
+    raw = _nest(raw, source)
+    schema = {g: dict(fields) for g, fields in GROUPS.items()}
+    got = _config.validate(raw, schema, source, partial=True, display=display)
+    base = base or Specs()
+    values = {f"{g}.{k}": v for g, d in got.items() for k, v in d.items()}
+    specs = replace(base, values)
+    if checks:
+        check(specs, source, display)
+    return specs
+
+
+def make(**fields) -> Specs:
+    """The Python door: ``make(controller={"kp": 80.0}, **{"move.split": 0.3})``."""
+    return parse(fields, source="jaxtraj.specs.make")
+
+
+def _name(dotted, display):
+    return display(dotted) if display else dotted
+
+
+def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None) -> None:
+    """Checks across fields, on the host (each field's own range is checked
+    by :func:`parse`). Raises :class:`ConfigError`."""
+    pre = f"{source}: " if source else ""
+    n = lambda d: _name(d, display)  # noqa: E731
+    m, p, c, s, lp = specs.move, specs.plant, specs.controller, specs.sensor, specs.loop
+
+    def fail(msg):
+        raise ConfigError(pre + msg)
+
+    if not lp.dt < m.duration:
+        fail(f"{n('loop.dt')} = {lp.dt:g}: must be below {n('move.duration')} ({m.duration:g} s)")
+    if m.duration / lp.dt > 1e8:
+        fail(f"{n('loop.dt')} = {lp.dt:g}: {m.duration / lp.dt:.3g} steps per move; at most 1e8 are allowed")
+    if m.plan not in PLANS and not m.plan.endswith(".json"):
+        fail(f"{n('move.plan')} = {m.plan!r}: must be one of 'split', 'optimum' or the path of an "
+             "'optimize --json' file (*.json)")
+    if m.family != "three-stage" and m.plan != "split":
+        fail(f"{n('move.plan')} = {m.plan!r}: only the three-stage family has an optimum or a plan file "
+             f"({n('move.family')} = {m.family!r})")
+    if p.inductance > 0 and p.mode_freq > 0:
+        fail(f"{n('plant.mode_freq')} = {p.mode_freq:g}: the flexible mode is modelled on the first-order "
+             f"servo; set {n('plant.inductance')} to 0")
+    if c.antiwindup != "none" and c.u_limit == 0:
+        fail(f"{n('controller.antiwindup')} = {c.antiwindup!r}: needs a voltage limit ({n('controller.u_limit')} > 0)")
+    if lp.load_step_time > m.duration + lp.settle:
+        fail(f"{n('loop.load_step_time')} = {lp.load_step_time:g}: beyond the simulated horizon "
+             f"({m.duration + lp.settle:g} s = {n('move.duration')} + {n('loop.settle')})")
+    if s.feedback in ("measurement", "ekf", "ekf_model"):
+        if s.y == 0:
+            fail(f"{n('sensor.y')} = 0: the sensor must be off the axis (range and azimuth are singular on it)")
+        if s.feedback == "ekf_model" and (p.inductance > 0 or p.mode_freq > 0):
+            fail(f"{n('sensor.feedback')} = 'ekf_model': the model-based filter predicts the two-state servo; "
+                 f"set {n('plant.inductance')} and {n('plant.mode_freq')} to 0")
+        P0 = np.asarray(specs.filter.p0, dtype=float)
+        if P0.shape != (2, 2):
+            fail(f"{n('filter.p0')}: must be 2 x 2 (position, velocity), got {P0.shape}")
+        if not np.allclose(P0, P0.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(P0).max()))):
+            fail(f"{n('filter.p0')} = {P0.tolist()}: must be symmetric")
+        if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
+            fail(f"{n('filter.p0')} = {P0.tolist()}: must be positive definite")
+    sd = specs.seeds
+    if sd.first + sd.count > 2**31:
+        fail(f"{n('seeds.count')} = {sd.count}: {n('seeds.first')} + {n('seeds.count')} must be <= 2**31")
+    if m.plan.endswith(".json"):
+        read_plan(m.plan, source, n("move.plan"))
+
+
+def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:
+    """The split and shape of an ``optimize --json`` file (checked)."""
+    import json
+
+    pre = f"{source}: " if source else ""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{pre}{name} = {path!r}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{pre}{name} = {path!r}: not a readable JSON file ({exc})") from None
+    if not isinstance(data, dict) or not all(k in data for k in ("split", "shape", "duration", "distance")):
+        raise ConfigError(f"{pre}{name} = {path!r}: must be the output of 'jaxtraj optimize --json' "
+                          "(with split, shape, duration and distance)")
+    for k in ("split", "shape", "duration", "distance"):
+        v = data[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"{pre}{name} = {path!r}: its {k} = {v!r} is not a finite number")
+    if not 0 < data["split"] <= 0.5 or not 0 < data["shape"] <= 1:
+        raise ConfigError(f"{pre}{name} = {path!r}: its split {data['split']!r} / shape {data['shape']!r} are "
+                          "outside (0, 0.5] / (0, 1]")
+    if data.get("status", "ok") != "ok":
+        raise ConfigError(f"{pre}{name} = {path!r}: the optimum it holds has status {data['status']!r}, not 'ok'")
+    return data
+
+
+def describe(groups=None) -> list[dict]:
+    """One record per field: name, type, unit, allowed, default, doc, flag."""
+    out = []
+    for dotted, f in FIELDS.items():
+        if groups is not None and dotted.split(".")[0] not in groups:
+            continue
+        out.append({"field": dotted, "type": f.kind, "unit": f.unit, "allowed": f.allowed(),
+                    "default": f.default, "doc": f.doc, "flag": flag_name(dotted)})
+    return out

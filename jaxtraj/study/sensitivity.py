@@ -1,0 +1,324 @@
+r"""Study kind ``sensitivity``: derivatives and elasticities of study metrics
+with respect to spec fields, by automatic differentiation.
+
+A study file names a base point (``[at]``), the parameters (``wrt``: float
+spec fields) and the metrics:
+
+* ``peaks.<peak>``: the plan's exact peaks (Sec. 2);
+* ``optimum.peak_acceleration``: the least peak acceleration of the move
+  (Sec. 3, by the subsection search);
+* ``tracking.<metric>``: one closed loop of the spec's feedback path (seed
+  ``seeds.first``);
+* ``montecarlo.<path>.<metric>``: the mean over ``seeds.count`` seeds of a
+  feedback path's metric;
+* ``ekf_advantage``: the mean over seeds of the paired difference of RMS
+  tracking error, EKF-fed minus measurement-fed [mm] (negative: the filter
+  helps).
+
+For every (parameter, metric) pair the table ``sensitivity`` gives the
+metric's value, its derivative ``d metric / d parameter`` by forward-mode
+autodiff (``jax.jacfwd``, one pass for all parameters), the elasticity
+``d log metric / d log parameter = derivative * parameter / metric``, and a
+central finite-difference elasticity ``fd_elasticity`` (relative step
+``fd_step``) to check it. ``one_at_a_time`` gives the metric at a low and a
+high value of each parameter (``[range]``, or ``base * (1 -+ spread)``),
+drawn as a tornado chart per metric.
+
+How the derivatives are taken, and where they mean what they say:
+
+* **Through the optimiser** the converged optimum is differentiated with the
+  optimiser's result held fixed (the envelope theorem): the split and shape
+  ``x*`` are found first, under ``stop_gradient``, and the derivative is that
+  of ``peak(x*, theta)``. At the optimum the objective is a maximum of several
+  local peaks and is not differentiable in ``x``; by Danskin's theorem the
+  value's derivative is then a convex combination of the active peaks'
+  partial derivatives. For the move's duration and distance every peak scales
+  alike (``a = D / T^2 * a_unit(x)``), so every combination is the same and
+  the derivative is exact (elasticities 1 and -2). For a parameter whose
+  active peaks move differently, or a cap the optimum sits on, it is one
+  element of the subdifferential; ``fd_elasticity`` shows the difference.
+* **Through the closed loop** the derivative runs through the whole
+  ``lax.scan``. Metrics that are maxima (``max_error``, ``peak_control``) are
+  differentiable almost everywhere: the derivative is that of the step where
+  the maximum is attained. A voltage limit makes the loop piecewise smooth in
+  the same way. Every point of a study runs the same horizon, ``n =
+  ceil((largest duration + settle) / smallest dt)`` steps.
+* **Monte Carlo metrics** are means over the same seeds at every parameter
+  value (common random numbers), so the derivative is that of the sample
+  mean, and the finite differences are not swamped by noise. Seeds flagged
+  at a point (diverged) are left out of that point's mean.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from jaxtraj import batch as BT
+from jaxtraj import build as B
+from jaxtraj import config as _config
+from jaxtraj import plots
+from jaxtraj import profile as P
+from jaxtraj import specs as S
+from jaxtraj import status as _status
+from jaxtraj.config import ConfigError, Field
+from jaxtraj.study import specfile as SF
+from jaxtraj.study.base import Study, StudyOutput, common_schema, register
+from jaxtraj.sweep import float_dtype
+
+NAME = "sensitivity"
+_TRACK = tuple(m for m in B.TRACKING_METRICS if m != "status") + B.ESTIMATION_METRICS
+_PEAKS = ("cruise_velocity", "peak_velocity", "peak_acceleration", "peak_jerk")
+
+SCHEMA = {
+    **common_schema(NAME),
+    "at": "spec fields of the base point",
+    "wrt": "float spec fields to differentiate with respect to",
+    "metrics": "metrics: peaks.*, optimum.peak_acceleration, tracking.*, montecarlo.PATH.*, ekf_advantage",
+    "spread": Field("float", 0.2, lo=0.0, hi=1.0, lo_open=True, hi_open=True,
+                    doc="one-at-a-time low/high: base * (1 -+ spread) where [range] gives none"),
+    "range": "optional {field = [low, high]} for the one-at-a-time table",
+    "fd_step": Field("float", 1e-4, lo=0.0, hi=0.1, lo_open=True, doc="relative step of the finite differences"),
+}
+
+
+def metric_names() -> list[str]:
+    """Every metric this kind can differentiate."""
+    out = [f"peaks.{p}" for p in _PEAKS] + ["optimum.peak_acceleration"]
+    out += [f"tracking.{m}" for m in _TRACK]
+    out += [f"montecarlo.{p}.{m}" for p in S.FEEDBACKS for m in _TRACK]
+    return out + ["ekf_advantage"]
+
+
+def parse(raw: dict, source: str, quick: bool = False) -> dict:
+    raw = SF.split_quick(raw, source, quick)
+    SF.check_keys(raw, SCHEMA, source)
+    plain = {k: raw[k] for k in ("study", "title", "description", "precision", "spread", "fd_step") if k in raw}
+    common = _config.validate(plain, {k: SCHEMA[k] for k in ("study", "title", "description", "precision",
+                                                             "spread", "fd_step")}, source)
+    base = SF.parse_at(raw.get("at", {}), source)
+    wrt = raw.get("wrt")
+    if not isinstance(wrt, list) or not wrt or len(set(map(str, wrt))) != len(wrt):
+        raise ConfigError(f"{source}: wrt = {wrt!r}: must be a non-empty list of distinct float spec fields, "
+                          "e.g. [\"move.distance\", \"controller.kp\"]")
+    for i, w in enumerate(wrt):
+        f = S.field(str(w), f"{source}: wrt[{i}]")
+        if w not in S.SWEEPABLE:
+            raise ConfigError(f"{source}: wrt[{i}] = {w!r}: a {f.kind} field cannot be differentiated")
+        if S.get(base, w) is None:
+            raise ConfigError(f"{source}: wrt[{i}] = {w!r}: has no value at the base point; give at.{w}")
+    metrics = raw.get("metrics")
+    valid = metric_names()
+    if not isinstance(metrics, list) or not metrics or len(set(map(str, metrics))) != len(metrics):
+        raise ConfigError(f"{source}: metrics = {metrics!r}: must be a non-empty list of distinct metrics")
+    for i, m in enumerate(metrics):
+        if m not in valid:
+            import difflib
+
+            near = difflib.get_close_matches(str(m), valid, n=1, cutoff=0.5)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: must be peaks.*, optimum.peak_acceleration, "
+                              "tracking.*, montecarlo.PATH.* or ekf_advantage")
+    rng = raw.get("range", {})
+    if not isinstance(rng, dict):
+        raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")
+    ranges = {}
+    for k, v in rng.items():
+        if k not in wrt:
+            raise ConfigError(f"{source}: range.{k}: not one of wrt ({', '.join(wrt)})")
+        f = S.FIELDS[k]
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                             and math.isfinite(x) for x in v) and v[0] < v[1]):
+            raise ConfigError(f"{source}: range.{k} = {v!r}: must be [low, high] with low < high")
+        for x in v:
+            _config._check_field(source, f"range.{k}", float(x), f)
+        ranges[k] = [float(v[0]), float(v[1])]
+    return {**common, "at": S.to_raw(base), "wrt": list(wrt), "metrics": list(metrics), "range": ranges}
+
+
+def _paths(metrics) -> tuple[str, ...]:
+    paths = []
+    for m in metrics:
+        if m.startswith("montecarlo."):
+            paths.append(m.split(".")[1])
+        if m == "ekf_advantage":
+            paths += ["measurement", "ekf"]
+    return tuple(dict.fromkeys(paths))
+
+
+def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
+    """``f(theta) -> metrics`` for one point, ``theta`` the values of ``names``."""
+    paths = _paths(metrics)
+    need_track = any(m.startswith("tracking.") for m in metrics)
+    need_peaks = any(m.startswith("peaks.") for m in metrics)
+    need_opt = "optimum.peak_acceleration" in metrics
+
+    def f(theta):
+        v = {**fixed, **{n: theta[i] for i, n in enumerate(names)}}
+        vals = {}
+        if need_peaks:
+            vals.update({f"peaks.{k}": x for k, x in B._peaks(v, st).items()})
+        if need_opt:
+            # the envelope theorem: the optimiser's point held fixed (see the module docstring)
+            d = B.optimum(jax.lax.stop_gradient(v), st, B.Optimum())
+            w, s = jax.lax.stop_gradient(d["split"]), jax.lax.stop_gradient(d["shape"])
+            prof = P.three_stage_split(v["move.duration"], v["move.distance"], w, s, check=False)
+            vals["optimum.peak_acceleration"] = jnp.where(d["status"] == _status.OK, P.peak_acceleration(prof), jnp.nan)
+        if need_track:
+            key = B.seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
+            m, est = B.track(v, st, key)
+            vals.update({f"tracking.{k}": x for k, x in {**m._asdict(), **est}.items()})
+        if paths:
+            keys = jax.vmap(lambda sd: B.seed_key(v["seeds.root"], sd))(jnp.asarray(seeds, jnp.int32))
+            per = {}
+            for p in paths:
+                m, est = jax.vmap(lambda k: B.track(v, st, k, p))(keys)
+                per[p] = {**m._asdict(), **est}
+                ok = per[p]["status"] == _status.OK
+                cnt = jnp.sum(ok)
+                for k, x in per[p].items():
+                    if k == "status":
+                        continue
+                    good = ok & jnp.isfinite(x)
+                    vals[f"montecarlo.{p}.{k}"] = jnp.where(
+                        jnp.sum(good) > 0, jnp.sum(jnp.where(good, x, 0.0)) / jnp.maximum(jnp.sum(good), 1), jnp.nan)
+                vals[f"montecarlo.{p}.flagged"] = (seeds.size - cnt).astype(theta.dtype)
+            if "ekf_advantage" in metrics:
+                both = (per["ekf"]["status"] == _status.OK) & (per["measurement"]["status"] == _status.OK)
+                d = per["ekf"]["rms_error"] - per["measurement"]["rms_error"]
+                vals["ekf_advantage"] = jnp.where(jnp.sum(both) > 0, jnp.sum(jnp.where(both, d, 0.0))
+                                                  / jnp.maximum(jnp.sum(both), 1), jnp.nan)
+        return jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics])
+
+    return f
+
+
+def _points(base_theta: np.ndarray, names, cfg) -> tuple[np.ndarray, list]:
+    """Base, central-difference and one-at-a-time points, one row each."""
+    h = cfg["fd_step"]
+    pts, what = [base_theta], [("base", None)]
+    for i, n in enumerate(names):
+        step = h * abs(base_theta[i]) if base_theta[i] != 0 else h
+        for sign in (-1, 1):
+            p = base_theta.copy()
+            p[i] += sign * step
+            pts.append(p)
+            what.append(("fd", (i, sign, step)))
+    for i, n in enumerate(names):
+        lo, hi = cfg["range"].get(n) or [base_theta[i] * (1 - cfg["spread"]), base_theta[i] * (1 + cfg["spread"])]
+        for label, x in (("low", lo), ("high", hi)):
+            p = base_theta.copy()
+            p[i] = x
+            pts.append(p)
+            what.append((label, (i, x)))
+    return np.stack(pts), what
+
+
+def run(cfg: dict, progress: bool = True) -> StudyOutput:
+    import time
+
+    base = SF.specs_of(cfg)
+    names, metrics = cfg["wrt"], cfg["metrics"]
+    dtype = float_dtype(cfg["precision"])
+    values = B.values_of(base)
+    base_theta = np.array([values[n] for n in names], dtype=float)
+    pts, what = _points(base_theta, names, cfg)
+    # one horizon for every point: the longest move at the finest sample time
+    col = {n: pts[:, i] for i, n in enumerate(names)}
+    dur = float(np.max(col.get("move.duration", [base.move.duration])))
+    settle = float(np.max(col.get("loop.settle", [base.loop.settle])))
+    dt = float(np.min(col.get("loop.dt", [base.loop.dt])))
+    for i, n in enumerate(names):  # every point is a valid spec (one parameter at a time)
+        for x in np.unique(pts[:, i]):
+            if n in S.FIELDS and not _config._in_range(S.FIELDS[n], float(x)):
+                raise ConfigError(f"{n} = {x:g} (a point of the finite differences or of the one-at-a-time table): "
+                                  f"must be {S.FIELDS[n].allowed()}; move the base point or narrow range/spread")
+            S.check(S.replace(base, {n: float(x)}), cfg["title"])
+    st = B.static_of(base)._replace(n_steps=B.n_steps(dur, settle, dt))
+    fixed = {k: jnp.asarray(v, jnp.int32 if k.startswith("seeds.") else dtype) for k, v in values.items()
+             if k not in names}
+    seeds = np.arange(base.seeds.first, base.seeds.first + base.seeds.count)
+    f = metric_function(st, metrics, names, fixed, seeds)
+    t0 = time.perf_counter()
+    grid = jax.jit(jax.vmap(f))
+    jac = jax.jit(jax.jacfwd(f))
+    if progress:
+        import sys
+
+        print(f"sensitivity: {len(metrics)} metrics x {len(names)} parameters, {len(pts)} points "
+              f"(compiling ...)", file=sys.stderr)
+    vals = np.asarray(grid(jnp.asarray(pts, dtype)), dtype=float)
+    J = np.asarray(jac(jnp.asarray(base_theta, dtype)), dtype=float)  # (metrics, names)
+    elapsed = time.perf_counter() - t0
+    base_vals = vals[0]
+    recs, oat = [], []
+    for j, m in enumerate(metrics):
+        for i, n in enumerate(names):
+            p, y = base_theta[i], base_vals[j]
+            (lo_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == -1]
+            (hi_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == 1]
+            step = what[hi_k][1][2]
+            fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                el = J[j, i] * p / y if y != 0 and p != 0 else math.nan
+                fd_el = fd * p / y if y != 0 and p != 0 else math.nan
+            recs.append({"parameter": n, "metric": m, "parameter_value": p, "value": y, "derivative": J[j, i],
+                         "fd_derivative": fd, "elasticity": el, "fd_elasticity": fd_el,
+                         "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
+            (lw,) = [k for k, w in enumerate(what) if w[0] == "low" and w[1][0] == i]
+            (hg,) = [k for k, w in enumerate(what) if w[0] == "high" and w[1][0] == i]
+            oat.append({"parameter": n, "metric": m, "low": pts[lw, i], "base": p, "high": pts[hg, i],
+                        "low_metric": vals[lw, j], "base_metric": y, "high_metric": vals[hg, j],
+                        "swing": abs(vals[hg, j] - vals[lw, j])})
+    sens = pd.DataFrame(recs)
+    out = StudyOutput()
+    nonfinite = int((~np.isfinite(sens["derivative"])).sum())
+    out.tables["sensitivity"] = (sens, [
+        f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {len(names)} parameters x "
+        f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where either is 0); "
+        f"fd_derivative and fd_elasticity by central differences with relative step {cfg['fd_step']:g} (absolute "
+        "where the parameter is 0). Every point runs the same horizon of "
+        f"{st.n_steps} steps of {dt:g} s. Through the optimiser the optimum's split and shape are held fixed "
+        "(envelope theorem; exact for duration and distance, see jaxtraj/study/sensitivity.py). Monte Carlo "
+        f"metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
+        + (f"{nonfinite} derivatives are not finite (a flagged base point)." if nonfinite else "")],
+        {"parameter_value": "", "value": "", "derivative": ""})
+    oat_df = pd.DataFrame(oat)
+    out.tables["one_at_a_time"] = (oat_df, [
+        "Each parameter alone at its low and high value, the others at the base point: "
+        + ", ".join(f"{n} [{pts[[k for k, w in enumerate(what) if w[0] == 'low' and w[1][0] == i][0], i]:.4g}, "
+                    f"{pts[[k for k, w in enumerate(what) if w[0] == 'high' and w[1][0] == i][0], i]:.4g}]"
+                    for i, n in enumerate(names))
+        + (f" (base x (1 -+ {cfg['spread']:g}) where [range] gives none)." if len(cfg["range"]) < len(names)
+           else ".") + " swing = |high_metric - low_metric|."])
+    for m in metrics:
+        out.figures[f"tornado_{m.replace('.', '_')}"] = plots.tornado(
+            oat_df[oat_df["metric"] == m].to_dict("records"), m, BT.unit_of(m),
+            title=f"{cfg['title']}: one at a time, {m}")
+    out.timings = {"compile_and_run": round(elapsed, 4)}
+    out.counts = {"parameters": len(names), "metrics": len(metrics), "points": int(len(pts)),
+                  "seeds": int(len(seeds)) if _paths(metrics) else 0, "nonfinite_derivatives": nonfinite}
+    out.summary = [f"{len(names)} parameters x {len(metrics)} metrics at the base point ({elapsed:.2f} s):"]
+    for r in recs:
+        out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
+                           f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}")
+    return out
+
+
+def describe() -> list[str]:
+    lines = ["study = \"sensitivity\"; keys: title, description, precision, [at] (base point: any spec field "
+             "below), wrt (float spec fields), metrics, spread (default 0.2), [range] (field = [low, high]), "
+             "fd_step (default 1e-4), [quick]", "", "metrics:"]
+    lines += ["  " + ", ".join(f"peaks.{p}" for p in _PEAKS), "  optimum.peak_acceleration",
+              "  tracking.METRIC, montecarlo.PATH.METRIC with PATH in " + ", ".join(S.FEEDBACKS)
+              + " and METRIC in " + ", ".join(_TRACK), "  ekf_advantage (mean paired RMS error, ekf - measurement)"]
+    return lines
+
+
+STUDY = register(Study(NAME, "derivatives and elasticities of study metrics by autodiff, with finite-difference "
+                       "checks, a one-at-a-time table and tornado charts", SCHEMA, run, parse=parse,
+                       describe=describe))

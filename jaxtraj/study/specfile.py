@@ -1,0 +1,142 @@
+"""What the spec-based study kinds (``sweep``, ``sensitivity``) share: the
+base point ``[at]`` and the axes of a study file, validated through
+:mod:`jaxtraj.specs`, and the ``[quick]`` overrides.
+
+A study file of these kinds::
+
+    study = "sweep"
+    title = "..."
+    [at]                      # the base point: any spec field (defaults elsewhere)
+    "controller.kp" = 80.0    # dotted, or as a table [at.controller]
+    [axes]                    # sweep: dotted spec fields, each a list or {start, stop, num, log}
+    "move.distance" = { start = 50.0, stop = 300.0, num = 20 }
+    [quick]                   # overrides for --quick (an axis given here replaces the file's)
+    axes = { "move.distance" = [50.0, 300.0] }
+"""
+
+from __future__ import annotations
+
+import difflib
+
+import numpy as np
+
+from jaxtraj import config as _config
+from jaxtraj import specs as S
+from jaxtraj.config import ConfigError, Field
+
+__all__ = ["split_quick", "parse_at", "parse_axes", "axis_arrays", "check_keys", "specs_of"]
+
+
+def check_keys(raw: dict, allowed: dict, source: str, prefix: str = "") -> None:
+    """Unknown keys name the nearest valid one."""
+    for k in raw:
+        if k not in allowed:
+            near = difflib.get_close_matches(k, list(allowed), n=1, cutoff=0.5)
+            hint = f" (did you mean '{prefix}{near[0]}'?)" if near else ""
+            raise ConfigError(f"{source}: unknown key '{prefix}{k}'{hint}; valid keys: "
+                              + ", ".join(prefix + a for a in allowed))
+
+
+def split_quick(raw: dict, source: str, quick: bool) -> dict:
+    """``raw`` with its ``[quick]`` table applied when ``quick`` (tables merge
+    key by key; an axis given in ``quick.axes`` replaces the file's)."""
+    raw = dict(raw)
+    q = raw.pop("quick", {})
+    if not isinstance(q, dict):
+        raise ConfigError(f"{source}: quick = {q!r}: must be a table of overrides")
+    check_keys(q, {k: None for k in raw if k not in ("study",)} | {"at": None, "axes": None, "outputs": None,
+                                                                   "chunk": None, "zip": None}, source, "quick.")
+    if not quick:
+        return raw
+
+    def merge(a, b, depth):
+        if isinstance(a, dict) and isinstance(b, dict) and depth < 2:
+            out = dict(a)
+            for k, v in b.items():
+                out[k] = merge(a.get(k), v, depth + 1) if k in a else v
+            return out
+        return b
+
+    out = dict(raw)
+    for k, v in q.items():
+        out[k] = merge(raw.get(k), v, 0 if k != "axes" else 1) if k in raw else v
+    return out
+
+
+def parse_at(raw_at, source: str) -> S.Specs:
+    """The base point: spec fields named ``at.group.name`` in messages."""
+    if not isinstance(raw_at, dict):
+        raise ConfigError(f"{source}: at = {raw_at!r}: must be a table of spec fields")
+    return S.parse(raw_at, source, display=lambda d: f"at.{d}")
+
+
+def specs_of(cfg: dict) -> S.Specs:
+    """The (already validated) base point of a resolved config."""
+    return S.parse(cfg["at"], checks=False)
+
+
+def parse_axes(raw_axes, source: str, max_rows: int = 100_000_000) -> dict:
+    """``{dotted: Axis}``, each a float spec field, values in its range."""
+    if not isinstance(raw_axes, dict) or not raw_axes:
+        raise ConfigError(f"{source}: axes = {raw_axes!r}: must be a non-empty table of spec fields, "
+                          "e.g. \"move.distance\" = { start = 50.0, stop = 300.0, num = 20 }")
+    out = {}
+    for name, val in raw_axes.items():
+        f = S.field(name, f"{source}: axes")
+        if name not in S.SWEEPABLE:
+            raise ConfigError(f"{source}: axes.{name}: a {f.kind} field is a static choice, not an axis; "
+                              "run one study per value (axes take float fields: "
+                              f"{', '.join(S.SWEEPABLE[:6])}, ...)")
+        spec = Field("axis", lo=f.lo, hi=f.hi, lo_open=f.lo_open, hi_open=f.hi_open, max_num=max_rows)
+        out[name] = _config._check_axis(source, f"axes.{name}", val, spec)
+    return out
+
+
+def axis_arrays(axes: dict) -> dict:
+    return {k: _config.axis_values(a) for k, a in axes.items()}
+
+
+def parse_zip(raw_zip, axes: dict, source: str) -> list[list[str]]:
+    """Groups of axes that move together (equal lengths, each axis in at most one group)."""
+    if raw_zip is None:
+        return []
+    if not isinstance(raw_zip, list) or not all(isinstance(g, list) and len(g) >= 2 for g in raw_zip):
+        raise ConfigError(f"{source}: zip = {raw_zip!r}: must be a list of groups of at least two axis names, "
+                          "e.g. zip = [[\"controller.kp\", \"controller.ki\"]]")
+    used: set = set()
+    for i, g in enumerate(raw_zip):
+        for name in g:
+            if name not in axes:
+                raise ConfigError(f"{source}: zip[{i}]: {name!r} is not one of the axes ({', '.join(axes)})")
+            if name in used:
+                raise ConfigError(f"{source}: zip[{i}]: {name!r} is in two groups")
+            used.add(name)
+        lens = {name: len(axes[name]) for name in g}
+        if len(set(lens.values())) != 1:
+            raise ConfigError(f"{source}: zip[{i}]: zipped axes need equal lengths, got "
+                              + ", ".join(f"{k} {v}" for k, v in lens.items()))
+    return [list(g) for g in raw_zip]
+
+
+def n_rows(axes: dict, zipped: list) -> int:
+    n = 1
+    seen: set = set()
+    for name, a in axes.items():
+        if name in seen:
+            continue
+        grp = next((g for g in zipped if name in g), [name])
+        seen.update(grp)
+        n *= len(a)
+    return n
+
+
+def plain_axes(axes: dict) -> dict:
+    return {k: a.to_dict() for k, a in axes.items()}
+
+
+def axes_from_plain(plain: dict) -> dict:
+    return {k: _config.Axis(**({"values": tuple(v["values"])} if "values" in v else v)) for k, v in plain.items()}
+
+
+def values_array(axis) -> np.ndarray:
+    return _config.axis_values(axis)

@@ -1,0 +1,293 @@
+"""Study kind ``sweep``: any spec field an axis, any output a column.
+
+A study file names a base point (``[at]``, any spec field of
+:mod:`jaxtraj.specs`), axes (``[axes]``: dotted float fields, each a list or
+``{start, stop, num, log}``; crossed, except groups listed in ``zip``) and
+what each row computes (``[outputs]``):
+
+* ``peaks``: the exact peaks of the row's plan (Sec. 2);
+* ``optimum = { method, form, starts }``: the least peak acceleration of the
+  row's move, by the subsection search (Sec. 3), the optax gradient variant or
+  the refined grid, with its knots, split, shape and peaks;
+* ``tracking = { poles, margins }``: the closed-loop metrics of the row's
+  loop (Sec. 4.2; the feedback path of ``sensor.feedback``, seed
+  ``seeds.first``), with its poles and margins;
+* ``montecarlo = { paths, metrics }``: over ``seeds.count`` noise seeds, the
+  statistics (mean and 95 % CI) of each feedback path and the paired
+  differences to the first path, on common random numbers.
+
+Tables: ``rows`` (one row per axis point, columns named by the dotted field
+or the metric, units in the Parquet metadata and the Markdown header), and
+for ``montecarlo`` the long ``statistics`` and ``paired`` tables. Figures
+follow from the axes (:func:`jaxtraj.plots.sweep`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from jaxtraj import batch as BT
+from jaxtraj import build as B
+from jaxtraj import config as _config
+from jaxtraj import montecarlo as MC
+from jaxtraj import plots
+from jaxtraj import specs as S
+from jaxtraj import status as _status
+from jaxtraj.config import ConfigError, Field
+from jaxtraj.study import specfile as SF
+from jaxtraj.study.base import Study, StudyOutput, common_schema, register
+
+NAME = "sweep"
+
+_F = Field
+OUTPUTS_SCHEMA = {
+    "peaks": {},
+    "optimum": {
+        "method": _F("str", "search", choices=("search", "adam", "lbfgs", "grid"), doc="how the optimum is found"),
+        "form": _F("str", "symmetric", choices=("symmetric", "knots"), doc="decision variables (grid: symmetric)"),
+        "starts": _F("int", 4, lo=1, hi=10_000, doc="random starts per row (the best is kept)"),
+        "seed": _F("int", 0, lo=0, hi=2**31 - 1, doc="key of the starts"),
+    },
+    "tracking": {
+        "poles": _F("bool", True, doc="closed-loop spectral radius and stability flag"),
+        "margins": _F("bool", False, doc="gain and phase margins of the sampled open loop"),
+    },
+    "montecarlo": {
+        "paths": _F("str_list", ("measurement", "ekf"), choices=S.FEEDBACKS, doc="feedback paths, each on the "
+                    "same noise; differences are taken to the first"),
+        "metrics": _F("str_list", ("rms_error", "max_error", "peak_control"),
+                      choices=B.TRACKING_METRICS[:-1] + B.ESTIMATION_METRICS, doc="metrics summarised"),
+    },
+}
+SCHEMA = {
+    **common_schema(NAME),
+    "chunk": _F("int", 4096, lo=1, hi=10_000_000, doc="rows per compiled call"),
+    "at": "spec fields of the base point (see jaxtraj study --describe sweep)",
+    "axes": "dotted float spec fields, each a list or {start, stop, num, log}",
+    "zip": "groups of axes that move together, e.g. [[\"controller.kp\", \"controller.ki\"]]",
+    "outputs": OUTPUTS_SCHEMA,
+    "figures": {"metrics": _F("str_list", (), doc="columns drawn (default: the main metric of each output)")},
+}
+
+DEFAULT_FIGURES = {"peaks": ("peaks.peak_acceleration",), "optimum": ("optimum.peak_acceleration", "optimum.split"),
+                   "tracking": ("tracking.rms_error", "tracking.max_error", "tracking.peak_control")}
+
+
+def _outputs(raw, source) -> dict:
+    if not isinstance(raw, dict) or not raw:
+        raise ConfigError(f"{source}: outputs = {raw!r}: must name at least one of " + ", ".join(OUTPUTS_SCHEMA))
+    raw = {k: ({} if v is True else v) for k, v in raw.items() if v is not False}
+    SF.check_keys(raw, OUTPUTS_SCHEMA, source, "outputs.")
+    out = {}
+    for k, v in raw.items():
+        out[k] = _config.validate(v, OUTPUTS_SCHEMA[k], source, f"outputs.{k}.")
+    if "optimum" in out and out["optimum"]["method"] == "grid" and out["optimum"]["form"] != "symmetric":
+        raise ConfigError(f"{source}: outputs.optimum.form = {out['optimum']['form']!r}: the grid covers the "
+                          "symmetric form only")
+    return out
+
+
+def parse(raw: dict, source: str, quick: bool = False) -> dict:
+    """Validate a ``sweep`` study file (nothing compiles)."""
+    raw = SF.split_quick(raw, source, quick)
+    SF.check_keys(raw, SCHEMA, source)
+    common = _config.validate({k: raw[k] for k in ("study", "title", "description", "precision", "chunk")
+                               if k in raw}, {k: SCHEMA[k] for k in ("study", "title", "description", "precision",
+                                                                     "chunk")}, source)
+    base = SF.parse_at(raw.get("at", {}), source)
+    axes = SF.parse_axes(raw.get("axes"), source)
+    zipped = SF.parse_zip(raw.get("zip"), axes, source)
+    outputs = _outputs(raw.get("outputs"), source)
+    figs = _config.validate(raw.get("figures", {}), SCHEMA["figures"], source, "figures.")
+    n = SF.n_rows(axes, zipped)
+    if n > 100_000_000:
+        raise ConfigError(f"{source}: axes: {n:,} rows; at most 100,000,000 are allowed in one sweep")
+    if "montecarlo" in outputs and n * base.seeds.count > 1_000_000_000:
+        raise ConfigError(f"{source}: at.seeds.count = {base.seeds.count}: {n:,} rows x {base.seeds.count:,} seeds "
+                          "is over 1e9 closed loops")
+    if ("montecarlo" in outputs or "tracking" in outputs) and base.move.plan.endswith(".json") and \
+            {"move.duration", "move.distance"} & set(axes):
+        raise ConfigError(f"{source}: at.move.plan = {base.move.plan!r}: a plan file holds one move; it cannot "
+                          "be tracked over a move.duration or move.distance axis (use move.plan = 'optimum')")
+    for m in figs["metrics"]:
+        pass  # checked against the table's columns when drawn
+    return {**common, "at": S.to_raw(base), "axes": SF.plain_axes(axes), "zip": zipped, "outputs": outputs,
+            "figures": figs}
+
+
+def _summary_stats(runs: pd.DataFrame, n: int, n_seeds: int, paths, metrics) -> tuple[dict, list, list]:
+    """Per row: each path's mean and 95 % CI over its OK seeds, and the paired
+    difference to the first path (vectorised over rows)."""
+    cols: dict = {}
+    long_stats, long_paired = [], []
+
+    def stats(x, ok):
+        x = np.where(ok, x, np.nan)
+        k = ok.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.nanmean(np.where(k[:, None] > 0, x, 0.0), axis=1) if n_seeds else np.nan
+            mean = np.where(k > 0, np.nanmean(np.where(ok, x, np.nan), axis=1) if k.any() else np.nan, np.nan)
+            sd = np.where(k > 1, np.nanstd(x, axis=1, ddof=1) if (k > 1).any() else np.nan, np.nan)
+        tq = np.array([MC.t_quantile_975(int(j) - 1) if j > 1 else math.nan for j in k])
+        half = tq * sd / np.sqrt(np.maximum(k, 1))
+        return k, mean, mean - half, mean + half
+
+    status = {p: runs[f"{p}.status"].to_numpy().reshape(n, n_seeds) for p in paths}
+    for p in paths:
+        ok_p = status[p] == _status.OK
+        cols[f"montecarlo.{p}.flagged"] = (~ok_p).sum(axis=1)
+        for m in metrics:
+            x = runs[f"{p}.{m}"].to_numpy(float).reshape(n, n_seeds)
+            ok = ok_p & np.isfinite(x)
+            k, mean, lo, hi = stats(x, ok)
+            cols[f"montecarlo.{p}.{m}.mean"] = mean
+            cols[f"montecarlo.{p}.{m}.ci_lo"] = lo
+            cols[f"montecarlo.{p}.{m}.ci_hi"] = hi
+            long_stats.append((p, m, k, mean, lo, hi))
+    base = paths[0]
+    for p in paths[1:]:
+        both = (status[base] == _status.OK) & (status[p] == _status.OK)
+        for m in metrics:
+            a = runs[f"{base}.{m}"].to_numpy(float).reshape(n, n_seeds)
+            b = runs[f"{p}.{m}"].to_numpy(float).reshape(n, n_seeds)
+            d = b - a
+            ok = both & np.isfinite(d)
+            k, mean, lo, hi = stats(d, ok)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                base_mean = np.where(k > 0, np.nansum(np.where(ok, a, 0.0), axis=1) / np.maximum(k, 1), np.nan)
+            tag = f"montecarlo.{p}-{base}.{m}"
+            cols[f"{tag}.mean_diff"], cols[f"{tag}.ci_lo"], cols[f"{tag}.ci_hi"] = mean, lo, hi
+            cols[f"{tag}.relative"] = np.where(base_mean != 0, mean / base_mean, np.nan)
+            long_paired.append((p, base, m, k, mean, lo, hi, base_mean))
+    return cols, long_stats, long_paired
+
+
+def evaluate(cfg: dict, progress: bool = True) -> tuple[pd.DataFrame, dict, dict]:
+    """The rows table of a resolved sweep config, with timing and counts."""
+    base = SF.specs_of(cfg)
+    axes = SF.axes_from_plain(cfg["axes"])
+    rows = BT.cross(SF.axis_arrays(axes), cfg["zip"])
+    n = len(next(iter(rows.values())))
+    outs = cfg["outputs"]
+    opt = outs.get("optimum")
+    o = B.Outputs(peaks="peaks" in outs,
+                  optimum=B.Optimum(opt["method"], opt["form"], opt["starts"], opt["seed"]) if opt else None,
+                  tracking="tracking" in outs, poles=bool(outs.get("tracking", {}).get("poles")),
+                  margins=bool(outs.get("tracking", {}).get("margins")))
+    table = pd.DataFrame(rows)
+    timing = {"compile": 0.0, "run": 0.0}
+    counts = {"rows": n, "compiles": 0}
+    tables = {}
+    if o.peaks or o.optimum or o.tracking:
+        res = BT.run(base, rows, o, precision=cfg["precision"], chunk=cfg["chunk"], progress=progress,
+                     desc=cfg["title"][:30])
+        table = res.table
+        timing["compile"] += res.compile_s
+        timing["run"] += res.run_s
+        counts["compiles"] += res.compiles
+    if "montecarlo" in outs:
+        mc = outs["montecarlo"]
+        paths, metrics = tuple(mc["paths"]), tuple(mc["metrics"])
+        res = BT.run_seeds(base, rows, paths, precision=cfg["precision"], chunk=min(cfg["chunk"], 2048),
+                           progress=progress, desc=cfg["title"][:30])
+        n_seeds = base.seeds.count
+        cols, st, pr = _summary_stats(res.table, n, n_seeds, paths, metrics)
+        for k, v in cols.items():
+            table[k] = v
+        axes_cols = list(rows)
+        tables["statistics"] = pd.DataFrame([{**{a: rows[a][i] for a in axes_cols}, "path": p, "metric": m,
+                                              "n": int(k[i]), "mean": mean[i], "ci_lo": lo[i], "ci_hi": hi[i]}
+                                             for (p, m, k, mean, lo, hi) in st for i in range(n)])
+        tables["paired"] = pd.DataFrame([{**{a: rows[a][i] for a in axes_cols}, "comparison": f"{p} - {b}",
+                                          "metric": m, "pairs": int(k[i]), "mean_diff": mean[i], "ci_lo": lo[i],
+                                          "ci_hi": hi[i], "base_mean": bm[i]}
+                                         for (p, b, m, k, mean, lo, hi, bm) in pr for i in range(n)])
+        timing["compile"] += res.compile_s
+        timing["run"] += res.run_s
+        counts["compiles"] += res.compiles
+        counts["seeds"] = n_seeds
+        counts.update({f"{p}_flagged_runs": int(cols[f"montecarlo.{p}.flagged"].sum()) for p in paths})
+    return table, tables, {"timings": timing, "counts": counts}
+
+
+def _status_columns(df: pd.DataFrame) -> list:
+    return [c for c in df.columns if c.endswith(".status")]
+
+
+def _figure_metrics(cfg, df) -> list:
+    chosen = list(cfg["figures"]["metrics"])
+    if chosen:
+        for m in chosen:
+            if m not in df.columns:
+                raise ConfigError(f"figures.metrics: {m!r} is not a column of this sweep; columns: "
+                                  + ", ".join(c for c in df.columns if c not in cfg["axes"]))
+        return chosen
+    out = []
+    for k in ("peaks", "optimum", "tracking"):
+        if k in cfg["outputs"]:
+            out += list(DEFAULT_FIGURES[k])
+    if "montecarlo" in cfg["outputs"]:
+        paths = cfg["outputs"]["montecarlo"]["paths"]
+        out += [f"montecarlo.{p}.rms_error.mean" for p in paths if f"montecarlo.{p}.rms_error.mean" in df]
+        out += [f"montecarlo.{p}-{paths[0]}.rms_error.relative" for p in paths[1:]
+                if f"montecarlo.{p}-{paths[0]}.rms_error.relative" in df]
+    return [m for m in out if m in df.columns]
+
+
+def units_of(df: pd.DataFrame) -> dict:
+    return {c: BT.unit_of(c) for c in df.columns}
+
+
+def run(cfg: dict, progress: bool = True) -> StudyOutput:
+    df, extra, info = evaluate(cfg, progress)
+    out = StudyOutput()
+    axes = list(cfg["axes"])
+    units = units_of(df)
+    flagged = {c: int((df[c] != _status.OK).sum()) for c in _status_columns(df)}
+    at = SF.specs_of(cfg)
+    base_note = ("Base point (every field not on an axis): " + ", ".join(
+        f"{k} = {v:g}" for k, v in B.values_of(at).items() if isinstance(v, float) and k not in axes
+        and v != S.FIELDS[k].default) or "the spec defaults") + "."
+    notes = [f"{len(df)} rows over {', '.join(axes)} ({'zipped ' + str(cfg['zip']) + ', ' if cfg['zip'] else ''}"
+             f"crossed otherwise); outputs: {', '.join(cfg['outputs'])}. " + base_note,
+             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged; a flagged row's metrics are NaN "
+             "and it is left out of the figures. " + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items())
+                                                      or "No row flagged.")]
+    out.tables["rows"] = (df, notes, units)
+    for name, t in extra.items():
+        out.tables[name] = (t, [f"Per row of the sweep and per feedback path over {info['counts']['seeds']} "
+                                "seeds (common random numbers): mean and 95 % Student-t CI over the OK seeds "
+                                "(flagged seeds excluded and counted in rows)."], units_of(t))
+    for m in _figure_metrics(cfg, df):
+        out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(df, axes, m, units, title=f"{cfg['title']}: {m}")
+    t = info["timings"]
+    out.timings = {k: round(v, 4) for k, v in t.items()}
+    out.counts = {**info["counts"], **{f"flagged.{c}": k for c, k in flagged.items()}}
+    out.summary = [f"{len(df)} rows ({info['counts']['compiles']} compile(s) {t['compile']:.2f} s, run "
+                   f"{t['run']:.2f} s); " + (", ".join(f"{c} flagged {k}" for c, k in flagged.items()) or "none flagged")]
+    for m in _figure_metrics(cfg, df)[:4]:
+        v = df[m].to_numpy(float)
+        if np.isfinite(v).any():
+            i, j = int(np.nanargmin(v)), int(np.nanargmax(v))
+            at_i = ", ".join(f"{a} {df[a].iloc[i]:.4g}" for a in axes)
+            at_j = ", ".join(f"{a} {df[a].iloc[j]:.4g}" for a in axes)
+            u = units.get(m, "")
+            out.summary.append(f"  {m}: min {v[i]:.5g} {u} at ({at_i}), max {v[j]:.5g} {u} at ({at_j})")
+    return out
+
+
+def describe() -> list[str]:
+    lines = ["study = \"sweep\"; keys: title, description, precision ('float64' or 'float32'), chunk (rows per "
+             "compiled call), [at] (base point: any spec field below), [axes] (float spec fields), zip, "
+             "[outputs], [figures], [quick]", "", "[outputs]:"]
+    for k, sch in OUTPUTS_SCHEMA.items():
+        lines.append(f"  {k} = {{ " + ", ".join(f"{n} = {f.default!r}" for n, f in sch.items()) + " }"
+                     + "".join(f"\n      {n}: {f.doc} ({f.allowed()})" for n, f in sch.items()))
+    return lines
+
+
+STUDY = register(Study(NAME, "any spec field an axis: peaks, optima, tracking and Monte Carlo statistics per row",
+                       SCHEMA, run, parse=parse, describe=describe))
