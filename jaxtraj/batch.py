@@ -79,7 +79,9 @@ class BatchResult(NamedTuple):
     table: pd.DataFrame
     compile_s: float
     run_s: float
-    compiles: int
+    compiles: int  # static groups, each compiled once
+    chunk: int  # rows per compiled call (of the largest group)
+    n_chunks: int  # compiled calls, all groups together
 
 
 def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
@@ -106,6 +108,8 @@ def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
 def _check_rows(base: S.Specs, rows: dict, source: str) -> None:
     """One axis at a time at each of its values: the checks across fields."""
     for k, col in rows.items():
+        if k not in S.FIELDS:  # a label column (plan index, gain set) travels with the rows
+            continue
         for x in np.unique(np.asarray(col, float)):
             S.check(S.replace(base, {k: float(x)}), source)
 
@@ -142,8 +146,7 @@ def run_seeds(base: S.Specs, rows: dict, paths: tuple[str, ...], *, precision: s
         B.seed_kernel(st._replace(feedback="encoder"), tuple(paths)), seeds, r,
         {k: v for k, v in fixed.items() if not k.startswith("seeds.")}, root=sd.root, chunk=chunk,
         precision=precision, progress=progress, desc=desc)
-    res = _run_groups(base, rows, True, source, fixed_seeds, repeat=len(seeds))
-    return res
+    return _run_groups(base, rows, True, source, fixed_seeds, repeat=len(seeds))
 
 
 def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResult:
@@ -151,7 +154,7 @@ def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResul
     n = len(next(iter(rows.values())))
     groups = _groups(base, rows, source, tracking)
     fixed = _fixed(base, rows)
-    parts, compile_s, run_s = [], 0.0, 0.0
+    parts, compile_s, run_s, chunk, n_chunks = [], 0.0, 0.0, 0, 0
     for st, idx in groups.items():
         r = {k: v[idx] for k, v in rows.items()}
         res = go(st, r, fixed)
@@ -161,13 +164,12 @@ def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResul
         parts.append(t)
         compile_s += res.compile_s
         run_s += res.run_s
+        chunk, n_chunks = max(chunk, res.chunk), n_chunks + res.n_chunks
     table = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
     order = ["_row"] + (["seed"] if "seed" in table else [])
     table = table.sort_values(order, kind="stable").drop(columns=["_row"]).reset_index(drop=True)
-    if "root" in table:
-        table = table.drop(columns=["root"])
     assert len(table) == n * repeat
-    return BatchResult(table, compile_s, run_s, len(groups))
+    return BatchResult(table, compile_s, run_s, len(groups), chunk, n_chunks)
 
 
 def finite_or_none(x):

@@ -46,7 +46,7 @@ from jaxtraj import specs as S
 from jaxtraj import status as _status
 
 __all__ = ["Static", "Optimum", "Outputs", "static_of", "values_of", "n_steps", "kernel", "seed_kernel",
-           "seed_key", "plan_profile", "discrete_plant", "pid_parts", "feedback_path", "loop_options", "track",
+           "seed_key", "traced_values", "run_one", "trajectories", "plan_profile", "discrete_plant", "pid_parts", "feedback_path", "loop_options", "track",
            "TRACKING_METRICS", "ESTIMATION_METRICS", "OPTIMUM_METRICS", "PEAK_METRICS"]
 
 TRACKING_METRICS = CL.Metrics._fields
@@ -85,6 +85,7 @@ class Static(NamedTuple):
     jerk_cap: bool
     p0: tuple
     noisy: bool  # the loop draws noise (a noisy sensor or a random load torque)
+    load_noise: bool  # a random load torque is drawn
 
 
 class Outputs(NamedTuple):
@@ -109,7 +110,7 @@ def static_of(specs: S.Specs) -> Static:
     return Static(m.family, plan, c.form, c.derivative, c.antiwindup, bool(c.feedforward), s.feedback,
                   p.discretization, p.inductance > 0, p.mode_freq > 0, n_steps(m.duration, lp.settle, lp.dt),
                   m.vmax > 0, m.jmax > 0, tuple(tuple(float(x) for x in r) for r in specs.filter.p0),
-                  s.feedback != "encoder" or s.noise > 0 or lp.load_noise > 0)
+                  s.feedback != "encoder" or s.noise > 0 or lp.load_noise > 0, lp.load_noise > 0)
 
 
 def seed_key(root, seed):
@@ -233,17 +234,19 @@ def feedback_path(v, st: Static, path: str, disc: Pl.Discrete) -> FB.Feedback:
 
 
 def loop_options(v, st: Static) -> CL.LoopOptions:
+    # a static zero load noise draws no random torque (closed_loop.load_torque)
     return CL.LoopOptions(dt=v["loop.dt"], n_steps=st.n_steps, load=v["loop.load"], load_step=v["loop.load_step"],
-                          load_step_time=v["loop.load_step_time"], load_noise=v["loop.load_noise"],
-                          noise=v["sensor.noise"])
+                          load_step_time=v["loop.load_step_time"],
+                          load_noise=v["loop.load_noise"] if st.load_noise else 0.0, noise=v["sensor.noise"])
 
 
-def track(v, st: Static, key=None, path: str | None = None, record: str = "metrics"):
+def track(v, st: Static, key=None, path: str | None = None, record: str = "metrics", disc=None):
     """One closed loop of the row: ``(Metrics, estimation[, Trajectory])``;
-    the metrics are NaN and the status the plan's where the plan is infeasible."""
+    the metrics are NaN and the status the plan's where the plan is infeasible.
+    ``disc``: the row's :func:`discrete_plant`, when the caller has it."""
     dtype = v["controller.kp"].dtype
     prof, plan_st = plan_profile(v, st)
-    disc = discrete_plant(v, st, dtype)
+    disc = discrete_plant(v, st, dtype) if disc is None else disc
     gains, popts = pid_parts(v, st)
     fb = feedback_path(v, st, path or st.feedback, disc)
     out = CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, loop_options(v, st), key, record=record)
@@ -254,9 +257,8 @@ def track(v, st: Static, key=None, path: str | None = None, record: str = "metri
     return (m, *out[1:])
 
 
-def _loop_block(v, st: Static, dtype):
+def _loop_block(disc: Pl.Discrete, st: Static):
     """The carriage block the sensor closes (the arm mode is one-way coupled)."""
-    disc = discrete_plant(v, st, dtype)
     n = 2 if st.mode else disc.Ad.shape[0]
     return disc.Ad[:n, :n], disc.Bd[:n]
 
@@ -271,6 +273,52 @@ def _peaks(v, st: Static) -> dict:
     mask = lambda x: jnp.where(ok, x, jnp.nan)  # noqa: E731
     return {"cruise_velocity": mask(cruise), "peak_velocity": mask(pk.velocity),
             "peak_acceleration": mask(pk.acceleration), "peak_jerk": mask(pk.jerk), "status": stat}
+
+
+def traced_values(specs: S.Specs, dtype) -> dict:
+    """:func:`values_of` as arrays: floats in ``dtype``, seeds as int32."""
+    return {k: jnp.asarray(x, jnp.int32 if k.startswith("seeds.") else dtype) for k, x in values_of(specs).items()}
+
+
+@functools.lru_cache(maxsize=64)
+def _one(st: Static, record: str, paths: tuple):
+    def go(v):
+        key = seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy or paths else None
+        if not paths:
+            return track(v, st, key, record=record)
+        return {p: track(v, st, key, p, record=record) for p in paths}
+
+    return jax.jit(go)
+
+
+def run_one(specs: S.Specs, record: str = "metrics", dtype=None, paths: tuple = ()):
+    """One closed loop of concrete specs, jitted (one compile per static
+    part; new values do not recompile): ``(Metrics, estimation[, Trajectory])``,
+    or with ``paths`` a dict of them per feedback path on the same noise."""
+    dtype = dtype or jnp.result_type(float)
+    return jax.device_get(_one(static_of(specs), record, tuple(paths))(traced_values(specs, dtype)))
+
+
+@functools.lru_cache(maxsize=32)
+def _many(st: Static, paths: tuple):
+    def go(v, seeds):
+        def one(sd):
+            key = seed_key(v["seeds.root"], sd)
+            disc = discrete_plant(v, st, v["controller.kp"].dtype)
+            return {p: track(v, st, key, p, record="trajectory", disc=disc) for p in paths}
+
+        return jax.vmap(one)(seeds)
+
+    return jax.jit(go)
+
+
+def trajectories(specs: S.Specs, seeds, paths: tuple, dtype=None) -> dict:
+    """Time series of every feedback path in ``paths`` for each seed (the few
+    runs a figure draws): ``{path: (Metrics, estimation, Trajectory)}`` with
+    the seed on the leading axis."""
+    dtype = dtype or jnp.result_type(float)
+    return jax.device_get(_many(static_of(specs), tuple(paths))(traced_values(specs, dtype),
+                                                               jnp.asarray(seeds, jnp.int32)))
 
 
 @functools.lru_cache(maxsize=256)
@@ -290,14 +338,15 @@ def kernel(st: Static, outputs: Outputs):
             out.update({f"peaks.{n}": x for n, x in _peaks(v, st).items()})
         if outputs.optimum is not None:
             out.update({f"optimum.{n}": x for n, x in optimum(v, st, outputs.optimum).items()})
+        disc = discrete_plant(v, st, dtype) if outputs.tracking or outputs.poles or outputs.margins else None
         if outputs.tracking:
             # a noiseless loop draws nothing: random numbers are a large share of a step's cost
             key = seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
-            m, est = track(v, st, key)
+            m, est = track(v, st, key, disc=disc)
             out.update({f"tracking.{n}": x for n, x in m._asdict().items()})
             out.update({f"tracking.{n}": x for n, x in est.items()})
         if outputs.poles or outputs.margins:
-            Ad, Bd = _loop_block(v, st, dtype)
+            Ad, Bd = _loop_block(disc, st)
             gains, _ = pid_parts(v, st)
             if outputs.poles:
                 s = CL.stability(Ad, Bd, gains, v["loop.dt"], v["controller.tf"])
@@ -319,8 +368,9 @@ def seed_kernel(st: Static, paths: tuple[str, ...]):
     def k(key, row, fixed):
         v = {**fixed, **row}
         out = {}
+        disc = discrete_plant(v, st, v["controller.kp"].dtype)
         for path in paths:
-            m, est = track(v, st, key, path)
+            m, est = track(v, st, key, path, disc=disc)
             out.update({f"{path}.{n}": x for n, x in {**m._asdict(), **est}.items()})
         return out
 

@@ -61,6 +61,7 @@ class Field:
     allow_empty: bool = False  # an axis given as [] (no values)
     unit: str = ""  # e.g. "mm", "s", "V/mm"; "" for a dimensionless value
     flag: str | None = None  # the CLI flag of a spec field, where it has one
+    distinct: bool = True  # axis values must be distinct (False: an element-wise list, e.g. one per plan)
 
     def allowed(self) -> str:
         if self.choices is not None:
@@ -198,7 +199,7 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
             if not _in_range(value_f, x):
                 _fail(source, f"{key}.values[{i}]", v, value_f.allowed())
             out.append(float(x))
-        if len(set(out)) != len(out):
+        if f.distinct and len(set(out)) != len(out):
             dup = next(x for x in out if out.count(x) > 1)
             _fail(source, f"{key}.values", dup, "distinct values (this one is repeated)")
         return Axis(values=tuple(out))

@@ -18,12 +18,14 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxtraj import gradient as _gradient
 from jaxtraj import objective as O
 from jaxtraj import profile as P
 from jaxtraj import search as _search
 from jaxtraj import status as _status
+from jaxtraj._checks import _fmt, is_traced
 
 __all__ = ["METHODS", "Options", "solve", "describe", "start_point"]
 
@@ -49,9 +51,47 @@ def start_point(key, form: O.Form, prob: O.Problem):
     return u, form.from_unit(u, prob)
 
 
-def solve(method: str, form: O.Form, prob: O.Problem, u0, opts: Options = Options(), velocity: bool = False,
-          jerk: bool = False, path_len: int = 0) -> O.OptResult:
-    """Run ``method`` from the unit-cube start ``u0``; see :data:`METHODS`."""
+def _flag(name: str, cap, flag, what: str) -> bool:
+    """The static flag of one cap: ``flag`` checked against a concrete cap, or
+    derived from it when None; True when None and the cap is traced."""
+    if is_traced(cap):
+        return True if flag is None else bool(flag)
+    arr = np.asarray(cap, dtype=float)
+    capped = np.isfinite(arr)
+    if flag is None:
+        return bool(np.any(capped))
+    if not flag and np.any(capped):
+        shown = arr[capped].flat[0] if arr.ndim else float(arr)
+        raise ValueError(f"{name} = {_fmt(shown)}: the problem caps the peak {what}; {what}=False would ignore it "
+                         f"(pass {what}=True or leave it None)")
+    return bool(flag)
+
+
+def solve(method: str, form: O.Form, prob: O.Problem, u0, opts: Options = Options(), velocity: bool | None = None,
+          jerk: bool | None = None, path_len: int = 0) -> O.OptResult:
+    """Run ``method`` from the unit-cube start ``u0``; see :data:`METHODS`.
+
+    Every cap of ``prob`` is honoured. ``velocity`` and ``jerk`` are static
+    flags: whether the objective computes the exact peak velocity (jerk) and
+    penalises ``prob.vmax`` (``prob.jmax``).
+
+    - ``None`` (the default) derives the flag from the problem: for a concrete
+      cap (a Python or NumPy number, a concrete JAX array, including one a
+      jitted function closes over), whether any row of it is finite, as
+      :func:`jaxtraj.objective.needs`; for a traced cap (the problem is an
+      argument of ``jit``/``vmap``, so its values are unknown on the host),
+      True: always correct, only slower than False for an uncapped problem.
+    - ``True`` computes the peak whatever the cap (an ``inf`` cap is never
+      broken).
+    - ``False`` skips it. A concrete cap with a finite row raises
+      ``ValueError`` naming the cap and its value; a traced cap cannot be
+      checked, so pass False for a traced problem only when its cap is
+      ``inf`` in every row (the flag would otherwise drop it silently).
+
+    Raises ``ValueError`` for an unknown ``method``.
+    """
+    velocity = _flag("vmax", prob.vmax, velocity, "velocity")
+    jerk = _flag("jmax", prob.jmax, jerk, "jerk")
     if method == "search":
         lo, hi = form.box(prob)
         return _search.minimize(lambda x: O.merit(form, x, prob, velocity, jerk), form.from_unit(u0, prob), lo, hi,

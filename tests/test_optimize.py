@@ -152,7 +152,7 @@ def _best_of(method, T, D, vmax, starts, velocity):
     def one(T, D, vmax, k):
         prob = O.Problem(T, D, vmax, jnp.inf * jnp.ones_like(T), jnp.zeros_like(T))
         u0, _ = Opt.start_point(jax.random.fold_in(jax.random.PRNGKey(0), k), O.SYMMETRIC, prob)
-        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=velocity)
+        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=velocity, jerk=False)  # jmax is inf
         d = Opt.describe(O.SYMMETRIC, r.x, prob)
         return r.value, r.start_value, d["status"], d["peak_velocity"]
 
@@ -214,6 +214,48 @@ def test_constraints_hold_at_the_returned_optimum(method):
     assert np.all(d["t2"][ok] - d["t1"][ok] >= 0.5 - 1e-12)
     g = float(_grid(prob, velocity=True, jerk=True).value)
     assert val[ok].min() <= g * (1 + 1e-3)
+
+
+_CAPPED = O.make_problem(T0, D0, vmax=80.0)  # the uncapped optimum peaks at 110 mm/s
+_FEASIBLE_U0 = jnp.array([0.418, 0.216])  # a start inside the cap (peak velocity below 80 mm/s)
+
+
+def _check_capped_optimum(x, prob=_CAPPED):
+    pk = P.peaks(O.SYMMETRIC.profile(x, prob))
+    assert float(pk.velocity) <= 80.0 * (1 + 1e-9)
+    # the cap binds: the capped optimum lies above the uncapped one (172.8 mm/s^2)
+    assert float(pk.acceleration) > float(_grid(O.make_problem(T0, D0)).value) * (1 + 1e-3)
+    assert int(Opt.describe(O.SYMMETRIC, x, prob)["status"]) == status.OK
+
+
+@pytest.mark.parametrize("method", ["search", "lbfgs"])
+def test_solve_derives_the_cap_flags_from_a_concrete_problem(method):
+    # regression: velocity/jerk defaulted to False and silently dropped vmax
+    r = Opt.solve(method, O.SYMMETRIC, _CAPPED, _FEASIBLE_U0, Opt.Options(max_sweeps=50, lbfgs_iters=30))
+    _check_capped_optimum(r.x)
+
+
+def test_solve_honours_the_cap_of_a_traced_problem():
+    # inside jit the caps are unknown on the host: both peaks are computed
+    f = jax.jit(lambda prob, u0: Opt.solve("search", O.SYMMETRIC, prob, u0, Opt.Options(max_sweeps=50)).x)
+    _check_capped_optimum(f(_CAPPED, _FEASIBLE_U0))
+
+
+def test_solve_refuses_a_false_flag_that_drops_a_cap():
+    u0 = jnp.array([0.5, 0.5])
+    with pytest.raises(ValueError, match=r"vmax = 80: the problem caps the peak velocity; velocity=False would "
+                                         r"ignore it \(pass velocity=True or leave it None\)"):
+        Opt.solve("search", O.SYMMETRIC, _CAPPED, u0, velocity=False)
+    with pytest.raises(ValueError, match=r"jmax = 3000: the problem caps the peak jerk; jerk=False"):
+        Opt.solve("lbfgs", O.SYMMETRIC, O.make_problem(T0, D0, jmax=3000.0), u0, velocity=True, jerk=False)
+    # a batch with one capped row is capped
+    two = lambda v: jnp.full(2, v)  # noqa: E731
+    batch = O.Problem(two(T0), two(D0), jnp.array([jnp.inf, 90.0]), two(jnp.inf), two(0.0))
+    with pytest.raises(ValueError, match=r"vmax = 90: "):
+        Opt.solve("search", O.SYMMETRIC, batch, u0, velocity=False)
+    # False is fine where the cap is inf (the flag check passes; the method name then fails)
+    with pytest.raises(ValueError, match="method = 'nelder'"):
+        Opt.solve("nelder", O.SYMMETRIC, O.make_problem(T0, D0), u0, velocity=False, jerk=False)
 
 
 def test_infeasible_caps_are_errors_naming_the_smallest_value():

@@ -99,7 +99,8 @@ def plans_schema(pid_forms: tuple) -> dict:
             "duration": F("float", 2.0, lo=0.0, lo_open=True),
             "distance": F("float", 120.0),
             "splits": F("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
-            "shapes": F("axis", lo=0.0, hi=1.0, lo_open=True, doc="ramp shape of each plan (same length)"),
+            "shapes": F("axis", lo=0.0, hi=1.0, lo_open=True, distinct=False,
+                        doc="ramp shape of each plan (same length)"),
         },
         "loop": {
             "dt": F("float", 1e-3, lo=0.0, lo_open=True),

@@ -17,18 +17,16 @@ from __future__ import annotations
 
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from jaxtraj import closed_loop as CL
+from jaxtraj import batch as BT
+from jaxtraj import build as B
 from jaxtraj import ekf as E
-from jaxtraj import feedback as FB
 from jaxtraj import montecarlo as MC
 from jaxtraj import pid as PID
-from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
+from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
 from jaxtraj.sweep import float_dtype
@@ -39,9 +37,9 @@ _PLANS = plans_schema(PID.FORMS)
 SCHEMA = {
     **_PLANS,
     "gains": {  # gain sets, element by element; the first is the main one
-        "kp": Field("axis", lo=0.0),
-        "ki": Field("axis", lo=0.0),
-        "kd": Field("axis", lo=0.0),
+        "kp": Field("axis", lo=0.0, distinct=False),
+        "ki": Field("axis", lo=0.0, distinct=False),
+        "kd": Field("axis", lo=0.0, distinct=False),
     },
     "sensor": {
         "x": Field("float", 60.0, doc="sensor position along the axis [mm]"),
@@ -82,46 +80,34 @@ def _paths(cfg) -> tuple[str, ...]:
     return ("measurement", "ekf", "ekf_model") if cfg["filter"]["model_based"] else ("measurement", "ekf")
 
 
-def _plant(cfg):
-    """The discretised servo, computed in float64 and run in the study's precision."""
-    A, B = Pl.state_space(Pl.paper_servo())
-    d = Pl.discretize(A, B, cfg["loop"]["dt"])
-    dtype = float_dtype(cfg["precision"])
-    return d._replace(Ad=d.Ad.astype(dtype), Bd=d.Bd.astype(dtype))
+def base_specs(cfg) -> S.Specs:
+    """The specs every row shares; plans, gain sets and noise levels are set per row."""
+    mv, lp, sn, fl, sd = cfg["move"], cfg["loop"], cfg["sensor"], cfg["filter"], cfg["seeds"]
+    return S.parse({"move": {"duration": mv["duration"], "distance": mv["distance"]},
+                    "loop": {"dt": lp["dt"], "settle": lp["settle"]}, "controller": {"form": lp["form"]},
+                    "sensor": {k: sn[k] for k in ("x", "y", "heading", "range_std", "azimuth_std")},
+                    "filter": {"q": fl["q"], "p0": [list(r) for r in fl["p0"]], "nees_limit": fl["nees_limit"]},
+                    "seeds": {"count": sd["count"], "first": sd["first"], "root": sd["root"]}}, checks=False)
 
 
-def _loop_opts(cfg):
-    n_steps = int(math.ceil((cfg["move"]["duration"] + cfg["loop"]["settle"]) / cfg["loop"]["dt"]))
-    return CL.LoopOptions(dt=cfg["loop"]["dt"], n_steps=n_steps)
+#: the batch's columns by dotted spec field, and the names this study's tables give them
+_COLUMNS = {"move.split": "split", "move.shape": "shape", "controller.kp": "kp", "controller.ki": "ki",
+            "controller.kd": "kd", "sensor.range_std": "range_std", "sensor.azimuth_std": "azimuth_std",
+            "filter.q": "q"}
 
 
-def _feedbacks(cfg, disc, row):
-    """The feedback paths of one row (noise levels traced from the row)."""
-    s = cfg["sensor"]
-    sensor = E.Sensor(s["x"], s["y"], s["heading"], row["range_std"], row["azimuth_std"])
-    fc = FB.EKFConfig(q=row["q"], P0=jnp.asarray(cfg["filter"]["p0"]), nees_limit=cfg["filter"]["nees_limit"])
-    out = {"measurement": FB.measurement(sensor), "ekf": FB.ekf(sensor, cfg["loop"]["dt"], fc)}
-    if cfg["filter"]["model_based"]:
-        out["ekf_model"] = FB.ekf(sensor, cfg["loop"]["dt"], fc, model=(disc.Ad, disc.Bd[:, 0]))
-    return out
+def _short(df: pd.DataFrame) -> pd.DataFrame:
+    """Dotted columns -> this study's names (``ekf.rms_error`` -> ``ekf_rms_error``), the
+    metrics in name order after the row and seed columns."""
+    df = df.rename(columns=lambda c: _COLUMNS.get(c, c.replace(".", "_")))
+    lead = [c for c in df.columns if "_" not in c or c in ("gain_set", "range_std", "azimuth_std")]
+    return df[lead + sorted(c for c in df.columns if c not in lead)]
 
 
-def _make_kernel(cfg):
-    disc = _plant(cfg)
-    lopts = _loop_opts(cfg)
-    popts = PID.PIDOptions(form=cfg["loop"]["form"])
-    T, D = cfg["move"]["duration"], cfg["move"]["distance"]
-
-    def kernel(key, row, fixed):
-        prof = profile.three_stage_split(T, D, row["split"], row["shape"], check=False)
-        g = PID.PIDGains(row["kp"], row["ki"], row["kd"])
-        out = {}
-        for path, fb in _feedbacks(cfg, disc, row).items():
-            m, est = CL.track(prof, disc.Ad, disc.Bd, g, fb, popts, lopts, key)
-            out.update({f"{path}_{k}": v for k, v in {**m._asdict(), **est}.items()})
-        return out
-
-    return kernel, disc, lopts, popts
+def _run(cfg, rows, progress, desc, count=None):
+    res = BT.run_seeds(base_specs(cfg), rows, _paths(cfg), precision=cfg["precision"], chunk=cfg["seeds"]["chunk"],
+                       progress=progress, desc=desc, count=count)
+    return res._replace(table=_short(res.table))
 
 
 def check(cfg: dict, source: str) -> None:
@@ -160,28 +146,27 @@ def _rows(cfg, plans, gains, mult=(1.0, 1.0, 1.0)):
     pi, gi = pi.ravel(), gi.ravel()
     n = len(pi)
     s = cfg["sensor"]
-    return {"plan": pi.astype(np.int32), "gain_set": gi.astype(np.int32), "split": splits[pi], "shape": shapes[pi],
-            "kp": kp[gi], "ki": ki[gi], "kd": kd[gi],
-            "range_std": np.full(n, s["range_std"] * mult[0]), "azimuth_std": np.full(n, s["azimuth_std"] * mult[1]),
-            "q": np.full(n, cfg["filter"]["q"] * mult[2])}
+    return {"plan": pi.astype(np.int32), "gain_set": gi.astype(np.int32), "move.split": splits[pi],
+            "move.shape": shapes[pi], "controller.kp": kp[gi], "controller.ki": ki[gi], "controller.kd": kd[gi],
+            "sensor.range_std": np.full(n, s["range_std"] * mult[0]),
+            "sensor.azimuth_std": np.full(n, s["azimuth_std"] * mult[1]),
+            "filter.q": np.full(n, cfg["filter"]["q"] * mult[2])}
 
 
 def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
     """The study; ``figures="fig6"`` draws Fig. 6 only (for the paper study)."""
     out = StudyOutput()
-    kernel, disc, lopts, popts = _make_kernel(cfg)
     paths = _paths(cfg)
     n_plans, n_gains = len(cfg["move"]["splits"]), len(cfg["gains"]["kp"])
     seeds = _seeds(cfg)
-    sd = cfg["seeds"]
-    res = MC.run(kernel, seeds, _rows(cfg, range(n_plans), range(n_gains)), root=sd["root"], chunk=sd["chunk"],
-                 precision=cfg["precision"], progress=progress, desc=NAME)
+    n_steps = B.static_of(base_specs(cfg)).n_steps
+    res = _run(cfg, _rows(cfg, range(n_plans), range(n_gains)), progress, NAME)
     df = res.table
     by = ["split", "shape", "kp", "ki", "kd"]
-    steps = len(df) * lopts.n_steps * len(paths)
+    steps = len(df) * n_steps * len(paths)
     out.tables["runs"] = (df, [
         f"One row per (plan, gain set, seed): {len(seeds)} seeds x {n_plans} plans x {n_gains} gain sets, "
-        f"{lopts.n_steps} steps of {cfg['loop']['dt']:g} s, paths {', '.join(paths)} on the same noise per seed. "
+        f"{n_steps} steps of {cfg['loop']['dt']:g} s, paths {', '.join(paths)} on the same noise per seed. "
         "status: 0 ok, 2 non-finite, 3 diverged (loop beyond 1000 x the distance, or the filter's time-averaged "
         f"NEES above {cfg['filter']['nees_limit']:g} or its covariance non-finite); a flagged path's tracking "
         "metrics are NaN, its estimation metrics are kept for diagnosis.",
@@ -234,11 +219,11 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
         "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
         "so in closed loop it is not the true model; the model-based filter's prediction is."])
 
-    sens = _sensitivity(cfg, kernel, paths, progress)
+    sens = _sensitivity(cfg, paths, progress)
     if sens is not None:
         out.tables["sensitivity"] = sens
 
-    figs, fig_notes = _figures(cfg, disc, lopts, popts, df, paths, only_fig6=figures == "fig6")
+    figs, fig_notes = _figures(cfg, df, paths, only_fig6=figures == "fig6")
     out.figures.update(figs)
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(df)), **{f"{p}_flagged": int((df[f"{p}_status"] != status.OK).sum()) for p in paths}}
@@ -256,7 +241,7 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
     return out
 
 
-def _sensitivity(cfg, kernel, paths, progress):
+def _sensitivity(cfg, paths, progress):
     sc = cfg["sensitivity"]
     cases = [(f, m) for f in FACTORS for m in axis_values(sc[f])]
     if not cases:
@@ -267,9 +252,7 @@ def _sensitivity(cfg, kernel, paths, progress):
         rows.append(_rows(cfg, [0], [0], mult))
     batch = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     batch["case"] = np.arange(len(cases), dtype=np.int32)
-    res = MC.run(kernel, _seeds(cfg, sc["seeds"]), batch, root=cfg["seeds"]["root"], chunk=cfg["seeds"]["chunk"],
-                 precision=cfg["precision"], progress=progress, desc=f"{NAME} sensitivity")
-    df = res.table
+    df = _run(cfg, batch, progress, f"{NAME} sensitivity", count=sc["seeds"]).table
     recs = []
     for i, (f, m) in enumerate(cases):
         grp = df[df["case"] == i]
@@ -297,30 +280,25 @@ def _sensitivity(cfg, kernel, paths, progress):
     return pd.DataFrame(recs), notes
 
 
-def _figures(cfg, disc, lopts, popts, df, paths, only_fig6=False):
+def _figures(cfg, df, paths, only_fig6=False):
     """Fig. 6 for one seed (first gain set), and per gain set p5-p95 error
     bands over seeds and RMS histograms (first plan)."""
     figs, notes = {}, []
     T, D = cfg["move"]["duration"], cfg["move"]["distance"]
     w0, s0 = (float(axis_values(cfg["move"][k])[0]) for k in ("splits", "shapes"))
-    s = cfg["sensor"]
-    row = {"range_std": s["range_std"], "azimuth_std": s["azimuth_std"], "q": cfg["filter"]["q"]}
-    fbs = _feedbacks(cfg, disc, row)
     n_traj = min(cfg["seeds"]["trajectories"], cfg["seeds"]["count"])
     seeds = _seeds(cfg, n_traj)
-    keys = jax.vmap(lambda sd: MC.seed_key(cfg["seeds"]["root"], sd))(jnp.asarray(seeds, jnp.int32))
     prof = profile.three_stage_split(T, D, w0, s0)
+    dtype = float_dtype(cfg["precision"])
 
-    def traj(fb, gains):
-        f = jax.jit(jax.vmap(lambda k: CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, lopts, k,
-                                                record="trajectory")))
-        m, _, tr = jax.device_get(f(keys))
-        return m, tr
+    def trajectories(g):
+        specs = S.replace(base_specs(cfg), {"move.split": w0, "move.shape": s0,
+                                            **{f"controller.{k}": v for k, v in zip(("kp", "ki", "kd"), g)}})
+        return {p: (m, tr) for p, (m, _, tr) in B.trajectories(specs, seeds, paths, dtype).items()}
 
     for gi in range(1 if only_fig6 else len(cfg["gains"]["kp"])):
         g = [float(axis_values(cfg["gains"][k])[gi]) for k in ("kp", "ki", "kd")]
-        gains = PID.PIDGains(*(jnp.asarray(v) for v in g))
-        trajs = {path: traj(fb, gains) for path, fb in fbs.items()}
+        trajs = trajectories(g)
         t = np.asarray(trajs["measurement"][1].t[0])
         case = f"w = {w0:g}, Kp {g[0]:g} Ki {g[1]:g} Kd {g[2]:g}"
         if gi == 0:

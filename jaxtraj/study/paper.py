@@ -25,7 +25,8 @@ import pandas as pd
 from jaxtraj import grid as Gd
 from jaxtraj import objective as O
 from jaxtraj import plots, profile
-from jaxtraj.config import Axis, Field
+from jaxtraj import config as _config
+from jaxtraj.config import Field
 from jaxtraj.study import montecarlo as MCS
 from jaxtraj.study import search_vs_gradient as SVG
 from jaxtraj.study.base import Study, StudyOutput, register, common_schema
@@ -42,22 +43,23 @@ SCHEMA = {
 }
 
 
-def _tracking_cfg(cfg: dict) -> dict:
-    """The montecarlo study's configuration for the paper's two plans."""
+def tracking_config(cfg: dict, source: str = "paper") -> dict:
+    """The ``montecarlo`` study's configuration for the paper's two plans,
+    validated against that study's schema like a study file."""
     pp = cfg["paper"]
-    return {
-        "study": MCS.NAME, "title": cfg["title"], "description": "", "precision": cfg["precision"],
-        "move": {"duration": pp["duration"], "distance": pp["distance"],
-                 "splits": Axis(values=(pp["split"], pp["optimised_split"])), "shapes": Axis(values=(0.5, 0.5))},
-        "loop": {"dt": 1e-3, "settle": 0.5, "form": "incremental"},
-        "gains": cfg["gains"], "sensor": cfg["sensor"], "filter": cfg["filter"], "seeds": cfg["seeds"],
-        "sensitivity": {"seeds": 1, "range_std": Axis(values=()), "azimuth_std": Axis(values=()),
-                        "q": Axis(values=())},
-    }
+    raw = {"study": MCS.NAME, "title": cfg["title"], "precision": cfg["precision"],
+           "move": {"duration": pp["duration"], "distance": pp["distance"],
+                    "splits": [pp["split"], pp["optimised_split"]], "shapes": [0.5, 0.5]},
+           "gains": {k: _config.to_plain(v) for k, v in cfg["gains"].items()},
+           "sensor": dict(cfg["sensor"]), "filter": {**cfg["filter"], "p0": [list(r) for r in cfg["filter"]["p0"]]},
+           "seeds": dict(cfg["seeds"]), "sensitivity": {"seeds": 1, "range_std": [], "azimuth_std": [], "q": []}}
+    mc = _config.load(raw, MCS.STUDY.schema, source)
+    MCS.check(mc, source)
+    return mc
 
 
 def check(cfg: dict, source: str) -> None:
-    MCS.check(_tracking_cfg(cfg), source)
+    tracking_config(cfg, source)
 
 
 def _verdict_number(paper: float, ours: float, tol: float) -> str:
@@ -107,8 +109,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                                "(results/search_vs_gradient/)"})
 
     # Sec. 4.2, Remark 4, Fig. 6: PID on the EKF estimate vs on the measurement
-    mc_cfg = _tracking_cfg(cfg)
-    mc = MCS.run(mc_cfg, progress, figures="fig6")
+    mc = MCS.run(tracking_config(cfg), progress, figures="fig6")
     paired, _ = mc.tables["paired"]
     runs, _ = mc.tables["runs"]
     rms = paired[(paired["metric"] == "rms_error") & (paired["comparison"] == "ekf - measurement")]

@@ -12,22 +12,20 @@ gains (the paper's Fig. 6, PID part).
 
 from __future__ import annotations
 
-import math
-
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from jaxtraj import closed_loop as CL
+from jaxtraj import batch as BT
+from jaxtraj import build as B
 from jaxtraj import pid as PID
 from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
+from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
-from jaxtraj.sweep import run as run_sweep
 
 NAME = "pid_gains"
 
@@ -54,44 +52,34 @@ SCHEMA = {
 }
 
 
-def _fixed_plant(cfg):
-    """The discretised servo, computed in float64 and run in the study's precision."""
-    A, B = Pl.state_space(Pl.paper_servo())
-    d = Pl.discretize(A, B, cfg["loop"]["dt"], cfg["loop"]["discretization"])
-    dtype = float_dtype(cfg["precision"])
-    return d._replace(Ad=d.Ad.astype(dtype), Bd=d.Bd.astype(dtype))
+def base_specs(cfg) -> S.Specs:
+    """The specs every row shares (the swept fields are set per row)."""
+    lp, mv = cfg["loop"], cfg["move"]
+    return S.parse({"move": {"duration": mv["duration"], "distance": mv["distance"]},
+                    "loop": {"dt": lp["dt"], "settle": lp["settle"]},
+                    "plant": {"discretization": lp["discretization"]},
+                    "controller": {"form": lp["form"], "u_limit": lp["u_limit"], "antiwindup": lp["antiwindup"]}},
+                   checks=False)
 
 
-def _pid_options(cfg):
-    lim = cfg["loop"]["u_limit"]
-    if lim > 0:
-        return PID.PIDOptions(form=cfg["loop"]["form"], u_min=-lim, u_max=lim, antiwindup=cfg["loop"]["antiwindup"])
-    return PID.PIDOptions(form=cfg["loop"]["form"])
+#: the sweep's columns by dotted spec field, and the names this study's tables give them
+_COLUMNS = {"move.split": "split", "move.shape": "shape", "plant.inertia_scale": "inertia_scale",
+            "plant.torque_scale": "torque_scale", "controller.kp": "kp", "controller.ki": "ki", "controller.kd": "kd"}
+OUTPUTS = B.Outputs(tracking=True, poles=True, margins=True)
 
 
-def _make_kernel(cfg):
-    disc = _fixed_plant(cfg)
-    n_steps = int(math.ceil((cfg["move"]["duration"] + cfg["loop"]["settle"]) / cfg["loop"]["dt"]))
-    lopts = CL.LoopOptions(dt=cfg["loop"]["dt"], n_steps=n_steps)
-    popts = _pid_options(cfg)
+def plan_need(cfg, split, shape) -> float:
+    """The peak voltage the plan itself needs on the nominal servo (its
+    inverse-model feedforward, max over time), computed from the plan."""
     T, D = cfg["move"]["duration"], cfg["move"]["distance"]
-    base = Pl.paper_servo()
-    dt, method = cfg["loop"]["dt"], cfg["loop"]["discretization"]
+    Hm, N1, _ = Pl.first_order(Pl.paper_servo())
+    kv, ka = (float(x) for x in PID.inverse_model_feedforward(Hm, N1))
+    t = np.linspace(0.0, T, 4001)
+    smp = jax.device_get(_evaluate(profile.three_stage_split(T, D, split, shape), t))
+    return float(np.max(np.abs(kv * np.asarray(smp.velocity) + ka * np.asarray(smp.acceleration))))
 
-    def kernel(row, fixed):
-        prof = profile.three_stage_split(T, D, row["split"], row["shape"], check=False)
-        g = PID.PIDGains(row["kp"], row["ki"], row["kd"])
-        # the plant of this row, built and discretised inside the vmapped kernel
-        p = base._replace(Bm=base.Bm * row["inertia_scale"], Am=base.Am * row["torque_scale"])
-        d = Pl.discretize(*Pl.state_space(p), dt, method)
-        Ad, Bd = d.Ad.astype(row["kp"].dtype), d.Bd.astype(row["kp"].dtype)
-        m = CL.simulate(prof, Ad, Bd, g, popts, lopts)
-        st = CL.stability(Ad, Bd, g, dt)
-        mg = CL.margins(Ad, Bd, g, dt)
-        return {**m._asdict(), "spectral_radius": st.spectral_radius, "stable": st.stable,
-                "gain_margin": mg.gain_margin, "phase_margin": mg.phase_margin}
 
-    return kernel, disc, lopts, popts
+_evaluate = jax.jit(profile.evaluate)
 
 
 def _robust(full: pd.DataFrame) -> pd.DataFrame:
@@ -113,21 +101,25 @@ def check(cfg: dict, source: str) -> None:
 
 def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out = StudyOutput()
-    kernel, disc, lopts, popts = _make_kernel(cfg)
+    base = base_specs(cfg)
+    st = B.static_of(base)
     splits, shapes = axis_values(cfg["move"]["splits"]), axis_values(cfg["move"]["shapes"])
     g = make_grid({"plan": np.arange(len(splits), dtype=np.int32),
                    "inertia_scale": axis_values(cfg["plant"]["inertia_scale"]),
                    "torque_scale": axis_values(cfg["plant"]["torque_scale"]), "kp": axis_values(cfg["gains"]["kp"]),
                    "ki": axis_values(cfg["gains"]["ki"]), "kd": axis_values(cfg["gains"]["kd"])})
-    rows = {"split": splits[g["plan"]], "shape": shapes[g["plan"]], "inertia_scale": g["inertia_scale"],
-            "torque_scale": g["torque_scale"], "kp": g["kp"], "ki": g["ki"], "kd": g["kd"]}
-    res = run_sweep(kernel, rows, chunk=cfg["gains"]["chunk"], precision=cfg["precision"], progress=progress,
-                    desc=NAME)
+    rows = {"move.split": splits[g["plan"]], "move.shape": shapes[g["plan"]], "plant.inertia_scale": g["inertia_scale"],
+            "plant.torque_scale": g["torque_scale"], "controller.kp": g["kp"], "controller.ki": g["ki"],
+            "controller.kd": g["kd"]}
+    res = BT.run(base, rows, OUTPUTS, precision=cfg["precision"], chunk=cfg["gains"]["chunk"], progress=progress,
+                 desc=NAME)
+    # this study's tables keep their short column names (split, kp, rms_error, ...)
+    res = res._replace(table=res.table.rename(columns=lambda c: _COLUMNS.get(c, c.removeprefix("tracking."))))
     df = res.table
     inertia, torque = (axis_values(cfg["plant"][k]) for k in ("inertia_scale", "torque_scale"))
     n_plants = len(inertia) * len(torque)
     n_gain_sets = len(df) // (len(splits) * n_plants)
-    steps = len(df) * lopts.n_steps
+    steps = len(df) * st.n_steps
     # the nominal plant (scales nearest 1) for the best-gain tables and the figures
     nom_i, nom_t = inertia[np.argmin(np.abs(inertia - 1))], torque[np.argmin(np.abs(torque - 1))]
     full, df = df, df[(df["inertia_scale"] == nom_i) & (df["torque_scale"] == nom_t)]
@@ -136,7 +128,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                   else "no voltage limit")
     out.tables["gains"] = (full, [
         f"{n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets (inertia_scale, torque_scale: "
-        f"multipliers of the paper's Bm and Am), {lopts.n_steps} steps of {cfg['loop']['dt']:g} s each, "
+        f"multipliers of the paper's Bm and Am), {st.n_steps} steps of {cfg['loop']['dt']:g} s each, "
         f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant, {limit_text}. status: 0 ok, 3 diverged "
         "(metrics NaN). spectral_radius < 1 (stable): the sampled closed loop is stable by its poles. A loop "
         "unstable by its poles that has not yet grown past 1000 x the distance by the end of the run keeps status 0 "
@@ -178,7 +170,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                      "until the loop turns unstable, so the best gains by error alone sit at the grid's high-gain "
                      "edge with thin margins: the grid bounds this optimum, it does not locate an interior one. "
                      "Sensor noise (results/montecarlo/) or a voltage limit (results/pid_gains_limited/) changes "
-                     "that; the peak control stays near the plan's own need (about 39 V).")
+                     "that. The plans' own need (peak voltage of the inverse-model feedforward on the nominal "
+                     "servo): " + ", ".join(f"{plan_need(cfg, w, s):.1f} V at w = {w:g}" for w, s in zip(splits, shapes))
+                     + ".")
     if n_plants > 1:
         best_note += (f" Rows of the nominal plant (inertia_scale {nom_i:g}, torque_scale {nom_t:g}); "
                       "robust_gains takes every plant set into account.")
@@ -201,18 +195,18 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g} (NaN: diverged)",
             mark=(b["kd"], b["kp"]))
 
-    T, D = cfg["move"]["duration"], cfg["move"]["distance"]
-    sim = jax.jit(CL.simulate, static_argnames=("pid_opts", "opts", "record"))
     t = None
     panels = {}
     for _, b in best[best["best_by"] == "rms_error"].iterrows():
-        prof = profile.three_stage_split(T, D, float(b["split"]), float(b["shape"]))
-        gains = PID.PIDGains(*(jnp.asarray(float(b[k])) for k in ("kp", "ki", "kd")))
-        _, tr = sim(prof, disc.Ad, disc.Bd, gains, popts, lopts, record="trajectory")
+        row = S.replace(base, {"move.split": float(b["split"]), "move.shape": float(b["shape"]),
+                               **{f"controller.{k}": float(b[k]) for k in ("kp", "ki", "kd")}})
+        _, _, tr = B.run_one(row, record="trajectory", dtype=float_dtype(cfg["precision"]))
         t = np.asarray(tr.t)
-        plan = profile.evaluate(prof, t)
         vel = np.asarray(tr.velocity)
         acc = np.gradient(vel, t)
+        prof = profile.three_stage_split(cfg["move"]["duration"], cfg["move"]["distance"], float(b["split"]),
+                                         float(b["shape"]))
+        plan = _evaluate(prof, t)
         panels[f"planned, w = {b['split']:g}"] = (np.asarray(plan.position), np.asarray(plan.velocity),
                                                   np.asarray(plan.acceleration))
         panels[f"PID-tracked, w = {b['split']:g} (Kp {b['kp']:.3g}, Ki {b['ki']:.3g}, Kd {b['kd']:.3g})"] = (

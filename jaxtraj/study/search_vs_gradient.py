@@ -91,7 +91,7 @@ def _kernel(method: str, form_name: str, opts: Opt.Options, velocity: bool):
                          jnp.zeros_like(row["vmax"]))
         key = jax.random.fold_in(jax.random.PRNGKey(row["seed"]), row["start"])
         u0, _ = Opt.start_point(key, form, prob)
-        r = Opt.solve(method, form, prob, u0, opts, velocity=velocity)
+        r = Opt.solve(method, form, prob, u0, opts, velocity=velocity, jerk=False)  # jmax is inf here
         d = Opt.describe(form, r.x, prob)
         st = jnp.where(jnp.isfinite(r.value), d["status"], status.NONFINITE)
         st = jnp.where(r.skipped > 0, jnp.maximum(st, status.NONFINITE), st)

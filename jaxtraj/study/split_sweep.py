@@ -11,14 +11,15 @@ families, and draws the paper's Fig. 4.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from jaxtraj import batch as BT
+from jaxtraj import build as B
 from jaxtraj import plots, profile, status
+from jaxtraj import specs as S
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, register, common_schema
-from jaxtraj.sweep import run as run_sweep
 
 NAME = "split_sweep"
 
@@ -45,35 +46,26 @@ SCHEMA = {
 }
 
 
-def kernel(row, fixed):
-    """Peaks of one split ratio; infeasible rows get NaN and a status flag."""
-    T, D, shape = fixed["duration"], fixed["distance"], fixed["shape"]
-    w = row["split"]
-    st = profile.split_status(T, D, w, shape)
-    ok = st == status.OK
-    # evaluate infeasible rows at a harmless point, then mask them
-    p = profile.three_stage_split(T, D, jnp.where(ok, w, 0.25), shape)
-    pk = profile.peaks(p)
-    v = profile.cruise_velocity(p)
-    finite = jnp.isfinite(pk.velocity) & jnp.isfinite(pk.acceleration) & jnp.isfinite(pk.jerk)
-    st = jnp.where(ok & ~finite, status.NONFINITE, st)
-    good = st == status.OK
-    nan = jnp.nan
-
-    def mask(x):
-        return jnp.where(good, x, nan)
-
-    scale = jnp.abs(D) / T**2
-    return {
-        "accel_time": mask(w * T),
-        "cruise_velocity": mask(v),
-        "peak_velocity": mask(pk.velocity),
-        "peak_acceleration": mask(pk.acceleration),
-        "peak_jerk": mask(pk.jerk),
+def peaks_table(cfg, progress: bool = True):
+    """Peaks of every split ratio: the builder's ``peaks`` output over a
+    ``move.split`` axis (infeasible rows get NaN and a status flag)."""
+    move = cfg["move"]
+    base = S.parse({"move": {"duration": move["duration"], "distance": move["distance"], "shape": move["shape"]}},
+                   checks=False)
+    splits = axis_values(cfg["sweep"]["split"])
+    res = BT.run(base, {"move.split": splits}, B.Outputs(peaks=True), precision=cfg["precision"],
+                 chunk=cfg["sweep"]["chunk"], progress=progress, desc=NAME)
+    t = res.table.rename(columns=lambda c: c.removeprefix("peaks.").removeprefix("move."))
+    ok = t["status"].to_numpy() == status.OK
+    T, D = move["duration"], move["distance"]
+    scale = abs(D) / T**2
+    with np.errstate(invalid="ignore", divide="ignore"):
         # a ratio: undefined (NaN) for a zero distance, see the table notes
-        "acceleration_per_bound": mask(pk.acceleration / jnp.where(scale > 0, 4 * scale, nan)),
-        "status": st,
-    }
+        t["acceleration_per_bound"] = t["peak_acceleration"] / (4 * scale if scale > 0 else np.nan)
+    t["accel_time"] = np.where(ok, t["split"] * T, np.nan)
+    cols = ["split", "accel_time", "acceleration_per_bound", "cruise_velocity", "peak_acceleration", "peak_jerk",
+            "peak_velocity", "status"]
+    return res._replace(table=t[cols])
 
 
 # single profiles (paper points, families, curves) are jitted too: eager JAX
@@ -181,16 +173,7 @@ def _families(cfg):
 
 def run(cfg: dict, progress: bool = True):
     move = cfg["move"]
-    splits = axis_values(cfg["sweep"]["split"])
-    res = run_sweep(
-        kernel,
-        {"split": splits},
-        {"duration": move["duration"], "distance": move["distance"], "shape": move["shape"]},
-        chunk=cfg["sweep"]["chunk"],
-        precision=cfg["precision"],
-        progress=progress,
-        desc=NAME,
-    )
+    res = peaks_table(cfg, progress)
     df = res.table
     out = StudyOutput()
     n_flagged = int((df["status"] != status.OK).sum())
