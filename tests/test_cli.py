@@ -244,11 +244,17 @@ def test_simulate_json(capsys):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["simulate", "--dt", "3"], "--dt = 3: must be below the move's duration (2 s)"),
-    (["simulate", "--dt", "0"], "dt = 0: must be a finite number > 0"),
-    (["simulate", "--kp", "nan"], "gains.kp = nan: must be a finite number"),
-    (["simulate", "--u-limit", "-1"], "--u-limit = -1: must be a voltage > 0"),
-    (["simulate", "--split", "0.6"], "split = 0.6"),
+    (["simulate", "--dt", "3"], "--dt = 3: must be below --duration (2 s)"),
+    (["simulate", "--dt", "0"], "--dt = 0.0: must be a finite number > 0"),
+    (["simulate", "--dt", "-1e-3"], "--dt = -0.001: must be a finite number > 0"),
+    (["simulate", "--kp", "nan"], "--kp = nan: must be a finite number >= 0"),
+    (["simulate", "--u-limit", "-1"], "--u-limit = -1.0: must be a finite number >= 0"),
+    (["simulate", "--split", "0.6"], "--split = 0.6: must be a finite number in (0, 0.5]"),
+    (["simulate", "--antiwindup", "clamp"], "--antiwindup = 'clamp': needs a voltage limit (--u-limit > 0)"),
+    (["simulate", "--feedback", "ekf", "--noise", "0.1"], "--noise = 0.1: has no effect without --feedback encoder"),
+    (["simulate", "--range-std", "0.1"], "--range-std = 0.1: has no effect without --feedback"),
+    (["simulate", "--load-step-time", "9"], "--load-step-time = 9: beyond the simulated horizon"),
+    (["simulate", "--plan", "nope.json"], "--plan = 'nope.json': no such file"),
 ])
 def test_simulate_bad_input_exit_2(argv, needle):
     r = _proc(*argv)
@@ -365,7 +371,7 @@ def test_montecarlo_quick_study(tmp_path, capsys):
 def test_simulate_feedback_json(capsys, feedback):
     rc, out, _ = _main(capsys, "simulate", "--feedback", feedback, "--seed", "3", "--json")
     d = json.loads(out)
-    assert rc == 0 and d["status"] == "ok" and d["feedback"] == feedback
+    assert rc == 0 and d["status"] == "ok" and d["feedback"] == feedback.replace("-", "_")
     assert 0 < d["est_rms_position"] < 0.1 and d["rms_error"] > 0
     if feedback == "measurement":
         assert d["nees"] is None and d["est_rms_velocity"] is None
@@ -374,11 +380,11 @@ def test_simulate_feedback_json(capsys, feedback):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["simulate", "--feedback", "ekf", "--range-std", "-1"], "--range-std = -1: must be a finite number > 0"),
+    (["simulate", "--feedback", "ekf", "--range-std", "-1"], "--range-std = -1.0: must be a finite number > 0"),
     (["simulate", "--feedback", "ekf", "--sensor-y", "0"], "--sensor-y = 0: the sensor must be off the axis"),
-    (["simulate", "--feedback", "ekf", "--q", "nan"], "--q = nan: must be a finite variance >= 0"),
-    (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback ekf-model: the model-based"),
-    (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2**31)"),
+    (["simulate", "--feedback", "ekf", "--q", "nan"], "--q = nan: must be a finite number >= 0"),
+    (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback = 'ekf_model': the model-based"),
+    (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2.14748e+09]"),
     (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 100000000]"),
     (["study", "pid_gains", "--seeds", "10"], "only a Monte Carlo study takes --seeds"),
 ])

@@ -1,0 +1,217 @@
+"""Single answers for the command line: one profile, one optimum, one
+minimum-time move, one closed loop, each as a dict of plain values.
+
+The CLI (:mod:`jaxtraj.cli`) only parses flags into these functions'
+arguments (the closed loop's into :class:`jaxtraj.specs.Specs`) and prints
+what they return. Every check runs on the host before anything compiles; the
+computation is one jitted call built by :mod:`jaxtraj.build` (closed loop)
+or by the kernels directly (profile, optimum).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxtraj import build as B
+from jaxtraj import specs as S
+from jaxtraj import status as _status
+
+__all__ = ["profile", "optimize", "mintime", "simulate", "finite_or_none"]
+
+UNITS = {"t": "s", "position": "mm", "velocity": "mm/s", "acceleration": "mm/s^2", "jerk": "mm/s^3"}
+
+
+def _x64() -> None:
+    # single answers are always computed in float64
+    jax.config.update("jax_enable_x64", True)
+
+
+def finite_or_none(x):
+    """A float for JSON: ``None`` where it is not finite (inf, NaN)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def profile(duration: float, distance: float, family: str = "three-stage", split: float | None = None,
+            shape: float = 0.5, knots=None) -> dict:
+    """Knots, cruise velocity and exact peaks of one move."""
+    _x64()
+    from jaxtraj import profile as P
+
+    if knots is not None and family != "three-stage":
+        raise ValueError(f"--knots: only for --family three-stage, not {family!r}")
+    if knots is not None and split is not None:
+        raise ValueError("--knots and --split: give one of them, not both")
+    if family in ("cubic", "quintic") and split is not None:
+        raise ValueError(f"--split = {split:g}: the {family} move has no split ratio (only three-stage and trapezoid)")
+    if family in ("cubic", "quintic", "trapezoid") and shape != P.DEFAULT_SHAPE:
+        raise ValueError(f"--shape = {shape:g}: only the three-stage move has a ramp shape, not the {family}")
+    split = 0.21 if split is None else split
+    T, D = duration, distance
+    # checks on the host first, then one jitted build-and-measure call
+    # (eager JAX would compile every primitive on its own)
+    if family == "three-stage" and knots is not None:
+        P.check_knots(P.Knots(*knots), T, D)
+        build, params = (lambda: P.three_stage(P.Knots(*knots), T, D)), {"knots": list(knots)}
+    elif family == "three-stage":
+        P.check_split(T, D, split, shape)
+        build, params = (lambda: P.three_stage_split(T, D, split, shape)), {"split": split, "shape": shape}
+    elif family == "trapezoid":
+        P.check_split(T, D, split)
+        build, params = (lambda: P.trapezoid(T, D, split)), {"split": split}
+    else:
+        P.check_move(T, D)
+        build, params = (lambda f=(P.cubic if family == "cubic" else P.quintic): f(T, D)), {}
+
+    @jax.jit
+    def measure():
+        prof = build()
+        return prof, P.peaks(prof), P.cruise_velocity(prof), P.evaluate(prof, prof.breaks).position
+
+    prof, pk, cruise, positions = jax.device_get(measure())
+    out = {
+        "family": family, "duration": duration, "distance": distance, **params,
+        "knots": {"t": [float(b) for b in prof.breaks], "position": [float(p) for p in positions]},
+        # single-segment families have no cruise stage
+        "cruise_velocity": float(cruise) if prof.coeffs.shape[0] == 3 else None,
+        "peak_velocity": finite_or_none(pk.velocity),
+        "peak_acceleration": finite_or_none(pk.acceleration),
+        "peak_jerk": finite_or_none(pk.jerk),
+        "units": UNITS,
+    }
+    if family == "three-stage":
+        k = P.knots_of(P.Profile(*prof))
+        out["knots"].update({"t1": float(k.t1), "p1": float(k.p1), "t2": float(k.t2), "p2": float(k.p2)})
+    return out
+
+
+def optimize(duration: float, distance: float, method: str = "search", optimizer: str = "lbfgs",
+             form: str = "symmetric", starts: int = 100, seed: int = 0, steps=(0.1, 0.01, 0.001), vmax=None,
+             jmax=None, min_cruise=None) -> dict:
+    """The least peak acceleration of one move: the best of ``starts`` runs
+    of the search or the gradient variant, or the refined grid."""
+    _x64()
+    from jaxtraj import grid as Gd
+    from jaxtraj import objective as O
+    from jaxtraj import optimize as Opt
+    from jaxtraj import search as Sr
+
+    # every check on the host, before anything compiles
+    prob = O.make_problem(duration, distance, vmax=vmax, jmax=jmax, min_cruise=min_cruise)
+    if distance == 0:
+        raise ValueError("distance = 0: a zero move has nothing to optimise")
+    if starts < 1:
+        raise ValueError(f"--starts = {starts}: must be an integer >= 1")
+    if not 0 <= seed < 2**63:
+        raise ValueError(f"--seed = {seed}: must be an integer in [0, 2**63)")
+    Sr.check_steps(steps)
+    if method == "grid" and form != "symmetric":
+        raise ValueError(f"--form = {form!r}: the grid covers the symmetric form only")
+    Gd.check_feasible(prob)
+    velocity, jerk = O.needs(prob)
+    frm = O.FORMS[form]
+    how = optimizer if method == "gradient" else method
+
+    if how == "grid":
+        g = jax.jit(Gd.optimum, static_argnames=("velocity", "jerk"))(prob, velocity=velocity, jerk=jerk)
+        x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
+        n_ok, converged = 1, 1
+    else:
+        opts = Opt.Options(steps=tuple(steps))
+
+        @jax.jit
+        def many(keys):
+            def one(k):
+                u0, _ = Opt.start_point(k, frm, prob)
+                r = Opt.solve(how, frm, prob, u0, opts, velocity, jerk)
+                return r, Opt.describe(frm, r.x, prob)["status"]
+
+            return jax.vmap(one)(keys)
+
+        keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(seed), k))(jnp.arange(starts))
+        r, st = jax.device_get(many(keys))
+        value = np.where(st == 0, r.value, np.inf)
+        best = int(np.argmin(value))
+        x = r.x[best]
+        evaluations, per_start = int(np.sum(r.evaluations)), r.evaluations
+        n_ok, converged = int(np.sum(st == 0)), int(np.sum(r.converged))
+    d = {k: float(v) for k, v in jax.device_get(jax.jit(lambda x: Opt.describe(frm, x, prob))(jnp.asarray(x))).items()}
+    return {
+        "method": method if method != "gradient" else f"gradient ({optimizer})",
+        "form": form, "duration": duration, "distance": distance,
+        "constraints": {"vmax": vmax, "jmax": jmax, "min_cruise": min_cruise},
+        "peak_acceleration": d["peak_acceleration"], "peak_velocity": d["peak_velocity"], "peak_jerk": d["peak_jerk"],
+        "split": d["split"], "shape": d["shape"],
+        "knots": {"t1": d["t1"], "p1": d["p1"], "t2": d["t2"], "p2": d["p2"]},
+        "cruise_velocity": d["cruise_velocity"],
+        "status": _status.name(int(d["status"])),
+        "evaluations": evaluations,
+        "median_evaluations_per_start": float(np.median(per_start)),
+        "starts": 1 if how == "grid" else starts,
+        "feasible_starts": n_ok,
+        "converged_starts": converged,
+        "seed": seed,
+    }
+
+
+def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
+    """The shortest three-stage move within the limits, and its bounds."""
+    _x64()
+    from jaxtraj import bounds as Bd
+
+    m = Bd.min_duration(distance, amax, vmax, jmax)
+    return {
+        "duration": m.duration, "split": m.split, "shape": m.shape, "peak_velocity": m.peak_velocity,
+        "peak_acceleration": m.peak_acceleration, "peak_jerk": m.peak_jerk,
+        "bang_bang_duration": Bd.bang_bang_duration(distance, amax, vmax),
+        "scurve_duration_same_peak_jerk": Bd.scurve_duration(distance, amax, m.peak_jerk, vmax),
+    }
+
+
+SIMULATE_OUTPUTS = B.Outputs(tracking=True, poles=True, margins=True)
+
+
+def simulate(specs: S.Specs) -> dict:
+    """One closed loop of concrete specs: tracking and estimation metrics,
+    the loop's poles and margins (with an exact sensor), in one jitted call
+    built by :func:`jaxtraj.build.kernel` (new values do not recompile)."""
+    _x64()
+    st = B.static_of(specs)
+    values = B.traced_values(specs, jnp.float64)
+    out = jax.device_get(_simulate_jit(st)(values))
+    m = {k.removeprefix("tracking."): v for k, v in out.items()}
+    res = {k: finite_or_none(v) for k, v in m.items()
+           if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
+    c, mv = specs.controller, specs.move
+    res.update({
+        "feedback": specs.sensor.feedback,
+        "status": _status.name(int(m["status"])),
+        "spectral_radius": float(m["spectral_radius"]),
+        "stable": bool(m["stable"]),
+        "gain_margin": finite_or_none(m["gain_margin"]),  # None: inf (no phase crossover) or not defined
+        "phase_margin_deg": finite_or_none(m["phase_margin"]),
+        "form": c.form,
+        "gains": {"kp": c.kp, "ki": c.ki, "kd": c.kd},
+        "dt": specs.loop.dt,
+        "steps": st.n_steps,
+        "plan": mv.plan,
+        "split": float(values["move.split"]) if mv.plan != "optimum" else None,
+        "shape": float(values["move.shape"]) if mv.plan != "optimum" else None,
+        "seed": specs.seeds.first,
+        "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
+    })
+    return res
+
+
+_JITS: dict = {}
+
+
+def _simulate_jit(st: B.Static):
+    if st not in _JITS:
+        kernel = B.kernel(st, SIMULATE_OUTPUTS)
+        _JITS[st] = jax.jit(lambda v: kernel({}, v))
+    return _JITS[st]
