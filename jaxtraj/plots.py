@@ -254,7 +254,7 @@ def _scale_of(values) -> str:
 def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label):
     """One heatmap panel over a rectangular grid; flagged (NaN) cells hatched grey."""
     finite = V[np.isfinite(V)]
-    log = finite.size > 1 and finite.min() > 0 and finite.max() / finite.min() > 100
+    log = finite.size > 1 and finite.min() > 0 and finite.max() / finite.min() > 30
     shown = np.log10(np.where(V > 0, V, np.nan)) if log else V
     ax.set_facecolor("0.8")
     mesh = ax.pcolormesh(x, y, np.ma.masked_invalid(shown), shading="auto", cmap="viridis")

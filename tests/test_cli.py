@@ -21,6 +21,29 @@ def _main(capsys, *argv):
     return rc, out.out, out.err
 
 
+LEGACY = ROOT / "tests" / "data" / "legacy_quick"
+
+
+def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9) -> None:
+    """The quick form's tables equal those the code before the spec layer wrote
+    (tests/data/legacy_quick/, made by the commit before the builder), column by column:
+    numbers to ``rel`` relative (and NaN where NaN), everything else exactly."""
+    for name in tables:
+        old = pd.read_parquet(LEGACY / f"{study}__{name}.parquet")
+        new = pd.read_parquet(out / f"{name}.parquet")
+        assert list(new.columns) == list(old.columns) and len(new) == len(old), (study, name)
+        for c in old.columns:
+            a, b = old[c].to_numpy(), new[c].to_numpy()
+            if a.dtype.kind in "fiub":
+                a, b = a.astype(float), b.astype(float)
+                assert np.array_equal(np.isnan(a), np.isnan(b)), (study, name, c)
+                m = np.isfinite(a)
+                assert np.array_equal(a[~m & ~np.isnan(a)], b[~m & ~np.isnan(b)]), (study, name, c)
+                np.testing.assert_allclose(b[m], a[m], rtol=rel, atol=0, err_msg=f"{study}/{name}.{c}")
+            else:
+                assert (a == b).all(), (study, name, c)
+
+
 def _proc(*argv, cwd=ROOT):
     return subprocess.run([sys.executable, "-m", "jaxtraj.cli", *argv], capture_output=True, text=True,
                           cwd=cwd, timeout=300)
@@ -159,6 +182,7 @@ def test_shipped_study_quick_form_runs(tmp_path, capsys):
     assert rc == 0
     m = json.loads((tmp_path / "q" / "manifest.json").read_text())
     assert m["quick"] is True and m["counts"]["rows"] == 500
+    _same_as_legacy(tmp_path / "q", "split_sweep", ("peaks_vs_split",))
 
 
 def test_bench_small(tmp_path, capsys):
@@ -292,6 +316,7 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     assert r["phase_margin"] == pytest.approx(float(mg.phase_margin), rel=1e-12)
     for fig in ("fig6_pid_tracking.png", "rms_heatmap_w0.21.png", "rms_heatmap_w0.5.png"):
         assert (out / fig).is_file()
+    _same_as_legacy(out, "pid_gains", ("gains", "best_gains"))
 
 
 def test_pid_gains_voltage_limited_variant(tmp_path, capsys):
@@ -356,6 +381,8 @@ def test_montecarlo_quick_study(tmp_path, capsys):
     assert not cons.loc[cons["diverged"] > 0, ["nees_consistent", "nis_consistent"]].to_numpy().any()
     sens = pd.read_csv(out / "sensitivity.csv")
     assert list(sens["factor"]) == ["range_std", "range_std", "azimuth_std", "q"]
+    # signed final errors near 0 and CI bounds of near-zero differences are the least exact: 1e-9 relative
+    _same_as_legacy(out, "montecarlo", ("runs", "statistics", "paired", "sensitivity"))
     for fig in ("fig6_tracking.png", "error_bands_gains0.png", "error_bands_gains1.png", "rms_histogram_gains0.png",
                 "rms_histogram_gains1.png"):
         assert (out / fig).is_file()
@@ -442,3 +469,4 @@ def test_paper_quick_study(tmp_path, capsys):
     assert stiff["verdict"].str.startswith("fails: the filter-fed loop diverged").all()
     for fig in ("fig4_profile.png", "fig5_profile.png", "fig6_tracking.png"):
         assert (tmp_path / "p" / fig).is_file()
+    _same_as_legacy(tmp_path / "p", "paper", ("tracking",))

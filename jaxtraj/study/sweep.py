@@ -112,8 +112,6 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             {"move.duration", "move.distance"} & set(axes):
         raise ConfigError(f"{source}: at.move.plan = {base.move.plan!r}: a plan file holds one move; it cannot "
                           "be tracked over a move.duration or move.distance axis (use move.plan = 'optimum')")
-    for m in figs["metrics"]:
-        pass  # checked against the table's columns when drawn
     return {**common, "at": S.to_raw(base), "axes": SF.plain_axes(axes), "zip": zipped, "outputs": outputs,
             "figures": figs}
 
@@ -234,7 +232,8 @@ def _figure_metrics(cfg, df) -> list:
         out += [f"montecarlo.{p}.rms_error.mean" for p in paths if f"montecarlo.{p}.rms_error.mean" in df]
         out += [f"montecarlo.{p}-{paths[0]}.rms_error.relative" for p in paths[1:]
                 if f"montecarlo.{p}-{paths[0]}.rms_error.relative" in df]
-    return [m for m in out if m in df.columns]
+    # a metric that is the same on every row draws as one flat colour: it is in the table, not drawn
+    return [m for m in out if m in df.columns and np.unique(df[m].to_numpy(float)[np.isfinite(df[m].to_numpy(float))]).size > 1]
 
 
 def units_of(df: pd.DataFrame) -> dict:
