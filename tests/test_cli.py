@@ -470,3 +470,26 @@ def test_paper_quick_study(tmp_path, capsys):
     for fig in ("fig4_profile.png", "fig5_profile.png", "fig6_tracking.png"):
         assert (tmp_path / "p" / fig).is_file()
     _same_as_legacy(tmp_path / "p", "paper", ("tracking",))
+
+
+def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path, capsys):
+    # `optimize --json > plan.json` hands its split and shape to `simulate --plan` without copying by hand
+    rc, out, _ = _main(capsys, "optimize", "--starts", "4", "--json")
+    assert rc == 0
+    plan = tmp_path / "plan.json"
+    plan.write_text(out)
+    opt = json.loads(out)
+    rc, out, _ = _main(capsys, "simulate", "--plan", str(plan), "--json")
+    by_file = json.loads(out)
+    assert rc == 0 and by_file["split"] == opt["split"] and by_file["shape"] == opt["shape"]
+    rc, out, _ = _main(capsys, "simulate", "--split", repr(opt["split"]), "--shape", repr(opt["shape"]), "--json")
+    by_hand = json.loads(out)
+    assert by_file["rms_error"] == pytest.approx(by_hand["rms_error"], rel=1e-12)
+    # "--plan optimum": the loop tracks the optimum the search finds inside the kernel (the same family optimum)
+    rc, out, _ = _main(capsys, "simulate", "--plan", "optimum", "--json")
+    own = json.loads(out)
+    assert rc == 0 and own["status"] == "ok"
+    assert own["rms_error"] == pytest.approx(by_hand["rms_error"], rel=1e-4)
+    # a plan file and a split together are refused: the file sets the split
+    rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--split", "0.3")
+    assert rc == 2 and "--plan" in err and len(err.strip().splitlines()) == 1
