@@ -24,7 +24,7 @@ from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj.config import ConfigError
 
-__all__ = ["cross", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
+__all__ = ["cross", "check_rows", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
 
 #: fields whose value changes the static part of a spec (see build.static_of)
 STATIC_FIELDS = ("move.duration", "loop.settle", "loop.dt", "plant.inductance", "plant.mode_freq", "move.vmax",
@@ -95,8 +95,6 @@ def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
     out: dict = {}
     for i, vals in enumerate(uniq):
         specs = S.replace(base, dict(zip(keys, (float(x) for x in vals))))
-        if tracking:
-            S.check(specs, source)
         st = B.static_of(specs)
         if not tracking:  # peaks and optima neither simulate nor draw
             st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
@@ -105,13 +103,10 @@ def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
     return out
 
 
-def _check_rows(base: S.Specs, rows: dict, source: str) -> None:
-    """One axis at a time at each of its values: the checks across fields."""
-    for k, col in rows.items():
-        if k not in S.FIELDS:  # a label column (plan index, gain set) travels with the rows
-            continue
-        for x in np.unique(np.asarray(col, float)):
-            S.check(S.replace(base, {k: float(x)}), source)
+def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = ()) -> None:
+    """Every row's checks across fields (:func:`jaxtraj.specs.check`, vectorised),
+    naming an axis ``axes.NAME`` and any other field ``at.NAME``."""
+    S.check(base, source, display=lambda d: f"axes.{d}" if d in rows else f"at.{d}", rows=rows, paths=paths)
 
 
 def _fixed(base: S.Specs, rows: dict) -> dict:
@@ -122,7 +117,7 @@ def run(base: S.Specs, rows: dict, outputs: B.Outputs, *, precision: str = "floa
         progress: bool = True, desc: str = "sweep", source: str = "") -> BatchResult:
     """The deterministic outputs of every row (see :func:`jaxtraj.build.kernel`)."""
     tracking = outputs.tracking or outputs.poles or outputs.margins
-    _check_rows(base, rows, source)
+    check_rows(base, rows, source)
     return _run_groups(base, rows, tracking, source, lambda st, r, fixed: _sweep.run(
         B.kernel(st, outputs), r, fixed, chunk=chunk, precision=precision, progress=progress, desc=desc))
 
@@ -139,7 +134,7 @@ def run_seeds(base: S.Specs, rows: dict, paths: tuple[str, ...], *, precision: s
                               + ", ".join(S.FEEDBACKS))
     if not rows:
         rows = {"move.duration": np.array([base.move.duration])}
-    _check_rows(base, rows, source)
+    check_rows(base, rows, source, paths)
     sd = base.seeds
     seeds = np.arange(sd.first, sd.first + (count or sd.count), dtype=np.int64)
     fixed_seeds = lambda st, r, fixed: MC.run(  # noqa: E731

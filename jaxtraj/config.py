@@ -248,10 +248,12 @@ def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bo
     for key, value in raw.items():
         dotted = prefix + key
         if key not in schema:
+            show = display or (lambda d: d)
             near = difflib.get_close_matches(key, list(schema), n=1, cutoff=0.5)
-            hint = f" (did you mean '{prefix}{near[0]}'?)" if near else ""
-            valid = ", ".join(prefix + k for k in schema)
-            raise ConfigError(f"{source}: unknown key '{dotted}'{hint}; valid keys: {valid}")
+            hint = f" (did you mean '{show(prefix + near[0])}'?)" if near else ""
+            valid = ", ".join(show(prefix + k) for k in schema)
+            raise ConfigError(f"{source + ': ' if source else ''}unknown key '{show(dotted)}'{hint}; "
+                              f"valid keys: {valid}")
         spec = schema[key]
         if isinstance(spec, dict):
             if not isinstance(value, dict):

@@ -268,52 +268,99 @@ def _name(dotted, display):
     return display(dotted) if display else dotted
 
 
-def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None) -> None:
+RANGE_PATHS = ("measurement", "ekf", "ekf_model")
+
+
+def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
+          paths: tuple = ()) -> None:
     """Checks across fields, on the host (each field's own range is checked
-    by :func:`parse`). Raises :class:`ConfigError`."""
+    by :func:`parse`). Raises :class:`ConfigError`.
+
+    Args:
+      specs: the base point.
+      rows: optional ``{dotted float field: array}``: the checks run on every
+        row (vectorised), the other fields at the base point; a failing row is
+        named by its values.
+      paths: feedback paths run besides ``sensor.feedback`` (a Monte Carlo
+        output), whose sensor and filter must be valid too.
+    """
     pre = f"{source}: " if source else ""
     n = lambda d: _name(d, display)  # noqa: E731
-    m, p, c, s, lp = specs.move, specs.plant, specs.controller, specs.sensor, specs.loop
+    rows = {k: np.asarray(v, dtype=float) for k, v in (rows or {}).items() if k in FIELDS}
+    m, c, s = specs.move, specs.controller, specs.sensor
+
+    def col(dotted):
+        return rows[dotted] if dotted in rows else np.asarray(float(get(specs, dotted)))
 
     def fail(msg):
         raise ConfigError(pre + msg)
 
-    if not lp.dt < m.duration:
-        fail(f"{n('loop.dt')} = {lp.dt:g}: must be below {n('move.duration')} ({m.duration:g} s)")
-    if m.duration / lp.dt > 1e8:
-        fail(f"{n('loop.dt')} = {lp.dt:g}: {m.duration / lp.dt:.3g} steps per move; at most 1e8 are allowed")
+    def bad_row(mask, *names):
+        """The values of ``names`` at the first row where ``mask``, or None."""
+        mask = np.asarray(mask)
+        if not mask.any():
+            return None
+        i = int(np.argmax(mask.reshape(-1))) if mask.ndim else 0
+        return [float(np.broadcast_to(col(k), mask.shape).reshape(-1)[i]) if mask.ndim else float(col(k))
+                for k in names]
+
+    def where():
+        return " (in a row of the axes)" if rows else ""
+
+    if (v := bad_row(~(col("loop.dt") < col("move.duration")), "loop.dt", "move.duration")) is not None:
+        fail(f"{n('loop.dt')} = {v[0]:g}: must be below {n('move.duration')} ({v[1]:g} s){where()}")
+    if (v := bad_row(col("move.duration") / col("loop.dt") > 1e8, "loop.dt", "move.duration")) is not None:
+        fail(f"{n('loop.dt')} = {v[0]:g}: {v[1] / v[0]:.3g} steps per move; at most 1e8 are allowed{where()}")
     if m.plan not in PLANS and not m.plan.endswith(".json"):
         fail(f"{n('move.plan')} = {m.plan!r}: must be one of 'split', 'optimum' or the path of an "
              "'optimize --json' file (*.json)")
     if m.family != "three-stage" and m.plan != "split":
         fail(f"{n('move.plan')} = {m.plan!r}: only the three-stage family has an optimum or a plan file "
              f"({n('move.family')} = {m.family!r})")
-    if p.inductance > 0 and p.mode_freq > 0:
-        fail(f"{n('plant.mode_freq')} = {p.mode_freq:g}: the flexible mode is modelled on the first-order "
-             f"servo; set {n('plant.inductance')} to 0")
-    if c.antiwindup != "none" and c.u_limit == 0:
-        fail(f"{n('controller.antiwindup')} = {c.antiwindup!r}: needs a voltage limit ({n('controller.u_limit')} > 0)")
-    if lp.load_step_time > m.duration + lp.settle:
-        fail(f"{n('loop.load_step_time')} = {lp.load_step_time:g}: beyond the simulated horizon "
-             f"({m.duration + lp.settle:g} s = {n('move.duration')} + {n('loop.settle')})")
-    if s.feedback in ("measurement", "ekf", "ekf_model"):
-        if s.y == 0:
-            fail(f"{n('sensor.y')} = 0: the sensor must be off the axis (range and azimuth are singular on it)")
-        if s.feedback == "ekf_model" and (p.inductance > 0 or p.mode_freq > 0):
-            fail(f"{n('sensor.feedback')} = 'ekf_model': the model-based filter predicts the two-state servo; "
-                 f"set {n('plant.inductance')} and {n('plant.mode_freq')} to 0")
-        P0 = np.asarray(specs.filter.p0, dtype=float)
-        if P0.shape != (2, 2):
-            fail(f"{n('filter.p0')}: must be 2 x 2 (position, velocity), got {P0.shape}")
-        if not np.allclose(P0, P0.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(P0).max()))):
-            fail(f"{n('filter.p0')} = {P0.tolist()}: must be symmetric")
-        if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
-            fail(f"{n('filter.p0')} = {P0.tolist()}: must be positive definite")
+    if (v := bad_row((col("plant.inductance") > 0) & (col("plant.mode_freq") > 0), "plant.mode_freq",
+                     "plant.inductance")) is not None:
+        fail(f"{n('plant.mode_freq')} = {v[0]:g}: the flexible mode is modelled on the first-order servo; "
+             f"set {n('plant.inductance')} (= {v[1]:g}) to 0{where()}")
+    if c.antiwindup != "none" and (v := bad_row(col("controller.u_limit") == 0, "controller.u_limit")) is not None:
+        fail(f"{n('controller.antiwindup')} = {c.antiwindup!r}: needs a voltage limit ({n('controller.u_limit')} > 0)"
+             + where())
+    horizon = col("move.duration") + col("loop.settle")
+    if (v := bad_row(col("loop.load_step_time") > horizon, "loop.load_step_time", "move.duration",
+                     "loop.settle")) is not None:
+        fail(f"{n('loop.load_step_time')} = {v[0]:g}: beyond the simulated horizon ({v[1] + v[2]:g} s = "
+             f"{n('move.duration')} + {n('loop.settle')}){where()}")
+    used = set(paths) | {s.feedback}
+    ranged = sorted(used & set(RANGE_PATHS))
+    if ranged:
+        why = (f"{n('sensor.feedback')} = {s.feedback!r}" if s.feedback in RANGE_PATHS
+               else f"the paths {', '.join(ranged)}")
+        if bad_row(col("sensor.y") == 0, "sensor.y") is not None:
+            fail(f"{n('sensor.y')} = 0: the sensor must be off the axis (range and azimuth are singular on it), "
+                 f"with {why}{where()}")
+        if "ekf_model" in used and (v := bad_row((col("plant.inductance") > 0) | (col("plant.mode_freq") > 0),
+                                                 "plant.inductance", "plant.mode_freq")) is not None:
+            fail(f"{n('sensor.feedback') if s.feedback == 'ekf_model' else 'paths'} = 'ekf_model': the model-based "
+                 f"filter predicts the two-state servo; set {n('plant.inductance')} (= {v[0]:g}) and "
+                 f"{n('plant.mode_freq')} (= {v[1]:g}) to 0{where()}")
+        if used & {"ekf", "ekf_model"}:
+            P0 = np.asarray(specs.filter.p0, dtype=float)
+            if P0.shape != (2, 2):
+                fail(f"{n('filter.p0')}: must be 2 x 2 (position, velocity), got {P0.shape}")
+            if not np.allclose(P0, P0.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(P0).max()))):
+                fail(f"{n('filter.p0')} = {P0.tolist()}: must be symmetric")
+            if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
+                fail(f"{n('filter.p0')} = {P0.tolist()}: must be positive definite")
     sd = specs.seeds
     if sd.first + sd.count > 2**31:
         fail(f"{n('seeds.count')} = {sd.count}: {n('seeds.first')} + {n('seeds.count')} must be <= 2**31")
     if m.plan.endswith(".json"):
-        read_plan(m.plan, source, n("move.plan"))
+        plan = read_plan(m.plan, source, n("move.plan"))
+        for k in ("duration", "distance"):
+            here = col(f"move.{k}")
+            if (v := bad_row(~np.isclose(here, plan[k], rtol=1e-9, atol=0), f"move.{k}")) is not None:
+                fail(f"{n('move.plan')} = {m.plan!r}: its move has {k} {plan[k]:g}, this one "
+                     f"{n('move.' + k)} = {v[0]:g}; a plan is the optimum of one move (use "
+                     f"{n('move.plan')} = 'optimum' to track each move's own){where()}")
 
 
 def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:

@@ -137,7 +137,24 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
         for x in v:
             _config._check_field(source, f"range.{k}", float(x), f)
         ranges[k] = [float(v[0]), float(v[1])]
-    return {**common, "at": S.to_raw(base), "wrt": list(wrt), "metrics": list(metrics), "range": ranges}
+    cfg = {**common, "at": S.to_raw(base), "wrt": list(wrt), "metrics": list(metrics), "range": ranges}
+    values = B.values_of(base)
+    pts, _ = _points(np.array([values[n] for n in wrt], dtype=float), wrt, cfg)
+    _check_points(base, wrt, pts, metrics, source)
+    return cfg
+
+
+def _check_points(base: S.Specs, names, pts: np.ndarray, metrics, source: str) -> None:
+    """Every point of the finite differences and the one-at-a-time table is a
+    valid spec (its own range, and the checks across fields)."""
+    for i, n in enumerate(names):
+        for x in np.unique(pts[:, i]):
+            if not _config._in_range(S.FIELDS[n], float(x)):
+                raise ConfigError(f"{source}: {n} = {x:g} (a point of the finite differences or of the one-at-a-time "
+                                  f"table): must be {S.FIELDS[n].allowed()}; move the base point or narrow "
+                                  "range/spread")
+    S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
+            rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics))
 
 
 def _paths(metrics) -> tuple[str, ...]:
@@ -232,12 +249,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     dur = float(np.max(col.get("move.duration", [base.move.duration])))
     settle = float(np.max(col.get("loop.settle", [base.loop.settle])))
     dt = float(np.min(col.get("loop.dt", [base.loop.dt])))
-    for i, n in enumerate(names):  # every point is a valid spec (one parameter at a time)
-        for x in np.unique(pts[:, i]):
-            if n in S.FIELDS and not _config._in_range(S.FIELDS[n], float(x)):
-                raise ConfigError(f"{n} = {x:g} (a point of the finite differences or of the one-at-a-time table): "
-                                  f"must be {S.FIELDS[n].allowed()}; move the base point or narrow range/spread")
-            S.check(S.replace(base, {n: float(x)}), cfg["title"])
+    _check_points(base, names, pts, metrics, cfg["title"])  # checked in parse too: a no-op for a parsed config
     st = B.static_of(base)._replace(n_steps=B.n_steps(dur, settle, dt))
     fixed = {k: jnp.asarray(v, jnp.int32 if k.startswith("seeds.") else dtype) for k, v in values.items()
              if k not in names}

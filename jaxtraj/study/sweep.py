@@ -105,6 +105,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     n = SF.n_rows(axes, zipped)
     if n > 100_000_000:
         raise ConfigError(f"{source}: axes: {n:,} rows; at most 100,000,000 are allowed in one sweep")
+    # every row's checks across fields, here, before anything compiles (and for --check)
+    paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
+    BT.check_rows(base, BT.cross(SF.axis_arrays(axes), zipped), source, paths)
     if "montecarlo" in outputs and n * base.seeds.count > 1_000_000_000:
         raise ConfigError(f"{source}: at.seeds.count = {base.seeds.count}: {n:,} rows x {base.seeds.count:,} seeds "
                           "is over 1e9 closed loops")
@@ -246,6 +249,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     axes = list(cfg["axes"])
     units = units_of(df)
     flagged = {c: int((df[c] != _status.OK).sum()) for c in _status_columns(df)}
+    # Monte Carlo paths: flagged seeds, summed over the rows
+    flagged.update({c.removesuffix(".flagged") + " seeds": int(df[c].sum()) for c in df.columns
+                    if c.startswith("montecarlo.") and c.endswith(".flagged") and df[c].sum() > 0})
     at = SF.specs_of(cfg)
     base_note = ("Base point (every field not on an axis): " + ", ".join(
         f"{k} = {v:g}" for k, v in B.values_of(at).items() if isinstance(v, float) and k not in axes

@@ -1,0 +1,409 @@
+"""The builder and the spec-based study kinds: build.run_one equals the loop
+assembled by hand; batch.cross; the ``sweep`` kind (optimum, tracking with
+rows grouped into compiles, Monte Carlo statistics) and the ``sensitivity``
+kind (autodiff against the closed forms and against finite differences);
+a user's own kind through ``register``; ``study --check`` / ``--describe``
+and bad study files."""
+
+import json
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxtraj import batch as BT
+from jaxtraj import build as B
+from jaxtraj import cli
+from jaxtraj import closed_loop as CL
+from jaxtraj import ekf as E
+from jaxtraj import feedback as FB
+from jaxtraj import montecarlo as MC
+from jaxtraj import pid, plant, profile
+from jaxtraj import specs as S
+from jaxtraj import study as St
+from jaxtraj.config import ConfigError, Field
+from jaxtraj.study import specfile as SF
+from jaxtraj.study.base import REGISTRY, Study, StudyOutput, common_schema
+
+SETTLE = 0.1  # short horizons: every loop here is 2.1 s of 1 ms steps (or 1050 steps of 2 ms)
+METRICS = [m for m in CL.Metrics._fields if m != "status"]
+
+
+def _main(capsys, *argv):
+    rc = cli.main(list(argv))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+def _close(a, b, rtol):
+    """Equal to ``rtol`` relative (NaN only where both are NaN)."""
+    np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=rtol, atol=0, equal_nan=True)
+
+
+# ---------------------------------------------------------------------------
+# 1. the builder equals the loop assembled by hand
+
+
+def test_run_one_equals_hand_assembly_encoder():
+    specs = S.make(controller={"kp": 80.0}, move={"split": 0.3}, sensor={"feedback": "encoder"},
+                   loop={"settle": SETTLE})
+    m, est = B.run_one(specs)
+    dt, n = 1e-3, B.n_steps(2.0, SETTLE, 1e-3)
+    assert n == 2100
+    d = plant.discretize(*plant.state_space(plant.paper_servo()), dt)
+    hand = CL.simulate(profile.three_stage_split(2.0, 120.0, 0.3), *d, pid.PIDGains(80.0, 200.0, 0.2),
+                       pid.PIDOptions(form="incremental"), CL.LoopOptions(dt, n))
+    assert int(m.status) == int(hand.status) == 0 and est == {}
+    assert 0.01 < float(m.rms_error) < 1.0  # a real loop, not zeros
+    for k in METRICS:
+        _close(getattr(m, k), getattr(hand, k), 1e-12)
+    # a new value (kp) reuses the compile and changes the result
+    m2, _ = B.run_one(S.replace(specs, {"controller.kp": 120.0}))
+    assert abs(float(m2.rms_error) / float(m.rms_error) - 1) > 1e-3
+
+
+def test_run_one_equals_hand_assembly_ekf():
+    specs = S.make(controller={"kp": 80.0}, move={"split": 0.3}, sensor={"feedback": "ekf"}, filter={"q": 10.0},
+                   loop={"settle": SETTLE}, seeds={"first": 5})
+    m, est = B.run_one(specs)
+    dt, n = 1e-3, 2100
+    d = plant.discretize(*plant.state_space(plant.paper_servo()), dt)
+    cfg = FB.EKFConfig(q=10.0, P0=jnp.array([[0.0025, 0.0], [0.0, 1.0]]), nees_limit=100.0)
+    fb = FB.ekf(E.Sensor(60.0, 150.0, -math.pi / 2, 0.05, 3e-4), dt, cfg)
+    hm, hest = CL.track(profile.three_stage_split(2.0, 120.0, 0.3), d.Ad, d.Bd, pid.PIDGains(80.0, 200.0, 0.2), fb,
+                        pid.PIDOptions(form="incremental"), CL.LoopOptions(dt, n), MC.seed_key(0, 5))
+    assert int(m.status) == int(hm.status) == 0  # q = 10: the filter does not diverge
+    for k in METRICS:
+        _close(getattr(m, k), getattr(hm, k), 1e-12)
+    assert set(est) == set(hest) and float(est["nees"]) > 0
+    for k in hest:
+        _close(est[k], hest[k], 1e-12)
+    # another seed is other noise
+    m6, _ = B.run_one(S.replace(specs, {"seeds.first": 6}))
+    assert abs(float(m6.rms_error) - float(m.rms_error)) > 1e-9
+
+
+# ---------------------------------------------------------------------------
+# 2. crossing and zipping
+
+
+def test_cross_multiplies_zips_and_varies_the_last_axis_fastest():
+    axes = {"a": np.array([1.0, 2.0]), "b": np.array([10.0, 20.0, 30.0]), "c": np.array([100.0, 200.0, 300.0]),
+            "d": np.array([7.0, 8.0])}
+    r = BT.cross(axes, [["b", "c"]])
+    assert list(r) == ["a", "b", "c", "d"]
+    assert all(len(v) == 2 * 3 * 2 for v in r.values())
+    assert r["a"].tolist() == [1.0] * 6 + [2.0] * 6
+    assert r["b"].tolist() == [10.0, 10.0, 20.0, 20.0, 30.0, 30.0] * 2
+    np.testing.assert_array_equal(r["c"], r["b"] * 10)  # zipped: they move together
+    assert r["d"].tolist() == [7.0, 8.0] * 6
+    # a group named in another order is the same group
+    r2 = BT.cross(axes, [["c", "b"]])
+    assert all(np.array_equal(r[k], r2[k]) for k in axes)
+    # fully crossed: 2 * 3 * 3 * 2 rows, every combination once
+    full = BT.cross(axes)
+    assert len(full["a"]) == 36 and len({tuple(x) for x in np.stack(list(full.values()), 1)}) == 36
+    assert full["d"].tolist()[:4] == [7.0, 8.0, 7.0, 8.0] and full["c"].tolist()[:4] == [100.0, 100.0, 200.0, 200.0]
+
+
+# ---------------------------------------------------------------------------
+# 3. a sweep of the optimum: the closed form, the files, the units
+
+
+def test_sweep_optimum_equals_closed_form_and_writes_units(tmp_path):
+    import pyarrow.parquet as pq
+
+    p = _write(tmp_path, "opt.toml", """study = "sweep"
+title = "least peak"
+[axes]
+"move.distance" = [60.0, 120.0, 240.0]
+"move.duration" = [1.0, 2.0, 3.0]
+[outputs]
+optimum = { method = "search" }
+""")
+    target, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    df = out.tables["rows"][0]
+    assert len(df) == 9 and (df["optimum.status"] == 0).all()
+    assert df["move.distance"].tolist() == [60.0] * 3 + [120.0] * 3 + [240.0] * 3
+    closed = 144 / 25 * df["move.distance"] / df["move.duration"] ** 2
+    _close(df["optimum.peak_acceleration"], closed, 1e-6)
+    _close(df["optimum.shape"], np.full(9, 6 / 11), 1e-3)
+    assert (df["optimum.split"] == 0.5).all()
+    # a duration axis does not split peak/optimum rows into compiles
+    assert out.counts["compiles"] == 1 and out.counts["rows"] == 9
+    man = json.loads((target / "manifest.json").read_text())
+    assert man["study"] == "sweep" and man["counts"]["rows"] == 9
+    for f in ("rows.csv", "rows.parquet", "rows.md"):
+        assert f in man["tables"] and (target / f).is_file()
+    assert man["figures"] and all((target / f).is_file() and f.endswith(".png") for f in man["figures"])
+    schema = pq.read_schema(target / "rows.parquet")
+    assert schema.field("optimum.peak_acceleration").metadata[b"unit"] == b"mm/s^2"
+    assert schema.field("move.distance").metadata[b"unit"] == b"mm"
+    assert schema.field("optimum.t1").metadata[b"unit"] == b"s"
+    header = (target / "rows.md").read_text().splitlines()[0]
+    assert "optimum.peak_acceleration [mm/s^2]" in header and "move.duration [s]" in header
+    assert "| optimum.split |" in header  # dimensionless: no brackets
+    csv = pd.read_csv(target / "rows.csv")
+    _close(csv["optimum.peak_acceleration"], df["optimum.peak_acceleration"], 1e-14)
+
+
+# ---------------------------------------------------------------------------
+# 4. a tracking sweep over the sample time: one compile per step count
+
+
+def test_tracking_sweep_groups_rows_by_steps_and_equals_run_one(tmp_path):
+    p = _write(tmp_path, "trk.toml", f"""study = "sweep"
+[at]
+"move.split" = 0.3
+"loop.settle" = {SETTLE}
+[axes]
+"loop.dt" = [0.001, 0.002]
+"controller.kp" = [50.0, 80.0]
+[outputs]
+tracking = {{ poles = false }}
+""")
+    target, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    df = out.tables["rows"][0]
+    assert df["loop.dt"].tolist() == [0.001, 0.001, 0.002, 0.002]
+    assert df["controller.kp"].tolist() == [50.0, 80.0, 50.0, 80.0]
+    assert out.counts["compiles"] == 2
+    assert json.loads((target / "manifest.json").read_text())["counts"]["compiles"] == 2
+    base = SF.specs_of(St.load_study(str(p))[1])
+    steps = set()
+    for i, row in df.iterrows():
+        specs = S.replace(base, {"loop.dt": row["loop.dt"], "controller.kp": row["controller.kp"]})
+        steps.add(B.static_of(specs).n_steps)
+        m, _ = B.run_one(specs)
+        assert int(row["tracking.status"]) == int(m.status) == 0
+        for k in METRICS:
+            _close(row[f"tracking.{k}"], getattr(m, k), 1e-12)
+    assert steps == {2100, 1050}
+    assert df["tracking.rms_error"].nunique() == 4
+
+
+# ---------------------------------------------------------------------------
+# 5. Monte Carlo statistics of a sweep: means over seeds of run_one
+
+
+def test_sweep_montecarlo_means_equal_run_one_over_seeds(tmp_path):
+    p = _write(tmp_path, "mc.toml", f"""study = "sweep"
+[at]
+"move.split" = 0.3
+"filter.q" = 10.0
+"loop.settle" = {SETTLE}
+"seeds.count" = 8
+"seeds.first" = 3
+[axes]
+"controller.kp" = [80.0, 120.0]
+[outputs]
+montecarlo = {{ paths = ["measurement", "ekf"] }}
+""")
+    target, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    df = out.tables["rows"][0]
+    assert len(df) == 2 and out.counts["seeds"] == 8
+    assert (df["montecarlo.ekf.flagged"] == 0).all() and (df["montecarlo.measurement.flagged"] == 0).all()
+    base = SF.specs_of(St.load_study(str(p))[1])
+    for i, kp in enumerate(df["controller.kp"]):
+        per = {"measurement": [], "ekf": []}
+        for k in range(3, 3 + 8):
+            r = B.run_one(S.replace(base, {"controller.kp": float(kp), "seeds.first": k}),
+                          paths=("measurement", "ekf"))
+            for path in per:
+                assert int(r[path][0].status) == 0
+                per[path].append(float(r[path][0].rms_error))
+        mean = {path: np.mean(v) for path, v in per.items()}
+        _close(df["montecarlo.ekf.rms_error.mean"][i], mean["ekf"], 1e-12)
+        _close(df["montecarlo.measurement.rms_error.mean"][i], mean["measurement"], 1e-12)
+        diff = df["montecarlo.ekf-measurement.rms_error.mean_diff"][i]
+        _close(diff, mean["ekf"] - mean["measurement"], 1e-12)
+        _close(df["montecarlo.ekf-measurement.rms_error.relative"][i], diff / mean["measurement"], 1e-12)
+        assert df["montecarlo.ekf.rms_error.ci_lo"][i] < mean["ekf"] < df["montecarlo.ekf.rms_error.ci_hi"][i]
+    # the long tables: 2 paths x 3 metrics x 2 rows, 1 comparison x 3 metrics x 2 rows
+    assert len(out.tables["statistics"][0]) == 12 and len(out.tables["paired"][0]) == 6
+    assert (out.tables["statistics"][0]["n"] == 8).all() and (out.tables["paired"][0]["pairs"] == 8).all()
+    assert (target / "statistics.parquet").is_file() and (target / "paired.md").is_file()
+
+
+# ---------------------------------------------------------------------------
+# 6. sensitivity: elasticities against closed forms and finite differences
+
+
+def test_sensitivity_elasticities(tmp_path):
+    p = _write(tmp_path, "sens.toml", f"""study = "sensitivity"
+title = "sens"
+wrt = ["move.distance", "move.duration", "controller.kp", "plant.inertia_scale"]
+metrics = ["peaks.peak_acceleration", "optimum.peak_acceleration", "tracking.rms_error", "montecarlo.ekf.rms_error"]
+[at]
+"controller.kp" = 80.0
+"move.split" = 0.3
+"filter.q" = 10.0
+"loop.settle" = {SETTLE}
+"seeds.count" = 8
+""")
+    target, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    s = out.tables["sensitivity"][0].set_index(["metric", "parameter"])
+    assert len(s) == 16 and np.isfinite(s["derivative"]).all()
+    for m in ("peaks.peak_acceleration", "optimum.peak_acceleration"):
+        assert s.loc[(m, "move.distance"), "elasticity"] == pytest.approx(1.0, abs=1e-9)
+        assert s.loc[(m, "move.duration"), "elasticity"] == pytest.approx(-2.0, abs=1e-9)
+        assert s.loc[(m, "controller.kp"), "elasticity"] == pytest.approx(0.0, abs=1e-12)
+        assert s.loc[(m, "plant.inertia_scale"), "elasticity"] == pytest.approx(0.0, abs=1e-12)
+    assert s.loc[("optimum.peak_acceleration", "move.distance"), "value"] == pytest.approx(172.8, rel=1e-6)
+    assert s.loc[("peaks.peak_acceleration", "move.distance"), "value"] == \
+        pytest.approx(1.5 * 120 / (4 * 0.3 * 0.7), rel=1e-12)
+    for m in ("tracking.rms_error", "montecarlo.ekf.rms_error"):
+        for w in ("controller.kp", "plant.inertia_scale"):
+            el, fd = s.loc[(m, w), "elasticity"], s.loc[(m, w), "fd_elasticity"]
+            assert abs(el) > 1e-3, (m, w, el)  # a real dependence, not a zero
+            assert el == pytest.approx(fd, rel=1e-4), (m, w)
+    assert s.loc[("tracking.rms_error", "controller.kp"), "elasticity"] < 0  # stiffer: smaller error
+    assert out.counts["seeds"] == 8 and out.counts["nonfinite_derivatives"] == 0
+    oat = out.tables["one_at_a_time"][0]
+    assert len(oat) == 16 and ((oat["low"] < oat["base"]) & (oat["base"] < oat["high"])).all()
+    _close(oat["low"] / oat["base"], np.full(16, 0.8), 1e-12)  # spread 0.2
+    assert (target / "sensitivity.parquet").is_file() and (target / "tornado_tracking_rms_error.png").is_file()
+
+
+# ---------------------------------------------------------------------------
+# 7. a user's own kind
+
+
+def test_register_a_users_kind_runs_through_run_study(tmp_path, capsys):
+    saved = dict(REGISTRY)
+    calls = []
+
+    def run(cfg, progress):
+        calls.append(cfg)
+        k = np.arange(cfg["n"])
+        return StudyOutput(tables={"squares": (pd.DataFrame({"k": k, "square": k ** 2}), ["k squared"],
+                                               {"square": "mm^2"})}, counts={"n": cfg["n"]}, summary=["done"])
+
+    try:
+        St.register(Study("squares_kind", "squares of the first n integers",
+                          {**common_schema("squares_kind"), "n": Field("int", 2, lo=1, hi=10, doc="how many")}, run))
+        p = _write(tmp_path, "mine.toml", 'study = "squares_kind"\ntitle = "mine"\nn = 4\n')
+        target, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+        assert len(calls) == 1 and calls[0]["n"] == 4 and calls[0]["title"] == "mine"
+        t = pd.read_csv(target / "squares.csv")
+        assert t["square"].tolist() == [0, 1, 4, 9]
+        man = json.loads((target / "manifest.json").read_text())
+        assert man["study"] == "squares_kind" and man["counts"] == {"n": 4}
+        assert "squares.parquet" in man["tables"]
+        # its schema is enforced, and the CLI knows it
+        bad = _write(tmp_path, "bad.toml", 'study = "squares_kind"\nn = 0\n')
+        with pytest.raises(ConfigError, match=r"n = 0: must be an integer in \[1, 10\]"):
+            St.load_study(str(bad))
+        rc, text, _ = _main(capsys, "study", str(p), "--check")
+        assert rc == 0 and "valid 'squares_kind' study" in text
+        rc, text, _ = _main(capsys, "study", "--describe")
+        assert rc == 0 and "squares_kind" in text
+        with pytest.raises(TypeError, match="expected a jaxtraj.study.Study"):
+            St.register("not a study")
+    finally:
+        REGISTRY.clear()
+        REGISTRY.update(saved)
+    assert "squares_kind" not in REGISTRY and "sweep" in REGISTRY and "sensitivity" in REGISTRY
+    with pytest.raises(ConfigError, match="study = 'squares_kind'"):
+        St.load_study(str(p))
+
+
+# ---------------------------------------------------------------------------
+# 8. study --check and --describe
+
+
+_VALID = """study = "sweep"
+[at]
+"controller.kp" = 80.0
+[axes]
+"move.split" = [0.2, 0.3]
+[outputs]
+peaks = {}
+"""
+
+
+def test_study_check_and_describe(tmp_path, capsys):
+    p = _write(tmp_path, "ok.toml", _VALID)
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 0 and err == "" and out.strip() == f"{p}: valid 'sweep' study"
+    rc, out, _ = _main(capsys, "study", "--describe", "sweep")
+    assert rc == 0
+    lines = out.splitlines()
+    kp = [ln for ln in lines if ln.strip().startswith("controller.kp ")]
+    assert len(kp) == 1 and "controller.kp [V/mm]: float" in kp[0], kp
+    for k in S.FIELDS:  # every spec field is listed
+        assert any(ln.strip().startswith(k + " ") or ln.strip().startswith(k + ":") for ln in lines), k
+    rc, out, _ = _main(capsys, "study", "--describe", "sensitivity")
+    assert rc == 0 and "ekf_advantage" in out and "controller.kp [V/mm]" in out
+    rc, out, _ = _main(capsys, "study", "--describe")
+    assert rc == 0
+    for kind in ("sweep", "sensitivity", "montecarlo", "pid_gains", "split_sweep", "search_vs_gradient", "paper"):
+        assert any(ln.split() and ln.split()[0] == kind for ln in out.splitlines()[1:]), kind
+    rc, _, err = _main(capsys, "study", "--describe", "swep")
+    assert rc == 2 and "(did you mean 'sweep'?)" in err
+
+
+# ---------------------------------------------------------------------------
+# 9. bad sweep files: exit 2, one line naming what is wrong
+
+
+@pytest.mark.parametrize("edit,needle", [
+    (lambda t: t.replace('"move.split" = [0.2, 0.3]', '"controller.form" = ["incremental", "positional"]'),
+     "axes.controller.form: a str field is a static choice, not an axis"),
+    (lambda t: t.replace('"move.split"', '"controller.kpp"'),
+     "axes: unknown spec field 'controller.kpp' (did you mean 'controller.kp'?)"),
+    (lambda t: t.replace('"move.split" = [0.2, 0.3]\n', ''), "axes = {}: must be a non-empty table of spec fields"),
+    (lambda t: t.replace("[0.2, 0.3]", "[0.7]"), "axes.move.split.values[0] = 0.7: must be a finite number in (0, 0.5]"),
+    (lambda t: t.replace("[0.2, 0.3]", "[0.2, 0.2]"), "axes.move.split.values = 0.2: must be distinct values"),
+    (lambda t: t.replace('[outputs]', '"controller.ki" = [100.0, 200.0, 300.0]\n[outputs]')
+     .replace('study = "sweep"', 'study = "sweep"\nzip = [["move.split", "controller.ki"]]'),
+     "zip[0]: zipped axes need equal lengths, got move.split 2, controller.ki 3"),
+    (lambda t: t.replace('study = "sweep"', 'study = "sweep"\nzip = [["move.split", "loop.dt"]]'),
+     "zip[0]: 'loop.dt' is not one of the axes"),
+    (lambda t: t.replace("peaks = {}", "peak = {}"), "unknown key 'outputs.peak' (did you mean 'outputs.peaks'?)"),
+    (lambda t: t.replace("peaks = {}", ""), "outputs = {}: must name at least one of peaks"),
+    (lambda t: t.replace("peaks = {}", 'optimum = { method = "newton" }'),
+     "outputs.optimum.method = 'newton': must be one of 'search', 'adam', 'lbfgs', 'grid'"),
+    (lambda t: t.replace('study = "sweep"', 'study = "swep"'), "study = 'swep' (did you mean 'sweep'?)"),
+    (lambda t: t.replace('"controller.kp" = 80.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
+], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
+        "zip-not-an-axis", "unknown-output", "no-output", "bad-method", "unknown-kind", "at-cross-field"])
+def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
+    text = edit(_VALID)
+    assert text != _VALID
+    p = _write(tmp_path, "bad.toml", text)
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1, err
+    assert needle in err and str(p) in err, err
+
+
+# ---------------------------------------------------------------------------
+# rows that break a check across fields are refused by `study --check`, before
+# anything compiles (docs/architecture.md: "Every error is raised here")
+
+
+@pytest.mark.parametrize("at,axes,outputs,needles", [
+    # an axis value against the base point: loop.dt = 3 s >= move.duration = 2 s
+    ('"loop.settle" = 0.1', '"loop.dt" = [0.001, 3.0]', "tracking = {}", ("loop.dt", "move.duration")),
+    # two axes together: a load step at 2.4 s is beyond a 1 s move + 0.5 s settling
+    ('"loop.settle" = 0.5', '"move.duration" = [1.0, 2.0]\n"loop.load_step_time" = [0.0, 2.4]', "tracking = {}",
+     ("loop.load_step_time",)),
+    # the Monte Carlo paths read the range/azimuth sensor, whatever sensor.feedback says
+    ('"sensor.y" = 0.0\n"seeds.count" = 2', '"controller.kp" = [50.0, 80.0]',
+     'montecarlo = { paths = ["measurement", "ekf"] }', ("sensor.y",)),
+    ('"filter.p0" = [[1.0, 0.0], [0.0, -1.0]]\n"seeds.count" = 2', '"controller.kp" = [50.0, 80.0]',
+     'montecarlo = { paths = ["measurement", "ekf"] }', ("filter.p0", "positive definite")),
+], ids=["axis-dt-vs-duration", "axes-load-step-vs-horizon", "mc-paths-sensor-y-0", "mc-paths-p0-not-pd"])
+def test_rows_breaking_cross_field_checks_are_refused_by_check(tmp_path, capsys, at, axes, outputs, needles):
+    p = _write(tmp_path, "rows.toml", f'study = "sweep"\n[at]\n{at}\n[axes]\n{axes}\n[outputs]\n{outputs}\n')
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1, (rc, out, err)
+    for n in needles:
+        assert n in err, err
