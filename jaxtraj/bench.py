@@ -33,7 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-T, D = 2.0, 120.0
+from jaxtraj import paper_values as PV
+
+T, D = PV.DURATION, PV.DISTANCE  # the paper's Sec. 5 move
+W = PV.SPLIT  # the paper's split ratio before its search (Fig. 4): the plan tracked by the loop benchmarks
+SUCCESS_REL = 1e-3  # bench optimize: a start succeeds within this of the grid optimum (relative)
+SPLIT_RANGE, SHAPE_RANGE = (0.01, 0.5), (0.4, 1.0)  # bench peaks: the random split ratios and ramp shapes
 
 
 def _numpy_vectorised(w, shape):
@@ -210,7 +215,7 @@ def main_loop(args) -> int:
     dt, n_steps = 1e-3, 2500
     A, B = Pl.state_space(Pl.paper_servo())
     d = Pl.discretize(A, B, dt)
-    prof = P.three_stage_split(T, D, 0.21)
+    prof = P.three_stage_split(T, D, W)
     lopts = CL.LoopOptions(dt=dt, n_steps=n_steps)
     popts = PID.PIDOptions(form="positional")
     rng = np.random.default_rng(0)
@@ -248,8 +253,9 @@ def main_loop(args) -> int:
     report["python_control"] = {"gain_sets": m, "seconds": pc_s, "steps_per_s": pc_rate}
     rows.append((f"python-control forced_response, per gain set ({m} sets)", pc_s, pc_rate))
     report["environment"] = environment()
-    lines = ["# Benchmark: closed-loop PID steps per second (paper's servo, ZOH 1 ms, 2,500 steps, float64)", "",
-             f"Positional PID tracking the w = 0.21 move, metrics only (no per-step output kept); median of "
+    lines = [f"# Benchmark: closed-loop PID steps per second (paper's servo, ZOH {1e3 * dt:g} ms, {n_steps:,} "
+             "steps, float64)", "",
+             f"Positional PID tracking the w = {W:g} move, metrics only (no per-step output kept); median of "
              f"{args.repeats} runs, compile apart. Backend {report['environment']['backend']}.", "",
              *_rate_table(rows, pc_rate, "python-control"), "", "Command: `jaxtraj bench loop`"]
     return _write_report(args.out, "loop", report, lines)
@@ -281,7 +287,7 @@ def main_montecarlo(args) -> int:
     for precision in ("float64", "float32"):
         dtype = jnp.float64 if precision == "float64" else jnp.float32
         d = Pl.discretize(A.astype(dtype), B.astype(dtype), dt)
-        prof = P.three_stage_split(jnp.asarray(T, dtype), jnp.asarray(D, dtype), jnp.asarray(0.21, dtype))
+        prof = P.three_stage_split(jnp.asarray(T, dtype), jnp.asarray(D, dtype), jnp.asarray(W, dtype))
         fb = FB.ekf(sensor, dt, FB.EKFConfig(q=q, P0=jnp.asarray(P0, dtype)))
         gains = PID.PIDGains(*(jnp.asarray(v, dtype) for v in (50.0, 200.0, 0.2)))
         lopts = CL.LoopOptions(dt=dt, n_steps=n_steps)
@@ -303,7 +309,7 @@ def main_montecarlo(args) -> int:
             rows.append((f"jaxtraj {precision}, {n:,} seeds", med, rate))
     # filterpy: the same loop per seed in Python
     d = Pl.discretize(A, B, dt)
-    prof = P.three_stage_split(T, D, 0.21)
+    prof = P.three_stage_split(T, D, W)
     ref = np.asarray(P.evaluate(prof, np.arange(n_steps) * dt).position)
     m = args.loop_n
     noises = [np.asarray(jax.random.normal(MC.seed_key(0, s), (n_steps, 2))) for s in range(m)]
@@ -315,7 +321,8 @@ def main_montecarlo(args) -> int:
     report["filterpy"] = {"seeds": m, "seconds": fp_s, "steps_per_s": fp_rate}
     rows.append((f"filterpy + Python loop, per seed ({m} seeds, float64)", fp_s, fp_rate))
     report["environment"] = environment()
-    lines = ["# Benchmark: closed-loop Monte Carlo with the EKF (paper's servo, 1 ms, 2,500 steps per seed)", "",
+    lines = [f"# Benchmark: closed-loop Monte Carlo with the EKF (paper's servo, {1e3 * dt:g} ms, {n_steps:,} steps "
+             "per seed)", "",
              "Profile + ZOH plant + incremental PID + range/azimuth EKF (constant-velocity model) per step, the PID "
              f"fed the EKF estimate, metrics only; median of {args.repeats} runs, compile apart. Backend "
              f"{report['environment']['backend']}.", "",
@@ -353,7 +360,7 @@ def main_optimize(args) -> int:
         med, _ = _median_time(lambda: jax.block_until_ready(compiled(u0)), args.repeats)
         r = jax.device_get(compiled(u0))
         evals = int(np.sum(r.evaluations))
-        succ = float(np.mean(r.value <= best * 1.001))
+        succ = float(np.mean(r.value <= best * (1 + SUCCESS_REL)))
         report["methods"][method] = {"compile_s": compile_s, "median_s": med, "evaluations": evals,
                                      "evaluations_per_s": evals / med, "starts_per_s": args.starts / med,
                                      "success_rate": succ, "median_evaluations": float(np.median(r.evaluations))}
@@ -376,7 +383,7 @@ def main_optimize(args) -> int:
     res = run_scipy()
     sp_s = time.perf_counter() - t0
     sp_evals = int(sum(r.nfev for r in res))
-    sp_succ = float(np.mean([r.fun <= best * 1.001 for r in res]))
+    sp_succ = float(np.mean([r.fun <= best * (1 + SUCCESS_REL) for r in res]))
     report["methods"]["scipy_nelder_mead"] = {"median_s": sp_s, "starts": m, "evaluations": sp_evals,
                                               "evaluations_per_s": sp_evals / sp_s, "starts_per_s": m / sp_s,
                                               "success_rate": sp_succ,
@@ -389,7 +396,7 @@ def main_optimize(args) -> int:
         "",
         f"{args.starts:,} random starts per jaxtraj method in one compiled call (median of {args.repeats} runs, "
         f"compile apart); SciPy on the first {m:,} of the same starts. Grid optimum {best:.6g} mm/s^2; success = "
-        f"within 0.1 % of it. Backend {report['environment']['backend']}.",
+        f"within {100 * SUCCESS_REL:g} % of it. Backend {report['environment']['backend']}.",
         "",
         "| method | starts | time [s] | evaluations/s | starts/s | median evaluations per start | success |",
         "|---|---|---|---|---|---|---|",
@@ -417,8 +424,8 @@ def main_peaks(args) -> int:
         raise ValueError(f"--n = {args.n}, --repeats = {args.repeats}, --loop-n = {args.loop_n}: must be >= 1")
     dtype = jnp.float64 if args.precision == "float64" else jnp.float32
     rng = np.random.default_rng(0)
-    w = rng.uniform(0.01, 0.5, args.n)
-    shape = rng.uniform(0.4, 1.0, args.n)
+    w = rng.uniform(*SPLIT_RANGE, args.n)
+    shape = rng.uniform(*SHAPE_RANGE, args.n)
 
     f = jax.jit(jax.vmap(lambda w_, s_: profile.peak_acceleration(profile.three_stage_split(T, D, w_, s_))))
     wj, sj = jnp.asarray(w, dtype), jnp.asarray(shape, dtype)
@@ -460,7 +467,8 @@ def main_peaks(args) -> int:
     lines = [
         f"# Benchmark: exact peak-acceleration evaluations ({args.precision})",
         "",
-        f"{args.n:,} parameter sets (split ratio in [0.01, 0.5], ramp shape in [0.4, 1]) in one call, "
+        f"{args.n:,} parameter sets (split ratio in [{SPLIT_RANGE[0]:g}, {SPLIT_RANGE[1]:g}], ramp shape in "
+        f"[{SHAPE_RANGE[0]:g}, {SHAPE_RANGE[1]:g}]) in one call, "
         f"median of {args.repeats} runs; backend {report['environment']['backend']}, "
         f"devices {', '.join(report['environment']['devices'])}.",
         "",

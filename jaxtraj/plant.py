@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from jaxtraj import paper_values as _paper
 from jaxtraj._checks import check_real, is_traced
 
 __all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "transfer_functions", "state_space", "Discrete",
@@ -57,8 +58,9 @@ __all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "transfer_fu
 
 METHODS = ("zoh", "tustin", "euler")
 
-_AM, _BM, _FM = 0.926, 53.321e-4, 9.361e-5
-_N1, _HM = 1.95, 0.0236
+# Table 1 and eq. (37), from jaxtraj.paper_values
+_AM, _BM, _FM = _paper.TORQUE_CONSTANT, _paper.ROTOR_INERTIA, _paper.VISCOUS_FRICTION
+_N1, _HM = _paper.N1, _paper.HM
 _R = _HM * _AM / (_N1 * _BM)
 _AE = 1.0 / _N1 - _R * _FM / _AM
 

@@ -39,12 +39,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxtraj import paper_values as _paper
 from jaxtraj._checks import is_traced
 from jaxtraj.objective import OptResult, _path_init, _path_push
 
 __all__ = ["SearchState", "Minimizer", "subsection_search", "minimize", "DEFAULT_STEPS", "check_steps", "check_start"]
 
-DEFAULT_STEPS = (0.1, 0.01, 0.001)
+DEFAULT_STEPS = tuple(_paper.SEARCH_STEPS)  # the paper's step lengths (Sec. 3, Fig. 1)
 
 
 class SearchState(NamedTuple):

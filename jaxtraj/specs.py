@@ -38,6 +38,7 @@ from typing import Any, Callable, NamedTuple
 import numpy as np
 
 from jaxtraj import config as _config
+from jaxtraj import paper_values as PV
 from jaxtraj.config import ConfigError, Field
 
 __all__ = ["GROUPS", "FIELDS", "Specs", "Move", "Plant", "Controller", "Sensor", "Filter", "Loop", "Seeds",
@@ -59,9 +60,9 @@ _NONNEG = dict(lo=0.0)
 #: group -> field -> declaration. The single place a parameter is declared.
 GROUPS: dict[str, dict[str, Field]] = {
     "move": {
-        "duration": F("float", 2.0, **_POS, unit="s", doc="move time x3"),
-        "distance": F("float", 120.0, unit="mm", doc="move length y3 (negative: the mirrored move; 0: rest)"),
-        "split": F("float", 0.21, lo=0.0, hi=0.5, lo_open=True, doc="split ratio w = x1/x3 of the plan "
+        "duration": F("float", PV.DURATION, **_POS, unit="s", doc="move time x3 (default: the paper's Sec. 5)"),
+        "distance": F("float", PV.DISTANCE, unit="mm", doc="move length y3 (negative: the mirrored move; 0: rest)"),
+        "split": F("float", PV.SPLIT, lo=0.0, hi=0.5, lo_open=True, doc="split ratio w = x1/x3 of the plan "
                    "(share of the move spent accelerating)"),
         "shape": F("float", 0.5, lo=0.0, hi=1.0, lo_open=True, doc="ramp shape sigma: y1 = sigma v x1 "
                    "(0.5: symmetric ramp; position monotone for sigma >= 0.4)"),

@@ -9,11 +9,26 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxtraj import build as B
+from jaxtraj import specs as Sp
 from jaxtraj import status
 from jaxtraj import sweep as S
-from jaxtraj.study import split_sweep
 
-FIXED = {"duration": 2.0, "distance": 120.0, "shape": 0.5}
+# the builder's peaks kernel over a split axis (what the split_sweep study runs)
+_BASE = Sp.make()
+KERNEL = B.kernel(B.static_of(_BASE)._replace(n_steps=0, noisy=False), B.Outputs(peaks=True))
+FIXED = {k: v for k, v in B.values_of(_BASE).items() if k != "move.split"}
+ACC, JERK, VEL, STATUS = "peaks.peak_acceleration", "peaks.peak_jerk", "peaks.peak_velocity", "peaks.status"
+
+
+def _fixed(**over):
+    return {**FIXED, **{f"move.{k}": v for k, v in over.items()}}
+
+
+class split_sweep:  # noqa: N801 - the tests below read as before: split_sweep.kernel over {"split": ...}
+    @staticmethod
+    def kernel(row, fixed):
+        return KERNEL({"move.split": row["split"]}, fixed)
 
 
 def test_grid_is_cartesian_last_axis_fastest():
@@ -32,10 +47,10 @@ def test_chunked_equals_unchunked_and_python_loop():
     assert len(a.table) == 53
     np.testing.assert_array_equal(a.table.to_numpy(), b.table.to_numpy())
     loop = S.python_loop(split_sweep.kernel, {"split": ws[:9]}, FIXED)
-    for col in ("peak_velocity", "peak_acceleration", "peak_jerk"):
+    for col in (VEL, ACC, JERK):
         np.testing.assert_allclose(a.table[col].to_numpy()[:9], loop[col].to_numpy(), rtol=1e-13)
     # and the closed form of the symmetric ramp, 1.5 D / (T^2 w (1 - w))
-    np.testing.assert_allclose(a.table["peak_acceleration"], 1.5 * 120 / (4 * ws * (1 - ws)), rtol=1e-12)
+    np.testing.assert_allclose(a.table[ACC], 1.5 * 120 / (4 * ws * (1 - ws)), rtol=1e-12)
 
 
 def test_compiles_once_across_chunks_values_and_lengths():
@@ -46,8 +61,8 @@ def test_compiles_once_across_chunks_values_and_lengths():
         return split_sweep.kernel(row, fixed)
 
     S.run(kernel, {"split": np.linspace(0.01, 0.5, 50)}, FIXED, chunk=16, progress=False)
-    S.run(kernel, {"split": np.linspace(0.02, 0.4, 37)}, {**FIXED, "distance": 7.0}, chunk=16, progress=False)
-    S.run(kernel, {"split": np.linspace(0.02, 0.4, 90)}, {**FIXED, "duration": 3.5}, chunk=16, progress=False)
+    S.run(kernel, {"split": np.linspace(0.02, 0.4, 37)}, _fixed(distance=7.0), chunk=16, progress=False)
+    S.run(kernel, {"split": np.linspace(0.02, 0.4, 90)}, _fixed(duration=3.5), chunk=16, progress=False)
     assert len(traces) == 1
 
 
@@ -56,25 +71,31 @@ def test_infeasible_and_nan_rows_are_flagged_and_others_untouched():
     dirty = np.array([0.1, -0.2, 0.2, math.nan, 0.3, 0.7, 0.5])
     a = S.run(split_sweep.kernel, {"split": clean}, FIXED, chunk=3, progress=False).table
     b = S.run(split_sweep.kernel, {"split": dirty}, FIXED, chunk=3, progress=False).table
-    assert b["status"].tolist() == [0, 1, 0, 1, 0, 1, 0]
-    bad = b[b["status"] != status.OK]
-    assert bad["peak_acceleration"].isna().all() and bad["peak_jerk"].isna().all()
-    good = b[b["status"] == status.OK].reset_index(drop=True)
+    assert b[STATUS].tolist() == [0, 1, 0, 1, 0, 1, 0]
+    bad = b[b[STATUS] != status.OK]
+    assert bad[ACC].isna().all() and bad[JERK].isna().all()
+    good = b[b[STATUS] == status.OK].reset_index(drop=True)
     np.testing.assert_array_equal(good.drop(columns="split").to_numpy(), a.drop(columns="split").to_numpy())
 
 
 def test_zero_distance_rows_are_zero_and_ratio_undefined():
-    t = S.run(split_sweep.kernel, {"split": np.array([0.2, 0.4])}, {**FIXED, "distance": 0.0},
-              progress=False).table
-    assert (t["peak_acceleration"] == 0).all() and (t["status"] == 0).all()
-    assert t["acceleration_per_bound"].isna().all()
+    t = S.run(split_sweep.kernel, {"split": np.array([0.2, 0.4])}, _fixed(distance=0.0), progress=False).table
+    assert (t[ACC] == 0).all() and (t[STATUS] == 0).all()
+    # the split_sweep study's ratio to the bang-bang bound is undefined for a zero move
+    from jaxtraj.config import Axis
+    from jaxtraj.study import split_sweep as study
+
+    cfg = {"precision": "float64", "move": {"duration": 2.0, "distance": 0.0, "shape": 0.5},
+           "sweep": {"split": Axis(values=(0.2, 0.4)), "chunk": 8}}
+    r = study.peaks_table(cfg, progress=False).table
+    assert (r["peak_acceleration"] == 0).all() and r["acceleration_per_bound"].isna().all()
 
 
 def test_float32_sweep_stays_float32():
     t = S.run(split_sweep.kernel, {"split": np.linspace(0.05, 0.5, 10)}, FIXED, precision="float32",
               progress=False).table
-    assert t["peak_acceleration"].dtype == np.float32 and t["split"].dtype == np.float32
-    np.testing.assert_allclose(t["peak_acceleration"], 1.5 * 120 / (4 * t["split"] * (1 - t["split"])), rtol=2e-6)
+    assert t[ACC].dtype == np.float32 and t["split"].dtype == np.float32
+    np.testing.assert_allclose(t[ACC], 1.5 * 120 / (4 * t["split"] * (1 - t["split"])), rtol=2e-6)
 
 
 def test_bad_arguments():

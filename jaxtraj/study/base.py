@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from jaxtraj import config as _config
+from jaxtraj import paper_values as _paper
 
 __all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans"]
 
@@ -96,8 +97,8 @@ def plans_schema(pid_forms: tuple) -> dict:
     F = _config.Field
     return {
         "move": {
-            "duration": F("float", 2.0, lo=0.0, lo_open=True),
-            "distance": F("float", 120.0),
+            "duration": F("float", _paper.DURATION, lo=0.0, lo_open=True),
+            "distance": F("float", _paper.DISTANCE),
             "splits": F("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
             "shapes": F("axis", lo=0.0, hi=1.0, lo_open=True, distinct=False,
                         doc="ramp shape of each plan (same length)"),

@@ -1,15 +1,16 @@
 """Study ``paper``: the paper's Section 5 case in one run, every number it
 reports beside jaxtraj's, with a verdict computed from the two.
 
-For x3 = 2 s, y3 = 120 mm the paper reports 270 mm/s^2 at w = 0.21 (Fig. 4),
-200 mm/s^2 at w = 0.305 after the subsection search (Fig. 5, -26 %), and that
-tracking with the Kalman filter is better than with the PID alone (Remark 4,
-Fig. 6). This study recomputes the first three with the exact peak and the
-refined grid (as ``search_vs_gradient`` does, whose paper-comparison table it
-shares), and tests the last one with the ``montecarlo`` study's kernels on the
-paper's two plans (w = 0.21 and its w = 0.305), over noise seeds, at the
-configured gain sets. A numeric claim is "reproduced" when jaxtraj's value is
-within ``tolerance`` of the paper's (the paper rounds to two or three
+The paper's move and the numbers it reports are in :mod:`jaxtraj.paper_values`
+(the peak acceleration before and after its subsection search, Figs. 4 and 5,
+and the reduction), beside its claim that tracking with the Kalman filter is
+better than with the PID alone (Remark 4, Fig. 6). This study recomputes the
+first with the exact peak and the refined grid (the table of
+:mod:`jaxtraj.study.paper_comparison`, shared with ``search_vs_gradient``),
+and tests the last one with the ``montecarlo`` study's kernels on the paper's
+two plans (its split ratios before and after the search), over noise seeds,
+at the configured gain sets. A numeric claim is "reproduced" when jaxtraj's
+value is within ``tolerance`` of the paper's (the paper rounds to two or three
 digits); the tracking claim "holds" when the 95 % CI of the paired RMS
 difference lies below zero.
 """
@@ -24,18 +25,19 @@ import pandas as pd
 
 from jaxtraj import grid as Gd
 from jaxtraj import objective as O
+from jaxtraj import paper_values as PV
 from jaxtraj import plots, profile
 from jaxtraj import config as _config
 from jaxtraj.config import Field
 from jaxtraj.study import montecarlo as MCS
-from jaxtraj.study import search_vs_gradient as SVG
+from jaxtraj.study import paper_comparison as PC
 from jaxtraj.study.base import Study, StudyOutput, register, common_schema
 
 NAME = "paper"
 
 SCHEMA = {
-    "paper": SVG.SCHEMA["paper"],
-    "tolerance": Field("float", 0.01, lo=0.0, lo_open=True, hi=1.0, doc="relative: a claim within it is reproduced"),
+    "tolerance": Field("float", PC.TOLERANCE, lo=0.0, lo_open=True, hi=1.0,
+                       doc="relative: a claim within it is reproduced"),
     "gains": MCS.SCHEMA["gains"],
     "sensor": MCS.SCHEMA["sensor"],
     "filter": MCS.SCHEMA["filter"],
@@ -46,10 +48,9 @@ SCHEMA = {
 def tracking_config(cfg: dict, source: str = "paper") -> dict:
     """The ``montecarlo`` study's configuration for the paper's two plans,
     validated against that study's schema like a study file."""
-    pp = cfg["paper"]
     raw = {"study": MCS.NAME, "title": cfg["title"], "precision": cfg["precision"],
-           "move": {"duration": pp["duration"], "distance": pp["distance"],
-                    "splits": [pp["split"], pp["optimised_split"]], "shapes": [0.5, 0.5]},
+           "move": {"duration": PV.DURATION, "distance": PV.DISTANCE,
+                    "splits": [PV.SPLIT, PV.OPTIMISED_SPLIT], "shapes": [profile.DEFAULT_SHAPE] * 2},
            "gains": {k: _config.to_plain(v) for k, v in cfg["gains"].items()},
            "sensor": dict(cfg["sensor"]), "filter": {**cfg["filter"], "p0": [list(r) for r in cfg["filter"]["p0"]]},
            "seeds": dict(cfg["seeds"]), "sensitivity": {"seeds": 1, "range_std": [], "azimuth_std": [], "q": []}}
@@ -60,12 +61,6 @@ def tracking_config(cfg: dict, source: str = "paper") -> dict:
 
 def check(cfg: dict, source: str) -> None:
     tracking_config(cfg, source)
-
-
-def _verdict_number(paper: float, ours: float, tol: float) -> str:
-    if not (math.isfinite(paper) and math.isfinite(ours)):
-        return "n/a"
-    return "reproduced" if abs(ours - paper) <= tol * abs(paper) else "not reproduced"
 
 
 def _verdict_tracking(r, flagged: dict) -> str:
@@ -82,31 +77,32 @@ def _verdict_tracking(r, flagged: dict) -> str:
 
 def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out = StudyOutput()
-    pp, tol = cfg["paper"], cfg["tolerance"]
-    T, D = pp["duration"], pp["distance"]
+    tol = cfg["tolerance"]
+    T, D = PV.DURATION, PV.DISTANCE
 
     # Sec. 3 and Figs. 4-5: the peaks, the family's optimum, the paper-comparison table
     prob = O.make_problem(T, D)
-    g = jax.jit(lambda p: Gd.optimum(p, 101, 4))(prob)
+    g = jax.jit(lambda p: Gd.optimum(p, PC.GRID_N, PC.GRID_REFINE))(prob)
     grid_row = {"grid_split": float(g.x[0]), "grid_shape": float(g.x[1]), "grid_value": float(g.value)}
-    comp, comp_notes, vals = SVG._paper_table(cfg, grid_row)
+    comp, comp_notes, vals = PC.comparison(grid_row, tol)
     out.tables["paper_comparison"] = (comp, comp_notes)
 
     claims = []
-    for i, what in ((0, "peak acceleration at w = 0.21 (Fig. 4)"),
-                    (1, f"peak acceleration at w = {pp['optimised_split']:g}, symmetric ramp (Fig. 5)"),
-                    (2, f"least peak acceleration at w = {pp['optimised_split']:g}, any ramp shape"),
-                    (4, "reduction by the optimisation [%]")):
-        r = comp.iloc[i]
+    for key, what in (("before", f"peak acceleration at w = {PV.SPLIT:g} (Fig. 4)"),
+                      ("after", f"peak acceleration at w = {PV.OPTIMISED_SPLIT:g}, symmetric ramp (Fig. 5)"),
+                      ("best_shape_at_split", f"least peak acceleration at w = {PV.OPTIMISED_SPLIT:g}, any ramp shape"),
+                      ("reduction", "reduction by the optimisation [%]")):
+        r = comp.iloc[vals["rows"][key]]
         claims.append({"claim": what, "paper": r["paper"], "jaxtraj": r["jaxtraj"],
                        "difference_pct": 100 * (r["jaxtraj"] - r["paper"]) / r["paper"],
-                       "verdict": _verdict_number(r["paper"], r["jaxtraj"], tol), "evidence": r["note"]})
+                       "verdict": PC.verdict(r["paper"], r["jaxtraj"], tol), "evidence": r["note"]})
     opt_w, opt_s, opt_v = vals["opt"]
-    claims.append({"claim": "split ratio of the optimum", "paper": pp["optimised_split"], "jaxtraj": opt_w,
-                   "difference_pct": 100 * (opt_w - pp["optimised_split"]) / pp["optimised_split"],
-                   "verdict": _verdict_number(pp["optimised_split"], opt_w, tol),
-                   "evidence": f"refined grid: {opt_v:.2f} mm/s^2 at shape {opt_s:.4f}; search and gradient agree "
-                               "(results/search_vs_gradient/)"})
+    claims.append({"claim": "split ratio of the optimum", "paper": PV.OPTIMISED_SPLIT, "jaxtraj": opt_w,
+                   "difference_pct": 100 * (opt_w - PV.OPTIMISED_SPLIT) / PV.OPTIMISED_SPLIT,
+                   "verdict": PC.verdict(PV.OPTIMISED_SPLIT, opt_w, tol),
+                   "evidence": f"refined grid ({PC.GRID_N} points per axis, {PC.GRID_REFINE} refinements): "
+                               f"{opt_v:.2f} mm/s^2 at shape {opt_s:.4f}; results/search_vs_gradient/ compares "
+                               "the search and the gradient methods with it"})
 
     # Sec. 4.2, Remark 4, Fig. 6: PID on the EKF estimate vs on the measurement
     mc = MCS.run(tracking_config(cfg), progress, figures="fig6")
@@ -143,7 +139,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
     t = np.linspace(0.0, T, 801)
     ev = jax.jit(profile.evaluate)
-    for stem, w, fig in (("fig4_profile", pp["split"], "Fig. 4"), ("fig5_profile", pp["optimised_split"], "Fig. 5")):
+    for stem, w, fig in (("fig4_profile", PV.SPLIT, "Fig. 4"), ("fig5_profile", PV.OPTIMISED_SPLIT, "Fig. 5")):
         prof = profile.three_stage_split(T, D, w)
         smp = ev(prof, t)
         kn = profile.knots_of(prof)

@@ -66,6 +66,8 @@ def base_specs(cfg) -> S.Specs:
 _COLUMNS = {"move.split": "split", "move.shape": "shape", "plant.inertia_scale": "inertia_scale",
             "plant.torque_scale": "torque_scale", "controller.kp": "kp", "controller.ki": "ki", "controller.kd": "kd"}
 OUTPUTS = B.Outputs(tracking=True, poles=True, margins=True)
+#: the robustness criterion of the best-gain table: at least this gain margin (a factor) and phase margin [deg]
+MIN_GAIN_MARGIN, MIN_PHASE_MARGIN = 2.0, 30.0
 
 
 def plan_need(cfg, split, shape) -> float:
@@ -139,10 +141,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         f"compile {res.compile_s:.2f} s (with the poles and margins of every gain set).",
     ])
     best_rows = []
-    robust = "rms_error, GM >= 2 and PM >= 30 deg"
+    robust = f"rms_error, GM >= {MIN_GAIN_MARGIN:g} and PM >= {MIN_PHASE_MARGIN:g} deg"
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
         ok = grp[grp["status"] == status.OK]
-        margin_ok = ok[(ok["gain_margin"] >= 2.0) & (ok["phase_margin"] >= 30.0)]
+        margin_ok = ok[(ok["gain_margin"] >= MIN_GAIN_MARGIN) & (ok["phase_margin"] >= MIN_PHASE_MARGIN)]
         for by, pool, col in (("rms_error", ok, "rms_error"), ("max_error", ok, "max_error"),
                               (robust, margin_ok, "rms_error")):
             if pool.empty:
@@ -156,17 +158,19 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                               "stable_share": float((grp["status"] == 0).mean()),
                               "diverged": int((grp["status"] == status.DIVERGED).sum())})
     best = pd.DataFrame(best_rows)
+    margins = (f"a gain margin of at least {MIN_GAIN_MARGIN:g} ({20 * np.log10(MIN_GAIN_MARGIN):.0f} dB) and a phase "
+               f"margin of at least {MIN_PHASE_MARGIN:g} deg")
     if lim > 0:
         best_note = (f"Best gains of the grid per plan with the voltage limited to +-{lim:g} V (anti-windup "
                      f"{cfg['loop']['antiwindup']}), by RMS and by maximum tracking error over the move and the "
-                     "settling time after it, and by RMS among gain sets with a gain margin of at least 2 (6 dB) "
-                     "and a phase margin of at least 30 deg. Compare with results/pid_gains/ (no limit): the "
-                     "limit caps what high gains can do once the demand exceeds the supply.")
+                     f"settling time after it, and by RMS among gain sets with {margins}. Compare with "
+                     "results/pid_gains/ (no limit): the limit caps what high gains can do once the demand exceeds "
+                     "the supply.")
     else:
         best_note = ("Best gains of the grid per plan, by RMS and by maximum tracking error over the move and the "
-                     "settling time after it, and by RMS among gain sets with a gain margin of at least 2 (6 dB) "
-                     "and a phase margin of at least 30 deg (a control engineer's minimum). In this ideal loop "
-                     "(exact sensor, no computation delay, no voltage limit) tracking improves with the gains "
+                     f"settling time after it, and by RMS among gain sets with {margins} (a control engineer's "
+                     "minimum). In this ideal loop (exact sensor, no computation delay, no voltage limit) tracking "
+                     "improves with the gains "
                      "until the loop turns unstable, so the best gains by error alone sit at the grid's high-gain "
                      "edge with thin margins: the grid bounds this optimum, it does not locate an interior one. "
                      "Sensor noise (results/montecarlo/) or a voltage limit (results/pid_gains_limited/) changes "
@@ -226,5 +230,5 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     return out
 
 
-STUDY = register(Study(NAME, "PID gain sweep on the paper's servo tracking the w = 0.21 and the optimised plan (Sec. 4, Fig. 6)",
+STUDY = register(Study(NAME, "PID gain sweep on the paper's servo tracking plans of the paper's move (Sec. 4, Fig. 6)",
               {**common_schema(NAME), **SCHEMA}, run, check))

@@ -1,15 +1,16 @@
 """Study ``search_vs_gradient``: the paper's subsection search against the
 optax gradient variant, judged by a refined grid, with the paper's numbers.
 
-Section 3 and Figs. 4-5: for x3 = 2 s and y3 = 120 mm the paper reports that
-its search lowers the peak acceleration from 270 mm/s^2 (w = 0.21) to
-200 mm/s^2 (w = 0.305). For the paper's case and a sweep of other moves (with
-and without a velocity cap) every method runs from the same random starts
-(common random numbers) in one compiled, vmapped call per method and form;
-the tables give the best objective, where it lies, the gap to the grid
-optimum, evaluations, wall time and the share of starts that end within
-0.1 % of the best known value. The paper's reported values are put beside
-ours, with the numbers that show what could explain the difference.
+Section 3 and Figs. 4-5: for its Sec. 5 move the paper reports that its
+search lowers the peak acceleration from one split ratio to another (the
+values in :mod:`jaxtraj.paper_values`). For the paper's case and a sweep of
+other moves (with and without a velocity cap) every method runs from the same
+random starts (common random numbers) in one compiled, vmapped call per method
+and form; the tables give the best objective, where it lies, the gap to the
+grid optimum, evaluations, wall time and the share of starts that end within
+``SUCCESS_REL`` of the best known value. The paper's reported values are put
+beside ours, with the numbers that show what could explain the difference
+(:func:`jaxtraj.study.paper_comparison.comparison`).
 """
 
 from __future__ import annotations
@@ -27,8 +28,10 @@ from jaxtraj import bounds as B
 from jaxtraj import grid as Gd
 from jaxtraj import objective as O
 from jaxtraj import optimize as Opt
+from jaxtraj import paper_values as PV
 from jaxtraj import plots, profile, status
 from jaxtraj.config import Field, axis_values
+from jaxtraj.study import paper_comparison as PC
 from jaxtraj.study.base import Study, StudyOutput, register, common_schema
 from jaxtraj.sweep import run as run_sweep
 
@@ -37,14 +40,6 @@ SUCCESS_REL = 1e-3  # "within 0.1 % of the best known value"
 
 SCHEMA = {
     "seed": Field("int", 0, lo=0, hi=2**31 - 1, doc="root key of the random starts"),
-    "paper": {
-        "duration": Field("float", 2.0, lo=0.0, lo_open=True),
-        "distance": Field("float", 120.0),
-        "split": Field("float", 0.21, lo=0.0, hi=0.5, lo_open=True),
-        "peak_acceleration": Field("float", 270.0, lo=0.0),
-        "optimised_split": Field("float", 0.305, lo=0.0, hi=0.5, lo_open=True),
-        "optimised_peak_acceleration": Field("float", 200.0, lo=0.0),
-    },
     "instances": {
         "durations": Field("axis", lo=0.0, lo_open=True, doc="x3 values [s]"),
         "distances": Field("axis", doc="y3 values [mm]"),
@@ -124,13 +119,13 @@ def _grid_fn(n: int, refine: int, velocity: bool):
 
 
 def _instances(cfg) -> pd.DataFrame:
-    pp, inst = cfg["paper"], cfg["instances"]
-    rows = [{"instance": "paper", "duration": pp["duration"], "distance": pp["distance"], "vmax": math.inf,
+    inst = cfg["instances"]
+    rows = [{"instance": "paper", "duration": PV.DURATION, "distance": PV.DISTANCE, "vmax": math.inf,
              "vmax_ratio": math.inf}]
     for T in axis_values(inst["durations"]):
         for D in axis_values(inst["distances"]):
             for ratio in [math.inf, *axis_values(inst["vmax_ratios"])]:
-                if T == pp["duration"] and D == pp["distance"] and math.isinf(ratio):
+                if T == PV.DURATION and D == PV.DISTANCE and math.isinf(ratio):
                     continue
                 vmax = ratio * abs(D) / T
                 tag = f"T={T:g} D={D:g}" + ("" if math.isinf(ratio) else f" vmax={ratio:g}D/T")
@@ -241,101 +236,8 @@ def _method_table(summary: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-# ------------------------------------------------------------------ the paper's numbers
-
-
-@functools.lru_cache(maxsize=None)
-def _constrained_grid(velocity: bool):
-    return jax.jit(lambda prob: Gd.optimum(prob, 101, 4, velocity=velocity))
-
-
-def _best_at(T, D, vmax=None, min_cruise=None):
-    prob = O.make_problem(T, D, vmax=vmax, min_cruise=min_cruise)
-    g = _constrained_grid(vmax is not None)(prob)
-    return float(g.value), float(g.x[0]), float(g.x[1])
-
-
-def _paper_table(cfg, grid_row):
-    pp = cfg["paper"]
-    T, D = pp["duration"], pp["distance"]
-    a_paper0, a_paper1 = pp["peak_acceleration"], pp["optimised_peak_acceleration"]
-    w0, w1 = pp["split"], pp["optimised_split"]
-    pk = jax.jit(lambda w, s: profile.peak_acceleration(profile.three_stage_split(T, D, w, s, check=False)))
-    a0 = float(pk(w0, 0.5))
-    a1 = float(pk(w1, 0.5))
-    # best ramp shape at the paper's optimised split: fix it by a minimum cruise
-    c1 = (1 - 2 * w1) * T
-    a1_best, _, s1_best = _best_at(T, D, min_cruise=c1)
-    opt_v, opt_w, opt_s = float(grid_row["grid_value"]), float(grid_row["grid_split"]), float(grid_row["grid_shape"])
-    # split ratio at which the symmetric ramp reaches the paper's value: 1.5 D / (T^2 w (1 - w)) = a
-    k = 1.5 * abs(D) / (T**2 * a_paper1)
-    w_sym = 0.5 * (1 - math.sqrt(1 - 4 * k)) if k <= 0.25 else math.nan
-    # ... and with the best ramp shape (bisection on the split cap)
-    lo, hi = 0.02, 0.5
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if _best_at(T, D, min_cruise=(1 - 2 * mid) * T)[0] > a_paper1:
-            lo = mid
-        else:
-            hi = mid
-    w_best = hi
-    # velocity cap at the paper's optimised profile, and the cap whose optimum is the paper's value
-    v1 = abs(D) / (T * (1 - w1))
-    a_cap, w_cap, s_cap = _best_at(T, D, vmax=v1)
-    lo, hi = abs(D) / T * 1.02, 2.0 * abs(D) / T
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if _best_at(T, D, vmax=mid)[0] > a_paper1:
-            lo = mid
-        else:
-            hi = mid
-    v_200, w_200, s_200 = hi, *_best_at(T, D, vmax=hi)[1:]
-
-    def row(q, split, shape, paper, ours, note, unit="mm/s^2"):
-        diff = 100 * (ours - paper) / paper if unit == "mm/s^2" and paper else math.nan
-        return {"quantity": q, "unit": unit, "split": split, "shape": shape, "paper": paper, "jaxtraj": ours,
-                "difference_pct": diff, "note": note}
-
-    nan = math.nan
-    rows = [
-        row("peak acceleration before optimisation", w0, 0.5, a_paper0, a0, "symmetric ramp; reproduced"),
-        row("peak acceleration after optimisation", w1, 0.5, a_paper1, a1, "symmetric ramp at the paper's split"),
-        row("best peak acceleration at the paper's optimised split", w1, s1_best, a_paper1, a1_best,
-            "ramp shape optimised, split held at the paper's value: still above the paper's value"),
-        row("optimum of the three-stage family", opt_w, opt_s, a_paper1, opt_v,
-            "grid optimum (search and gradient agree); at split 0.5 the cruise vanishes"),
-        row("reduction from the w = 0.21 profile [%]", opt_w, opt_s, 100 * (1 - a_paper1 / a_paper0),
-            100 * (1 - opt_v / a0), "paper: 270 -> 200; jaxtraj: 271.25 -> the optimum", unit="%"),
-        row("split at which the symmetric ramp gives the paper's value", w_sym, 0.5, w1, w_sym,
-            "solves 1.5 y3 / (x3^2 w (1 - w)) = 200", unit="split"),
-        row("split at which the best ramp shape gives the paper's value", w_best, nan, w1, w_best,
-            "split capped, shape free", unit="split"),
-        row("optimum with the cruise held >= (1 - 2 x 0.305) x3", w1, s1_best, a_paper1, a1_best,
-            f"a minimum cruise of {c1:.3g} s makes w = {w1:g} the optimal split, at this value"),
-        row(f"optimum with vmax = cruise velocity at w = {w1:g} ({v1:.4g} mm/s)", w_cap, s_cap, a_paper1, a_cap,
-            "a velocity cap moves the optimum to this split, not to 0.305"),
-        row(f"velocity cap whose optimum is the paper's value: vmax = {v_200:.4g} mm/s", w_200, s_200, w1, w_200,
-            "the split of that optimum (compare with the paper's 0.305)", unit="split"),
-    ]
-    notes = [
-        f"Move: x3 = {T:g} s, y3 = {D:g} mm. 'split' is w = x1/x3, 'shape' sigma sets y1 = sigma v x1 "
-        "(0.5 = symmetric ramp).",
-        f"The paper's first value is reproduced ({a0:.2f} vs 270 mm/s^2). Its optimised value is not: at w = "
-        f"{w1:g} no ramp shape gets below {a1_best:.2f} mm/s^2, and the family's optimum is {opt_v:.2f} mm/s^2 at "
-        f"w = {opt_w:.3g} (shape {opt_s:.4f}; numerically 144/25 y3/x3^2 at shape 6/11), a {100 * (1 - opt_v / a0):.1f} % "
-        "reduction, not 26 %.",
-        f"Nothing in the paper's stated setting makes w = {w1:g} optimal with 200 mm/s^2: a minimum cruise of "
-        f"{c1:.3g} s makes w = {w1:g} optimal but at {a1_best:.2f} mm/s^2; a velocity cap of {v_200:.4g} mm/s gives an "
-        f"optimum of 200 mm/s^2 but at w = {w_200:.3g}. The paper's numbers fit the symmetric ramp at w near "
-        f"{w_sym:.3f} (or {w_best:.3f} with the best shape) better than at 0.305; perhaps its w is defined "
-        "differently, or its 200 is rounded from a coarse search. We do not tune anything to reach it.",
-    ]
-    return pd.DataFrame(rows), notes, {"a0": a0, "a1": a1, "opt": (opt_w, opt_s, opt_v)}
-
-
 def _bounds_table(cfg, opt):
-    pp = cfg["paper"]
-    T, D = pp["duration"], pp["distance"]
+    T, D = PV.DURATION, PV.DISTANCE
     w, s, a_opt = opt
     pk = profile.peaks(profile.three_stage_split(T, D, w, s))
     j_opt = float(pk.jerk)
@@ -410,32 +312,34 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     paper_runs = runs[runs["instance_id"] == 0]
     out.tables["paper_case_runs"] = (paper_runs.drop(columns=["seed"]), ["Every run on the paper's case."])
 
-    paper_df, paper_notes, vals = _paper_table(cfg, grid.loc[0])
+    case_best = summary[summary["instance"] == "paper"]
+    methods = {f"{r['method']}/{r['form']}": float(r["best"]) for _, r in case_best.iterrows()}
+    paper_df, paper_notes, vals = PC.comparison(grid.loc[0], PC.TOLERANCE, methods)
     out.tables["paper_comparison"] = (paper_df, paper_notes)
     bounds_df, bounds_notes = _bounds_table(cfg, vals["opt"])
     out.tables["bounds"] = (bounds_df, bounds_notes)
 
-    pp = cfg["paper"]
-    prob = O.make_problem(pp["duration"], pp["distance"])
+    prob = O.make_problem(PV.DURATION, PV.DISTANCE)
     ws, ss, V = jax.jit(Gd.landscape, static_argnums=(1,))(prob, cfg["figures"]["landscape_n"])
     paths = _paths(cfg, prob)
     opt_w, opt_s, opt_v = vals["opt"]
     out.figures["landscape"] = plots.landscape(
         np.asarray(ws), np.asarray(ss), np.asarray(V),
         {m: (r.path_x, r.path_len) for m, r in paths.items()},
-        marks=[("grid optimum", opt_w, opt_s, "w*"), (f"paper w = {pp['split']:g}", pp["split"], 0.5, "rx"),
-               (f"paper w = {pp['optimised_split']:g}", pp["optimised_split"], 0.5, "r+")],
-        title=f"Peak acceleration [mm/s$^2$], x3 = {pp['duration']:g} s, y3 = {pp['distance']:g} mm",
+        marks=[("grid optimum", opt_w, opt_s, "w*"),
+               (f"paper w = {PV.SPLIT:g}", PV.SPLIT, profile.DEFAULT_SHAPE, "rx"),
+               (f"paper w = {PV.OPTIMISED_SPLIT:g}", PV.OPTIMISED_SPLIT, profile.DEFAULT_SHAPE, "r+")],
+        title=f"Peak acceleration [mm/s$^2$], x3 = {PV.DURATION:g} s, y3 = {PV.DISTANCE:g} mm",
     )
     out.figures["convergence"] = plots.convergence({m: (r.path_value, r.path_evals, r.path_len) for m, r in paths.items()},
                                                    best=opt_v)
-    t = np.linspace(0, pp["duration"], 801)
+    t = np.linspace(0, PV.DURATION, 801)
     curves = {}
     ev = jax.jit(profile.evaluate)
-    for label, w, s in ((f"w = {pp['split']:g} (paper Fig. 4)", pp["split"], 0.5),
-                        (f"w = {pp['optimised_split']:g} (paper Fig. 5)", pp["optimised_split"], 0.5),
+    for label, w, s in ((f"w = {PV.SPLIT:g} (paper Fig. 4)", PV.SPLIT, profile.DEFAULT_SHAPE),
+                        (f"w = {PV.OPTIMISED_SPLIT:g} (paper Fig. 5)", PV.OPTIMISED_SPLIT, profile.DEFAULT_SHAPE),
                         (f"optimum w = {opt_w:.3g}, shape {opt_s:.3f}", opt_w, opt_s)):
-        smp = ev(profile.three_stage_split(pp["duration"], pp["distance"], w, s), t)
+        smp = ev(profile.three_stage_split(PV.DURATION, PV.DISTANCE, w, s), t)
         curves[label] = (np.asarray(smp.position), np.asarray(smp.velocity), np.asarray(smp.acceleration))
     out.figures["fig4_fig5_optimum"] = plots.profile_curves(t, curves, title="Paper Figs. 4 and 5, and the optimum")
 
@@ -450,7 +354,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                            f"(min {100 * r['min_success_rate']:5.1f} %), worst gap {r['worst_gap_to_grid_pct']:.3g} %, "
                            f"median evaluations {r['median_evaluations']:.0f}")
     out.summary.append(f"paper case optimum {opt_v:.2f} mm/s^2 at w = {opt_w:.3g}, shape {opt_s:.4f} "
-                       f"(paper: 200 at 0.305; w = 0.21 gives {vals['a0']:.2f}, paper 270)")
+                       f"(paper: {PV.OPTIMISED_PEAK_ACCELERATION:g} at {PV.OPTIMISED_SPLIT:g}; w = {PV.SPLIT:g} "
+                       f"gives {vals['a0']:.2f}, paper {PV.PEAK_ACCELERATION:g})")
     return out
 
 
@@ -463,7 +368,7 @@ def check(cfg: dict, source: str) -> None:
         check_steps(axis_values(cfg["methods"]["steps"]))
     except ValueError as exc:
         raise ConfigError(f"{source}: methods.{exc}") from None
-    if np.any(axis_values(cfg["instances"]["distances"]) == 0) or cfg["paper"]["distance"] == 0:
+    if np.any(axis_values(cfg["instances"]["distances"]) == 0):
         raise ConfigError(f"{source}: instances.distances = 0: must be non-zero (a zero move has nothing to optimise)")
     # the smallest cap the family meets is a fixed multiple of distance/duration
     ratios = axis_values(cfg["instances"]["vmax_ratios"])

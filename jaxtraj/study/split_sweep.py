@@ -1,11 +1,11 @@
 """Study ``split_sweep``: peaks of the three-stage move against the split ratio.
 
-Section 5 of the paper: x3 = 2 s, y3 = 120 mm; at w = 0.21 the paper reports a
-maximum acceleration of 270 mm/s^2 (Fig. 4) and, after its search, 200 mm/s^2
-at w = 0.305 (Fig. 5). This study evaluates the exact peaks of the symmetric
+Section 5 of the paper reports the maximum acceleration of its move at one
+split ratio (Fig. 4) and, after its search, at another (Fig. 5); the values are
+in :mod:`jaxtraj.paper_values`. This study evaluates the exact peaks of the
 three-stage move over a dense grid of split ratios in one compiled, vmapped
-call, puts the paper's reported values beside ours, compares the profile
-families, and draws the paper's Fig. 4.
+call, puts the paper's reported values beside ours (with verdicts computed
+from the two), compares the profile families, and draws the paper's Fig. 4.
 """
 
 from __future__ import annotations
@@ -16,29 +16,25 @@ import pandas as pd
 
 from jaxtraj import batch as BT
 from jaxtraj import build as B
+from jaxtraj import paper_values as PV
 from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Field, axis_values
+from jaxtraj.study import paper_comparison as PC
 from jaxtraj.study.base import Study, StudyOutput, register, common_schema
 
 NAME = "split_sweep"
 
 SCHEMA = {
     "move": {
-        "duration": Field("float", 2.0, lo=0.0, lo_open=True, doc="x3 [s]"),
-        "distance": Field("float", 120.0, doc="y3 [mm]; negative: mirrored move"),
+        "duration": Field("float", PV.DURATION, lo=0.0, lo_open=True, doc="x3 [s]"),
+        "distance": Field("float", PV.DISTANCE, doc="y3 [mm]; negative: mirrored move"),
         "shape": Field("float", profile.DEFAULT_SHAPE, lo=0.0, hi=1.0, lo_open=True,
                        doc="ramp shape sigma: y1 = sigma * v * x1"),
     },
     "sweep": {
         "split": Field("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratios w = x1/x3"),
         "chunk": Field("int", 4096, lo=1, hi=10_000_000, doc="rows per compiled call"),
-    },
-    "paper": {
-        "split": Field("float", 0.21, lo=0.0, hi=0.5, lo_open=True),
-        "peak_acceleration": Field("float", 270.0, lo=0.0),
-        "optimised_split": Field("float", 0.305, lo=0.0, hi=0.5, lo_open=True),
-        "optimised_peak_acceleration": Field("float", 200.0, lo=0.0),
     },
     "figure": {
         "samples": Field("int", 2001, lo=11, hi=1_000_000, doc="time samples of the curves"),
@@ -80,11 +76,12 @@ def _peak_at(T, D, w, shape):
     return float(_peak_at_jit(T, D, w, shape))
 
 
-def _paper_table(cfg, sweep_df):
+def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
     T, D, shape = cfg["move"]["duration"], cfg["move"]["distance"], cfg["move"]["shape"]
-    pp = cfg["paper"]
-    a0 = _peak_at(T, D, pp["split"], shape)
-    a1 = _peak_at(T, D, pp["optimised_split"], shape)
+    w0, w1 = PV.SPLIT, PV.OPTIMISED_SPLIT
+    p0, p1 = PV.PEAK_ACCELERATION, PV.OPTIMISED_PEAK_ACCELERATION
+    a0 = _peak_at(T, D, w0, shape)
+    a1 = _peak_at(T, D, w1, shape)
     ok = sweep_df[sweep_df["status"] == status.OK]
     best = ok.loc[ok["peak_acceleration"].idxmin()] if len(ok) else None
 
@@ -94,22 +91,22 @@ def _paper_table(cfg, sweep_df):
     rows = [
         {
             "quantity": "peak acceleration before optimisation [mm/s^2]",
-            "split": pp["split"],
-            "paper": pp["peak_acceleration"],
+            "split": w0,
+            "paper": p0,
             "jaxtraj": a0,
-            "difference_pct": pct(a0, pp["peak_acceleration"]),
+            "difference_pct": pct(a0, p0),
         },
         {
             "quantity": "peak acceleration after optimisation [mm/s^2]",
-            "split": pp["optimised_split"],
-            "paper": pp["optimised_peak_acceleration"],
+            "split": w1,
+            "paper": p1,
             "jaxtraj": a1,
-            "difference_pct": pct(a1, pp["optimised_peak_acceleration"]),
+            "difference_pct": pct(a1, p1),
         },
         {
             "quantity": "reduction [%]",
-            "split": pp["optimised_split"],
-            "paper": 100.0 * (1 - pp["optimised_peak_acceleration"] / pp["peak_acceleration"]),
+            "split": w1,
+            "paper": 100.0 * (1 - p1 / p0),
             "jaxtraj": 100.0 * (1 - a1 / a0),
             "difference_pct": float("nan"),
         },
@@ -125,29 +122,58 @@ def _paper_table(cfg, sweep_df):
             }
         )
     df = pd.DataFrame(rows)
+    ramp = "symmetric ramp" if shape == profile.DEFAULT_SHAPE else f"ramp shape {shape:g}"
     notes = [
-        f"Move: duration {T:g} s, distance {D:g} mm, ramp shape {shape:g} (0.5 = symmetric ramp, "
-        "y1 = v x1 / 2).",
-        "For the symmetric ramp the peak acceleration has the closed form 1.5 y3 / (x3^2 w (1 - w)) "
-        "(velocity v = y3 / (x3 (1 - w)) reached in x1 = w x3 with the smooth-step peak 1.5 v / x1); "
-        "it falls monotonically towards w = 0.5, so w = 0.305 is not a minimiser of this family.",
-        "The value at w = 0.21 agrees with the paper to within its rounding. The paper's 200 mm/s^2 "
-        "at w = 0.305 is not reproduced by the symmetric three-stage move: it gives the value in the "
-        "jaxtraj column. The paper's search also moves y1 and y2 (the ramp shape), which this sweep "
-        "holds fixed; the knot search of the optimisation study examines that.",
+        f"Move: duration {T:g} s, distance {D:g} mm, ramp shape {shape:g} ({profile.DEFAULT_SHAPE:g} = symmetric "
+        "ramp, y1 = v x1 / 2)."
+        + ("" if (T, D) == (PV.DURATION, PV.DISTANCE) else
+           f" This is not the paper's move (x3 = {PV.DURATION:g} s, y3 = {PV.DISTANCE:g} mm): the paper column "
+           "holds its values for that move, so the verdicts below compare different moves."),
     ]
+    # what the sweep shows about the family, from the sweep's own rows
+    acc = ok.sort_values("split")["peak_acceleration"].to_numpy()
+    split_ok = ok.sort_values("split")["split"].to_numpy()
+    family = []
+    if shape == profile.DEFAULT_SHAPE and len(acc) and abs(D) > 0:
+        closed = 1.5 * abs(D) / (T**2 * split_ok * (1 - split_ok))
+        dev = float(np.max(np.abs(acc - closed) / closed))
+        family.append("For the symmetric ramp the peak acceleration has the closed form 1.5 y3 / (x3^2 w (1 - w)) "
+                      "(velocity v = y3 / (x3 (1 - w)) reached in x1 = w x3 with the smooth-step peak 1.5 v / x1); "
+                      + (f"the sweep agrees with it to {dev:.1e} relative." if dev <= PC.FORMULA_RTOL else
+                         f"the sweep differs from it by up to {dev:.1e} relative."))
+    if len(acc) > 1:
+        if np.all(np.diff(acc) < 0):
+            family.append(f"Over this sweep it falls monotonically towards w = {split_ok[-1]:g}")
+        elif np.all(np.diff(acc) > 0):
+            family.append(f"Over this sweep it rises monotonically from w = {split_ok[0]:g}")
+        else:
+            family.append("Over this sweep it is not monotonic")
+        bv, bw = float(best["peak_acceleration"]), float(best["split"])
+        if PC.agrees(bv, a1, tol):
+            family[-1] += (f"; at w = {w1:g} ({a1:.2f} mm/s^2) it is within {100 * tol:g} % of the sweep's lowest "
+                           f"value ({bv:.2f} mm/s^2 at w = {bw:.4g}).")
+        else:
+            family[-1] += (f", so w = {w1:g} ({a1:.2f} mm/s^2) is not a minimiser of this family: the sweep's lowest "
+                           f"value is {bv:.2f} mm/s^2 at w = {bw:.4g}.")
+    if family:
+        notes.append(" ".join(family))
+    notes.append(
+        f"The value at w = {w0:g} is {PC.relative_text(p0, a0, tol)}. The paper's {p1:g} mm/s^2 at w = {w1:g} is "
+        f"{PC.relative_text(p1, a1, tol)} by the three-stage move with the {ramp}: it gives the value in the "
+        "jaxtraj column. The paper's search also moves y1 and y2 (the ramp shape), which this sweep holds fixed; "
+        "the knot search of the optimisation study examines that.")
     return df, notes, a0
 
 
 def _families(cfg):
     T, D = cfg["move"]["duration"], cfg["move"]["distance"]
-    w0 = cfg["paper"]["split"]
+    w0, w_end = PV.SPLIT, PC.NO_CRUISE_SPLIT
     fams = {
         "cubic (eqs 2-6)": profile.cubic(T, D),
         "quintic, rest to rest": profile.quintic(T, D),
         f"trapezoid (w = {w0:g})": profile.trapezoid(T, D, w0),
         f"three-stage (w = {w0:g})": profile.three_stage_split(T, D, w0, cfg["move"]["shape"]),
-        "three-stage (w = 0.5)": profile.three_stage_split(T, D, 0.5, cfg["move"]["shape"]),
+        f"three-stage (w = {w_end:g})": profile.three_stage_split(T, D, w_end, cfg["move"]["shape"]),
     }
     bound = 4 * abs(D) / T**2
     rows = []
@@ -191,30 +217,28 @@ def run(cfg: dict, progress: bool = True):
     fam_df, fam_notes, fams = _families(cfg)
     out.tables["families"] = (fam_df, fam_notes)
 
-    pp = cfg["paper"]
+    w0, w1 = PV.SPLIT, PV.OPTIMISED_SPLIT
     out.figures["peaks_vs_split"] = plots.peaks_vs_split(
         df["split"].to_numpy(),
         df["peak_velocity"].to_numpy(),
         df["peak_acceleration"].to_numpy(),
         df["peak_jerk"].to_numpy(),
         marks=[
-            (f"paper, w = {pp['split']:g}", pp["split"], pp["peak_acceleration"], "rx"),
-            (f"paper, w = {pp['optimised_split']:g}", pp["optimised_split"],
-             pp["optimised_peak_acceleration"], "r+"),
-            (f"jaxtraj, w = {pp['split']:g}", pp["split"], a0, "k."),
-            (f"jaxtraj, w = {pp['optimised_split']:g}", pp["optimised_split"],
-             float(paper_df["jaxtraj"][1]), "k."),
+            (f"paper, w = {w0:g}", w0, PV.PEAK_ACCELERATION, "rx"),
+            (f"paper, w = {w1:g}", w1, PV.OPTIMISED_PEAK_ACCELERATION, "r+"),
+            (f"jaxtraj, w = {w0:g}", w0, a0, "k."),
+            (f"jaxtraj, w = {w1:g}", w1, float(paper_df["jaxtraj"][1]), "k."),
         ],
         title=f"Three-stage move, x3 = {move['duration']:g} s, y3 = {move['distance']:g} mm",
     )
     t = np.linspace(0.0, move["duration"], cfg["figure"]["samples"])
-    p21 = profile.three_stage_split(move["duration"], move["distance"], pp["split"], move["shape"])
-    s = _evaluate_jit(p21, t)
-    kn = profile.knots_of(p21)
-    out.figures["fig4_profile_w0.21" if pp["split"] == 0.21 else "fig4_profile"] = plots.profile_curves(
+    p0 = profile.three_stage_split(move["duration"], move["distance"], w0, move["shape"])
+    s = _evaluate_jit(p0, t)
+    kn = profile.knots_of(p0)
+    out.figures[f"fig4_profile_w{w0:g}"] = plots.profile_curves(
         t,
-        {f"w = {pp['split']:g}": (np.asarray(s.position), np.asarray(s.velocity), np.asarray(s.acceleration))},
-        title=f"Paper Fig. 4: three-stage move at w = {pp['split']:g} (peak |a| = {a0:.1f} mm/s$^2$)",
+        {f"w = {w0:g}": (np.asarray(s.position), np.asarray(s.velocity), np.asarray(s.acceleration))},
+        title=f"Paper Fig. 4: three-stage move at w = {w0:g} (peak |a| = {a0:.1f} mm/s$^2$)",
         knots=(float(kn.t1), float(kn.t2)),
     )
     curves = {}
@@ -228,9 +252,9 @@ def run(cfg: dict, progress: bool = True):
     rate = len(df) / res.run_s if res.run_s > 0 else float("inf")
     out.summary = [
         f"{len(df)} split ratios: compile {res.compile_s:.2f} s, run {res.run_s:.3f} s ({rate:.3g} rows/s)",
-        f"peak acceleration at w = {pp['split']:g}: {a0:.2f} mm/s^2 (paper {pp['peak_acceleration']:g})",
-        f"peak acceleration at w = {pp['optimised_split']:g}: {paper_df['jaxtraj'][1]:.2f} mm/s^2 "
-        f"(paper {pp['optimised_peak_acceleration']:g})",
+        f"peak acceleration at w = {w0:g}: {a0:.2f} mm/s^2 (paper {PV.PEAK_ACCELERATION:g})",
+        f"peak acceleration at w = {w1:g}: {paper_df['jaxtraj'][1]:.2f} mm/s^2 "
+        f"(paper {PV.OPTIMISED_PEAK_ACCELERATION:g})",
     ]
     return out
 
