@@ -206,26 +206,28 @@ def main_loop(args) -> int:
     import control
     import jax.numpy as jnp
 
-    from jaxtraj import closed_loop as CL
-    from jaxtraj import pid as PID
-    from jaxtraj import plant as Pl
+    from jaxtraj import build as B
     from jaxtraj import profile as P
+    from jaxtraj import specs as S
     from jaxtraj.results import environment
 
-    dt, n_steps = 1e-3, 2500
-    A, B = Pl.state_space(Pl.paper_servo())
-    d = Pl.discretize(A, B, dt)
+    # the loop as every study builds it (jaxtraj.build), gains as traced rows
+    specs = S.make(move={"duration": T, "distance": D, "split": W}, controller={"form": "positional"})
+    st = B.static_of(specs)
+    dt, n_steps = specs.loop.dt, st.n_steps
+    kernel = B.kernel(st, B.Outputs(tracking=True))
+    fixed = {k: v for k, v in B.traced_values(specs, jnp.float64).items()
+             if k not in ("controller.kp", "controller.ki", "controller.kd")}
+    d = B.discrete_plant(fixed, st, jnp.float64)  # the same plant, for the python-control baseline
     prof = P.three_stage_split(T, D, W)
-    lopts = CL.LoopOptions(dt=dt, n_steps=n_steps)
-    popts = PID.PIDOptions(form="positional")
     rng = np.random.default_rng(0)
 
     def gains(n):
         return (jnp.asarray(10 ** rng.uniform(0, 2.5, n)), jnp.asarray(10 ** rng.uniform(0, 3, n)),
                 jnp.asarray(10 ** rng.uniform(-3, -0.5, n)))
 
-    f = jax.jit(jax.vmap(lambda kp, ki, kd: CL.simulate(prof, d.Ad, d.Bd, PID.PIDGains(kp, ki, kd), popts,
-                                                        lopts).rms_error))
+    f = jax.jit(jax.vmap(lambda kp, ki, kd: kernel({"controller.kp": kp, "controller.ki": ki, "controller.kd": kd},
+                                                   fixed)["tracking.rms_error"]))
     rows, report = [], {"steps_per_run": n_steps, "batches": {}}
     for n in args.batches:
         g = gains(n)
@@ -270,31 +272,31 @@ def main_montecarlo(args) -> int:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from jaxtraj import closed_loop as CL
+    from jaxtraj import build as B
     from jaxtraj import ekf as E
-    from jaxtraj import feedback as FB
     from jaxtraj import montecarlo as MC
-    from jaxtraj import pid as PID
     from jaxtraj import plant as Pl
     from jaxtraj import profile as P
+    from jaxtraj import specs as S
     from jaxtraj.results import environment
 
-    dt, n_steps = 1e-3, 2500
-    A, B = Pl.state_space(Pl.paper_servo())
-    sensor = E.Sensor()
-    q, P0 = 0.0736, np.diag([0.0025, 1.0])
+    # the loop as the montecarlo study builds it (jaxtraj.build): the PID fed the paper's EKF
+    specs = S.make(move={"duration": T, "distance": D, "split": W}, sensor={"feedback": "ekf"})
+    st = B.static_of(specs)
+    dt, n_steps = specs.loop.dt, st.n_steps
+    kernel = B.seed_kernel(st, ("ekf",))
+    s_, f_ = specs.sensor, specs.filter
+    sensor = E.Sensor(s_.x, s_.y, -np.pi / 2, s_.range_std, s_.azimuth_std)
+    q, P0 = f_.q, np.asarray(f_.p0)
+    A, B_ = Pl.state_space(Pl.paper_servo())
     rows, report = [], {"steps_per_run": n_steps, "runs": {}}
     for precision in ("float64", "float32"):
         dtype = jnp.float64 if precision == "float64" else jnp.float32
-        d = Pl.discretize(A.astype(dtype), B.astype(dtype), dt)
-        prof = P.three_stage_split(jnp.asarray(T, dtype), jnp.asarray(D, dtype), jnp.asarray(W, dtype))
-        fb = FB.ekf(sensor, dt, FB.EKFConfig(q=q, P0=jnp.asarray(P0, dtype)))
-        gains = PID.PIDGains(*(jnp.asarray(v, dtype) for v in (50.0, 200.0, 0.2)))
-        lopts = CL.LoopOptions(dt=dt, n_steps=n_steps)
+        fixed = B.traced_values(specs, dtype)
 
-        def one(seed, d=d, prof=prof, fb=fb, gains=gains, lopts=lopts):
-            m, est = CL.track(prof, d.Ad, d.Bd, gains, fb, PID.PIDOptions(), lopts, MC.seed_key(0, seed))
-            return m.rms_error, est["est_rms_position"]
+        def one(seed, fixed=fixed):
+            out = kernel(MC.seed_key(0, seed), {}, fixed)
+            return out["ekf.rms_error"], out["ekf.est_rms_position"]
 
         for n in args.batches:
             seeds = jnp.arange(n, dtype=jnp.int32)
@@ -308,7 +310,7 @@ def main_montecarlo(args) -> int:
             report["runs"][f"{precision}/{n}"] = {"compile_s": comp, "median_s": med, "steps_per_s": rate}
             rows.append((f"jaxtraj {precision}, {n:,} seeds", med, rate))
     # filterpy: the same loop per seed in Python
-    d = Pl.discretize(A, B, dt)
+    d = Pl.discretize(A, B_, dt)
     prof = P.three_stage_split(T, D, W)
     ref = np.asarray(P.evaluate(prof, np.arange(n_steps) * dt).position)
     m = args.loop_n
