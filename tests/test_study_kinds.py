@@ -407,3 +407,29 @@ def test_rows_breaking_cross_field_checks_are_refused_by_check(tmp_path, capsys,
     assert rc == 2 and len(err.strip().splitlines()) == 1, (rc, out, err)
     for n in needles:
         assert n in err, err
+
+
+def test_register_as_a_decorator(tmp_path):
+    import pandas as pd
+
+    from jaxtraj import config
+    from jaxtraj.study import REGISTRY, StudyOutput, register, run_study
+
+    saved = dict(REGISTRY)
+    try:
+        @register(name="decorated", description="a kind made by the decorator",
+                  schema={"study": config.Field("str", choices=("decorated",)),
+                          "title": config.Field("str", "t"), "precision": config.Field("str", "float64"),
+                          "n": config.Field("int", 3, lo=1, hi=10)})
+        def run(cfg, progress):
+            return StudyOutput(tables={"squares": (pd.DataFrame({"k": range(cfg["n"])}).assign(sq=lambda d: d.k ** 2),
+                                                   [])})
+
+        p = tmp_path / "d.toml"
+        p.write_text('study = "decorated"\nn = 4\n')
+        out, _ = run_study(str(p), out=tmp_path / "o", progress=False)
+        assert pd.read_csv(out / "squares.csv")["sq"].tolist() == [0, 1, 4, 9]
+    finally:
+        REGISTRY.clear()
+        REGISTRY.update(saved)
+    assert "decorated" not in REGISTRY

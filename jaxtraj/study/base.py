@@ -55,24 +55,30 @@ class Study:
 REGISTRY: dict[str, Study] = {}
 
 
-def register(study: Study) -> Study:
+def register(study=None, /, **fields):
     """Register a study kind, so that study files naming it run.
 
-    A user's package registers its own kind by calling this at import time,
-    or by an entry point in the group ``jaxtraj.studies`` whose object is a
-    :class:`Study` (loaded when jaxtraj looks a kind up)::
+    Either with a :class:`Study`, ``register(Study(name, description, schema,
+    run))``, or as a decorator of the kind's ``run`` function::
 
-        from jaxtraj.study import Study, StudyOutput, register
+        from jaxtraj.study import StudyOutput, register
 
+        @register(name="mine", description="what it does", schema={...})
         def run(cfg, progress):
             ...
             return StudyOutput(tables={"mine": (df, ["notes"])})
 
-        register(Study("mine", "what it does", {"study": ..., ...}, run))
-
-    Registering a name twice replaces the first (a user's kind may override a
-    built-in one on purpose).
+    A user's package registers its kinds at import time, or by an entry point
+    in the group ``jaxtraj.studies`` whose object is a :class:`Study` (loaded
+    when jaxtraj looks a kind up). Registering a name twice replaces the
+    first (a user's kind may override a built-in one on purpose).
     """
+    if study is None:
+        def decorate(run):
+            register(Study(run=run, **fields))
+            return run
+
+        return decorate
     if not isinstance(study, Study):
         raise TypeError(f"register: expected a jaxtraj.study.Study, got {type(study).__name__}")
     REGISTRY[study.name] = study
