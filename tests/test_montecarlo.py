@@ -213,12 +213,15 @@ def test_float32_agrees_with_float64_on_the_same_noise():
 
 
 def test_study_plant_runs_in_the_study_precision():
-    from jaxtraj.study import montecarlo as study_mc
-    from jaxtraj.study import pid_gains
+    # the builder (every study's loop) discretises in float64 and runs in the study's precision
+    from jaxtraj import build as B
+    from jaxtraj import specs as S
 
-    cfg = {"loop": {"dt": 1e-3, "discretization": "zoh"}, "precision": "float32"}
-    assert study_mc._plant(cfg).Ad.dtype == jnp.float32
-    assert pid_gains._fixed_plant(cfg).Bd.dtype == jnp.float32
+    sp = S.make(sensor={"feedback": "ekf"})
+    d = B.discrete_plant(B.traced_values(sp, jnp.float32), B.static_of(sp), jnp.float32)
+    assert d.Ad.dtype == jnp.float32 and d.Bd.dtype == jnp.float32
+    m, est = B.run_one(sp, dtype=jnp.float32)
+    assert m.rms_error.dtype == np.float32 and est["nees"].dtype == np.float32
 
 
 @pytest.mark.parametrize("cfg,match", [
