@@ -10,6 +10,7 @@ or by the kernels directly (profile, optimum).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -17,10 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import build as B
+from jaxtraj import paper_values as PV
 from jaxtraj import specs as S
 from jaxtraj import status as _status
 
 __all__ = ["profile", "optimize", "mintime", "simulate", "finite_or_none"]
+
+#: starts of one `optimize` call (one batch in memory, about 2 kB each)
+MAX_STARTS = 1_000_000
 
 UNITS = {"t": "s", "position": "mm", "velocity": "mm/s", "acceleration": "mm/s^2", "jerk": "mm/s^3"}
 
@@ -50,29 +55,24 @@ def profile(duration: float, distance: float, family: str = "three-stage", split
         raise ValueError(f"--split = {split:g}: the {family} move has no split ratio (only three-stage and trapezoid)")
     if family in ("cubic", "quintic", "trapezoid") and shape != P.DEFAULT_SHAPE:
         raise ValueError(f"--shape = {shape:g}: only the three-stage move has a ramp shape, not the {family}")
-    split = 0.21 if split is None else split
+    split = PV.SPLIT if split is None else split
     T, D = duration, distance
-    # checks on the host first, then one jitted build-and-measure call
-    # (eager JAX would compile every primitive on its own)
+    # checks on the host first, then one jitted build-and-measure call per family, the values traced
+    # (a new value does not recompile; eager JAX would compile every primitive on its own)
     if family == "three-stage" and knots is not None:
         P.check_knots(P.Knots(*knots), T, D)
-        build, params = (lambda: P.three_stage(P.Knots(*knots), T, D)), {"knots": list(knots)}
+        params, args = {"knots": list(knots)}, (T, D, *knots)
     elif family == "three-stage":
         P.check_split(T, D, split, shape)
-        build, params = (lambda: P.three_stage_split(T, D, split, shape)), {"split": split, "shape": shape}
+        params, args = {"split": split, "shape": shape}, (T, D, split, shape)
     elif family == "trapezoid":
         P.check_split(T, D, split)
-        build, params = (lambda: P.trapezoid(T, D, split)), {"split": split}
+        params, args = {"split": split}, (T, D, split)
     else:
         P.check_move(T, D)
-        build, params = (lambda f=(P.cubic if family == "cubic" else P.quintic): f(T, D)), {}
-
-    @jax.jit
-    def measure():
-        prof = build()
-        return prof, P.peaks(prof), P.cruise_velocity(prof), P.evaluate(prof, prof.breaks).position
-
-    prof, pk, cruise, positions = jax.device_get(measure())
+        params, args = {}, (T, D)
+    kind = "knots" if knots is not None else family
+    prof, pk, cruise, positions = jax.device_get(_measure(kind)(*(jnp.asarray(a, jnp.float64) for a in args)))
     out = {
         "family": family, "duration": duration, "distance": distance, **params,
         "knots": {"t": [float(b) for b in prof.breaks], "position": [float(p) for p in positions]},
@@ -89,6 +89,22 @@ def profile(duration: float, distance: float, family: str = "three-stage", split
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _measure(kind: str):
+    from jaxtraj import profile as P
+
+    build = {"knots": lambda T, D, *k: P.three_stage(P.Knots(*k), T, D, check=False),
+             "three-stage": lambda T, D, w, s: P.three_stage_split(T, D, w, s, check=False),
+             "trapezoid": P.trapezoid, "cubic": P.cubic, "quintic": P.quintic}[kind]
+
+    @jax.jit
+    def measure(*args):
+        prof = build(*args)
+        return prof, P.peaks(prof), P.cruise_velocity(prof), P.evaluate(prof, prof.breaks).position
+
+    return measure
+
+
 def optimize(duration: float, distance: float, method: str = "search", optimizer: str = "lbfgs",
              form: str = "symmetric", starts: int = 100, seed: int = 0, steps=(0.1, 0.01, 0.001), vmax=None,
              jmax=None, min_cruise=None) -> dict:
@@ -97,15 +113,15 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     _x64()
     from jaxtraj import grid as Gd
     from jaxtraj import objective as O
-    from jaxtraj import optimize as Opt
     from jaxtraj import search as Sr
 
     # every check on the host, before anything compiles
     prob = O.make_problem(duration, distance, vmax=vmax, jmax=jmax, min_cruise=min_cruise)
     if distance == 0:
         raise ValueError("distance = 0: a zero move has nothing to optimise")
-    if starts < 1:
-        raise ValueError(f"--starts = {starts}: must be an integer >= 1")
+    if not 1 <= starts <= MAX_STARTS:
+        raise ValueError(f"--starts = {starts}: must be an integer in [1, {MAX_STARTS:,}] (the starts run as one "
+                         "batch in memory)")
     if not 0 <= seed < 2**63:
         raise ValueError(f"--seed = {seed}: must be an integer in [0, 2**63)")
     Sr.check_steps(steps)
@@ -113,33 +129,21 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         raise ValueError(f"--form = {form!r}: the grid covers the symmetric form only")
     Gd.check_feasible(prob)
     velocity, jerk = O.needs(prob)
-    frm = O.FORMS[form]
     how = optimizer if method == "gradient" else method
 
     if how == "grid":
-        g = jax.jit(Gd.optimum, static_argnames=("velocity", "jerk"))(prob, velocity=velocity, jerk=jerk)
+        g = _grid(velocity, jerk)(prob)
         x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
         n_ok, converged = 1, 1
     else:
-        opts = Opt.Options(steps=tuple(steps))
-
-        @jax.jit
-        def many(keys):
-            def one(k):
-                u0, _ = Opt.start_point(k, frm, prob)
-                r = Opt.solve(how, frm, prob, u0, opts, velocity, jerk)
-                return r, Opt.describe(frm, r.x, prob)["status"]
-
-            return jax.vmap(one)(keys)
-
         keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(seed), k))(jnp.arange(starts))
-        r, st = jax.device_get(many(keys))
+        r, st = jax.device_get(_many(how, form, tuple(steps), velocity, jerk)(keys, prob))
         value = np.where(st == 0, r.value, np.inf)
         best = int(np.argmin(value))
         x = r.x[best]
         evaluations, per_start = int(np.sum(r.evaluations)), r.evaluations
         n_ok, converged = int(np.sum(st == 0)), int(np.sum(r.converged))
-    d = {k: float(v) for k, v in jax.device_get(jax.jit(lambda x: Opt.describe(frm, x, prob))(jnp.asarray(x))).items()}
+    d = {k: float(v) for k, v in jax.device_get(_describe(form)(jnp.asarray(x), prob)).items()}
     return {
         "method": method if method != "gradient" else f"gradient ({optimizer})",
         "form": form, "duration": duration, "distance": distance,
@@ -158,12 +162,53 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     }
 
 
+# compiled once per static choice; the problem (duration, distance, caps) is a traced argument
+@functools.lru_cache(maxsize=None)
+def _many(how: str, form: str, steps: tuple, velocity: bool, jerk: bool):
+    from jaxtraj import objective as O
+    from jaxtraj import optimize as Opt
+
+    frm, opts = O.FORMS[form], Opt.Options(steps=steps)
+
+    @jax.jit
+    def many(keys, prob):
+        def one(k):
+            u0, _ = Opt.start_point(k, frm, prob)
+            r = Opt.solve(how, frm, prob, u0, opts, velocity, jerk)
+            return r, Opt.describe(frm, r.x, prob)["status"]
+
+        return jax.vmap(one)(keys)
+
+    return many
+
+
+@functools.lru_cache(maxsize=None)
+def _grid(velocity: bool, jerk: bool):
+    from jaxtraj import grid as Gd
+
+    return jax.jit(lambda prob: Gd.optimum(prob, velocity=velocity, jerk=jerk))
+
+
+@functools.lru_cache(maxsize=None)
+def _describe(form: str):
+    from jaxtraj import objective as O
+    from jaxtraj import optimize as Opt
+
+    return jax.jit(lambda x, prob: Opt.describe(O.FORMS[form], x, prob))
+
+
 def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
     """The shortest three-stage move within the limits, and its bounds."""
     _x64()
     from jaxtraj import bounds as Bd
 
-    m = Bd.min_duration(distance, amax, vmax, jmax)
+    try:
+        m = Bd.min_duration(distance, amax, vmax, jmax)
+    except ValueError as exc:
+        if "validity envelope" not in str(exc):
+            raise
+        raise ValueError(f"--amax = {amax:g}: the shortest move of {distance:g} mm would lie outside the validity "
+                         f"envelope ({exc})") from None
     return {
         "duration": m.duration, "split": m.split, "shape": m.shape, "peak_velocity": m.peak_velocity,
         "peak_acceleration": m.peak_acceleration, "peak_jerk": m.peak_jerk,
@@ -187,6 +232,7 @@ def simulate(specs: S.Specs) -> dict:
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
     c, mv = specs.controller, specs.move
+    res["warnings"] = sample_time_warnings(specs)
     res.update({
         "feedback": specs.sensor.feedback,
         "status": _status.name(int(m["status"])),
@@ -194,6 +240,8 @@ def simulate(specs: S.Specs) -> dict:
         "stable": bool(m["stable"]),
         "gain_margin": finite_or_none(m["gain_margin"]),  # None: inf (no phase crossover) or not defined
         "phase_margin_deg": finite_or_none(m["phase_margin"]),
+        # NaN margins: the model is not finite (never shown as the "inf" of a loop without a crossover)
+        "margins_defined": bool(not (np.isnan(m["gain_margin"]) or np.isnan(m["phase_margin"]))),
         "form": c.form,
         "gains": {"kp": c.kp, "ki": c.ki, "kd": c.kd},
         "dt": specs.loop.dt,
@@ -205,6 +253,24 @@ def simulate(specs: S.Specs) -> dict:
         "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
     })
     return res
+
+
+def sample_time_warnings(specs: S.Specs) -> list[str]:
+    """What a sample time coarse for the plant means (the hold stays exact; the loop cannot act faster)."""
+    from jaxtraj import plant as Pl
+
+    out = []
+    dt, p = specs.loop.dt, specs.plant
+    servo = Pl.paper_servo()
+    Hm, _, _ = Pl.first_order(servo._replace(Bm=servo.Bm * p.inertia_scale, Am=servo.Am * p.torque_scale,
+                                             fm=servo.fm * p.friction_scale))
+    if dt > float(Hm) / 2:
+        out.append(f"--dt = {dt:g}: coarse for the servo's time constant Hm = {float(Hm):.3g} s (dt > Hm/2): the "
+                   "hold is exact, but the loop acts more slowly than the plant responds")
+    if p.mode_freq > 0 and dt > 1 / (10 * p.mode_freq):
+        out.append(f"--dt = {dt:g}: coarse for the arm mode of {p.mode_freq:g} Hz (dt > 1/(10 f)): the samples "
+                   "alias the mode's vibration")
+    return out
 
 
 _JITS: dict = {}

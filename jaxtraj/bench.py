@@ -185,9 +185,14 @@ def main(args) -> int:
         args.batches = [10_000] if args.what == "montecarlo" else [1, 100, 10_000, 100_000]
     if getattr(args, "loop_n", None) is None:
         args.loop_n = 20 if args.what == "montecarlo" else 2000
-    if args.loop_n < 1 or args.repeats < 1 or min(args.batches) < 1:
-        raise ValueError(f"--loop-n = {args.loop_n}, --repeats = {args.repeats}, --batches = {args.batches}: "
-                         "must be >= 1")
+    # each flag alone, named as typed; the batch sizes are held in memory at once (one compiled call)
+    for flag, value, hi in (("--loop-n", args.loop_n, 100_000), ("--repeats", args.repeats, 1000),
+                            ("--n", getattr(args, "n", 1), 100_000_000), ("--starts", getattr(args, "starts", 1),
+                                                                         10_000_000),
+                            ("--scipy-starts", getattr(args, "scipy_starts", 1), 1_000_000),
+                            *(("--batches", b, 10_000_000) for b in args.batches)):
+        if not 1 <= value <= hi:
+            raise ValueError(f"{flag} = {value}: must be an integer in [1, {hi:,}]")
     if args.what == "montecarlo":
         return main_montecarlo(args)
     if args.what == "optimize":

@@ -348,12 +348,24 @@ def kernel(st: Static, outputs: Outputs):
         if outputs.poles or outputs.margins:
             Ad, Bd = _loop_block(disc, st)
             gains, _ = pid_parts(v, st)
+            # a non-finite model (a plant outside what the discretisation can hold) has no poles or
+            # margins: NaN, never the "inf" (no crossing) of a finite loop
+            finite = jnp.all(jnp.isfinite(Ad)) & jnp.all(jnp.isfinite(Bd))
+            Ad, Bd = jnp.where(finite, Ad, 0.0), jnp.where(finite, Bd, 0.0)
+            nan = jnp.full((), jnp.nan, dtype)
             if outputs.poles:
                 s = CL.stability(Ad, Bd, gains, v["loop.dt"], v["controller.tf"])
-                out["tracking.spectral_radius"], out["tracking.stable"] = s.spectral_radius, s.stable
+                out["tracking.spectral_radius"] = jnp.where(finite, s.spectral_radius, nan)
+                out["tracking.stable"] = s.stable & finite
+                if outputs.tracking:
+                    # unstable by its poles but still inside the divergence bound: flagged, not "ok"
+                    st_ = out["tracking.status"]
+                    out["tracking.status"] = jnp.where((st_ == _status.OK) & ~out["tracking.stable"],
+                                                       _status.UNSTABLE, st_).astype(jnp.int32)
             if outputs.margins:
                 mg = CL.margins(Ad, Bd, gains, v["loop.dt"], v["controller.tf"])
-                out["tracking.gain_margin"], out["tracking.phase_margin"] = mg.gain_margin, mg.phase_margin
+                out["tracking.gain_margin"] = jnp.where(finite, mg.gain_margin, nan)
+                out["tracking.phase_margin"] = jnp.where(finite, mg.phase_margin, nan)
         return out
 
     return k

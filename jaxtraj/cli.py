@@ -25,7 +25,7 @@ from jaxtraj import specs as _specs
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2 (argparse would add the usage)
-        raise _UsageError(f"{self.prog}: {message}")
+        raise _UsageError(f"{self.prog}: error: {message}")
 
 
 class _UsageError(Exception):
@@ -46,8 +46,16 @@ def _print_profile(out: dict) -> None:
         print(f"  {key.replace('_', ' '):17s} {shown}")
 
 
+def _check_move_flags(args, *fields) -> None:
+    """The move's flags through the spec declarations (ranges, envelope), named as typed."""
+    given = {f"move.{k}": getattr(args, k) for k in ("duration", "distance", *fields) if getattr(args, k) is not None}
+    _specs.check_envelope(_specs.parse(given, display=_specs.flag_name, checks=False), display=_specs.flag_name)
+
+
 def _cmd_profile(args) -> int:
     from jaxtraj import answers
+
+    _check_move_flags(args, "split", "shape")
 
     out = answers.profile(args.duration, args.distance, args.family, args.split, args.shape, args.knots)
     if args.json:
@@ -64,6 +72,7 @@ def _cmd_optimize(args) -> int:
         raise ValueError(f"--optimizer = {args.optimizer!r}: only for --method gradient, not {args.method!r}")
     if args.method == "grid" and args.starts_given:
         raise ValueError(f"--starts = {args.starts}: the grid has no starts (--method grid)")
+    _check_move_flags(args)
     out = answers.optimize(args.duration, args.distance, args.method, args.optimizer, args.form, args.starts,
                            args.seed, tuple(args.steps), args.vmax, args.jmax, args.min_cruise)
     if args.json:
@@ -153,9 +162,15 @@ def _cmd_simulate(args) -> int:
     print(f"{c.form} PID (kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}) tracking the three-stage move ({plan}) of "
           f"{mv.distance:g} mm in {mv.duration:g} s, dt = {specs.loop.dt:g} s, {out['steps']} steps")
     gm, pm = out["gain_margin"], out["phase_margin_deg"]
+    if out["margins_defined"]:
+        margins = (f"gain margin {'inf' if gm is None else format(gm, '.4g')}, phase margin "
+                   f"{'inf' if pm is None else format(pm, '.4g')} deg")
+    else:
+        margins = "gain and phase margins n/a (the discretised model is not finite)"
     print(f"  status {out['status']}; closed-loop spectral radius {out['spectral_radius']:.6f} "
-          f"({'stable' if out['stable'] else 'unstable'}); gain margin "
-          f"{'inf' if gm is None else format(gm, '.4g')}, phase margin {'inf' if pm is None else format(pm, '.4g')} deg")
+          f"({'stable' if out['stable'] else 'unstable'}); {margins}")
+    for w in out["warnings"]:
+        print(f"  warning: {w}")
     for key, unit in (("rms_error", "mm"), ("max_error", "mm"), ("final_error", "mm"), ("overshoot", "mm"),
                       ("settling_time", "s after the move"), ("peak_control", "V"), ("saturated_share", ""),
                       ("peak_acceleration", "mm/s^2"), ("control_effort", "V^2 s"),
@@ -183,11 +198,14 @@ def _cmd_study(args) -> int:
         return 0
     if args.name is None:
         raise _UsageError("jaxtraj study: give a study name or file (jaxtraj list), or --describe [KIND]")
+    if args.out is not None and not str(args.out).strip():
+        raise ValueError(f"--out = {str(args.out)!r}: must name a folder (it would be the current folder)")
     if args.check:
         study, cfg, path = St.load_study(args.name, quick=args.quick, seeds=args.seeds)
         print(f"{path}: valid {study.name!r} study" + (" (--quick form)" if args.quick else ""))
         return 0
-    target, output = St.run_study(args.name, out=args.out, quick=args.quick, force=args.force,
+    target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out), quick=args.quick,
+                                  force=args.force,
                                   progress=not args.no_progress, seeds=args.seeds)
     for line in output.summary:
         print(line)
@@ -289,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--describe", nargs="?", const="", default=None, metavar="KIND",
                     help="print the study kinds, or every key of KIND with its unit, range, default and doc")
     st.add_argument("--check", action="store_true", help="validate the study file without running it")
-    st.add_argument("--out", type=Path, default=None, help="output folder (default results/NAME)")
+    st.add_argument("--out", type=str, default=None, help="output folder (default results/NAME)")
     st.add_argument("--quick", action="store_true", help="the study's small [quick] form (default out results/NAME_quick)")
     st.add_argument("--force", action="store_true", help="replace an output folder that holds other results")
     st.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -341,11 +359,50 @@ def main(argv: list[str] | None = None) -> int:
         print(str(exc), file=sys.stderr)
         return 2
     except ValueError as exc:  # ConfigError and ResultsError are ValueErrors
-        print(f"jaxtraj: error: {exc}", file=sys.stderr)
+        print(f"jaxtraj: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("jaxtraj: interrupted", file=sys.stderr)
         return 130
+    except MemoryError:
+        print("jaxtraj: error: out of memory: the request does not fit this machine; ask for fewer rows, seeds, "
+              "starts or steps", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk, a read-only or vanished output folder: what the user can fix
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        print(f"jaxtraj: error: {exc.strerror or exc}{where}; nothing already written was changed", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a bug: one line and the traceback in a log, never a wall of text
+        if "RESOURCE_EXHAUSTED" in str(exc) or "Out of memory" in str(exc):
+            print("jaxtraj: error: out of memory on the device: ask for fewer rows, seeds, starts or steps",
+                  file=sys.stderr)
+            return 2
+        log = _write_log()
+        print(f"jaxtraj: internal error: {type(exc).__name__}: {_one_line(exc)} (traceback in {log}; please report "
+              "it)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 2000 else text[:2000] + " ..."
+
+
+def _write_log() -> str:
+    """The traceback of the exception being handled, in a log file; its path."""
+    import os
+    import tempfile
+    import traceback
+
+    folder = os.environ.get("JAXTRAJ_LOG_DIR") or os.path.join(tempfile.gettempdir(), "jaxtraj-logs")
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, path = tempfile.mkstemp(prefix="jaxtraj-", suffix=".log", dir=folder)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(" ".join(sys.argv) + "\n\n" + traceback.format_exc())
+        return path
+    except OSError:
+        return "(no log: the log folder is not writable)"
 
 
 if __name__ == "__main__":

@@ -57,6 +57,8 @@ __all__ = ["ServoParams", "FlexMode", "paper_servo", "first_order", "transfer_fu
            "discretize", "METHODS"]
 
 METHODS = ("zoh", "tustin", "euler")
+#: squarings the zero-order hold's matrix exponential may take (see discretize)
+MAX_SQUARINGS = 64
 
 # Table 1 and eq. (37), from jaxtraj.paper_values
 _AM, _BM, _FM = _paper.TORQUE_CONSTANT, _paper.ROTOR_INERTIA, _paper.VISCOUS_FRICTION
@@ -191,6 +193,40 @@ def _check_dt(dt, A, method) -> None:
         )
 
 
+def _balance(M, sweeps: int = 8):
+    """log2 of a diagonal similarity ``D`` that balances ``M`` (Parlett and
+    Reinsch: each state's off-diagonal row and column sums made alike, one
+    state at a time, by powers of two, so the transform itself is exact)."""
+    n = M.shape[0]
+    off = jnp.abs(M) * (1.0 - jnp.eye(n, dtype=M.dtype))
+
+    def sweep(_, d):
+        for i in range(n):
+            S = off * jnp.exp2(d[None, :] - d[:, None])
+            c, r = jnp.sum(S[:, i]), jnp.sum(S[i, :])
+            ok = (c > 0) & (r > 0)
+            d = d.at[i].add(jnp.where(ok, jnp.round(0.5 * jnp.log2(jnp.where(ok, r, 1.0) / jnp.where(ok, c, 1.0))),
+                                      0.0))
+        return d
+
+    return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros(n, M.dtype))
+
+
+def _expm(M):
+    """``expm(M)`` of the zero-order hold, exact for stiff and fast modes.
+
+    Scaling and squaring needs about log2(||M|| / 5.4) squarings: 16 (JAX's
+    default) left a stiff or fast mode (a 10 kHz arm mode at 1 ms) as NaN, and
+    many squarings of a badly balanced matrix lose digits (1.5e-5 relative at
+    10 kHz). Balancing first (``expm(M) = D expm(D^-1 M D) D^-1``) brings the
+    norm of that case from 4e6 to 70, and the result to scipy's within 1e-8
+    relative; up to ``MAX_SQUARINGS`` squarings cover any balanced norm below
+    1e20."""
+    d = _balance(M)
+    E = jsl.expm(M * jnp.exp2(d[None, :] - d[:, None]), max_squarings=MAX_SQUARINGS)
+    return E * jnp.exp2(d[:, None] - d[None, :])
+
+
 def discretize(A, B, dt, method: str = "zoh") -> Discrete:
     """Discretise ``(A, B)`` with sample time ``dt`` (``method`` static).
 
@@ -209,7 +245,7 @@ def discretize(A, B, dt, method: str = "zoh") -> Discrete:
     eye = jnp.eye(n, dtype=A.dtype)
     if method == "zoh":
         M = jnp.zeros((n + m, n + m), A.dtype).at[:n, :n].set(A * dt).at[:n, n:].set(B * dt)
-        E = jsl.expm(M)
+        E = _expm(M)
         return Discrete(E[:n, :n], E[:n, n:])
     if method == "tustin":
         ima = eye - 0.5 * dt * A

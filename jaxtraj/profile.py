@@ -196,11 +196,38 @@ def _three_stage(knots: Knots, duration, distance, velocity, remaining=None) -> 
     return Profile(breaks, coeffs)
 
 
-def check_move(duration, distance) -> None:
-    """Raise ``ValueError`` for a concrete non-positive or non-finite duration
-    or a non-finite distance (traced values pass)."""
-    check_real("duration", duration, lo=0.0, lo_open=True)
-    check_real("distance", distance)
+#: the validity envelope (tested: no NaN, end conditions to 1e-9, peaks equal to the closed forms): a
+#: concrete move outside it is refused on the host rather than computed wrongly (the peaks' root
+#: formulas square the coefficients, which overflow or underflow far outside it)
+DURATION_RANGE = (1e-3, 1e3)  # [s]
+DISTANCE_RANGE = (1e-3, 1e6)  # |distance| [mm], or exactly 0 (the zero move)
+
+
+def outside_envelope(duration, distance):
+    """Elementwise: the move lies outside :data:`DURATION_RANGE` x :data:`DISTANCE_RANGE`."""
+    T, D = np.asarray(duration, dtype=float), np.abs(np.asarray(distance, dtype=float))
+    return (~(T >= DURATION_RANGE[0]) | ~(T <= DURATION_RANGE[1])
+            | ((D != 0) & (~(D >= DISTANCE_RANGE[0]) | ~(D <= DISTANCE_RANGE[1]))))
+
+
+def envelope_text(names=("duration", "distance")) -> str:
+    return (f"{names[0]} in [{DURATION_RANGE[0]:g}, {DURATION_RANGE[1]:g}] s and |{names[1]}| 0 or in "
+            f"[{DISTANCE_RANGE[0]:g}, {DISTANCE_RANGE[1]:g}] mm (the tested validity envelope)")
+
+
+def check_move(duration, distance, names=("duration", "distance")) -> None:
+    """Raise ``ValueError`` for a concrete non-positive or non-finite duration,
+    a non-finite distance, or a move outside the validity envelope (traced
+    values pass)."""
+    check_real(names[0], duration, lo=0.0, lo_open=True)
+    check_real(names[1], distance)
+    if not (is_traced(duration) or is_traced(distance)):
+        bad = outside_envelope(duration, distance)
+        if np.any(bad):
+            T = np.broadcast_to(np.asarray(duration, float), bad.shape)[bad].flat[0] if bad.ndim else float(duration)
+            D = np.broadcast_to(np.asarray(distance, float), bad.shape)[bad].flat[0] if bad.ndim else float(distance)
+            raise ValueError(f"{names[0]} = {T:g}, {names[1]} = {D:g}: outside the validity envelope; must be "
+                             + envelope_text(names))
 
 
 def check_split(duration, distance, split, shape=DEFAULT_SHAPE) -> None:

@@ -42,7 +42,7 @@ from jaxtraj import paper_values as PV
 from jaxtraj.config import ConfigError, Field
 
 __all__ = ["GROUPS", "FIELDS", "Specs", "Move", "Plant", "Controller", "Sensor", "Filter", "Loop", "Seeds",
-           "parse", "make", "check", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
+           "parse", "make", "check", "check_envelope", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
            "FEEDBACKS", "PLANS", "FAMILIES", "SWEEPABLE"]
 
 FEEDBACKS = ("encoder", "measurement", "ekf", "ekf_model")
@@ -269,7 +269,23 @@ def _name(dotted, display):
     return display(dotted) if display else dotted
 
 
+def check_envelope(specs: Specs, source: str = "", display: Callable[[str], str] | None = None) -> None:
+    """The move inside the tested validity envelope (:func:`jaxtraj.profile.outside_envelope`)."""
+    from jaxtraj import profile as _profile
+
+    m = specs.move
+    if _profile.outside_envelope(m.duration, m.distance):
+        n = lambda d: _name(d, display)  # noqa: E731
+        raise ConfigError(f"{source + ': ' if source else ''}{n('move.duration')} = {m.duration:g}, "
+                          f"{n('move.distance')} = {m.distance:g}: outside the validity envelope; must be "
+                          + _profile.envelope_text((n("move.duration"), n("move.distance"))))
+
+
 RANGE_PATHS = ("measurement", "ekf", "ekf_model")
+#: the fewest samples per move a loop may take (loop.dt <= move.duration / MIN_SAMPLES)
+MIN_SAMPLES = 20
+#: the most steps one closed-loop run may take (its inputs are held in memory, about 100 bytes a step)
+MAX_STEPS = 10_000_000
 
 
 def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
@@ -310,8 +326,19 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
 
     if (v := bad_row(~(col("loop.dt") < col("move.duration")), "loop.dt", "move.duration")) is not None:
         fail(f"{n('loop.dt')} = {v[0]:g}: must be below {n('move.duration')} ({v[1]:g} s){where()}")
-    if (v := bad_row(col("move.duration") / col("loop.dt") > 1e8, "loop.dt", "move.duration")) is not None:
-        fail(f"{n('loop.dt')} = {v[0]:g}: {v[1] / v[0]:.3g} steps per move; at most 1e8 are allowed{where()}")
+    from jaxtraj import profile as _profile  # the envelope is the kernel's (numpy and jax only)
+
+    if (v := bad_row(_profile.outside_envelope(col("move.duration"), col("move.distance")), "move.duration",
+                     "move.distance")) is not None:
+        fail(f"{n('move.duration')} = {v[0]:g}, {n('move.distance')} = {v[1]:g}: outside the validity envelope; "
+             f"must be {_profile.envelope_text((n('move.duration'), n('move.distance')))}{where()}")
+    if (v := bad_row(col("move.duration") / col("loop.dt") < MIN_SAMPLES, "loop.dt", "move.duration")) is not None:
+        fail(f"{n('loop.dt')} = {v[0]:g}: only {v[1] / v[0]:.3g} samples per move of {v[1]:g} s; at least "
+             f"{MIN_SAMPLES} are needed (a coarser loop is not a discretisation of this move){where()}")
+    if (v := bad_row((col("move.duration") + col("loop.settle")) / col("loop.dt") > MAX_STEPS, "loop.dt",
+                     "move.duration", "loop.settle")) is not None:
+        fail(f"{n('loop.dt')} = {v[0]:g}: {(v[1] + v[2]) / v[0]:.3g} steps for {n('move.duration')} + "
+             f"{n('loop.settle')} = {v[1] + v[2]:g} s; at most {MAX_STEPS:.0e} steps per run are allowed{where()}")
     if m.plan not in PLANS and not m.plan.endswith(".json"):
         fail(f"{n('move.plan')} = {m.plan!r}: must be one of 'split', 'optimum' or the path of an "
              "'optimize --json' file (*.json)")

@@ -14,8 +14,12 @@ NONFINITE = 2
 
 #: a closed-loop run whose state grew without bound (an unstable gain set)
 DIVERGED = 3
+#: a closed loop unstable by its poles (spectral radius >= 1) that had not yet
+#: grown past the divergence bound by the end of the run: its metrics are
+#: finite but say nothing about steady tracking
+UNSTABLE = 4
 
-NAMES = {OK: "ok", INFEASIBLE: "infeasible", NONFINITE: "nonfinite", DIVERGED: "diverged"}
+NAMES = {OK: "ok", INFEASIBLE: "infeasible", NONFINITE: "nonfinite", DIVERGED: "diverged", UNSTABLE: "unstable"}
 
 
 def name(code: int) -> str:

@@ -24,15 +24,20 @@ def _main(capsys, *argv):
 LEGACY = ROOT / "tests" / "data" / "legacy_quick"
 
 
-def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9) -> None:
+def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9, changed: tuple = ()) -> None:
     """The quick form's tables equal those the code before the spec layer wrote
     (tests/data/legacy_quick/, made by the commit before the builder), column by column:
     numbers to ``rel`` relative (and NaN where NaN), everything else exactly."""
     for name in tables:
         old = pd.read_parquet(LEGACY / f"{study}__{name}.parquet")
         new = pd.read_parquet(out / f"{name}.parquet")
-        assert list(new.columns) == list(old.columns) and len(new) == len(old), (study, name)
+        if "stable" in old and "status" in old:  # since then, a loop unstable by its poles is flagged (status 4)
+            old = old.assign(status=old["status"].where(old["stable"] | (old["status"] != 0), 4))
+        # columns may be added since; ``changed`` ones changed meaning on purpose (see the caller)
+        assert [c for c in new.columns if c in old.columns] == list(old.columns) and len(new) == len(old), (study, name)
         for c in old.columns:
+            if c in changed:
+                continue
             a, b = old[c].to_numpy(), new[c].to_numpy()
             if a.dtype.kind in "fiub":
                 a, b = a.astype(float), b.astype(float)
@@ -215,7 +220,7 @@ def test_optimize_json(capsys):
     [
         (["optimize", "--vmax", "50"], "vmax = 50: the velocity cap cannot be met"),
         (["optimize", "--steps", "0.1", "0"], "steps[1] = 0"),
-        (["optimize", "--starts", "0"], "--starts = 0: must be an integer >= 1"),
+        (["optimize", "--starts", "0"], "--starts = 0: must be an integer in [1, 1,000,000]"),
         (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),
         (["mintime", "--amax", "-3"], "amax = -3"),
     ],
@@ -291,7 +296,9 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     assert rc == 0
     out = tmp_path / "p"
     g = pd.read_parquet(out / "gains.parquet")
-    assert len(g) == 2 * 2 * 4 * 3 * 3 and set(g["status"]) <= {0, 3}  # plans x inertia sets x gains
+    assert len(g) == 2 * 2 * 4 * 3 * 3 and set(g["status"]) <= {0, 3, 4}  # plans x inertia sets x gains
+    # a loop unstable by its poles is never "ok", whether or not it left its bound yet
+    assert not ((g["spectral_radius"] >= 1) & (g["status"] == 0)).any() and (g["status"] == 4).any()
     assert set(g["inertia_scale"]) == {0.7, 1.0}
     rob = pd.read_csv(out / "robust_gains.csv")
     assert len(rob) == 2 and (rob["diverged"] == 0).all() and (rob["plant_sets"] == 2).all()
@@ -316,7 +323,8 @@ def test_pid_gains_quick_study(tmp_path, capsys):
     assert r["phase_margin"] == pytest.approx(float(mg.phase_margin), rel=1e-12)
     for fig in ("fig6_pid_tracking.png", "rms_heatmap_w0.21.png", "rms_heatmap_w0.5.png"):
         assert (out / fig).is_file()
-    _same_as_legacy(out, "pid_gains", ("gains", "best_gains"))
+    # stable_share counts status 0 rows, which no longer include loops unstable by their poles
+    _same_as_legacy(out, "pid_gains", ("gains", "best_gains"), changed=("stable_share",))
 
 
 def test_pid_gains_voltage_limited_variant(tmp_path, capsys):

@@ -116,7 +116,7 @@ def test_unknown_key_in_a_study_file_is_named_as_the_file_names_it(tmp_path):
 
 
 @pytest.mark.parametrize("bad,names,fine", [
-    (dict(loop={"dt": 2.0}), ("loop.dt", "move.duration"), dict(loop={"dt": 1.999})),
+    (dict(loop={"dt": 2.0}), ("loop.dt", "move.duration"), dict(loop={"dt": 0.1})),
     (dict(controller={"antiwindup": "clamp"}), ("controller.antiwindup", "controller.u_limit"),
      dict(controller={"antiwindup": "clamp", "u_limit": 36.0})),
     (dict(sensor={"feedback": "measurement", "y": 0.0}), ("sensor.y", "sensor.feedback"),

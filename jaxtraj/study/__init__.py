@@ -12,6 +12,7 @@ function returning a :class:`StudyOutput`.
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -65,7 +66,9 @@ def _study_dirs() -> list[Path]:
 def find_study(name_or_path: str) -> Path:
     """The study file for a name (``studies/NAME.toml``) or a path."""
     p = Path(name_or_path)
-    if p.suffix == ".toml":
+    if p.suffix == ".toml" or os.sep in name_or_path or p.is_file():
+        if p.is_dir():
+            raise _config.ConfigError(f"{p}: is a folder, not a study file")
         if not p.is_file():
             raise _config.ConfigError(f"{p}: no such study file")
         return p

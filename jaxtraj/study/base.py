@@ -8,7 +8,7 @@ from typing import Callable
 from jaxtraj import config as _config
 from jaxtraj import paper_values as _paper
 
-__all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans"]
+__all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans", "check_envelope"]
 
 
 @dataclass
@@ -124,3 +124,14 @@ def check_plans(cfg: dict, source: str) -> None:
                                   f"({len(cfg['move']['shapes'])} vs {len(cfg['move']['splits'])})")
     if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
         raise _config.ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+    check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
+
+
+def check_envelope(duration, distance, source: str, names: tuple) -> None:
+    """A study's move inside the validity envelope (:func:`jaxtraj.profile.check_move`)."""
+    from jaxtraj import profile
+
+    try:
+        profile.check_move(duration, distance, names)
+    except ValueError as exc:
+        raise _config.ConfigError(f"{source}: {exc}") from None

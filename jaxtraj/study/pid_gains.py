@@ -132,9 +132,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         f"{n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets (inertia_scale, torque_scale: "
         f"multipliers of the paper's Bm and Am), {st.n_steps} steps of {cfg['loop']['dt']:g} s each, "
         f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant, {limit_text}. status: 0 ok, 3 diverged "
-        "(metrics NaN). spectral_radius < 1 (stable): the sampled closed loop is stable by its poles. A loop "
-        "unstable by its poles that has not yet grown past 1000 x the distance by the end of the run keeps status 0 "
-        "but stable = false; the share on which the two agree is in manifest.json (counts). gain_margin (1/|L| at "
+        "(metrics NaN), 4 unstable by its poles but not yet past 1000 x the distance by the end of the run (metrics "
+        "kept, finite but meaningless; excluded from the best-gain tables and blank in the heatmaps). "
+        "spectral_radius < 1 (stable): the sampled closed loop is stable by its poles; the share of rows on which "
+        "the poles agree with the simulation (unstable <=> diverged) is in manifest.json (counts). gain_margin (1/|L| at "
         "the phase crossover, inf: none) and phase_margin [deg] of the sampled open loop L = C G; poles and margins "
         "are those of the linear loop (no saturation).",
         f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
@@ -156,7 +157,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                               "saturated_share": b["saturated_share"], "spectral_radius": b["spectral_radius"],
                               "gain_margin": b["gain_margin"], "phase_margin": b["phase_margin"],
                               "stable_share": float((grp["status"] == 0).mean()),
-                              "diverged": int((grp["status"] == status.DIVERGED).sum())})
+                              "diverged": int((grp["status"] == status.DIVERGED).sum()),
+                              "unstable": int((grp["status"] == status.UNSTABLE).sum())})
     best = pd.DataFrame(best_rows)
     margins = (f"a gain margin of at least {MIN_GAIN_MARGIN:g} ({20 * np.log10(MIN_GAIN_MARGIN):.0f} dB) and a phase "
                f"margin of at least {MIN_PHASE_MARGIN:g} deg")
@@ -187,16 +189,18 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             "torque_scale) is smallest; a gain set that diverges on any plant set is not eligible. worst_rms_error "
             "and worst_max_error over the plant sets, nominal_rms_error on the nominal plant."])
     # the stability flag must agree with the simulation's divergence status
-    agree = float(((full["spectral_radius"] < 1) == (full["status"] == status.OK)).mean())
+    # the poles against the simulation: unstable by the poles <=> the run left its bound (diverged)
+    agree = float(((full["spectral_radius"] >= 1) == (full["status"] == status.DIVERGED)).mean())
 
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
         b = best[(best["split"] == w) & (best["best_by"] == "rms_error")].iloc[0]
         sl = grp[grp["ki"] == b["ki"]]
+        sl = sl.assign(rms_error=sl["rms_error"].where(sl["status"] == status.OK))  # flagged cells blank
         piv = sl.pivot_table(index="kp", columns="kd", values="rms_error")
         out.figures[f"rms_heatmap_w{w:g}"] = plots.heatmap(
             piv.columns.to_numpy(), piv.index.to_numpy(), piv.to_numpy(), xlabel="Kd [V s/mm]",
             ylabel="Kp [V/mm]", label="RMS tracking error [mm]",
-            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g} (NaN: diverged)",
+            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g} (blank: diverged or unstable)",
             mark=(b["kd"], b["kp"]))
 
     t = None
@@ -220,6 +224,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(full)), "diverged": int((full["status"] == status.DIVERGED).sum()),
+                  "unstable": int((full["status"] == status.UNSTABLE).sum()),
                   "stability_agrees_with_simulation": agree}
     out.summary = [f"{len(full)} closed loops ({n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets): compile "
                    f"{res.compile_s:.2f} s, run {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); "

@@ -32,7 +32,7 @@ from jaxtraj import paper_values as PV
 from jaxtraj import plots, profile, status
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study import paper_comparison as PC
-from jaxtraj.study.base import Study, StudyOutput, register, common_schema
+from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
 from jaxtraj.sweep import run as run_sweep
 
 NAME = "search_vs_gradient"
@@ -368,6 +368,8 @@ def check(cfg: dict, source: str) -> None:
         check_steps(axis_values(cfg["methods"]["steps"]))
     except ValueError as exc:
         raise ConfigError(f"{source}: methods.{exc}") from None
+    T, D = np.meshgrid(axis_values(cfg["instances"]["durations"]), axis_values(cfg["instances"]["distances"]))
+    check_envelope(T, D, source, ("instances.durations", "instances.distances"))
     if np.any(axis_values(cfg["instances"]["distances"]) == 0):
         raise ConfigError(f"{source}: instances.distances = 0: must be non-zero (a zero move has nothing to optimise)")
     # the smallest cap the family meets is a fixed multiple of distance/duration

@@ -21,7 +21,7 @@ from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study import paper_comparison as PC
-from jaxtraj.study.base import Study, StudyOutput, register, common_schema
+from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
 
 NAME = "split_sweep"
 
@@ -197,6 +197,10 @@ def _families(cfg):
     return pd.DataFrame(rows), notes, fams
 
 
+def check(cfg: dict, source: str) -> None:
+    check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
+
+
 def run(cfg: dict, progress: bool = True):
     move = cfg["move"]
     res = peaks_table(cfg, progress)
@@ -260,4 +264,4 @@ def run(cfg: dict, progress: bool = True):
 
 
 STUDY = register(Study(NAME, "peaks of the three-stage move against the split ratio (paper Sec. 5, Fig. 4)",
-              {**common_schema(NAME), **SCHEMA}, run))
+              {**common_schema(NAME), **SCHEMA}, run, check))

@@ -1,0 +1,238 @@
+"""Honest numbers at the edges (docs/faults.md): every CLI run either exits 2
+with one line naming what is wrong, or exits 0 with finite numbers that
+satisfy the invariants of its output. Flag values are drawn from the edges
+(0, negative, NaN, inf, 1e-300, 1e300, huge integers) by hypothesis."""
+
+import json
+import math
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from jaxtraj import cli
+
+EDGE = st.sampled_from(["0", "-1", "1e-300", "-1e-300", "1e300", "-1e300", "nan", "inf", "-inf",
+                        str(2**64), str(-(2**64)), "0.5", "3", "1e-3", "7"])
+SETTINGS = settings(max_examples=20, deadline=None, derandomize=True,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+def _run(capsys, argv):
+    try:
+        rc = cli.main(argv)
+    except SystemExit as e:  # argparse's --help/--version only
+        rc = e.code
+    out = capsys.readouterr()
+    if rc == 2:
+        lines = out.err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in out.err and "error" in lines[0], (argv, out.err)
+        return None
+    assert rc == 0, (argv, rc, out.err)
+    return json.loads(out.out)
+
+
+def _finite(d, path=""):
+    """Every number in the JSON is finite (None stands for 'not defined')."""
+    if isinstance(d, dict):
+        for k, v in d.items():
+            _finite(v, f"{path}.{k}")
+    elif isinstance(d, list):
+        for i, v in enumerate(d):
+            _finite(v, f"{path}[{i}]")
+    elif isinstance(d, float):
+        assert math.isfinite(d), path
+
+
+def _flags(names):
+    return st.lists(st.tuples(st.sampled_from(names), EDGE), min_size=1, max_size=3,
+                    unique_by=lambda t: t[0]).map(lambda kv: [x for k, v in kv for x in (k, v)])
+
+
+@SETTINGS
+@given(_flags(["--duration", "--distance", "--split", "--shape"]))
+def test_profile_edges(capsys, flags):
+    d = _run(capsys, ["profile", *flags, "--json"])
+    if d is None:
+        return
+    _finite(d)
+    t, p = d["knots"]["t"], d["knots"]["position"]
+    assert t[0] == 0 and all(a <= b for a, b in zip(t, t[1:])) and t[-1] == pytest.approx(d["duration"], rel=1e-12)
+    assert p[0] == 0 and p[-1] == pytest.approx(d["distance"], rel=1e-9, abs=1e-12)  # end conditions
+    assert d["peak_acceleration"] >= 0 and d["peak_velocity"] >= abs(d["cruise_velocity"]) * (1 - 1e-9)
+    # the symmetric ramp's closed form where it applies (shape 0.5)
+    if d["shape"] == 0.5:
+        w, T, D = d["split"], d["duration"], d["distance"]
+        assert d["peak_acceleration"] == pytest.approx(1.5 * abs(D) / (T**2 * w * (1 - w)), rel=1e-9, abs=1e-300)
+
+
+@SETTINGS
+@given(_flags(["--duration", "--distance", "--vmax", "--starts", "--seed"]))
+def test_optimize_edges(capsys, flags):
+    if "--starts" not in flags:
+        flags = [*flags, "--starts", "4"]
+    elif flags[flags.index("--starts") + 1] not in ("3", "7"):  # a valid count is drawn small: one batch in memory
+        pass
+    d = _run(capsys, ["optimize", *flags, "--json"])
+    if d is None:
+        return
+    _finite(d)
+    T, D = d["duration"], d["distance"]
+    if d["status"] == "ok":
+        # never below the family's optimum (caps can only raise it); a cap is met
+        assert d["peak_acceleration"] >= 144 / 25 * abs(D) / T**2 * (1 - 1e-6)
+        if d["constraints"]["vmax"] is not None:
+            assert d["peak_velocity"] <= d["constraints"]["vmax"] * (1 + 1e-9)
+
+
+@SETTINGS
+@given(_flags(["--distance", "--amax", "--vmax", "--jmax"]))
+def test_mintime_edges(capsys, flags):
+    if "--amax" not in flags:
+        flags = [*flags, "--amax", "200"]
+    d = _run(capsys, ["mintime", *flags, "--json"])
+    if d is None:
+        return
+    _finite(d)
+    amax = float(flags[flags.index("--amax") + 1])
+    assert d["duration"] > 0 and d["peak_acceleration"] <= amax * (1 + 1e-9)
+    assert d["duration"] >= d["bang_bang_duration"] * (1 - 1e-9)
+
+
+@SETTINGS
+@given(_flags(["--kp", "--ki", "--kd", "--dt", "--settle", "--split", "--u-limit", "--load", "--load-step",
+               "--noise", "--mode-freq", "--inductance", "--tf", "--seed"]))
+def test_simulate_edges(capsys, flags):
+    d = _run(capsys, ["simulate", *flags, "--json"])
+    if d is None:
+        return
+    _finite(d)
+    assert d["status"] in ("ok", "diverged", "unstable", "nonfinite")
+    # the status agrees with the poles: an unstable loop is never "ok"
+    if not d["stable"]:
+        assert d["status"] != "ok"
+    if d["status"] == "ok":
+        assert 0 <= d["rms_error"] <= d["max_error"] * (1 + 1e-12)
+        assert d["margins_defined"]
+
+
+@SETTINGS
+@given(st.sampled_from(["move.duration", "move.distance", "move.split", "controller.kp", "loop.dt",
+                        "loop.settle", "plant.inertia_scale", "sensor.range_std", "filter.q"]),
+       st.sampled_from(["0.0", "-1.0", "1e-300", "1e300", "nan", "inf", "-inf", "0.5", "3.0"]))
+def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory, capsys, field, value):
+    p = tmp_path_factory.mktemp("edge") / "s.toml"
+    p.write_text(f'study = "sweep"\n[at]\n"{field}" = {value}\n[axes]\n"controller.ki" = [1.0, 2.0]\n'
+                 "[outputs]\ntracking = {}\n")
+    rc = cli.main(["study", str(p), "--check"])
+    out = capsys.readouterr()
+    assert rc in (0, 2), out.err
+    if rc == 2:
+        assert len(out.err.strip().splitlines()) == 1 and "Traceback" not in out.err
+        assert field.split(".")[1] in out.err or "envelope" in out.err  # names the field
+    else:
+        assert "valid" in out.out
+
+
+@pytest.mark.parametrize("argv,needle", [
+    # beyond the validity envelope: refused, never a wrong number (a 1e200 mm move's peaks overflowed before)
+    (["profile", "--distance", "1e200"], "--distance = 1e+200: outside the validity envelope"),
+    (["profile", "--duration", "1e-300"], "--duration = 1e-300, --distance = 120: outside the validity envelope"),
+    (["optimize", "--seed", str(2**70)], f"--seed = {2**70}: must be an integer in [0, 2**63)"),
+    (["optimize", "--starts", "1000000000"], "--starts = 1000000000: must be an integer in [1, 1,000,000]"),
+    (["mintime", "--amax", "1e-300"], "--amax = 1e-300: the shortest move of 120 mm would lie outside the validity"),
+    # too coarse a sample time for the move: refused, not 5 steps with margins
+    (["simulate", "--dt", "0.5"], "--dt = 0.5: only 4 samples per move of 2 s; at least 20 are needed"),
+    (["simulate", "--settle", "1e300"], "at most 1e+07 steps per run are allowed"),
+    # flags that would have no effect
+    (["optimize", "--method", "grid", "--optimizer", "adam"], "--optimizer = 'adam': only for --method gradient"),
+    (["optimize", "--method", "grid", "--starts", "5"], "--starts = 5: the grid has no starts"),
+    (["profile", "--family", "cubic", "--split", "0.3"], "--split = 0.3: the cubic move has no split ratio"),
+    (["study", "split_sweep", "--quick", "--out", ""], "--out = '': must name a folder"),
+])
+def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_stiff_mode_is_discretised_exactly_not_nan(capsys):
+    # a 10 kHz arm mode at 1 ms needs about 20 squarings of the matrix exponential; 16 gave NaN and "inf margins"
+    import numpy as np
+    import scipy.signal
+
+    from jaxtraj import plant as Pl
+
+    A, B = Pl.state_space(Pl.paper_servo(), mode=Pl.FlexMode(1e4, 0.02))
+    d = Pl.discretize(A, B, 1e-3)
+    Ad, Bd, *_ = scipy.signal.cont2discrete((np.asarray(A), np.asarray(B), np.eye(4), np.zeros((4, 2))), 1e-3)
+    # normwise: the largest entry is k dt ~ 4e6 times the smallest; balancing brought 1.5e-5 down to 4e-9
+    assert np.abs(np.asarray(d.Ad) - Ad).max() <= 1e-8 * np.abs(Ad).max()
+    assert np.abs(np.asarray(d.Bd) - Bd).max() <= 1e-8 * np.abs(Bd).max()
+    d = _run(capsys, ["simulate", "--mode-freq", "10000", "--json"])
+    assert d["status"] == "ok" and d["margins_defined"] and d["gain_margin"] is not None
+
+
+def test_study_file_problems_are_one_line(tmp_path, capsys):
+    cases = {
+        "tiny.toml": ('study = "split_sweep"\n[move]\nduration = 1e-300\n[sweep]\nsplit = [0.2, 0.3]\n',
+                      "move.duration = 1e-300"),
+        "binary.toml": (b"\x00\xff\xfe study", "not a UTF-8 text file"),
+        "folder.toml": (None, "is a folder, not a study file"),
+    }
+    for name, (content, needle) in cases.items():
+        p = tmp_path / name
+        if content is None:
+            p.mkdir()
+        elif isinstance(content, bytes):
+            p.write_bytes(content)
+        else:
+            p.write_text(content)
+        rc = cli.main(["study", str(p), "--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, (name, err)
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_unexpected_error_is_one_line_and_a_log(tmp_path, capsys, monkeypatch):
+    from jaxtraj import answers
+
+    def boom(*a, **k):
+        raise RuntimeError("a bug\nover two lines")
+
+    monkeypatch.setenv("JAXTRAJ_LOG_DIR", str(tmp_path))
+    monkeypatch.setattr(answers, "profile", boom)
+    rc = cli.main(["profile"])
+    err = capsys.readouterr().err
+    assert rc == 1 and len(err.strip().splitlines()) == 1 and "internal error: RuntimeError: a bug over two lines" in err
+    (log,) = tmp_path.glob("jaxtraj-*.log")
+    assert str(log) in err and "Traceback" in log.read_text() and "a bug" in log.read_text()
+
+
+@pytest.mark.parametrize("exc,needle", [
+    (MemoryError(), "out of memory"),
+    (OSError(28, "No space left on device", "results/x/table.parquet"), "No space left on device (results/x/table"),
+])
+def test_resource_errors_are_one_line_exit_2(capsys, monkeypatch, exc, needle):
+    from jaxtraj import answers
+
+    def raise_it(*a, **k):
+        raise exc
+
+    monkeypatch.setattr(answers, "profile", raise_it)
+    rc = cli.main(["profile"])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["bench", "peaks", "--n", "0"], "--n = 0: must be an integer in [1, 100,000,000]"),
+    (["bench", "peaks", "--n", str(10**12)], f"--n = {10**12}: must be an integer in [1, 100,000,000]"),
+    (["bench", "loop", "--batches", "10", "-5"], "--batches = -5: must be an integer in [1, 10,000,000]"),
+    (["bench", "montecarlo", "--repeats", "0"], "--repeats = 0: must be an integer in [1, 1,000]"),
+    (["bench", "optimize", "--starts", str(2**40)], f"--starts = {2**40}: must be an integer in [1, 10,000,000]"),
+])
+def test_bench_edges_one_line_exit_2(capsys, argv, needle):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
