@@ -12,7 +12,6 @@ Monte Carlo outputs), one compile per group. The table keeps the rows' order.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -165,9 +164,3 @@ def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResul
     table = table.sort_values(order, kind="stable").drop(columns=["_row"]).reset_index(drop=True)
     assert len(table) == n * repeat
     return BatchResult(table, compile_s, run_s, len(groups), chunk, n_chunks)
-
-
-def finite_or_none(x):
-    """A float for JSON: ``None`` where it is not finite."""
-    x = float(x)
-    return x if math.isfinite(x) else None

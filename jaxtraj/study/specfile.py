@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import difflib
 
-import numpy as np
 
 from jaxtraj import config as _config
 from jaxtraj import specs as S
@@ -136,7 +135,3 @@ def plain_axes(axes: dict) -> dict:
 
 def axes_from_plain(plain: dict) -> dict:
     return {k: _config.Axis(**({"values": tuple(v["values"])} if "values" in v else v)) for k, v in plain.items()}
-
-
-def values_array(axis) -> np.ndarray:
-    return _config.axis_values(axis)

@@ -126,12 +126,13 @@ def _summary_stats(runs: pd.DataFrame, n: int, n_seeds: int, paths, metrics) -> 
     long_stats, long_paired = [], []
 
     def stats(x, ok):
-        x = np.where(ok, x, np.nan)
+        """Count, mean and 95 % Student-t interval over the OK entries of each row."""
         k = ok.sum(axis=1)
+        x0 = np.where(ok, x, 0.0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            mean = np.nanmean(np.where(k[:, None] > 0, x, 0.0), axis=1) if n_seeds else np.nan
-            mean = np.where(k > 0, np.nanmean(np.where(ok, x, np.nan), axis=1) if k.any() else np.nan, np.nan)
-            sd = np.where(k > 1, np.nanstd(x, axis=1, ddof=1) if (k > 1).any() else np.nan, np.nan)
+            mean = np.where(k > 0, x0.sum(axis=1) / k, np.nan)
+            var = np.where(ok, (x0 - mean[:, None]) ** 2, 0.0).sum(axis=1) / (k - 1)
+            sd = np.where(k > 1, np.sqrt(var), np.nan)
         tq = np.array([MC.t_quantile_975(int(j) - 1) if j > 1 else math.nan for j in k])
         half = tq * sd / np.sqrt(np.maximum(k, 1))
         return k, mean, mean - half, mean + half
