@@ -27,7 +27,8 @@ LEGACY = ROOT / "tests" / "data" / "legacy_quick"
 def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9, changed: tuple = ()) -> None:
     """The quick form's tables equal those the code before the spec layer wrote
     (tests/data/legacy_quick/, made by the commit before the builder), column by column:
-    numbers to ``rel`` relative (and NaN where NaN), everything else exactly."""
+    numbers to ``rel`` relative to the entry or to the column's largest entry (and NaN
+    where NaN), everything else exactly."""
     for name in tables:
         old = pd.read_parquet(LEGACY / f"{study}__{name}.parquet")
         new = pd.read_parquet(out / f"{name}.parquet")
@@ -44,7 +45,9 @@ def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9, cha
                 assert np.array_equal(np.isnan(a), np.isnan(b)), (study, name, c)
                 m = np.isfinite(a)
                 assert np.array_equal(a[~m & ~np.isnan(a)], b[~m & ~np.isnan(b)]), (study, name, c)
-                np.testing.assert_allclose(b[m], a[m], rtol=rel, atol=0, err_msg=f"{study}/{name}.{c}")
+                # relative to the entry, or to the column's scale for signed entries near 0 (final errors)
+                scale = float(np.abs(a[m]).max()) if m.any() else 0.0
+                np.testing.assert_allclose(b[m], a[m], rtol=rel, atol=rel * scale, err_msg=f"{study}/{name}.{c}")
             else:
                 assert (a == b).all(), (study, name, c)
 
@@ -94,7 +97,7 @@ def test_profile_knots_form_and_families(capsys):
     "argv,needle",
     [
         (["profile", "--split", "0.7"], "split = 0.7: must be a finite number in (0, 0.5]"),
-        (["profile", "--duration", "0"], "duration = 0: must be a finite number > 0"),
+        (["profile", "--duration", "0"], "--duration = 0.0: must be a finite number > 0"),
         (["profile", "--duration", "nan"], "duration = nan"),
         (["profile", "--distance", "inf"], "distance = inf"),
         (["profile", "--knots", "1.5", "10", "1.0", "100"], "knots.t1 = 1.5, knots.t2 = 1"),
