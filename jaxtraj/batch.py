@@ -137,7 +137,7 @@ def run_seeds(base: S.Specs, rows: dict, paths: tuple[str, ...], *, precision: s
     sd = base.seeds
     seeds = np.arange(sd.first, sd.first + (count or sd.count), dtype=np.int64)
     fixed_seeds = lambda st, r, fixed: MC.run(  # noqa: E731
-        B.seed_kernel(st._replace(feedback="encoder"), tuple(paths)), seeds, r,
+        B.seed_kernel(st, tuple(paths)), seeds, r,
         {k: v for k, v in fixed.items() if not k.startswith("seeds.")}, root=sd.root, chunk=chunk,
         precision=precision, progress=progress, desc=desc)
     return _run_groups(base, rows, True, source, fixed_seeds, repeat=len(seeds))

@@ -71,8 +71,6 @@ def test_profile_edges(capsys, flags):
 def test_optimize_edges(capsys, flags):
     if "--starts" not in flags:
         flags = [*flags, "--starts", "4"]
-    elif flags[flags.index("--starts") + 1] not in ("3", "7"):  # a valid count is drawn small: one batch in memory
-        pass
     d = _run(capsys, ["optimize", *flags, "--json"])
     if d is None:
         return
