@@ -24,8 +24,9 @@ from jaxtraj import status as _status
 
 __all__ = ["profile", "optimize", "mintime", "simulate", "finite_or_none"]
 
-#: starts of one `optimize` call (one batch in memory, about 2 kB each)
-MAX_STARTS = 1_000_000
+#: starts of one `optimize` call are counted in int32; how many fit in memory is the
+#: memory budget's question (jaxtraj.memory), asked before compiling
+MAX_STARTS = 2**31 - 1
 
 UNITS = {"t": "s", "position": "mm", "velocity": "mm/s", "acceleration": "mm/s^2", "jerk": "mm/s^3"}
 
@@ -120,8 +121,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     if distance == 0:
         raise ValueError("distance = 0: a zero move has nothing to optimise")
     if not 1 <= starts <= MAX_STARTS:
-        raise ValueError(f"--starts = {starts}: must be an integer in [1, {MAX_STARTS:,}] (the starts run as one "
-                         "batch in memory)")
+        raise ValueError(f"--starts = {starts}: must be an integer in [1, 2**31 - 1]")
     if not 0 <= seed < 2**63:
         raise ValueError(f"--seed = {seed}: must be an integer in [0, 2**63)")
     Sr.check_steps(steps)
@@ -136,8 +136,11 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
         n_ok, converged = 1, 1
     else:
+        many = _many(how, form, tuple(steps), velocity, jerk)
+        _fits(many, starts, lambda n: (jax.ShapeDtypeStruct((n, 2), jnp.uint32), prob), f"--starts = {starts:,}",
+              "starts")
         keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(seed), k))(jnp.arange(starts))
-        r, st = jax.device_get(_many(how, form, tuple(steps), velocity, jerk)(keys, prob))
+        r, st = jax.device_get(many(keys, prob))
         value = np.where(st == 0, r.value, np.inf)
         best = int(np.argmin(value))
         x = r.x[best]
@@ -160,6 +163,23 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         "converged_starts": converged,
         "seed": seed,
     }
+
+
+def _fits(fn, n: int, args_of, what: str, unit: str) -> None:
+    """Refuse, before compiling, a call of ``fn`` on ``n`` items (``args_of(n)``
+    gives its argument shapes) whose memory estimate is over the budget; the
+    message gives the largest ``n`` that fits (the estimate is close to
+    linear in ``n``: two traced points, nothing compiled)."""
+    from jaxtraj import memory
+
+    need = memory.estimate(fn, *args_of(n))
+    if need <= memory.budget():
+        return
+    small = max(1, min(n // 2, 1000))
+    base = memory.estimate(fn, *args_of(small))
+    slope = max((need - base) / max(n - small, 1), 1.0)
+    largest = max(0, int(small + (memory.budget() - base) / slope))
+    memory.check_fits(need, what, f"the largest that fits is about {largest:,} {unit}")
 
 
 # compiled once per static choice; the problem (duration, distance, caps) is a traced argument
@@ -227,6 +247,7 @@ def simulate(specs: S.Specs) -> dict:
     _x64()
     st = B.static_of(specs)
     values = B.traced_values(specs, jnp.float64)
+    _fits_steps(st, values, specs)
     out = jax.device_get(_simulate_jit(st)(values))
     m = {k.removeprefix("tracking."): v for k, v in out.items()}
     res = {k: finite_or_none(v) for k, v in m.items()
@@ -253,6 +274,21 @@ def simulate(specs: S.Specs) -> dict:
         "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
     })
     return res
+
+
+def _fits_steps(st: B.Static, values: dict, specs: S.Specs) -> None:
+    """One run's memory grows with its steps (the trajectory is held for the
+    metrics): refused before compiling when it cannot fit the budget."""
+    from jaxtraj import memory
+
+    need = memory.estimate(_simulate_jit(st), values)
+    if need <= memory.budget():
+        return
+    per_step = need / max(st.n_steps, 1)
+    largest = int(memory.budget() / per_step)
+    horizon = specs.move.duration + specs.loop.settle
+    memory.check_fits(need, f"--dt = {specs.loop.dt:g}: {st.n_steps:,} steps for {horizon:g} s",
+                      f"the largest that fits is about {largest:,} steps (--dt >= {horizon / max(largest, 1):.3g})")
 
 
 def sample_time_warnings(specs: S.Specs) -> list[str]:

@@ -23,7 +23,7 @@ from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj.config import ConfigError
 
-__all__ = ["cross", "check_rows", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
+__all__ = ["cross", "check_rows", "check_size", "output_columns", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
 
 #: fields whose value changes the static part of a spec (see build.static_of)
 STATIC_FIELDS = ("move.duration", "loop.settle", "loop.dt", "plant.inductance", "plant.mode_freq", "move.vmax",
@@ -81,6 +81,7 @@ class BatchResult(NamedTuple):
     compiles: int  # static groups, each compiled once
     chunk: int  # rows per compiled call (of the largest group)
     n_chunks: int  # compiled calls, all groups together
+    chunk_bytes: int = 0  # the memory estimate of one chunk's call (the largest group's)
 
 
 def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
@@ -100,6 +101,39 @@ def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
         idx = np.nonzero(inverse.reshape(-1) == i)[0]
         out[st] = np.concatenate([out[st], idx]) if st in out else idx
     return out
+
+
+def output_columns(base: S.Specs, outputs: B.Outputs | None = None, paths: tuple = ()) -> int:
+    """How many columns the builder's kernel returns for these outputs (or
+    these Monte Carlo paths), from its traced output shapes (nothing compiles)."""
+    import jax
+
+    st = B.static_of(base)
+    fixed = B.values_of(base)
+    dt = jax.numpy.float64 if jax.config.jax_enable_x64 else jax.numpy.float32
+    fx = {k: jax.ShapeDtypeStruct((), jax.numpy.int32 if k.startswith("seeds.") else dt) for k in fixed}
+    if paths:
+        key = jax.ShapeDtypeStruct((2,), jax.numpy.uint32)
+        out = jax.eval_shape(B.seed_kernel(st, tuple(paths)), key, {}, fx)
+    else:
+        if not (outputs.tracking or outputs.poles or outputs.margins):
+            st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
+        out = jax.eval_shape(B.kernel(st, outputs), {}, fx)
+    return len(jax.tree_util.tree_leaves(out))
+
+
+def check_size(n_rows: int, n_inputs: int, n_outputs: int, what: str) -> None:
+    """Refuse, before anything is built or compiled, a batch whose table
+    cannot fit the memory budget (:func:`jaxtraj.memory.budget`): its input
+    columns once and its output columns twice (the chunks and the table
+    assembled from them), 8 bytes a value."""
+    from jaxtraj import memory
+
+    per_row = 8 * (n_inputs + 2 * n_outputs)
+    need = n_rows * per_row
+    if need > memory.budget():
+        memory.check_fits(need, f"{what}: a table of {n_rows:,} rows x {n_inputs + n_outputs} columns",
+                          f"the largest that fits is {memory.largest_fitting(per_row, 0):,} rows")
 
 
 def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = ()) -> None:
@@ -148,7 +182,7 @@ def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResul
     n = len(next(iter(rows.values())))
     groups = _groups(base, rows, source, tracking)
     fixed = _fixed(base, rows)
-    parts, compile_s, run_s, chunk, n_chunks = [], 0.0, 0.0, 0, 0
+    parts, compile_s, run_s, chunk, n_chunks, chunk_bytes = [], 0.0, 0.0, 0, 0, 0
     for st, idx in groups.items():
         r = {k: v[idx] for k, v in rows.items()}
         res = go(st, r, fixed)
@@ -159,8 +193,9 @@ def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResul
         compile_s += res.compile_s
         run_s += res.run_s
         chunk, n_chunks = max(chunk, res.chunk), n_chunks + res.n_chunks
+        chunk_bytes = max(chunk_bytes, res.chunk_bytes)
     table = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
     order = ["_row"] + (["seed"] if "seed" in table else [])
     table = table.sort_values(order, kind="stable").drop(columns=["_row"]).reset_index(drop=True)
     assert len(table) == n * repeat
-    return BatchResult(table, compile_s, run_s, len(groups), chunk, n_chunks)
+    return BatchResult(table, compile_s, run_s, len(groups), chunk, n_chunks, chunk_bytes)

@@ -182,7 +182,7 @@ def filterpy_loop(reference, Ad, Bd, gains, sensor, q, P0, noise, dt):
 
 def main(args) -> int:
     if getattr(args, "batches", None) is None:
-        args.batches = [10_000] if args.what == "montecarlo" else [1, 100, 10_000, 100_000]
+        args.batches = {"montecarlo": [10_000], "memory": [100_000, 1_000_000]}.get(args.what, [1, 100, 10_000, 100_000])
     if getattr(args, "loop_n", None) is None:
         args.loop_n = 20 if args.what == "montecarlo" else 2000
     # each flag alone, named as typed; the batch sizes are held in memory at once (one compiled call)
@@ -190,11 +190,14 @@ def main(args) -> int:
                             ("--n", getattr(args, "n", 1), 100_000_000), ("--starts", getattr(args, "starts", 1),
                                                                          10_000_000),
                             ("--scipy-starts", getattr(args, "scipy_starts", 1), 1_000_000),
-                            *(("--batches", b, 10_000_000) for b in args.batches)):
+                            *(("--batches", b, 100_000_000 if args.what == "memory" else 10_000_000)
+                              for b in args.batches)):
         if not 1 <= value <= hi:
             raise ValueError(f"{flag} = {value}: must be an integer in [1, {hi:,}]")
     if args.what == "montecarlo":
         return main_montecarlo(args)
+    if args.what == "memory":
+        return main_memory(args)
     if args.what == "optimize":
         return main_optimize(args)
     if args.what == "loop":
@@ -335,6 +338,77 @@ def main_montecarlo(args) -> int:
              f"{report['environment']['backend']}.", "",
              *_rate_table(rows, fp_rate, "filterpy loop"), "", "Command: `jaxtraj bench montecarlo`"]
     return _write_report(args.out, "montecarlo", report, lines)
+
+
+#: the study `bench memory` runs: one row, the PID on the measurement and on the EKF, metrics only
+MEMORY_STUDY = """study = "sweep"
+title = "bench memory"
+[at]
+"move.duration" = 0.5
+"move.distance" = 30.0
+"loop.dt" = 0.002
+"loop.settle" = 0.1
+"sensor.feedback" = "ekf"
+"seeds.count" = {seeds}
+[axes]
+"controller.kp" = [50.0]
+[outputs]
+montecarlo = {{ paths = ["measurement", "ekf"] }}
+"""
+
+
+def main_memory(args) -> int:
+    """Peak memory of a metrics-only Monte Carlo study against its seed count:
+    each run in a fresh process (``jaxtraj study``, part files, the tables
+    assembled and written), its peak resident set read from the kernel
+    (``wait4``'s ``ru_maxrss``)."""
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    from jaxtraj import memory
+    from jaxtraj.results import environment
+
+    report = {"runs": [], "memory_budget_bytes": memory.budget(), "available_bytes": memory.available_bytes()}
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.batches:
+            study = Path(tmp) / f"mem{n}.toml"
+            study.write_text(MEMORY_STUDY.format(seeds=n))
+            cmd = [sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out", str(Path(tmp) / f"out{n}"),
+                   "--no-progress", "--memory-budget", str(memory.budget())]
+            log = Path(tmp) / f"log{n}.txt"
+            t0 = time.perf_counter()
+            with open(log, "w") as fh:
+                proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+                _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not the other runs'
+            wall = time.perf_counter() - t0
+            if os.waitstatus_to_exitcode(status) != 0:
+                raise RuntimeError(f"bench memory: the {n:,}-seed run failed: {log.read_text().strip()[-500:]}")
+            peak = int(usage.ru_maxrss) * (1 if sys.platform == "darwin" else 1024)  # KiB on Linux
+            m = json.loads((Path(tmp) / f"out{n}" / "manifest.json").read_text())
+            steps = m["counts"]["rows"] * n * 2 * _steps_of(m)
+            report["runs"].append({"seeds": n, "peak_rss_bytes": peak, "wall_s": wall, "parts": m["parts"]["written"],
+                                   "closed_loop_steps": steps})
+            rows.append(f"| {n:,} | {memory.format_bytes(peak)} | {wall:.1f} | {m['parts']['written']} | "
+                        f"{steps / wall:.3g} |")
+    report["environment"] = environment()
+    lines = ["# Benchmark: peak memory of a metrics-only Monte Carlo study", "",
+             "`jaxtraj study` of a one-row sweep with `montecarlo = { paths = [measurement, ekf] }` (0.5 s move, "
+             "dt 2 ms, 300 steps a run, both paths on the same noise), each seed count in a fresh process; the "
+             "peak resident set is the kernel's (`ru_maxrss`), the wall time includes importing, compiling, the "
+             "part files and the tables. Memory budget "
+             f"{memory.format_bytes(report['memory_budget_bytes'])} (of {memory.format_bytes(report['available_bytes'])} "
+             f"available). Backend {report['environment']['backend']}.", "",
+             "| seeds | peak memory | wall [s] | part files | closed-loop steps/s (wall) |", "|---|---|---|---|---|",
+             *rows, "", "Command: `jaxtraj bench memory`"]
+    return _write_report(args.out, "memory", report, lines)
+
+
+def _steps_of(manifest) -> int:
+    at = manifest["config"]["at"]
+    return int(round((at["move"]["duration"] + at["loop"]["settle"]) / at["loop"]["dt"]))
 
 
 def main_optimize(args) -> int:

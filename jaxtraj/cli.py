@@ -204,13 +204,40 @@ def _cmd_study(args) -> int:
         study, cfg, path = St.load_study(args.name, quick=args.quick, seeds=args.seeds)
         print(f"{path}: valid {study.name!r} study" + (" (--quick form)" if args.quick else ""))
         return 0
-    target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out), quick=args.quick,
-                                  force=args.force,
-                                  progress=not args.no_progress, seeds=args.seeds)
+    if args.distributed or args.coordinator is not None or args.num_processes is not None \
+            or args.process_id is not None:
+        from jaxtraj import distributed
+
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    restore = _sigterm_interrupts()
+    try:
+        target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
+                                      quick=args.quick, force=args.force, progress=not args.no_progress,
+                                      seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget)
+    finally:
+        restore()
+    if target is None:  # a process other than 0 of a distributed run: process 0 writes the results
+        return 0
     for line in output.summary:
         print(line)
     print(f"results written to {target}/")
     return 0
+
+
+def _sigterm_interrupts():
+    """SIGTERM (a batch scheduler's stop, ``kill``) ends a study as Ctrl-C does:
+    its finished parts are kept and it says how to resume. Returns a function
+    that puts the previous handler back."""
+    import signal
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        old = signal.signal(signal.SIGTERM, stop)
+    except ValueError:  # not the main thread (an embedding application): leave its handler alone
+        return lambda: None
+    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 def _cmd_list(args) -> int:
@@ -244,6 +271,23 @@ def _spec_flags(parser, fields) -> None:
             parser.add_argument(S.flag_name(k), choices=choices, **kw)
         else:
             parser.add_argument(S.flag_name(k), type={"float": float, "int": int, "str": str}[f.kind], **kw)
+
+
+def _size(text: str) -> int:
+    from jaxtraj import memory
+
+    try:
+        return memory.parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _budget_flag(parser) -> None:
+    from jaxtraj import memory
+
+    parser.add_argument("--memory-budget", type=_size, default=None, metavar="SIZE",
+                        help=f"memory the run may use, e.g. 4G (default {memory.DEFAULT_SHARE:.0%} of the available "
+                             f"memory, or ${memory.ENV_VAR})")
 
 
 class _Given(argparse.Action):
@@ -287,6 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     op.add_argument("--jmax", type=float, default=None, help="jerk cap [mm/s^3]")
     op.add_argument("--min-cruise", type=float, default=None, help="shortest cruise [s]")
     op.add_argument("--json", action="store_true", help="print one JSON object")
+    _budget_flag(op)
     op.set_defaults(func=_cmd_optimize, optimizer_given=False, starts_given=False)
 
     mt = sub.add_parser("mintime", help="shortest three-stage move within acceleration (velocity, jerk) limits")
@@ -300,6 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
     si = sub.add_parser("simulate", help="one closed loop: the PID tracking the three-stage move on the servo")
     _spec_flags(si, SIMULATE_FIELDS)
     si.add_argument("--json", action="store_true", help="print one JSON object")
+    _budget_flag(si)
     si.set_defaults(func=_cmd_simulate)
 
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
@@ -309,7 +355,18 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--check", action="store_true", help="validate the study file without running it")
     st.add_argument("--out", type=str, default=None, help="output folder (default results/NAME)")
     st.add_argument("--quick", action="store_true", help="the study's small [quick] form (default out results/NAME_quick)")
-    st.add_argument("--force", action="store_true", help="replace an output folder that holds other results")
+    st.add_argument("--force", action="store_true",
+                    help="replace an output folder that holds another configuration's results (only a folder a "
+                         "jaxtraj study wrote; never one holding other files)")
+    st.add_argument("--resume", action="store_true",
+                    help="continue an interrupted run of the same config from its finished chunks")
+    _budget_flag(st)
+    st.add_argument("--distributed", action="store_true",
+                    help="one process of a multi-host run; the cluster is auto-detected (SLURM and the like)")
+    st.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                    help="multi-host run: process 0's address (with --num-processes, --process-id)")
+    st.add_argument("--num-processes", type=int, default=None, help="multi-host run: the number of processes")
+    st.add_argument("--process-id", type=int, default=None, help="multi-host run: this process's index")
     st.add_argument("--no-progress", action="store_true", help="no progress bar")
     st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies: number of noise seeds")
     st.set_defaults(func=_cmd_study)
@@ -318,9 +375,10 @@ def build_parser() -> argparse.ArgumentParser:
     ls.set_defaults(func=_cmd_list)
 
     be = sub.add_parser("bench", help="benchmarks that print figures")
-    be.add_argument("what", choices=("peaks", "optimize", "loop", "montecarlo"),
+    be.add_argument("what", choices=("peaks", "optimize", "loop", "montecarlo", "memory"),
                     help="peaks: exact peak-acceleration evaluations per second; optimize: methods to convergence; "
-                         "loop: closed-loop PID steps per second; montecarlo: closed loop with the EKF over seeds")
+                         "loop: closed-loop PID steps per second; montecarlo: closed loop with the EKF over seeds; "
+                         "memory: peak memory of a metrics-only Monte Carlo study against its seed count")
     be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
     be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     be.add_argument("--loop-n", type=int, default=None,
@@ -329,7 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--starts", type=int, default=10_000, help="optimize: random starts per method (default 10^4)")
     be.add_argument("--scipy-starts", type=int, default=1000, help="optimize: starts for the SciPy baseline")
     be.add_argument("--batches", type=int, nargs="+", default=None,
-                    help="loop: batch sizes (default 1 100 10000 100000); montecarlo: seed counts (default 10000)")
+                    help="loop: batch sizes (default 1 100 10000 100000); montecarlo: seed counts (default 10000); "
+                         "memory: seed counts (default 100000 1000000)")
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
     be.add_argument("--out", type=Path, default=Path("results/bench"), help="folder for the figures")
     be.set_defaults(func=_cmd_bench)
@@ -354,7 +413,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(_values_not_flags(sys.argv[1:] if argv is None else list(argv)))
-        return args.func(args)
+        if getattr(args, "memory_budget", None) is None:
+            return args.func(args)
+        from jaxtraj import memory
+
+        with memory.use(args.memory_budget):
+            return args.func(args)
     except _UsageError as exc:
         print(str(exc), file=sys.stderr)
         return 2

@@ -57,7 +57,7 @@ class Field:
     hi_open: bool = False
     choices: tuple | None = None
     doc: str = ""
-    max_num: int = 100_000_000
+    max_num: int = 2**53  # what a float counts exactly; the memory budget bounds a sweep's size
     allow_empty: bool = False  # an axis given as [] (no values)
     unit: str = ""  # e.g. "mm", "s", "V/mm"; "" for a dimensionless value
     flag: str | None = None  # the CLI flag of a spec field, where it has one

@@ -131,6 +131,7 @@ def _with_key(kernel):
         def wrapped(row, fixed):
             return kernel(seed_key(row["root"], row["seed"]), row, fixed)
 
+        wrapped.__wrapped_kernel__ = kernel  # the name a run's part files record
         _WRAPPED[kernel] = wrapped
     return _WRAPPED[kernel]
 

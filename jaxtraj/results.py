@@ -1,11 +1,28 @@
-"""The results folder of a study and its ``manifest.json``.
+"""The results folder of a study, its lock, its staging folder and ``manifest.json``.
 
-A study writes everything into a fresh temporary folder beside its target and
-swaps it into place only when the run has finished, so that an interrupted
-run leaves the previous results intact. A target folder that holds results of
-another configuration (another study, the ``--quick`` form, edited
-parameters) is refused before anything runs, unless the caller forces it:
-nothing already written to ``results/`` is lost by accident.
+A study run (:func:`jaxtraj.study.run_study`) goes through an
+:class:`OutputFolder`:
+
+* **Checked before anything compiles.** ``--out`` must name a folder that is
+  not the working folder or one above it; its parent must be writable. A
+  target that holds files jaxtraj did not write (no manifest, or a file its
+  manifest does not list) is never replaced, not even with ``--force``; a
+  target holding another configuration's results is replaced only with
+  ``--force``.
+* **Locked.** ``.NAME.lock`` beside the target is held (``flock``) for the
+  length of the run; a second run into the same folder is refused with the
+  holder's pid, host and start time. A lock whose holder died (the kernel
+  drops a ``flock`` with its process, even on SIGKILL) is broken, and the
+  run says so.
+* **Staged.** Everything is written into ``.NAME.partial/`` beside the target:
+  the part files of every finished chunk (:mod:`jaxtraj.parts`), then the
+  tables, figures and manifest. Only when the run has finished is the old
+  target moved aside, the staging folder renamed into its place, and the old
+  one removed; an interrupted run leaves the previous results intact.
+* **Resumable.** ``--resume`` continues the run in ``.NAME.partial/`` when its
+  ``run.json`` names the same config hash and jaxtraj version (refused
+  otherwise); without ``--resume`` a leftover staging folder of a dead run is
+  removed, and the run says so. Staging folders never accumulate.
 """
 
 from __future__ import annotations
@@ -16,17 +33,25 @@ import json
 import os
 import platform
 import shutil
+import socket
 import subprocess
-import tempfile
+import sys
 from pathlib import Path
 
 import jax
 import numpy as np
 
 import jaxtraj
+from jaxtraj.parts import PartStore, fsync_dir
 from jaxtraj.tables import atomic_write_text, umask
 
-__all__ = ["config_hash", "check_target", "StagingDir", "environment", "git_commit"]
+try:  # POSIX; elsewhere the lock falls back to an exclusive create and a pid check
+    import fcntl
+except ImportError:  # pragma: no cover
+    fcntl = None
+
+__all__ = ["config_hash", "check_out", "check_target", "FolderLock", "OutputFolder", "environment", "git_commit",
+           "ResultsError", "written_files"]
 
 
 class ResultsError(ValueError):
@@ -39,52 +64,261 @@ def config_hash(study: str, cfg: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def check_target(target: Path, fingerprint: str, force: bool = False) -> None:
-    """Refuse a non-empty ``target`` that holds other results, unless ``force``."""
+def _note(text: str) -> None:
+    print(f"jaxtraj: note: {text}", file=sys.stderr)
+
+
+def check_out(target: Path) -> None:
+    """A sane ``--out``: not empty, not a file, not the working folder or a folder above it."""
+    if not str(target).strip():
+        raise ResultsError(f"--out = {str(target)!r}: must name a folder (it would be the current folder)")
     target = Path(target)
-    if not target.exists() or force:
+    if target.exists() and not target.is_dir():
+        raise ResultsError(f"--out {target}: exists and is not a folder")
+    here, there = Path.cwd().resolve(), target.resolve()
+    if there == here or there in here.parents:
+        what = "the current folder" if there == here else "a folder above the current one"
+        raise ResultsError(f"--out {target}: is {what}; name a folder of its own for this study's results "
+                           "(e.g. results/NAME)")
+
+
+def _read_manifest(folder: Path) -> dict | None:
+    try:
+        m = json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return m if isinstance(m, dict) and "config_hash" in m else None
+
+
+def written_files(manifest: dict) -> set:
+    """The files a manifest says its study wrote (itself included)."""
+    return {"manifest.json", *manifest.get("tables", []), *manifest.get("figures", [])}
+
+
+def check_target(target: Path, fingerprint: str, force: bool = False) -> None:
+    """Refuse to replace a folder jaxtraj did not write (whatever ``force``
+    says), or one holding another configuration's results unless ``force``."""
+    target = Path(target)
+    if not target.exists():
         return
     if not target.is_dir():
         raise ResultsError(f"--out {target}: exists and is not a folder")
-    if not any(target.iterdir()):
+    entries = sorted(p.name for p in target.iterdir())
+    if not entries:
         return
-    manifest = target / "manifest.json"
-    old = None
-    if manifest.exists():
-        try:
-            old = json.loads(manifest.read_text()).get("config_hash")
-        except (OSError, json.JSONDecodeError):
-            old = None
-    if old != fingerprint:
-        what = f"config {old}" if old else "files without a jaxtraj manifest"
+    manifest = _read_manifest(target)
+    if manifest is None:
+        shown = ", ".join(repr(e) for e in entries[:3]) + (", ..." if len(entries) > 3 else "")
+        raise ResultsError(f"--out {target}: holds files without a jaxtraj manifest ({shown}); jaxtraj replaces "
+                           "only a folder a study wrote, never this one (not even with --force): choose another "
+                           "--out")
+    foreign = [e for e in entries if e not in written_files(manifest)]
+    if foreign:
+        shown = ", ".join(repr(e) for e in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise ResultsError(f"--out {target}: holds {shown}, which its manifest does not list (jaxtraj did not "
+                           "write it); a folder is replaced only when it holds nothing else, not even with "
+                           "--force: move it or choose another --out")
+    old = manifest.get("config_hash")
+    if old != fingerprint and not force:
         raise ResultsError(
-            f"--out {target}: holds results of another configuration ({what}, this run "
+            f"--out {target}: holds results of another configuration (config {old}, this run "
             f"{fingerprint}); choose another --out or pass --force to replace them"
         )
 
 
-class StagingDir:
-    """A temporary folder beside ``target`` that replaces it on :meth:`commit`."""
+def _holder() -> dict:
+    return {"pid": os.getpid(), "host": socket.gethostname(),
+            "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "command": " ".join(sys.argv)[:500]}
 
-    def __init__(self, target: Path):
+
+def _describe_holder(h: dict) -> str:
+    return f"pid {h.get('pid', '?')} on host {h.get('host', '?')} since {h.get('started_utc', '?')}"
+
+
+def _alive(pid) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except (OSError, ValueError, TypeError):
+        return False
+    return True
+
+
+class FolderLock:
+    """An exclusive lock on an output folder: ``path`` holds the holder's pid,
+    host, start time and command. Held with ``flock``, so that a holder that
+    dies, however, releases it."""
+
+    def __init__(self, path: Path, what: str):
+        self.path, self.what, self.fd = Path(path), what, None
+
+    def _read(self) -> dict:
+        try:
+            h = json.loads(self.path.read_text() or "{}")
+        except (OSError, ValueError):
+            return {}
+        return h if isinstance(h, dict) else {}
+
+    def acquire(self) -> dict | None:
+        """Take the lock; return the holder of a stale lock that was broken, if any."""
+        if fcntl is None:  # pragma: no cover
+            return self._acquire_excl()
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666 & ~umask())
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise ResultsError(f"{self.what}: in use by another run ({_describe_holder(self._read())}); "
+                                   "wait for it to finish or choose another --out") from None
+            try:  # the file may have been removed by its last holder between our open and flock
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        old = self._read()
+        stale = old if old.get("pid") else None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(_holder()).encode(), 0)
+        os.fsync(fd)
+        self.fd = fd
+        return stale
+
+    def _acquire_excl(self) -> dict | None:  # pragma: no cover
+        stale = None
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666 & ~umask())
+            except FileExistsError:
+                h = self._read()
+                if h.get("host") == socket.gethostname() and not _alive(h.get("pid")):
+                    stale = h
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise ResultsError(f"{self.what}: in use by another run ({_describe_holder(h)}); wait for it to "
+                                   f"finish, or remove {self.path} if that run is gone") from None
+            os.write(fd, json.dumps(_holder()).encode())
+            self.fd = fd
+            return stale
+        raise ResultsError(f"{self.what}: could not take the lock {self.path}")
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        except OSError:
+            pass
+        os.close(self.fd)
+        self.fd = None
+
+
+class OutputFolder:
+    """The output folder of one study run (see the module docstring).
+
+    ``open()`` checks, locks and prepares the staging folder (returned); the
+    study writes its parts and files there; ``commit()`` swaps it into place;
+    ``close()`` releases the lock (always, in a ``finally``)."""
+
+    def __init__(self, target: Path, fingerprint: str, study: str, *, force: bool = False, resume: bool = False):
         self.target = Path(target)
-        self.target.parent.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.tmp-", dir=self.target.parent))
-        os.chmod(self.path, 0o777 & ~umask())
+        self.fingerprint, self.study, self.force, self.resume = fingerprint, study, force, resume
+        self.parent = self.target.parent
+        name = self.target.name
+        self.staging = self.parent / f".{name}.partial"
+        self.lock = FolderLock(self.parent / f".{name}.lock", f"--out {self.target}")
+        self.resumed = False
+
+    def _run_info(self) -> dict:
+        return {"study": self.study, "config_hash": self.fingerprint, "jaxtraj": jaxtraj.__version__,
+                "commit": git_commit()["commit"], **_holder()}
+
+    def check(self) -> None:
+        """Everything that can be checked without taking the lock."""
+        check_out(self.target)
+        try:
+            self.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ResultsError(f"--out {self.target}: cannot create {self.parent} ({exc.strerror or exc})") from None
+        if not os.access(self.parent, os.W_OK | os.X_OK):
+            raise ResultsError(f"--out {self.target}: cannot write in {self.parent} (permission denied)")
+        check_target(self.target, self.fingerprint, self.force)
+
+    def open(self) -> Path:
+        self.check()
+        try:
+            stale = self.lock.acquire()
+        except PermissionError as exc:
+            raise ResultsError(f"--out {self.target}: cannot write in {self.parent} ({exc.strerror})") from None
+        try:
+            if stale:
+                _note(f"broke the lock of a run that is no longer alive ({_describe_holder(stale)})")
+            self._recover()
+            check_target(self.target, self.fingerprint, self.force)  # again, now that nobody else writes
+            self._prepare()
+        except BaseException:
+            self.lock.release()
+            raise
+        return self.staging
+
+    def _recover(self) -> None:
+        """Leftovers of dead runs: an interrupted swap is finished or undone,
+        staging folders of the old naming are removed."""
+        name = self.target.name
+        for old in sorted(self.parent.glob(f".{name}.old-*")):
+            if not self.target.exists():
+                old.rename(self.target)  # the swap was cut between its two renames: the old results come back
+                _note(f"restored {self.target} from {old.name} (a run was cut while replacing it)")
+            else:
+                shutil.rmtree(old, ignore_errors=True)
+        for tmp in self.parent.glob(f".{name}.tmp-*"):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def _prepare(self) -> None:
+        if self.staging.exists():
+            info = None
+            try:
+                info = json.loads((self.staging / "run.json").read_text())
+            except (OSError, ValueError):
+                pass
+            if self.resume and isinstance(info, dict):
+                if info.get("config_hash") != self.fingerprint or info.get("jaxtraj") != jaxtraj.__version__:
+                    raise ResultsError(
+                        f"--resume: the unfinished run in {self.staging} is of config {info.get('config_hash')} "
+                        f"(jaxtraj {info.get('jaxtraj')}); this run is config {self.fingerprint} (jaxtraj "
+                        f"{jaxtraj.__version__}): it cannot continue it; run without --resume to start afresh")
+                self.resumed = True
+                PartStore.clean(self.staging)  # a temporary part of a killed writer is never a part
+                return
+            shutil.rmtree(self.staging)
+            if self.resume:
+                _note(f"{self.staging} held no resumable run (no run.json); starting afresh")
+            else:
+                _note(f"removed the unfinished run in {self.staging} (--resume would have continued it)")
+        elif self.resume:
+            _note(f"nothing to resume for {self.target}; starting afresh")
+        self.staging.mkdir()
+        os.chmod(self.staging, 0o777 & ~umask())
+        atomic_write_text(self.staging / "run.json", json.dumps(self._run_info(), indent=2) + "\n")
 
     def commit(self) -> Path:
+        """Swap the finished staging folder into place of the target."""
+        shutil.rmtree(self.staging / "parts", ignore_errors=True)
+        (self.staging / "run.json").unlink(missing_ok=True)
         old = None
         if self.target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{self.target.name}.old-", dir=self.target.parent))
-            old.rmdir()
+            old = self.parent / f".{self.target.name}.old-{os.getpid()}"
             self.target.rename(old)
-        self.path.rename(self.target)
+        self.staging.rename(self.target)
+        fsync_dir(self.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         return self.target
 
-    def discard(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
+    def close(self) -> None:
+        self.lock.release()
 
 
 def git_commit() -> dict:

@@ -284,8 +284,9 @@ def check_envelope(specs: Specs, source: str = "", display: Callable[[str], str]
 RANGE_PATHS = ("measurement", "ekf", "ekf_model")
 #: the fewest samples per move a loop may take (loop.dt <= move.duration / MIN_SAMPLES)
 MIN_SAMPLES = 20
-#: the most steps one closed-loop run may take (its inputs are held in memory, about 100 bytes a step)
-MAX_STEPS = 10_000_000
+#: the most steps one closed-loop run can count (int32 step indices); how many fit in
+#: memory is the memory budget's question (jaxtraj.memory), asked before compiling
+MAX_STEPS = 2**31 - 1
 
 
 def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
@@ -338,7 +339,7 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
     if (v := bad_row((col("move.duration") + col("loop.settle")) / col("loop.dt") > MAX_STEPS, "loop.dt",
                      "move.duration", "loop.settle")) is not None:
         fail(f"{n('loop.dt')} = {v[0]:g}: {(v[1] + v[2]) / v[0]:.3g} steps for {n('move.duration')} + "
-             f"{n('loop.settle')} = {v[1] + v[2]:g} s; at most {MAX_STEPS:.0e} steps per run are allowed{where()}")
+             f"{n('loop.settle')} = {v[1] + v[2]:g} s; a run counts at most 2**31 - 1 steps{where()}")
     if m.plan not in PLANS and not m.plan.endswith(".json"):
         fail(f"{n('move.plan')} = {m.plan!r}: must be one of 'split', 'optimum' or the path of an "
              "'optimize --json' file (*.json)")

@@ -25,6 +25,9 @@ import pandas as pd
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
+from jaxtraj import memory as _memory
+from jaxtraj import parts as _parts
+
 __all__ = ["grid", "run", "python_loop", "SweepResult", "float_dtype"]
 
 
@@ -36,6 +39,8 @@ class SweepResult(NamedTuple):
     run_s: float
     chunk: int
     n_chunks: int
+    #: the memory estimate of one chunk's call (bytes, :mod:`jaxtraj.memory`)
+    chunk_bytes: int = 0
 
 
 def float_dtype(precision: str):
@@ -82,8 +87,9 @@ def _as_fixed(fixed: dict | None, dtype) -> dict:
                            else dtype) for k, v in (fixed or {}).items()}
 
 
-# compiled executables by (kernel, chunk shape, column dtypes, fixed dtypes):
-# a later sweep of the same kernel with new values or another length reuses it
+# traced and compiled executables by (kernel, chunk shape, column dtypes, fixed
+# dtypes): a later sweep of the same kernel with new values or another length
+# reuses them
 _CACHE: dict = {}
 _CACHE_MAX = 64
 
@@ -104,7 +110,16 @@ def _devices(devices) -> list:
     return devices
 
 
-def _compiled(kernel, size: int, rows: dict, fixed: dict, devices: list):
+class _Entry:
+    """One chunk shape of one kernel: traced (for the memory estimate), then compiled."""
+
+    def __init__(self, traced):
+        self.traced = traced
+        self.estimate = _memory.estimate_jaxpr(traced.jaxpr)
+        self.compiled = None
+
+
+def _entry(kernel, size: int, rows: dict, fixed: dict, devices: list) -> _Entry:
     key = (
         kernel,
         size,
@@ -125,8 +140,70 @@ def _compiled(kernel, size: int, rows: dict, fixed: dict, devices: list):
         else:
             batched = jax.jit(vm)
         example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
-        _CACHE[key] = batched.lower(example, fixed).compile()
+        _CACHE[key] = _Entry(batched.trace(example, fixed))
     return _CACHE[key]
+
+
+def _compiled(entry: _Entry):
+    if entry.compiled is None:
+        entry.compiled = entry.traced.lower().compile()
+    return entry.compiled
+
+
+def _kernel_name(kernel) -> str:
+    inner = getattr(kernel, "__wrapped_kernel__", kernel)
+    return f"{getattr(inner, '__module__', '?')}.{getattr(inner, '__qualname__', type(inner).__name__)}"
+
+
+def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: str) -> tuple[int, _Entry]:
+    """The chunk size that fits the memory budget, and its traced kernel.
+
+    The host holds the whole table (the input columns and every output
+    column, once as chunks and once assembled); a chunk's device memory is
+    the liveness estimate of its traced jaxpr (:mod:`jaxtraj.memory`). A
+    table that cannot fit is refused; a chunk that cannot fit beside it is
+    made smaller (the results do not depend on the chunk size)."""
+    budget = _memory.budget()
+    entry = _entry(kernel, size, rows, fixed, devs)
+    out_avals = entry.traced.jaxpr.out_avals
+    per_row = sum(v.dtype.itemsize for v in rows.values()) + 2 * sum(a.dtype.itemsize for a in out_avals)
+    table = n * per_row
+    if table > budget:
+        _memory.check_fits(table, f"{desc}: a table of {n:,} rows x {len(rows) + len(out_avals)} columns",
+                           f"the largest that fits is {_memory.largest_fitting(per_row, 0, budget):,} rows",
+                           budget)
+    if entry.estimate + table <= budget:
+        return size, entry
+    m = 2 * len(devs)  # as in run: a share of at least 2 rows per device
+    least = _entry(kernel, m, rows, fixed, devs)
+    if least.estimate + table > budget:
+        _memory.check_fits(least.estimate + table, f"{desc}: {n:,} rows, with {_memory.format_bytes(least.estimate)} "
+                           f"for a chunk of {m} while it runs", "ask for fewer rows, or fewer steps (a longer dt, "
+                           "a shorter move)", budget)
+    # the estimate is close to linear in the chunk, with a fixed part (what all rows share)
+    while entry.estimate + table > budget and size > m:
+        slope = max((entry.estimate - least.estimate) / (size - m), 1.0)
+        fits = m + int((budget - table - least.estimate) / slope) // m * m
+        size = max(m, min(fits, size - m))
+        entry = _entry(kernel, size, rows, fixed, devs)
+    return size, entry
+
+
+def _check_disk(folder, n: int, entry: _Entry, desc: str) -> None:
+    """Free disk for the parts and the tables assembled from them, before compiling."""
+    import shutil
+
+    per_row = sum(a.dtype.itemsize for a in entry.traced.jaxpr.out_avals)
+    # the parts, then the table as Parquet and CSV (about 3x its binary size as text)
+    need = 5 * n * per_row
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if need > free:
+        raise OSError(28, f"{desc}: the parts and tables of {n:,} rows need an estimated "
+                          f"{_memory.format_bytes(need)} on disk, {_memory.format_bytes(free)} are free",
+                      str(folder))
 
 
 def run(
@@ -148,12 +225,20 @@ def run(
       rows: parameter columns of equal length (see :func:`grid`).
       fixed: parameters shared by all rows (traced, not static).
       chunk: rows per compiled call; the batch is cut into chunks of exactly
-        this size (the last one padded), or one chunk if it is shorter.
+        this size (the last one padded), or one chunk if it is shorter. It
+        is made smaller when a chunk would not fit the memory budget
+        (:func:`jaxtraj.memory.budget`); a table that cannot fit is refused
+        (``MemoryBudgetError``) before anything compiles.
       precision: ``"float64"`` or ``"float32"`` for float columns.
       progress: show a tqdm bar over the chunks.
       devices: shard each chunk's batch axis over these devices (default:
         all local devices; an int takes the first n). The chunk is rounded up
         to a multiple of their number. Results do not depend on it.
+
+    Inside a study run (:mod:`jaxtraj.parts` active) every finished chunk is
+    written as a part file at once, chunks already journaled are read back
+    instead of computed (``--resume``), and with several processes each
+    computes its share of the chunks.
 
     Returns:
       :class:`SweepResult` with one table row per input row. ``compile_s`` is
@@ -171,34 +256,65 @@ def run(
         raise ValueError("rows: the batch is empty")
     fixed = _as_fixed(fixed, dtype)
     devs = _devices(devices)
+    name = _kernel_name(kernel)
+    store = _parts.active()
     size = min(chunk, n)
-    size = -(-size // len(devs)) * len(devs)  # every device gets the same share
-    n_chunks = -(-n // size)
+    if store is not None and (recorded := store.recorded_size(name)):
+        size = recorded  # a resume keeps the chunking of the run it continues
+    # every device gets the same share, and at least 2 rows: a batch of 1 is
+    # compiled without its batch axis, and its float64 results differ in the last bits
+    m = 2 * len(devs)
+    size = -(-size // m) * m
 
     t0 = time.perf_counter()
-    compiled = _compiled(kernel, size, rows, fixed, devs)
+    size, entry = _plan(kernel, n, size, rows, fixed, devs, desc)
+    n_chunks = -(-n // size)
+    call = None
+    if store is not None:
+        _check_disk(store.folder, n, entry, desc)
+        call = store.begin(name, rows, fixed, size, str(np.dtype(dtype)), n_chunks)
+    mine = [c for c in range(n_chunks) if call is None or call.mine(c)]
+    got: dict = {}
+    for c in mine if call is not None else ():
+        part = call.load(c, min(size, n - c * size))
+        if part is not None:
+            got[c] = part
+    compiled = _compiled(entry) if len(got) < len(mine) else None
     compile_s = time.perf_counter() - t0
 
-    outputs: list[dict] = []
+    out_info = entry.traced.out_info  # a dict of the kernel's metrics (keys sorted, as the call returns them)
+    names = list(out_info)
+    columns = {k: np.empty(n, dtype=out_info[k].dtype) for k in names}
     t0 = time.perf_counter()
     bar = tqdm(total=n, desc=desc, unit="row", disable=not progress, leave=False)
-    for start in range(0, n, size):
-        stop = min(start + size, n)
-        piece = {}
-        for k, col in rows.items():
-            part = col[start:stop]
-            if stop - start < size:  # pad with the last row: same shape, same compile
-                part = np.concatenate([part, np.repeat(part[-1:], size - (stop - start))])
-            piece[k] = part
-        out = jax.device_get(compiled(piece, fixed))
-        outputs.append({k: np.asarray(v)[: stop - start] for k, v in out.items()})
+    for c in mine:
+        start, stop = c * size, min((c + 1) * size, n)
+        if c in got:
+            out = got.pop(c)
+        else:
+            piece = {}
+            for k, col in rows.items():
+                part = col[start:stop]
+                if stop - start < size:  # pad with the last row: same shape, same compile
+                    part = np.concatenate([part, np.repeat(part[-1:], size - (stop - start))])
+                piece[k] = part
+            out = {k: np.asarray(v)[: stop - start] for k, v in jax.device_get(compiled(piece, fixed)).items()}
+            if call is not None:
+                call.save(c, start, stop, size, name, out)
+        for k in names:
+            columns[k][start:stop] = out[k]
         bar.update(stop - start)
+    if call is not None and len(mine) < n_chunks:
+        others = [(c, min(size, n - c * size)) for c in range(n_chunks) if not call.mine(c)]
+        for c, out in call.wait_for_peers(others).items():
+            for k in names:
+                columns[k][c * size:min((c + 1) * size, n)] = out[k]
+            bar.update(min(size, n - c * size))
     bar.close()
     run_s = time.perf_counter() - t0
 
-    metrics = {k: np.concatenate([o[k] for o in outputs]) for k in outputs[0]}
-    table = pd.DataFrame({**rows, **metrics})
-    return SweepResult(table, compile_s, run_s, size, n_chunks)
+    table = pd.DataFrame({**rows, **columns})
+    return SweepResult(table, compile_s, run_s, size, n_chunks, entry.estimate)
 
 
 def python_loop(kernel: Callable[[dict, dict], dict], rows: dict, fixed: dict | None = None,

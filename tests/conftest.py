@@ -8,3 +8,36 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def interrupted_then_resumed(capsys, monkeypatch):
+    """Run ``jaxtraj study ...`` interrupted (a Ctrl-C right after its first
+    part file), then again with ``--resume``; return the resumed run's
+    ``(rc, stdout, stderr)``. The resumed run must have read at least one part
+    back, so that the test's checks of its results are checks of a resume."""
+    from jaxtraj import cli, parts
+
+    def go(*argv):
+        argv = list(argv)
+        out = Path(argv[argv.index("--out") + 1])
+        monkeypatch.setenv(parts.FAULT_ENV, "1:INT")
+        rc = cli.main(argv)
+        err = capsys.readouterr().err
+        assert rc == 130 and "add --resume to continue" in err, err
+        assert not out.exists()
+        monkeypatch.delenv(parts.FAULT_ENV)
+        rc = cli.main(argv + ["--resume"])
+        res = capsys.readouterr()
+        if rc == 0:
+            m = json.loads((out / "manifest.json").read_text())
+            assert m["parts"]["resumed"] and m["parts"]["reused"] >= 1, m["parts"]
+        return rc, res.out, res.err
+
+    return go

@@ -185,8 +185,10 @@ def test_bad_config_fails_before_compiling(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "x").exists()
 
 
-def test_shipped_study_quick_form_runs(tmp_path, capsys):
-    rc, text, _ = _main(capsys, "study", "split_sweep", "--quick", "--out", str(tmp_path / "q"), "--no-progress")
+def test_shipped_study_quick_form_runs(tmp_path, interrupted_then_resumed):
+    # interrupted after its first part and resumed: the tables equal the legacy ones all the same
+    rc, text, _ = interrupted_then_resumed("study", "split_sweep", "--quick", "--out", str(tmp_path / "q"),
+                                           "--no-progress")
     assert rc == 0
     m = json.loads((tmp_path / "q" / "manifest.json").read_text())
     assert m["quick"] is True and m["counts"]["rows"] == 500
@@ -223,7 +225,7 @@ def test_optimize_json(capsys):
     [
         (["optimize", "--vmax", "50"], "vmax = 50: the velocity cap cannot be met"),
         (["optimize", "--steps", "0.1", "0"], "steps[1] = 0"),
-        (["optimize", "--starts", "0"], "--starts = 0: must be an integer in [1, 1,000,000]"),
+        (["optimize", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31 - 1]"),
         (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),
         (["mintime", "--amax", "-3"], "amax = -3"),
     ],
@@ -241,9 +243,9 @@ def test_mintime_json(capsys):
     assert d["bang_bang_duration"] < d["scurve_duration_same_peak_jerk"] < d["duration"]
 
 
-def test_search_vs_gradient_quick_study(tmp_path, capsys):
-    rc, text, _ = _main(capsys, "study", "search_vs_gradient", "--quick", "--out", str(tmp_path / "s"),
-                        "--no-progress")
+def test_search_vs_gradient_quick_study(tmp_path, interrupted_then_resumed):
+    rc, text, _ = interrupted_then_resumed("study", "search_vs_gradient", "--quick", "--out", str(tmp_path / "s"),
+                                           "--no-progress")
     assert rc == 0
     out = tmp_path / "s"
     for stem in ("by_move", "by_method", "timings", "paper_comparison", "bounds", "paper_case_runs"):
@@ -294,8 +296,8 @@ def test_simulate_bad_input_exit_2(argv, needle):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_pid_gains_quick_study(tmp_path, capsys):
-    rc, _, _ = _main(capsys, "study", "pid_gains", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
+def test_pid_gains_quick_study(tmp_path, interrupted_then_resumed):
+    rc, _, _ = interrupted_then_resumed("study", "pid_gains", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
     assert rc == 0
     out = tmp_path / "p"
     g = pd.read_parquet(out / "gains.parquet")
@@ -367,9 +369,9 @@ def test_simulate_flexible_and_inductance(extra):
         assert d["residual_vibration"] is None and d["gain_margin"] == pytest.approx(45.95, rel=1e-3)
 
 
-def test_montecarlo_quick_study(tmp_path, capsys):
+def test_montecarlo_quick_study(tmp_path, interrupted_then_resumed):
     out = tmp_path / "mc"
-    rc, text, _ = _main(capsys, "study", "montecarlo", "--quick", "--out", str(out), "--no-progress")
+    rc, text, _ = interrupted_then_resumed("study", "montecarlo", "--quick", "--out", str(out), "--no-progress")
     assert rc == 0 and "ekf - measurement RMS error" in text
     runs = pd.read_parquet(out / "runs.parquet")
     n_seeds, paths = 48, ("measurement", "ekf", "ekf_model")
@@ -423,7 +425,7 @@ def test_simulate_feedback_json(capsys, feedback):
     (["simulate", "--feedback", "ekf", "--q", "nan"], "--q = nan: must be a finite number >= 0"),
     (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback = 'ekf_model': the model-based"),
     (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2.14748e+09]"),
-    (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 100000000]"),
+    (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 2**31)"),
     (["study", "pid_gains", "--seeds", "10"], "only a Monte Carlo study takes --seeds"),
 ])
 def test_montecarlo_bad_input_exit_2(capsys, argv, needle):
@@ -463,8 +465,8 @@ def test_montecarlo_bad_config_exit_2(tmp_path, capsys, edit, needle):
     assert not (tmp_path / "o").exists()
 
 
-def test_paper_quick_study(tmp_path, capsys):
-    rc, text, _ = _main(capsys, "study", "paper", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
+def test_paper_quick_study(tmp_path, interrupted_then_resumed):
+    rc, text, _ = interrupted_then_resumed("study", "paper", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
     assert rc == 0 and "reproduced" in text
     c = pd.read_csv(tmp_path / "p" / "paper_claims.csv")
     first = c.iloc[0]

@@ -58,6 +58,7 @@ def test_sharded_over_two_host_devices_equals_one_device():
                        timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    # the sharded path rounds the chunk up to a multiple of the device count: it was taken
-    assert out["chunk_two"] == 10 and out["chunk_one"] == 9
+    # the chunk is rounded up to at least 2 rows per device (a 1-row batch compiles differently):
+    # 9 -> 12 on two devices (the sharded path was taken), 9 -> 10 on one
+    assert out["chunk_two"] == 12 and out["chunk_one"] == 10
     assert out["peaks_equal"] and out["mc_equal"] and out["mc_rows"] == 18

@@ -1,10 +1,12 @@
 """Study runner: a TOML study file -> validated config -> results folder.
 
 ``run_study("split_sweep")`` finds ``studies/split_sweep.toml``, validates it
-against its study kind's schema (every error before anything compiles), sets
-the precision, checks that the output folder may take the results, runs the
-study, and writes its tables, figures and ``manifest.json`` into a staging
-folder that replaces ``results/<name>/`` only when the run has finished.
+against its study kind's schema (every error before anything compiles),
+checks and locks the output folder, sets the precision, runs the study with
+every finished chunk written as a part file (so that ``--resume`` continues a
+killed run), and writes its tables, figures and ``manifest.json`` into the
+staging folder that replaces ``results/<name>/`` only when the run has
+finished (:mod:`jaxtraj.results`, :mod:`jaxtraj.parts`).
 
 A study kind is a :class:`Study`: a name, a schema and a ``run(cfg, progress)``
 function returning a :class:`StudyOutput`.
@@ -13,12 +15,16 @@ function returning a :class:`StudyOutput`.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
 import jax
 
 from jaxtraj import config as _config
+from jaxtraj import distributed as _distributed
+from jaxtraj import memory as _memory
+from jaxtraj import parts as _parts
 from jaxtraj import results as _results
 from jaxtraj.tables import write_table
 from jaxtraj.plots import save as save_figure
@@ -118,8 +124,9 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         if "count" not in cfg.get("seeds", {}):
             raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has no noise seeds; "
                                       "only a Monte Carlo study takes --seeds")
-        if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= 100_000_000:
-            raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 100000000]")
+        if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds < 2**31:
+            # seeds are int32; how many fit is the memory budget's question (the study's check)
+            raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 2**31)")
         cfg["seeds"] = {**cfg["seeds"], "count": seeds}
     if study.check is not None:
         set_precision(cfg["precision"])
@@ -142,26 +149,66 @@ def set_precision(precision: str) -> None:
 
 
 def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, force: bool = False,
-              progress: bool = True, seeds: int | None = None) -> tuple[Path, StudyOutput]:
-    """Run a study and write ``results/<name>/`` (or ``out``); return the folder."""
+              progress: bool = True, seeds: int | None = None, resume: bool = False,
+              memory_budget: int | None = None) -> tuple[Path, StudyOutput]:
+    """Run a study and write ``results/<name>/`` (or ``out``); return the folder.
+
+    The folder is checked, locked and staged by
+    :class:`jaxtraj.results.OutputFolder`; every finished chunk of the study's
+    sweeps is a part file in the staging folder (:mod:`jaxtraj.parts`), so
+    that ``resume=True`` continues a run that was killed. ``memory_budget``
+    (bytes) bounds each sweep (default :func:`jaxtraj.memory.default_budget`).
+    Under ``jax.distributed`` every process runs this; each computes its share
+    of the chunks, and process 0 writes the results and the manifest (the
+    others return ``(None, output)``)."""
+    budget = _memory.budget() if memory_budget is None else int(memory_budget)
+    with _memory.use(budget):
+        return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget)
+
+
+def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget):
     study, cfg, path = load_study(name_or_path, quick, seeds)
     stem = path.stem + ("_quick" if quick else "")
     target = Path(out) if out is not None else Path("results") / stem
     plain = _config.to_plain(cfg)
     fingerprint = _results.config_hash(study.name, plain)
-    _results.check_target(target, fingerprint, force)
+    folder = _results.OutputFolder(target, fingerprint, study.name, force=force, resume=resume)
+    process, count = _distributed.process_index(), _distributed.process_count()
+    if process == 0:
+        try:
+            staging = folder.open()
+        except BaseException as exc:
+            _distributed.announce("open", f"error: {exc}")
+            raise
+        _distributed.announce("open", "ok")
+    else:
+        state = _distributed.wait_for("open")
+        if state != "ok":
+            raise _results.ResultsError(f"process 0 could not open --out {target}: {state.removeprefix('error: ')}")
+        staging = folder.staging
+    store = _parts.PartStore(staging, process, count)
     set_precision(cfg["precision"])
 
     t0 = time.perf_counter()
-    output = study.run(cfg, progress)
+    try:
+        with _parts.use(store):
+            output = study.run(cfg, progress)
+    except BaseException as exc:
+        if process == 0:
+            folder.close()
+        if isinstance(exc, KeyboardInterrupt) and store.written + store.reused:
+            print(f"jaxtraj: {store.written + store.reused} finished chunk(s) kept in {staging}; "
+                  f"add --resume to continue", file=sys.stderr)
+        raise
     total = time.perf_counter() - t0
+    if process != 0:
+        return None, output
 
-    stage = _results.StagingDir(target)
     try:
         files = []
         for name, (df, notes, *units) in output.tables.items():
-            files += write_table(stage.path, name, df, notes=notes, units=units[0] if units else None)
-        figures = [save_figure(fig, stage.path / f"{stem_}.png") for stem_, fig in output.figures.items()]
+            files += write_table(staging, name, df, notes=notes, units=units[0] if units else None)
+        figures = [save_figure(fig, staging / f"{stem_}.png") for stem_, fig in output.figures.items()]
         manifest = {
             "study": study.name,
             "title": cfg["title"],
@@ -174,16 +221,19 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
                 "requested": cfg["precision"],
                 "jax_enable_x64": bool(jax.config.jax_enable_x64),
             },
+            "processes": count,
+            "memory_budget_bytes": budget,
+            "parts": {"written": store.written, "reused": store.reused, "recomputed": store.recomputed,
+                      "resumed": folder.resumed},
             "timings_s": {**output.timings, "total": round(total, 4)},
             "counts": output.counts,
             "tables": files,
             "figures": figures,
         }
-        _results.write_manifest(stage.path, manifest)
-        stage.commit()
-    except BaseException:
-        stage.discard()
-        raise
+        _results.write_manifest(staging, manifest)
+        folder.commit()
+    finally:
+        folder.close()
     return target, output
 
 

@@ -55,14 +55,14 @@ SCHEMA = {
         "model_based": Field("bool", True, doc="also run the model-based EKF path"),
     },
     "seeds": {
-        "count": Field("int", 10_000, lo=1, hi=100_000_000),
+        "count": Field("int", 10_000, lo=1, hi=2**31 - 1),
         "first": Field("int", 0, lo=0, hi=2**31 - 1),
         "root": Field("int", 0, lo=0, hi=2**31 - 1),
         "chunk": Field("int", 2048, lo=1, hi=10_000_000),
         "trajectories": Field("int", 200, lo=1, hi=100_000, doc="seeds kept as time series for the bands"),
     },
     "sensitivity": {  # one factor at a time, multipliers of the defaults, first plan and gain set
-        "seeds": Field("int", 1000, lo=1, hi=100_000_000),
+        "seeds": Field("int", 1000, lo=1, hi=2**31 - 1),
         "range_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
         "azimuth_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
         "q": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
@@ -128,6 +128,11 @@ def check(cfg: dict, source: str) -> None:
     sd = cfg["seeds"]
     if sd["first"] + sd["count"] > 2**31:
         raise ConfigError(f"{source}: seeds.count = {sd['count']}: seeds.first + seeds.count must be <= 2**31")
+    # the per-seed runs table within the memory budget, before anything is built
+    runs = len(cfg["move"]["splits"]) * len(g["kp"]) * sd["count"]
+    what = f"{source}: seeds.count = {sd['count']:,} (x {runs // sd['count']} plans and gain sets)"
+    BT.check_size(runs, 12, 0, what)
+    BT.check_size(runs, 12, BT.output_columns(base_specs(cfg), paths=_paths(cfg)), what)
     if sd["first"] + cfg["sensitivity"]["seeds"] > 2**31:
         raise ConfigError(f"{source}: sensitivity.seeds = {cfg['sensitivity']['seeds']}: seeds.first + "
                           "sensitivity.seeds must be <= 2**31")

@@ -99,6 +99,13 @@ def _robust(full: pd.DataFrame) -> pd.DataFrame:
 
 def check(cfg: dict, source: str) -> None:
     check_plans(cfg, source)
+    n = len(cfg["move"]["splits"])
+    for k in ("inertia_scale", "torque_scale"):
+        n *= len(cfg["plant"][k])
+    for k in ("kp", "ki", "kd"):
+        n *= len(cfg["gains"][k])
+    BT.check_size(n, 7, 0, f"{source}: the gain grid")  # before tracing anything
+    BT.check_size(n, 7, BT.output_columns(base_specs(cfg), OUTPUTS), f"{source}: the gain grid")
 
 
 def run(cfg: dict, progress: bool = True) -> StudyOutput:

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from jaxtraj import batch as BT
 from jaxtraj import bounds as B
 from jaxtraj import grid as Gd
 from jaxtraj import objective as O
@@ -49,7 +50,7 @@ SCHEMA = {
     "methods": {
         "names": Field("str_list", ("search", "adam", "lbfgs"), choices=Opt.METHODS),
         "forms": Field("str_list", ("symmetric", "knots"), choices=tuple(O.FORMS)),
-        "starts": Field("int", 1000, lo=1, hi=10_000_000, doc="random starts per move and method"),
+        "starts": Field("int", 1000, lo=1, hi=2**31 - 1, doc="random starts per move and method"),
         "steps": Field("axis", lo=0.0, hi=1.0, lo_open=True, doc="relative step lengths of the search"),
         "max_sweeps": Field("int", 200, lo=1, hi=100_000),
         "adam_iters": Field("int", 500, lo=1, hi=1_000_000),
@@ -372,6 +373,12 @@ def check(cfg: dict, source: str) -> None:
     check_envelope(T, D, source, ("instances.durations", "instances.distances"))
     if np.any(axis_values(cfg["instances"]["distances"]) == 0):
         raise ConfigError(f"{source}: instances.distances = 0: must be non-zero (a zero move has nothing to optimise)")
+    # every method's runs in one table, within the memory budget: the kernel's
+    # 16 outputs (value, counts, split, shape, knots, peaks, status) per start
+    m, inst = cfg["methods"], cfg["instances"]
+    n_inst = 1 + len(inst["durations"]) * len(inst["distances"]) * (1 + len(inst["vmax_ratios"]))
+    BT.check_size(n_inst * m["starts"] * len(m["names"]) * len(m["forms"]), 6, 16,
+                  f"{source}: instances x methods.starts")
     # the smallest cap the family meets is a fixed multiple of distance/duration
     ratios = axis_values(cfg["instances"]["vmax_ratios"])
     ratio = _smallest_vmax_ratio() if len(ratios) else 0.0

@@ -65,6 +65,7 @@ from jaxtraj import plots
 from jaxtraj import profile as P
 from jaxtraj import specs as S
 from jaxtraj import status as _status
+from jaxtraj import sweep as _sweep
 from jaxtraj.config import ConfigError, Field
 from jaxtraj.study import specfile as SF
 from jaxtraj.study.base import Study, StudyOutput, common_schema, register
@@ -256,15 +257,28 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     seeds = np.arange(base.seeds.first, base.seeds.first + base.seeds.count)
     f = metric_function(st, metrics, names, fixed, seeds)
     t0 = time.perf_counter()
-    grid = jax.jit(jax.vmap(f))
-    jac = jax.jit(jax.jacfwd(f))
     if progress:
         import sys
 
         print(f"sensitivity: {len(metrics)} metrics x {len(names)} parameters, {len(pts)} points "
               f"(compiling ...)", file=sys.stderr)
-    vals = np.asarray(grid(jnp.asarray(pts, dtype)), dtype=float)
-    J = np.asarray(jac(jnp.asarray(base_theta, dtype)), dtype=float)  # (metrics, names)
+    # the points and the Jacobian through the sweep engine: the memory budget, part files, --resume
+
+    def theta(row):
+        return jnp.stack([row[f"p{i}"] for i in range(len(names))])
+
+    def at_point(row, _):
+        return {f"m{j}": v for j, v in enumerate(f(theta(row)))}
+
+    def jacobian(row, _):
+        J = jax.jacfwd(f)(theta(row))
+        return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
+
+    run = dict(precision=cfg["precision"], progress=False, desc="sensitivity")
+    pv = _sweep.run(at_point, {f"p{i}": pts[:, i] for i in range(len(names))}, **run).table
+    vals = np.stack([pv[f"m{j}"].to_numpy(float) for j in range(len(metrics))], axis=1)
+    pj = _sweep.run(jacobian, {f"p{i}": base_theta[i:i + 1] for i in range(len(names))}, **run).table
+    J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
     elapsed = time.perf_counter() - t0
     base_vals = vals[0]
     recs, oat = [], []

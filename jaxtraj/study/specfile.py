@@ -74,7 +74,7 @@ def specs_of(cfg: dict) -> S.Specs:
     return S.parse(cfg["at"], checks=False)
 
 
-def parse_axes(raw_axes, source: str, max_rows: int = 100_000_000) -> dict:
+def parse_axes(raw_axes, source: str) -> dict:
     """``{dotted: Axis}``, each a float spec field, values in its range."""
     if not isinstance(raw_axes, dict) or not raw_axes:
         raise ConfigError(f"{source}: axes = {raw_axes!r}: must be a non-empty table of spec fields, "
@@ -86,7 +86,7 @@ def parse_axes(raw_axes, source: str, max_rows: int = 100_000_000) -> dict:
             raise ConfigError(f"{source}: axes.{name}: a {f.kind} field is a static choice, not an axis; "
                               "run one study per value (axes take float fields: "
                               f"{', '.join(S.SWEEPABLE[:6])}, ...)")
-        spec = Field("axis", lo=f.lo, hi=f.hi, lo_open=f.lo_open, hi_open=f.hi_open, max_num=max_rows)
+        spec = Field("axis", lo=f.lo, hi=f.hi, lo_open=f.lo_open, hi_open=f.hi_open)
         out[name] = _config._check_axis(source, f"axes.{name}", val, spec)
     return out
 

@@ -46,8 +46,7 @@ def peaks_table(cfg, progress: bool = True):
     """Peaks of every split ratio: the builder's ``peaks`` output over a
     ``move.split`` axis (infeasible rows get NaN and a status flag)."""
     move = cfg["move"]
-    base = S.parse({"move": {"duration": move["duration"], "distance": move["distance"], "shape": move["shape"]}},
-                   checks=False)
+    base = _base(cfg)
     splits = axis_values(cfg["sweep"]["split"])
     res = BT.run(base, {"move.split": splits}, B.Outputs(peaks=True), precision=cfg["precision"],
                  chunk=cfg["sweep"]["chunk"], progress=progress, desc=NAME)
@@ -199,6 +198,15 @@ def _families(cfg):
 
 def check(cfg: dict, source: str) -> None:
     check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
+    n = len(cfg["sweep"]["split"])
+    BT.check_size(n, 1, 0, f"{source}: sweep.split")  # before tracing anything
+    BT.check_size(n, 1, BT.output_columns(_base(cfg), B.Outputs(peaks=True)), f"{source}: sweep.split")
+
+
+def _base(cfg) -> S.Specs:
+    move = cfg["move"]
+    return S.parse({"move": {"duration": move["duration"], "distance": move["distance"], "shape": move["shape"]}},
+                   checks=False)
 
 
 def run(cfg: dict, progress: bool = True):

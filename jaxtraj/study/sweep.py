@@ -48,7 +48,7 @@ OUTPUTS_SCHEMA = {
     "optimum": {
         "method": _F("str", "search", choices=("search", "adam", "lbfgs", "grid"), doc="how the optimum is found"),
         "form": _F("str", "symmetric", choices=("symmetric", "knots"), doc="decision variables (grid: symmetric)"),
-        "starts": _F("int", 4, lo=1, hi=10_000, doc="random starts per row (the best is kept)"),
+        "starts": _F("int", 4, lo=1, hi=2**31 - 1, doc="random starts per row (the best is kept)"),
         "seed": _F("int", 0, lo=0, hi=2**31 - 1, doc="key of the starts"),
     },
     "tracking": {
@@ -103,20 +103,37 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     outputs = _outputs(raw.get("outputs"), source)
     figs = _config.validate(raw.get("figures", {}), SCHEMA["figures"], source, "figures.")
     n = SF.n_rows(axes, zipped)
-    if n > 100_000_000:
-        raise ConfigError(f"{source}: axes: {n:,} rows; at most 100,000,000 are allowed in one sweep")
-    # every row's checks across fields, here, before anything compiles (and for --check)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
+    # the tables must fit the memory budget: checked from the axis sizes, before any row is built
+    _check_size(base, outputs, n, len(axes), paths, source)
+    # every row's checks across fields, here, before anything compiles (and for --check)
     BT.check_rows(base, BT.cross(SF.axis_arrays(axes), zipped), source, paths)
-    if "montecarlo" in outputs and n * base.seeds.count > 1_000_000_000:
-        raise ConfigError(f"{source}: at.seeds.count = {base.seeds.count}: {n:,} rows x {base.seeds.count:,} seeds "
-                          "is over 1e9 closed loops")
     if ("montecarlo" in outputs or "tracking" in outputs) and base.move.plan.endswith(".json") and \
             {"move.duration", "move.distance"} & set(axes):
         raise ConfigError(f"{source}: at.move.plan = {base.move.plan!r}: a plan file holds one move; it cannot "
                           "be tracked over a move.duration or move.distance axis (use move.plan = 'optimum')")
     return {**common, "at": S.to_raw(base), "axes": SF.plain_axes(axes), "zip": zipped, "outputs": outputs,
             "figures": figs}
+
+
+def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, source: str) -> None:
+    """The rows table (and the Monte Carlo runs) within the memory budget, from
+    the axis sizes and the kernels' traced output columns."""
+    BT.check_size(n, n_axes, 0, f"{source}: axes")  # the axes alone, before tracing anything
+    det = _outputs_of(outputs)
+    if det.peaks or det.optimum or det.tracking:
+        BT.check_size(n, n_axes, BT.output_columns(base, det), f"{source}: axes")
+    if paths:
+        BT.check_size(n * base.seeds.count, n_axes + 2, BT.output_columns(base, paths=paths),
+                      f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}")
+
+
+def _outputs_of(outs: dict) -> B.Outputs:
+    opt = outs.get("optimum")
+    return B.Outputs(peaks="peaks" in outs,
+                     optimum=B.Optimum(opt["method"], opt["form"], opt["starts"], opt["seed"]) if opt else None,
+                     tracking="tracking" in outs, poles=bool(outs.get("tracking", {}).get("poles")),
+                     margins=bool(outs.get("tracking", {}).get("margins")))
 
 
 def _summary_stats(runs: pd.DataFrame, n: int, n_seeds: int, paths, metrics) -> tuple[dict, list, list]:
@@ -174,11 +191,7 @@ def evaluate(cfg: dict, progress: bool = True) -> tuple[pd.DataFrame, dict, dict
     rows = BT.cross(SF.axis_arrays(axes), cfg["zip"])
     n = len(next(iter(rows.values())))
     outs = cfg["outputs"]
-    opt = outs.get("optimum")
-    o = B.Outputs(peaks="peaks" in outs,
-                  optimum=B.Optimum(opt["method"], opt["form"], opt["starts"], opt["seed"]) if opt else None,
-                  tracking="tracking" in outs, poles=bool(outs.get("tracking", {}).get("poles")),
-                  margins=bool(outs.get("tracking", {}).get("margins")))
+    o = _outputs_of(outs)
     table = pd.DataFrame(rows)
     timing = {"compile": 0.0, "run": 0.0}
     counts = {"rows": n, "compiles": 0}

@@ -1,0 +1,283 @@
+"""Sweeps at scale (docs/faults.md, cases 36-43): a memory budget checked before
+anything compiles, every finished chunk a part file, resume after SIGKILL,
+locked and safe output folders, and a two-process ``jax.distributed`` run
+equal to one process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from jaxtraj import memory, parts
+from jaxtraj import batch as BT
+from jaxtraj import build as B
+from jaxtraj import specs as S
+from jaxtraj.cli import main
+from jaxtraj.results import FolderLock
+from jaxtraj.study import run_study
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# a tracking sweep of 22 rows in chunks of 4: six part files, about a second to compile
+STUDY = """study = "sweep"
+title = "scale test"
+chunk = {chunk}
+[at]
+"move.duration" = 0.2
+"move.distance" = 10.0
+"loop.settle" = 0.05
+[axes]
+"controller.kp" = {{start = 100.0, stop = 400.0, num = {num}}}
+[outputs]
+tracking = {{}}
+"""
+
+
+def _study(tmp_path: Path, chunk: int = 4, num: int = 22, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(STUDY.format(chunk=chunk, num=num))
+    return p
+
+
+def _cli(*argv, env=None, cwd=None, timeout=300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "jaxtraj.cli", *argv], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, cwd=cwd, timeout=timeout)
+
+
+def _rows(folder: Path) -> pd.DataFrame:
+    return pd.read_parquet(folder / "rows.parquet")
+
+
+def _same(a: Path, b: Path) -> None:
+    """Bit for bit: the Parquet table, the Markdown and the figures."""
+    pd.testing.assert_frame_equal(_rows(a), _rows(b), check_exact=True)
+    assert (a / "rows.md").read_text() == (b / "rows.md").read_text()
+    for png in a.glob("*.png"):
+        assert png.read_bytes() == (b / png.name).read_bytes(), png.name
+
+
+def _manifest(folder: Path) -> dict:
+    return json.loads((folder / "manifest.json").read_text())
+
+
+def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
+    study = _study(tmp_path)
+    killed = _cli("study", str(study), "--out", str(tmp_path / "out"), "--no-progress",
+                  env={parts.FAULT_ENV: "3:KILL"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    staging = tmp_path / ".out.partial"
+    assert not (tmp_path / "out").exists() and len(list((staging / "parts").glob("*.npz"))) == 3
+    # the first part cut short: its size and checksum no longer match the journal
+    first = staging / "parts" / "c0000-0000000.npz"
+    first.write_bytes(first.read_bytes()[:100])
+    target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
+    m = _manifest(target)
+    assert m["parts"] == {"written": 4, "reused": 2, "recomputed": 1, "resumed": True}
+    assert not staging.exists() and not (tmp_path / ".out.lock").exists()
+    # an uninterrupted run, another chunk size and one chunk: the same tables and figures, bit for bit
+    run_study(str(study), out=tmp_path / "whole", progress=False)
+    run_study(str(_study(tmp_path, chunk=3, name="c3.toml")), out=tmp_path / "c3", progress=False)
+    run_study(str(_study(tmp_path, chunk=64, name="c64.toml")), out=tmp_path / "one", progress=False)
+    assert _manifest(tmp_path / "one")["parts"]["written"] == 1
+    for other in ("whole", "c3", "one"):
+        _same(target, tmp_path / other)
+
+
+def test_a_part_renamed_but_never_journaled_is_recomputed(tmp_path):
+    study = _study(tmp_path)
+    killed = _cli("study", str(study), "--out", str(tmp_path / "out"), "--no-progress",
+                  env={parts.FAULT_ENV: "2:UNJOURNALED"})
+    assert killed.returncode == -signal.SIGKILL
+    assert len(list((tmp_path / ".out.partial" / "parts").glob("*.npz"))) == 2
+    run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
+    assert _manifest(tmp_path / "out")["parts"] == {"written": 5, "reused": 1, "recomputed": 1, "resumed": True}
+    run_study(str(study), out=tmp_path / "whole", progress=False)
+    _same(tmp_path / "out", tmp_path / "whole")
+
+
+def test_resume_refuses_a_changed_config_and_a_plain_run_cleans_the_leftover(tmp_path, capsys):
+    study = _study(tmp_path)
+    with pytest.raises(KeyboardInterrupt):
+        os.environ[parts.FAULT_ENV] = "1:INT"
+        try:
+            run_study(str(study), out=tmp_path / "out", progress=False)
+        finally:
+            del os.environ[parts.FAULT_ENV]
+    assert "add --resume to continue" in capsys.readouterr().err
+    study.write_text(STUDY.format(chunk=4, num=23))  # edited: another config
+    rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--resume"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "cannot continue it" in err
+    assert (tmp_path / ".out.partial" / "parts").is_dir()  # refused: nothing removed
+    rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"])
+    assert rc == 0 and "removed the unfinished run" in capsys.readouterr().err
+    assert not (tmp_path / ".out.partial").exists() and len(_rows(tmp_path / "out")) == 23
+
+
+def test_a_second_run_into_the_same_folder_is_refused(tmp_path, capsys):
+    study = _study(tmp_path, num=200)
+    first = subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out",
+                              str(tmp_path / "out"), "--no-progress"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    lock = tmp_path / ".out.lock"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and first.poll() is None:
+        if lock.exists() and f'"pid": {first.pid}' in lock.read_text():
+            break
+        time.sleep(0.02)
+    assert first.poll() is None, "the first run ended before the second could start"
+    rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err
+    out, first_err = first.communicate(timeout=300)
+    assert first.returncode == 0, first_err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "in use by another run" in err and f"pid {first.pid} on host {socket.gethostname()}" in err
+    assert len(_rows(tmp_path / "out")) == 200
+
+
+def test_a_lock_left_by_a_dead_process_is_broken_and_said(tmp_path, capsys):
+    study = _study(tmp_path, num=4)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (tmp_path / ".out.lock").write_text(json.dumps({"pid": int(dead.stdout), "host": socket.gethostname(),
+                                                    "started_utc": "2026-01-01T00:00:00+00:00"}))
+    assert main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    assert f"broke the lock of a run that is no longer alive (pid {int(dead.stdout)}" in capsys.readouterr().err
+    # a lock held by a live run is not broken
+    held = FolderLock(tmp_path / ".out.lock", "--out out")
+    held.acquire()
+    try:
+        assert main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+        assert f"pid {os.getpid()}" in capsys.readouterr().err
+    finally:
+        held.release()
+
+
+def test_force_never_replaces_a_folder_jaxtraj_did_not_write(tmp_path, capsys):
+    study = _study(tmp_path, num=4)
+    out = tmp_path / "out"
+    assert main(["study", str(study), "--out", str(out), "--no-progress"]) == 0
+    (out / "notes.txt").write_text("mine")
+    other = _study(tmp_path, num=5, name="other.toml")
+    rc = main(["study", str(other), "--out", str(out), "--no-progress", "--force"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "'notes.txt'" in err and "not even with --force" in err
+    assert (out / "notes.txt").read_text() == "mine" and len(_rows(out)) == 4
+    # a folder without a manifest (like results/ itself) is never replaced
+    mine = tmp_path / "mine"
+    (mine / "paper").mkdir(parents=True)
+    (mine / "README.md").write_text("keep")
+    rc = main(["study", str(other), "--out", str(mine), "--no-progress", "--force"])
+    assert rc == 2 and "without a jaxtraj manifest" in capsys.readouterr().err
+    assert (mine / "README.md").read_text() == "keep" and (mine / "paper").is_dir()
+    # the working folder itself is refused before anything runs
+    rc = main(["study", str(other), "--out", ".", "--no-progress", "--force"])
+    assert rc == 2 and "is the current folder" in capsys.readouterr().err
+    # a folder jaxtraj wrote, of another config, is replaced with --force (and only then)
+    (out / "notes.txt").unlink()
+    assert main(["study", str(other), "--out", str(out), "--no-progress"]) == 2
+    assert main(["study", str(other), "--out", str(out), "--no-progress", "--force"]) == 0
+    assert len(_rows(out)) == 5 and not list(tmp_path.glob(".out.*"))
+
+
+def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
+    big = _study(tmp_path, num=10**9, name="big.toml")
+    t0 = time.perf_counter()
+    with open(tmp_path / "err.txt", "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(big), "--out",
+                                 str(tmp_path / "out"), "--memory-budget", "2G"], stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory
+    took = time.perf_counter() - t0
+    stderr = (tmp_path / "err.txt").read_text()
+    assert os.waitstatus_to_exitcode(status) == 2 and len(stderr.strip().splitlines()) == 1, stderr
+    assert "over the memory budget of 2.00 GiB" in stderr and "the largest that fits is" in stderr
+    # refused from the axis sizes: the 10^9 rows (8 GB a column) never allocated
+    assert took < 10 and usage.ru_maxrss < 1_000_000, usage.ru_maxrss  # KiB
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
+
+
+def test_the_chunk_shrinks_to_fit_the_budget_and_the_table_is_the_same():
+    base = S.make(**{"move.duration": 0.2, "move.distance": 10.0, "loop.settle": 0.05})
+    rows = {"controller.kp": np.linspace(100, 400, 64)}
+    wide = BT.run(base, rows, B.Outputs(tracking=True), chunk=64, progress=False)
+    least = BT.run(base, rows, B.Outputs(tracking=True), chunk=2, progress=False)
+    # the host's table (the input once, the outputs twice) and a chunk between the least and 64 rows
+    table = 64 * (8 + 2 * 8 * (wide.table.shape[1] - 1))
+    mid = (least.chunk_bytes + wide.chunk_bytes) // 2
+    with memory.use(table + mid):
+        narrow = BT.run(base, rows, B.Outputs(tracking=True), chunk=64, progress=False)
+    assert 2 < narrow.chunk < 64 and narrow.n_chunks >= 2 and narrow.chunk_bytes <= mid
+    pd.testing.assert_frame_equal(wide.table, narrow.table, check_exact=True)
+    with memory.use(10_000), pytest.raises(memory.MemoryBudgetError, match="the largest that fits is"):
+        BT.run(base, rows, B.Outputs(tracking=True), chunk=64, progress=False)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_with_jax_distributed_equal_one(tmp_path):
+    study = _study(tmp_path)
+    port = _free_port()
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out",
+                               str(tmp_path / "two"), "--no-progress", "--coordinator", f"127.0.0.1:{port}",
+                               "--num-processes", "2", "--process-id", str(i)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    m = _manifest(tmp_path / "two")
+    assert m["processes"] == 2 and m["parts"]["written"] == 3  # process 0's share of the six chunks
+    journals = sorted(p.name for p in (tmp_path / "two").iterdir() if "journal" in p.name)
+    assert journals == []  # the parts and journals are not part of the results
+    run_study(str(study), out=tmp_path / "one", progress=False)
+    _same(tmp_path / "two", tmp_path / "one")
+
+
+def test_the_sensitivity_kind_resumes_to_the_same_tables(tmp_path, interrupted_then_resumed):
+    p = tmp_path / "sens.toml"
+    p.write_text('''study = "sensitivity"
+title = "sens"
+wrt = ["move.distance", "controller.kp"]
+metrics = ["peaks.peak_acceleration", "tracking.rms_error"]
+[at]
+"move.duration" = 0.2
+"move.distance" = 10.0
+"loop.settle" = 0.05
+''')
+    rc, _, err = interrupted_then_resumed("study", str(p), "--out", str(tmp_path / "resumed"), "--no-progress")
+    assert rc == 0, err
+    run_study(str(p), out=tmp_path / "whole", progress=False)
+    for name in ("sensitivity", "one_at_a_time"):
+        pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "resumed" / f"{name}.parquet"),
+                                      pd.read_parquet(tmp_path / "whole" / f"{name}.parquet"), check_exact=True)
+
+
+def test_sigterm_keeps_the_finished_parts_and_says_how_to_resume(tmp_path):
+    study = _study(tmp_path, num=2000)  # 500 chunks of 4, each fsynced: seconds of running to stop in
+    proc = subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out", str(tmp_path / "out"),
+                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    journal = tmp_path / ".out.partial" / "parts" / "journal-p0.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if journal.exists() and journal.read_text().count("\n") >= 2:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "add --resume to continue" in err, err
+    kept = journal.read_text().count("\n")
+    target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
+    m = _manifest(target)
+    assert m["parts"]["reused"] == kept and m["parts"]["written"] == 500 - kept and len(_rows(target)) == 2000
