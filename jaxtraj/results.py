@@ -317,6 +317,10 @@ class OutputFolder:
             shutil.rmtree(old, ignore_errors=True)
         return self.target
 
+    def discard(self) -> None:
+        """Remove the staging folder of a run that finished nothing."""
+        shutil.rmtree(self.staging, ignore_errors=True)
+
     def close(self) -> None:
         self.lock.release()
 

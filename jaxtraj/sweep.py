@@ -202,8 +202,8 @@ def _check_disk(folder, n: int, entry: _Entry, desc: str) -> None:
         return
     if need > free:
         raise OSError(28, f"{desc}: the parts and tables of {n:,} rows need an estimated "
-                          f"{_memory.format_bytes(need)} on disk, {_memory.format_bytes(free)} are free",
-                      str(folder))
+                          f"{_memory.format_bytes(need)} on disk, {_memory.format_bytes(free)} are free; the "
+                          f"largest that fits is {free // (5 * per_row):,} rows", str(folder))
 
 
 def run(

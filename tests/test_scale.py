@@ -281,3 +281,19 @@ def test_sigterm_keeps_the_finished_parts_and_says_how_to_resume(tmp_path):
     target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
     m = _manifest(target)
     assert m["parts"]["reused"] == kept and m["parts"]["written"] == 500 - kept and len(_rows(target)) == 2000
+
+
+def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
+    import collections
+    import shutil
+
+    from jaxtraj import sweep
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**6, 10**6 - 2000, 2000))
+    monkeypatch.setattr(sweep, "_compiled", lambda entry: pytest.fail("compiled before the disk check"))
+    rc = main(["study", str(_study(tmp_path)), "--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "on disk, 1.95 KiB are free; the largest that fits is" in err
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))  # no lock, no staging left

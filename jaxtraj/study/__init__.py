@@ -195,6 +195,8 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget)
             output = study.run(cfg, progress)
     except BaseException as exc:
         if process == 0:
+            if not (store.written or folder.resumed):
+                folder.discard()  # nothing finished (a refusal, an early error): nothing to resume
             folder.close()
         if isinstance(exc, KeyboardInterrupt) and store.written + store.reused:
             print(f"jaxtraj: {store.written + store.reused} finished chunk(s) kept in {staging}; "
