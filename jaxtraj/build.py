@@ -257,7 +257,7 @@ def track(v, st: Static, key=None, path: str | None = None, record: str = "metri
     return (m, *out[1:])
 
 
-def _loop_block(disc: Pl.Discrete, st: Static):
+def loop_block(disc: Pl.Discrete, st: Static):
     """The carriage block the sensor closes (the arm mode is one-way coupled)."""
     n = 2 if st.mode else disc.Ad.shape[0]
     return disc.Ad[:n, :n], disc.Bd[:n]
@@ -346,7 +346,7 @@ def kernel(st: Static, outputs: Outputs):
             out.update({f"tracking.{n}": x for n, x in m._asdict().items()})
             out.update({f"tracking.{n}": x for n, x in est.items()})
         if outputs.poles or outputs.margins:
-            Ad, Bd = _loop_block(disc, st)
+            Ad, Bd = loop_block(disc, st)
             gains, _ = pid_parts(v, st)
             # a non-finite model (a plant outside what the discretisation can hold) has no poles or
             # margins: NaN, never the "inf" (no crossing) of a finite loop

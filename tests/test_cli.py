@@ -369,7 +369,7 @@ def test_simulate_flexible_and_inductance(extra):
         assert d["residual_vibration"] is None and d["gain_margin"] == pytest.approx(45.95, rel=1e-3)
 
 
-def test_montecarlo_quick_study(tmp_path, interrupted_then_resumed):
+def test_montecarlo_quick_study(tmp_path, capsys, interrupted_then_resumed):
     out = tmp_path / "mc"
     rc, text, _ = interrupted_then_resumed("study", "montecarlo", "--quick", "--out", str(out), "--no-progress")
     assert rc == 0 and "ekf - measurement RMS error" in text
