@@ -357,14 +357,36 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
 """
 
 
+#: runs the CLI and prints the process's own peak resident set (VmHWM of /proc/self/status: ru_maxrss would
+#: count the parent's pages copied by the fork before exec)
+PEAK_CHILD = """import sys
+from jaxtraj.cli import main
+rc = main(sys.argv[1:])
+try:
+    print(next(l for l in open("/proc/self/status") if l.startswith("VmHWM")).split()[1], file=sys.stderr)
+except (OSError, StopIteration):
+    import resource
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)
+sys.exit(rc)
+"""
+
+
+def peak_kib(argv: list[str], log: Path) -> tuple[int, int]:
+    """``(exit code, peak resident set [KiB])`` of ``jaxtraj ARGV`` in a fresh
+    process, its output in ``log``."""
+    import subprocess
+    import sys
+
+    with open(log, "w") as fh:
+        rc = subprocess.run([sys.executable, "-c", PEAK_CHILD, *argv], stdout=fh, stderr=subprocess.STDOUT).returncode
+    lines = log.read_text().strip().splitlines()
+    return rc, int(lines[-1]) if lines and lines[-1].isdigit() else -1
+
+
 def main_memory(args) -> int:
     """Peak memory of a metrics-only Monte Carlo study against its seed count:
     each run in a fresh process (``jaxtraj study``, part files, the tables
-    assembled and written), its peak resident set read from the kernel
-    (``wait4``'s ``ru_maxrss``)."""
-    import os
-    import subprocess
-    import sys
+    assembled and written), its own peak resident set (:func:`peak_kib`)."""
     import tempfile
 
     from jaxtraj import memory
@@ -376,17 +398,14 @@ def main_memory(args) -> int:
         for n in args.batches:
             study = Path(tmp) / f"mem{n}.toml"
             study.write_text(MEMORY_STUDY.format(seeds=n))
-            cmd = [sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out", str(Path(tmp) / f"out{n}"),
-                   "--no-progress", "--memory-budget", str(memory.budget())]
             log = Path(tmp) / f"log{n}.txt"
             t0 = time.perf_counter()
-            with open(log, "w") as fh:
-                proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
-                _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not the other runs'
+            rc, kib = peak_kib(["study", str(study), "--out", str(Path(tmp) / f"out{n}"), "--no-progress",
+                                "--memory-budget", str(memory.budget())], log)
             wall = time.perf_counter() - t0
-            if os.waitstatus_to_exitcode(status) != 0:
+            if rc != 0:
                 raise RuntimeError(f"bench memory: the {n:,}-seed run failed: {log.read_text().strip()[-500:]}")
-            peak = int(usage.ru_maxrss) * (1 if sys.platform == "darwin" else 1024)  # KiB on Linux
+            peak = kib * 1024
             m = json.loads((Path(tmp) / f"out{n}" / "manifest.json").read_text())
             steps = m["counts"]["rows"] * n * 2 * _steps_of(m)
             report["runs"].append({"seeds": n, "peak_rss_bytes": peak, "wall_s": wall, "parts": m["parts"]["written"],
@@ -397,7 +416,7 @@ def main_memory(args) -> int:
     lines = ["# Benchmark: peak memory of a metrics-only Monte Carlo study", "",
              "`jaxtraj study` of a one-row sweep with `montecarlo = { paths = [measurement, ekf] }` (0.5 s move, "
              "dt 2 ms, 300 steps a run, both paths on the same noise), each seed count in a fresh process; the "
-             "peak resident set is the kernel's (`ru_maxrss`), the wall time includes importing, compiling, the "
+             "peak resident set is the process's own (`VmHWM`), the wall time includes importing, compiling, the "
              "part files and the tables. Memory budget "
              f"{memory.format_bytes(report['memory_budget_bytes'])} (of {memory.format_bytes(report['available_bytes'])} "
              f"available). Backend {report['environment']['backend']}.", "",

@@ -70,14 +70,16 @@ class Field:
         noun = {"float": "a finite number", "int": "an integer", "str": "a string",
                 "bool": "true or false", "axis": "axis values", "str_list": "a list of strings",
                 "matrix": "a square matrix (list of rows) of finite numbers"}[self.kind]
+        # integer bounds exactly (2147483647, not 2.14748e+09)
+        num = (lambda x: str(int(x))) if self.kind == "int" else (lambda x: f"{x:g}")  # noqa: E731
         if self.lo is not None and self.hi is not None:
             left = "(" if self.lo_open else "["
             right = ")" if self.hi_open else "]"
-            return f"{noun} in {left}{self.lo:g}, {self.hi:g}{right}"
+            return f"{noun} in {left}{num(self.lo)}, {num(self.hi)}{right}"
         if self.lo is not None:
-            return f"{noun} {'>' if self.lo_open else '>='} {self.lo:g}"
+            return f"{noun} {'>' if self.lo_open else '>='} {num(self.lo)}"
         if self.hi is not None:
-            return f"{noun} {'<' if self.hi_open else '<='} {self.hi:g}"
+            return f"{noun} {'<' if self.hi_open else '<='} {num(self.hi)}"
         return noun
 
 

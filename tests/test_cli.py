@@ -424,7 +424,7 @@ def test_simulate_feedback_json(capsys, feedback):
     (["simulate", "--feedback", "ekf", "--sensor-y", "0"], "--sensor-y = 0: the sensor must be off the axis"),
     (["simulate", "--feedback", "ekf", "--q", "nan"], "--q = nan: must be a finite number >= 0"),
     (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback = 'ekf_model': the model-based"),
-    (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2.14748e+09]"),
+    (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2147483647]"),
     (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 2**31)"),
     (["study", "pid_gains", "--seeds", "10"], "only a Monte Carlo study takes --seeds"),
 ])
@@ -441,7 +441,7 @@ def test_montecarlo_bad_input_exit_2(capsys, argv, needle):
     ("[filter]\nq = -1.0\n", "filter.q = -1.0: must be a finite number >= 0"),
     ("[sensor]\ny = 0.0\n", "sensor.y = 0: the sensor must be off the axis"),
     ("[sensor]\nrange_std = 0.0\n", "sensor.range_std = 0.0: must be a finite number > 0"),
-    ("[seeds]\ncount = 0\n", "seeds.count = 0: must be an integer in [1, 1e+08]"),
+    ("[seeds]\ncount = 0\n", "seeds.count = 0: must be an integer in [1, 2147483647]"),
     ("[gains]\nkp = [1.0, 2.0]\nki = [1.0]\nkd = [1.0]\n", "gains.kp, gains.ki, gains.kd: must have equal lengths"),
 ])
 def test_montecarlo_bad_config_exit_2(tmp_path, capsys, edit, needle):

@@ -191,17 +191,17 @@ def test_force_never_replaces_a_folder_jaxtraj_did_not_write(tmp_path, capsys):
 
 def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
     big = _study(tmp_path, num=10**9, name="big.toml")
+    from jaxtraj.bench import peak_kib
+
     t0 = time.perf_counter()
-    with open(tmp_path / "err.txt", "w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(big), "--out",
-                                 str(tmp_path / "out"), "--memory-budget", "2G"], stderr=err)
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory
+    rc, kib = peak_kib(["study", str(big), "--out", str(tmp_path / "out"), "--memory-budget", "2G"],
+                       tmp_path / "log.txt")
     took = time.perf_counter() - t0
-    stderr = (tmp_path / "err.txt").read_text()
-    assert os.waitstatus_to_exitcode(status) == 2 and len(stderr.strip().splitlines()) == 1, stderr
-    assert "over the memory budget of 2.00 GiB" in stderr and "the largest that fits is" in stderr
+    lines = (tmp_path / "log.txt").read_text().strip().splitlines()
+    assert rc == 2 and len(lines) == 2, lines  # the one-line error, then the peak
+    assert "over the memory budget of 2.00 GiB" in lines[0] and "the largest that fits is" in lines[0]
     # refused from the axis sizes: the 10^9 rows (8 GB a column) never allocated
-    assert took < 10 and usage.ru_maxrss < 1_000_000, usage.ru_maxrss  # KiB
+    assert took < 10 and 0 < kib < 1_000_000, kib
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
 
 

@@ -72,7 +72,7 @@ def test_type_errors_name_the_field():
     assert _message(lambda: S.make(controller={"kp": True})) == \
         "jaxtraj.specs.make: controller.kp = True: must be a finite number >= 0"
     assert _message(lambda: S.make(seeds={"count": 8.0})).endswith("seeds.count = 8.0: must be an integer in "
-                                                                   "[1, 2.14748e+09]")
+                                                                   "[1, 2147483647]")
     assert "sensor.feedback = 'kalman': must be one of 'encoder', 'measurement', 'ekf', 'ekf_model'" in \
         _message(lambda: S.make(sensor={"feedback": "kalman"}))
     assert "controller.feedforward = 1: must be true or false" in _message(
