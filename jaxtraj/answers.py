@@ -317,3 +317,115 @@ def _simulate_jit(st: B.Static):
         kernel = B.kernel(st, SIMULATE_OUTPUTS)
         _JITS[st] = jax.jit(lambda v: kernel({}, v))
     return _JITS[st]
+
+
+def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error", min_gain_margin: float = 2.0,
+         min_phase_margin: float = 30.0, u_limit: float = 0.0, seeds: int = 8, holdout: int = 32,
+         robust: tuple | None = None, robust_mode: str = "worst", optimizer: str = "lbfgs", starts: int = 8,
+         iters: int = 40, seed: int = 0, path_len: int = 0, progress: bool = False):
+    """Tune the loop of ``specs`` by gradient (:mod:`jaxtraj.tune`): every
+    start in one compiled call, the best start that meets every constraint
+    exactly, its objective on the held-out seeds. Returns ``(report, starts)``:
+    the report (the keys of ``jaxtraj tune --json``) and the per-start table.
+
+    ``robust`` is ``(field, values)``, e.g. ``("plant.inertia_scale", (0.7,
+    1.0, 1.3))``; ``seeds`` and ``holdout`` count training and held-out
+    seeds from ``specs.seeds.first``."""
+    import time
+
+    from jaxtraj import sweep as _sweep
+    from jaxtraj import tune as Tn
+
+    _x64()
+    names = tuple(names)
+    for n in names:
+        if n not in Tn.PARAMS:
+            raise ValueError(f"--tune = {','.join(names)}: {n!r} must be one of {', '.join(Tn.PARAMS)}")
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"--tune = {','.join(names)}: name each parameter once, at least one")
+    if "q" in names and specs.sensor.feedback not in ("ekf", "ekf_model"):
+        raise ValueError(f"--tune = {','.join(names)}: q is the EKF's; it has no effect without --feedback ekf "
+                         "or ekf-model")
+    if {"split", "shape"} & set(names) and (specs.move.family != "three-stage" or specs.move.plan != "split"):
+        raise ValueError(f"--tune = {','.join(names)}: split and shape are the three-stage plan's (--plan split)")
+    if objective not in Tn.OBJECTIVES:
+        raise ValueError(f"--objective = {objective!r}: must be one of {', '.join(Tn.OBJECTIVES)}")
+    for flag, val in (("--min-gain-margin", min_gain_margin), ("--min-phase-margin", min_phase_margin),
+                      ("--u-limit", u_limit)):
+        if not (math.isfinite(val) and val >= 0):
+            raise ValueError(f"{flag} = {val!r}: must be a finite number >= 0 (0: no constraint)")
+    if 0 < min_gain_margin <= 1:
+        raise ValueError(f"--min-gain-margin = {min_gain_margin!r}: must be > 1 (a factor), or 0 for none")
+    if min_phase_margin >= 180:
+        raise ValueError(f"--min-phase-margin = {min_phase_margin!r}: must be below 180 degrees")
+    for flag, val, lo in (("--seeds", seeds, 1), ("--holdout", holdout, 0), ("--starts", starts, 1),
+                          ("--iters", iters, 1)):
+        if isinstance(val, bool) or not isinstance(val, int) or not lo <= val < 2**31:
+            raise ValueError(f"{flag} = {val!r}: must be an integer in [{lo}, 2**31)")
+    if robust_mode not in ("worst", "mean"):
+        raise ValueError(f"--robust-mode = {robust_mode!r}: must be 'worst' or 'mean'")
+    if robust is not None:
+        field, values = robust
+        for r in values:
+            S.parse({field: r}, display=lambda d: f"--robust {d.split('.')[-1].removesuffix('_scale')}")
+    first = specs.seeds.first
+    if first + seeds + holdout > 2**31:
+        raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")
+    st = B.static_of(specs)
+    train = tuple(range(first, first + seeds)) if st.noisy else (first,)
+    hold = tuple(range(first + seeds, first + seeds + holdout)) if st.noisy else ()
+    tun = Tn.Tuning(st, names, objective, float(min_gain_margin), float(min_phase_margin), float(u_limit),
+                    robust[0] if robust else "", tuple(float(r) for r in robust[1]) if robust else (), robust_mode,
+                    train, hold, optimizer, iters, path_len=path_len)
+    v0 = B.values_of(specs)
+    base_x = np.array([float(v0[Tn.PARAMS[n].field]) for n in names])
+    rng = np.random.default_rng(seed)
+    xs = [base_x]
+    for _ in range(starts - 1):
+        x = []
+        for n in names:
+            p = Tn.PARAMS[n]
+            lo, hi = p.start
+            x.append(math.exp(rng.uniform(math.log(lo), math.log(hi))) if p.log else rng.uniform(lo, hi))
+        xs.append(np.array(x))
+    xs = np.clip(np.stack(xs), [Tn.PARAMS[n].box[0] for n in names], [Tn.PARAMS[n].box[1] for n in names])
+    u = np.asarray(jax.device_get(jax.vmap(lambda x: Tn.to_u(names, x))(jnp.asarray(xs))))
+    rows = {"start": np.arange(starts, dtype=np.int32), **{f"u.{n}": u[:, i] for i, n in enumerate(names)}}
+    t0 = time.perf_counter()
+    res = _sweep.run(Tn.start_kernel(tun), rows, v0, chunk=starts, progress=progress, desc="tune")
+    table = res.table
+    if hold:
+        h = _sweep.run(Tn.point_kernel(tun, hold), {f"x.{n}": table[f"x.{n}"].to_numpy() for n in names}, v0,
+                       chunk=starts, progress=progress, desc="holdout").table
+        table["holdout_objective"] = h["objective"].to_numpy()
+        table["holdout_runs_ok"] = h["runs_ok"].to_numpy()
+    else:  # a noiseless loop: every seed gives the training run
+        table["holdout_objective"] = table["objective"]
+        table["holdout_runs_ok"] = table["feasible"] | True
+    wall = time.perf_counter() - t0
+    ok = table["status"].to_numpy() == _status.OK
+    objective_ok = np.where(ok, table["objective"].to_numpy(float), np.inf)
+    best = int(np.argmin(objective_ok)) if ok.any() else int(np.argmin(table["start_objective"].to_numpy()))
+    r = table.iloc[best]
+    report = {n: float(r[f"x.{n}"]) for n in names}
+    for n in ("kp", "ki", "kd"):  # the gains, tuned or held
+        report.setdefault(n, float(v0[Tn.PARAMS[n].field]))
+    report.update({
+        "objective": finite_or_none(r["objective"]), "objective_metric": objective,
+        "holdout_objective": finite_or_none(r["holdout_objective"]),
+        "gain_margin": finite_or_none(r["gain_margin"]), "phase_margin_deg": finite_or_none(r["phase_margin"]),
+        "spectral_radius": float(r["spectral_radius"]), "stable": bool(r["spectral_radius"] < 1.0),
+        "peak_control": finite_or_none(r["peak_control"]),
+        "evaluations": int(table["evaluations"].sum()), "status": _status.name(int(r["status"])) if ok.any()
+        else "infeasible", "start": int(r["start"]), "starts": starts, "feasible_starts": int(ok.sum()),
+        "tuned": list(names), "feedback": specs.sensor.feedback, "seeds": len(train), "holdout": len(hold),
+        "robust": {"field": tun.robust_field, "values": list(tun.robust_values), "mode": robust_mode}
+        if robust else None,
+        "constraints": {"min_gain_margin": min_gain_margin, "min_phase_margin_deg": min_phase_margin,
+                        "u_limit": u_limit or None},
+        "method": f"{optimizer}, quadratic penalty with continuation mu = {', '.join(f'{m:g}' for m in Tn.MUS)}, "
+                  f"targets backed off by {Tn.BACKOFF:g}; checked exactly",
+        "base_objective": finite_or_none(table["start_objective"].iloc[0]),
+        "compile_s": res.compile_s, "time_s": wall,
+    })
+    return report, table

@@ -127,10 +127,11 @@ _NEEDS = {
 }
 
 
-def _simulate_specs(args):
+def _simulate_specs(args, fields=None):
     from jaxtraj import specs as S
 
-    given = {k: getattr(args, k.replace(".", "__")) for k in SIMULATE_FIELDS if hasattr(args, k.replace(".", "__"))}
+    given = {k: getattr(args, k.replace(".", "__")) for k in (fields or SIMULATE_FIELDS)
+             if hasattr(args, k.replace(".", "__"))}
     if "sensor.feedback" in given:
         given["sensor.feedback"] = given["sensor.feedback"].replace("-", "_")
     specs = S.parse(given, display=S.flag_name)
@@ -186,6 +187,54 @@ def _cmd_simulate(args) -> int:
                           ("nis", "(consistent: 2)"), ("skipped_updates", "")):
             v = out[key]
             print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
+    return 0
+
+
+#: the spec fields `tune` takes as flags: the base point (the start of the first descent); the loop is
+#: not saturated while tuned (--u-limit is the voltage constraint instead: a saturated loop has no gradient)
+TUNE_FIELDS = [k for k in SIMULATE_FIELDS if k not in ("controller.u_limit", "controller.antiwindup", "controller.kb")]
+#: --robust NAME=...: the plant multipliers by short name
+_ROBUST = {"inertia": "plant.inertia_scale", "torque": "plant.torque_scale", "friction": "plant.friction_scale"}
+
+
+def _robust(text):
+    if text is None:
+        return None
+    name, sep, values = text.partition("=")
+    field = _ROBUST.get(name.strip(), name.strip())
+    if not sep or field not in _ROBUST.values():
+        raise ValueError(f"--robust = {text!r}: must be NAME=V1,V2,... with NAME one of {', '.join(_ROBUST)} "
+                         "(e.g. inertia=0.7,1,1.3)")
+    try:
+        vals = tuple(float(v) for v in values.split(","))
+    except ValueError:
+        raise ValueError(f"--robust = {text!r}: the values must be numbers separated by commas") from None
+    return field, vals
+
+
+def _cmd_tune(args) -> int:
+    from jaxtraj import answers
+
+    specs = _simulate_specs(args, TUNE_FIELDS)
+    names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
+    report, _ = answers.tune(specs, names, args.objective, args.min_gain_margin, args.min_phase_margin,
+                             args.u_limit, args.seeds, args.holdout, _robust(args.robust), args.robust_mode,
+                             args.optimizer, args.starts, args.iters, args.start_seed)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    tuned = ", ".join(f"{n} {report[n]:.6g}" for n in report["tuned"])
+    print(f"tuned ({report['method']}): {tuned}")
+    print(f"  status {report['status']}; {report['feasible_starts']} of {report['starts']} starts meet every "
+          f"constraint; {report['evaluations']} evaluations in {report['time_s']:.1f} s "
+          f"(compile {report['compile_s']:.1f} s)")
+    print(f"  {report['objective_metric']}: {report['objective']:.6g} on {report['seeds']} training seed(s), "
+          f"{report['holdout_objective']:.6g} on {report['holdout']} held-out; the base point's "
+          f"{report['base_objective']:.6g}")
+    gm, pm = report["gain_margin"], report["phase_margin_deg"]
+    print(f"  gain margin {'inf' if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
+          f"{'inf' if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
+          f"{report['spectral_radius']:.6f}, peak control {report['peak_control']:.4g} V")
     return 0
 
 
@@ -347,6 +396,28 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--json", action="store_true", help="print one JSON object")
     _budget_flag(si)
     si.set_defaults(func=_cmd_simulate)
+
+    tu = sub.add_parser("tune", help="tune the PID (and filter, plan) by gradient through the closed loop")
+    _spec_flags(tu, TUNE_FIELDS)
+    tu.add_argument("--tune", default="kp,ki,kd", help="parameters tuned, comma-separated: "
+                    "kp, ki, kd, tf, q (the EKF's), split, shape (default kp,ki,kd)")
+    tu.add_argument("--objective", default="rms_error", help="tracking metric minimised, the mean over the "
+                    "training seeds (rms_error, max_error, final_error, overshoot, control_effort, peak_control)")
+    tu.add_argument("--min-gain-margin", type=float, default=2.0, help="least gain margin, a factor (0: none)")
+    tu.add_argument("--min-phase-margin", type=float, default=30.0, help="least phase margin [deg] (0: none)")
+    tu.add_argument("--u-limit", type=float, default=0.0, help="most control voltage |u| [V] (0: none)")
+    tu.add_argument("--seeds", type=int, default=8, help="training noise seeds from --seed (default 8)")
+    tu.add_argument("--holdout", type=int, default=32, help="held-out seeds after them (default 32)")
+    tu.add_argument("--robust", default=None, metavar="NAME=V1,V2,..",
+                    help="plant variants the objective runs on, e.g. inertia=0.7,1,1.3 (inertia, torque, friction)")
+    tu.add_argument("--robust-mode", default="worst", choices=("worst", "mean"), help="over the variants")
+    tu.add_argument("--optimizer", default="lbfgs", choices=("adam", "lbfgs"))
+    tu.add_argument("--starts", type=int, default=8, help="starts, the first at the base point (default 8)")
+    tu.add_argument("--iters", type=int, default=40, help="iterations per penalty round (default 40)")
+    tu.add_argument("--start-seed", type=int, default=0, help="key of the random starts")
+    tu.add_argument("--json", action="store_true", help="print one JSON object")
+    _budget_flag(tu)
+    tu.set_defaults(func=_cmd_tune)
 
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
     st.add_argument("name", nargs="?", default=None, help="study name or path to a .toml file")

@@ -1,0 +1,110 @@
+"""Tuning by gradient through the closed loop (jaxtraj.tune, `jaxtraj tune`):
+the gradients it descends checked against central finite differences, the
+implicitly differentiated margins against those of the exact margins, and
+its result checked by `simulate` and by python-control."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtraj import answers, build as B, cli, closed_loop as CL, pid as PID, specs as S, tune as Tn
+
+SHORT = {"move": {"duration": 0.3, "distance": 20.0}, "loop": {"settle": 0.05}}
+
+
+@pytest.mark.parametrize("case", ["encoder", "ekf", "near_saturation", "plan"])
+def test_objective_gradient_equals_central_differences(case):
+    """The Monte Carlo objective (mean over seeds, common random numbers) and
+    the constraints, with respect to every tuned parameter."""
+    names = {"encoder": ("kp", "ki", "kd", "tf"), "ekf": ("kp", "ki", "kd", "q"),
+             "near_saturation": ("kp", "ki", "kd"), "plan": ("kp", "split", "shape")}[case]
+    spec = {**SHORT, "controller": {"kp": 60.0, "ki": 300.0, "kd": 0.3, "tf": 1e-3}}
+    if case == "ekf":  # the paper's move and gains, the PID fed the EKF's estimate (every seed OK there)
+        spec = {"loop": {"settle": 0.1}, "controller": {"kp": 50.0, "ki": 200.0, "kd": 0.2},
+                "sensor": {"feedback": "ekf"}}
+    base = S.parse(spec, checks=False)
+    st = B.static_of(base)
+    tun = Tn.Tuning(st, names, train=(0, 1, 2) if case == "ekf" else (0,))
+    v0 = B.traced_values(base, jnp.float64)
+    x = jnp.array([float(v0[Tn.PARAMS[n].field]) for n in names])
+    if case == "near_saturation":
+        # a loop that saturates: the limit 3 % above the unsaturated run's peak, so no sample touches it
+        peak = float(Tn.evaluate(tun, v0, x, tun.train)["peak_control"])
+        base = S.replace(base, {"controller.u_limit": 1.03 * peak, "controller.antiwindup": "clamp"})
+        st = B.static_of(base)
+        tun = tun._replace(st=st)
+        v0 = B.traced_values(base, jnp.float64)
+    keys = ("objective", "gain_margin", "phase_margin", "spectral_radius", "peak_control")
+    ev = Tn.evaluate(tun, v0, x, tun.train)
+    assert bool(ev["runs_ok"]) and np.isfinite(float(ev["objective"]))
+    # one compile for the values, one for the reverse-mode Jacobian (the mode the tuner descends by)
+    f = jax.jit(lambda x: jnp.stack([Tn.evaluate(tun, v0, x, tun.train)[k] for k in keys]))
+    J = np.asarray(jax.jit(jax.jacrev(f))(x))
+    assert np.all(np.isfinite(J)), J
+    for i, n in enumerate(names):
+        h = 1e-5 * abs(float(x[i]))
+        fd = (np.asarray(f(x.at[i].add(h))) - np.asarray(f(x.at[i].add(-h)))) / (2 * h)
+        for j, key in enumerate(keys):
+            # central differences at a relative step of 1e-5 (truncation ~1e-10, rounding of the eigenvalue
+            # solver and of the scan ~1e-9 over the step): agreement to 1e-5
+            assert J[j, i] == pytest.approx(fd[j], rel=1e-5, abs=1e-9 * max(1.0, abs(fd[j]))), (case, key, n)
+
+
+def test_differentiable_margins_have_the_exact_margins_values():
+    d = B.discrete_plant(B.traced_values(S.make(), jnp.float64), B.static_of(S.make()), jnp.float64)
+    for gains in [(50.0, 200.0, 0.2), (1000.0, 3e4, 5.0), (2.0, 0.0, 0.02)]:
+        g = PID.PIDGains(*gains)
+        exact = jax.jit(CL.margins)(d.Ad, d.Bd, g, 1e-3, 0.0)
+        gm, pm = jax.jit(Tn.margins)(d.Ad, d.Bd, g, 1e-3, 0.0)
+        assert float(gm) == pytest.approx(float(exact.gain_margin), rel=1e-12)
+        assert float(pm) == pytest.approx(float(exact.phase_margin), rel=1e-12)
+
+
+@pytest.mark.filterwarnings("ignore:stability_margins")
+def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(capsys):
+    control = pytest.importorskip("control")
+    rc = cli.main(["tune", "--split", "0.21", "--starts", "3", "--iters", "15", "--json"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    r = json.loads(out.out)
+    for k in ("kp", "ki", "kd", "objective", "holdout_objective", "gain_margin", "phase_margin_deg",
+              "spectral_radius", "stable", "evaluations", "status"):
+        assert k in r
+    assert r["status"] == "ok" and r["stable"] and r["gain_margin"] >= 2.0 and r["phase_margin_deg"] >= 30.0
+    assert r["objective"] < r["base_objective"]  # better than where it started (the paper's default gains)
+    # simulate, with the tuned gains: the same margins, the same objective (a noiseless loop)
+    sim = answers.simulate(S.make(move={"split": 0.21}, controller={"kp": r["kp"], "ki": r["ki"], "kd": r["kd"]}))
+    assert sim["gain_margin"] == pytest.approx(r["gain_margin"], rel=1e-9)
+    assert sim["phase_margin_deg"] == pytest.approx(r["phase_margin_deg"], rel=1e-9)
+    assert sim["rms_error"] == pytest.approx(r["objective"], rel=1e-9)
+    # python-control, on the same sampled open loop
+    d = B.discrete_plant(B.traced_values(S.make(), jnp.float64), B.static_of(S.make()), jnp.float64)
+    DT = 1e-3
+    Gp = control.ss(np.asarray(d.Ad), np.asarray(d.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
+    kp, ki, kd = r["kp"], r["ki"], r["kd"]
+    Cz = control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT) + control.tf([kd, -kd], [DT, 0], DT)
+    gm, pm, *_ = control.stability_margins(Cz * Gp)
+    assert gm >= 2.0 and pm >= 30.0
+    assert gm == pytest.approx(r["gain_margin"], rel=1e-6) and pm == pytest.approx(r["phase_margin_deg"], rel=1e-6)
+    poles = np.asarray(control.poles(control.feedback(Cz * Gp, 1)))
+    assert np.max(np.abs(poles)) == pytest.approx(r["spectral_radius"], rel=1e-7)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["tune", "--tune", "kp,zz"], "'zz' must be one of kp, ki, kd, tf, q, split, shape"),
+    (["tune", "--tune", "q"], "q is the EKF's; it has no effect without --feedback ekf"),
+    (["tune", "--robust", "mass=1,2"], "--robust = 'mass=1,2': must be NAME=V1,V2,..."),
+    (["tune", "--robust", "inertia=0,1"], "--robust inertia = 0.0: must be a finite number > 0"),
+    (["tune", "--min-gain-margin", "0.5"], "--min-gain-margin = 0.5: must be > 1"),
+    (["tune", "--objective", "settling_time"], "--objective = 'settling_time': must be one of"),
+    (["tune", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31)"),
+    (["tune", "--u-limit", "-1"], "--u-limit = -1.0: must be a finite number >= 0"),
+    (["tune", "--plan", "optimum", "--tune", "kp,split"], "split and shape are the three-stage plan's"),
+])
+def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
