@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 from jaxtraj.tables import atomic_write_bytes  # noqa: E402
 
 __all__ = ["save", "placeholder", "peaks_vs_split", "profile_curves", "landscape", "convergence", "heatmap", "bands", "sweep", "tornado",
+           "tuning_convergence", "tuned_on_grid", "pareto",
            "histogram"]
 
 
@@ -343,4 +344,75 @@ def tornado(records: list, metric: str, unit: str = "", title: str = ""):
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
+    return fig
+
+
+def tuning_convergence(curves: list, title: str = ""):
+    """The objective of the best feasible iterate so far against the
+    evaluations, one line per start; ``curves`` holds ``(evals, objective)``
+    per start (NaN until the first feasible iterate)."""
+    curves = [c for c in curves if len(c[0])]
+    if not curves:
+        return placeholder(title or "convergence", "no accepted iterate to draw")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for k, (ev, obj) in enumerate(curves):
+        ax.step(ev, obj, where="post", lw=1, alpha=0.8, label=f"start {k}" if k < 10 else None)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("objective and gradient evaluations")
+    ax.set_ylabel("objective of the best feasible iterate so far")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(title, fontsize=9)
+    return fig
+
+
+def tuned_on_grid(kp, ki, values, feasible, grid_best, tuned, label="", title=""):
+    """The grid's objective over (kp, ki) at one kd, the boundary of the
+    constraints (grey hatch: violated), the grid's best and the tuned point."""
+    V = np.asarray(values, dtype=float)
+    if not np.isfinite(V).any():
+        return placeholder(title or "grid", "no finite value to draw (every cell flagged)")
+    fig, ax = plt.subplots(figsize=(7, 5))
+    mesh = ax.pcolormesh(kp, ki, np.log10(np.where(V > 0, V, np.nan)), shading="auto", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label=f"log10 {label}")
+    bad = ~np.asarray(feasible, dtype=bool)
+    ax.contourf(kp, ki, bad.astype(float), levels=[0.5, 1.5], colors="none", hatches=["//"])
+    if bad.any() and (~bad).any():
+        ax.contour(kp, ki, bad.astype(float), levels=[0.5], colors="w", linewidths=1.2)
+    ax.plot([grid_best[0]], [grid_best[1]], "ws", ms=9, mec="k", label="grid's constrained best")
+    ax.plot([tuned[0]], [tuned[1]], "r*", ms=15, mec="k", label="gradient-tuned")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    lo_x, hi_x = min(np.min(kp), tuned[0]) / 1.5, max(np.max(kp), tuned[0]) * 1.5
+    lo_y, hi_y = min(np.min(ki), tuned[1]) / 1.5, max(np.max(ki), tuned[1]) * 1.5
+    ax.set_xlim(lo_x, hi_x)
+    ax.set_ylim(lo_y, hi_y)
+    ax.set_xlabel("kp [V/mm]")
+    ax.set_ylabel("ki [V/(mm s)]")
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(title + "\n(hatched: a margin constraint violated; white line: its boundary)", fontsize=9)
+    return fig
+
+
+def pareto(peak_acc, error, splits, joint=None, label="", title=""):
+    """Peak acceleration of the plan against the tuned tracking error, one
+    point per split ratio; ``joint`` = (peak, error, split) of the joint optimum."""
+    a, e = np.asarray(peak_acc, float), np.asarray(error, float)
+    ok = np.isfinite(a) & np.isfinite(e)
+    if not ok.any():
+        return placeholder(title or "pareto", "no tuned split to draw")
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    order = np.argsort(a[ok])
+    ax.plot(a[ok][order], e[ok][order], "o-", color="C0", label="gains tuned at each split")
+    for x, y, w in zip(a[ok], e[ok], np.asarray(splits)[ok]):
+        ax.annotate(f"w={w:.3g}", (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    if joint is not None:
+        ax.plot([joint[0]], [joint[1]], "r*", ms=15, mec="k", label=f"plan and gains tuned together (w={joint[2]:.3g})")
+    ax.set_yscale("log")
+    ax.set_xlabel("peak acceleration of the plan [mm/s^2]")
+    ax.set_ylabel(label)
+    ax.grid(True, alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
     return fig

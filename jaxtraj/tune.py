@@ -56,11 +56,14 @@ gradient with respect to the gains while saturated; tune with the voltage
 constraint (``u_limit``) rather than a saturating loop.
 
 Written for one start (:func:`start_kernel`) and one point
-(:func:`point_kernel`); vmap and jit are applied by the sweep engine.
+(:func:`point_kernel`); vmap and jit are applied by the sweep engine. The
+kernels are cached by their (hashable) :class:`Tuning`, so that a second run
+of the same static choices, with other base values, does not compile again.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -231,6 +234,7 @@ def feasible(tun: Tuning, ev: dict):
     return jnp.all(_violations(tun, ev, 0.0) <= 0.0) & ev["runs_ok"] & (ev["spectral_radius"] < 1.0)
 
 
+@functools.lru_cache(maxsize=64)
 def start_kernel(tun: Tuning):
     """``kernel(row, fixed)`` for :func:`jaxtraj.sweep.run`: one start
     (``row["u.NAME"]``: its unit-cube coordinates) descended over the
@@ -239,7 +243,7 @@ def start_kernel(tun: Tuning):
     names = tun.names
 
     def kernel(row, fixed):
-        v0 = fixed
+        v0 = {**fixed, **{k: val for k, val in row.items() if k in fixed}}  # a row may set base fields too
         u0 = jnp.stack([row[f"u.{n}"] for n in names])
 
         def one_round(u, mu):
@@ -286,6 +290,7 @@ def start_kernel(tun: Tuning):
     return kernel
 
 
+@functools.lru_cache(maxsize=64)
 def point_kernel(tun: Tuning, seeds: tuple):
     """``kernel(row, fixed)``: the exact objective and constraints at the
     parameters ``row["x.NAME"]`` over ``seeds`` (the held-out seeds, or the
@@ -293,7 +298,7 @@ def point_kernel(tun: Tuning, seeds: tuple):
 
     def kernel(row, fixed):
         x = jnp.stack([row[f"x.{n}"] for n in tun.names])
-        ev = evaluate(tun, fixed, x, seeds, smooth=False)
+        ev = evaluate(tun, {**fixed, **{k: val for k, val in row.items() if k in fixed}}, x, seeds, smooth=False)
         return {**{k: val for k, val in ev.items() if k != "runs_ok"}, "feasible": feasible(tun, ev),
                 "runs_ok": ev["runs_ok"]}
 

@@ -108,3 +108,29 @@ def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)
     err = capsys.readouterr().err
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_tuning_quick_study(tmp_path, interrupted_then_resumed):
+    """The tuning study's quick form, interrupted after its first part and resumed: the
+    gradient-tuned gains and the grid's best on the same objective and constraints."""
+    import pandas as pd
+
+    out = tmp_path / "t"
+    rc, text, err = interrupted_then_resumed("study", "tuning", "--quick", "--out", str(out), "--no-progress")
+    assert rc == 0, err
+    cases = pd.read_csv(out / "cases.csv")
+    assert set(zip(cases["case"], cases["method"])) == {("encoder", "gradient"), ("encoder", "grid"),
+                                                         ("joint", "gradient")}
+    assert cases["feasible"].all()
+    assert (cases["gain_margin"] >= 2.0).all() and (cases["phase_margin"] >= 30.0).all()
+    assert (cases["spectral_radius"] < 1.0).all() and np.isfinite(cases["holdout_objective"]).all()
+    starts = pd.read_csv(out / "starts.csv")
+    tuned = starts[(starts["status"] == 0) & starts["start_feasible"]]
+    assert len(tuned) >= 2  # the base point of each case is feasible
+    # a start that was feasible ends no worse (the merit keeps the best iterate; an infeasible start may end
+    # higher, where the constraints are met)
+    assert (tuned["objective"] <= tuned["start_objective"] * (1 + 1e-12)).all()
+    pareto = pd.read_csv(out / "pareto.csv")
+    assert list(pareto["split"]) == [0.2, 0.4] and (pareto["peak_acceleration"].diff().dropna() < 0).all()
+    for fig in ("convergence_encoder.png", "grid_encoder.png", "pareto.png"):
+        assert (out / fig).is_file()

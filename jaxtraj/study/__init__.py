@@ -37,7 +37,7 @@ __all__ = ["Study", "StudyOutput", "register", "run_study", "load_study", "find_
 def _builtin() -> None:
     # importing a study module registers its kind (jaxtraj.study.base.register)
     from jaxtraj.study import montecarlo, paper, pid_gains, search_vs_gradient, sensitivity, split_sweep  # noqa: F401
-    from jaxtraj.study import sweep  # noqa: F401
+    from jaxtraj.study import sweep, tuning  # noqa: F401
 
 
 def _entry_points() -> None:
