@@ -401,7 +401,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         table["holdout_runs_ok"] = h["runs_ok"].to_numpy()
     else:  # a noiseless loop: every seed gives the training run
         table["holdout_objective"] = table["objective"]
-        table["holdout_runs_ok"] = table["feasible"] | True
+        table["holdout_runs_ok"] = np.ones(len(table), dtype=bool)
     wall = time.perf_counter() - t0
     ok = table["status"].to_numpy() == _status.OK
     objective_ok = np.where(ok, table["objective"].to_numpy(float), np.inf)
