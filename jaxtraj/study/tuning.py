@@ -265,11 +265,15 @@ def _pareto(cfg, rep, progress):
 
 
 def check(cfg: dict, source: str) -> None:
+    from jaxtraj import batch as BT
+    from jaxtraj.config import ConfigError
+
     check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
     if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
-        from jaxtraj.config import ConfigError
-
         raise ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+    # the grid's table within the memory budget (3 gains in, 7 values out), before a point is built
+    n = len(cfg["grid"]["kp"]) * len(cfg["grid"]["ki"]) * len(cfg["grid"]["kd"])
+    BT.check_size(n, 3, 7, f"{source}: grid.kp x grid.ki x grid.kd")
 
 
 STUDY = register(Study(NAME, "gradient tuning through the closed loop against the grid (encoder, EKF, plan jointly)",
