@@ -372,8 +372,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     if first + seeds + holdout > 2**31:
         raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")
     st = B.static_of(specs)
-    train = tuple(range(first, first + seeds)) if st.noisy else (first,)
-    hold = tuple(range(first + seeds, first + seeds + holdout)) if st.noisy else ()
+    train, hold = Tn.seed_split(st, first, seeds, holdout)
     tun = Tn.Tuning(st, names, objective, float(min_gain_margin), float(min_phase_margin), float(u_limit),
                     robust[0] if robust else "", tuple(float(r) for r in robust[1]) if robust else (), robust_mode,
                     train, hold, optimizer, iters, path_len=path_len)

@@ -179,14 +179,20 @@ def convergence(traces: dict, best: float, title: str = "Convergence on the pape
     return fig
 
 
+def _log_mesh(x, y, V, label):
+    """A figure with ``V[len(y), len(x)]`` drawn in log10 colours (non-positive and NaN cells blank)."""
+    fig, ax = plt.subplots(figsize=(7, 5))
+    mesh = ax.pcolormesh(x, y, np.log10(np.where(V > 0, V, np.nan)), shading="auto", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label=f"log10 {label}")
+    return fig, ax
+
+
 def heatmap(x, y, values, xlabel="", ylabel="", label="", title="", mark=None):
     """``values[len(y), len(x)]`` as a log-colour heatmap; NaN cells blank."""
     V = np.asarray(values, dtype=float)
     if not np.isfinite(V).any():
         return placeholder(title or "heatmap", "no finite value to draw (every cell flagged)")
-    fig, ax = plt.subplots(figsize=(7, 5))
-    mesh = ax.pcolormesh(x, y, np.log10(np.where(V > 0, V, np.nan)), shading="auto", cmap="viridis")
-    fig.colorbar(mesh, ax=ax, label=f"log10 {label}")
+    fig, ax = _log_mesh(x, y, V, label)
     if mark is not None:
         ax.plot([mark[0]], [mark[1]], "w*", ms=14, mec="k", label="best")
         ax.legend(fontsize=8)
@@ -373,9 +379,7 @@ def tuned_on_grid(kp, ki, values, feasible, grid_best, tuned, label="", title=""
     V = np.asarray(values, dtype=float)
     if not np.isfinite(V).any():
         return placeholder(title or "grid", "no finite value to draw (every cell flagged)")
-    fig, ax = plt.subplots(figsize=(7, 5))
-    mesh = ax.pcolormesh(kp, ki, np.log10(np.where(V > 0, V, np.nan)), shading="auto", cmap="viridis")
-    fig.colorbar(mesh, ax=ax, label=f"log10 {label}")
+    fig, ax = _log_mesh(kp, ki, V, label)
     bad = ~np.asarray(feasible, dtype=bool)
     ax.contourf(kp, ki, bad.astype(float), levels=[0.5, 1.5], colors="none", hatches=["//"])
     if bad.any() and (~bad).any():

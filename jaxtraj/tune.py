@@ -77,7 +77,7 @@ from jaxtraj import pid as PID
 from jaxtraj import status as _status
 
 __all__ = ["PARAMS", "OBJECTIVES", "MUS", "BACKOFF", "Tuning", "margins", "evaluate", "start_kernel",
-           "point_kernel", "to_x", "to_u"]
+           "point_kernel", "seed_split", "to_x", "to_u"]
 
 
 class Param(NamedTuple):
@@ -130,6 +130,14 @@ class Tuning(NamedTuple):
     mus: tuple = MUS
     backoff: float = BACKOFF
     path_len: int = 0
+
+
+def seed_split(st: B.Static, first: int, n_train: int, n_holdout: int) -> tuple[tuple, tuple]:
+    """The training seeds and the held-out seeds after them; a noiseless loop
+    draws nothing, so one run stands for every seed (and nothing is held out)."""
+    if not st.noisy:
+        return (first,), ()
+    return tuple(range(first, first + n_train)), tuple(range(first + n_train, first + n_train + n_holdout))
 
 
 def to_x(names: tuple, u):

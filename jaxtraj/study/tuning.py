@@ -96,11 +96,9 @@ def _tuning(cfg, case, seeds, robust=()):
 
 
 def _seeds(cfg, specs):
-    t = cfg["tune"]
-    first = specs.seeds.first
-    if not B.static_of(specs).noisy:
-        return (first,), (first,)
-    return tuple(range(first, first + t["seeds"])), tuple(range(first + t["seeds"], first + t["seeds"] + t["holdout"]))
+    """Training and held-out seeds as the tuner takes them; a noiseless loop is judged on its one run."""
+    train, hold = Tn.seed_split(B.static_of(specs), specs.seeds.first, cfg["tune"]["seeds"], cfg["tune"]["holdout"])
+    return train, hold or train
 
 
 def _points(cfg, case, rows: dict, seeds, robust=(), extra_fixed=None, progress=False):
