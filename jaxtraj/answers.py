@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import build as B
+from jaxtraj import compile_cache
 from jaxtraj import paper_values as PV
 from jaxtraj import specs as S
 from jaxtraj import status as _status
@@ -132,13 +133,13 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     how = optimizer if method == "gradient" else method
 
     if how == "grid":
-        g = _grid(velocity, jerk)(prob)
+        g = compile_cache.program(f"grid/{velocity}/{jerk}", _grid(velocity, jerk), prob, estimate=False)[0](prob)
         x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
         n_ok, converged = 1, 1
     else:
-        many = _many(how, form, tuple(steps), velocity, jerk)
-        _fits(many, starts, lambda n: (jax.ShapeDtypeStruct((n, 2), jnp.uint32), prob), f"--starts = {starts:,}",
-              "starts")
+        many = _fitting(f"optimize/{how}/{form}/{tuple(steps)}/{velocity}/{jerk}",
+                        _many(how, form, tuple(steps), velocity, jerk), starts,
+                        lambda n: (jax.ShapeDtypeStruct((n, 2), jnp.uint32), prob), f"--starts = {starts:,}", "starts")
         keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(seed), k))(jnp.arange(starts))
         r, st = jax.device_get(many(keys, prob))
         value = np.where(st == 0, r.value, np.inf)
@@ -146,7 +147,9 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         x = r.x[best]
         evaluations, per_start = int(np.sum(r.evaluations)), r.evaluations
         n_ok, converged = int(np.sum(st == 0)), int(np.sum(r.converged))
-    d = {k: float(v) for k, v in jax.device_get(_describe(form)(jnp.asarray(x), prob)).items()}
+    x = jnp.asarray(x)
+    describe, _ = compile_cache.program(f"describe/{form}", _describe(form), x, prob, estimate=False)
+    d = {k: float(v) for k, v in jax.device_get(describe(x, prob)).items()}
     return {
         "method": method if method != "gradient" else f"gradient ({optimizer})",
         "form": form, "duration": duration, "distance": distance,
@@ -165,21 +168,23 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     }
 
 
-def _fits(fn, n: int, args_of, what: str, unit: str) -> None:
-    """Refuse, before compiling, a call of ``fn`` on ``n`` items (``args_of(n)``
-    gives its argument shapes) whose memory estimate is over the budget; the
-    message gives the largest ``n`` that fits (the estimate is close to
-    linear in ``n``: two traced points, nothing compiled)."""
+def _fitting(name: str, fn, n: int, args_of, what: str, unit: str):
+    """``fn`` on ``n`` items (``args_of(n)`` gives its argument shapes) as a
+    compiled call (:func:`jaxtraj.compile_cache.program`: traced once per
+    machine; ``name`` holds everything static about ``fn``), refused before
+    it compiles when its memory estimate is over the budget (the message
+    gives the largest ``n`` that fits: the estimate is close to linear in
+    ``n``)."""
     from jaxtraj import memory
 
-    need = memory.estimate(fn, *args_of(n))
-    if need <= memory.budget():
-        return
-    small = max(1, min(n // 2, 1000))
-    base = memory.estimate(fn, *args_of(small))
-    slope = max((need - base) / max(n - small, 1), 1.0)
-    largest = max(0, int(small + (memory.budget() - base) / slope))
-    memory.check_fits(need, what, f"the largest that fits is about {largest:,} {unit}")
+    call, need = compile_cache.program(name, fn, *args_of(n))
+    if need > memory.budget():
+        small = max(1, min(n // 2, 1000))
+        base = memory.estimate(fn, *args_of(small))
+        slope = max((need - base) / max(n - small, 1), 1.0)
+        largest = max(0, int(small + (memory.budget() - base) / slope))
+        memory.check_fits(need, what, f"the largest that fits is about {largest:,} {unit}")
+    return call
 
 
 # compiled once per static choice; the problem (duration, distance, caps) is a traced argument
@@ -247,8 +252,7 @@ def simulate(specs: S.Specs) -> dict:
     _x64()
     st = B.static_of(specs)
     values = B.traced_values(specs, jnp.float64)
-    _fits_steps(st, values, specs)
-    out = jax.device_get(_simulate_jit(st)(values))
+    out = jax.device_get(_fitting_steps(st, values, specs)(values))
     m = {k.removeprefix("tracking."): v for k, v in out.items()}
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
@@ -276,19 +280,20 @@ def simulate(specs: S.Specs) -> dict:
     return res
 
 
-def _fits_steps(st: B.Static, values: dict, specs: S.Specs) -> None:
-    """One run's memory grows with its steps (the trajectory is held for the
-    metrics): refused before compiling when it cannot fit the budget."""
+def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):
+    """The one-run kernel, traced once and compiled; refused before
+    compiling when it cannot fit the budget (one run's memory grows with its
+    steps: the trajectory is held for the metrics)."""
     from jaxtraj import memory
 
-    need = memory.estimate(_simulate_jit(st), values)
-    if need <= memory.budget():
-        return
-    per_step = need / max(st.n_steps, 1)
-    largest = int(memory.budget() / per_step)
-    horizon = specs.move.duration + specs.loop.settle
-    memory.check_fits(need, f"--dt = {specs.loop.dt:g}: {st.n_steps:,} steps for {horizon:g} s",
-                      f"the largest that fits is about {largest:,} steps (--dt >= {horizon / max(largest, 1):.3g})")
+    call, need = compile_cache.program(f"simulate/{st!r}", _simulate_jit(st), values)
+    if need > memory.budget():
+        per_step = need / max(st.n_steps, 1)
+        largest = int(memory.budget() / per_step)
+        horizon = specs.move.duration + specs.loop.settle
+        memory.check_fits(need, f"--dt = {specs.loop.dt:g}: {st.n_steps:,} steps for {horizon:g} s",
+                          f"the largest that fits is about {largest:,} steps (--dt >= {horizon / max(largest, 1):.3g})")
+    return call
 
 
 def sample_time_warnings(specs: S.Specs) -> list[str]:

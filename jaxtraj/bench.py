@@ -180,7 +180,43 @@ def filterpy_loop(reference, Ad, Bd, gains, sensor, q, P0, noise, dt):
     return pos, est, us
 
 
+def use_cpu_cores() -> None:
+    """One XLA host device per usable core, for a benchmark process (before
+    its backend starts; afterwards this changes nothing). A CPU runs a
+    jitted loop on one device with little parallelism inside a step, while
+    numba's ``prange`` uses every core; split over host devices, the seeds
+    use every core too. Sweeps do not do this by default: their results
+    differ in the last bits between device counts, and the committed
+    results are reproduced bit for bit."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
+
+
+#: what each benchmark imports beyond jaxtraj's own dependencies: the ``bench`` extra
+NEEDS = {"montecarlo": ("numba", "filterpy"), "loop": ("control",), "optimize": ("scipy",), "peaks": (),
+         "memory": (), "cli": ()}
+
+
+class MissingExtra(ValueError):
+    """A benchmark's baseline is not installed (one line, exit 2)."""
+
+
+def require(what: str) -> None:
+    """Refuse, before anything compiles, a benchmark whose baselines are not installed."""
+    import importlib.util
+
+    missing = [m for m in NEEDS[what] if importlib.util.find_spec(m) is None]
+    if missing:
+        raise MissingExtra(f"bench {what} needs {' and '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
+                           "not installed: pip install 'jaxtraj[bench]' (or -e '.[bench]' in a clone)")
+
+
 def main(args) -> int:
+    require(args.what)
     if getattr(args, "batches", None) is None:
         args.batches = {"montecarlo": [10_000], "memory": [100_000, 1_000_000]}.get(args.what, [1, 100, 10_000, 100_000])
     if getattr(args, "loop_n", None) is None:
@@ -196,6 +232,8 @@ def main(args) -> int:
             raise ValueError(f"{flag} = {value}: must be an integer in [1, {hi:,}]")
     if args.what == "montecarlo":
         return main_montecarlo(args)
+    if args.what == "cli":
+        return main_cli(args)
     if args.what == "memory":
         return main_memory(args)
     if args.what == "optimize":
@@ -271,18 +309,108 @@ def main_loop(args) -> int:
     return _write_report(args.out, "loop", report, lines)
 
 
+def _jaxtraj_seeds(kernel, fixed):
+    """``jit(vmap)`` over seeds of the seed kernel, every output kept (the
+    baselines compute every metric; XLA would drop the work of outputs a
+    caller discards)."""
+    import jax
+
+    from jaxtraj import montecarlo as MC
+
+    return jax.jit(jax.vmap(lambda seed: kernel(MC.seed_key(0, seed), {}, fixed)))
+
+
+def _timed_compiled(f, args, repeats):
+    """``(median_s, compile_s, compiled)`` of ``f(*args)`` (jitted), compile apart."""
+    import jax
+
+    t0 = time.perf_counter()
+    c = f.lower(*args).compile()
+    comp = time.perf_counter() - t0
+    jax.block_until_ready(c(*args))
+    med, _ = _median_time(lambda: jax.block_until_ready(c(*args)), repeats)
+    return med, comp
+
+
+def _profile(specs, st, dtype, n, repeats, full_s):
+    """Where a step's time goes: the loop timed whole and with parts taken
+    out, each a variant built from the same parts (:mod:`jaxtraj.build`):
+    without the random draws (zero noise), without the sensor and filter
+    (the encoder path, zero noise), and an empty scan of the same carry
+    (the loop's own overhead). Each share is a difference of medians."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtraj import build as B
+    from jaxtraj import feedback as FB
+
+    fixed = B.traced_values(specs, dtype)
+    seeds = jnp.arange(n, dtype=jnp.int32)
+    n_steps = st.n_steps
+
+    def row_of(seed):
+        # one value per seed that the loop depends on (vmap would otherwise run one loop and broadcast it)
+        return {**fixed, "controller.kp": fixed["controller.kp"] * (1 + 1e-12 * seed.astype(dtype))}
+
+    def no_draws(seed):
+        return B.track(row_of(seed), st, key=None, path="ekf")
+
+    def no_filter(seed):
+        return B.track(row_of(seed), st, key=None, path="encoder")
+
+    n_carry = _scan_carry(jax.make_jaxpr(no_draws)(seeds[0]))
+
+    def empty(seed):
+        c0 = tuple(seed.astype(dtype) + i for i in range(n_carry))
+        c, _ = jax.lax.scan(lambda c, x: (tuple(ci + x for ci in c), None), c0, jnp.arange(n_steps, dtype=dtype))
+        return sum(c)
+
+    def draws(seed):
+        from jaxtraj import montecarlo as MC
+
+        return jnp.sum(FB._draw2(MC.seed_key(0, seed), n_steps, dtype))
+
+    t = {name: _timed_compiled(jax.jit(jax.vmap(fn)), (seeds,), repeats)[0]
+         for name, fn in (("no_draws", no_draws), ("no_filter", no_filter), ("empty", empty), ("draws", draws))}
+    parts = {
+        "random draws (threefry, normal)": full_s - t["no_draws"],
+        "sensor and EKF algebra": t["no_draws"] - t["no_filter"],
+        "plant, PID and metrics": t["no_filter"] - t["empty"],
+        "loop overhead (empty scan, same carry)": t["empty"],
+    }
+    return {"full_s": full_s, "variants_s": t, "parts_s": parts, "draws_alone_s": t["draws"], "carry": n_carry}
+
+
+def _scan_carry(closed) -> int:
+    """The carry size of the (one) scan in a jaxpr, nested calls included."""
+    for eqn in closed.jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            return int(eqn.params["num_carry"])
+        for sub in eqn.params.values():
+            if hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
+                k = _scan_carry(sub)
+                if k:
+                    return k
+    return 0
+
+
 def main_montecarlo(args) -> int:
     """Closed-loop Monte Carlo with the EKF (profile + plant + PID + EKF,
-    2,500 steps per seed) in steps per second, float64 and float32, beside a
-    per-seed Python loop with filterpy (:func:`filterpy_loop`)."""
+    2,500 steps per seed) in steps per second, float64 and float32, beside
+    baselines of the same arithmetic (:mod:`jaxtraj.baselines`: numba
+    drawing its own noise and fed jaxtraj's, NumPy vectorised over seeds)
+    and a per-seed Python loop with filterpy (:func:`filterpy_loop`); then a
+    profile of where jaxtraj's step spends its time."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from jaxtraj import baselines as BL
     from jaxtraj import build as B
     from jaxtraj import ekf as E
-    from jaxtraj import montecarlo as MC
     from jaxtraj import plant as Pl
     from jaxtraj import profile as P
     from jaxtraj import specs as S
@@ -293,51 +421,154 @@ def main_montecarlo(args) -> int:
     st = B.static_of(specs)
     dt, n_steps = specs.loop.dt, st.n_steps
     kernel = B.seed_kernel(st, ("ekf",))
-    s_, f_ = specs.sensor, specs.filter
-    sensor = E.Sensor(s_.x, s_.y, -np.pi / 2, s_.range_std, s_.azimuth_std)
-    q, P0 = f_.q, np.asarray(f_.p0)
-    A, B_ = Pl.state_space(Pl.paper_servo())
-    rows, report = [], {"steps_per_run": n_steps, "runs": {}}
+    fed_n = min(min(args.batches), FED_SEEDS)  # the fed baselines hold every draw in memory
+    rows, profiles = [], {}
+
+    def add(impl, precision, seeds, noise, med, comp):
+        rows.append({"impl": impl, "dtype": precision, "seeds": int(seeds), "noise": noise,
+                     "median_s": med, "steps_per_s": seeds * n_steps / med, "compile_s": comp})
+
+    devices = jax.devices()
     for precision in ("float64", "float32"):
         dtype = jnp.float64 if precision == "float64" else jnp.float32
         fixed = B.traced_values(specs, dtype)
-
-        def one(seed, fixed=fixed):
-            out = kernel(MC.seed_key(0, seed), {}, fixed)
-            return out["ekf.rms_error"], out["ekf.est_rms_position"]
-
+        f = _jaxtraj_seeds(kernel, fixed)
         for n in args.batches:
-            seeds = jnp.arange(n, dtype=jnp.int32)
-            f = jax.jit(jax.vmap(one))
+            med, comp = _timed_compiled(f, (jnp.arange(n, dtype=jnp.int32),), args.repeats)
+            add("jaxtraj", precision, n, "drawn (threefry)", med, comp)
+            if len(devices) > 1 and n % len(devices) == 0:
+                # the seeds split over the devices (on a CPU: one per core, as numba's threads), as sweeps run
+                sh = NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
+                med, comp = _timed_compiled(f, (jax.device_put(jnp.arange(n, dtype=jnp.int32), sh),), args.repeats)
+                add(f"jaxtraj, {len(devices)} devices", precision, n, "drawn (threefry)", med, comp)
+        profiles[precision] = _profile(specs, st, dtype, min(args.batches), args.repeats,
+                                       next(r["median_s"] for r in rows if r["impl"] == "jaxtraj"
+                                            and r["dtype"] == precision and r["seeds"] == min(args.batches)))
+        inp = BL.inputs(specs, dtype)
+        for n in args.batches:
             t0 = time.perf_counter()
-            c = f.lower(seeds).compile()
+            BL.numba_loop_drawn(inp, min(n, 2))  # numba compiles at its first call
             comp = time.perf_counter() - t0
-            jax.block_until_ready(c(seeds))
-            med, _ = _median_time(lambda: jax.block_until_ready(c(seeds)), args.repeats)
-            rate = n * n_steps / med
-            report["runs"][f"{precision}/{n}"] = {"compile_s": comp, "median_s": med, "steps_per_s": rate}
-            rows.append((f"jaxtraj {precision}, {n:,} seeds", med, rate))
+            med, _ = _median_time(lambda n=n: BL.numba_loop_drawn(inp, n), args.repeats)
+            add("numba", precision, n, "drawn (numpy.random in numba)", med, comp)
+        noise = BL.jax_noise(np.arange(fed_n), n_steps)
+        BL.numba_loop(inp, noise[:2])
+        med, _ = _median_time(lambda: BL.numba_loop(inp, noise), args.repeats)
+        add("numba", precision, fed_n, "fed (jaxtraj's draws)", med, 0.0)
+        med, _ = _median_time(lambda: BL.numpy_vectorised(inp, noise), 1)
+        add("numpy", precision, fed_n, "fed (jaxtraj's draws)", med, 0.0)
     # filterpy: the same loop per seed in Python
+    s_, f_ = specs.sensor, specs.filter
+    sensor = E.Sensor(s_.x, s_.y, -np.pi / 2, s_.range_std, s_.azimuth_std)
+    A, B_ = Pl.state_space(Pl.paper_servo())
     d = Pl.discretize(A, B_, dt)
-    prof = P.three_stage_split(T, D, W)
-    ref = np.asarray(P.evaluate(prof, np.arange(n_steps) * dt).position)
+    ref = np.asarray(P.evaluate(P.three_stage_split(T, D, W), np.arange(n_steps) * dt).position)
     m = args.loop_n
-    noises = [np.asarray(jax.random.normal(MC.seed_key(0, s), (n_steps, 2))) for s in range(m)]
+    noises = BL.jax_noise(np.arange(m), n_steps)
     t0 = time.perf_counter()
     for s in range(m):
-        filterpy_loop(ref, d.Ad, d.Bd, (50.0, 200.0, 0.2), sensor, q, P0, noises[s], dt)
-    fp_s = time.perf_counter() - t0
-    fp_rate = m * n_steps / fp_s
-    report["filterpy"] = {"seeds": m, "seconds": fp_s, "steps_per_s": fp_rate}
-    rows.append((f"filterpy + Python loop, per seed ({m} seeds, float64)", fp_s, fp_rate))
-    report["environment"] = environment()
+        filterpy_loop(ref, d.Ad, d.Bd, (50.0, 200.0, 0.2), sensor, f_.q, np.asarray(f_.p0), noises[s], dt)
+    add("filterpy", "float64", m, "fed (jaxtraj's draws)", time.perf_counter() - t0, 0.0)
+    env = environment()
+    report = {"steps_per_run": n_steps, "rows": rows, "profile": profiles, "environment": env}
+    return _write_report(args.out, "montecarlo", report, _montecarlo_lines(rows, profiles, args, dt, n_steps, env))
+
+
+#: the fed baselines hold (seeds, steps, 2) draws in memory: at most this many seeds
+FED_SEEDS = 10_000
+
+
+def _montecarlo_lines(rows, profiles, args, dt, n_steps, env) -> list[str]:
+    def numba_rate(r):
+        return next((q["steps_per_s"] for q in rows if q["impl"] == "numba" and q["dtype"] == r["dtype"]
+                     and q["seeds"] == r["seeds"] and q["noise"].startswith("drawn")), float("nan"))
+
     lines = [f"# Benchmark: closed-loop Monte Carlo with the EKF (paper's servo, {1e3 * dt:g} ms, {n_steps:,} steps "
              "per seed)", "",
-             "Profile + ZOH plant + incremental PID + range/azimuth EKF (constant-velocity model) per step, the PID "
-             f"fed the EKF estimate, metrics only; median of {args.repeats} runs, compile apart. Backend "
-             f"{report['environment']['backend']}.", "",
-             *_rate_table(rows, fp_rate, "filterpy loop"), "", "Command: `jaxtraj bench montecarlo`"]
-    return _write_report(args.out, "montecarlo", report, lines)
+             "Profile + ZOH plant + incremental PID + range/azimuth EKF (constant-velocity model, two sequential "
+             "scalar Joseph updates) per step, the PID fed the EKF estimate, every metric and flag of the study "
+             f"kept; median of {args.repeats} runs (NumPy and filterpy: one run), compile apart. numba and NumPy "
+             "run the same arithmetic (`jaxtraj.baselines`, checked equal to jaxtraj's metrics in "
+             f"`tests/test_baselines.py`). Backend {env['backend']}, {env.get('cpu_count', '?')} CPU cores.", "",
+             "| impl | dtype | seeds | noise | time [s] | steps/s | vs numba (same dtype, own draws) | compile [s] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ratio = r["steps_per_s"] / numba_rate(r)
+        lines.append(f"| {r['impl']} | {r['dtype']} | {r['seeds']:,} | {r['noise']} | {r['median_s']:.4g} | "
+                     f"{r['steps_per_s']:.3g} | {ratio:.2f}x | {r['compile_s']:.1f} |".replace("| nanx |", "| - |"))
+    lines += ["", f"Where jaxtraj's step spends its time ({min(args.batches):,} seeds; differences of medians of "
+              "variants built from the same parts, see `jaxtraj/bench.py`):", "",
+              "| part | " + " | ".join(f"{p} [s] | {p} share" for p in profiles) + " |",
+              "|---|" + "---|---|" * len(profiles)]
+    names = list(next(iter(profiles.values()))["parts_s"])
+    for name in names:
+        cells = []
+        for p in profiles.values():
+            v = p["parts_s"][name]
+            cells += [f"{v:.3f}", f"{v / p['full_s']:.0%}"]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append("| whole loop | " + " | ".join(f"{p['full_s']:.3f} | 100%" for p in profiles.values()) + " |")
+    lines += ["", "The random draws alone (the same normals, summed): "
+              + ", ".join(f"{k} {p['draws_alone_s']:.3f} s" for k, p in profiles.items()) + ".", "",
+              "Command: `jaxtraj bench montecarlo`"]
+    return lines
+
+
+#: ``bench cli``: the calls timed, each as a user types it
+CLI_CALLS = (
+    ("profile", "profile --duration 2 --distance 120"),
+    ("optimize (search)", "optimize --duration 2 --distance 120"),
+    ("optimize (gradient, L-BFGS)", "optimize --duration 2 --distance 120 --method gradient"),
+    ("optimize (gradient, Adam)", "optimize --duration 2 --distance 120 --method gradient --optimizer adam"),
+    ("optimize (grid)", "optimize --duration 2 --distance 120 --method grid"),
+    ("mintime", "mintime --distance 120 --amax 200"),
+    ("simulate", "simulate"),
+    ("simulate (EKF)", "simulate --feedback ekf"),
+    ("tune", "tune --starts 2 --iters 10 --holdout 4"),
+    ("study paper --quick", "study paper --quick --force --out {tmp}/paper_quick"),
+)
+
+
+def main_cli(args) -> int:
+    """Wall time of each subcommand as a user runs it (a fresh process),
+    the first call with an empty compilation cache and the second with the
+    cache the first call filled (:mod:`jaxtraj.compile_cache`)."""
+    import os
+    import shlex
+    import subprocess
+    import sys
+    import tempfile
+
+    from jaxtraj.results import environment
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="jaxtraj-bench-cli-") as tmp:
+        env = {**os.environ, "JAXTRAJ_CACHE_DIR": str(Path(tmp) / "cache")}
+        for name, line in CLI_CALLS:
+            argv = [sys.executable, "-m", "jaxtraj.cli", *shlex.split(line.format(tmp=tmp))]
+            times = []
+            for _ in range(2):
+                t0 = time.perf_counter()
+                r = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=tmp)
+                times.append(time.perf_counter() - t0)
+                if r.returncode != 0:
+                    raise RuntimeError(f"bench cli: `jaxtraj {line}` failed ({r.returncode}): "
+                                       f"{r.stderr.strip().splitlines()[-1:]}")
+            rows.append({"call": name, "command": f"jaxtraj {line.format(tmp='DIR')}", "first_s": times[0],
+                         "second_s": times[1]})
+            print(f"{name}: first {times[0]:.2f} s, second {times[1]:.2f} s", flush=True)
+    base = rows[0]["second_s"]
+    env = environment()
+    lines = ["# Benchmark: wall time of one CLI call, first and second", "",
+             "Each call a fresh process, as a user runs it: the first with an empty compilation cache, the second "
+             "with the cache the first filled (`jaxtraj/compile_cache.py`: XLA's executables and the traced "
+             f"programs). Backend {env['backend']}, {env['cpu_count']} CPU cores ({env['cpu']}).", "",
+             "| call | first [s] | second [s] | second / profile's second |", "|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| `{r['command']}` | {r['first_s']:.2f} | {r['second_s']:.2f} | "
+                     f"{r['second_s'] / base:.2f}x |")
+    lines += ["", "Command: `jaxtraj bench cli`"]
+    return _write_report(args.out, "cli", {"rows": rows, "environment": env}, lines)
 
 
 #: the study `bench memory` runs: one row, the PID on the measurement and on the EKF, metrics only

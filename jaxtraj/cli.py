@@ -303,6 +303,14 @@ def _cmd_bench(args) -> int:
     return bench.main(args)
 
 
+def _before_backend(args) -> None:
+    """Process setup that must precede JAX's backend (the console script only)."""
+    if args.command == "bench" and args.what == "montecarlo":
+        from jaxtraj import bench
+
+        bench.use_cpu_cores()
+
+
 def _spec_flags(parser, fields) -> None:
     """One flag per spec field, its help taken from the field's declaration.
     Flags not given are absent from the namespace (the spec's defaults apply)."""
@@ -446,10 +454,11 @@ def build_parser() -> argparse.ArgumentParser:
     ls.set_defaults(func=_cmd_list)
 
     be = sub.add_parser("bench", help="benchmarks that print figures")
-    be.add_argument("what", choices=("peaks", "optimize", "loop", "montecarlo", "memory"),
+    be.add_argument("what", choices=("peaks", "optimize", "loop", "montecarlo", "memory", "cli"),
                     help="peaks: exact peak-acceleration evaluations per second; optimize: methods to convergence; "
                          "loop: closed-loop PID steps per second; montecarlo: closed loop with the EKF over seeds; "
-                         "memory: peak memory of a metrics-only Monte Carlo study against its seed count")
+                         "memory: peak memory of a metrics-only Monte Carlo study against its seed count; cli: "
+                         "wall time of each subcommand's first and second call (the compilation cache)")
     be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
     be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
     be.add_argument("--loop-n", type=int, default=None,
@@ -463,6 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
     be.add_argument("--out", type=Path, default=Path("results/bench"), help="folder for the figures")
     be.set_defaults(func=_cmd_bench)
+    for name, sp in sub.choices.items():
+        if name != "list":
+            sp.add_argument("--no-cache", action="store_true",
+                            help="compile afresh, without the persistent compilation cache (or set "
+                                 "$JAXTRAJ_CACHE_DIR=off)")
     return p
 
 
@@ -484,11 +498,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(_values_not_flags(sys.argv[1:] if argv is None else list(argv)))
-        if getattr(args, "memory_budget", None) is None:
+        if args.command == "list":
             return args.func(args)
-        from jaxtraj import memory
+        if argv is None:
+            _before_backend(args)
+        import contextlib
 
-        with memory.use(args.memory_budget):
+        from jaxtraj import compile_cache, memory
+
+        compile_cache.enable(args.no_cache)
+        budget = getattr(args, "memory_budget", None)
+        with compile_cache.CompileNotice(), memory.use(budget) if budget is not None else contextlib.nullcontext():
             return args.func(args)
     except _UsageError as exc:
         print(str(exc), file=sys.stderr)

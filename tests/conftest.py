@@ -5,9 +5,22 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import tempfile  # noqa: E402
+
+# one persistent compilation cache for the whole run, shared with the CLI
+# subprocesses (through the variable): a kernel with the same program is
+# compiled once, whichever test or process builds it. A fresh folder per
+# run unless JAXTRAJ_CACHE_DIR is set, so that a run's timing never rests
+# on an earlier run.
+os.environ.setdefault("JAXTRAJ_CACHE_DIR", tempfile.mkdtemp(prefix="jaxtraj-test-xla-"))
+
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+from jaxtraj import compile_cache  # noqa: E402
+
+compile_cache.enable()
 
 
 import json  # noqa: E402

@@ -351,9 +351,27 @@ def test_bench_loop_small(tmp_path, capsys):
 def test_bench_montecarlo_small(tmp_path, capsys):
     rc, text, _ = _main(capsys, "bench", "montecarlo", "--batches", "4", "--repeats", "1", "--loop-n", "1",
                         "--out", str(tmp_path))
-    assert rc == 0 and "filterpy" in text
+    assert rc == 0 and "filterpy" in text and "Where jaxtraj's step spends its time" in text
     r = json.loads((tmp_path / "montecarlo.json").read_text())
-    assert set(r["runs"]) == {"float64/4", "float32/4"} and r["filterpy"]["steps_per_s"] > 0
+    got = {(row["impl"], row["dtype"], row["noise"].split()[0]) for row in r["rows"]}
+    for dtype in ("float64", "float32"):
+        assert {("jaxtraj", dtype, "drawn"), ("numba", dtype, "drawn"), ("numba", dtype, "fed"),
+                ("numpy", dtype, "fed")} <= got
+    assert ("filterpy", "float64", "fed") in got
+    assert all(row["steps_per_s"] > 0 and row["seeds"] >= 1 for row in r["rows"])
+    for prof in r["profile"].values():  # the parts add up to the whole loop (differences of medians)
+        assert sum(prof["parts_s"].values()) == pytest.approx(prof["full_s"], rel=1e-9)
+
+
+def test_bench_without_its_extra_says_which_in_one_line(capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "numba" else real(name, *a))
+    rc, out, err = _main(capsys, "bench", "montecarlo", "--batches", "4")
+    assert rc == 2 and out == ""
+    assert err.strip() == ("jaxtraj: error: bench montecarlo needs numba, which is not installed: pip install "
+                           "'jaxtraj[bench]' (or -e '.[bench]' in a clone)")
 
 
 @pytest.mark.parametrize("extra", [["--mode-freq", "8"], ["--inductance", "0.002"]])

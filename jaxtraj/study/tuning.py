@@ -245,7 +245,9 @@ def _pareto(cfg, rep, progress):
         r, _ = answers.tune(_specs(cfg, "encoder", float(w)), ("kp", "ki", "kd"), "rms_error",
                             cfg["constraints"]["min_gain_margin"], cfg["constraints"]["min_phase_margin"], 0.0,
                             cfg["tune"]["seeds"], cfg["tune"]["holdout"], None, "worst", cfg["tune"]["optimizer"],
-                            cfg["tune"]["starts"], cfg["tune"]["iters"], cfg["tune"]["start_seed"])
+                            cfg["tune"]["starts"], cfg["tune"]["iters"], cfg["tune"]["start_seed"],
+                            # the encoder case's path length: the same static kernel, compiled once for both
+                            path_len=cfg["tune"]["path_len"])
         peak = float(profile.peak_acceleration(profile.three_stage_split(cfg["move"]["duration"],
                                                                          cfg["move"]["distance"], float(w))))
         rows.append({"split": float(w), "peak_acceleration": peak, "rms_error": r["objective"], "kp": r["kp"],

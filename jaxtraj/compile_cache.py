@@ -1,0 +1,279 @@
+"""Compile once per machine: JAX's persistent compilation cache for the CLI
+and the studies, and a note on stderr while a long compile runs.
+
+Most of a single CLI answer's wall time is XLA compiling the kernels
+(``jaxtraj optimize`` runs for milliseconds after seconds of compiling).
+With the cache on, a repeated call with the same shapes and static options
+loads the compiled executables from disk instead. The cache is keyed by the
+program (its HLO), the compile options, the device and the jax/jaxlib
+versions, so an entry is never reused for a different computation, and a
+loaded executable computes bit for bit what a fresh compile would.
+
+Where the cache lives:
+
+* ``$JAXTRAJ_CACHE_DIR`` if set (``off``, ``0``, ``none`` or an empty value
+  turn the cache off);
+* else ``$XDG_CACHE_HOME/jaxtraj/xla``, or ``~/.cache/jaxtraj/xla``.
+
+``--no-cache`` on any subcommand turns it off for that call. A folder that
+cannot be created or written turns it off with a one-line note (the answer
+is the same, only slower). Entries are small (a few hundred kB per
+subcommand); deleting the folder is always safe.
+
+XLA's cache still needs the program, so a repeated call still traces and
+lowers it, and tracing a vmapped optimiser's while loops takes seconds on
+its own. :func:`program` therefore also keeps the traced program, as a
+serialised :mod:`jax.export` module in ``export/`` beside XLA's entries,
+keyed by its name, its argument shapes and dtypes, the jax, jaxlib and
+jaxtraj versions and a digest of jaxtraj's source files (so that an edited
+kernel is traced afresh), with its memory estimate. A repeated answer then
+loads it and compiles it from XLA's cache without tracing anything.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import pickle
+import sys
+import threading
+import time
+from pathlib import Path
+
+ENV_VAR = "JAXTRAJ_CACHE_DIR"
+OFF = ("", "0", "off", "none", "no", "false")
+#: a compile running longer than this [s] is announced on stderr
+ANNOUNCE_AFTER = 1.0
+_BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # jax._src.dispatch.BACKEND_COMPILE_EVENT
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"  # jax._src.compiler
+
+
+def default_folder() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxtraj" / "xla"
+
+
+def folder(no_cache: bool = False) -> Path | None:
+    """The cache folder this call would use, or None when the cache is off."""
+    if no_cache:
+        return None
+    env = os.environ.get(ENV_VAR)
+    if env is not None:
+        return None if env.strip().lower() in OFF else Path(env).expanduser()
+    return default_folder()
+
+
+_ACTIVE: list[Path] = []  # the folder enable() turned on in this process
+
+
+def enable(no_cache: bool = False) -> Path | None:
+    """Turn the persistent cache on for this process (before anything
+    compiles: JAX decides once, at its first compile, whether a cache is in
+    use). Returns the folder, or None when the cache stays off."""
+    path = folder(no_cache)
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise PermissionError(13, "not writable", str(path))
+    except OSError as exc:
+        print(f"jaxtraj: note: compilation cache off: {path}: {exc.strerror or exc} (set ${ENV_VAR} to another "
+              "folder)", file=sys.stderr)
+        return None
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # every compile is kept, not only those over JAX's default 1 s: an answer
+    # is a dozen compiles of a fraction of a second each
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _ACTIVE[:] = [path]
+    return path
+
+
+def active() -> Path | None:
+    """The folder of the cache this process uses (None: off)."""
+    return _ACTIVE[0] if _ACTIVE else None
+
+
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """SHA-256 of jaxtraj's own source files: an edited kernel keys afresh."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _key(name: str, in_tree, avals) -> str:
+    import jax
+    import jaxlib
+
+    import jaxtraj
+
+    text = json.dumps([name, str(in_tree), [(tuple(a.shape), str(a.dtype)) for a in avals], jax.__version__,
+                       jaxlib.__version__, jaxtraj.__version__, bool(jax.config.jax_enable_x64),
+                       jax.default_backend(), source_digest()])
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def program(name: str, fn, *args, estimate: bool = True):
+    """``fn(*args)`` compiled, traced at most once per machine: returns
+    ``(call, need)`` where ``call(*args)`` runs it on arrays of the same
+    shapes and ``need`` is its memory estimate in bytes
+    (:func:`jaxtraj.memory.estimate_jaxpr`; None with ``estimate=False``).
+
+    ``args`` are pytrees of arrays or :class:`jax.ShapeDtypeStruct`;
+    ``name`` names the program among jaxtraj's (with its static options,
+    e.g. ``optimize/lbfgs/symmetric``). With the cache on, the traced
+    program is kept as a :mod:`jax.export` module (see the module
+    docstring); without it, or where serialisation is not available, it is
+    traced and compiled here as ``jax.jit(fn)`` would."""
+    import jax
+
+    from jaxtraj import memory
+
+    leaves, in_tree = jax.tree.flatten(args)
+    avals = [jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x)) for x in leaves]
+    folder = active()
+    if folder is None:
+        traced = jax.jit(fn).trace(*args)
+        need = memory.estimate_jaxpr(traced.jaxpr) if estimate else None
+        return _lazy(lambda: traced.lower().compile(), lambda c, a: c(*a)), need
+
+    got = {}
+
+    def flat(*xs):
+        out, got["tree"] = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, xs)))
+        return out
+
+    path = folder / "export" / _key(name, in_tree, avals)
+    exp = meta = None
+    try:
+        exp = jax.export.deserialize(bytearray((path.with_suffix(".bin")).read_bytes()))
+        meta = pickle.loads(path.with_suffix(".meta").read_bytes())
+    except (OSError, ValueError, EOFError, pickle.UnpicklingError, ImportError):
+        exp = meta = None  # absent or unreadable: trace afresh and rewrite it
+    if exp is None or (estimate and meta.get("need") is None):
+        jitted = jax.jit(flat)
+        traced = jitted.trace(*avals)
+        need = memory.estimate_jaxpr(traced.jaxpr) if estimate else None
+        exp = jax.export.export(jitted)(*avals)  # reuses the trace above
+        meta = {"need": need, "out_tree": got["tree"]}
+        try:
+            _write(path.with_suffix(".bin"), exp.serialize())
+            _write(path.with_suffix(".meta"), pickle.dumps(meta))
+        except (OSError, ImportError, TypeError, pickle.PicklingError):
+            pass  # not kept: the next call traces again, with the same result
+    out_tree = meta["out_tree"]
+
+    def run(*xs):
+        return exp.call(*xs)
+
+    run.__name__ = run.__qualname__ = name.split("/")[0]  # what the compile notice names
+    return _lazy(lambda: jax.jit(run).lower(*avals).compile(),
+                 lambda c, a: jax.tree.unflatten(out_tree, c(*jax.tree.leaves(a)))), meta["need"]
+
+
+def _lazy(compile_, run):
+    """A call that compiles at its first use: a caller checks the memory
+    estimate before anything compiles."""
+    compiled = []
+
+    def call(*args):
+        if not compiled:
+            compiled.append(compile_())
+        return run(compiled[0], args)
+
+    return call
+
+
+def _write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
+
+
+class CompileNotice:
+    """While registered, a backend compile that runs longer than
+    ``after`` seconds says ``compiling NAME ...`` on ``stream`` and, when it
+    ends, how long it took (or that it was loaded from the cache). Uses
+    :mod:`jax.monitoring`'s start and duration events of XLA's compile.
+
+    By default it speaks only when ``stream`` is a terminal, as progress
+    bars do: a script or a pipe that reads stderr gets the answer's own
+    lines (an error stays one line)."""
+
+    def __init__(self, stream=None, after: float = ANNOUNCE_AFTER, always: bool = False):
+        self.stream, self.after = stream, after
+        stream = stream or sys.stderr
+        self.enabled = always or bool(getattr(stream, "isatty", lambda: False)())
+        self._timers: dict[int, tuple[threading.Timer, list]] = {}
+        self._hits: dict[int, bool] = {}
+        self._lock = threading.Lock()
+
+    def _say(self, text: str) -> None:
+        stream = self.stream or sys.stderr
+        print(text, file=stream, flush=True)
+
+    def _start(self, event, value, **kwargs) -> None:
+        if event != _BACKEND_COMPILE:
+            return
+        said = []
+        name = str(kwargs.get("fun_name", ""))
+        name = name[4:-1] if name.startswith("jit(") and name.endswith(")") else name
+
+        def announce():
+            said.append(time.monotonic())
+            self._say(f"jaxtraj: compiling {name or 'a kernel'} ...")
+
+        timer = threading.Timer(self.after, announce)
+        timer.daemon = True
+        with self._lock:
+            self._timers[threading.get_ident()] = (timer, said)
+        timer.start()
+
+    def _end(self, event, duration, **kwargs) -> None:
+        if event != _BACKEND_COMPILE:
+            return
+        with self._lock:
+            timer, said = self._timers.pop(threading.get_ident(), (None, None))
+        if timer is None:
+            return
+        timer.cancel()
+        if said:
+            hit = self._hits.pop(threading.get_ident(), False)
+            self._say(f"jaxtraj: {'loaded from the compilation cache' if hit else 'compiled'} in {duration:.1f} s")
+
+    def _event(self, event, **kwargs) -> None:
+        if event == _CACHE_HIT:
+            self._hits[threading.get_ident()] = True
+
+    def __enter__(self):
+        if not self.enabled:
+            return self
+        import jax.monitoring as mon
+
+        mon.register_scalar_listener(self._start)
+        mon.register_event_duration_secs_listener(self._end)
+        mon.register_event_listener(self._event)
+        return self
+
+    def __exit__(self, *exc):
+        if not self.enabled:
+            return False
+        import jax.monitoring as mon
+
+        mon.unregister_scalar_listener(self._start)
+        mon.unregister_event_duration_listener(self._end)
+        mon.unregister_event_listener(self._event)
+        with self._lock:
+            timers, self._timers = list(self._timers.values()), {}
+        for timer, _ in timers:
+            timer.cancel()
+        return False

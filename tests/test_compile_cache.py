@@ -1,0 +1,117 @@
+"""The persistent compilation cache (jaxtraj.compile_cache): where it lives,
+that a kept program is reused without tracing and computes what a fresh
+compile does, that a repeated CLI call loads everything from it, and the
+compile notice."""
+
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxtraj import compile_cache as CC
+from jaxtraj import memory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("value", ["off", "0", "", "none", "OFF", " no "])
+def test_the_variable_turns_the_cache_off(monkeypatch, value):
+    monkeypatch.setenv(CC.ENV_VAR, value)
+    assert CC.folder() is None and CC.enable() is None
+
+
+def test_where_the_cache_lives(monkeypatch, tmp_path):
+    monkeypatch.setenv(CC.ENV_VAR, str(tmp_path / "c"))
+    assert CC.folder() == tmp_path / "c"
+    assert CC.folder(no_cache=True) is None
+    monkeypatch.delenv(CC.ENV_VAR)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert CC.folder() == tmp_path / "xdg" / "jaxtraj" / "xla"
+
+
+def test_a_folder_that_cannot_be_made_turns_it_off_with_a_note(monkeypatch, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(CC.ENV_VAR, str(blocker / "cache"))
+    assert CC.enable() is None
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxtraj: note: compilation cache off:") and len(err.splitlines()) == 1
+
+
+def test_a_kept_program_is_reused_without_tracing_and_computes_the_same():
+    assert CC.active() is not None  # conftest turns the cache on for the whole run
+    traces = []
+
+    def make():  # a new function object each time, as a new process would have
+        def f(x, p):
+            traces.append(1)
+            y = jnp.cumsum(jnp.sin(x) * p["scale"])
+            return {"y": y, "total": jnp.sum(y)}
+
+        return f
+
+    x = jnp.linspace(0.0, 3.0, 257)
+    p = {"scale": jnp.asarray(1.7)}
+    name = f"test/kept-{os.getpid()}-{np.random.default_rng().integers(1 << 62)}"
+    call1, need1 = CC.program(name, make(), x, p)
+    out1 = call1(x, p)
+    n_traced = len(traces)
+    assert n_traced >= 1
+    call2, need2 = CC.program(name, make(), x, p)
+    out2 = call2(x, p)
+    assert len(traces) == n_traced  # loaded: not traced again
+    assert need1 == need2 == memory.estimate(make(), x, p)
+    ref = jax.jit(make())(x, p)
+    for k in ("y", "total"):  # bit for bit what a plain jit computes
+        assert np.array_equal(np.asarray(out1[k]), np.asarray(ref[k]))
+        assert np.array_equal(np.asarray(out2[k]), np.asarray(ref[k]))
+    # other shapes are another program
+    call3, _ = CC.program(name, make(), x[:100], p)
+    assert len(traces) > n_traced and call3(x[:100], p)["y"].shape == (100,)
+
+
+def _cli(cache, *argv):
+    env = {**os.environ, CC.ENV_VAR: str(cache)}
+    r = subprocess.run([sys.executable, "-m", "jaxtraj.cli", *argv], capture_output=True, text=True, cwd=ROOT,
+                       timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def _entries(folder: Path) -> dict:
+    return {p.relative_to(folder): p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_repeated_cli_call_loads_everything_from_the_cache(tmp_path):
+    cache = tmp_path / "cache"
+    argv = ("optimize", "--duration", "1.5", "--distance", "80", "--starts", "4", "--json")
+    first = json.loads(_cli(cache, *argv))
+    kept = _entries(cache)
+    assert any(p.parts[0] == "export" for p in kept)  # the traced programs
+    assert any(p.parts[0] != "export" for p in kept)  # XLA's executables
+    second = json.loads(_cli(cache, *argv))
+    assert second == first
+    assert _entries(cache) == kept  # nothing traced or compiled afresh: no entry added or rewritten
+    # --no-cache computes the same and leaves the folder alone
+    assert json.loads(_cli(cache, *argv, "--no-cache")) == first
+    assert _entries(cache) == kept
+
+
+def test_the_compile_notice(capsys):
+    stream = io.StringIO()
+    with CC.CompileNotice(stream, after=0.0, always=True):
+        jax.jit(lambda v: jnp.tanh(v) * 3.0 + jnp.arange(11.0))(jnp.ones(11)).block_until_ready()
+    lines = stream.getvalue().splitlines()
+    assert lines and lines[0].startswith("jaxtraj: compiling ") and lines[0].endswith(" ...")
+    assert lines[-1].startswith("jaxtraj: ") and lines[-1].endswith(" s")
+    quiet = io.StringIO()  # not a terminal: silent unless asked
+    with CC.CompileNotice(quiet, after=0.0):
+        jax.jit(lambda v: jnp.cosh(v) - 2.0)(jnp.ones(5)).block_until_ready()
+    assert quiet.getvalue() == ""
