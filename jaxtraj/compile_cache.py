@@ -24,8 +24,8 @@ XLA's cache still needs the program, so a repeated call still traces and
 lowers it, and tracing a vmapped optimiser's while loops takes seconds on
 its own. :func:`program` therefore also keeps the traced program, as a
 serialised :mod:`jax.export` module in ``export/`` beside XLA's entries,
-keyed by its name, its argument shapes and dtypes, the jax, jaxlib and
-jaxtraj versions and a digest of jaxtraj's source files (so that an edited
+keyed by its name, its argument shapes and dtypes, the jax, jaxlib, optax,
+NumPy and jaxtraj versions and a digest of jaxtraj's source files (so that an edited
 kernel is traced afresh), with its memory estimate. A repeated answer then
 loads it and compiles it from XLA's cache without tracing anything.
 """
@@ -112,12 +112,15 @@ def source_digest() -> str:
 def _key(name: str, in_tree, avals) -> str:
     import jax
     import jaxlib
+    import numpy
+    import optax
 
     import jaxtraj
 
+    # everything that shapes a traced program: jaxtraj's sources and the libraries it traces through
     text = json.dumps([name, str(in_tree), [(tuple(a.shape), str(a.dtype)) for a in avals], jax.__version__,
-                       jaxlib.__version__, jaxtraj.__version__, bool(jax.config.jax_enable_x64),
-                       jax.default_backend(), source_digest()])
+                       jaxlib.__version__, optax.__version__, numpy.__version__, jaxtraj.__version__,
+                       bool(jax.config.jax_enable_x64), jax.default_backend(), source_digest()])
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
@@ -140,10 +143,14 @@ def program(name: str, fn, *args, estimate: bool = True):
     leaves, in_tree = jax.tree.flatten(args)
     avals = [jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x)) for x in leaves]
     folder = active()
+    key = (_key(name, in_tree, avals), folder, estimate)
+    if key in _PROGRAMS:  # this process has it already (as jax.jit's own cache would)
+        return _PROGRAMS[key]
     if folder is None:
         traced = jax.jit(fn).trace(*args)
         need = memory.estimate_jaxpr(traced.jaxpr) if estimate else None
-        return _lazy(lambda: traced.lower().compile(), lambda c, a: c(*a)), need
+        _PROGRAMS[key] = _lazy(lambda: traced.lower().compile(), lambda c, a: c(*a)), need
+        return _PROGRAMS[key]
 
     got = {}
 
@@ -151,7 +158,7 @@ def program(name: str, fn, *args, estimate: bool = True):
         out, got["tree"] = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, xs)))
         return out
 
-    path = folder / "export" / _key(name, in_tree, avals)
+    path = folder / "export" / key[0]
     exp = meta = None
     try:
         exp = jax.export.deserialize(bytearray((path.with_suffix(".bin")).read_bytes()))
@@ -175,9 +182,12 @@ def program(name: str, fn, *args, estimate: bool = True):
         return exp.call(*xs)
 
     run.__name__ = run.__qualname__ = name.split("/")[0]  # what the compile notice names
-    return _lazy(lambda: jax.jit(run).lower(*avals).compile(),
-                 lambda c, a: jax.tree.unflatten(out_tree, c(*jax.tree.leaves(a)))), meta["need"]
+    _PROGRAMS[key] = (_lazy(lambda: jax.jit(run).lower(*avals).compile(),
+                            lambda c, a: jax.tree.unflatten(out_tree, c(*jax.tree.leaves(a)))), meta["need"])
+    return _PROGRAMS[key]
 
+
+_PROGRAMS: dict = {}  # program()'s results in this process, by key
 
 def _lazy(compile_, run):
     """A call that compiles at its first use: a caller checks the memory

@@ -45,8 +45,9 @@ def test_a_folder_that_cannot_be_made_turns_it_off_with_a_note(monkeypatch, tmp_
     assert err.startswith("jaxtraj: note: compilation cache off:") and len(err.splitlines()) == 1
 
 
-def test_a_kept_program_is_reused_without_tracing_and_computes_the_same():
-    assert CC.active() is not None  # conftest turns the cache on for the whole run
+def test_a_kept_program_is_reused_without_tracing_and_computes_the_same(monkeypatch, tmp_path):
+    monkeypatch.setattr(CC, "_ACTIVE", [tmp_path])  # the traced programs' half of the cache, in a fresh folder
+    monkeypatch.setattr(CC, "_PROGRAMS", {})
     traces = []
 
     def make():  # a new function object each time, as a new process would have
@@ -59,11 +60,13 @@ def test_a_kept_program_is_reused_without_tracing_and_computes_the_same():
 
     x = jnp.linspace(0.0, 3.0, 257)
     p = {"scale": jnp.asarray(1.7)}
-    name = f"test/kept-{os.getpid()}-{np.random.default_rng().integers(1 << 62)}"
+    name = "test/kept"
     call1, need1 = CC.program(name, make(), x, p)
     out1 = call1(x, p)
     n_traced = len(traces)
     assert n_traced >= 1
+    assert CC.program(name, make(), x, p)[0] is call1  # within a process: the same compiled call
+    CC._PROGRAMS.clear()  # as a new process: from the folder
     call2, need2 = CC.program(name, make(), x, p)
     out2 = call2(x, p)
     assert len(traces) == n_traced  # loaded: not traced again
@@ -75,6 +78,7 @@ def test_a_kept_program_is_reused_without_tracing_and_computes_the_same():
     # other shapes are another program
     call3, _ = CC.program(name, make(), x[:100], p)
     assert len(traces) > n_traced and call3(x[:100], p)["y"].shape == (100,)
+    assert len(list((tmp_path / "export").glob("*.bin"))) == 2
 
 
 def _cli(cache, *argv):
