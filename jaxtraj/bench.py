@@ -335,9 +335,9 @@ def _timed_compiled(f, args, repeats):
 def _profile(specs, st, dtype, n, repeats, full_s):
     """Where a step's time goes: the loop timed whole and with parts taken
     out, each a variant built from the same parts (:mod:`jaxtraj.build`):
-    without the random draws (zero noise), without the sensor and filter
-    (the encoder path, zero noise), and an empty scan of the same carry
-    (the loop's own overhead). Each share is a difference of medians."""
+    without the random draws (zero noise) and without the sensor and
+    filter too (the encoder path, zero noise). Each share is a difference
+    of medians."""
     import jax
     import jax.numpy as jnp
 
@@ -358,40 +358,19 @@ def _profile(specs, st, dtype, n, repeats, full_s):
     def no_filter(seed):
         return B.track(row_of(seed), st, key=None, path="encoder")
 
-    n_carry = _scan_carry(jax.make_jaxpr(no_draws)(seeds[0]))
-
-    def empty(seed):
-        c0 = tuple(seed.astype(dtype) + i for i in range(n_carry))
-        c, _ = jax.lax.scan(lambda c, x: (tuple(ci + x for ci in c), None), c0, jnp.arange(n_steps, dtype=dtype))
-        return sum(c)
-
     def draws(seed):
         from jaxtraj import montecarlo as MC
 
         return jnp.sum(FB._draw2(MC.seed_key(0, seed), n_steps, dtype))
 
     t = {name: _timed_compiled(jax.jit(jax.vmap(fn)), (seeds,), repeats)[0]
-         for name, fn in (("no_draws", no_draws), ("no_filter", no_filter), ("empty", empty), ("draws", draws))}
+         for name, fn in (("no_draws", no_draws), ("no_filter", no_filter), ("draws", draws))}
     parts = {
         "random draws (threefry, normal)": full_s - t["no_draws"],
         "sensor and EKF algebra": t["no_draws"] - t["no_filter"],
-        "plant, PID and metrics": t["no_filter"] - t["empty"],
-        "loop overhead (empty scan, same carry)": t["empty"],
+        "plant, PID, metrics and the scan itself": t["no_filter"],
     }
-    return {"full_s": full_s, "variants_s": t, "parts_s": parts, "draws_alone_s": t["draws"], "carry": n_carry}
-
-
-def _scan_carry(closed) -> int:
-    """The carry size of the (one) scan in a jaxpr, nested calls included."""
-    for eqn in closed.jaxpr.eqns:
-        if eqn.primitive.name == "scan":
-            return int(eqn.params["num_carry"])
-        for sub in eqn.params.values():
-            if hasattr(sub, "jaxpr") and hasattr(sub.jaxpr, "eqns"):
-                k = _scan_carry(sub)
-                if k:
-                    return k
-    return 0
+    return {"full_s": full_s, "variants_s": t, "parts_s": parts, "draws_alone_s": t["draws"]}
 
 
 def main_montecarlo(args) -> int:

@@ -506,7 +506,8 @@ def main(argv: list[str] | None = None) -> int:
 
         from jaxtraj import compile_cache, memory
 
-        compile_cache.enable(args.no_cache)
+        # a benchmark times compiles as a first call makes them (bench cli runs its calls with their own cache)
+        compile_cache.enable(args.no_cache or args.command == "bench")
         budget = getattr(args, "memory_budget", None)
         with compile_cache.CompileNotice(), memory.use(budget) if budget is not None else contextlib.nullcontext():
             return args.func(args)
