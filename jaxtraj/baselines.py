@@ -449,6 +449,8 @@ def _np_observe(p, sx, sy, heading):
 
 
 def _np_scalar_update(x, P, r, h, R, valid):
+    # ekf._scalar_update written again in NumPy on purpose: the baseline must run NumPy's
+    # arithmetic, not call the jnp kernel it is compared with (the tests check both agree)
     p, v = x
     a, b, c = P
     s = h * h * a + R

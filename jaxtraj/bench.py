@@ -1,4 +1,4 @@
-"""Benchmarks that print figures (peaks, optimize, loop, montecarlo).
+"""Benchmarks that print figures (peaks, optimize, loop, montecarlo, memory, cli).
 
 ``jaxtraj bench peaks`` times ``jit(vmap(peak_acceleration o three_stage_split))``
 over ``--n`` random split ratios and ramp shapes of the paper's move in one
@@ -20,8 +20,10 @@ them, and writes ``optimize.json`` and ``optimize.md``.
 
 ``jaxtraj bench loop`` times the closed-loop PID against batch size beside
 python-control's ``forced_response``; ``jaxtraj bench montecarlo`` the closed
-loop with the EKF over seeds, float64 and float32, beside a per-seed Python
-loop with filterpy (:func:`filterpy_loop`).
+loop with the EKF over seeds, float64 and float32, beside numba and NumPy
+loops of the same arithmetic (:mod:`jaxtraj.baselines`) and a per-seed
+Python loop with filterpy (:func:`filterpy_loop`), with a profile of the
+step; ``jaxtraj bench cli`` each subcommand's first and second call.
 """
 
 from __future__ import annotations
@@ -321,7 +323,7 @@ def _jaxtraj_seeds(kernel, fixed):
 
 
 def _timed_compiled(f, args, repeats):
-    """``(median_s, compile_s, compiled)`` of ``f(*args)`` (jitted), compile apart."""
+    """``(median_s, compile_s)`` of ``f(*args)`` (jitted), compile apart."""
     import jax
 
     t0 = time.perf_counter()
