@@ -217,8 +217,46 @@ def require(what: str) -> None:
                            "not installed: pip install 'jaxtraj[bench]' (or -e '.[bench]' in a clone)")
 
 
+def _stem(args) -> str:
+    """The report's file stem: ``WHAT`` (``peaks_float32`` for a float32 peaks run)."""
+    if args.what == "peaks" and getattr(args, "precision", "float64") != "float64":
+        return f"peaks_{args.precision}"
+    return args.what
+
+
+def check_out(args) -> None:
+    """The rules of ``study --out``, before anything runs: a sane folder, and an
+    earlier report replaced only with ``--force``. A benchmark takes minutes and
+    its figures are quoted elsewhere, so overwriting one silently loses them.
+    Only a file a benchmark wrote (a JSON report with its ``environment``) is
+    ever replaced; the folder's other files (``results/bench/README.md``) are
+    never touched."""
+    from jaxtraj.results import ResultsError
+    from jaxtraj.results import check_out as check_folder
+
+    out = Path(args.out)
+    check_folder(out)
+    stem = _stem(args)
+    there = [f"{stem}{ext}" for ext in (".json", ".md") if (out / f"{stem}{ext}").exists()]
+    if not there:
+        return
+    try:
+        report = json.loads((out / f"{stem}.json").read_text())
+        ours = isinstance(report, dict) and "environment" in report
+    except (OSError, ValueError, TypeError):
+        ours = False
+    if not ours:
+        raise ResultsError(f"--out {out}: holds {' and '.join(there)}, which no jaxtraj benchmark wrote (no "
+                           f"report in {stem}.json); they are never replaced, not even with --force: choose "
+                           "another --out")
+    if not getattr(args, "force", False):
+        raise ResultsError(f"--out {out}: holds an earlier bench {args.what} report ({' and '.join(there)}); add "
+                           "--force to replace it, or choose another --out")
+
+
 def main(args) -> int:
     require(args.what)
+    check_out(args)
     if getattr(args, "batches", None) is None:
         args.batches = {"montecarlo": [10_000], "memory": [100_000, 1_000_000]}.get(args.what, [1, 100, 10_000, 100_000])
     if getattr(args, "loop_n", None) is None:
@@ -798,5 +836,4 @@ def main_peaks(args) -> int:
         "Command: `jaxtraj bench peaks" + ("" if args.n == 1_000_000 else f" --n {args.n}") +
         ("" if args.precision == "float64" else f" --precision {args.precision}") + "`",
     ]
-    stem = "peaks" if args.precision == "float64" else f"peaks_{args.precision}"
-    return _write_report(args.out, stem, report, lines)
+    return _write_report(args.out, _stem(args), report, lines)

@@ -262,7 +262,8 @@ def _cmd_study(args) -> int:
     try:
         target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
                                       quick=args.quick, force=args.force, progress=not args.no_progress,
-                                      seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget)
+                                      seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget,
+                                      command=args.argv)
     finally:
         restore()
     if target is None:  # a process other than 0 of a distributed run: process 0 writes the results
@@ -470,7 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="loop: batch sizes (default 1 100 10000 100000); montecarlo: seed counts (default 10000); "
                          "memory: seed counts (default 100000 1000000)")
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
-    be.add_argument("--out", type=Path, default=Path("results/bench"), help="folder for the figures")
+    be.add_argument("--out", type=Path, default=Path("results/bench"),
+                    help="folder for the report WHAT.json and WHAT.md (default results/bench)")
+    be.add_argument("--force", action="store_true", help="replace an earlier report of this benchmark in --out")
     be.set_defaults(func=_cmd_bench)
     for name, sp in sub.choices.items():
         if name != "list":
@@ -497,7 +500,9 @@ def _values_not_flags(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
-        args = parser.parse_args(_values_not_flags(sys.argv[1:] if argv is None else list(argv)))
+        raw = sys.argv[1:] if argv is None else list(argv)
+        args = parser.parse_args(_values_not_flags(raw))
+        args.argv = raw  # the manifest records the command as typed
         if args.command == "list":
             return args.func(args)
         if argv is None:

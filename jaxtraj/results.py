@@ -355,7 +355,37 @@ def environment() -> dict:
         "cpu": _cpu_model(),
         "cpu_count": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        # every other package whose version can shape a number or a file: the optimiser (optax), the
+        # statistics' quantiles (scipy), the tables (pandas, pyarrow) and the figures (matplotlib)
+        "versions": _versions(),
+        # the flags that change which random numbers a key gives (the Monte Carlo draws)
+        "prng": {"default_prng_impl": str(jax.config.jax_default_prng_impl),
+                 "jax_threefry_partitionable": bool(jax.config.jax_threefry_partitionable)},
     }
+
+
+#: the distributions :func:`environment` records the versions of (beside jax, jaxlib and numpy)
+VERSIONED = ("optax", "scipy", "pandas", "pyarrow", "matplotlib")
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in VERSIONED:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def command_line(argv: list[str] | None) -> str | None:
+    """The command as a user would type it again (``jaxtraj study paper --quick``), or None
+    for a call from Python."""
+    import shlex
+
+    return None if argv is None else shlex.join(["jaxtraj", *argv])
 
 
 def _cpu_model() -> str:

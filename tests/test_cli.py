@@ -143,6 +143,12 @@ def test_study_writes_tables_figures_manifest(tmp_path, capsys):
         assert key in m
     assert m["precision"] == {"requested": "float64", "jax_enable_x64": True}
     assert m["timings_s"]["compile"] > 0 and m["timings_s"]["run"] >= 0
+    # what a reader needs to make the same numbers again: the command, every version that shapes a
+    # number, the machine, and the flags that change the random draws
+    assert m["command"] == f"jaxtraj study {_small_study(tmp_path)} --out {out} --no-progress"
+    assert set(m["versions"]) == {"optax", "scipy", "pandas", "pyarrow", "matplotlib"}
+    assert all(m["versions"].values()) and m["cpu"] and "xla_flags" in m
+    assert m["prng"] == {"default_prng_impl": "threefry2x32", "jax_threefry_partitionable": True}
     df = pd.read_parquet(out / "peaks_vs_split.parquet")
     assert len(df) == 40 and (df["status"] == 0).all()
     pc = pd.read_csv(out / "paper_comparison.csv")
@@ -195,11 +201,31 @@ def test_shipped_study_quick_form_runs(tmp_path, interrupted_then_resumed):
     _same_as_legacy(tmp_path / "q", "split_sweep", ("peaks_vs_split",))
 
 
+def test_bench_keeps_an_earlier_report_unless_forced(tmp_path, capsys):
+    earlier = json.dumps({"rows": [], "environment": {}})
+    (tmp_path / "peaks.json").write_text(earlier)
+    (tmp_path / "README.md").write_text("notes")
+    rc, out, err = _main(capsys, "bench", "peaks", "--n", "2000", "--out", str(tmp_path))
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "earlier bench peaks report (peaks.json); add --force" in err
+    # a file of the same name that no benchmark wrote is never replaced
+    (tmp_path / "peaks.json").write_text("[1, 2]")
+    rc, out, err = _main(capsys, "bench", "peaks", "--n", "2000", "--out", str(tmp_path), "--force")
+    assert rc == 2 and "no jaxtraj benchmark wrote" in err and "not even with --force" in err
+    assert (tmp_path / "peaks.json").read_text() == "[1, 2]"
+    rc, out, err = _main(capsys, "bench", "peaks", "--out", ".")
+    assert rc == 2 and "is the current folder" in err
+
+
 def test_bench_small(tmp_path, capsys):
+    (tmp_path / "peaks.json").write_text(json.dumps({"environment": {}}))  # an earlier report: --force replaces it
+    (tmp_path / "README.md").write_text("notes")
     rc, text, _ = _main(capsys, "bench", "peaks", "--n", "2000", "--repeats", "2", "--loop-n", "50",
-                        "--out", str(tmp_path))
+                        "--out", str(tmp_path), "--force")
     assert rc == 0 and "evaluations/s" in text
+    assert (tmp_path / "README.md").read_text() == "notes"  # the folder's other files are left alone
     r = json.loads((tmp_path / "peaks.json").read_text())
+    assert r["environment"]["versions"]["optax"]
     # the baselines compute the same numbers
     assert r["max_relative_difference"]["numpy_vectorised"] < 1e-10
     assert r["max_relative_difference"]["python_loop"] < 1e-8

@@ -150,7 +150,7 @@ def set_precision(precision: str) -> None:
 
 def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, force: bool = False,
               progress: bool = True, seeds: int | None = None, resume: bool = False,
-              memory_budget: int | None = None) -> tuple[Path, StudyOutput]:
+              memory_budget: int | None = None, command: list[str] | None = None) -> tuple[Path, StudyOutput]:
     """Run a study and write ``results/<name>/`` (or ``out``); return the folder.
 
     The folder is checked, locked and staged by
@@ -160,13 +160,14 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
     (bytes) bounds each sweep (default :func:`jaxtraj.memory.default_budget`).
     Under ``jax.distributed`` every process runs this; each computes its share
     of the chunks, and process 0 writes the results and the manifest (the
-    others return ``(None, output)``)."""
+    others return ``(None, output)``). ``command`` (the CLI's arguments) is
+    recorded in the manifest."""
     budget = _memory.budget() if memory_budget is None else int(memory_budget)
     with _memory.use(budget):
-        return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget)
+        return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command)
 
 
-def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget):
+def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command):
     study, cfg, path = load_study(name_or_path, quick, seeds)
     stem = path.stem + ("_quick" if quick else "")
     target = Path(out) if out is not None else Path("results") / stem
@@ -218,6 +219,7 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget)
             "quick": quick,
             "config": plain,
             "config_hash": fingerprint,
+            "command": _results.command_line(command),
             **_results.environment(),
             "precision": {
                 "requested": cfg["precision"],
