@@ -261,7 +261,7 @@ def _cmd_study(args) -> int:
     restore = _sigterm_interrupts()
     try:
         target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
-                                      quick=args.quick, force=args.force, progress=not args.no_progress,
+                                      quick=args.quick, force=args.force, progress=not args.quiet,
                                       seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget,
                                       command=args.argv)
     finally:
@@ -447,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="multi-host run: process 0's address (with --num-processes, --process-id)")
     st.add_argument("--num-processes", type=int, default=None, help="multi-host run: the number of processes")
     st.add_argument("--process-id", type=int, default=None, help="multi-host run: this process's index")
-    st.add_argument("--no-progress", action="store_true", help="no progress bar")
+    st.add_argument("--no-progress", dest="quiet", action="store_true", help="the same as --quiet")
     st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies: number of noise seeds")
     st.set_defaults(func=_cmd_study)
 
@@ -480,10 +480,19 @@ def build_parser() -> argparse.ArgumentParser:
             sp.add_argument("--no-cache", action="store_true",
                             help="compile afresh, without the persistent compilation cache (or set "
                                  "$JAXTRAJ_CACHE_DIR=off)")
+            sp.add_argument("--quiet", "-q", action="store_true",
+                            help="no progress on stderr (shown in a terminal, or with $JAXTRAJ_PROGRESS=1: "
+                                 "each step over a second, the sweeps' bars, long compiles)")
     return p
 
 
 _NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
+
+
+#: what each subcommand says it is doing when it takes over a second (a study says it step by step)
+_STEPS = {"profile": "planning the move", "optimize": "optimising the plan", "mintime": "finding the shortest move",
+          "simulate": "simulating the closed loop", "tune": "tuning the loop", "study": "running the study",
+          "bench": "benchmarking"}
 
 
 def _values_not_flags(argv: list[str]) -> list[str]:
@@ -509,12 +518,15 @@ def main(argv: list[str] | None = None) -> int:
             _before_backend(args)
         import contextlib
 
-        from jaxtraj import compile_cache, memory
+        from jaxtraj import compile_cache, memory, progress
 
+        progress.configure(quiet=args.quiet)
         # a benchmark times compiles as a first call makes them (bench cli runs its calls with their own cache)
         compile_cache.enable(args.no_cache or args.command == "bench")
         budget = getattr(args, "memory_budget", None)
-        with compile_cache.CompileNotice(), memory.use(budget) if budget is not None else contextlib.nullcontext():
+        notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
+        with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
+                progress.step(_STEPS.get(args.command, args.command)):
             return args.func(args)
     except _UsageError as exc:
         print(str(exc), file=sys.stderr)

@@ -25,6 +25,7 @@ from jaxtraj import config as _config
 from jaxtraj import distributed as _distributed
 from jaxtraj import memory as _memory
 from jaxtraj import parts as _parts
+from jaxtraj import progress as _progress
 from jaxtraj import results as _results
 from jaxtraj.tables import write_table
 from jaxtraj.plots import save as save_figure
@@ -208,10 +209,11 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
         return None, output
 
     try:
-        files = []
-        for name, (df, notes, *units) in output.tables.items():
-            files += write_table(staging, name, df, notes=notes, units=units[0] if units else None)
-        figures = [save_figure(fig, staging / f"{stem_}.png") for stem_, fig in output.figures.items()]
+        with _progress.step(f"writing {len(output.tables)} tables and {len(output.figures)} figures"):
+            files = []
+            for name, (df, notes, *units) in output.tables.items():
+                files += write_table(staging, name, df, notes=notes, units=units[0] if units else None)
+            figures = [save_figure(fig, staging / f"{stem_}.png") for stem_, fig in output.figures.items()]
         manifest = {
             "study": study.name,
             "title": cfg["title"],
