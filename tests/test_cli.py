@@ -106,13 +106,33 @@ def test_profile_knots_form_and_families(capsys):
         (["frobnicate"], "invalid choice: 'frobnicate'"),
     ],
 )
-def test_bad_input_one_line_exit_2_no_traceback(argv, needle):
+def test_bad_input_one_line_exit_2_no_traceback(argv, needle, capsys):
+    _refused(capsys, argv, needle)
+
+
+def _refused(capsys, argv, needle):
+    """In this process (a fresh one per case costs 2 s of importing JAX;
+    test_the_console_script_refuses_in_one_line checks the console script)."""
+    try:
+        rc = cli.main(list(argv))
+    except SystemExit as exc:  # argparse's own refusals (an invalid choice or float)
+        rc = exc.code
+    r = capsys.readouterr()
+    assert rc == 2, r.err
+    assert needle in r.err and "Traceback" not in r.err, r.err
+    assert len(r.err.strip().splitlines()) == 1, r.err
+    assert r.out == ""
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["profile", "--split", "abc"], "invalid float value: 'abc'"),
+    (["simulate", "--dt", "-1e-3"], "--dt = -0.001: must be a finite number > 0"),
+    (["mintime", "--amax", "-3"], "amax = -3"),
+])
+def test_the_console_script_refuses_in_one_line(argv, needle):
     r = _proc(*argv)
-    assert r.returncode == 2, r.stderr
-    assert needle in r.stderr
-    assert "Traceback" not in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert r.stdout == ""
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and r.stdout == ""
 
 
 def test_list(capsys):
@@ -256,10 +276,8 @@ def test_optimize_json(capsys):
         (["mintime", "--amax", "-3"], "amax = -3"),
     ],
 )
-def test_optimize_bad_input_exit_2(argv, needle):
-    r = _proc(*argv)
-    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+def test_optimize_bad_input_exit_2(argv, needle, capsys):
+    _refused(capsys, argv, needle)
 
 
 def test_mintime_json(capsys):
@@ -316,10 +334,8 @@ def test_simulate_json(capsys):
     (["simulate", "--load-step-time", "9"], "--load-step-time = 9: beyond the simulated horizon"),
     (["simulate", "--plan", "nope.json"], "--plan = 'nope.json': no such file"),
 ])
-def test_simulate_bad_input_exit_2(argv, needle):
-    r = _proc(*argv)
-    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+def test_simulate_bad_input_exit_2(argv, needle, capsys):
+    _refused(capsys, argv, needle)
 
 
 def test_pid_gains_quick_study(tmp_path, interrupted_then_resumed):
