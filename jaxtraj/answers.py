@@ -23,7 +23,7 @@ from jaxtraj import paper_values as PV
 from jaxtraj import specs as S
 from jaxtraj import status as _status
 
-__all__ = ["profile", "optimize", "mintime", "simulate", "finite_or_none"]
+__all__ = ["profile", "optimize", "mintime", "simulate", "simulate_figures", "check_figure_folder", "finite_or_none"]
 
 #: starts of one `optimize` call are counted in int32; how many fit in memory is the
 #: memory budget's question (jaxtraj.memory), asked before compiling
@@ -245,10 +245,15 @@ def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
 SIMULATE_OUTPUTS = B.Outputs(tracking=True, poles=True, margins=True)
 
 
-def simulate(specs: S.Specs) -> dict:
+def simulate(specs: S.Specs, figure=None) -> dict:
     """One closed loop of concrete specs: tracking and estimation metrics,
     the loop's poles and margins (with an exact sensor), in one jitted call
-    built by :func:`jaxtraj.build.kernel` (new values do not recompile)."""
+    built by :func:`jaxtraj.build.kernel` (new values do not recompile).
+
+    ``figure`` (a folder, created if missing): also write ``bode.png`` and
+    ``nyquist.png`` of the sampled open loop with its margins marked
+    (:func:`simulate_figures`); their paths are the answer's ``figures``."""
+    folder = check_figure_folder(figure) if figure is not None else None  # before anything compiles
     _x64()
     st = B.static_of(specs)
     values = B.traced_values(specs, jnp.float64)
@@ -277,7 +282,47 @@ def simulate(specs: S.Specs) -> dict:
         "seed": specs.seeds.first,
         "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
     })
+    if folder is not None:
+        res["figures"] = simulate_figures(specs, folder)
     return res
+
+
+def check_figure_folder(figure):
+    """``--figure DIR`` as a :class:`pathlib.Path`: refused (one line) when
+    it, or a folder above it, is an existing file, or when it names no folder."""
+    from pathlib import Path
+
+    if not str(figure).strip():
+        raise ValueError(f"--figure = {str(figure)!r}: must name a folder")
+    p = Path(figure)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--figure = {str(figure)!r}: is an existing file; give a folder (created if missing)")
+    for parent in p.parents:  # the nearest existing folder above it must be one
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--figure = {str(figure)!r}: {str(parent)!r} is a file, not a folder")
+            break
+    return p
+
+
+def simulate_figures(specs: S.Specs, folder) -> list[str]:
+    """The Bode and Nyquist figures of the sampled open loop of ``specs``
+    (plant x PID, the loop whose margins :func:`simulate` reports), with the
+    margins marked, written to ``folder`` (created if missing) as
+    ``bode.png`` and ``nyquist.png``; returns their paths. The frequency
+    response is computed by :mod:`jaxtraj.frequency`, the figures only draw it."""
+    from jaxtraj import frequency as Fq
+    from jaxtraj import plots
+
+    _x64()
+    folder = check_figure_folder(folder)
+    fr = Fq.open_loop_response(specs)
+    c = specs.controller
+    title = (f"open loop L = C G: {c.form} PID (kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}) on the servo, "
+             f"T = {specs.loop.dt:g} s")
+    folder.mkdir(parents=True, exist_ok=True)
+    return [str(folder / plots.save(plots.bode(fr, title), folder / "bode.png")),
+            str(folder / plots.save(plots.nyquist(fr, title), folder / "nyquist.png"))]
 
 
 def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):

@@ -256,7 +256,6 @@ def check_out(args) -> None:
 
 def main(args) -> int:
     require(args.what)
-    check_out(args)
     if getattr(args, "batches", None) is None:
         args.batches = {"montecarlo": [10_000], "memory": [100_000, 1_000_000]}.get(args.what, [1, 100, 10_000, 100_000])
     if getattr(args, "loop_n", None) is None:
@@ -270,6 +269,7 @@ def main(args) -> int:
                               for b in args.batches)):
         if not 1 <= value <= hi:
             raise ValueError(f"{flag} = {value}: must be an integer in [1, {hi:,}]")
+    check_out(args)  # after the flags: a bad flag is named first, whatever the folder holds
     if args.what == "montecarlo":
         return main_montecarlo(args)
     if args.what == "cli":

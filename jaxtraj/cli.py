@@ -4,8 +4,9 @@
 exact peaks; ``optimize`` and ``mintime`` answer one optimisation;
 ``simulate`` runs one closed loop (its flags are the spec fields of
 :mod:`jaxtraj.specs`); ``jaxtraj study`` runs a study file into
-``results/``; ``jaxtraj list`` lists the study files; ``jaxtraj bench`` runs
-a benchmark. The answers are computed by :mod:`jaxtraj.answers`, the
+``results/``; ``jaxtraj list`` lists the study files (packaged and
+``./studies/``); ``jaxtraj show`` prints a results folder back; ``jaxtraj
+bench`` runs a benchmark. The answers are computed by :mod:`jaxtraj.answers`, the
 studies by :mod:`jaxtraj.study`.
 
 Bad input prints one line on stderr and exits with status 2, no traceback.
@@ -154,7 +155,7 @@ def _cmd_simulate(args) -> int:
     from jaxtraj import answers
 
     specs = _simulate_specs(args)
-    out = answers.simulate(specs)
+    out = answers.simulate(specs, figure=args.figure)
     if args.json:
         print(json.dumps(out))
         return 0
@@ -187,6 +188,8 @@ def _cmd_simulate(args) -> int:
                           ("nis", "(consistent: 2)"), ("skipped_updates", "")):
             v = out[key]
             print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
+    if "figures" in out:
+        print(f"  figures (open loop, margins marked): {', '.join(out['figures'])}")
     return 0
 
 
@@ -263,7 +266,7 @@ def _cmd_study(args) -> int:
         target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
                                       quick=args.quick, force=args.force, progress=not args.quiet,
                                       seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget,
-                                      command=args.argv)
+                                      command=args.argv, format=args.format)
     finally:
         restore()
     if target is None:  # a process other than 0 of a distributed run: process 0 writes the results
@@ -291,10 +294,32 @@ def _sigterm_interrupts():
 
 
 def _cmd_list(args) -> int:
-    from jaxtraj.study import list_studies
+    from jaxtraj.study import study_files
 
-    for name, desc, path in list_studies():
-        print(f"{name:20s} {desc}  [{path}]")
+    # the second column says where `jaxtraj study NAME` takes the file from: ./studies wins over packaged
+    for s in study_files():
+        where = s.source + (f"; {s.note}" if s.note else "")
+        print(f"{s.name:20s} {s.origin:9s}  {s.description}  [{where}]")
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from jaxtraj import show
+
+    rep = show.report(args.folder, args.table)
+    try:
+        if args.json:
+            print(json.dumps(show.as_json(rep), allow_nan=False))
+        else:
+            for line in show.lines(rep):
+                print(line)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # `jaxtraj show ... | head`: the reader has what it wanted; stdout goes to devnull so that the
+        # interpreter's last flush does not fail again
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 
@@ -403,6 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     si = sub.add_parser("simulate", help="one closed loop: the PID tracking the three-stage move on the servo")
     _spec_flags(si, SIMULATE_FIELDS)
     si.add_argument("--json", action="store_true", help="print one JSON object")
+    si.add_argument("--figure", default=None, metavar="DIR",
+                    help="also write bode.png and nyquist.png of the sampled open loop (plant x PID), the gain and "
+                         "phase margins marked, into DIR (created if missing)")
     _budget_flag(si)
     si.set_defaults(func=_cmd_simulate)
 
@@ -449,10 +477,22 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--process-id", type=int, default=None, help="multi-host run: this process's index")
     st.add_argument("--no-progress", dest="quiet", action="store_true", help="the same as --quiet")
     st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies: number of noise seeds")
+    # jaxtraj.plots.FIGURE_FORMATS, spelled out: importing matplotlib here would slow every command's start
+    st.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+                    help="file format of the figures (default png); the manifest lists the files written")
     st.set_defaults(func=_cmd_study)
 
     ls = sub.add_parser("list", help="list the study files")
     ls.set_defaults(func=_cmd_list)
+
+    sh = sub.add_parser("show", help="print a results folder's manifest essentials and its summary tables")
+    sh.add_argument("folder", metavar="FOLDER", help="a study's results folder, e.g. results/paper")
+    sh.add_argument("table", metavar="TABLE", nargs="?", default=None,
+                    help="one table (e.g. paper_claims, with or without .md/.csv/.parquet): its Markdown, every row "
+                         "when it has up to 40, else an excerpt and where every row is")
+    sh.add_argument("--json", action="store_true",
+                    help="one JSON object: the essentials and the tables as records (TABLE: every row)")
+    sh.set_defaults(func=_cmd_show)
 
     be = sub.add_parser("bench", help="benchmarks that print figures")
     be.add_argument("what", choices=("peaks", "optimize", "loop", "montecarlo", "memory", "cli"),
@@ -476,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--force", action="store_true", help="replace an earlier report of this benchmark in --out")
     be.set_defaults(func=_cmd_bench)
     for name, sp in sub.choices.items():
-        if name != "list":
+        if name not in ("list", "show"):  # they read files: nothing to compile, no progress to report
             sp.add_argument("--no-cache", action="store_true",
                             help="compile afresh, without the persistent compilation cache (or set "
                                  "$JAXTRAJ_CACHE_DIR=off)")
@@ -512,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
         raw = sys.argv[1:] if argv is None else list(argv)
         args = parser.parse_args(_values_not_flags(raw))
         args.argv = raw  # the manifest records the command as typed
-        if args.command == "list":
+        if args.command in ("list", "show"):  # they read files only: no compile cache, no memory budget
             return args.func(args)
         if argv is None:
             _before_backend(args)

@@ -70,8 +70,13 @@ __all__ = ["Sensor", "EKFState", "UpdateInfo", "observe", "observe_position", "j
 
 
 def chi2_2dof_quantile(p: float) -> float:
-    """Quantile of the chi-square distribution with 2 degrees of freedom
-    (closed form: it is an exponential with mean 2)."""
+    """Quantile of the chi-square distribution with 2 degrees of freedom,
+    exact (closed form: it is an exponential with mean 2, ``-2 ln(1 - p)``).
+
+    The other quantiles (any dof, Student's t) are :mod:`jaxtraj.montecarlo`'s,
+    from ``scipy.stats``."""
+    # exact, not an approximation: the CDF 1 - exp(-x/2) inverts in closed form, so this core
+    # kernel needs no scipy; log1p keeps small p accurate (tests/test_ekf.py: scipy to 1e-12)
     return -2.0 * math.log1p(-p)
 
 

@@ -15,11 +15,13 @@ seed cannot turn a table into NaN. Confidence intervals of a mean are
 Student-t intervals (``mean +- t(0.975, n-1) s / sqrt(n)``); the paired
 difference of two feedback paths is taken seed by seed on the seeds where
 both are OK (common random numbers make its interval much narrower than the
-difference of two independent means).
+difference of two independent means). The Student-t and chi-square
+quantiles (intervals, NEES bands) are ``scipy.stats``'s.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable
 
@@ -36,60 +38,42 @@ __all__ = ["seed_key", "check_seeds", "run", "summarise", "statistics", "paired"
 
 STAT_COLUMNS = ("n", "excluded", "mean", "std", "median", "p5", "p95", "ci_lo", "ci_hi")
 
-# Student-t 97.5 % quantiles for 1..10 degrees of freedom; beyond, the
-# Cornish-Fisher expansion below is accurate to better than 1e-5
-_T975 = (12.706204736, 4.302652730, 3.182446305, 2.776445105, 2.570581836, 2.446911851, 2.364624252,
-         2.306004135, 2.262157163, 2.228138852)
-_Z975 = 1.959963984540054
+# The quantiles come from scipy.stats, imported on first use: this module is
+# study layer (no core kernel imports it), and scipy.stats takes a noticeable
+# part of a second to import, which `import jaxtraj` and the CLI's quick
+# answers need not pay.
 
 
 def t_quantile_975(df: int) -> float:
-    """The 97.5 % quantile of Student's t with ``df`` degrees of freedom."""
-    if df < 1:
-        return math.nan
-    if df <= len(_T975):
-        return _T975[df - 1]
-    z, v = _Z975, float(df)
-    g1 = (z**3 + z) / 4
-    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
-    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
-    g4 = (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160
-    return z + g1 / v + g2 / v**2 + g3 / v**3 + g4 / v**4
+    """The 97.5 % quantile of Student's t with ``df`` degrees of freedom
+    (``scipy.stats.t.ppf``, accurate to rounding); NaN for ``df < 1``."""
+    return math.nan if df < 1 else _t975(int(df))
+
+
+@functools.lru_cache(maxsize=4096)
+def _t975(df: int) -> float:
+    # cached: the sweep kind asks once per row and metric, nearly always for the same few df,
+    # and a scipy ppf call costs about 0.1 ms
+    from scipy import stats
+
+    return float(stats.t.ppf(0.975, df))
 
 
 def chi2_quantile(p: float, k: float) -> float:
-    """Chi-square quantile by the Wilson-Hilferty approximation. At the
-    2.5 % and 97.5 % quantiles of a 95 % band the relative error is below
-    1e-3 for ``k >= 30`` (0.75 % at ``k = 10``); further in the tail it is
-    larger (0.3 % at 0.5 %, ``k = 30``). A NEES band over N seeds needs
-    ``k = 2 N``."""
-    z = _normal_quantile(p)
-    c = 2.0 / (9.0 * k)
-    return k * (1.0 - c + z * math.sqrt(c)) ** 3
+    """The ``p`` quantile of the chi-square distribution with ``k`` degrees
+    of freedom (``scipy.stats.chi2.ppf``, accurate to rounding). A NEES band
+    over N seeds needs ``k = 2 N``.
 
-
-def _normal_quantile(p: float) -> float:
-    # Acklam's rational approximation, relative error < 1.2e-9
-    a = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
-         -3.066479806614716e01, 2.506628277459239e00)
-    b = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
-         -1.328068155288572e01)
-    c = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
-         4.374664141464968e00, 2.938163982698783e00)
-    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
+    Raises:
+        ValueError: ``p`` not in (0, 1) or ``k`` not a finite number > 0.
+    """
     if not 0 < p < 1:
         raise ValueError(f"p = {p!r}: must be in (0, 1)")
-    lo = 0.02425
-    if p < lo:
-        q = math.sqrt(-2 * math.log(p))
-        return (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / \
-            ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1)
-    if p > 1 - lo:
-        return -_normal_quantile(1 - p)
-    q = p - 0.5
-    r = q * q
-    return (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q / \
-        (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
+    if not (math.isfinite(k) and k > 0):
+        raise ValueError(f"k = {k!r}: must be a finite number > 0 (degrees of freedom)")
+    from scipy import stats
+
+    return float(stats.chi2.ppf(p, k))
 
 
 def nees_band(n_runs: int, dof: int = 2, level: float = 0.95) -> tuple[float, float]:

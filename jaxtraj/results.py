@@ -329,6 +329,12 @@ def git_commit() -> dict:
     """The commit of the jaxtraj source tree and whether it has local changes."""
     root = Path(jaxtraj.__file__).resolve().parent.parent
     try:
+        top = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=root, capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        if Path(top).resolve() != root:
+            # an installed copy (site-packages) inside some other checkout, e.g. a .venv in a clone:
+            # that checkout's commit is not the code that ran
+            return {"commit": None, "dirty": None}
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
                              text=True, timeout=10, check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--", "jaxtraj", "studies", "pyproject.toml"],

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["write_table", "to_markdown", "atomic_write_bytes", "atomic_write_text", "umask"]
+__all__ = ["write_table", "to_markdown", "column_units", "with_status_names", "atomic_write_bytes", "atomic_write_text",
+           "umask"]
 
 
 def umask() -> int:
@@ -124,3 +125,70 @@ def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | No
     atomic_write_text(folder / f"{name}.md", to_markdown(shown, max_rows=max_rows, notes=notes))
     return files + [f"{name}.parquet", f"{name}.md"]
 
+
+def column_units(df: pd.DataFrame, fields: dict | None = None, units: dict | None = None) -> dict:
+    """The unit of each numeric column of ``df``, for :func:`write_table`.
+
+    A column's unit is, in this order: ``units[column]`` (given; ``""`` for
+    none); the unit declared by the spec field it holds (``fields`` maps a
+    column to a spec field's dotted or short name, ``kp`` for
+    ``controller.kp``; a column named like a float field needs no entry);
+    the unit of the metric it is named after (:data:`jaxtraj.batch.UNITS`,
+    ``tracking.rms_error``, ``ekf_rms_error``, ``worst_max_error``); else
+    none. The spec fields declare their units once (``jaxtraj/specs.py``),
+    so a study's table reuses them rather than restating them.
+    """
+    # imported here: the metrics' units live in the batch layer (which imports JAX), above this module
+    from jaxtraj import batch as BT
+    from jaxtraj import specs as S
+
+    fields, units = dict(fields or {}), dict(units or {})
+    short = _short_fields(S)
+    metrics = sorted(BT.UNITS, key=len, reverse=True)  # the longest name first: nees_exceed before nees
+    out = {}
+    for c in df.columns:
+        if c in units:
+            out[c] = units[c]
+            continue
+        if not (pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])):
+            continue
+        f = fields.get(c, c)
+        f = short.get(f, f)
+        if f in S.FIELDS:
+            out[c] = S.FIELDS[f].unit
+            continue
+        u = BT.unit_of(c)
+        if not u:
+            # a metric behind a path or a qualifier: ekf_model_rms_error, nominal_rms_error
+            u = next((BT.UNITS[m] for m in metrics if c.endswith("_" + m)), "")
+        out[c] = u
+    return out
+
+
+def _short_fields(S) -> dict:
+    """Short name -> dotted name of the float spec fields whose last part is unique (``kp``, ``split``, ``q``)."""
+    last: dict = {}
+    for k, f in S.FIELDS.items():
+        if f.kind == "float":
+            last.setdefault(k.rsplit(".", 1)[-1], []).append(k)
+    return {n: ks[0] for n, ks in last.items() if len(ks) == 1}
+
+
+def with_status_names(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with a ``<column>_name`` column beside each integer status column
+    (``status``, ``ekf_status``, ``optimum.status``): the code's name from
+    :mod:`jaxtraj.status` (``ok``, ``diverged``, ...), so that a table reads
+    without the code list. ``df`` itself is left as it is."""
+    from jaxtraj import status as _status
+
+    cols = [c for c in df.columns if (c == "status" or c.endswith(("_status", ".status")))
+            and pd.api.types.is_integer_dtype(df[c]) and f"{c}_name" not in df.columns]
+    if not cols:
+        return df
+    df = df.copy(deep=False)  # the data shared, not copied: a sweep's rows table may fill the memory budget
+    for c in cols:
+        # by the distinct codes: a sweep's rows table may have millions of rows and a handful of codes
+        codes, at = np.unique(df[c].to_numpy(), return_inverse=True)
+        names = np.array([_status.name(v) for v in codes], dtype=object)
+        df.insert(df.columns.get_loc(c) + 1, f"{c}_name", names[at.reshape(-1)])
+    return df

@@ -47,7 +47,10 @@ def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9, cha
                 assert np.array_equal(a[~m & ~np.isnan(a)], b[~m & ~np.isnan(b)]), (study, name, c)
                 # relative to the entry, or to the column's scale for signed entries near 0 (final errors)
                 scale = float(np.abs(a[m]).max()) if m.any() else 0.0
-                np.testing.assert_allclose(b[m], a[m], rtol=rel, atol=rel * scale, err_msg=f"{study}/{name}.{c}")
+                # an interval's bounds: the legacy Student-t quantile beyond 10 dof was a series good to
+                # 1e-5 relative (4.8e-7 at the quick forms' 15 dof); it is scipy's now (montecarlo.t_quantile_975)
+                tol = max(rel, 1e-5) if c.endswith(("ci_lo", "ci_hi")) else rel
+                np.testing.assert_allclose(b[m], a[m], rtol=tol, atol=tol * scale, err_msg=f"{study}/{name}.{c}")
             else:
                 assert (a == b).all(), (study, name, c)
 

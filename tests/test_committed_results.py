@@ -62,3 +62,16 @@ def test_committed_manifest_names_a_commit_of_this_history(manifest):
             "true", "shallow"):
         pytest.skip("a shallow clone holds only part of the history")
     assert r.returncode == 0, f"{manifest}: commit {sha} is not an ancestor of HEAD ({r.stderr.strip()})"
+
+
+def test_the_gallery_shows_one_existing_figure_of_every_study():
+    import re
+
+    text = (ROOT / "results" / "README.md").read_text()
+    gallery = text.split("## Gallery", 1)[1].split("\n## ", 1)[0]
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", gallery)
+    assert sorted(Path(i).parts[0] for i in images) == sorted(m.parent.name for m in MANIFESTS)
+    for i in images:
+        assert (ROOT / "results" / i).is_file(), i
+        m = json.loads((ROOT / "results" / Path(i).parts[0] / "manifest.json").read_text())
+        assert Path(i).name in m["figures"], i

@@ -1,6 +1,7 @@
 """Study runner: a TOML study file -> validated config -> results folder.
 
-``run_study("split_sweep")`` finds ``studies/split_sweep.toml``, validates it
+``run_study("split_sweep")`` finds ``studies/split_sweep.toml`` (the working
+folder's, else the one packaged with jaxtraj: :func:`find_study`), validates it
 against its study kind's schema (every error before anything compiles),
 checks and locks the output folder, sets the precision, runs the study with
 every finished chunk written as a part file (so that ``--resume`` continues a
@@ -18,6 +19,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 
@@ -28,11 +30,12 @@ from jaxtraj import parts as _parts
 from jaxtraj import progress as _progress
 from jaxtraj import results as _results
 from jaxtraj.tables import write_table
+from jaxtraj.plots import check_format as _check_format
 from jaxtraj.plots import save as save_figure
 from jaxtraj.study.base import REGISTRY, Study, StudyOutput, common_schema, register
 
 __all__ = ["Study", "StudyOutput", "register", "run_study", "load_study", "find_study", "list_studies", "describe",
-           "STUDIES", "REGISTRY", "common_schema"]
+           "STUDIES", "REGISTRY", "common_schema", "StudyFile", "study_files", "packaged_dir"]
 
 
 def _builtin() -> None:
@@ -64,14 +67,80 @@ def _kind(name: str) -> Study | None:
     return REGISTRY.get(name)
 
 
-def _study_dirs() -> list[Path]:
-    here = Path.cwd() / "studies"
-    src = Path(__file__).resolve().parents[2] / "studies"
-    return [d for d in dict.fromkeys([here, src]) if d.is_dir()]
+# Where the default studies live. studies/ at the top of the repository is
+# their source of truth (the README quotes it, results/*/manifest.json name
+# it); jaxtraj/studies/ is a byte-for-byte copy that ships as package data,
+# so that a wheel (`pip install .`) has them. A copy rather than a
+# package-dir mapping of studies/ or a symlink: it is found through
+# importlib.resources in every kind of install, the existing editable ones
+# included, with no reinstall and no __init__.py in studies/, and on
+# checkouts without symlinks; tests/test_packaging.py fails when the two
+# differ.
+PACKAGED_PREFIX = "jaxtraj:studies/"
+LOCAL = "./studies"
+PACKAGED = "packaged"
+
+
+class StudyFile(NamedTuple):
+    """A study file :func:`find_study` can resolve by name.
+
+    ``origin`` is ``"./studies"`` (the working folder's) or ``"packaged"``
+    (shipped with jaxtraj); ``note`` says how a local file relates to the
+    packaged one of its name (``"overrides the packaged one"``, ``"same as
+    the packaged one"``) and is empty otherwise; ``source`` is how a run's
+    manifest names the file (``studies/NAME.toml``,
+    ``jaxtraj:studies/NAME.toml``)."""
+    name: str
+    description: str
+    path: Path
+    origin: str
+    note: str
+    source: str
+
+
+_EXTRACTED: list = []
+
+
+def packaged_dir() -> Path | None:
+    """The folder of the studies shipped with jaxtraj (package data), or None."""
+    from importlib import resources
+
+    d = resources.files("jaxtraj") / "studies"
+    if isinstance(d, Path):
+        return d if d.is_dir() else None
+    if not d.is_dir():
+        return None
+    # a loader that is not a plain folder (a zip): the files are copied out once, for this process
+    if not _EXTRACTED:
+        import atexit
+        import shutil
+        import tempfile
+
+        tmp = Path(tempfile.mkdtemp(prefix="jaxtraj-studies-"))
+        atexit.register(shutil.rmtree, tmp, True)
+        for f in d.iterdir():
+            if f.name.endswith(".toml"):
+                (tmp / f.name).write_bytes(f.read_bytes())
+        _EXTRACTED.append(tmp)
+    return _EXTRACTED[0]
+
+
+def _local_dir() -> Path:
+    return Path.cwd() / "studies"
+
+
+def _by_name(folder: Path | None) -> dict[str, Path]:
+    if folder is None or not folder.is_dir():
+        return {}
+    return {f.stem: f for f in sorted(folder.glob("*.toml")) if f.is_file()}
 
 
 def find_study(name_or_path: str) -> Path:
-    """The study file for a name (``studies/NAME.toml``) or a path."""
+    """The study file for a name or a path.
+
+    A name is looked up in ``./studies/NAME.toml`` first (the working
+    folder's, so that a user's own file overrides a shipped one), then among
+    the studies packaged with jaxtraj (:func:`packaged_dir`)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or os.sep in name_or_path or p.is_file():
         if p.is_dir():
@@ -79,25 +148,37 @@ def find_study(name_or_path: str) -> Path:
         if not p.is_file():
             raise _config.ConfigError(f"{p}: no such study file")
         return p
-    for d in _study_dirs():
-        if (d / f"{name_or_path}.toml").is_file():
-            return d / f"{name_or_path}.toml"
-    names = sorted({f.stem for d in _study_dirs() for f in d.glob("*.toml")})
+    for found in (_by_name(_local_dir()), _by_name(packaged_dir())):
+        if name_or_path in found:
+            return found[name_or_path]
+    names = sorted({*_by_name(_local_dir()), *_by_name(packaged_dir())})
     raise _config.ConfigError(
-        f"study = {name_or_path!r}: no studies/{name_or_path}.toml; available: {', '.join(names) or 'none'}"
+        f"study = {name_or_path!r}: no studies/{name_or_path}.toml; available: {', '.join(names) or 'none'} "
+        "(./studies and the packaged studies: jaxtraj list)"
     )
 
 
+def study_files() -> list[StudyFile]:
+    """Every study :func:`find_study` resolves by name, sorted by name: the
+    one it would use, with where it comes from."""
+    local, packaged = _by_name(_local_dir()), _by_name(packaged_dir())
+    out = []
+    for name in sorted({*local, *packaged}):
+        path = local.get(name) or packaged[name]
+        note = ""
+        if name in local and name in packaged:
+            same = local[name].read_bytes() == packaged[name].read_bytes()
+            note = "same as the packaged one" if same else "overrides the packaged one"
+        raw = _config.read_toml(path)
+        kind = raw.get("study", "?")
+        desc = raw.get("title") or (STUDIES[kind].description if kind in STUDIES else "")
+        out.append(StudyFile(name, desc, path, LOCAL if name in local else PACKAGED, note, _display_path(path)))
+    return out
+
+
 def list_studies() -> list[tuple[str, str, Path]]:
-    """(name, description, path) of every study file found."""
-    out = {}
-    for d in _study_dirs():
-        for f in sorted(d.glob("*.toml")):
-            raw = _config.read_toml(f)
-            kind = raw.get("study", "?")
-            desc = raw.get("title") or (STUDIES[kind].description if kind in STUDIES else "")
-            out.setdefault(f.stem, (f.stem, desc, f))
-    return list(out.values())
+    """(name, description, path) of every study file found (:func:`study_files`)."""
+    return [(s.name, s.description, s.path) for s in study_files()]
 
 
 def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None) -> tuple[Study, dict, Path]:
@@ -136,9 +217,15 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
 
 
 def _display_path(path: Path) -> str:
-    """``path`` relative to the working folder when it lies inside it."""
+    """How the manifest names a study file (its ``source``): a packaged study
+    as ``jaxtraj:studies/NAME.toml`` (its place in any install), another file
+    relative to the working folder when it lies inside it, else absolute."""
+    resolved = Path(path).resolve()
+    packaged = packaged_dir()
+    if packaged is not None and resolved.parent == packaged.resolve():
+        return PACKAGED_PREFIX + resolved.name
     try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+        return str(resolved.relative_to(Path.cwd().resolve()))
     except ValueError:
         return str(path)
 
@@ -151,7 +238,8 @@ def set_precision(precision: str) -> None:
 
 def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, force: bool = False,
               progress: bool = True, seeds: int | None = None, resume: bool = False,
-              memory_budget: int | None = None, command: list[str] | None = None) -> tuple[Path, StudyOutput]:
+              memory_budget: int | None = None, command: list[str] | None = None,
+              format: str = "png") -> tuple[Path, StudyOutput]:
     """Run a study and write ``results/<name>/`` (or ``out``); return the folder.
 
     The folder is checked, locked and staged by
@@ -162,13 +250,19 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
     Under ``jax.distributed`` every process runs this; each computes its share
     of the chunks, and process 0 writes the results and the manifest (the
     others return ``(None, output)``). ``command`` (the CLI's arguments) is
-    recorded in the manifest."""
+    recorded in the manifest. ``format`` is the figures' file format, one of
+    :data:`jaxtraj.plots.FIGURE_FORMATS`, recorded as the manifest's
+    ``figure_format`` (its ``figures`` name the files written)."""
+    try:  # before anything is read or compiled
+        _check_format(format)
+    except ValueError as exc:
+        raise _config.ConfigError(str(exc)) from None
     budget = _memory.budget() if memory_budget is None else int(memory_budget)
     with _memory.use(budget):
-        return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command)
+        return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, format)
 
 
-def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command):
+def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, fmt="png"):
     study, cfg, path = load_study(name_or_path, quick, seeds)
     stem = path.stem + ("_quick" if quick else "")
     target = Path(out) if out is not None else Path("results") / stem
@@ -213,7 +307,8 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
             files = []
             for name, (df, notes, *units) in output.tables.items():
                 files += write_table(staging, name, df, notes=notes, units=units[0] if units else None)
-            figures = [save_figure(fig, staging / f"{stem_}.png") for stem_, fig in output.figures.items()]
+            figures = [save_figure(fig, staging / f"{stem_}.{fmt}", format=fmt)
+                       for stem_, fig in output.figures.items()]
         manifest = {
             "study": study.name,
             "title": cfg["title"],
@@ -234,6 +329,7 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
             "timings_s": {**output.timings, "total": round(total, 4)},
             "counts": output.counts,
             "tables": files,
+            "figure_format": fmt,
             "figures": figures,
         }
         _results.write_manifest(staging, manifest)

@@ -26,9 +26,11 @@ from jaxtraj import ekf as E
 from jaxtraj import montecarlo as MC
 from jaxtraj import pid as PID
 from jaxtraj import plots, profile, status
+from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
+from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
 
 NAME = "montecarlo"
@@ -169,28 +171,28 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
     df = res.table
     by = ["split", "shape", "kp", "ki", "kd"]
     steps = len(df) * n_steps * len(paths)
-    out.tables["runs"] = (df, [
+    out.tables["runs"] = (with_status_names(df), [
         f"One row per (plan, gain set, seed): {len(seeds)} seeds x {n_plans} plans x {n_gains} gain sets, "
         f"{n_steps} steps of {cfg['loop']['dt']:g} s, paths {', '.join(paths)} on the same noise per seed. "
         "status: 0 ok, 2 non-finite, 3 diverged (loop beyond 1000 x the distance, or the filter's time-averaged "
         f"NEES above {cfg['filter']['nees_limit']:g} or its covariance non-finite); a flagged path's tracking "
         "metrics are NaN, its estimation metrics are kept for diagnosis.",
         f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
-        f"compile {res.compile_s:.2f} s."])
-    stats = MC.statistics(df, paths, METRICS, by)
+        f"compile {res.compile_s:.2f} s."], column_units(df))
+    stats = _with_unit(MC.statistics(df, paths, METRICS, by))
     out.tables["statistics"] = (stats, [
         "Per plan, gain set, feedback path and metric, over the seeds whose path is OK: mean, standard deviation, "
         "median, p5, p95 and the 95 % Student-t confidence interval of the mean. 'flagged' seeds (diverged or "
         "non-finite) are excluded from the statistics and counted; 'excluded' adds seeds whose metric is not "
         "defined (e.g. the velocity error of the measurement path). Units: mm, V, V^2 s; NEES/NIS dimensionless "
         "(consistent value 2), *_exceed the share of steps above the chi-square(2) 99 % quantile (consistent "
-        "value 0.01)."])
-    pair = MC.paired(df, "measurement", tuple(p for p in paths if p != "measurement"), PAIRED, by)
+        "value 0.01)."], column_units(stats))
+    pair = _with_unit(MC.paired(df, "measurement", tuple(p for p in paths if p != "measurement"), PAIRED, by))
     out.tables["paired"] = (pair, [
         "Seed-by-seed difference (filter path - measurement path) on the seeds where both are OK: mean and 95 % "
         "CI, 'relative' = mean difference / measurement-path mean, 'share_better' the share of seeds where the "
         "filter path is lower. Negative = the EKF-fed loop does better. The two paths of a seed see the same "
-        "noise (common random numbers)."])
+        "noise (common random numbers)."], column_units(pair))
     cons = []
     for (key, grp) in df.groupby(by, sort=False):
         for path in paths:
@@ -213,7 +215,8 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
             rec["nis_consistent"] = bool(n_ok == len(grp) and lo <= rec["nis_mean"] <= hi)
             rec["seeds"], rec["diverged"] = n_ok, int((~ok).sum())
             cons.append(rec)
-    out.tables["consistency"] = (pd.DataFrame(cons), [
+    cons = pd.DataFrame(cons)
+    out.tables["consistency"] = (cons, [
         "Filter consistency over the seeds of each case whose filter path is OK ('seeds'; 'diverged' were flagged: "
         "time-averaged NEES above the limit or a non-finite covariance, their raw values are in runs). *_mean is "
         "the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
@@ -222,13 +225,15 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
         "outside the band is "
         "inconsistent; *_consistent is false whenever a seed was flagged. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
         "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
-        "so in closed loop it is not the true model; the model-based filter's prediction is."])
+        "so in closed loop it is not the true model; the model-based filter's prediction is."],
+        column_units(cons))
 
     sens = _sensitivity(cfg, paths, progress)
     if sens is not None:
         out.tables["sensitivity"] = sens
 
-    figs, fig_notes = _figures(cfg, df, paths, only_fig6=figures == "fig6")
+    with _progress.step("computing the trajectories for the figures"):
+        figs, fig_notes = _figures(cfg, df, paths, only_fig6=figures == "fig6")
     out.figures.update(figs)
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(df)), **{f"{p}_flagged": int((df[f"{p}_status"] != status.OK).sum()) for p in paths}}
@@ -244,6 +249,16 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
                            f"({100 * r['relative']:+.1f} % of {r['base_mean']:.4g} mm, {r['pairs']} pairs)")
     out.summary += fig_notes
     return out
+
+
+def _with_unit(long: pd.DataFrame) -> pd.DataFrame:
+    """A long table (one row per metric) with each row's unit beside its ``metric``: the
+    statistics' columns hold a different metric, and so a different unit, from row to row."""
+    if "metric" not in long.columns:  # no rows (no filter path to pair)
+        return long
+    long = long.copy()
+    long.insert(long.columns.get_loc("metric") + 1, "unit", long["metric"].map(BT.unit_of))
+    return long
 
 
 def _sensitivity(cfg, paths, progress):
@@ -274,6 +289,10 @@ def _sensitivity(cfg, paths, progress):
             base[f"{tag}_ci_lo"], base[f"{tag}_ci_hi"] = r["ci_lo"], r["ci_hi"]
             base[f"{tag}_relative"] = r["relative"]
         recs.append(base)
+    table = pd.DataFrame(recs)
+    # "value" is the factor's own, in that factor's unit (mm, rad, (mm/s)^2) from row to row
+    inv = {short: dotted for dotted, short in _COLUMNS.items()}
+    table.insert(table.columns.get_loc("value") + 1, "unit", [BT.unit_of(inv[f]) for f in table["factor"]])
     s = cfg["sensor"]
     notes = ["How the filters' advantage in RMS tracking error changes with one noise level at a time (others at "
              f"their defaults: range_std {s['range_std']:g} mm, azimuth_std {s['azimuth_std']:g} rad, q "
@@ -282,7 +301,14 @@ def _sensitivity(cfg, paths, progress):
              f"{sc['seeds']} seeds per row (the same seeds in every row). *_minus_measurement: paired mean "
              "difference in RMS error [mm] with 95 % CI; *_relative: that over the measurement-path mean; "
              "*_flagged: seeds diverged (excluded)."]
-    return pd.DataFrame(recs), notes
+    tags = [p for p in paths if p != "measurement"]
+    return table, notes, column_units(table, units={f"{t}_{c}": "mm" for t in tags
+                                                    for c in ("minus_measurement", "ci_lo", "ci_hi")})
+
+
+def _measurement_first(paths):
+    """The paths with the measurement first: the baseline of every comparison, so first in every legend."""
+    return sorted(paths, key=lambda p: p != "measurement")
 
 
 def _figures(cfg, df, paths, only_fig6=False):
@@ -308,30 +334,36 @@ def _figures(cfg, df, paths, only_fig6=False):
         case = f"w = {w0:g}, Kp {g[0]:g} Ki {g[1]:g} Kd {g[2]:g}"
         if gi == 0:
             plan = profile.evaluate(prof, t)
-            panels = {"planned": (np.asarray(plan.position), np.asarray(plan.velocity),
-                                  np.asarray(plan.acceleration))}
-            for path, (m, tr) in trajs.items():
+            runs = {}
+            for path in _measurement_first(trajs):
+                m, tr = trajs[path]
                 if m.status[0] != status.OK:
                     notes.append(f"  fig6: the {path} path diverged on seed {seeds[0]}; not drawn")
                     continue
                 vel = np.asarray(tr.velocity[0])
-                panels[f"{path}-fed PID"] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
-            figs["fig6_tracking"] = plots.profile_curves(
-                t, panels, title=f"Paper Fig. 6: planned vs measurement-fed vs EKF-fed (seed {seeds[0]}, {case})")
+                runs[path] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
+            # the raw measurement's noise passes into the voltage: its acceleration (about 10 x the plan's)
+            # gets a panel of its own, so that the plan's and the estimate-fed loops' stay readable
+            figs["fig6_tracking"] = plots.tracking(
+                t, (np.asarray(plan.position), np.asarray(plan.velocity), np.asarray(plan.acceleration)), runs,
+                own_panel=("measurement",),
+                title=f"Paper Fig. 6: the plan tracked by the PID on the raw measurement and on the EKF estimates "
+                      f"(seed {seeds[0]}, {case})")
         if only_fig6:
             break
-        series = {}
-        for path, (m, tr) in trajs.items():
+        series, counts = {}, {}
+        for path in _measurement_first(trajs):  # first: the baseline the lower panel subtracts
+            m, tr = trajs[path]
             ok = np.asarray(m.status) == status.OK
             if ok.any():
-                series[f"{path} ({ok.sum()} seeds)"] = tuple(np.percentile(np.asarray(tr.error)[ok], [5, 50, 95],
-                                                                           axis=0))
+                series[path] = tuple(np.percentile(np.asarray(tr.error)[ok], [5, 50, 95], axis=0))
+                counts[path] = f"({ok.sum()} seeds)"
         figs[f"error_bands_gains{gi}"] = plots.bands(
-            t, series, ylabel="tracking error r - x [mm]",
+            t, series, ylabel="tracking error r - x [mm]", notes=counts,
             title=f"Tracking error over {n_traj} seeds, p5-p95 ({case}; flagged seeds left out)")
         sel = df[(df["plan"] == 0) & (df["gain_set"] == gi)]
         figs[f"rms_histogram_gains{gi}"] = plots.histogram(
-            {p: sel.loc[sel[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in paths},
+            {p: sel.loc[sel[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in _measurement_first(paths)},
             xlabel="RMS tracking error [mm]", title=f"RMS tracking error over {len(sel)} seeds ({case})")
     return figs, notes
 

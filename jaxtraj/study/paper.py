@@ -85,7 +85,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     g = jax.jit(lambda p: Gd.optimum(p, PC.GRID_N, PC.GRID_REFINE))(prob)
     grid_row = {"grid_split": float(g.x[0]), "grid_shape": float(g.x[1]), "grid_value": float(g.value)}
     comp, comp_notes, vals = PC.comparison(grid_row, tol)
-    out.tables["paper_comparison"] = (comp, comp_notes)
+    out.tables["paper_comparison"] = (comp, comp_notes, PC.COLUMN_UNITS)
 
     claims = []
     for key, what in (("before", f"peak acceleration at w = {PV.SPLIT:g} (Fig. 4)"),
@@ -93,11 +93,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                       ("best_shape_at_split", f"least peak acceleration at w = {PV.OPTIMISED_SPLIT:g}, any ramp shape"),
                       ("reduction", "reduction by the optimisation [%]")):
         r = comp.iloc[vals["rows"][key]]
-        claims.append({"claim": what, "paper": r["paper"], "jaxtraj": r["jaxtraj"],
+        claims.append({"claim": what, "unit": r["unit"], "paper": r["paper"], "jaxtraj": r["jaxtraj"],
                        "difference_pct": 100 * (r["jaxtraj"] - r["paper"]) / r["paper"],
                        "verdict": PC.verdict(r["paper"], r["jaxtraj"], tol), "evidence": r["note"]})
     opt_w, opt_s, opt_v = vals["opt"]
-    claims.append({"claim": "split ratio of the optimum", "paper": PV.OPTIMISED_SPLIT, "jaxtraj": opt_w,
+    # unit "split": paper_comparison's label for a split ratio, so that the two tables read alike
+    claims.append({"claim": "split ratio of the optimum", "unit": "split", "paper": PV.OPTIMISED_SPLIT,
+                   "jaxtraj": opt_w,
                    "difference_pct": 100 * (opt_w - PV.OPTIMISED_SPLIT) / PV.OPTIMISED_SPLIT,
                    "verdict": PC.verdict(PV.OPTIMISED_SPLIT, opt_w, tol),
                    "evidence": f"refined grid ({PC.GRID_N} points per axis, {PC.GRID_REFINE} refinements): "
@@ -106,8 +108,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
     # Sec. 4.2, Remark 4, Fig. 6: PID on the EKF estimate vs on the measurement
     mc = MCS.run(tracking_config(cfg), progress, figures="fig6")
-    paired, _ = mc.tables["paired"]
-    runs, _ = mc.tables["runs"]
+    paired = mc.tables["paired"][0]
+    runs = mc.tables["runs"][0]
     rms = paired[(paired["metric"] == "rms_error") & (paired["comparison"] == "ekf - measurement")]
     for _, r in rms.iterrows():
         case = runs[(runs["split"] == r["split"]) & (runs["kp"] == r["kp"]) & (runs["ki"] == r["ki"])
@@ -125,7 +127,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         claims.append({
             "claim": (f"the Kalman filter tracks better than the PID alone: RMS error, w = {r['split']:g}, "
                       f"Kp {r['kp']:g} Ki {r['ki']:g} Kd {r['kd']:g}"),
-            "paper": math.nan, "jaxtraj": 100 * r["relative"], "difference_pct": math.nan,
+            "unit": "%", "paper": math.nan, "jaxtraj": 100 * r["relative"], "difference_pct": math.nan,
             "verdict": _verdict_tracking(r, flagged), "evidence": evidence})
     out.tables["paper_claims"] = (pd.DataFrame(claims), [
         f"Every claim of the paper's Sec. 5 case (x3 = {T:g} s, y3 = {D:g} mm) beside jaxtraj's value. Numeric "
@@ -134,8 +136,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "common noise against the PID fed the raw range/azimuth measurement (results/montecarlo/ has the full "
         "study, the model-based filter and the sensitivity to the noise levels).",
         "Nothing is tuned to reach the paper's values; where they are not reproduced, paper_comparison says "
-        "what would be needed."])
-    out.tables["tracking"] = (paired, mc.tables["paired"][1])
+        "what would be needed."], PC.COLUMN_UNITS)
+    out.tables["tracking"] = (paired, mc.tables["paired"][1], mc.tables["paired"][2])
 
     t = np.linspace(0.0, T, 801)
     ev = jax.jit(profile.evaluate)

@@ -20,8 +20,8 @@ from jaxtraj import objective as O
 from jaxtraj import paper_values as PV
 from jaxtraj import profile
 
-__all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "ROWS", "agrees", "verdict", "relative_text",
-           "best_at", "comparison"]
+__all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "ROWS", "COLUMN_UNITS", "agrees", "verdict",
+           "relative_text", "best_at", "comparison"]
 
 #: default relative tolerance of a "reproduced" verdict (the paper rounds to two or three digits)
 TOLERANCE = 0.01
@@ -36,6 +36,9 @@ _OPT_FACTOR, _OPT_SHAPE = 144.0 / 25.0, 6.0 / 11.0
 #: the rows of the table, in order (``values["rows"]`` maps each to its position)
 ROWS = ("before", "after", "best_shape_at_split", "optimum", "reduction", "symmetric_split", "best_shape_split",
         "min_cruise", "vmax_at_split", "vmax_for_value")
+#: the units of the comparison tables' columns (``write_table``); ``paper`` and ``jaxtraj`` mix units
+#: from row to row, so each row names its own in the ``unit`` column
+COLUMN_UNITS = {"difference_pct": "%"}
 
 
 def agrees(paper: float, ours: float, tol: float) -> bool:

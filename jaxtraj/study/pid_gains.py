@@ -24,6 +24,7 @@ from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
+from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
 
@@ -135,7 +136,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     lim = cfg["loop"]["u_limit"]
     limit_text = (f"voltage limit +-{lim:g} V (anti-windup {cfg['loop']['antiwindup']})" if lim > 0
                   else "no voltage limit")
-    out.tables["gains"] = (full, [
+    out.tables["gains"] = (with_status_names(full), [
         f"{n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets (inertia_scale, torque_scale: "
         f"multipliers of the paper's Bm and Am), {st.n_steps} steps of {cfg['loop']['dt']:g} s each, "
         f"{cfg['loop']['form']} PID, {cfg['loop']['discretization']} plant, {limit_text}. status: 0 ok, 3 diverged "
@@ -147,7 +148,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "are those of the linear loop (no saturation).",
         f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
         f"compile {res.compile_s:.2f} s (with the poles and margins of every gain set).",
-    ])
+    ], column_units(full))
     best_rows = []
     robust = f"rms_error, GM >= {MIN_GAIN_MARGIN:g} and PM >= {MIN_PHASE_MARGIN:g} deg"
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
@@ -189,12 +190,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     if n_plants > 1:
         best_note += (f" Rows of the nominal plant (inertia_scale {nom_i:g}, torque_scale {nom_t:g}); "
                       "robust_gains takes every plant set into account.")
-    out.tables["best_gains"] = (best, [best_note])
+    out.tables["best_gains"] = (best, [best_note], column_units(best))
     if n_plants > 1:
-        out.tables["robust_gains"] = (_robust(full), [
+        rob = _robust(full)
+        out.tables["robust_gains"] = (rob, [
             f"Per plan, the gain set whose worst RMS error over all {n_plants} plant sets (inertia_scale x "
             "torque_scale) is smallest; a gain set that diverges on any plant set is not eligible. worst_rms_error "
-            "and worst_max_error over the plant sets, nominal_rms_error on the nominal plant."])
+            "and worst_max_error over the plant sets, nominal_rms_error on the nominal plant."], column_units(rob))
     # the stability flag must agree with the simulation's divergence status
     # the poles against the simulation: unstable by the poles <=> the run left its bound (diverged)
     agree = float(((full["spectral_radius"] >= 1) == (full["status"] == status.DIVERGED)).mean())
@@ -207,12 +209,12 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         out.figures[f"rms_heatmap_w{w:g}"] = plots.heatmap(
             piv.columns.to_numpy(), piv.index.to_numpy(), piv.to_numpy(), xlabel="Kd [V s/mm]",
             ylabel="Kp [V/mm]", label="RMS tracking error [mm]",
-            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g} (blank: diverged or unstable)",
-            mark=(b["kd"], b["kp"]))
+            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g}",
+            mark=(b["kd"], b["kp"]), flagged="flagged: diverged or unstable by its poles (no RMS error)")
 
     t = None
-    panels = {}
-    for _, b in best[best["best_by"] == "rms_error"].iterrows():
+    panels, styles = {}, {}
+    for i, (_, b) in enumerate(best[best["best_by"] == "rms_error"].iterrows()):
         row = S.replace(base, {"move.split": float(b["split"]), "move.shape": float(b["shape"]),
                                **{f"controller.{k}": float(b[k]) for k in ("kp", "ki", "kd")}})
         _, _, tr = B.run_one(row, record="trajectory", dtype=float_dtype(cfg["precision"]))
@@ -222,12 +224,16 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         prof = profile.three_stage_split(cfg["move"]["duration"], cfg["move"]["distance"], float(b["split"]),
                                          float(b["shape"]))
         plan = _evaluate(prof, t)
-        panels[f"planned, w = {b['split']:g}"] = (np.asarray(plan.position), np.asarray(plan.velocity),
-                                                  np.asarray(plan.acceleration))
-        panels[f"PID-tracked, w = {b['split']:g} (Kp {b['kp']:.3g}, Ki {b['ki']:.3g}, Kd {b['kd']:.3g})"] = (
-            np.asarray(tr.position), vel, acc)
+        planned = f"plan, w = {b['split']:g}"
+        tracked = (f"{plots.feedback_label('encoder')} (exact), w = {b['split']:g} (Kp {b['kp']:.3g}, "
+                   f"Ki {b['ki']:.3g}, Kd {b['kd']:.3g})")
+        panels[tracked] = (np.asarray(tr.position), vel, acc)
+        panels[planned] = (np.asarray(plan.position), np.asarray(plan.velocity), np.asarray(plan.acceleration))
+        # each plan dashed, drawn over its tracked curve (which would hide it), in a shade of its own
+        styles[tracked] = {"color": f"C{i % 10}", "lw": 2.2}
+        styles[planned] = {**plots.PLAN_STYLE, "color": ("k", "0.45")[i % 2]}
     out.figures["fig6_pid_tracking"] = plots.profile_curves(
-        t, panels, title="Paper Fig. 6 (PID part): planned vs tracked, best gains by RMS error")
+        t, panels, styles=styles, title="Paper Fig. 6 (PID part): planned vs tracked, best gains by RMS error")
 
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(full)), "diverged": int((full["status"] == status.DIVERGED).sum()),

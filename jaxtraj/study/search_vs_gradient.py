@@ -31,13 +31,18 @@ from jaxtraj import objective as O
 from jaxtraj import optimize as Opt
 from jaxtraj import paper_values as PV
 from jaxtraj import plots, profile, status
+from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study import paper_comparison as PC
 from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
+from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import run as run_sweep
 
 NAME = "search_vs_gradient"
 SUCCESS_REL = 1e-3  # "within 0.1 % of the best known value"
+#: units of the tables' columns named after the objective (the peak acceleration) or a percentage
+_VALUE_UNITS = {"value": "mm/s^2", "start_value": "mm/s^2", "best": "mm/s^2", "grid_optimum": "mm/s^2",
+                "gap_to_grid_pct": "%", "worst_gap_to_grid_pct": "%"}
 
 SCHEMA = {
     "seed": Field("int", 0, lo=0, hi=2**31 - 1, doc="root key of the random starts"),
@@ -246,10 +251,10 @@ def _bounds_table(cfg, opt):
     mt = B.min_duration(D, amax)
     rows = [
         {"comparison": f"same move and time ({D:g} mm in {T:g} s): least peak acceleration [mm/s^2]",
-         "three_stage": a_opt, "scurve_same_peak_jerk": B.scurve_peak_acceleration(D, T, j_opt),
+         "unit": "mm/s^2", "three_stage": a_opt, "scurve_same_peak_jerk": B.scurve_peak_acceleration(D, T, j_opt),
          "bang_bang": 4 * abs(D) / T**2},
         {"comparison": f"same acceleration limit ({amax:g} mm/s^2): shortest duration [s]",
-         "three_stage": mt.duration, "scurve_same_peak_jerk": B.scurve_duration(D, amax, mt.peak_jerk),
+         "unit": "s", "three_stage": mt.duration, "scurve_same_peak_jerk": B.scurve_duration(D, amax, mt.peak_jerk),
          "bang_bang": B.bang_bang_duration(D, amax)},
     ]
     df = pd.DataFrame(rows)
@@ -305,24 +310,28 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "evaluations (value-and-gradient for adam and lbfgs). flagged: runs with status != 0 (an infeasible or "
         "non-finite end, or a non-finite gradient step skipped on the way: RELIABILITY case 27), left out of best "
         "and success. worse_than_start counts runs that ended above their start (always 0 by construction).",
-    ])
-    out.tables["by_method"] = (_method_table(summary), ["Aggregated over all moves of `by_move`."])
+    ], column_units(summary, units=_VALUE_UNITS))
+    out.tables["by_method"] = (_method_table(summary), ["Aggregated over all moves of `by_move`."],
+                               _VALUE_UNITS)
     out.tables["timings"] = (timings, [
         "Wall time of one compiled, vmapped call over all moves of a group (capped or uncapped) and all starts; "
-        f"compile time apart. The grid optima of all moves took {t_grid:.2f} s. Machine and devices in manifest.json."])
-    paper_runs = runs[runs["instance_id"] == 0]
-    out.tables["paper_case_runs"] = (paper_runs.drop(columns=["seed"]), ["Every run on the paper's case."])
+        f"compile time apart. The grid optima of all moves took {t_grid:.2f} s. Machine and devices in manifest.json."],
+        {"compile_s": "s", "run_s": "s", "runs_per_s": "1/s", "evaluations_per_s": "1/s"})
+    paper_runs = runs[runs["instance_id"] == 0].drop(columns=["seed"])
+    out.tables["paper_case_runs"] = (with_status_names(paper_runs), ["Every run on the paper's case."],
+                                     column_units(paper_runs, units=_VALUE_UNITS))
 
     case_best = summary[summary["instance"] == "paper"]
     methods = {f"{r['method']}/{r['form']}": float(r["best"]) for _, r in case_best.iterrows()}
     paper_df, paper_notes, vals = PC.comparison(grid.loc[0], PC.TOLERANCE, methods)
-    out.tables["paper_comparison"] = (paper_df, paper_notes)
+    out.tables["paper_comparison"] = (paper_df, paper_notes, PC.COLUMN_UNITS)
     bounds_df, bounds_notes = _bounds_table(cfg, vals["opt"])
     out.tables["bounds"] = (bounds_df, bounds_notes)
 
     prob = O.make_problem(PV.DURATION, PV.DISTANCE)
-    ws, ss, V = jax.jit(Gd.landscape, static_argnums=(1,))(prob, cfg["figures"]["landscape_n"])
-    paths = _paths(cfg, prob)
+    with _progress.step("computing the landscape and the optimisers' paths for the figures"):
+        ws, ss, V = jax.jit(Gd.landscape, static_argnums=(1,))(prob, cfg["figures"]["landscape_n"])
+        paths = _paths(cfg, prob)
     opt_w, opt_s, opt_v = vals["opt"]
     out.figures["landscape"] = plots.landscape(
         np.asarray(ws), np.asarray(ss), np.asarray(V),

@@ -299,7 +299,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             (hg,) = [k for k, w in enumerate(what) if w[0] == "high" and w[1][0] == i]
             oat.append({"parameter": n, "metric": m, "low": pts[lw, i], "base": p, "high": pts[hg, i],
                         "low_metric": vals[lw, j], "base_metric": y, "high_metric": vals[hg, j],
-                        "swing": abs(vals[hg, j] - vals[lw, j])})
+                        "swing": abs(vals[hg, j] - vals[lw, j]),
+                        # per row, as in `sensitivity`: the parameters' and metrics' units differ from row to row
+                        "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
     sens = pd.DataFrame(recs)
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())

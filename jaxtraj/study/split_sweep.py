@@ -22,6 +22,7 @@ from jaxtraj import specs as S
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study import paper_comparison as PC
 from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
+from jaxtraj.tables import column_units, with_status_names
 
 NAME = "split_sweep"
 
@@ -90,6 +91,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
     rows = [
         {
             "quantity": "peak acceleration before optimisation [mm/s^2]",
+            "unit": "mm/s^2",
             "split": w0,
             "paper": p0,
             "jaxtraj": a0,
@@ -97,6 +99,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
         },
         {
             "quantity": "peak acceleration after optimisation [mm/s^2]",
+            "unit": "mm/s^2",
             "split": w1,
             "paper": p1,
             "jaxtraj": a1,
@@ -104,6 +107,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
         },
         {
             "quantity": "reduction [%]",
+            "unit": "%",
             "split": w1,
             "paper": 100.0 * (1 - p1 / p0),
             "jaxtraj": 100.0 * (1 - a1 / a0),
@@ -114,6 +118,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
         rows.append(
             {
                 "quantity": "lowest peak acceleration in this sweep [mm/s^2]",
+                "unit": "mm/s^2",
                 "split": float(best["split"]),
                 "paper": float("nan"),
                 "jaxtraj": float(best["peak_acceleration"]),
@@ -216,18 +221,19 @@ def run(cfg: dict, progress: bool = True):
     out = StudyOutput()
     n_flagged = int((df["status"] != status.OK).sum())
     out.tables["peaks_vs_split"] = (
-        df,
+        with_status_names(df),
         [
             f"{len(df)} split ratios in one compiled call ({res.n_chunks} chunks of {res.chunk}); "
             f"{n_flagged} rows flagged (status != 0) and left out of the figure.",
             "acceleration_per_bound = peak acceleration / (4 y3 / x3^2), the bang-bang bound; "
             "NaN for a zero distance.",
         ],
+        column_units(df, units={"accel_time": "s"}),
     )
     paper_df, paper_notes, a0 = _paper_table(cfg, df)
-    out.tables["paper_comparison"] = (paper_df, paper_notes)
+    out.tables["paper_comparison"] = (paper_df, paper_notes, PC.COLUMN_UNITS)
     fam_df, fam_notes, fams = _families(cfg)
-    out.tables["families"] = (fam_df, fam_notes)
+    out.tables["families"] = (fam_df, fam_notes, column_units(fam_df))
 
     w0, w1 = PV.SPLIT, PV.OPTIMISED_SPLIT
     out.figures["peaks_vs_split"] = plots.peaks_vs_split(
@@ -238,8 +244,9 @@ def run(cfg: dict, progress: bool = True):
         marks=[
             (f"paper, w = {w0:g}", w0, PV.PEAK_ACCELERATION, "rx"),
             (f"paper, w = {w1:g}", w1, PV.OPTIMISED_PEAK_ACCELERATION, "r+"),
-            (f"jaxtraj, w = {w0:g}", w0, a0, "k."),
-            (f"jaxtraj, w = {w1:g}", w1, float(paper_df["jaxtraj"][1]), "k."),
+            # a marker and a colour per point, so that each legend entry names one point
+            (f"jaxtraj, w = {w0:g}", w0, a0, "ko"),
+            (f"jaxtraj, w = {w1:g}", w1, float(paper_df["jaxtraj"][1]), "ms"),
         ],
         title=f"Three-stage move, x3 = {move['duration']:g} s, y3 = {move['distance']:g} mm",
     )

@@ -33,14 +33,21 @@ import pandas as pd
 from jaxtraj import answers
 from jaxtraj import build as B
 from jaxtraj import plots, profile
+from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj import tune as Tn
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
+from jaxtraj.tables import column_units, with_status_names
 
 NAME = "tuning"
 CASES = ("encoder", "ekf", "joint")
+#: the objective is the mean RMS tracking error (mm) in every table; x.NAME is a tuned spec field in its
+#: own unit, u.NAME its unit-cube coordinate (no unit)
+_UNITS = {"objective": "mm", "holdout_objective": "mm", "start_objective": "mm", "robust_worst_objective": "mm",
+          "wall_s": "s"}
+_TUNED = {f"x.{n}": p.field for n, p in Tn.PARAMS.items()}
 
 SCHEMA = {
     "move": {
@@ -170,7 +177,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     recs, starts_tables, summary = [], [], []
     timings = {}
     for case in cfg["cases"]:
-        rep, st_table = _tune(cfg, case, progress)
+        with _progress.step(f"tuning the {case} case by gradient"):
+            rep, st_table = _tune(cfg, case, progress)
         names = _names(case)
         tuned = (rep["kp"], rep["ki"], rep["kd"])
         split = rep.get("split", cfg["move"]["split"])
@@ -187,7 +195,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         out.figures[f"convergence_{case}"] = plots.tuning_convergence(
             curves, f"{case}: {rep['objective_metric']} of each start's best feasible iterate ({rep['tuned']})")
         if case != "joint":
-            grid, wall, (kp, ki, kd) = _grid(cfg, case, progress)
+            with _progress.step(f"computing the {case} case's gain grid"):
+                grid, wall, (kp, ki, kd) = _grid(cfg, case, progress)
             timings[f"{case}.grid"] = round(wall, 3)
             ok = grid["feasible"].to_numpy() & (grid["runs_ok"].to_numpy())
             objective = np.where(ok, grid["objective"].to_numpy(float), np.inf)
@@ -200,7 +209,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             grid.insert(0, "case", case)
             out.tables[f"grid_{case}"] = (grid, [f"Every gain set of the grid, {case} feedback, exactly evaluated on "
                                                  "the training seeds (feasible: every margin constraint met, stable, "
-                                                 "every run OK)."])
+                                                 "every run OK)."], column_units(grid, units=_UNITS))
             sl = grid[np.isclose(grid["kd"], gb["kd"])]
             V = sl.pivot(index="ki", columns="kp", values="objective").to_numpy()
             F = sl.pivot(index="ki", columns="kp", values="feasible").to_numpy().astype(bool)
@@ -228,10 +237,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "smallest margins (robust_feasible: every margin constraint met on every variant). evaluations: "
         "objective-and-gradient evaluations (tuning, all starts) or grid points; wall_s includes compiling.".format(
             cfg["constraints"]["min_gain_margin"], cfg["constraints"]["min_phase_margin"],
-            ", ".join(f"{x:g}" for x in axis_values(cfg["robust"]["inertia_scale"])))])
-    out.tables["starts"] = (pd.concat(starts_tables, ignore_index=True), [
+            ", ".join(f"{x:g}" for x in axis_values(cfg["robust"]["inertia_scale"])))],
+        column_units(cases, units=_UNITS))
+    starts = pd.concat(starts_tables, ignore_index=True)
+    out.tables["starts"] = (with_status_names(starts), [
         "Every start of every case: its tuned parameters (x.*), its exact objective and margins, status (0 ok, 1 a "
-        "constraint violated, 2 non-finite, 4 unstable), start_objective at the start point, holdout_objective."])
+        "constraint violated, 2 non-finite, 4 unstable), start_objective at the start point, holdout_objective."],
+        column_units(starts, fields=_TUNED, units=_UNITS))
     out.timings = timings
     out.counts = {"cases": len(cfg["cases"])}
     out.summary = summary
@@ -261,7 +273,7 @@ def _pareto(cfg, rep, progress):
                        label="tuned mean RMS error [mm]",
                        title="A gentler plan against the error its best gains leave (margins held)")
     return (df, ["Per split ratio: the plan's peak acceleration and the gains tuned for it (encoder feedback, the "
-                 "same constraints); the joint case tunes the split with the gains."]), fig
+                 "same constraints); the joint case tunes the split with the gains."], column_units(df)), fig
 
 
 def check(cfg: dict, source: str) -> None:
