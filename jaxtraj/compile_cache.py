@@ -209,6 +209,10 @@ def _write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
 
 
+#: names of the inner functions that kernels are traced from, which say nothing to a user
+_GENERIC_NAMES = frozenset({"go", "one", "f", "fn", "fun", "wrapped", "inner", "kernel", "body", "step", "run"})
+
+
 class CompileNotice:
     """While registered, a backend compile that runs longer than
     ``after`` seconds says ``compiling NAME ...`` on ``stream`` and, when it
@@ -237,6 +241,8 @@ class CompileNotice:
         said = []
         name = str(kwargs.get("fun_name", ""))
         name = name[4:-1] if name.startswith("jit(") and name.endswith(")") else name
+        if not name.isidentifier() or name in _GENERIC_NAMES:
+            name = ""  # "compiling <lambda>" tells a user nothing: the step around it says what runs
 
         def announce():
             said.append(time.monotonic())
