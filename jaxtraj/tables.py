@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["write_table", "to_markdown", "column_units", "with_status_names", "atomic_write_bytes", "atomic_write_text",
+__all__ = ["write_table", "to_markdown", "column_units", "with_metric_units", "with_status_names", "atomic_write_bytes", "atomic_write_text",
            "umask"]
 
 
@@ -172,6 +172,20 @@ def _short_fields(S) -> dict:
         if f.kind == "float":
             last.setdefault(k.rsplit(".", 1)[-1], []).append(k)
     return {n: ks[0] for n, ks in last.items() if len(ks) == 1}
+
+
+def with_metric_units(long: pd.DataFrame) -> pd.DataFrame:
+    """A long table (one row per metric) with each row's unit in a ``unit``
+    column beside its ``metric`` (:data:`jaxtraj.batch.UNITS`): its value
+    columns hold a different metric, so a different unit, from row to row.
+    A table without a ``metric`` column (no rows) is returned as it is."""
+    from jaxtraj import batch as BT
+
+    if "metric" not in long.columns:
+        return long
+    long = long.copy()
+    long.insert(long.columns.get_loc("metric") + 1, "unit", long["metric"].map(BT.unit_of))
+    return long
 
 
 def with_status_names(df: pd.DataFrame) -> pd.DataFrame:

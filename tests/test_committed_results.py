@@ -58,8 +58,7 @@ def test_committed_manifest_is_clean_and_matches_its_study_file(manifest):
 def test_committed_manifest_names_a_commit_of_this_history(manifest):
     sha = json.loads(manifest.read_text())["git"]["commit"]
     r = _git("merge-base", "--is-ancestor", sha, "HEAD")
-    if r.returncode == 128 and "shallow" in _git("rev-parse", "--is-shallow-repository").stdout.replace(
-            "true", "shallow"):
+    if r.returncode == 128 and _git("rev-parse", "--is-shallow-repository").stdout.strip() == "true":
         pytest.skip("a shallow clone holds only part of the history")
     assert r.returncode == 0, f"{manifest}: commit {sha} is not an ancestor of HEAD ({r.stderr.strip()})"
 

@@ -30,7 +30,7 @@ from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
-from jaxtraj.tables import column_units, with_status_names
+from jaxtraj.tables import column_units, with_metric_units, with_status_names
 from jaxtraj.sweep import float_dtype
 
 NAME = "montecarlo"
@@ -179,7 +179,7 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
         "metrics are NaN, its estimation metrics are kept for diagnosis.",
         f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
         f"compile {res.compile_s:.2f} s."], column_units(df))
-    stats = _with_unit(MC.statistics(df, paths, METRICS, by))
+    stats = with_metric_units(MC.statistics(df, paths, METRICS, by))
     out.tables["statistics"] = (stats, [
         "Per plan, gain set, feedback path and metric, over the seeds whose path is OK: mean, standard deviation, "
         "median, p5, p95 and the 95 % Student-t confidence interval of the mean. 'flagged' seeds (diverged or "
@@ -187,7 +187,7 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
         "defined (e.g. the velocity error of the measurement path). Units: mm, V, V^2 s; NEES/NIS dimensionless "
         "(consistent value 2), *_exceed the share of steps above the chi-square(2) 99 % quantile (consistent "
         "value 0.01)."], column_units(stats))
-    pair = _with_unit(MC.paired(df, "measurement", tuple(p for p in paths if p != "measurement"), PAIRED, by))
+    pair = with_metric_units(MC.paired(df, "measurement", tuple(p for p in paths if p != "measurement"), PAIRED, by))
     out.tables["paired"] = (pair, [
         "Seed-by-seed difference (filter path - measurement path) on the seeds where both are OK: mean and 95 % "
         "CI, 'relative' = mean difference / measurement-path mean, 'share_better' the share of seeds where the "
@@ -249,16 +249,6 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
                            f"({100 * r['relative']:+.1f} % of {r['base_mean']:.4g} mm, {r['pairs']} pairs)")
     out.summary += fig_notes
     return out
-
-
-def _with_unit(long: pd.DataFrame) -> pd.DataFrame:
-    """A long table (one row per metric) with each row's unit beside its ``metric``: the
-    statistics' columns hold a different metric, and so a different unit, from row to row."""
-    if "metric" not in long.columns:  # no rows (no filter path to pair)
-        return long
-    long = long.copy()
-    long.insert(long.columns.get_loc("metric") + 1, "unit", long["metric"].map(BT.unit_of))
-    return long
 
 
 def _sensitivity(cfg, paths, progress):

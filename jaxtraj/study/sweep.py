@@ -39,7 +39,7 @@ from jaxtraj import status as _status
 from jaxtraj.config import ConfigError, Field
 from jaxtraj.study import specfile as SF
 from jaxtraj.study.base import Study, StudyOutput, common_schema, register
-from jaxtraj.tables import with_status_names
+from jaxtraj.tables import with_metric_units, with_status_names
 
 NAME = "sweep"
 
@@ -278,9 +278,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                                                       or "No row flagged.")]
     out.tables["rows"] = (with_status_names(df), notes, units)
     for name, t in extra.items():
-        if "metric" in t.columns:  # one metric per row, so each row's unit beside it
-            t = t.copy()
-            t.insert(t.columns.get_loc("metric") + 1, "unit", t["metric"].map(BT.unit_of))
+        t = with_metric_units(t)
         out.tables[name] = (t, [f"Per row of the sweep and per feedback path over {info['counts']['seeds']} "
                                 "seeds (common random numbers): mean and 95 % Student-t CI over the OK seeds "
                                 "(flagged seeds excluded and counted in rows)."], units_of(t))
