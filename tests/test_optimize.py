@@ -148,36 +148,40 @@ def _instances(n, seed=0):
     return T, D, vmax
 
 
-def _best_of(method, T, D, vmax, starts, velocity):
+def _best_of(method, T, D, vmax, starts):
+    """Every start of every instance in one flat vmap (one compile per method:
+    a nested vmap traces the solver's nested while loops twice over). The
+    velocity flag is on for every row: an ``inf`` cap is never broken, so the
+    uncapped rows solve the same problem."""
     def one(T, D, vmax, k):
         prob = O.Problem(T, D, vmax, jnp.inf * jnp.ones_like(T), jnp.zeros_like(T))
         u0, _ = Opt.start_point(jax.random.fold_in(jax.random.PRNGKey(0), k), O.SYMMETRIC, prob)
-        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=velocity, jerk=False)  # jmax is inf
+        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=True, jerk=False)  # jmax is inf
         d = Opt.describe(O.SYMMETRIC, r.x, prob)
         return r.value, r.start_value, d["status"], d["peak_velocity"]
 
-    k = jnp.arange(starts)
-    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, 0, 0, None))
-    return [np.asarray(a) for a in jax.jit(f)(jnp.asarray(T), jnp.asarray(D), jnp.asarray(vmax), k)]
+    rows = np.repeat(np.arange(len(T)), starts)
+    k = np.tile(np.arange(starts), len(T))
+    out = jax.jit(jax.vmap(one))(*(jnp.asarray(a[rows]) for a in (T, D, vmax)), jnp.asarray(k))
+    return [np.asarray(a).reshape(len(T), starts) for a in out]
 
 
 @pytest.mark.parametrize("method", Opt.METHODS)
 def test_methods_reach_grid_optimum_paper_case_and_random_instances(method):
     T, D, vmax = _instances(24)
     T, D, vmax = np.r_[T0, T], np.r_[D0, D], np.r_[np.inf, vmax]  # the paper's case first
-    for capped in (False, True):
-        sel = np.isfinite(vmax) == capped
-        val, start, st_, vpk = _best_of(method, T[sel], D[sel], vmax[sel], 8, capped)
-        for i, (t, d, v) in enumerate(zip(T[sel], D[sel], vmax[sel])):
-            g = float(_grid(O.make_problem(t, d, vmax=None if math.isinf(v) else v), velocity=capped).value)
-            ok = st_[i] == status.OK
-            assert ok.any()
-            best = val[i][ok].min()
-            assert best <= g * (1 + 1e-3), (method, t, d, v, best, g)
-            # never worse than the start; caps hold exactly where flagged ok
-            assert np.all(val[i] <= start[i])
-            if capped:
-                assert np.all(vpk[i][ok] <= v * (1 + 1e-12))
+    val, start, st_, vpk = _best_of(method, T, D, vmax, 8)
+    for i, (t, d, v) in enumerate(zip(T, D, vmax)):
+        capped = bool(np.isfinite(v))
+        g = float(_grid(O.make_problem(t, d, vmax=v if capped else None), velocity=capped).value)
+        ok = st_[i] == status.OK
+        assert ok.any()
+        best = val[i][ok].min()
+        assert best <= g * (1 + 1e-3), (method, t, d, v, best, g)
+        # never worse than the start; caps hold exactly where flagged ok
+        assert np.all(val[i] <= start[i])
+        if capped:
+            assert np.all(vpk[i][ok] <= v * (1 + 1e-12))
     assert (~np.isfinite(vmax)).sum() >= 10 and np.isfinite(vmax).sum() >= 10
 
 

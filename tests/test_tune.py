@@ -32,17 +32,18 @@ def test_objective_gradient_equals_central_differences(case):
     x = jnp.array([float(v0[Tn.PARAMS[n].field]) for n in names])
     if case == "near_saturation":
         # a loop that saturates: the limit 3 % above the unsaturated run's peak, so no sample touches it
-        peak = float(Tn.evaluate(tun, v0, x, tun.train)["peak_control"])
+        peak = float(jax.jit(lambda x: Tn.evaluate(tun, v0, x, tun.train)["peak_control"])(x))
         base = S.replace(base, {"controller.u_limit": 1.03 * peak, "controller.antiwindup": "clamp"})
         st = B.static_of(base)
         tun = tun._replace(st=st)
         v0 = B.traced_values(base, jnp.float64)
     keys = ("objective", "gain_margin", "phase_margin", "spectral_radius", "peak_control")
-    ev = Tn.evaluate(tun, v0, x, tun.train)
-    assert bool(ev["runs_ok"]) and np.isfinite(float(ev["objective"]))
     # one compile for the values, one for the reverse-mode Jacobian (the mode the tuner descends by)
-    f = jax.jit(lambda x: jnp.stack([Tn.evaluate(tun, v0, x, tun.train)[k] for k in keys]))
-    J = np.asarray(jax.jit(jax.jacrev(f))(x))
+    evaluate = jax.jit(lambda x: Tn.evaluate(tun, v0, x, tun.train))
+    ev = evaluate(x)
+    assert bool(ev["runs_ok"]) and np.isfinite(float(ev["objective"]))
+    f = lambda x: jnp.stack([evaluate(x)[k] for k in keys])  # noqa: E731
+    J = np.asarray(jax.jit(jax.jacrev(lambda x: jnp.stack([Tn.evaluate(tun, v0, x, tun.train)[k] for k in keys])))(x))
     assert np.all(np.isfinite(J)), J
     for i, n in enumerate(names):
         h = 1e-5 * abs(float(x[i]))
