@@ -27,12 +27,16 @@ _grid = jax.jit(Gd.optimum, static_argnames=("n", "refine", "velocity", "jerk"))
 # ---------------------------------------------------------------- the search on known functions
 
 
+# the minimiser and the power are arguments, not constants of the objective: one compile for every example
+_unimodal_1d = jax.jit(lambda xstar, x0, p: S.minimize(lambda x: jnp.abs(x[0] - xstar) ** p, jnp.stack([x0]),
+                                                       jnp.array([0.0]), jnp.array([1.0])))
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(0.5, 5.0))
 def test_search_converges_within_last_step_on_unimodal_1d(xstar, x0, p):
     # |x - x*|^p is unimodal on [0, 1] for any p > 0
-    f = lambda x: jnp.abs(x[0] - xstar) ** p  # noqa: E731
-    r = S.minimize(f, jnp.array([x0]), jnp.array([0.0]), jnp.array([1.0]))
+    r = _unimodal_1d(xstar, x0, p)
     assert bool(r.converged)
     assert abs(float(r.x[0]) - xstar) <= 0.001 + 1e-12
     assert float(r.value) <= float(r.start_value)
