@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["write_table", "to_markdown", "column_units", "with_metric_units", "with_status_names", "atomic_write_bytes", "atomic_write_text",
-           "umask"]
+__all__ = ["write_table", "to_markdown", "column_units", "with_metric_units", "with_status_names", "atomic_write_bytes",
+           "atomic_write_text", "umask"]
 
 
 def umask() -> int:

@@ -43,7 +43,7 @@ def test_objective_gradient_equals_central_differences(case):
     ev = evaluate(x)
     assert bool(ev["runs_ok"]) and np.isfinite(float(ev["objective"]))
     f = lambda x: jnp.stack([evaluate(x)[k] for k in keys])  # noqa: E731
-    J = np.asarray(jax.jit(jax.jacrev(lambda x: jnp.stack([Tn.evaluate(tun, v0, x, tun.train)[k] for k in keys])))(x))
+    J = np.asarray(jax.jit(jax.jacrev(f))(x))
     assert np.all(np.isfinite(J)), J
     for i, n in enumerate(names):
         h = 1e-5 * abs(float(x[i]))
