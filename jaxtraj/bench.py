@@ -382,7 +382,6 @@ def _profile(specs, st, dtype, n, repeats, full_s):
     import jax.numpy as jnp
 
     from jaxtraj import build as B
-    from jaxtraj import feedback as FB
 
     fixed = B.traced_values(specs, dtype)
     seeds = jnp.arange(n, dtype=jnp.int32)
@@ -399,9 +398,16 @@ def _profile(specs, st, dtype, n, repeats, full_s):
         return B.track(row_of(seed), st, key=None, path="encoder")
 
     def draws(seed):
+        # the draws as the loop makes them, one step at a time inside a scan
         from jaxtraj import montecarlo as MC
+        from jaxtraj import noise as N
 
-        return jnp.sum(FB._draw2(MC.seed_key(0, seed), n_steps, dtype))
+        key = MC.seed_key(0, seed)
+
+        def step(total, k):
+            return total + sum(N.normal_block(key, k, 2, dtype)), None
+
+        return jax.lax.scan(step, jnp.zeros((), dtype), jnp.arange(n_steps))[0]
 
     t = {name: _timed_compiled(jax.jit(jax.vmap(fn)), (seeds,), repeats)[0]
          for name, fn in (("no_draws", no_draws), ("no_filter", no_filter), ("draws", draws))}

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxtraj import feedback as _fb
+from jaxtraj import noise as _noise
 from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
@@ -121,10 +122,15 @@ def load_torque(opts: LoopOptions, t, key=None):
     from ``fold_in(key, LOAD_STREAM)`` (zero without a key)."""
     dtype = t.dtype
     fc = jnp.asarray(opts.load, dtype) + jnp.where(t >= opts.load_step_time, jnp.asarray(opts.load_step, dtype), 0.0)
-    if key is None or (isinstance(opts.load_noise, (int, float)) and opts.load_noise == 0):
-        return fc  # no draw: random numbers are a large share of a loop step's cost
+    if not _draws_load(opts, key):
+        return fc
     w = jax.random.normal(jax.random.fold_in(key, LOAD_STREAM), t.shape, jnp.float32).astype(dtype)
     return fc + jnp.asarray(opts.load_noise, dtype) * w
+
+
+def _draws_load(opts: LoopOptions, key) -> bool:
+    # no draw for a static zero: random numbers are a large share of a loop step's cost
+    return key is not None and not (isinstance(opts.load_noise, (int, float)) and opts.load_noise == 0)
 
 
 def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
@@ -139,12 +145,14 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
     k = jnp.arange(n)
     t = k * dt  # never accumulated
     ref = P.evaluate(profile, t)
-    if key is None:
-        shape = jax.eval_shape(lambda: fb.draw(jax.random.PRNGKey(0), n, dtype))
-        noise = jnp.zeros(shape.shape, shape.dtype)
-    else:
-        noise = fb.draw(key, n, dtype)
-    load = load_torque(opts, t, key)
+    if n * max(fb.width, 1) > _noise.MAX_COUNTER:
+        raise ValueError(f"loop.n_steps = {n}: at most {_noise.MAX_COUNTER // max(fb.width, 1)} steps "
+                         "(the noise counters are 32-bit)")
+    # the noise is drawn inside the step (jaxtraj.noise: the numbers of
+    # jax.random.normal(key, (n, width)), row k at step k), not before the scan
+    load = load_torque(opts, t)  # the deterministic part; its noise is drawn in the step too
+    load_key = jax.random.fold_in(key, LOAD_STREAM) if _draws_load(opts, key) else None
+    load_std = jnp.asarray(opts.load_noise, dtype)
     limit = opts.diverge * jnp.maximum(jnp.abs(distance), 1.0)
     after = t > duration
     flexible = Ad.shape[0] == 4  # plant.state_space(..., mode=FlexMode): the arm tip is state 3
@@ -153,7 +161,13 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
 
     def step(carry, inp):
         x, cs, fs, sums, acc = carry
-        r, v_ref, a_ref, w, fc, t_k, is_after = inp
+        r, v_ref, a_ref, k_, fc, t_k, is_after = inp
+        if key is None:
+            w = (jnp.zeros((), dtype),) * fb.width
+        else:
+            w = _noise.normal_block(key, k_, fb.width, dtype)
+        if load_key is not None:
+            fc = fc + load_std * _noise.normal(load_key, k_).astype(dtype)
         fs, y, terms = fb.read(fs, x, w)
         e_true = r - x[0]
         cs, u, sat = ctrl.update(cs, r, y, v_ref, a_ref)
@@ -185,7 +199,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "last": z}
     x0 = jnp.zeros((Ad.shape[0],), dtype)
     (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
-                                              (ref.position, ref.velocity, ref.acceleration, noise, load, t, after))
+                                              (ref.position, ref.velocity, ref.acceleration, k, load, t, after))
     est, est_bad = fb.finish(sums, jnp.asarray(n, dtype))
     # diverged: the loop left its bound (before any overflow) or the estimator diverged;
     # non-finite: NaN or inf without either (e.g. a NaN parameter in the row)

@@ -258,8 +258,10 @@ def _scalar_update(x, P, r, h, R, valid):
     t = g1 * a + b
     new_x = (p + k0 * r, v + k1 * r)
     new_P = (g0 * g0 * a + R * k0 * k0, g0 * t + R * k0 * k1, g1 * t + g1 * b + c + R * k1 * k1)
-    good = ok & jnp.isfinite(new_x[0]) & jnp.isfinite(new_x[1]) & jnp.isfinite(new_P[0]) \
-        & jnp.isfinite(new_P[1]) & jnp.isfinite(new_P[2])
+    # one reduction, not a chain of ands: XLA computes a reduction once, whereas
+    # it would copy the chain (and the whole update it reads) into each of the
+    # update's consumers, about 18 times per step of a vmapped loop
+    good = ok & jnp.all(jnp.isfinite(jnp.stack([*new_x, *new_P])), axis=0)
     x_out = tuple(jnp.where(good, n, o) for n, o in zip(new_x, x))
     P_out = tuple(jnp.where(good, n, o) for n, o in zip(new_P, P))
     return x_out, P_out, jnp.where(good, r * r * si, 0.0), good

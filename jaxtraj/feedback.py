@@ -4,12 +4,16 @@ r"""What the PID is fed: the sensor and estimator part of the loop step
 A :class:`Feedback` is a set of pure functions that the closed loop calls at
 every step ``k``:
 
-* ``draw(key, n, dtype)``: the standard-normal noise of all ``n`` steps at
-  once (one key, no per-step splitting), drawn in float32 and cast, so that a
-  seed's noise is the same in a float32 and a float64 run;
+* ``width``: how many standard normals a step draws (1 or 2). Step ``k``
+  of a run with key ``key`` sees row ``k`` of ``jax.random.normal(key, (n,
+  width), float32)``, cast to the loop's dtype (one key, no per-step
+  splitting; drawn in float32 so that a seed's noise is the same in a float32
+  and a float64 run). The loop computes that row inside the step
+  (:func:`jaxtraj.noise.normal_block`); :func:`draws` gives all ``n`` rows;
 * ``init(dtype) -> (state, sums)``: the estimator state and zeroed per-run sums;
 * ``read(state, x_k, w_k) -> (state, y_k, terms)``: sense the true plant
-  state ``x_k`` with noise ``w_k`` and return what the controller sees;
+  state ``x_k`` with the step's noise ``w_k`` (a tuple of ``width``
+  scalars) and return what the controller sees;
   ``terms`` are per-step quantities the loop adds up;
 * ``advance(state, u_k) -> state``: the time update once ``u_k`` is known;
 * ``finish(sums, n) -> (metrics, bad)``: per-run estimation metrics and a
@@ -34,7 +38,8 @@ import jax.numpy as jnp
 from jaxtraj import ekf as E
 from jaxtraj._checks import check_real
 
-__all__ = ["Feedback", "EKFConfig", "encoder", "measurement", "ekf", "check_ekf_config", "ESTIMATION_METRICS"]
+__all__ = ["Feedback", "EKFConfig", "encoder", "measurement", "ekf", "check_ekf_config", "draws",
+           "ESTIMATION_METRICS"]
 
 #: the estimation metrics every range/azimuth path reports (NaN where not defined)
 ESTIMATION_METRICS = ("est_rms_position", "est_rms_velocity", "nees", "nees_exceed", "nis", "nis_exceed",
@@ -43,36 +48,31 @@ ESTIMATION_METRICS = ("est_rms_position", "est_rms_velocity", "nees", "nees_exce
 
 class Feedback(NamedTuple):
     name: str
-    draw: Callable
+    width: int
     init: Callable
     read: Callable
     advance: Callable
     finish: Callable
 
 
-def _normal(key, shape, dtype):
-    # drawn in float32 whatever the loop's precision, so that a float32 and a
-    # float64 run of one seed see the same noise (and float32 bits are half the cost)
-    return jax.random.normal(key, shape, jnp.float32).astype(dtype)
+def draws(fb: Feedback, key, n: int, dtype) -> jax.Array:
+    """All ``n`` steps' noise of a run at once, ``(n, fb.width)``: what the
+    loop draws step by step (``tests/test_noise.py``: the same bits). Drawn
+    in float32 whatever the loop's precision, so that a float32 and a float64
+    run of one seed see the same noise (and float32 bits are half the cost)."""
+    return jax.random.normal(key, (n, fb.width), jnp.float32).astype(dtype)
 
 
 def encoder(noise_std=0.0) -> Feedback:
     """An encoder reading the carriage position with Gaussian noise [mm]."""
 
-    def draw(key, n, dtype):
-        return _normal(key, (n,), dtype)
-
     def init(dtype):
         return (), {}
 
     def read(state, x, w):
-        return state, x[0] + jnp.asarray(noise_std, x.dtype) * w, {}
+        return state, x[0] + jnp.asarray(noise_std, x.dtype) * w[0], {}
 
-    return Feedback("encoder", draw, init, read, lambda s, u: s, lambda sums, n: ({}, jnp.zeros((), bool)))
-
-
-def _draw2(key, n, dtype):
-    return _normal(key, (n, 2), dtype)
+    return Feedback("encoder", 1, init, read, lambda s, u: s, lambda sums, n: ({}, jnp.zeros((), bool)))
 
 
 def _sense(sensor: E.Sensor, x, w):
@@ -103,7 +103,7 @@ def measurement(sensor: E.Sensor) -> Feedback:
              "nees_exceed": nan, "nis": nan, "nis_exceed": nan, "skipped_updates": jnp.zeros_like(nan)}
         return m, jnp.zeros((), bool)
 
-    return Feedback("measurement", _draw2, init, read, lambda s, u: s, finish)
+    return Feedback("measurement", 2, init, read, lambda s, u: s, finish)
 
 
 class EKFConfig(NamedTuple):
@@ -172,7 +172,7 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
         bad = (sums["nonfinite"] > 0) | (sums["failed"] > 0) | ~jnp.isfinite(m["nees"]) | (m["nees"] > cfg.nees_limit)
         return m, bad
 
-    return Feedback("ekf" if model is None else "ekf_model", _draw2, init, read, advance, finish)
+    return Feedback("ekf" if model is None else "ekf_model", 2, init, read, advance, finish)
 
 
 def check_ekf_config(cfg: EKFConfig) -> None:

@@ -13,6 +13,7 @@ import pytest
 
 from jaxtraj import baselines as BL
 from jaxtraj import build as B
+from jaxtraj import feedback as FB
 from jaxtraj import montecarlo as MC
 from jaxtraj import paper_values as PV
 from jaxtraj import specs as S
@@ -140,7 +141,7 @@ def test_jax_noise_is_what_the_kernel_draws(noise):
     fb = B.feedback_path(B.traced_values(SPECS, jnp.float64), ST, BL.PATH, None)
     assert noise.shape == (EXACT_SEEDS, ST.n_steps, 2) and noise.dtype == np.float32
     for s in range(EXACT_SEEDS):
-        np.testing.assert_array_equal(noise[s], fb.draw(MC.seed_key(0, s), ST.n_steps, jnp.float32))
+        np.testing.assert_array_equal(noise[s], FB.draws(fb, MC.seed_key(0, s), ST.n_steps, jnp.float32))
 
 
 @pytest.mark.parametrize("change, field", [({"sensor": {"feedback": "measurement"}}, "sensor.feedback"),

@@ -40,7 +40,7 @@ def test_closed_loop_with_ekf_equals_a_filterpy_loop():
     fb = FB.ekf(SENSOR, DT, CFG)
     m, est, tr = jax.jit(lambda k: CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, fb, PID.PIDOptions(), opts, k,
                                             record="trajectory"))(key)
-    noise = np.asarray(fb.draw(key, n, jnp.float64))
+    noise = np.asarray(FB.draws(fb, key, n, jnp.float64))
     ref = np.asarray(P.evaluate(PROF, np.arange(n) * DT).position)
     pos, y, u = bench.filterpy_loop(ref, DISC.Ad, DISC.Bd, (50.0, 200.0, 0.2), SENSOR, CFG.q, np.asarray(CFG.P0),
                                     noise, DT)
@@ -54,8 +54,8 @@ def test_closed_loop_with_ekf_equals_a_filterpy_loop():
 
 def test_measurement_and_ekf_paths_see_the_same_noise():
     key = MC.seed_key(3, 11)
-    a = FB.measurement(SENSOR).draw(key, 100, jnp.float64)
-    b = FB.ekf(SENSOR, DT, CFG).draw(key, 100, jnp.float64)
+    a = FB.draws(FB.measurement(SENSOR), key, 100, jnp.float64)
+    b = FB.draws(FB.ekf(SENSOR, DT, CFG), key, 100, jnp.float64)
     np.testing.assert_array_equal(a, b)
     # and the measurement path feeds the PID the position recovered from that noise
     opts = CL.LoopOptions(dt=DT, n_steps=100)
