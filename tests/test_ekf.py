@@ -272,3 +272,27 @@ def test_bad_sensor(sensor, match):
 def test_bad_covariance(P, match):
     with pytest.raises(ValueError, match=match):
         E.check_covariance("filter.P0", P)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_wrap_angle_is_the_remainder_form_and_stays_in_range(dtype):
+    """The floor form of the wrap gives jnp.mod's bits wherever jnp.mod's form
+    is in [-pi, pi), and -pi where that form rounds to +pi; random angles up
+    to 1e6 rad, and the multiples of pi with their neighbours."""
+    rng = np.random.default_rng(5)
+    m = np.arange(-60, 61) * np.pi
+    a = np.concatenate([rng.uniform(-1, 1, 200_000) * s for s in (1.0, 4.0, 30.0, 1e6)]
+                       + [m, np.nextafter(m, np.inf), np.nextafter(m, -np.inf)]).astype(dtype)
+    got = np.asarray(jax.jit(E.wrap_angle)(a))
+    mod = np.asarray(jax.jit(lambda x: jnp.mod(x + jnp.pi, 2.0 * jnp.pi) - jnp.pi)(a))
+    assert got.dtype == dtype
+    pi = dtype(np.pi)
+    assert np.all(got >= -pi) and np.all(got < pi)
+    same = mod < pi
+    np.testing.assert_array_equal(got[same], mod[same])
+    np.testing.assert_array_equal(got[~same], -pi)
+    assert (~same).sum() <= 4  # the rounding case is rare: the test exercises it, it is not the rule
+    # and it is an angle wrap: a whole number of turns away from the input (to the rounding of the turns)
+    turns = (a.astype(np.float64) - got) / (2 * np.pi)
+    small = np.abs(a) < 100
+    np.testing.assert_allclose(turns[small], np.round(turns[small]), rtol=0, atol=1e-4 if dtype == np.float32 else 1e-12)
