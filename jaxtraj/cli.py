@@ -369,7 +369,7 @@ def _budget_flag(parser) -> None:
     from jaxtraj import memory
 
     parser.add_argument("--memory-budget", type=_size, default=None, metavar="SIZE",
-                        help=f"memory the run may use, e.g. 4G (default {memory.DEFAULT_SHARE:.0%} of the available "
+                        help=f"memory the run may use, e.g. 4G (default {memory.DEFAULT_SHARE * 100:.0f}%% of the available "
                              f"memory, or ${memory.ENV_VAR})")
 
 

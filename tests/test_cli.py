@@ -73,6 +73,22 @@ def test_version_and_help(capsys):
         assert cmd in helptext
 
 
+def test_every_subcommand_prints_its_help(capsys):
+    # argparse %-formats every help string: a bare "%" in one crashes that subcommand's --help
+    import argparse
+
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert {"profile", "optimize", "mintime", "simulate", "tune", "study", "list", "bench"} <= set(sub.choices)
+    for name in sub.choices:
+        with pytest.raises(SystemExit) as e:
+            cli.main([name, "--help"])
+        assert e.value.code == 0, name
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: jaxtraj {name}"), (name, out[:80])
+        if name == "study":
+            assert "(default 50% of the available memory" in " ".join(out.split())
+
+
 def test_profile_json_paper_case(capsys):
     rc, out, _ = _main(capsys, "profile", "--duration", "2", "--distance", "120", "--split", "0.21", "--json")
     assert rc == 0
