@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxtraj import closed_loop as CL
+from jaxtraj import compile_cache
 from jaxtraj import ekf as E
 from jaxtraj import feedback as FB
 from jaxtraj import grid as Gd
@@ -368,7 +369,8 @@ def kernel(st: Static, outputs: Outputs):
                 out["tracking.phase_margin"] = jnp.where(finite, mg.phase_margin, nan)
         return out
 
-    return k
+    # named: a sweep keeps its traced chunk on disk (compile_cache.program); (st, outputs) is all it closes over
+    return compile_cache.named(k, f"build.kernel/{st!r}/{outputs!r}")
 
 
 @functools.lru_cache(maxsize=256)
@@ -386,4 +388,4 @@ def seed_kernel(st: Static, paths: tuple[str, ...]):
             out.update({f"{path}.{n}": x for n, x in {**m._asdict(), **est}.items()})
         return out
 
-    return k
+    return compile_cache.named(k, f"build.seed_kernel/{st!r}/{paths!r}")

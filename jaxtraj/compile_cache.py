@@ -25,9 +25,12 @@ lowers it, and tracing a vmapped optimiser's while loops takes seconds on
 its own. :func:`program` therefore also keeps the traced program, as a
 serialised :mod:`jax.export` module in ``export/`` beside XLA's entries,
 keyed by its name, its argument shapes and dtypes, the jax, jaxlib, optax,
-NumPy and jaxtraj versions and a digest of jaxtraj's source files (so that an edited
-kernel is traced afresh), with its memory estimate. A repeated answer then
-loads it and compiles it from XLA's cache without tracing anything.
+NumPy and jaxtraj versions, the x64 and PRNG flags and a digest of jaxtraj's
+source files (so that an edited kernel is traced afresh), with its memory
+estimate. A repeated answer then loads it and compiles it from XLA's cache
+without tracing anything. The sweeps do the same for a kernel with a name
+(:func:`named`: the builder's kernels and tune's), on one device: a repeated
+``jaxtraj study`` or ``jaxtraj tune`` loads its chunk programs.
 """
 
 from __future__ import annotations
@@ -120,15 +123,36 @@ def _key(name: str, in_tree, avals) -> str:
     # everything that shapes a traced program: jaxtraj's sources and the libraries it traces through
     text = json.dumps([name, str(in_tree), [(tuple(a.shape), str(a.dtype)) for a in avals], jax.__version__,
                        jaxlib.__version__, optax.__version__, numpy.__version__, jaxtraj.__version__,
-                       bool(jax.config.jax_enable_x64), jax.default_backend(), source_digest()])
+                       bool(jax.config.jax_enable_x64), jax.default_backend(), source_digest(),
+                       # the PRNG flags change what a kernel that makes keys traces
+                       str(jax.config.jax_default_prng_impl), bool(jax.config.jax_threefry_partitionable)])
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
-def program(name: str, fn, *args, estimate: bool = True):
+#: the attribute a kernel's program name is kept in (:func:`named`)
+NAME_ATTR = "__jaxtraj_program__"
+
+
+def named(fn, name: str):
+    """``fn`` with the program name :func:`jaxtraj.sweep.run` keeps its traced
+    chunk under (:func:`program`). The name must hold everything static that
+    ``fn`` closes over: two kernels of one name are one program."""
+    setattr(fn, NAME_ATTR, name)
+    return fn
+
+
+def name_of(fn) -> str | None:
+    """The program name :func:`named` gave ``fn``, or None."""
+    return getattr(fn, NAME_ATTR, None)
+
+
+def program(name: str, fn, *args, estimate: bool = True, outputs: bool = False):
     """``fn(*args)`` compiled, traced at most once per machine: returns
     ``(call, need)`` where ``call(*args)`` runs it on arrays of the same
     shapes and ``need`` is its memory estimate in bytes
     (:func:`jaxtraj.memory.estimate_jaxpr`; None with ``estimate=False``).
+    With ``outputs=True``, ``(call, need, out_info)``: ``out_info`` is the
+    pytree of the outputs' :class:`jax.ShapeDtypeStruct`.
 
     ``args`` are pytrees of arrays or :class:`jax.ShapeDtypeStruct`;
     ``name`` names the program among jaxtraj's (with its static options,
@@ -138,19 +162,25 @@ def program(name: str, fn, *args, estimate: bool = True):
     traced and compiled here as ``jax.jit(fn)`` would."""
     import jax
 
-    from jaxtraj import memory
-
     leaves, in_tree = jax.tree.flatten(args)
     avals = [jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x)) for x in leaves]
     folder = active()
     key = (_key(name, in_tree, avals), folder, estimate)
-    if key in _PROGRAMS:  # this process has it already (as jax.jit's own cache would)
-        return _PROGRAMS[key]
+    if key not in _PROGRAMS:  # else this process has it already (as jax.jit's own cache would)
+        _PROGRAMS[key] = _program(name, key, fn, args, avals, in_tree, folder, estimate)
+    call, need, out_info = _PROGRAMS[key]
+    return (call, need, out_info) if outputs else (call, need)
+
+
+def _program(name, key, fn, args, avals, in_tree, folder, estimate):
+    import jax
+
+    from jaxtraj import memory
+
     if folder is None:
         traced = jax.jit(fn).trace(*args)
         need = memory.estimate_jaxpr(traced.jaxpr) if estimate else None
-        _PROGRAMS[key] = _lazy(lambda: traced.lower().compile(), lambda c, a: c(*a)), need
-        return _PROGRAMS[key]
+        return _lazy(lambda: traced.lower().compile(), lambda c, a: c(*a)), need, traced.out_info
 
     got = {}
 
@@ -177,28 +207,32 @@ def program(name: str, fn, *args, estimate: bool = True):
         except (OSError, ImportError, TypeError, pickle.PicklingError):
             pass  # not kept: the next call traces again, with the same result
     out_tree = meta["out_tree"]
+    out_info = jax.tree.unflatten(out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.out_avals])
 
     def run(*xs):
         return exp.call(*xs)
 
     run.__name__ = run.__qualname__ = name.split("/")[0]  # what the compile notice names
-    _PROGRAMS[key] = (_lazy(lambda: jax.jit(run).lower(*avals).compile(),
-                            lambda c, a: jax.tree.unflatten(out_tree, c(*jax.tree.leaves(a)))), meta["need"])
-    return _PROGRAMS[key]
+    return (_lazy(lambda: jax.jit(run).lower(*avals).compile(),
+                  lambda c, a: jax.tree.unflatten(out_tree, c(*jax.tree.leaves(a)))), meta["need"], out_info)
 
 
 _PROGRAMS: dict = {}  # program()'s results in this process, by key
 
 def _lazy(compile_, run):
-    """A call that compiles at its first use: a caller checks the memory
-    estimate before anything compiles."""
+    """A call that compiles at its first use (or at ``call.ready()``): a
+    caller checks the memory estimate before anything compiles."""
     compiled = []
 
-    def call(*args):
+    def ready():
         if not compiled:
             compiled.append(compile_())
-        return run(compiled[0], args)
+        return compiled[0]
 
+    def call(*args):
+        return run(ready(), args)
+
+    call.ready = ready
     return call
 
 

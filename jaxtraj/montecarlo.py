@@ -29,6 +29,7 @@ import jax
 import numpy as np
 import pandas as pd
 
+from jaxtraj import compile_cache as _compile_cache
 from jaxtraj import status as _status
 from jaxtraj.sweep import SweepResult
 from jaxtraj.sweep import run as _run_sweep
@@ -116,6 +117,8 @@ def _with_key(kernel):
             return kernel(seed_key(row["root"], row["seed"]), row, fixed)
 
         wrapped.__wrapped_kernel__ = kernel  # the name a run's part files record
+        if (name := _compile_cache.name_of(kernel)) is not None:
+            _compile_cache.named(wrapped, f"montecarlo/{name}")
         _WRAPPED[kernel] = wrapped
     return _WRAPPED[kernel]
 

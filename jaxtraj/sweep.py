@@ -25,6 +25,7 @@ import pandas as pd
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
+from jaxtraj import compile_cache as _compile_cache
 from jaxtraj import memory as _memory
 from jaxtraj import parts as _parts
 
@@ -116,10 +117,28 @@ class _Entry:
     def __init__(self, traced):
         self.traced = traced
         self.estimate = _memory.estimate_jaxpr(traced.jaxpr)
+        self.out_info = traced.out_info  # a dict of the kernel's metrics (keys sorted, as the call returns them)
         self.compiled = None
 
+    def compile(self):
+        if self.compiled is None:
+            self.compiled = self.traced.lower().compile()
+        return self.compiled
 
-def _entry(kernel, size: int, rows: dict, fixed: dict, devices: list) -> _Entry:
+
+class _KeptEntry:
+    """One chunk shape of a named kernel, traced at most once per machine
+    (:func:`jaxtraj.compile_cache.program`): a repeated run loads it."""
+
+    def __init__(self, call, need, out_info):
+        self.compiled, self.estimate, self.out_info = call, need, out_info
+
+    def compile(self):
+        self.compiled.ready()  # compiled (or loaded from XLA's cache) here, in the sweep's compile time
+        return self.compiled
+
+
+def _entry(kernel, size: int, rows: dict, fixed: dict, devices: list):
     key = (
         kernel,
         size,
@@ -132,6 +151,14 @@ def _entry(kernel, size: int, rows: dict, fixed: dict, devices: list) -> _Entry:
         if len(_CACHE) >= _CACHE_MAX:
             _CACHE.pop(next(iter(_CACHE)))
         vm = jax.vmap(kernel, in_axes=(0, None))
+        example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
+        name = _compile_cache.name_of(kernel)
+        if name is not None and len(devices) == 1 and _compile_cache.active() is not None:
+            # a named kernel on one device: its traced chunk is kept beside XLA's cache, so that a
+            # repeated study or tune neither traces nor compiles (a sharded chunk is traced afresh)
+            _CACHE[key] = _KeptEntry(*_compile_cache.program(f"sweep/{name}/{size}", vm, example, fixed,
+                                                             outputs=True))
+            return _CACHE[key]
         if len(devices) > 1:
             # the batch axis split over the devices, the fixed parameters replicated
             mesh = Mesh(np.array(devices), ("batch",))
@@ -139,15 +166,12 @@ def _entry(kernel, size: int, rows: dict, fixed: dict, devices: list) -> _Entry:
             batched = jax.jit(vm, in_shardings=(batch, rep), out_shardings=batch)
         else:
             batched = jax.jit(vm)
-        example = {k: jax.ShapeDtypeStruct((size,), v.dtype) for k, v in rows.items()}
         _CACHE[key] = _Entry(batched.trace(example, fixed))
     return _CACHE[key]
 
 
-def _compiled(entry: _Entry):
-    if entry.compiled is None:
-        entry.compiled = entry.traced.lower().compile()
-    return entry.compiled
+def _compiled(entry):
+    return entry.compile()
 
 
 def _kernel_name(kernel) -> str:
@@ -165,7 +189,7 @@ def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: 
     made smaller (the results do not depend on the chunk size)."""
     budget = _memory.budget()
     entry = _entry(kernel, size, rows, fixed, devs)
-    out_avals = entry.traced.jaxpr.out_avals
+    out_avals = jax.tree.leaves(entry.out_info)
     per_row = sum(v.dtype.itemsize for v in rows.values()) + 2 * sum(a.dtype.itemsize for a in out_avals)
     table = n * per_row
     if table > budget:
@@ -189,11 +213,11 @@ def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: 
     return size, entry
 
 
-def _check_disk(folder, n: int, entry: _Entry, desc: str) -> None:
+def _check_disk(folder, n: int, entry, desc: str) -> None:
     """Free disk for the parts and the tables assembled from them, before compiling."""
     import shutil
 
-    per_row = sum(a.dtype.itemsize for a in entry.traced.jaxpr.out_avals)
+    per_row = sum(a.dtype.itemsize for a in jax.tree.leaves(entry.out_info))
     # the parts, then the table as Parquet and CSV (about 3x its binary size as text)
     need = 5 * n * per_row
     try:
@@ -282,7 +306,7 @@ def run(
     compiled = _compiled(entry) if len(got) < len(mine) else None
     compile_s = time.perf_counter() - t0
 
-    out_info = entry.traced.out_info  # a dict of the kernel's metrics (keys sorted, as the call returns them)
+    out_info = entry.out_info
     names = list(out_info)
     columns = {k: np.empty(n, dtype=out_info[k].dtype) for k in names}
     t0 = time.perf_counter()

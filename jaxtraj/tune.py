@@ -72,6 +72,7 @@ import jax.numpy as jnp
 
 from jaxtraj import build as B
 from jaxtraj import closed_loop as CL
+from jaxtraj import compile_cache
 from jaxtraj import gradient as G
 from jaxtraj import pid as PID
 from jaxtraj import status as _status
@@ -295,7 +296,7 @@ def start_kernel(tun: Tuning):
                     out[f"path.{k}.{j}.evals"] = jnp.where(j < pn[k], before[k] + pe[k, j], -1)
         return out
 
-    return kernel
+    return compile_cache.named(kernel, f"tune.start/{tun!r}")  # tun: all that it closes over
 
 
 @functools.lru_cache(maxsize=64)
@@ -310,4 +311,4 @@ def point_kernel(tun: Tuning, seeds: tuple):
         return {**{k: val for k, val in ev.items() if k != "runs_ok"}, "feasible": feasible(tun, ev),
                 "runs_ok": ev["runs_ok"]}
 
-    return kernel
+    return compile_cache.named(kernel, f"tune.point/{tun!r}/{tuple(seeds)!r}")

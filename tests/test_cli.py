@@ -222,9 +222,9 @@ def test_bad_config_fails_before_compiling(tmp_path, capsys, monkeypatch):
     import jaxtraj.sweep
 
     def boom(*a, **k):
-        raise AssertionError("compiled despite a bad config")
+        raise AssertionError("traced a kernel despite a bad config")
 
-    monkeypatch.setattr(jaxtraj.sweep, "_compiled", boom)
+    monkeypatch.setattr(jaxtraj.sweep, "_entry", boom)
     rc, _, err = _main(capsys, "study", str(p), "--out", str(tmp_path / "x"))
     assert rc == 2 and "sweep.split.stop = 0.9" in err
     assert not (tmp_path / "x").exists()

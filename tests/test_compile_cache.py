@@ -119,3 +119,54 @@ def test_the_compile_notice(capsys):
     with CC.CompileNotice(quiet, after=0.0):
         jax.jit(lambda v: jnp.cosh(v) - 2.0)(jnp.ones(5)).block_until_ready()
     assert quiet.getvalue() == ""
+
+
+def test_a_named_sweep_kernel_is_traced_once_per_machine(monkeypatch, tmp_path):
+    """A sweep of a kernel with a name (the builder's and tune's) keeps its
+    traced chunk program: a new process loads it without tracing, and it
+    computes bit for bit what the unnamed kernel's fresh trace does."""
+    import pandas as pd
+
+    from jaxtraj import sweep
+
+    monkeypatch.setattr(CC, "_ACTIVE", [tmp_path])
+    monkeypatch.setattr(CC, "_PROGRAMS", {})
+    monkeypatch.setattr(sweep, "_CACHE", {})
+    traces = []
+
+    def make(name="test/sweep"):  # a new function object each time, as a new process would have
+        def k(row, fixed):
+            traces.append(1)
+            y = jnp.cumsum(jnp.sin(row["x"] * jnp.arange(1.0, 9.0)) * fixed["a"])
+            return {"y": y[-1], "z": row["x"] ** 2 + fixed["a"]}
+
+        return k if name is None else CC.named(k, name)
+
+    rows, fixed = {"x": np.linspace(0.0, 2.0, 11)}, {"a": 1.5}
+    first = sweep.run(make(), rows, fixed, chunk=4, progress=False)  # 3 chunks, the last padded
+    n = len(traces)
+    assert n >= 1 and len(list((tmp_path / "export").glob("*.bin"))) == 1
+    sweep._CACHE.clear()
+    CC._PROGRAMS.clear()  # as a new process
+    second = sweep.run(make(), rows, fixed, chunk=4, progress=False)
+    assert len(traces) == n  # loaded, not traced
+    assert second.chunk_bytes == first.chunk_bytes > 0  # the memory estimate is kept with it
+    pd.testing.assert_frame_equal(second.table, first.table, check_exact=True)
+    plain = sweep.run(make(None), rows, fixed, chunk=4, progress=False)
+    assert len(traces) > n  # an unnamed kernel is traced
+    pd.testing.assert_frame_equal(plain.table, first.table, check_exact=True)
+    # another chunk shape is another program
+    sweep.run(make(), rows, fixed, chunk=8, progress=False)
+    assert len(list((tmp_path / "export").glob("*.bin"))) == 2
+
+
+def test_the_builders_kernels_are_named_by_all_they_close_over():
+    from jaxtraj import build as B
+    from jaxtraj import specs as S
+
+    st = B.static_of(S.make(sensor={"feedback": "ekf"}))
+    a = CC.name_of(B.kernel(st, B.Outputs(tracking=True)))
+    assert a == f"build.kernel/{st!r}/{B.Outputs(tracking=True)!r}"
+    assert a != CC.name_of(B.kernel(st, B.Outputs(tracking=True, poles=True)))
+    assert a != CC.name_of(B.kernel(st._replace(n_steps=st.n_steps + 1), B.Outputs(tracking=True)))
+    assert CC.name_of(B.seed_kernel(st, ("ekf",))) != CC.name_of(B.seed_kernel(st, ("ekf", "measurement")))
