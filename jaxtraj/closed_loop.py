@@ -8,8 +8,9 @@ torque: constant, a step, and white random torque, :func:`load_torque`).
 The reference ``r_k`` is the planned position of a
 :class:`jaxtraj.profile.Profile`; the planned velocity and acceleration feed
 the optional feedforward. The sensor is exact, or an encoder with Gaussian
-noise of standard deviation ``noise`` [mm] drawn for all steps at once from
-the key. :func:`track` takes the sensor and estimator as a pluggable
+noise of standard deviation ``noise`` [mm]: the run's noise is the array
+``jax.random.normal(key, (n_steps, width))``, each step computing its own row
+(:mod:`jaxtraj.noise`). :func:`track` takes the sensor and estimator as a pluggable
 :class:`jaxtraj.feedback.Feedback` (range/azimuth measurement, or the EKF of
 :mod:`jaxtraj.ekf`), which reads ``x_k`` and gives the controller its
 feedback ``y_k``, and is advanced with ``u_k``.
