@@ -150,9 +150,16 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         raise ValueError(f"loop.n_steps = {n}: at most {_noise.MAX_COUNTER // max(fb.width, 1)} steps "
                          "(the noise counters are 32-bit)")
     # the noise is drawn inside the step (jaxtraj.noise: the numbers of
-    # jax.random.normal(key, (n, width)), row k at step k), not before the scan
-    load = load_torque(opts, t)  # the deterministic part; its noise is drawn in the step too
-    load_key = jax.random.fold_in(key, LOAD_STREAM) if _draws_load(opts, key) else None
+    # jax.random.normal(key, (n, width)), row k at step k), not before the scan;
+    # otherwise (another generator, or threefry not partitionable) before the scan: the same numbers
+    in_step = key is None or _noise.in_step(key)
+    if in_step:
+        feed = k  # the step's counter
+        load = load_torque(opts, t)  # the deterministic part; its noise is drawn in the step too
+        load_key = jax.random.fold_in(key, LOAD_STREAM) if _draws_load(opts, key) else None
+    else:
+        feed = _fb.draws(fb, key, n, dtype)
+        load, load_key = load_torque(opts, t, key), None
     load_std = jnp.asarray(opts.load_noise, dtype)
     limit = opts.diverge * jnp.maximum(jnp.abs(distance), 1.0)
     after = t > duration
@@ -162,13 +169,15 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
 
     def step(carry, inp):
         x, cs, fs, sums, acc = carry
-        r, v_ref, a_ref, k_, fc, t_k, is_after = inp
+        r, v_ref, a_ref, f_k, fc, t_k, is_after = inp
         if key is None:
             w = (jnp.zeros((), dtype),) * fb.width
+        elif in_step:
+            w = _noise.normal_block(key, f_k, fb.width, dtype)
         else:
-            w = _noise.normal_block(key, k_, fb.width, dtype)
+            w = tuple(f_k[j] for j in range(fb.width))
         if load_key is not None:
-            fc = fc + load_std * _noise.normal(load_key, k_).astype(dtype)
+            fc = fc + load_std * _noise.normal(load_key, f_k).astype(dtype)
         fs, y, terms = fb.read(fs, x, w)
         e_true = r - x[0]
         cs, u, sat = ctrl.update(cs, r, y, v_ref, a_ref)
@@ -200,7 +209,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "last": z}
     x0 = jnp.zeros((Ad.shape[0],), dtype)
     (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
-                                              (ref.position, ref.velocity, ref.acceleration, k, load, t, after))
+                                              (ref.position, ref.velocity, ref.acceleration, feed, load, t, after))
     est, est_bad = fb.finish(sums, jnp.asarray(n, dtype))
     # diverged: the loop left its bound (before any overflow) or the estimator diverged;
     # non-finite: NaN or inf without either (e.g. a NaN parameter in the row)

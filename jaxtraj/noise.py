@@ -23,9 +23,10 @@ gives the figures (``results/bench/README.md``).
 
 The counter layout is that of JAX's default ``jax_threefry_partitionable``
 (the flat index ``i`` of an entry is the counter pair ``(i >> 32, i & (2^32 -
-1))``, and a 32-bit draw is the XOR of the hash's two output words). jaxtraj's
-draws are defined by this module, so they do not change with that flag; with
-the flag off, ``jax.random.normal`` itself would return other numbers.
+1))``, and a 32-bit draw is the XOR of the hash's two output words). With
+that flag off, or with a key of another generator, the loop draws the whole
+array before the scan instead (:func:`in_step`), so a run's noise is
+``jax.random.normal``'s under every setting.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["threefry2x32", "normal", "normal_block", "MAX_COUNTER"]
+__all__ = ["threefry2x32", "normal", "normal_block", "in_step", "MAX_COUNTER"]
 
 #: counters are 32-bit: a row draws at most this many numbers (n_steps * m)
 MAX_COUNTER = 2**32
@@ -62,6 +63,17 @@ def threefry2x32(k0, k1, x0, x1):
         x0 = x0 + ks[(i + 1) % 3]
         x1 = x1 + ks[(i + 2) % 3] + _U32(i + 1)
     return x0, x1
+
+
+def in_step(key) -> bool:
+    """Whether this module computes ``key``'s numbers (those of
+    ``jax.random.normal``) one step at a time: a Threefry key (raw ``uint32[2]``
+    data or a typed key of that implementation) under JAX's default
+    ``jax_threefry_partitionable``. Otherwise (``jax_default_prng_impl =
+    "rbg"``, or the flag off) the loop draws its noise for all steps before the
+    scan with ``jax.random.normal``: the same numbers, slower."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    return data.shape == (2,) and data.dtype == jnp.uint32 and bool(jax.config.jax_threefry_partitionable)
 
 
 def _key_words(key):

@@ -240,3 +240,24 @@ def test_model_based_filter_needs_the_two_state_servo():
     d3 = Pl.discretize(A3, B3, DT)
     with pytest.raises(ValueError, match=r"model: the model-based filter predicts the two-state servo"):
         FB.ekf(SENSOR, DT, CFG, model=(d3.Ad, d3.Bd[:, 0]))
+
+
+@pytest.mark.parametrize("impl, partitionable", [("threefry2x32", True), ("rbg", True), ("threefry2x32", False)])
+def test_the_loop_sees_row_k_of_the_runs_noise_whatever_the_generator(impl, partitionable):
+    """The measurement path feeds the PID the position recovered from the
+    true state and step k's noise: row k of feedback.draws (jax.random.normal).
+    A threefry key's numbers are computed in the step (jaxtraj.noise); a key
+    of another generator's, or threefry's with the partitionable layout off,
+    are drawn before the scan."""
+    n, sensor = 300, SENSOR
+    fb = FB.measurement(sensor)
+    opts = CL.LoopOptions(dt=DT, n_steps=n)
+    with jax.threefry_partitionable(partitionable):
+        key = jax.random.key(5, impl=impl)
+        _, _, tr = jax.jit(lambda k: CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, fb, PID.PIDOptions(), opts, k,
+                                              record="trajectory"))(key)
+        w = FB.draws(fb, key, n, jnp.float64)
+    x = jnp.stack([tr.position, tr.velocity], axis=1)
+    want = jax.vmap(lambda xk, wk: E.position_from_measurement(sensor, FB._sense(sensor, xk, wk)))(x, w)
+    np.testing.assert_allclose(np.asarray(tr.feedback), np.asarray(want), rtol=0, atol=1e-12)  # mm
+    assert float(jnp.std(w)) == pytest.approx(1.0, rel=0.1)
