@@ -146,8 +146,8 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
     k = jnp.arange(n)
     t = k * dt  # never accumulated
     ref = P.evaluate(profile, t)
-    if n * max(fb.width, 1) > _noise.MAX_COUNTER:
-        raise ValueError(f"loop.n_steps = {n}: at most {_noise.MAX_COUNTER // max(fb.width, 1)} steps "
+    if n * fb.width > _noise.MAX_COUNTER:
+        raise ValueError(f"loop.n_steps = {n}: at most {_noise.MAX_COUNTER // fb.width} steps "
                          "(the noise counters are 32-bit)")
     # the noise is drawn inside the step (jaxtraj.noise: the numbers of
     # jax.random.normal(key, (n, width)), row k at step k), not before the scan;

@@ -72,13 +72,20 @@ def in_step(key) -> bool:
     ``jax_threefry_partitionable``. Otherwise (``jax_default_prng_impl =
     "rbg"``, or the flag off) the loop draws its noise for all steps before the
     scan with ``jax.random.normal``: the same numbers, slower."""
-    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-    return data.shape == (2,) and data.dtype == jnp.uint32 and bool(jax.config.jax_threefry_partitionable)
+    return _is_threefry(_key_data(key)) and bool(jax.config.jax_threefry_partitionable)
+
+
+def _key_data(key):
+    return jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+
+
+def _is_threefry(data) -> bool:
+    return data.shape == (2,) and data.dtype == jnp.uint32
 
 
 def _key_words(key):
-    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-    if data.shape != (2,) or data.dtype != jnp.uint32:
+    data = _key_data(key)
+    if not _is_threefry(data):
         raise ValueError(f"key: a threefry key (two uint32 words) is needed, got data of shape {data.shape} and "
                          f"dtype {data.dtype}")
     return data[0], data[1]

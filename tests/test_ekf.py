@@ -291,7 +291,7 @@ def test_wrap_angle_is_the_remainder_form_and_stays_in_range(dtype):
     same = mod < pi
     np.testing.assert_array_equal(got[same], mod[same])
     np.testing.assert_array_equal(got[~same], -pi)
-    assert (~same).sum() <= 4  # the rounding case is rare: the test exercises it, it is not the rule
+    assert (~same).sum() <= 4  # the rounding case is rare (float64: one of these angles; float32: none)
     # and it is an angle wrap: a whole number of turns away from the input (to the rounding of the turns)
     turns = (a.astype(np.float64) - got) / (2 * np.pi)
     small = np.abs(a) < 100

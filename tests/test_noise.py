@@ -9,11 +9,8 @@ import pytest
 
 from jaxtraj import noise as N
 
-U32 = np.uint32
-
-
 @pytest.mark.parametrize("key, ctr, want", [
-    # Random123's known-answer test vectors of threefry2x32_20 (kat_vectors), as in JAX's own tests
+    # Random123's known-answer test vectors of threefry2x32_20 (kat_vectors)
     ((0, 0), (0, 0), (0x6B200159, 0x99BA4EFE)),
     ((0xFFFFFFFF, 0xFFFFFFFF), (0xFFFFFFFF, 0xFFFFFFFF), (0x1CB996FC, 0xBB002BE7)),
     ((0x13198A2E, 0x03707344), (0x243F6A88, 0x85A308D3), (0xC4923A9C, 0x483DF7A0)),
