@@ -2,6 +2,7 @@
 gradient variant against the refined grid, closed forms, constraints,
 scale invariance, minimum time and the S-curve bound (against ruckig)."""
 
+import functools
 import math
 
 import jax
@@ -152,22 +153,40 @@ def _instances(n, seed=0):
     return T, D, vmax
 
 
-def _best_of(method, T, D, vmax, starts):
-    """Every start of every instance in one flat vmap (one compile per method:
-    a nested vmap traces the solver's nested while loops twice over). The
-    velocity flag is on for every row: an ``inf`` cap is never broken, so the
-    uncapped rows solve the same problem."""
-    def one(T, D, vmax, k):
-        prob = O.Problem(T, D, vmax, jnp.inf * jnp.ones_like(T), jnp.zeros_like(T))
-        u0, _ = Opt.start_point(jax.random.fold_in(jax.random.PRNGKey(0), k), O.SYMMETRIC, prob)
-        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=True, jerk=False)  # jmax is inf
-        d = Opt.describe(O.SYMMETRIC, r.x, prob)
-        return r.value, r.start_value, d["status"], d["peak_velocity"]
+#: rows of every batch the methods' tests solve: one shape, so that the tests of a method share one compile
+ROWS = 200
 
+
+@functools.lru_cache(maxsize=None)
+def _solver(method):
+    """Each row a problem and a start key, in one flat vmap (a nested vmap traces
+    the solver's nested while loops twice over). The velocity and jerk flags are
+    on for every row: an ``inf`` cap is never broken, so an uncapped row solves
+    the same problem. One jitted function per method, called with ROWS rows by
+    every test below: one compile per method for all of them."""
+    def one(T, D, vmax, jmax, min_cruise, key):
+        prob = O.Problem(T, D, vmax, jmax, min_cruise)
+        u0, _ = Opt.start_point(key, O.SYMMETRIC, prob)
+        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=True, jerk=True)
+        return r.value, r.start_value, Opt.describe(O.SYMMETRIC, r.x, prob)
+
+    return jax.jit(jax.vmap(one))
+
+
+def _solve_rows(method, T, D, vmax=np.inf, jmax=np.inf, min_cruise=0.0, seed=0, k=np.arange(ROWS)):
+    """``(value, start value, describe)`` of one start per row (row i starts from key ``k[i]`` of ``seed``)."""
+    T, D, vmax, jmax, min_cruise = (jnp.broadcast_to(jnp.asarray(a, jnp.float64), (ROWS,))
+                                    for a in (T, D, vmax, jmax, min_cruise))
+    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(seed), k))(jnp.asarray(k))
+    return jax.device_get(_solver(method)(T, D, vmax, jmax, min_cruise, keys))
+
+
+def _best_of(method, T, D, vmax, starts):
+    """Every start of every instance, ``starts`` per instance (``len(T) * starts == ROWS``)."""
+    assert len(T) * starts == ROWS
     rows = np.repeat(np.arange(len(T)), starts)
-    k = np.tile(np.arange(starts), len(T))
-    out = jax.jit(jax.vmap(one))(*(jnp.asarray(a[rows]) for a in (T, D, vmax)), jnp.asarray(k))
-    return [np.asarray(a).reshape(len(T), starts) for a in out]
+    val, start, d = _solve_rows(method, T[rows], D[rows], vmax[rows], k=np.tile(np.arange(starts), len(T)))
+    return [np.asarray(a).reshape(len(T), starts) for a in (val, start, d["status"], d["peak_velocity"])]
 
 
 @pytest.mark.parametrize("method", Opt.METHODS)
@@ -207,16 +226,9 @@ def test_optimal_shape_is_scale_invariant():
 @pytest.mark.parametrize("method", Opt.METHODS)
 def test_constraints_hold_at_the_returned_optimum(method):
     prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
-    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(1), k))(jnp.arange(16))
-
-    def one(k):
-        u0, _ = Opt.start_point(k, O.SYMMETRIC, prob)
-        r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=True, jerk=True)
-        return r.value, Opt.describe(O.SYMMETRIC, r.x, prob)
-
-    val, d = jax.device_get(jax.jit(jax.vmap(one))(keys))
+    val, _, d = _solve_rows(method, *prob, seed=1)
     ok = d["status"] == status.OK
-    assert ok.sum() >= 12
+    assert ok.mean() >= 0.75
     assert np.all(d["peak_velocity"][ok] <= 80.0 * (1 + 1e-12))
     assert np.all(d["peak_jerk"][ok] <= 3000.0 * (1 + 1e-12))
     assert np.all(d["t2"][ok] - d["t1"][ok] >= 0.5 - 1e-12)
