@@ -8,8 +8,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import tempfile  # noqa: E402
 
 # one persistent compilation cache for the whole run, shared with the CLI
-# subprocesses (through the variable): a kernel with the same program is
-# compiled once, whichever test or process builds it. A fresh folder per
+# subprocesses and the pytest-xdist workers (through the variable: pytest
+# imports this file in its main process before it starts the workers): a
+# kernel with the same program is compiled once, whichever test or process
+# builds it. A fresh folder per
 # run unless JAXTRAJ_CACHE_DIR is set, so that a run's timing never rests
 # on an earlier run.
 os.environ.setdefault("JAXTRAJ_CACHE_DIR", tempfile.mkdtemp(prefix="jaxtraj-test-xla-"))
@@ -54,3 +56,13 @@ def interrupted_then_resumed(capsys, monkeypatch):
         return rc, res.out, res.err
 
     return go
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests marked ``slow`` (minute-long end-to-end checks: the quick studies,
+    the README's commands, the tuning through the loop) run first. The workers
+    split the list in order and take each other's queued tests when they run
+    dry, so a slow test met at the end would leave a core idle while it runs.
+    A stable sort: every worker sees the same order (xdist checks it), and the
+    tests keep theirs within each group."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -271,6 +271,7 @@ def test_bench_small(tmp_path, capsys):
     assert r["evaluations_per_s"]["jax"] > 0
 
 
+@pytest.mark.slow
 def test_optimize_json(capsys):
     rc, out, _ = _main(capsys, "optimize", "--duration", "2", "--distance", "120", "--starts", "16", "--json")
     assert rc == 0
@@ -306,6 +307,7 @@ def test_mintime_json(capsys):
     assert d["bang_bang_duration"] < d["scurve_duration_same_peak_jerk"] < d["duration"]
 
 
+@pytest.mark.slow
 def test_search_vs_gradient_quick_study(tmp_path, interrupted_then_resumed):
     rc, text, _ = interrupted_then_resumed("study", "search_vs_gradient", "--quick", "--out", str(tmp_path / "s"),
                                            "--no-progress")
@@ -409,6 +411,7 @@ def test_bench_loop_small(tmp_path, capsys):
     assert set(r["batches"]) == {"1", "8"} and r["python_control"]["steps_per_s"] > 0
 
 
+@pytest.mark.slow
 def test_bench_montecarlo_small(tmp_path, capsys):
     rc, text, _ = _main(capsys, "bench", "montecarlo", "--batches", "4", "--repeats", "1", "--loop-n", "1",
                         "--out", str(tmp_path))
@@ -448,6 +451,7 @@ def test_simulate_flexible_and_inductance(extra):
         assert d["residual_vibration"] is None and d["gain_margin"] == pytest.approx(45.95, rel=1e-3)
 
 
+@pytest.mark.slow
 def test_montecarlo_quick_study(tmp_path, capsys, interrupted_then_resumed):
     out = tmp_path / "mc"
     rc, text, _ = interrupted_then_resumed("study", "montecarlo", "--quick", "--out", str(out), "--no-progress")
@@ -544,6 +548,7 @@ def test_montecarlo_bad_config_exit_2(tmp_path, capsys, edit, needle):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_paper_quick_study(tmp_path, interrupted_then_resumed):
     rc, text, _ = interrupted_then_resumed("study", "paper", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
     assert rc == 0 and "reproduced" in text
@@ -564,6 +569,7 @@ def test_paper_quick_study(tmp_path, interrupted_then_resumed):
     _same_as_legacy(tmp_path / "p", "paper", ("tracking",))
 
 
+@pytest.mark.slow
 def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path, capsys):
     # `optimize --json > plan.json` hands its split and shape to `simulate --plan` without copying by hand
     rc, out, _ = _main(capsys, "optimize", "--starts", "4", "--json")

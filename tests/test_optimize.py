@@ -189,6 +189,7 @@ def _best_of(method, T, D, vmax, starts):
     return [np.asarray(a).reshape(len(T), starts) for a in (val, start, d["status"], d["peak_velocity"])]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", Opt.METHODS)
 def test_methods_reach_grid_optimum_paper_case_and_random_instances(method):
     T, D, vmax = _instances(24)
@@ -223,6 +224,7 @@ def test_optimal_shape_is_scale_invariant():
     assert float(a.value) * T0**2 / D0 == pytest.approx(float(b.value) * 0.3**2 / 4.5, rel=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", Opt.METHODS)
 def test_constraints_hold_at_the_returned_optimum(method):
     prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)

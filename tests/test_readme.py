@@ -15,6 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_readme_python_snippets_run():
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, re.S)
@@ -41,6 +42,7 @@ def _section(text: str, title: str) -> str:
     return text.split(f"## {title}", 1)[1].split("\n## ", 1)[0]
 
 
+@pytest.mark.slow
 def test_your_own_study_files_are_the_shipped_ones_and_run_as_written(tmp_path):
     """The README's TOML blocks are the files in studies/, and its commands run
     as written (in a copy, so that results/ here is not touched)."""

@@ -236,6 +236,7 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
 # 6. sensitivity: elasticities against closed forms and finite differences
 
 
+@pytest.mark.slow
 def test_sensitivity_elasticities(tmp_path):
     p = _write(tmp_path, "sens.toml", f"""study = "sensitivity"
 title = "sens"

@@ -15,6 +15,7 @@ from jaxtraj import answers, build as B, cli, closed_loop as CL, pid as PID, spe
 SHORT = {"move": {"duration": 0.3, "distance": 20.0}, "loop": {"settle": 0.05}}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["encoder", "ekf", "near_saturation", "plan"])
 def test_objective_gradient_equals_central_differences(case):
     """The Monte Carlo objective (mean over seeds, common random numbers) and
@@ -64,6 +65,7 @@ def test_differentiable_margins_have_the_exact_margins_values():
         assert float(pm) == pytest.approx(float(exact.phase_margin), rel=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:stability_margins")
 def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(capsys):
     control = pytest.importorskip("control")
@@ -111,6 +113,7 @@ def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_tuning_quick_study(tmp_path, interrupted_then_resumed):
     """The tuning study's quick form, interrupted after its first part and resumed: the
     gradient-tuned gains and the grid's best on the same objective and constraints."""
