@@ -5,16 +5,19 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+import shutil  # noqa: E402
 import tempfile  # noqa: E402
 
 # one persistent compilation cache for the whole run, shared with the CLI
 # subprocesses and the pytest-xdist workers (through the variable: pytest
 # imports this file in its main process before it starts the workers): a
 # kernel with the same program is compiled once, whichever test or process
-# builds it. A fresh folder per
-# run unless JAXTRAJ_CACHE_DIR is set, so that a run's timing never rests
-# on an earlier run.
-os.environ.setdefault("JAXTRAJ_CACHE_DIR", tempfile.mkdtemp(prefix="jaxtraj-test-xla-"))
+# builds it. A fresh folder per run unless JAXTRAJ_CACHE_DIR is set, so that
+# a run's timing never rests on an earlier run; the process that made the
+# folder removes it when the run ends (it holds about 45 MB).
+_OWN_CACHE_DIR = None
+if "JAXTRAJ_CACHE_DIR" not in os.environ:
+    _OWN_CACHE_DIR = os.environ["JAXTRAJ_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxtraj-test-xla-")
 
 import jax  # noqa: E402
 
@@ -66,3 +69,12 @@ def pytest_collection_modifyitems(config, items):
     A stable sort: every worker sees the same order (xdist checks it), and the
     tests keep theirs within each group."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def pytest_unconfigure(config):
+    """Remove the run's compilation cache if this process made it. Under
+    pytest-xdist the workers inherit the folder's name, so only pytest's main
+    process, which ends after every worker, removes it. A folder named by
+    JAXTRAJ_CACHE_DIR is the user's and stays."""
+    if _OWN_CACHE_DIR is not None:
+        shutil.rmtree(_OWN_CACHE_DIR, ignore_errors=True)
