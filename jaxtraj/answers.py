@@ -227,8 +227,11 @@ def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
     _x64()
     from jaxtraj import bounds as Bd
 
+    def grid(*limits):  # traced once per machine, as optimize's solvers are; called after the checks
+        return compile_cache.program("mintime/grid", Bd.min_time_grid, *limits, estimate=False)[0](*limits)
+
     try:
-        m = Bd.min_duration(distance, amax, vmax, jmax)
+        m = Bd.min_duration(distance, amax, vmax, jmax, grid=grid)
     except ValueError as exc:
         if "validity envelope" not in str(exc):
             raise

@@ -36,7 +36,7 @@ from jaxtraj import objective as O
 from jaxtraj import profile as P
 from jaxtraj._checks import check_real
 
-__all__ = ["MinTime", "min_duration", "bang_bang_duration", "scurve_duration", "scurve_peak_acceleration"]
+__all__ = ["MinTime", "min_duration", "min_time_grid", "bang_bang_duration", "scurve_duration", "scurve_peak_acceleration"]
 
 
 class MinTime(NamedTuple):
@@ -48,8 +48,10 @@ class MinTime(NamedTuple):
     peak_jerk: float
 
 
-@jax.jit
-def _min_time_grid(amax, vmax, jmax, distance):
+def min_time_grid(amax, vmax, jmax, distance):
+    """The grid search of :func:`min_duration` on arrays (``inf`` for an
+    absent limit): ``(x, duration)``, ``x = (split, shape)``. Unjitted, so
+    that a caller can keep its traced program (:mod:`jaxtraj.answers`)."""
     unit = O.make_problem(1.0, 1.0, dtype=amax.dtype)
     D = jnp.abs(distance)
 
@@ -62,13 +64,18 @@ def _min_time_grid(amax, vmax, jmax, distance):
     return g.x, g.value
 
 
-def min_duration(distance, amax, vmax=None, jmax=None) -> MinTime:
+_min_time_grid = jax.jit(min_time_grid)
+
+
+def min_duration(distance, amax, vmax=None, jmax=None, *, grid=None) -> MinTime:
     """Shortest duration of a three-stage move of ``distance`` within the limits.
 
     Args:
       distance: y3 [mm], finite, non-zero.
       amax: acceleration limit [mm/s^2], > 0.
       vmax, jmax: optional velocity [mm/s] and jerk [mm/s^3] limits, > 0.
+      grid: the compiled :func:`min_time_grid` to call (default: its
+        ``jax.jit``); the CLI passes the one it keeps traced across calls.
 
     Returns:
       :class:`MinTime` with the duration, the split ratio and ramp shape that
@@ -83,7 +90,7 @@ def min_duration(distance, amax, vmax=None, jmax=None) -> MinTime:
             check_real(name, v, lo=0.0, lo_open=True)
     dt = jnp.result_type(float)
     arr = lambda v: jnp.asarray(jnp.inf if v is None else v, dt)  # noqa: E731
-    x, T = _min_time_grid(arr(amax), arr(vmax), arr(jmax), arr(distance))
+    x, T = (grid or _min_time_grid)(arr(amax), arr(vmax), arr(jmax), arr(distance))
     T = float(T)
     pk = P.peaks(P.three_stage_split(T, float(distance), float(x[0]), float(x[1])))
     return MinTime(T, float(x[0]), float(x[1]), float(pk.velocity), float(pk.acceleration), float(pk.jerk))

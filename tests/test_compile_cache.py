@@ -170,3 +170,31 @@ def test_the_builders_kernels_are_named_by_all_they_close_over():
     assert a != CC.name_of(B.kernel(st, B.Outputs(tracking=True, poles=True)))
     assert a != CC.name_of(B.kernel(st._replace(n_steps=st.n_steps + 1), B.Outputs(tracking=True)))
     assert CC.name_of(B.seed_kernel(st, ("ekf",))) != CC.name_of(B.seed_kernel(st, ("ekf", "measurement")))
+
+
+def test_mintime_keeps_its_grid_search_traced_and_answers_as_min_duration(monkeypatch, tmp_path):
+    """``jaxtraj mintime`` keeps the traced grid search as optimize keeps its
+    solvers: a new process (here: an emptied program table) loads it without
+    tracing, and the answer is bounds.min_duration's bit for bit."""
+    from jaxtraj import answers
+    from jaxtraj import bounds as Bd
+
+    monkeypatch.setattr(CC, "_ACTIVE", [tmp_path])
+    monkeypatch.setattr(CC, "_PROGRAMS", {})
+    traces, search = [], Bd.min_time_grid
+
+    def counted(*a):  # runs only while the program is traced
+        traces.append(1)
+        return search(*a)
+
+    monkeypatch.setattr(Bd, "min_time_grid", counted)
+    case = (120.0, 200.0, 80.0, 2000.0)
+    first = answers.mintime(*case)
+    kept = _entries(tmp_path)
+    assert len(traces) == 1 and any(p.parts[0] == "export" for p in kept)
+    monkeypatch.setattr(CC, "_PROGRAMS", {})  # as a new process
+    second = answers.mintime(*case)
+    assert len(traces) == 1 and _entries(tmp_path) == kept  # loaded, not traced again
+    assert second == first
+    ref = Bd.min_duration(*case)  # the plain jax.jit path the studies take
+    assert {k: first[k] for k in ref._fields} == ref._asdict()
