@@ -34,6 +34,13 @@ fair numba figure is :func:`numba_loop_drawn`'s; :func:`numba_loop` and
 metric, as jaxtraj does only when every output of the kernel is kept (XLA
 drops the work of the outputs a caller discards).
 
+The filtering part alone is compared with a reference library as well:
+:func:`jaxtraj_filter` (jaxtraj's EKF step, scanned over given measurements)
+against :func:`dynamax_filter` (dynamax's ``extended_kalman_filter`` on the
+same model), both on :func:`filter_measurements` (the planned carriage read
+by the sensor with jaxtraj's draws). dynamax is the optional ``bench`` extra
+too, imported only when its baseline runs.
+
 Only the configuration the benchmark builds is replicated (the ``ekf`` path,
 the constant-velocity filter, the incremental PID differentiating the error
 without anti-windup or feedforward, the two-state plant without random load
@@ -63,7 +70,7 @@ from jaxtraj import specs as S
 from jaxtraj import status as _status
 
 __all__ = ["Inputs", "PARAMS", "METRICS", "inputs", "jax_noise", "numba_loop", "numba_loop_drawn",
-           "numpy_vectorised"]
+           "numpy_vectorised", "filter_measurements", "jaxtraj_filter", "dynamax_filter", "DYNAMAX_SCALE"]
 
 PATH = "ekf"
 #: the names of :attr:`Inputs.params`, in order
@@ -566,3 +573,96 @@ def numpy_vectorised(inp: Inputs, noise) -> dict:
     assert all(vals[k].dtype == dtype for k in _ROWS), {k: vals[k].dtype for k in _ROWS}
     rows = np.stack([vals[k] for k in _ROWS])
     return _outputs(rows, status.astype(np.int32))
+
+
+# ---------------------------------------------------------------------------
+# the filtering part alone: jaxtraj's EKF against dynamax's
+
+
+def _sensor(inp: Inputs) -> E.Sensor:
+    prm = _Params(*inp.params)
+    return E.Sensor(prm.sensor_x, prm.sensor_y, prm.heading, prm.range_std, prm.azimuth_std)
+
+
+def filter_measurements(inp: Inputs, noise) -> np.ndarray:
+    """What the filter-only comparison filters: the sensor reading the
+    planned carriage position (eq. 32, the azimuth wrapped) with the noise
+    ``noise`` ``(seeds, n_steps, 2)`` scaled by its standard deviations, as
+    the loop's sensor reads the true carriage: ``(seeds, n_steps, 2)``
+    ``[range, azimuth]`` [mm, rad] in the loop's dtype."""
+    noise = _check_noise(inp, noise)
+    sensor = _sensor(inp)
+
+    def one(w):
+        h = jax.vmap(lambda q: E.observe_position(sensor, q))(inp.position)
+        w = w.astype(inp.dtype)
+        return jnp.stack([h[:, 0] + sensor.range_std * w[:, 0], E.wrap_angle(h[:, 1] + sensor.azimuth_std * w[:, 1])],
+                         axis=-1)
+
+    return np.asarray(jax.jit(jax.vmap(one))(noise))
+
+
+def jaxtraj_filter(inp: Inputs):
+    """jaxtraj's EKF alone, as the loop's ``ekf`` path runs it (two
+    sequential scalar Joseph updates, :func:`jaxtraj.ekf.update_scalars`;
+    the constant-velocity prediction, :func:`jaxtraj.ekf.predict_scalars`),
+    on measurements ``(seeds, n_steps, 2)``: a jitted function returning the
+    posterior means ``(seeds, n_steps, 2)`` [mm, mm/s]."""
+    prm = _Params(*inp.params)
+    sensor = _sensor(inp)
+    F = ((1.0, prm.dt), (0.0, 1.0))
+
+    def one(z):
+        def step(carry, zk):
+            x, P, _, _, _ = E.update_scalars(*carry, zk, sensor)
+            post = jnp.stack(x)
+            return E.predict_scalars(x, P, F, prm.q), post
+
+        start = ((jnp.asarray(prm.x0_p), jnp.asarray(prm.x0_v)),
+                 (jnp.asarray(prm.p0_pp), jnp.asarray(prm.p0_pv), jnp.asarray(prm.p0_vv)))
+        return jax.lax.scan(step, start, z)[1]
+
+    return jax.jit(jax.vmap(one))
+
+
+#: dynamax sees the measurements in these units per mm and per rad (micrometres, microradians); see dynamax_filter
+DYNAMAX_SCALE = (1e3, 1e6)
+
+
+def dynamax_filter(inp: Inputs):
+    """dynamax's ``extended_kalman_filter`` on the same model (the
+    constant-velocity dynamics ``F``, ``Q = diag(0, q)``, the range/azimuth
+    observation and its Jacobian by ``jax.jacfwd``, the same start): a
+    jitted function of measurements ``(seeds, n_steps, 2)`` [mm, rad]
+    returning its filtered means ``(seeds, n_steps, 2)`` [mm, mm/s].
+
+    dynamax updates jointly in the standard form ``P - K S K^T`` and solves
+    with ``S + 1e-9 I`` (its ``psd_solve``). The azimuth variance here is
+    ``(3e-4 rad)^2 = 9e-8``, so in mm and rad that boost is about 1 % of the
+    azimuth's ``S`` and moves the estimate by up to 4e-4 mm. The filter is
+    invariant to the measurement's units, so dynamax is given them in
+    micrometres and microradians (:data:`DYNAMAX_SCALE`), where the boost is
+    below 1e-12 of ``S``: the same filter as jaxtraj's, to 1e-13 mm
+    (``tests/test_baselines.py``). Needs dynamax (the ``bench`` extra)."""
+    import warnings
+
+    with warnings.catch_warnings():  # tensorflow_probability (dynamax's) uses a deprecated jax.core name
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
+
+    prm = _Params(*inp.params)
+    sensor = _sensor(inp)
+    scale = jnp.asarray(DYNAMAX_SCALE, inp.dtype)
+    F = jnp.asarray([[1.0, prm.dt], [0.0, 1.0]], inp.dtype)
+    params = ParamsNLGSSM(
+        initial_mean=jnp.asarray([prm.x0_p, prm.x0_v], inp.dtype),
+        initial_covariance=jnp.asarray([[prm.p0_pp, prm.p0_pv], [prm.p0_pv, prm.p0_vv]], inp.dtype),
+        dynamics_function=lambda x: F @ x,
+        dynamics_covariance=jnp.diag(jnp.asarray([0.0, prm.q], inp.dtype)),
+        emission_function=lambda x: E.observe_position(sensor, x[0]) * scale,
+        emission_covariance=jnp.diag(jnp.asarray([prm.range_std**2, prm.azimuth_std**2], inp.dtype) * scale**2))
+
+    def one(z):
+        return extended_kalman_filter(params, z * scale, output_fields=["filtered_means"]).filtered_means
+
+    return jax.jit(jax.vmap(one))

@@ -199,7 +199,7 @@ def use_cpu_cores() -> None:
 
 
 #: what each benchmark imports beyond jaxtraj's own dependencies: the ``bench`` extra
-NEEDS = {"montecarlo": ("numba", "filterpy"), "loop": ("control",), "optimize": ("scipy",), "peaks": (),
+NEEDS = {"montecarlo": ("numba", "filterpy", "dynamax"), "loop": ("control",), "optimize": ("scipy",), "peaks": (),
          "memory": (), "cli": ()}
 
 
@@ -213,7 +213,8 @@ def require(what: str) -> None:
 
     missing = [m for m in NEEDS[what] if importlib.util.find_spec(m) is None]
     if missing:
-        raise MissingExtra(f"bench {what} needs {' and '.join(missing)}, which {'is' if len(missing) == 1 else 'are'} "
+        names = missing[0] if len(missing) == 1 else f"{', '.join(missing[:-1])} and {missing[-1]}"
+        raise MissingExtra(f"bench {what} needs {names}, which {'is' if len(missing) == 1 else 'are'} "
                            "not installed: pip install 'jaxtraj[bench]' (or -e '.[bench]' in a clone)")
 
 
@@ -424,8 +425,10 @@ def main_montecarlo(args) -> int:
     2,500 steps per seed) in steps per second, float64 and float32, beside
     baselines of the same arithmetic (:mod:`jaxtraj.baselines`: numba
     drawing its own noise and fed jaxtraj's, NumPy vectorised over seeds)
-    and a per-seed Python loop with filterpy (:func:`filterpy_loop`); then a
-    profile of where jaxtraj's step spends its time."""
+    and a per-seed Python loop with filterpy (:func:`filterpy_loop`); the
+    filtering part alone, jaxtraj's EKF against dynamax's on the same
+    measurements (float64); then a profile of where jaxtraj's step spends
+    its time."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -449,8 +452,8 @@ def main_montecarlo(args) -> int:
     fed_n = min(min(args.batches), FED_SEEDS)  # the fed baselines hold every draw in memory
     rows, profiles = [], {}
 
-    def add(impl, precision, seeds, noise, med, comp):
-        rows.append({"impl": impl, "dtype": precision, "seeds": int(seeds), "noise": noise,
+    def add(impl, precision, seeds, noise, med, comp, part="closed loop"):
+        rows.append({"impl": impl, "part": part, "dtype": precision, "seeds": int(seeds), "noise": noise,
                      "median_s": med, "steps_per_s": seeds * n_steps / med, "compile_s": comp})
 
     devices = jax.devices()
@@ -482,6 +485,13 @@ def main_montecarlo(args) -> int:
         add("numba", precision, fed_n, "fed (jaxtraj's draws)", med, 0.0)
         med, _ = _median_time(lambda: BL.numpy_vectorised(inp, noise), 1)
         add("numpy", precision, fed_n, "fed (jaxtraj's draws)", med, 0.0)
+    # the filtering part alone (float64): jaxtraj's EKF and dynamax's on the same measurements, one device
+    inp = BL.inputs(specs, np.float64)
+    n_f = min(fed_n, FILTER_SEEDS)
+    z = jnp.asarray(BL.filter_measurements(inp, BL.jax_noise(np.arange(n_f), n_steps)))
+    for impl, make in (("jaxtraj", BL.jaxtraj_filter), ("dynamax", BL.dynamax_filter)):
+        med, comp = _timed_compiled(make(inp), (z,), args.repeats)
+        add(impl, "float64", n_f, "fed (jaxtraj's draws; the plan read by the sensor)", med, comp, "filter only")
     # filterpy: the same loop per seed in Python
     s_, f_ = specs.sensor, specs.filter
     sensor = E.Sensor(s_.x, s_.y, -np.pi / 2, s_.range_std, s_.azimuth_std)
@@ -501,6 +511,8 @@ def main_montecarlo(args) -> int:
 
 #: the fed baselines hold (seeds, steps, 2) draws in memory: at most this many seeds
 FED_SEEDS = 10_000
+#: the filter-only rows hold the measurements and the estimates (seeds, steps, 2) each: at most this many seeds
+FILTER_SEEDS = 2_000
 
 
 def _montecarlo_lines(rows, profiles, args, dt, n_steps, env) -> list[str]:
@@ -517,10 +529,23 @@ def _montecarlo_lines(rows, profiles, args, dt, n_steps, env) -> list[str]:
              f"`tests/test_baselines.py`). Backend {env['backend']}, {env.get('cpu_count', '?')} CPU cores.", "",
              "| impl | dtype | seeds | noise | time [s] | steps/s | vs numba (same dtype, own draws) | compile [s] |",
              "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
+    loop = [r for r in rows if r["part"] == "closed loop"]
+    alone = [r for r in rows if r["part"] == "filter only"]
+    for r in loop:
         ratio = r["steps_per_s"] / numba_rate(r)
         lines.append(f"| {r['impl']} | {r['dtype']} | {r['seeds']:,} | {r['noise']} | {r['median_s']:.4g} | "
                      f"{r['steps_per_s']:.3g} | {ratio:.2f}x | {r['compile_s']:.1f} |".replace("| nanx |", "| - |"))
+    if alone:
+        dyn = next((r["steps_per_s"] for r in alone if r["impl"] == "dynamax"), float("nan"))
+        lines += ["", f"The filtering part alone ({alone[0]['dtype']}, {alone[0]['seeds']:,} seeds, one device): the "
+                  "range/azimuth EKF on the planned carriage read by the sensor with jaxtraj's draws, each "
+                  "returning every step's estimate; jaxtraj's `ekf.update_scalars` and `ekf.predict_scalars` "
+                  "(`baselines.jaxtraj_filter`) against dynamax's `extended_kalman_filter` on the same model "
+                  "(`baselines.dynamax_filter`; equal to 1e-9 mm in `tests/test_baselines.py`):", "",
+                  "| impl | time [s] | steps/s | vs dynamax | compile [s] |", "|---|---|---|---|---|"]
+        for r in alone:
+            lines.append(f"| {r['impl']} | {r['median_s']:.4g} | {r['steps_per_s']:.3g} | "
+                         f"{r['steps_per_s'] / dyn:.2f}x | {r['compile_s']:.1f} |")
     lines += ["", f"Where jaxtraj's step spends its time ({min(args.batches):,} seeds; differences of medians of "
               "variants built from the same parts, see `jaxtraj/bench.py`):", "",
               "| part | " + " | ".join(f"{p} [s] | {p} share" for p in profiles) + " |",

@@ -2,7 +2,7 @@
 with the EKF: numba and NumPy in float64 equal jaxtraj to 1e-9 on its own
 noise; numba in float32 really computes in float32 and agrees with jaxtraj's
 float32 run within float32 rounding; numba drawing its own noise gives the
-same statistics."""
+same statistics; dynamax's EKF filters the same measurements as jaxtraj's."""
 
 import math
 
@@ -159,3 +159,24 @@ def test_missing_numba_says_how_to_install(monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "numba", None)
     with pytest.raises(ModuleNotFoundError, match=r"numba is not installed: pip install 'jaxtraj\[bench\]'"):
         BL._numba()
+
+
+def test_dynamax_filters_the_same_measurements_as_jaxtrajs_ekf(noise):
+    """The filter-only comparison (``bench montecarlo``'s ``filter only`` rows):
+    dynamax's extended_kalman_filter (joint update, standard form) and
+    jaxtraj's (sequential scalar Joseph updates) on the same model and the
+    same measurements give the same estimates: in exact arithmetic they are
+    one filter. dynamax sees the measurements in micrometres and microradians,
+    where its 1e-9 diagonal boost of S is negligible (BL.dynamax_filter)."""
+    pytest.importorskip("dynamax")
+    inp = BL.inputs(SPECS, np.float64)
+    z = BL.filter_measurements(inp, noise)
+    assert z.shape == (EXACT_SEEDS, ST.n_steps, 2) and z.dtype == np.float64
+    ours = np.asarray(BL.jaxtraj_filter(inp)(z))
+    theirs = np.asarray(BL.dynamax_filter(inp)(z))
+    assert ours.shape == theirs.shape == (EXACT_SEEDS, ST.n_steps, 2)
+    np.testing.assert_allclose(theirs[..., 0], ours[..., 0], rtol=0, atol=1e-9, err_msg="position [mm]")
+    np.testing.assert_allclose(theirs[..., 1], ours[..., 1], rtol=0, atol=1e-7, err_msg="velocity [mm/s]")
+    # not vacuous: the estimate tracks the planned carriage the sensor read, to better than one range sigma
+    rms = np.sqrt(np.mean((ours[..., 0] - inp.position) ** 2, axis=1))
+    assert np.all((rms > 0) & (rms < SPECS.sensor.range_std)), rms

@@ -422,6 +422,8 @@ def test_bench_montecarlo_small(tmp_path, capsys):
         assert {("jaxtraj", dtype, "drawn"), ("numba", dtype, "drawn"), ("numba", dtype, "fed"),
                 ("numpy", dtype, "fed")} <= got
     assert ("filterpy", "float64", "fed") in got
+    alone = {row["impl"] for row in r["rows"] if row["part"] == "filter only"}
+    assert alone == {"jaxtraj", "dynamax"} and "The filtering part alone" in text
     assert all(row["steps_per_s"] > 0 and row["seeds"] >= 1 for row in r["rows"])
     for prof in r["profile"].values():  # the parts add up to the whole loop (differences of medians)
         assert sum(prof["parts_s"].values()) == pytest.approx(prof["full_s"], rel=1e-9)
