@@ -603,7 +603,7 @@ def filter_measurements(inp: Inputs, noise) -> np.ndarray:
 
 
 def jaxtraj_filter(inp: Inputs):
-    """jaxtraj's EKF alone, as the loop's ``ekf`` path runs it (two
+    """jaxtraj's EKF alone, the filter of the loop's ``ekf`` path (two
     sequential scalar Joseph updates, :func:`jaxtraj.ekf.update_scalars`;
     the constant-velocity prediction, :func:`jaxtraj.ekf.predict_scalars`),
     on measurements ``(seeds, n_steps, 2)``: a jitted function returning the
@@ -642,8 +642,9 @@ def dynamax_filter(inp: Inputs):
     azimuth's ``S`` and moves the estimate by up to 4e-4 mm. The filter is
     invariant to the measurement's units, so dynamax is given them in
     micrometres and microradians (:data:`DYNAMAX_SCALE`), where the boost is
-    below 1e-12 of ``S``: the same filter as jaxtraj's, to 1e-13 mm
-    (``tests/test_baselines.py``). Needs dynamax (the ``bench`` extra)."""
+    below 1e-12 of ``S``: the same filter as jaxtraj's (1e-13 mm apart on
+    200 seeds here; ``tests/test_baselines.py`` asserts 1e-9 mm). Needs
+    dynamax (the ``bench`` extra)."""
     import warnings
 
     with warnings.catch_warnings():  # tensorflow_probability (dynamax's) uses a deprecated jax.core name

@@ -36,7 +36,8 @@ from jaxtraj import objective as O
 from jaxtraj import profile as P
 from jaxtraj._checks import check_real
 
-__all__ = ["MinTime", "min_duration", "min_time_grid", "bang_bang_duration", "scurve_duration", "scurve_peak_acceleration"]
+__all__ = ["MinTime", "min_duration", "min_time_grid", "bang_bang_duration", "scurve_duration",
+           "scurve_peak_acceleration"]
 
 
 class MinTime(NamedTuple):
