@@ -473,7 +473,9 @@ def main_montecarlo(args) -> int:
                                        next(r["median_s"] for r in rows if r["impl"] == "jaxtraj"
                                             and r["dtype"] == precision and r["seeds"] == min(args.batches)))
         inp = BL.inputs(specs, dtype)
-        for n in args.batches:
+        # numba's rate per seed does not change with the batch, while its time grows with it (10^6 seeds
+        # would take about 3 min a run here): timed on at most NUMBA_SEEDS, each batch compared with that
+        for n in sorted({min(n, NUMBA_SEEDS) for n in args.batches}):
             t0 = time.perf_counter()
             BL.numba_loop_drawn(inp, min(n, 2))  # numba compiles at its first call
             comp = time.perf_counter() - t0
@@ -513,12 +515,16 @@ def main_montecarlo(args) -> int:
 FED_SEEDS = 10_000
 #: the filter-only rows hold the measurements and the estimates (seeds, steps, 2) each: at most this many seeds
 FILTER_SEEDS = 2_000
+#: numba drawing its own noise runs on at most this many seeds (a larger batch is compared with its rate there)
+NUMBA_SEEDS = 100_000
 
 
 def _montecarlo_lines(rows, profiles, args, dt, n_steps, env) -> list[str]:
     def numba_rate(r):
+        # numba's row of the same dtype at the same batch, or at NUMBA_SEEDS for a larger one
         return next((q["steps_per_s"] for q in rows if q["impl"] == "numba" and q["dtype"] == r["dtype"]
-                     and q["seeds"] == r["seeds"] and q["noise"].startswith("drawn")), float("nan"))
+                     and q["seeds"] == min(r["seeds"], NUMBA_SEEDS) and q["noise"].startswith("drawn")),
+                    float("nan"))
 
     lines = [f"# Benchmark: closed-loop Monte Carlo with the EKF (paper's servo, {1e3 * dt:g} ms, {n_steps:,} steps "
              "per seed)", "",
@@ -535,6 +541,9 @@ def _montecarlo_lines(rows, profiles, args, dt, n_steps, env) -> list[str]:
         ratio = r["steps_per_s"] / numba_rate(r)
         lines.append(f"| {r['impl']} | {r['dtype']} | {r['seeds']:,} | {r['noise']} | {r['median_s']:.4g} | "
                      f"{r['steps_per_s']:.3g} | {ratio:.2f}x | {r['compile_s']:.1f} |".replace("| nanx |", "| - |"))
+    if any(r["seeds"] > NUMBA_SEEDS for r in loop):
+        lines += ["", f"numba drawing its own noise ran on at most {NUMBA_SEEDS:,} seeds (its rate per seed does not "
+                  "change with the batch); a larger batch is compared with its rate there."]
     if alone:
         dyn = next((r["steps_per_s"] for r in alone if r["impl"] == "dynamax"), float("nan"))
         lines += ["", f"The filtering part alone ({alone[0]['dtype']}, {alone[0]['seeds']:,} seeds, one device): the "

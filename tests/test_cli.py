@@ -429,6 +429,29 @@ def test_bench_montecarlo_small(tmp_path, capsys):
         assert sum(prof["parts_s"].values()) == pytest.approx(prof["full_s"], rel=1e-9)
 
 
+def test_bench_montecarlo_compares_a_batch_beyond_numbas_with_its_largest_run():
+    """numba runs on at most bench.NUMBA_SEEDS seeds (10^6 would take minutes a run):
+    a larger jaxtraj batch is compared with numba's rate there, and the report says so."""
+    from types import SimpleNamespace
+
+    from jaxtraj import bench
+
+    big, cap = 10 * bench.NUMBA_SEEDS, bench.NUMBA_SEEDS
+
+    def row(impl, seeds, rate, noise="drawn (threefry)"):
+        return {"impl": impl, "part": "closed loop", "dtype": "float64", "seeds": seeds, "noise": noise,
+                "median_s": seeds * 2500 / rate, "steps_per_s": rate, "compile_s": 0.0}
+
+    rows = [row("jaxtraj", 10_000, 3e7), row("jaxtraj", big, 4e7), row("numba", 10_000, 1e7, "drawn (numba)"),
+            row("numba", cap, 2e7, "drawn (numba)")]
+    prof = {"float64": {"full_s": 1.0, "parts_s": {"a": 1.0}, "draws_alone_s": 0.1}}
+    lines = bench._montecarlo_lines(rows, prof, SimpleNamespace(repeats=5, batches=[10_000, big]), 1e-3, 2500,
+                                    {"backend": "cpu", "cpu_count": 2})
+    table = [ln for ln in lines if ln.startswith("| jaxtraj |")]
+    assert "| 3.00x |" in table[0] and "| 2.00x |" in table[1], table  # 3e7 / 1e7; 4e7 / 2e7 at the cap
+    assert any(f"at most {cap:,} seeds" in ln for ln in lines)
+
+
 def test_bench_without_its_extra_says_which_in_one_line(capsys, monkeypatch):
     import importlib.util
 
