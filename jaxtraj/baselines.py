@@ -585,42 +585,36 @@ def _sensor(inp: Inputs) -> E.Sensor:
 
 
 def filter_measurements(inp: Inputs, noise) -> np.ndarray:
-    """What the filter-only comparison filters: the sensor reading the
-    planned carriage position (eq. 32, the azimuth wrapped) with the noise
-    ``noise`` ``(seeds, n_steps, 2)`` scaled by its standard deviations, as
-    the loop's sensor reads the true carriage: ``(seeds, n_steps, 2)``
+    """What the filter-only comparison filters: the loop's sensor
+    (``feedback._sense``: eq. 32 plus the noise ``noise`` ``(seeds, n_steps,
+    2)`` scaled by its standard deviations, the azimuth wrapped) reading the
+    planned carriage instead of the true one: ``(seeds, n_steps, 2)``
     ``[range, azimuth]`` [mm, rad] in the loop's dtype."""
     noise = _check_noise(inp, noise)
     sensor = _sensor(inp)
-
-    def one(w):
-        h = jax.vmap(lambda q: E.observe_position(sensor, q))(inp.position)
-        w = w.astype(inp.dtype)
-        return jnp.stack([h[:, 0] + sensor.range_std * w[:, 0], E.wrap_angle(h[:, 1] + sensor.azimuth_std * w[:, 1])],
-                         axis=-1)
-
-    return np.asarray(jax.jit(jax.vmap(one))(noise))
+    x = jnp.stack([inp.position, inp.velocity], axis=-1)
+    sense = jax.vmap(lambda xk, wk: FB._sense(sensor, xk, wk.astype(inp.dtype)))  # over steps
+    return np.asarray(jax.jit(jax.vmap(lambda w: sense(x, w)))(noise))
 
 
 def jaxtraj_filter(inp: Inputs):
-    """jaxtraj's EKF alone, the filter of the loop's ``ekf`` path (two
-    sequential scalar Joseph updates, :func:`jaxtraj.ekf.update_scalars`;
-    the constant-velocity prediction, :func:`jaxtraj.ekf.predict_scalars`),
-    on measurements ``(seeds, n_steps, 2)``: a jitted function returning the
-    posterior means ``(seeds, n_steps, 2)`` [mm, mm/s]."""
+    """jaxtraj's EKF alone: the filter of the loop's ``ekf`` path
+    (:func:`jaxtraj.feedback.ekf`: its start and its constant-velocity
+    prediction) with its measurement update
+    (:func:`jaxtraj.ekf.update_scalars`, two sequential scalar Joseph
+    updates), on given measurements ``(seeds, n_steps, 2)``: a jitted
+    function returning the posterior means ``(seeds, n_steps, 2)`` [mm, mm/s]."""
     prm = _Params(*inp.params)
     sensor = _sensor(inp)
-    F = ((1.0, prm.dt), (0.0, 1.0))
+    cfg = FB.EKFConfig(prm.q, np.array([[prm.p0_pp, prm.p0_pv], [prm.p0_pv, prm.p0_vv]]), (prm.x0_p, prm.x0_v))
+    path = FB.ekf(sensor, prm.dt, cfg)
 
     def one(z):
-        def step(carry, zk):
-            x, P, _, _, _ = E.update_scalars(*carry, zk, sensor)
-            post = jnp.stack(x)
-            return E.predict_scalars(x, P, F, prm.q), post
+        def step(state, zk):
+            x, P, _, _, _ = E.update_scalars(*state, zk, sensor)
+            return path.advance((x, P), None), jnp.stack(x)  # the constant-velocity prediction ignores u
 
-        start = ((jnp.asarray(prm.x0_p), jnp.asarray(prm.x0_v)),
-                 (jnp.asarray(prm.p0_pp), jnp.asarray(prm.p0_pv), jnp.asarray(prm.p0_vv)))
-        return jax.lax.scan(step, start, z)[1]
+        return jax.lax.scan(step, path.init(inp.dtype)[0], z)[1]
 
     return jax.jit(jax.vmap(one))
 
