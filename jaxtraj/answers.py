@@ -23,11 +23,15 @@ from jaxtraj import paper_values as PV
 from jaxtraj import specs as S
 from jaxtraj import status as _status
 
-__all__ = ["profile", "optimize", "mintime", "simulate", "simulate_figures", "check_figure_folder", "finite_or_none"]
+__all__ = ["profile", "optimize", "grid_optimum", "mintime", "simulate", "simulate_figures", "check_figure_folder",
+           "finite_or_none", "GRID_N", "GRID_REFINE"]
 
 #: starts of one `optimize` call are counted in int32; how many fit in memory is the
 #: memory budget's question (jaxtraj.memory), asked before compiling
 MAX_STARTS = 2**31 - 1
+#: the refined grid of `optimize --method grid` and of the studies' paper comparison: points per axis,
+#: refinements (a final spacing of about 1e-8 of the box; jaxtraj.grid)
+GRID_N, GRID_REFINE = 101, 4
 
 UNITS = {"t": "s", "position": "mm", "velocity": "mm/s", "acceleration": "mm/s^2", "jerk": "mm/s^3"}
 
@@ -133,7 +137,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     how = optimizer if method == "gradient" else method
 
     if how == "grid":
-        g = compile_cache.program(f"grid/{velocity}/{jerk}", _grid(velocity, jerk), prob, estimate=False)[0](prob)
+        g = grid_optimum(prob, velocity, jerk)
         x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
         n_ok, converged = 1, 1
     else:
@@ -211,7 +215,16 @@ def _many(how: str, form: str, steps: tuple, velocity: bool, jerk: bool):
 def _grid(velocity: bool, jerk: bool):
     from jaxtraj import grid as Gd
 
-    return jax.jit(lambda prob: Gd.optimum(prob, velocity=velocity, jerk=jerk))
+    return jax.jit(lambda prob: Gd.optimum(prob, GRID_N, GRID_REFINE, velocity=velocity, jerk=jerk))
+
+
+def grid_optimum(prob, velocity: bool = False, jerk: bool = False):
+    """The refined grid's optimum of one problem (:func:`jaxtraj.grid.optimum`,
+    :data:`GRID_N` points per axis, :data:`GRID_REFINE` refinements), traced
+    once per machine (:func:`jaxtraj.compile_cache.program`): ``optimize
+    --method grid`` and the studies' paper comparison share the program, and
+    the comparison's bisections call it 83 times."""
+    return compile_cache.program(f"grid/{velocity}/{jerk}", _grid(velocity, jerk), prob, estimate=False)[0](prob)
 
 
 @functools.lru_cache(maxsize=None)

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 import pandas as pd
 
-from jaxtraj import grid as Gd
+from jaxtraj import answers
 from jaxtraj import objective as O
 from jaxtraj import paper_values as PV
 from jaxtraj import plots, profile
@@ -82,7 +82,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
     # Sec. 3 and Figs. 4-5: the peaks, the family's optimum, the paper-comparison table
     prob = O.make_problem(T, D)
-    g = jax.jit(lambda p: Gd.optimum(p, PC.GRID_N, PC.GRID_REFINE))(prob)
+    g = answers.grid_optimum(prob)
     grid_row = {"grid_split": float(g.x[0]), "grid_shape": float(g.x[1]), "grid_value": float(g.value)}
     comp, comp_notes, vals = PC.comparison(grid_row, tol)
     out.tables["paper_comparison"] = (comp, comp_notes, PC.COLUMN_UNITS)

@@ -9,13 +9,12 @@ verdict is computed from them and from this run's values. A value is
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
 import pandas as pd
 
-from jaxtraj import grid as Gd
+from jaxtraj import answers
 from jaxtraj import objective as O
 from jaxtraj import paper_values as PV
 from jaxtraj import profile
@@ -25,8 +24,8 @@ __all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "ROWS", "COLUMN
 
 #: default relative tolerance of a "reproduced" verdict (the paper rounds to two or three digits)
 TOLERANCE = 0.01
-#: the refined grid of the constrained optima (points per axis, refinements)
-GRID_N, GRID_REFINE = 101, 4
+#: the refined grid of the constrained optima (points per axis, refinements): `optimize --method grid`'s
+GRID_N, GRID_REFINE = answers.GRID_N, answers.GRID_REFINE
 #: a closed form is named in a note only when the computed optimum agrees with it this closely (relative)
 FORMULA_RTOL = 1e-6
 #: the largest split ratio: the acceleration and deceleration stages meet, the cruise has zero length
@@ -61,16 +60,11 @@ def relative_text(paper: float, ours: float, tol: float) -> str:
     return f"{v} ({100 * (ours - paper) / abs(paper):+.2f} %, tolerance {100 * tol:g} %)"
 
 
-@functools.lru_cache(maxsize=None)
-def _constrained_grid(velocity: bool):
-    return jax.jit(lambda prob: Gd.optimum(prob, GRID_N, GRID_REFINE, velocity=velocity))
-
-
 def best_at(T, D, vmax=None, min_cruise=None):
     """The refined-grid optimum of the symmetric form under a velocity cap or a
     minimum cruise: ``(peak acceleration, split, shape)``."""
     prob = O.make_problem(T, D, vmax=vmax, min_cruise=min_cruise)
-    g = _constrained_grid(vmax is not None)(prob)
+    g = answers.grid_optimum(prob, velocity=vmax is not None)
     return float(g.value), float(g.x[0]), float(g.x[1])
 
 
