@@ -39,16 +39,22 @@ def test_objective_gradient_equals_central_differences(case):
         tun = tun._replace(st=st)
         v0 = B.traced_values(base, jnp.float64)
     keys = ("objective", "gain_margin", "phase_margin", "spectral_radius", "peak_control")
-    # one compile for the values, one for the reverse-mode Jacobian (the mode the tuner descends by)
-    evaluate = jax.jit(lambda x: Tn.evaluate(tun, v0, x, tun.train))
-    ev = evaluate(x)
+
+    def f(x):
+        ev = Tn.evaluate(tun, v0, x, tun.train)
+        return jnp.stack([ev[k] for k in keys]), ev
+
+    # one compile: the reverse-mode Jacobian (the mode the tuner descends by) with the values beside it, also
+    # at the differences' points (the runs take milliseconds; a second program would take seconds to compile)
+    jac = jax.jit(jax.jacrev(f, has_aux=True))
+    J, ev = jac(x)
     assert bool(ev["runs_ok"]) and np.isfinite(float(ev["objective"]))
-    f = lambda x: jnp.stack([evaluate(x)[k] for k in keys])  # noqa: E731
-    J = np.asarray(jax.jit(jax.jacrev(f))(x))
+    J = np.asarray(J)
     assert np.all(np.isfinite(J)), J
+    values = lambda x: np.array([float(jac(x)[1][k]) for k in keys])  # noqa: E731
     for i, n in enumerate(names):
         h = 1e-5 * abs(float(x[i]))
-        fd = (np.asarray(f(x.at[i].add(h))) - np.asarray(f(x.at[i].add(-h)))) / (2 * h)
+        fd = (values(x.at[i].add(h)) - values(x.at[i].add(-h))) / (2 * h)
         for j, key in enumerate(keys):
             # central differences at a relative step of 1e-5 (truncation ~1e-10, rounding of the eigenvalue
             # solver and of the scan ~1e-9 over the step): agreement to 1e-5
