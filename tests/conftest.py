@@ -34,31 +34,95 @@ from pathlib import Path  # noqa: E402
 import pytest  # noqa: E402
 
 
-@pytest.fixture
-def interrupted_then_resumed(capsys, monkeypatch):
-    """Run ``jaxtraj study ...`` interrupted (a Ctrl-C right after its first
-    part file), then again with ``--resume``; return the resumed run's
-    ``(rc, stdout, stderr)``. The resumed run must have read at least one part
-    back, so that the test's checks of its results are checks of a resume."""
+def _interrupt_then_resume(argv, read, setenv, delenv):
+    """``jaxtraj ARGV`` interrupted by a Ctrl-C right after its first part
+    file, then run again with ``--resume``: the resumed run's ``(rc, stdout,
+    stderr)``. ``read()`` returns what was printed since its last call. The
+    resumed run must have read at least one part back, so that checks of its
+    results are checks of a resume."""
     from jaxtraj import cli, parts
 
-    def go(*argv):
-        argv = list(argv)
-        out = Path(argv[argv.index("--out") + 1])
-        monkeypatch.setenv(parts.FAULT_ENV, "1:INT")
+    argv = list(argv)
+    out = Path(argv[argv.index("--out") + 1])
+    setenv(parts.FAULT_ENV, "1:INT")
+    try:
         rc = cli.main(argv)
-        err = capsys.readouterr().err
+        err = read()[1]
         assert rc == 130 and "add --resume to continue" in err, err
         assert not out.exists()
-        monkeypatch.delenv(parts.FAULT_ENV)
-        rc = cli.main(argv + ["--resume"])
-        res = capsys.readouterr()
-        if rc == 0:
-            m = json.loads((out / "manifest.json").read_text())
-            assert m["parts"]["resumed"] and m["parts"]["reused"] >= 1, m["parts"]
-        return rc, res.out, res.err
+    finally:
+        delenv(parts.FAULT_ENV)
+    rc = cli.main(argv + ["--resume"])
+    res = read()
+    if rc == 0:
+        m = json.loads((out / "manifest.json").read_text())
+        assert m["parts"]["resumed"] and m["parts"]["reused"] >= 1, m["parts"]
+    return rc, res[0], res[1]
+
+
+@pytest.fixture
+def interrupted_then_resumed(capsys, monkeypatch):
+    """Run ``jaxtraj study ...`` interrupted (a Ctrl-C right after its first part
+    file), then again with ``--resume``; return the resumed run's
+    ``(rc, stdout, stderr)`` (see :func:`_interrupt_then_resume`)."""
+
+    def go(*argv):
+        return _interrupt_then_resume(argv, lambda: tuple(capsys.readouterr()), monkeypatch.setenv,
+                                      monkeypatch.delenv)
 
     return go
+
+
+@pytest.fixture(scope="session")
+def shipped_quick(tmp_path_factory):
+    """``jaxtraj study NAME --quick`` of a shipped study, interrupted and resumed
+    as :func:`interrupted_then_resumed` does, run once per test run however
+    many tests read it: ``shipped_quick(NAME)`` returns ``(rc, stdout, stderr,
+    folder)``. The folder is shared, so a test only reads it. The
+    pytest-xdist workers share it too, through a lock file in the run's
+    common temporary folder: the first to ask runs the study, the others
+    wait for it and read the result (each quick run costs 10-30 s; the
+    shipped studies' tests and tests/test_units.py read the same three)."""
+    import contextlib
+    import io
+
+    try:
+        import fcntl
+    except ImportError:  # no POSIX locks: each worker runs its own
+        fcntl = None
+    base = tmp_path_factory.getbasetemp()
+    worker = os.environ.get("PYTEST_XDIST_WORKER")  # a worker's temporary folder sits in the run's
+    root = (base.parent if worker and fcntl is not None else base) / "shipped-quick"
+    root.mkdir(exist_ok=True)
+    done: dict = {}
+
+    def run(name):
+        out, record = root / name, root / f"{name}.json"
+        printed = [io.StringIO(), io.StringIO()]
+
+        def read():
+            got = tuple(p.getvalue() for p in printed)
+            for p in printed:
+                p.seek(0)
+                p.truncate()
+            return got
+
+        with open(root / f"{name}.lock", "w") as lock:
+            if fcntl is not None:
+                fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+            if not record.exists():
+                with contextlib.redirect_stdout(printed[0]), contextlib.redirect_stderr(printed[1]):
+                    got = _interrupt_then_resume(["study", name, "--quick", "--out", str(out), "--no-progress"],
+                                                 read, os.environ.__setitem__, os.environ.pop)
+                record.write_text(json.dumps(got))
+        return (*json.loads(record.read_text()), out)
+
+    def get(name):
+        if name not in done:
+            done[name] = run(name)
+        return done[name]
+
+    return get
 
 
 def pytest_collection_modifyitems(config, items):

@@ -230,14 +230,13 @@ def test_bad_config_fails_before_compiling(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "x").exists()
 
 
-def test_shipped_study_quick_form_runs(tmp_path, interrupted_then_resumed):
+def test_shipped_study_quick_form_runs(shipped_quick):
     # interrupted after its first part and resumed: the tables equal the legacy ones all the same
-    rc, text, _ = interrupted_then_resumed("study", "split_sweep", "--quick", "--out", str(tmp_path / "q"),
-                                           "--no-progress")
+    rc, text, _, out = shipped_quick("split_sweep")
     assert rc == 0
-    m = json.loads((tmp_path / "q" / "manifest.json").read_text())
+    m = json.loads((out / "manifest.json").read_text())
     assert m["quick"] is True and m["counts"]["rows"] == 500
-    _same_as_legacy(tmp_path / "q", "split_sweep", ("peaks_vs_split",))
+    _same_as_legacy(out, "split_sweep", ("peaks_vs_split",))
 
 
 def test_bench_keeps_an_earlier_report_unless_forced(tmp_path, capsys):
@@ -359,10 +358,9 @@ def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
 
 
-def test_pid_gains_quick_study(tmp_path, interrupted_then_resumed):
-    rc, _, _ = interrupted_then_resumed("study", "pid_gains", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
+def test_pid_gains_quick_study(shipped_quick):
+    rc, _, _, out = shipped_quick("pid_gains")
     assert rc == 0
-    out = tmp_path / "p"
     g = pd.read_parquet(out / "gains.parquet")
     assert len(g) == 2 * 2 * 4 * 3 * 3 and set(g["status"]) <= {0, 3, 4}  # plans x inertia sets x gains
     # a loop unstable by its poles is never "ok", whether or not it left its bound yet
@@ -574,10 +572,10 @@ def test_montecarlo_bad_config_exit_2(tmp_path, capsys, edit, needle):
 
 
 @pytest.mark.slow
-def test_paper_quick_study(tmp_path, interrupted_then_resumed):
-    rc, text, _ = interrupted_then_resumed("study", "paper", "--quick", "--out", str(tmp_path / "p"), "--no-progress")
+def test_paper_quick_study(shipped_quick):
+    rc, text, _, out = shipped_quick("paper")
     assert rc == 0 and "reproduced" in text
-    c = pd.read_csv(tmp_path / "p" / "paper_claims.csv")
+    c = pd.read_csv(out / "paper_claims.csv")
     first = c.iloc[0]
     assert first["paper"] == 270 and first["jaxtraj"] == pytest.approx(271.2477, abs=1e-3)
     assert first["verdict"] == "reproduced"  # within the 1 % tolerance
@@ -590,8 +588,8 @@ def test_paper_quick_study(tmp_path, interrupted_then_resumed):
     assert (moderate["verdict"] == "holds").all() and moderate["jaxtraj"].between(-10, -5).all()
     assert stiff["verdict"].str.startswith("fails: the filter-fed loop diverged").all()
     for fig in ("fig4_profile.png", "fig5_profile.png", "fig6_tracking.png"):
-        assert (tmp_path / "p" / fig).is_file()
-    _same_as_legacy(tmp_path / "p", "paper", ("tracking",))
+        assert (out / fig).is_file()
+    _same_as_legacy(out, "paper", ("tracking",))
 
 
 @pytest.mark.slow

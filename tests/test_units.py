@@ -6,7 +6,9 @@ units names each row's unit.
 The committed results/ are regenerated from the code later, so these tests
 check fresh ``--quick`` runs of three study kinds that had no units before:
 split_sweep (peaks), pid_gains (tracking metrics and gains, status codes) and
-paper (its claims, the comparison and the Monte Carlo paired table)."""
+paper (its claims, the comparison and the Monte Carlo paired table). The runs
+are this test run's, made once and read also by tests/test_cli.py's checks of
+the same studies (tests/conftest.py, ``shipped_quick``)."""
 
 import json
 
@@ -40,11 +42,15 @@ def _quantity(column: str):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """One ``jaxtraj study NAME --quick`` run of each kind, shared by the tests."""
-    root = tmp_path_factory.mktemp("quick")
+def runs(shipped_quick):
+    """The folder of one ``jaxtraj study NAME --quick`` run of each kind, shared
+    with tests/test_cli.py's checks of the same runs (conftest.shipped_quick)."""
+    roots = set()
     for name in STUDIES:
-        assert cli.main(["study", name, "--quick", "--out", str(root / name), "--no-progress"]) == 0, name
+        rc, _, _, out = shipped_quick(name)
+        assert rc == 0, name
+        roots.add(out.parent)
+    (root,) = roots
     return root
 
 
