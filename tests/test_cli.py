@@ -272,7 +272,8 @@ def test_bench_small(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_optimize_json(capsys):
-    rc, out, _ = _main(capsys, "optimize", "--duration", "2", "--distance", "120", "--starts", "16", "--json")
+    # 4 starts, as the suite's other `optimize` calls of the search (the plan-file tests): one program for all
+    rc, out, _ = _main(capsys, "optimize", "--duration", "2", "--distance", "120", "--starts", "4", "--json")
     assert rc == 0
     d = json.loads(out)
     for key in ("peak_acceleration", "knots", "split", "evaluations", "method"):
