@@ -111,9 +111,15 @@ def shipped_quick(tmp_path_factory):
             if fcntl is not None:
                 fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
             if not record.exists():
-                with contextlib.redirect_stdout(printed[0]), contextlib.redirect_stderr(printed[1]):
-                    got = _interrupt_then_resume(["study", name, "--quick", "--out", str(out), "--no-progress"],
-                                                 read, os.environ.__setitem__, os.environ.pop)
+                try:
+                    with contextlib.redirect_stdout(printed[0]), contextlib.redirect_stderr(printed[1]):
+                        got = _interrupt_then_resume(["study", name, "--quick", "--out", str(out), "--no-progress"],
+                                                     read, os.environ.__setitem__, os.environ.pop)
+                except BaseException:
+                    # the next test to ask starts afresh (and fails alike): no results, no staged parts
+                    for left in (out, root / f".{name}.partial"):
+                        shutil.rmtree(left, ignore_errors=True)
+                    raise
                 record.write_text(json.dumps(got))
         return (*json.loads(record.read_text()), out)
 
