@@ -91,7 +91,8 @@ def shipped_quick(tmp_path_factory):
     except ImportError:  # no POSIX locks: each worker runs its own
         fcntl = None
     base = tmp_path_factory.getbasetemp()
-    worker = os.environ.get("PYTEST_XDIST_WORKER")  # a worker's temporary folder sits in the run's
+    # a worker's temporary folder (popen-gwN) sits in the run's own one, which every worker shares
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
     root = (base.parent if worker and fcntl is not None else base) / "shipped-quick"
     root.mkdir(exist_ok=True)
     done: dict = {}
