@@ -172,6 +172,21 @@ def test_the_builders_kernels_are_named_by_all_they_close_over():
     assert CC.name_of(B.seed_kernel(st, ("ekf",))) != CC.name_of(B.seed_kernel(st, ("ekf", "measurement")))
 
 
+def test_the_search_vs_gradient_kernels_are_named_by_all_they_close_over():
+    """Two kernels of one name would be one program: a repeated run would load
+    another method's, form's or option's solver."""
+    from jaxtraj import optimize as Opt
+    from jaxtraj.study import search_vs_gradient as SvG
+
+    opts = Opt.Options((0.1, 0.01, 0.001), 200, 500, 0.3, 0.99, 100)
+    variants = [("lbfgs", "symmetric", opts, False), ("adam", "symmetric", opts, False),
+                ("search", "symmetric", opts, False), ("lbfgs", "knots", opts, False),
+                ("lbfgs", "symmetric", opts._replace(lbfgs_iters=40), False),
+                ("lbfgs", "symmetric", opts._replace(steps=(0.1, 0.01)), False), ("lbfgs", "symmetric", opts, True)]
+    names = [CC.name_of(SvG._kernel(*v)) for v in variants]
+    assert None not in names and len(set(names)) == len(variants), names
+
+
 def test_mintime_keeps_its_grid_search_traced_and_answers_as_min_duration(monkeypatch, tmp_path):
     """``jaxtraj mintime`` keeps the traced grid search as optimize keeps its
     solvers: a new process (here: an emptied program table) loads it without

@@ -26,6 +26,7 @@ import pandas as pd
 
 from jaxtraj import batch as BT
 from jaxtraj import bounds as B
+from jaxtraj import compile_cache
 from jaxtraj import grid as Gd
 from jaxtraj import objective as O
 from jaxtraj import optimize as Opt
@@ -108,7 +109,9 @@ def _kernel(method: str, form_name: str, opts: Opt.Options, velocity: bool):
             "status": st.astype(jnp.int32),
         }
 
-    return kernel
+    # named: a repeated or resumed run loads the traced chunks (compile_cache.program) instead of tracing the
+    # vmapped solvers again (seconds each); the name holds everything the kernel closes over
+    return compile_cache.named(kernel, f"search_vs_gradient.kernel/{method}/{form_name}/{opts!r}/{velocity}")
 
 
 @functools.lru_cache(maxsize=None)
