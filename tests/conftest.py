@@ -95,7 +95,6 @@ def shipped_quick(tmp_path_factory):
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     root = (base.parent if worker and fcntl is not None else base) / "shipped-quick"
     root.mkdir(exist_ok=True)
-    done: dict = {}
 
     def run(name):
         out, record = root / name, root / f"{name}.json"
@@ -124,12 +123,7 @@ def shipped_quick(tmp_path_factory):
                 record.write_text(json.dumps(got))
         return (*json.loads(record.read_text()), out)
 
-    def get(name):
-        if name not in done:
-            done[name] = run(name)
-        return done[name]
-
-    return get
+    return run
 
 
 def pytest_collection_modifyitems(config, items):
