@@ -105,6 +105,49 @@ def test_gradient_skips_nonfinite_steps_and_returns_finite_best():
     assert float(r.value) <= float(r.start_value)
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
+def test_gradient_keeps_the_best_of_every_iterate_as_a_python_loop_does(optimizer):
+    """The best point and merit are those of a plain Python loop of the same optax steps over
+    every iterate, the start and the last included; ``evaluations`` counts the start and one
+    value-and-gradient per Adam step."""
+    import optax
+
+    target = jnp.array([0.8, 0.3])
+
+    def loss(x):
+        v = jnp.sum((x - target) ** 2 * jnp.array([1.0, 30.0])) + 0.1 * jnp.sin(7 * x[0])
+        return v, v + 0.01 * x[1]  # a merit that is not the descended value
+
+    to_x = lambda u: u  # noqa: E731
+    u0 = jnp.array([0.15, 0.9])
+    n = 12
+    r = G.minimize(loss, to_x, u0, optimizer=optimizer, max_iter=n, tol=0.0, log_scale=False, learning_rate=0.05)
+    assert int(r.iterations) == n and not bool(r.converged)
+    if optimizer == "adam":
+        assert int(r.evaluations) == n + 1
+
+    # the reference: the same steps, one at a time in Python, every iterate ranked
+    z = G._from_unit_inv(u0)
+    opt = optax.adam(optax.exponential_decay(0.05, 1, 0.99)) if optimizer == "adam" else optax.lbfgs()
+    state = opt.init(z)
+    z_loss = lambda zz: loss(to_x(G._unit(zz)))  # noqa: E731
+    vg = jax.value_and_grad(z_loss, has_aux=True)
+    ranks, xs = [], []
+    for _ in range(n):
+        (v, rank), g = vg(z)
+        ranks.append(float(rank))
+        xs.append(np.asarray(to_x(G._unit(z))))
+        kw = {} if optimizer == "adam" else {"value": v, "grad": g, "value_fn": lambda zz: z_loss(zz)[0]}
+        upd, state = opt.update(g, state, z, **kw)
+        z = z + upd
+    ranks.append(float(z_loss(z)[1]))
+    xs.append(np.asarray(to_x(G._unit(z))))
+    best = int(np.argmin(ranks))
+    assert float(r.start_value) == pytest.approx(ranks[0], rel=1e-12)
+    assert float(r.value) == pytest.approx(ranks[best], rel=1e-12)
+    np.testing.assert_allclose(np.asarray(r.x), xs[best], rtol=1e-10, atol=1e-12)
+
+
 # ---------------------------------------------------------------- the grid reference
 
 
