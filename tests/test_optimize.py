@@ -105,6 +105,37 @@ def test_gradient_skips_nonfinite_steps_and_returns_finite_best():
     assert float(r.value) <= float(r.start_value)
 
 
+def test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop():
+    """The gradient of the exact peak velocity, taken inside a ``while_loop`` (as every descent
+    does) under ``vmap`` over problems, equals the same gradient taken alone and central
+    differences. With the bisection of :func:`jaxtraj.profile._cubic_unit_roots` as a loop,
+    XLA's CPU backend (jaxlib 0.10.2, AVX2 or wider) computed ``[-27.05, 0]`` for the second
+    row here, where the gradient is ``[9.949, -21.424]``; the bisection is now unrolled."""
+    prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
+    z = jnp.array([[2.38221324, 1.83387203], [2.48683265, 1.23550854], [2.78683265, 1.53550854]])
+    probs = O.Problem(*(jnp.broadcast_to(a, (len(z),)) for a in prob))
+
+    def f(p, z):
+        return P.peaks(O.SYMMETRIC.profile(O.SYMMETRIC.from_unit(G._unit(z), p), p)).velocity
+
+    def in_loop(p, z0):
+        def body(c):
+            i, z, g0 = c
+            g = jax.grad(lambda zz: f(p, zz))(z)
+            return i + 1, z - 1e-9 * g, jnp.where(i == 0, g, g0)
+
+        return jax.lax.while_loop(lambda c: c[0] < 3, body, (0, z0, jnp.zeros(2)))[2]
+
+    looped = np.asarray(jax.jit(jax.vmap(in_loop))(probs, z))
+    alone = np.asarray(jax.jit(jax.vmap(lambda p, zz: jax.grad(lambda q: f(p, q))(zz)))(probs, z))
+    np.testing.assert_allclose(looped, alone, rtol=1e-9, atol=1e-9)
+    eps = 1e-6
+    for i, zi in enumerate(np.asarray(z)):
+        fd = [(float(f(prob, jnp.asarray(zi + eps * e))) - float(f(prob, jnp.asarray(zi - eps * e)))) / (2 * eps)
+              for e in np.eye(2)]
+        np.testing.assert_allclose(looped[i], fd, rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.parametrize("optimizer", ["adam", "lbfgs"])
 def test_gradient_keeps_the_best_of_every_iterate_as_a_python_loop_does(optimizer):
     """The best point and merit are those of a plain Python loop of the same optax steps over
