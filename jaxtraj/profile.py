@@ -480,11 +480,7 @@ def _cubic_unit_roots(c: list) -> list:
             new[2].append(jnp.where(same, f_mid, f_))
         return new
 
-    # unrolled (the same bits as the loop): as a loop nested in a vmapped
-    # while loop, XLA's CPU backend (jaxlib 0.10.2, AVX2 and wider) computed
-    # wrong gradients of the peak velocity (tests/test_optimize.py,
-    # test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop)
-    lo, hi, _ = jax.lax.fori_loop(0, iters, body, (lo, hi, f_lo), unroll=True)
+    lo, hi, _ = jax.lax.fori_loop(0, iters, body, (lo, hi, f_lo))
     return [0.5 * (l_ + h_) for l_, h_ in zip(lo, hi)]
 
 

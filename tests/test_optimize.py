@@ -105,12 +105,32 @@ def test_gradient_skips_nonfinite_steps_and_returns_finite_best():
     assert float(r.value) <= float(r.start_value)
 
 
+def _xla_cpu_avx2_miscompile() -> bool:
+    """Whether this is the configuration where XLA's CPU backend miscompiles the test below:
+    jaxlib 0.10.2 on a CPU with AVX2 (any ISA from AVX2 up gave the wrong gradient; SSE4.2,
+    ``--xla_backend_optimization_level=0`` and ``jax.disable_jit()`` the right one)."""
+    import jaxlib
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            avx2 = " avx2" in f.read()
+    except OSError:
+        avx2 = False
+    return avx2 and jaxlib.__version__ == "0.10.2" and jax.default_backend() == "cpu"
+
+
+@pytest.mark.xfail(_xla_cpu_avx2_miscompile(), strict=True,
+                   reason="XLA CPU (jaxlib 0.10.2, AVX2+) computes [-27.05, 0] for the second row; see "
+                          "results/bench/README.md, 'A miscompiled gradient'")
 def test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop():
     """The gradient of the exact peak velocity, taken inside a ``while_loop`` (as every descent
     does) under ``vmap`` over problems, equals the same gradient taken alone and central
-    differences. With the bisection of :func:`jaxtraj.profile._cubic_unit_roots` as a loop,
-    XLA's CPU backend (jaxlib 0.10.2, AVX2 or wider) computed ``[-27.05, 0]`` for the second
-    row here, where the gradient is ``[9.949, -21.424]``; the bisection is now unrolled."""
+    differences. On jaxlib 0.10.2 with AVX2 it does not (strict: this test then fails if the
+    miscompilation goes away, so that the note and the guard are revisited): the second row
+    comes out ``[-27.05, 0]`` where the gradient is ``[9.949, -21.424]``. Unrolling the
+    bisection of :func:`jaxtraj.profile._cubic_unit_roots` avoids it (the same bits), but a
+    capped search's program then took minutes to compile. The shipped search_vs_gradient
+    quick study's tables came out the same with it unrolled, so its programs are not hit."""
     prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
     z = jnp.array([[2.38221324, 1.83387203], [2.48683265, 1.23550854], [2.78683265, 1.53550854]])
     probs = O.Problem(*(jnp.broadcast_to(a, (len(z),)) for a in prob))
