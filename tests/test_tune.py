@@ -51,7 +51,11 @@ def test_objective_gradient_equals_central_differences(case):
     assert bool(ev["runs_ok"]) and np.isfinite(float(ev["objective"]))
     J = np.asarray(J)
     assert np.all(np.isfinite(J)), J
-    values = lambda x: np.array([float(jac(x)[1][k]) for k in keys])  # noqa: E731
+
+    def values(x):
+        ev = jac(x)[1]
+        return np.array([float(ev[k]) for k in keys])
+
     for i, n in enumerate(names):
         h = 1e-5 * abs(float(x[i]))
         fd = (values(x.at[i].add(h)) - values(x.at[i].add(-h))) / (2 * h)
