@@ -506,9 +506,30 @@ def _candidates(c: list, order: int) -> list:
     return [zero, zero + 1.0, *inner]
 
 
+def _largest(vals: list) -> jax.Array:
+    """The largest of ``vals`` (NaN if any is NaN), differentiated as the one
+    chosen (the first largest): a chain of selects, each decided once.
+
+    A chain of ``jnp.maximum`` has the same value, but JAX differentiates it
+    by equality tests between each value and the running maximum. Inside a
+    vmapped ``while_loop`` XLA's CPU backend (jaxlib 0.8.3 to 0.10.2, AVX2
+    and up; right at AVX, where there is no FMA) then got the peak velocity's
+    gradient wrong for 102 of 400 random capped moves of the symmetric form,
+    as if a value were computed twice with other rounding and matched nothing
+    (docs/faults.md, "Known traps"; tests/test_optimize.py,
+    test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop).
+    Elementwise, so that a batch computes each row's bits as one row does
+    (a stacked ``argmax`` changed last bits with the chunk size).
+    """
+    m = vals[0]
+    for v in vals[1:]:
+        m = jnp.where((v > m) | jnp.isnan(v), v, m)
+    return m
+
+
 def _segment_peak(profile: Profile, order: int) -> jax.Array:
     breaks, coeffs = profile
-    out = jnp.zeros((), coeffs.dtype)
+    out = [jnp.zeros((), coeffs.dtype)]
     for i in range(coeffs.shape[0]):
         h = breaks[i + 1] - breaks[i]
         live = h > 0
@@ -516,12 +537,9 @@ def _segment_peak(profile: Profile, order: int) -> jax.Array:
         d = c
         for _ in range(order):
             d = _pderiv(d)
-        vals = [jnp.abs(_pval(d, s)) for s in _candidates(c, order)]
-        m = vals[0]
-        for v in vals[1:]:
-            m = jnp.maximum(m, v)
-        out = jnp.maximum(out, jnp.where(live, m / jnp.where(live, h, 1.0) ** order, 0.0))
-    return out
+        m = _largest([jnp.abs(_pval(d, s)) for s in _candidates(c, order)])
+        out.append(jnp.where(live, m / jnp.where(live, h, 1.0) ** order, 0.0))
+    return _largest(out)
 
 
 def _ends(profile: Profile, order: int) -> list:

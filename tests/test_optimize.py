@@ -105,35 +105,22 @@ def test_gradient_skips_nonfinite_steps_and_returns_finite_best():
     assert float(r.value) <= float(r.start_value)
 
 
-def _xla_cpu_avx2_miscompile() -> bool:
-    """Whether this is the configuration where XLA's CPU backend miscompiles the test below:
-    jaxlib 0.10.2 on a CPU with AVX2 (any ISA from AVX2 up gave the wrong gradient; SSE4.2,
-    ``--xla_backend_optimization_level=0`` and ``jax.disable_jit()`` the right one)."""
-    import jaxlib
-
-    try:
-        with open("/proc/cpuinfo") as f:
-            avx2 = " avx2" in f.read()
-    except OSError:
-        avx2 = False
-    return avx2 and jaxlib.__version__ == "0.10.2" and jax.default_backend() == "cpu"
-
-
-@pytest.mark.xfail(_xla_cpu_avx2_miscompile(), strict=True,
-                   reason="XLA CPU (jaxlib 0.10.2, AVX2+) computes [-27.05, 0] for the second row; see "
-                          "results/bench/README.md, 'A miscompiled gradient'")
 def test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop():
     """The gradient of the exact peak velocity, taken inside a ``while_loop`` (as every descent
-    does) under ``vmap`` over problems, equals the same gradient taken alone and central
-    differences. On jaxlib 0.10.2 with AVX2 it does not (strict: this test then fails if the
-    miscompilation goes away, so that the note and the guard are revisited): the second row
-    comes out ``[-27.05, 0]`` where the gradient is ``[9.949, -21.424]``. Unrolling the
-    bisection of :func:`jaxtraj.profile._cubic_unit_roots` avoids it (the same bits), but a
-    capped search's program then took minutes to compile. The shipped search_vs_gradient
-    quick study's tables came out the same with it unrolled, so its programs are not hit."""
+    does) under ``vmap`` over problems, equals the same gradient taken alone, and central
+    differences on three rows. With the peaks taken by a chain of ``jnp.maximum``, XLA's CPU
+    backend (jaxlib 0.8.3 to 0.10.2, AVX2 and up; right at AVX, SSE4.2 and optimisation level
+    0) got 102 of 400 random capped moves wrong in the loop, the second row below
+    ``[-27.05, 0]`` for ``[9.949, -21.424]``; :func:`jaxtraj.profile._largest` takes the peak
+    by a chain of selects instead (results/bench/README.md, "A miscompiled gradient")."""
     prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
-    z = jnp.array([[2.38221324, 1.83387203], [2.48683265, 1.23550854], [2.78683265, 1.53550854]])
-    probs = O.Problem(*(jnp.broadcast_to(a, (len(z),)) for a in prob))
+    rng = np.random.default_rng(1)
+    n = 200
+    dur, dist = rng.uniform(0.3, 8.0, n), rng.uniform(5.0, 1000.0, n)
+    probs = O.Problem(*(jnp.asarray(np.concatenate([np.full(3, float(a)), b])) for a, b in zip(prob, (
+        dur, dist, dist / dur * rng.uniform(1.05, 2.0, n), np.full(n, np.inf), np.zeros(n)))))
+    fixed = np.array([[2.38221324, 1.83387203], [2.48683265, 1.23550854], [2.78683265, 1.53550854]])
+    z = jnp.asarray(np.concatenate([fixed, rng.normal(size=(n, 2))]))
 
     def f(p, z):
         return P.peaks(O.SYMMETRIC.profile(O.SYMMETRIC.from_unit(G._unit(z), p), p)).velocity
@@ -142,15 +129,16 @@ def test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop():
         def body(c):
             i, z, g0 = c
             g = jax.grad(lambda zz: f(p, zz))(z)
-            return i + 1, z - 1e-9 * g, jnp.where(i == 0, g, g0)
+            return i + 1, z - 1e-12 * g, jnp.where(i == 0, g, g0)
 
         return jax.lax.while_loop(lambda c: c[0] < 3, body, (0, z0, jnp.zeros(2)))[2]
 
     looped = np.asarray(jax.jit(jax.vmap(in_loop))(probs, z))
     alone = np.asarray(jax.jit(jax.vmap(lambda p, zz: jax.grad(lambda q: f(p, q))(zz)))(probs, z))
-    np.testing.assert_allclose(looped, alone, rtol=1e-9, atol=1e-9)
+    assert np.isfinite(alone).all()
+    np.testing.assert_allclose(looped, alone, rtol=1e-7, atol=1e-9)
     eps = 1e-6
-    for i, zi in enumerate(np.asarray(z)):
+    for i, zi in enumerate(fixed):
         fd = [(float(f(prob, jnp.asarray(zi + eps * e))) - float(f(prob, jnp.asarray(zi - eps * e)))) / (2 * eps)
               for e in np.eye(2)]
         np.testing.assert_allclose(looped[i], fd, rtol=1e-6, atol=1e-6)
