@@ -74,9 +74,18 @@ def check_order(names: tuple[str, ...], values: tuple, strict: tuple[bool, ...])
             chain = f" {rel} ".join(names)
             av = np.broadcast_to(a, bad.shape)[bad].flat[0] if bad.ndim else float(a)
             bv = np.broadcast_to(b, bad.shape)[bad].flat[0] if bad.ndim else float(b)
-            raise ValueError(
-                f"{names[i]} = {_fmt(av)}, {names[i + 1]} = {_fmt(bv)}: knots must satisfy {chain}"
-            )
+            # a bound that is a number ("0") is not a field: name only the fields
+            shown = ", ".join(f"{n} = {_fmt(v)}" for n, v in ((names[i], av), (names[i + 1], bv))
+                              if not _is_number(n))
+            raise ValueError(f"{shown}: knots must satisfy {chain}")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _fmt(x) -> str:

@@ -187,7 +187,8 @@ def _fitting(name: str, fn, n: int, args_of, what: str, unit: str):
         base = memory.estimate(fn, *args_of(small))
         slope = max((need - base) / max(n - small, 1), 1.0)
         largest = max(0, int(small + (memory.budget() - base) / slope))
-        memory.check_fits(need, what, f"the largest that fits is about {largest:,} {unit}")
+        memory.check_fits(need, what, f"the largest that fits is about {largest:,} {unit}" if largest >= 1 else
+                          f"not even one of the {unit} fits: raise --memory-budget")
     return call
 
 
@@ -248,8 +249,10 @@ def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
     except ValueError as exc:
         if "validity envelope" not in str(exc):
             raise
-        raise ValueError(f"--amax = {amax:g}: the shortest move of {distance:g} mm would lie outside the validity "
-                         f"envelope ({exc})") from None
+        # the move is the distance and every limit together: name them all, not one
+        given = ", ".join(f"--{k} = {v:g}" for k, v in (("distance", distance), ("amax", amax), ("vmax", vmax),
+                                                          ("jmax", jmax)) if v is not None)
+        raise ValueError(f"{given}: the shortest move would lie outside the validity envelope ({exc})") from None
     return {
         "duration": m.duration, "split": m.split, "shape": m.shape, "peak_velocity": m.peak_velocity,
         "peak_acceleration": m.peak_acceleration, "peak_jerk": m.peak_jerk,
@@ -428,12 +431,17 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
                           ("--iters", iters, 1)):
         if isinstance(val, bool) or not isinstance(val, int) or not lo <= val < 2**31:
             raise ValueError(f"{flag} = {val!r}: must be an integer in [{lo}, 2**31)")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise ValueError(f"--start-seed = {seed!r}: must be an integer in [0, 2**63)")
     if robust_mode not in ("worst", "mean"):
         raise ValueError(f"--robust-mode = {robust_mode!r}: must be 'worst' or 'mean'")
     if robust is not None:
         field, values = robust
         for r in values:
             S.parse({field: r}, display=lambda d: f"--robust {d.split('.')[-1].removesuffix('_scale')}")
+        if len(set(values)) != len(values):
+            raise ValueError(f"--robust {field.split('.')[-1].removesuffix('_scale')} = "
+                             f"{','.join(f'{v:g}' for v in values)}: name each variant once")
     first = specs.seeds.first
     if first + seeds + holdout > 2**31:
         raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")

@@ -235,8 +235,12 @@ def check_out(args) -> None:
     from jaxtraj.results import ResultsError
     from jaxtraj.results import check_out as check_folder
 
+    check_folder(args.out)  # the string: Path("") would be the current folder
     out = Path(args.out)
-    check_folder(out)
+    if (out / "manifest.json").exists():
+        # a study's folder lists its files; an extra one makes the next `study --force` refuse it
+        raise ResultsError(f"--out {out}: holds a study's results (manifest.json); a benchmark's report goes in a "
+                           "folder of its own, e.g. results/bench")
     stem = _stem(args)
     there = [f"{stem}{ext}" for ext in (".json", ".md") if (out / f"{stem}{ext}").exists()]
     if not there:

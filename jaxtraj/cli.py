@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 import jaxtraj
+from jaxtraj import progress as _progress
 from jaxtraj import specs as _specs
 
 
@@ -73,6 +74,11 @@ def _cmd_optimize(args) -> int:
         raise ValueError(f"--optimizer = {args.optimizer!r}: only for --method gradient, not {args.method!r}")
     if args.method == "grid" and args.starts_given:
         raise ValueError(f"--starts = {args.starts}: the grid has no starts (--method grid)")
+    if args.method == "grid" and args.seed_given:
+        raise ValueError(f"--seed = {args.seed}: the grid has no random starts (--method grid)")
+    if args.method != "search" and args.steps_given:
+        raise ValueError(f"--steps = {' '.join(f'{x:g}' for x in args.steps)}: the subsection search's step "
+                         f"lengths, not used by --method {args.method}")
     _check_move_flags(args)
     out = answers.optimize(args.duration, args.distance, args.method, args.optimizer, args.form, args.starts,
                            args.seed, tuple(args.steps), args.vmax, args.jmax, args.min_cruise)
@@ -125,6 +131,7 @@ _NEEDS = {
     "move.vmax": ("move.plan", ("optimum",)),
     "move.jmax": ("move.plan", ("optimum",)),
     "move.min_cruise": ("move.plan", ("optimum",)),
+    "loop.load_step_time": ("loop.load_step", None),
 }
 
 
@@ -144,10 +151,14 @@ def _simulate_specs(args, fields=None):
             need = f"{S.flag_name(other)} > 0" if allowed is None else \
                 f"{S.flag_name(other)} {' or '.join(a.replace('_', '-') for a in allowed)}"
             raise ValueError(f"{S.flag_name(k)} = {given[k]}: has no effect without {need}")
-    if specs.move.plan not in ("split", "optimum"):
-        for k in ("move.split", "move.shape"):
-            if k in given:
-                raise ValueError(f"{S.flag_name(k)} = {given[k]}: --plan {specs.move.plan} sets the split and shape")
+    for k in ("move.split", "move.shape"):
+        if k not in given:
+            continue
+        if specs.move.family != "three-stage":
+            raise ValueError(f"{S.flag_name(k)} = {given[k]}: has no effect on the {specs.move.family} family "
+                             "(the three-stage move's only)")
+        if specs.move.plan != "split":
+            raise ValueError(f"{S.flag_name(k)} = {given[k]}: --plan {specs.move.plan} sets the split and shape")
     return specs
 
 
@@ -219,6 +230,9 @@ def _cmd_tune(args) -> int:
     from jaxtraj import answers
 
     specs = _simulate_specs(args, TUNE_FIELDS)
+    if args.robust is None and args.robust_mode_given:
+        raise ValueError(f"--robust-mode = {args.robust_mode!r}: has no effect without --robust (the variants "
+                         "it takes the worst or the mean over)")
     names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
     report, _ = answers.tune(specs, names, args.objective, args.min_gain_margin, args.min_phase_margin,
                              args.u_limit, args.seeds, args.holdout, _robust(args.robust), args.robust_mode,
@@ -253,8 +267,9 @@ def _cmd_study(args) -> int:
     if args.out is not None and not str(args.out).strip():
         raise ValueError(f"--out = {str(args.out)!r}: must name a folder (it would be the current folder)")
     if args.check:
-        study, cfg, path = St.load_study(args.name, quick=args.quick, seeds=args.seeds)
-        print(f"{path}: valid {study.name!r} study" + (" (--quick form)" if args.quick else ""))
+        study, path, quick = St.check_study(args.name, quick=args.quick, seeds=args.seeds)
+        print(f"{path}: valid {study.name!r} study" + (" (--quick form)" if args.quick else
+                                                       " (and its --quick form)" if quick else ""))
         return 0
     if args.distributed or args.coordinator is not None or args.num_processes is not None \
             or args.process_id is not None:
@@ -264,7 +279,7 @@ def _cmd_study(args) -> int:
     restore = _sigterm_interrupts()
     try:
         target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
-                                      quick=args.quick, force=args.force, progress=not args.quiet,
+                                      quick=args.quick, force=args.force, progress=_progress.enabled(),
                                       seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget,
                                       command=args.argv, format=args.format)
     finally:
@@ -407,15 +422,16 @@ def build_parser() -> argparse.ArgumentParser:
     op.add_argument("--form", choices=("symmetric", "knots"), default="symmetric",
                     help="symmetric: (split, shape); knots: the paper's (x1, y1, x2, y2)")
     op.add_argument("--starts", type=int, default=100, action=_Given, help="random starts (default 100)")
-    op.add_argument("--seed", type=int, default=0)
-    op.add_argument("--steps", type=float, nargs="+", default=[0.1, 0.01, 0.001],
+    op.add_argument("--seed", type=int, default=0, action=_Given, help="of the random starts (default 0)")
+    op.add_argument("--steps", type=float, nargs="+", default=[0.1, 0.01, 0.001], action=_Given,
                     help="relative step lengths of the search (default 0.1 0.01 0.001)")
     op.add_argument("--vmax", type=float, default=None, help="velocity cap [mm/s]")
     op.add_argument("--jmax", type=float, default=None, help="jerk cap [mm/s^3]")
     op.add_argument("--min-cruise", type=float, default=None, help="shortest cruise [s]")
     op.add_argument("--json", action="store_true", help="print one JSON object")
     _budget_flag(op)
-    op.set_defaults(func=_cmd_optimize, optimizer_given=False, starts_given=False)
+    op.set_defaults(func=_cmd_optimize, optimizer_given=False, starts_given=False, seed_given=False,
+                    steps_given=False)
 
     mt = sub.add_parser("mintime", help="shortest three-stage move within acceleration (velocity, jerk) limits")
     mt.add_argument("--distance", type=float, default=120.0, help="move length [mm] (default 120)")
@@ -447,14 +463,15 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--holdout", type=int, default=32, help="held-out seeds after them (default 32)")
     tu.add_argument("--robust", default=None, metavar="NAME=V1,V2,..",
                     help="plant variants the objective runs on, e.g. inertia=0.7,1,1.3 (inertia, torque, friction)")
-    tu.add_argument("--robust-mode", default="worst", choices=("worst", "mean"), help="over the variants")
+    tu.add_argument("--robust-mode", default="worst", choices=("worst", "mean"), action=_Given,
+                    help="over the variants")
     tu.add_argument("--optimizer", default="lbfgs", choices=("adam", "lbfgs"))
     tu.add_argument("--starts", type=int, default=8, help="starts, the first at the base point (default 8)")
     tu.add_argument("--iters", type=int, default=40, help="iterations per penalty round (default 40)")
     tu.add_argument("--start-seed", type=int, default=0, help="key of the random starts")
     tu.add_argument("--json", action="store_true", help="print one JSON object")
     _budget_flag(tu)
-    tu.set_defaults(func=_cmd_tune)
+    tu.set_defaults(func=_cmd_tune, robust_mode_given=False)
 
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
     st.add_argument("name", nargs="?", default=None, help="study name or path to a .toml file")
@@ -511,7 +528,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="loop: batch sizes (default 1 100 10000 100000); montecarlo: seed counts (default 10000); "
                          "memory: seed counts (default 100000 1000000)")
     be.add_argument("--precision", choices=("float64", "float32"), default="float64")
-    be.add_argument("--out", type=Path, default=Path("results/bench"),
+    be.add_argument("--out", type=str, default="results/bench",
                     help="folder for the report WHAT.json and WHAT.md (default results/bench)")
     be.add_argument("--force", action="store_true", help="replace an earlier report of this benchmark in --out")
     be.set_defaults(func=_cmd_bench)
@@ -546,8 +563,20 @@ def _values_not_flags(argv: list[str]) -> list[str]:
     return out
 
 
+def _out_flag(args, exc: OSError) -> str:
+    """``"--out X: "`` when the file an OSError names lies at or under the
+    folder of ``--out`` (its lock and staging folder sit beside it), so that
+    the line says which flag to change."""
+    out, name = getattr(args, "out", None), getattr(exc, "filename", None)
+    if not out or not name:
+        return ""
+    home = Path(out).resolve().parent
+    return f"--out {out}: " if home in Path(name).resolve().parents else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    args = None
     try:
         raw = sys.argv[1:] if argv is None else list(argv)
         args = parser.parse_args(_values_not_flags(raw))
@@ -583,7 +612,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as exc:  # a full disk, a read-only or vanished output folder: what the user can fix
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-        print(f"jaxtraj: error: {exc.strerror or exc}{where}; nothing already written was changed", file=sys.stderr)
+        print(f"jaxtraj: error: {_out_flag(args, exc)}{exc.strerror or exc}{where}; nothing already written was "
+              "changed", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug: one line and the traceback in a log, never a wall of text
         if "RESOURCE_EXHAUSTED" in str(exc) or "Out of memory" in str(exc):

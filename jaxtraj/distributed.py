@@ -47,8 +47,7 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
             raise ValueError(f"--num-processes = {num_processes!r}: must be an integer >= 1")
         if isinstance(process_id, bool) or not isinstance(process_id, int) or not 0 <= process_id < num_processes:
             raise ValueError(f"--process-id = {process_id!r}: must be an integer in [0, {num_processes})")
-        if not isinstance(coordinator, str) or ":" not in coordinator:
-            raise ValueError(f"--coordinator = {coordinator!r}: must be host:port (process 0's address)")
+        _check_address(coordinator)
     kw = dict(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
     try:
         jax.distributed.initialize(**{k: v for k, v in kw.items() if v is not None},
@@ -56,6 +55,17 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     except (RuntimeError, ValueError) as exc:
         raise ValueError(f"jax.distributed could not start: {' '.join(str(exc).split())[:300]}") from None
     _STARTED = True
+
+
+def _check_address(coordinator) -> None:
+    """``host:port`` with a host and a port in [1, 65535], checked before gRPC
+    sees it: given ``localhost:abc`` it crashed the process, given port 0 or
+    no host it waited out the whole timeout."""
+    host, sep, port = coordinator.rpartition(":") if isinstance(coordinator, str) else ("", "", "")
+    if not sep or not host.strip("[]").strip() or not (port.isascii() and port.isdigit()) \
+            or not 1 <= int(port) <= 65535:
+        raise ValueError(f"--coordinator = {coordinator!r}: must be host:port, a host name or address and a port "
+                         "in [1, 65535] (process 0's address)")
 
 
 def process_index() -> int:

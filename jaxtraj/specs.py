@@ -415,6 +415,22 @@ def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:
                           "outside (0, 0.5] / (0, 1]")
     if data.get("status", "ok") != "ok":
         raise ConfigError(f"{pre}{name} = {path!r}: the optimum it holds has status {data['status']!r}, not 'ok'")
+    if data.get("form", "symmetric") != "symmetric":
+        # the tracked plan is the symmetric move of a split and shape; a knots-form optimum's split and
+        # shape describe its first stage only, so tracking them would track another move
+        kn = data.get("knots")
+        T, D = data["duration"], data["distance"]
+        try:
+            t1, p1, t2, p2 = (float(kn[k]) for k in ("t1", "p1", "t2", "p2"))
+            mirrored = math.isclose(t2, T - t1, rel_tol=1e-9, abs_tol=1e-12 * T) and \
+                math.isclose(p2, D - p1, rel_tol=1e-9, abs_tol=1e-12 * abs(D))
+        except (TypeError, KeyError, ValueError):
+            t1 = t2 = float("nan")
+            mirrored = False
+        if not mirrored:
+            raise ConfigError(f"{pre}{name} = {path!r}: holds a {data['form']!r}-form optimum whose stages are not "
+                              f"mirror images (knots t1 = {t1:g}, t2 = {t2:g} of duration {T:g}); a tracked plan is "
+                              "the symmetric move of a split and shape: optimise with --form symmetric")
     return data
 
 

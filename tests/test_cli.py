@@ -123,6 +123,10 @@ def test_profile_knots_form_and_families(capsys):
         (["profile", "--split", "abc"], "invalid float value: 'abc'"),
         (["study", "nope"], "study = 'nope': no studies/nope.toml"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
+        # checked before gRPC sees it: 'localhost:abc' crashed the process, port 0 or no host hung
+        *[(["study", "paper", "--quick", "--coordinator", addr, "--num-processes", "1", "--process-id", "0"],
+           f"--coordinator = {addr!r}: must be host:port, a host name or address and a port in [1, 65535]")
+          for addr in ("localhost:abc", ":", "localhost:0", "localhost:99999", ":8476", "localhost")],
     ],
 )
 def test_bad_input_one_line_exit_2_no_traceback(argv, needle, capsys):
@@ -253,6 +257,13 @@ def test_bench_keeps_an_earlier_report_unless_forced(tmp_path, capsys):
     assert (tmp_path / "peaks.json").read_text() == "[1, 2]"
     rc, out, err = _main(capsys, "bench", "peaks", "--out", ".")
     assert rc == 2 and "is the current folder" in err
+    # nor is a study's folder written into (its next `study --force` would refuse the extra files)
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "manifest.json").write_text("{}")
+    rc, out, err = _main(capsys, "bench", "peaks", "--n", "2000", "--out", str(study), "--force")
+    assert rc == 2 and "holds a study's results (manifest.json)" in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in study.iterdir()) == ["manifest.json"]
 
 
 def test_bench_small(tmp_path, capsys):
@@ -294,6 +305,9 @@ def test_optimize_json(capsys):
         (["optimize", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31 - 1]"),
         (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),
         (["mintime", "--amax", "-3"], "amax = -3"),
+        (["optimize", "--method", "gradient", "--steps", "0.1"],
+         "--steps = 0.1: the subsection search's step lengths, not used by --method gradient"),
+        (["optimize", "--method", "grid", "--seed", "3"], "--seed = 3: the grid has no random starts"),
     ],
 )
 def test_optimize_bad_input_exit_2(argv, needle, capsys):
@@ -354,6 +368,11 @@ def test_simulate_json(capsys):
     (["simulate", "--range-std", "0.1"], "--range-std = 0.1: has no effect without --feedback"),
     (["simulate", "--load-step-time", "9"], "--load-step-time = 9: beyond the simulated horizon"),
     (["simulate", "--plan", "nope.json"], "--plan = 'nope.json': no such file"),
+    # no flag without an effect in the combination given
+    (["simulate", "--load-step-time", "1"], "--load-step-time = 1.0: has no effect without --load-step > 0"),
+    (["simulate", "--family", "cubic", "--split", "0.3"], "--split = 0.3: has no effect on the cubic family"),
+    (["simulate", "--family", "cubic", "--shape", "0.6"], "--shape = 0.6: has no effect on the cubic family"),
+    (["simulate", "--plan", "optimum", "--split", "0.3"], "--split = 0.3: --plan optimum sets the split and shape"),
 ])
 def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
@@ -591,6 +610,25 @@ def test_paper_quick_study(shipped_quick):
     for fig in ("fig4_profile.png", "fig5_profile.png", "fig6_tracking.png"):
         assert (out / fig).is_file()
     _same_as_legacy(out, "paper", ("tracking",))
+
+
+def test_a_knots_form_plan_that_is_not_symmetric_is_refused(tmp_path, capsys):
+    """A knots-form optimum's split and shape describe its first stage only: tracking them would
+    track another move, so such a plan file is refused unless its stages mirror each other."""
+    plan = {"form": "knots", "duration": 2.0, "distance": 120.0, "split": 0.39114, "shape": 0.51999,
+            "status": "ok", "knots": {"t1": 0.78228, "p1": 15.9, "t2": 1.19919, "p2": 100.2}}
+    f = tmp_path / "knots.json"
+    f.write_text(json.dumps(plan))
+    _refused(capsys, ["simulate", "--plan", str(f), "--json"],
+             "holds a 'knots'-form optimum whose stages are not mirror images (knots t1 = 0.78228, t2 = 1.19919")
+    for broken in ({"t1": "x"}, None, {"t1": float("nan"), "p1": 1, "t2": 1, "p2": 1}):
+        f.write_text(json.dumps({**plan, "knots": broken}))
+        _refused(capsys, ["simulate", "--plan", str(f)], "stages are not mirror images")
+    # mirrored stages are the symmetric move: accepted by the plan reader
+    from jaxtraj import specs as S
+
+    f.write_text(json.dumps({**plan, "knots": {"t1": 0.78228, "p1": 15.9, "t2": 2.0 - 0.78228, "p2": 120.0 - 15.9}}))
+    assert S.read_plan(str(f))["split"] == 0.39114
 
 
 @pytest.mark.slow

@@ -54,3 +54,15 @@ def test_the_cli_says_its_step_unless_quiet(shown, monkeypatch, capsys):
     assert "jaxtraj: planning the move ..." in err and "jaxtraj: planning the move: " in err
     assert cli.main(["profile", "--split", "0.21", "--quiet"]) == 0
     assert capsys.readouterr().err == ""
+
+
+def test_a_study_draws_its_bar_only_where_asked(tmp_path, monkeypatch, capsys):
+    """The sweep's tqdm bar follows the status lines' switch: not on a piped
+    stderr (capsys's), shown with JAXTRAJ_PROGRESS=1 (docs/faults.md, case 44)."""
+    monkeypatch.delenv("JAXTRAJ_PROGRESS", raising=False)
+    assert cli.main(["study", "least_peak_map", "--quick", "--out", str(tmp_path / "piped")]) == 0
+    err = capsys.readouterr().err
+    assert "%|" not in err and "\r" not in err, err
+    monkeypatch.setenv("JAXTRAJ_PROGRESS", "1")
+    assert cli.main(["study", "least_peak_map", "--quick", "--out", str(tmp_path / "asked")]) == 0
+    assert "%|" in capsys.readouterr().err

@@ -334,6 +334,9 @@ def test_study_check_and_describe(tmp_path, capsys):
     p = _write(tmp_path, "ok.toml", _VALID)
     rc, out, err = _main(capsys, "study", str(p), "--check")
     assert rc == 0 and err == "" and out.strip() == f"{p}: valid 'sweep' study"
+    q = _write(tmp_path, "okq.toml", _VALID + '[quick]\naxes = { "move.split" = [0.25] }\n')
+    rc, out, err = _main(capsys, "study", str(q), "--check")
+    assert rc == 0 and out.strip() == f"{q}: valid 'sweep' study (and its --quick form)", err
     rc, out, _ = _main(capsys, "study", "--describe", "sweep")
     assert rc == 0
     lines = out.splitlines()
@@ -374,8 +377,15 @@ def test_study_check_and_describe(tmp_path, capsys):
      "outputs.optimum.method = 'newton': must be one of 'search', 'adam', 'lbfgs', 'grid'"),
     (lambda t: t.replace('study = "sweep"', 'study = "swep"'), "study = 'swep' (did you mean 'sweep'?)"),
     (lambda t: t.replace('"controller.kp" = 80.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
+    (lambda t: t.replace('"controller.kp" = 80.0', '"move.split" = 0.25'),
+     "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
+    (lambda t: t.replace("peaks = {}", 'optimum = { method = "grid", starts = 10 }'),
+     "outputs.optimum.starts = 10: the grid has no random starts"),
+    # plain --check checks the [quick] form too
+    (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "--quick form: "),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
-        "zip-not-an-axis", "unknown-output", "no-output", "bad-method", "unknown-kind", "at-cross-field"])
+        "zip-not-an-axis", "unknown-output", "no-output", "bad-method", "unknown-kind", "at-cross-field",
+        "at-and-axis", "grid-starts", "bad-quick-form"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)
     assert text != _VALID

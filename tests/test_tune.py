@@ -116,6 +116,9 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     (["tune", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31)"),
     (["tune", "--u-limit", "-1"], "--u-limit = -1.0: must be a finite number >= 0"),
     (["tune", "--plan", "optimum", "--tune", "kp,split"], "split and shape are the three-stage plan's"),
+    (["tune", "--robust-mode", "mean"], "--robust-mode = 'mean': has no effect without --robust"),
+    (["tune", "--start-seed", "-1"], "--start-seed = -1: must be an integer in [0, 2**63)"),
+    (["tune", "--robust", "inertia=1,1"], "--robust inertia = 1,1: name each variant once"),
 ])
 def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)

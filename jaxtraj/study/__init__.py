@@ -34,8 +34,8 @@ from jaxtraj.plots import check_format as _check_format
 from jaxtraj.plots import save as save_figure
 from jaxtraj.study.base import REGISTRY, Study, StudyOutput, common_schema, register
 
-__all__ = ["Study", "StudyOutput", "register", "run_study", "load_study", "find_study", "list_studies", "describe",
-           "STUDIES", "REGISTRY", "common_schema", "StudyFile", "study_files", "packaged_dir"]
+__all__ = ["Study", "StudyOutput", "register", "run_study", "load_study", "check_study", "find_study", "list_studies",
+           "describe", "STUDIES", "REGISTRY", "common_schema", "StudyFile", "study_files", "packaged_dir"]
 
 
 def _builtin() -> None:
@@ -214,6 +214,21 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         set_precision(cfg["precision"])
         study.check(cfg, str(path))
     return study, cfg, path
+
+
+def check_study(name_or_path: str, quick: bool = False, seeds: int | None = None) -> tuple[Study, Path, bool]:
+    """``jaxtraj study NAME --check``: validate the form asked for and, when
+    that is the full form of a file with a ``[quick]`` table, the quick form
+    too (so that a mistake there is not met only by the next ``--quick``
+    run). Returns ``(study, path, quick_checked)``; nothing is compiled."""
+    study, _, path = load_study(name_or_path, quick, seeds)
+    if quick or "quick" not in _config.read_toml(path):
+        return study, path, quick
+    try:
+        load_study(name_or_path, True, seeds)
+    except _config.ConfigError as exc:
+        raise _config.ConfigError(f"--quick form: {exc}") from None
+    return study, path, True
 
 
 def _display_path(path: Path) -> str:

@@ -88,6 +88,11 @@ def _outputs(raw, source) -> dict:
     if "optimum" in out and out["optimum"]["method"] == "grid" and out["optimum"]["form"] != "symmetric":
         raise ConfigError(f"{source}: outputs.optimum.form = {out['optimum']['form']!r}: the grid covers the "
                           "symmetric form only")
+    if "optimum" in out and out["optimum"]["method"] == "grid":
+        for k in ("starts", "seed"):  # as `optimize --method grid` refuses them: no input is silently ignored
+            if k in raw["optimum"]:
+                raise ConfigError(f"{source}: outputs.optimum.{k} = {raw['optimum'][k]!r}: the grid has no random "
+                                  "starts (method = 'grid')")
     return out
 
 
@@ -100,6 +105,10 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
                                                                      "chunk")}, source)
     base = SF.parse_at(raw.get("at", {}), source)
     axes = SF.parse_axes(raw.get("axes"), source)
+    if both := sorted(set(raw.get("at", {})) & set(axes)):
+        # an axis sets the field on every row: the base value would be silently dropped
+        raise ConfigError(f"{source}: at.{both[0]} and axes.{both[0]}: a field is either fixed (at) or swept "
+                          "(axes), not both")
     zipped = SF.parse_zip(raw.get("zip"), axes, source)
     outputs = _outputs(raw.get("outputs"), source)
     figs = _config.validate(raw.get("figures", {}), SCHEMA["figures"], source, "figures.")
