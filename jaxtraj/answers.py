@@ -57,6 +57,8 @@ def profile(duration: float, distance: float, family: str = "three-stage", split
         raise ValueError(f"--knots: only for --family three-stage, not {family!r}")
     if knots is not None and split is not None:
         raise ValueError("--knots and --split: give one of them, not both")
+    if knots is not None and shape != P.DEFAULT_SHAPE:
+        raise ValueError(f"--shape = {shape:g}: the knots set the ramps (--knots and --shape: give one of them)")
     if family in ("cubic", "quintic") and split is not None:
         raise ValueError(f"--split = {split:g}: the {family} move has no split ratio (only three-stage and trapezoid)")
     if family in ("cubic", "quintic", "trapezoid") and shape != P.DEFAULT_SHAPE:

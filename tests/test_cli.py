@@ -121,6 +121,8 @@ def test_profile_knots_form_and_families(capsys):
         (["profile", "--distance", "inf"], "distance = inf"),
         (["profile", "--knots", "1.5", "10", "1.0", "100"], "knots.t1 = 1.5, knots.t2 = 1"),
         (["profile", "--split", "abc"], "invalid float value: 'abc'"),
+        (["profile", "--knots", "0.42", "15.95", "1.58", "104.05", "--shape", "0.6"],
+         "--shape = 0.6: the knots set the ramps"),
         (["study", "nope"], "study = 'nope': no studies/nope.toml"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),
         # checked before gRPC sees it: 'localhost:abc' crashed the process, port 0 or no host hung
