@@ -110,7 +110,7 @@ def test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop():
     does) under ``vmap`` over problems, equals the same gradient taken alone, and central
     differences on three rows. With the peaks taken by a chain of ``jnp.maximum``, XLA's CPU
     backend (jaxlib 0.8.3 to 0.10.2, AVX2 and up; right at AVX, SSE4.2 and optimisation level
-    0) got 102 of 400 random capped moves wrong in the loop, the second row below
+    0) got 102 of 400 random capped moves wrong in the loop (62 of the 203 here), the second row below
     ``[-27.05, 0]`` for ``[9.949, -21.424]``; :func:`jaxtraj.profile._largest` takes the peak
     by a chain of selects instead (results/bench/README.md, "A miscompiled gradient")."""
     prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
