@@ -564,9 +564,9 @@ def _values_not_flags(argv: list[str]) -> list[str]:
 
 
 def _out_flag(args, exc: OSError) -> str:
-    """``"--out X: "`` when the file an OSError names lies at or under the
-    folder of ``--out`` (its lock and staging folder sit beside it), so that
-    the line says which flag to change."""
+    """``"--out X: "`` when the file an OSError names lies beside or under
+    the folder of ``--out`` (its lock and staging folder sit beside it), so
+    that the line says which flag to change."""
     out, name = getattr(args, "out", None), getattr(exc, "filename", None)
     if not out or not name:
         return ""

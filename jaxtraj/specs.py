@@ -232,6 +232,11 @@ def _nest(raw: dict, source: str) -> dict:
     return out
 
 
+def given_fields(raw: dict, source: str = "") -> set[str]:
+    """The dotted names of the fields a nested (or dotted) dict of spec values sets."""
+    return {f"{g}.{k}" for g, d in _nest(raw, source).items() if isinstance(d, dict) for k in d}
+
+
 def parse(raw: dict, source: str = "", display: Callable[[str], str] | None = None, base: Specs | None = None,
           checks: bool = True) -> Specs:
     """Validate a nested (or dotted) dict of spec values into :class:`Specs`.

@@ -379,13 +379,15 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace('"controller.kp" = 80.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
     (lambda t: t.replace('"controller.kp" = 80.0', '"move.split" = 0.25'),
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
+    (lambda t: t.replace("[axes]", "[at.move]\nsplit = 0.25\n[axes]"),  # a nested table names it too
+     "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
     (lambda t: t.replace("peaks = {}", 'optimum = { method = "grid", starts = 10 }'),
      "outputs.optimum.starts = 10: the grid has no random starts"),
     # plain --check checks the [quick] form too
     (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "--quick form: "),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
         "zip-not-an-axis", "unknown-output", "no-output", "bad-method", "unknown-kind", "at-cross-field",
-        "at-and-axis", "grid-starts", "bad-quick-form"])
+        "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)
     assert text != _VALID

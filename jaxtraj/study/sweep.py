@@ -85,10 +85,10 @@ def _outputs(raw, source) -> dict:
     out = {}
     for k, v in raw.items():
         out[k] = _config.validate(v, OUTPUTS_SCHEMA[k], source, f"outputs.{k}.")
-    if "optimum" in out and out["optimum"]["method"] == "grid" and out["optimum"]["form"] != "symmetric":
-        raise ConfigError(f"{source}: outputs.optimum.form = {out['optimum']['form']!r}: the grid covers the "
-                          "symmetric form only")
     if "optimum" in out and out["optimum"]["method"] == "grid":
+        if out["optimum"]["form"] != "symmetric":
+            raise ConfigError(f"{source}: outputs.optimum.form = {out['optimum']['form']!r}: the grid covers the "
+                              "symmetric form only")
         for k in ("starts", "seed"):  # as `optimize --method grid` refuses them: no input is silently ignored
             if k in raw["optimum"]:
                 raise ConfigError(f"{source}: outputs.optimum.{k} = {raw['optimum'][k]!r}: the grid has no random "
@@ -105,7 +105,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
                                                                      "chunk")}, source)
     base = SF.parse_at(raw.get("at", {}), source)
     axes = SF.parse_axes(raw.get("axes"), source)
-    if both := sorted(set(raw.get("at", {})) & set(axes)):
+    if both := sorted(S.given_fields(raw.get("at", {}), source) & set(axes)):
         # an axis sets the field on every row: the base value would be silently dropped
         raise ConfigError(f"{source}: at.{both[0]} and axes.{both[0]}: a field is either fixed (at) or swept "
                           "(axes), not both")
