@@ -31,8 +31,11 @@ How the non-smooth parts are handled:
   run stops (its row keeps the best point and is flagged by the caller).
 
 Like the search, :func:`minimize` is written for one problem and one start;
-vmap it. ``evaluations`` counts value-and-gradient evaluations (L-BFGS: one per
-iteration plus its line-search steps).
+vmap it. ``evaluations`` counts value-and-gradient evaluations: the start's,
+then one per Adam step, or an L-BFGS step's line-search steps (the line search
+leaves the value and gradient of the point it accepts in optax's state, and
+the next step reads them there). Ranking each new iterate by its merit takes
+one more forward evaluation per step, which is bookkeeping and not counted.
 """
 
 from __future__ import annotations
@@ -129,21 +132,33 @@ def minimize(
 
     z0 = _from_unit_inv(jnp.asarray(u0))
     x0 = to_x(_unit(z0))
-    (_, r0) = z_loss(z0)
     vg = jax.value_and_grad(z_loss, has_aux=True)
 
     if optimizer == "adam":
         opt = optax.adam(optax.exponential_decay(learning_rate, 1, decay))
+        (_, r0) = z_loss(z0)
+        opt_state = opt.init(z0)
     else:
         opt = optax.lbfgs()
         value_fn = lambda z: z_loss(z)[0]  # noqa: E731
+        # The line search leaves the value and gradient of the point it accepts
+        # in its state (optax.value_and_grad_from_state's idiom): a step reads
+        # them there instead of evaluating them again. The idiom's own
+        # lax.cond for the first step would run both branches under vmap, so
+        # the start's value and gradient go into the state here.
+        (v0, r0), g0 = vg(z0)
+        opt_state = optax.tree_utils.tree_set(opt.init(z0), value=v0, grad=g0)
 
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
-    state = _State(z0, opt.init(z0), x0, r0, r0, i32(0), i32(1), i32(0), i32(0), jnp.asarray(False),
+    state = _State(z0, opt_state, x0, r0, r0, i32(0), i32(1), i32(0), i32(0), jnp.asarray(False),
                    jnp.asarray(False), _path_init(x0, r0, path_len))
 
     def step(s: _State) -> _State:
-        (value, _), grad = vg(s.z)
+        if optimizer == "adam":
+            (value, _), grad = vg(s.z)
+        else:
+            value = optax.tree_utils.tree_get(s.opt_state, "value")
+            grad = optax.tree_utils.tree_get(s.opt_state, "grad")
         finite = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad))
         grad = jnp.where(finite, grad, 0.0)
         if optimizer == "adam":
@@ -160,7 +175,9 @@ def minimize(
         x_new = to_x(_unit(z_new))
         (v_new, r_new) = z_loss(z_new)  # ranks the new iterate (bookkeeping, not counted)
         better = ok & (r_new < s.best)
-        evals = s.evals + 1 + extra
+        # Adam: the value and gradient at s.z; L-BFGS: the line search's steps
+        # (each a value and gradient; the last one's is the next step's)
+        evals = s.evals + (1 if optimizer == "adam" else extra)
         run_skipped = jnp.where(ok, 0, s.run_skipped + 1)
         change = jnp.max(jnp.abs(z_new - s.z))
         if optimizer == "adam":

@@ -148,7 +148,7 @@ def test_the_peak_velocitys_gradient_is_the_same_inside_a_vmapped_while_loop():
 def test_gradient_keeps_the_best_of_every_iterate_as_a_python_loop_does(optimizer):
     """The best point and merit are those of a plain Python loop of the same optax steps over
     every iterate, the start and the last included; ``evaluations`` counts the start and one
-    value-and-gradient per Adam step."""
+    value-and-gradient per Adam step or per L-BFGS line-search step (none beyond them)."""
     import optax
 
     target = jnp.array([0.8, 0.3])
@@ -162,8 +162,6 @@ def test_gradient_keeps_the_best_of_every_iterate_as_a_python_loop_does(optimize
     n = 12
     r = G.minimize(loss, to_x, u0, optimizer=optimizer, max_iter=n, tol=0.0, log_scale=False, learning_rate=0.05)
     assert int(r.iterations) == n and not bool(r.converged)
-    if optimizer == "adam":
-        assert int(r.evaluations) == n + 1
 
     # the reference: the same steps, one at a time in Python, every iterate ranked
     z = G._from_unit_inv(u0)
@@ -171,17 +169,29 @@ def test_gradient_keeps_the_best_of_every_iterate_as_a_python_loop_does(optimize
     state = opt.init(z)
     z_loss = lambda zz: loss(to_x(G._unit(zz)))  # noqa: E731
     vg = jax.value_and_grad(z_loss, has_aux=True)
-    ranks, xs = [], []
+    # L-BFGS as optax's docs write its loop: the value and gradient read from
+    # the line search's state (optax.value_and_grad_from_state), evaluated
+    # only at the start
+    value_fn = lambda zz: z_loss(zz)[0]  # noqa: E731
+    from_state = optax.value_and_grad_from_state(value_fn)
+    ranks, xs, evals = [], [], 1
     for _ in range(n):
-        (v, rank), g = vg(z)
-        ranks.append(float(rank))
+        ranks.append(float(z_loss(z)[1]))
         xs.append(np.asarray(to_x(G._unit(z))))
-        kw = {} if optimizer == "adam" else {"value": v, "grad": g, "value_fn": lambda zz: z_loss(zz)[0]}
-        upd, state = opt.update(g, state, z, **kw)
+        if optimizer == "adam":
+            g = vg(z)[1]
+            upd, state = opt.update(g, state, z)
+            evals += 1
+        else:
+            v, g = from_state(z, state=state)
+            upd, state = opt.update(g, state, z, value=v, grad=g, value_fn=value_fn)
+            evals += int(optax.tree_utils.tree_get(state, "num_linesearch_steps"))
         z = z + upd
     ranks.append(float(z_loss(z)[1]))
     xs.append(np.asarray(to_x(G._unit(z))))
     best = int(np.argmin(ranks))
+    # the start and one value-and-gradient per Adam step, or per line-search step of L-BFGS
+    assert int(r.evaluations) == evals
     assert float(r.start_value) == pytest.approx(ranks[0], rel=1e-12)
     assert float(r.value) == pytest.approx(ranks[best], rel=1e-12)
     np.testing.assert_allclose(np.asarray(r.x), xs[best], rtol=1e-10, atol=1e-12)
