@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import build as B
+from jaxtraj import closed_loop as CL
 from jaxtraj import compile_cache
 from jaxtraj import paper_values as PV
 from jaxtraj import specs as S
@@ -287,6 +288,9 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     res.update({
         "feedback": specs.sensor.feedback,
         "status": _status.name(int(m["status"])),
+        # settling_time is None for a run that ended outside the settling band (inf) as for a flagged one
+        "settled": bool(int(m["status"]) == _status.OK and np.isfinite(m["settling_time"])),
+        "settle_band": CL.LoopOptions().settle_band,
         "spectral_radius": float(m["spectral_radius"]),
         "stable": bool(m["stable"]),
         "gain_margin": finite_or_none(m["gain_margin"]),  # None: inf (no phase crossover) or not defined

@@ -236,7 +236,7 @@ def _numba_kernel(dtype_name: str):
     T = np.dtype(dtype_name).type
     # numba promotes float32 op float64 (and op int) to float64: every constant is a T
     ZERO, ONE, HALF, TWO = T(0.0), T(1.0), T(0.5), T(2.0)
-    PI, TWO_PI, NAN = T(math.pi), T(2.0 * math.pi), T(math.nan)
+    PI, TWO_PI, NAN, INF = T(math.pi), T(2.0 * math.pi), T(math.nan), T(math.inf)
     CHI2, MIN_R2 = T(E.CHI2_99_2DOF), T(E.MIN_RANGE**2)
     OK, NONFINITE, DIVERGED = _status.OK, _status.NONFINITE, _status.DIVERGED
     if _ROWS != _NUMBA_ROWS:
@@ -294,6 +294,7 @@ def _numba_kernel(dtype_name: str):
         e1 = d1 = acc = prev = ZERO  # the incremental PID
         sq = mx = over = umax = nsat = amax = effort = last = ZERO
         settle = duration
+        unsettled = False
         bad = nonfin = False
         s_pos = s_vel = s_nees = s_nees_exc = s_nis = s_nis_exc = s_skip = s_fail = s_nonfin = ZERO
         for k in range(ref_p.shape[0]):
@@ -358,7 +359,8 @@ def _numba_kernel(dtype_name: str):
             o = x0 - distance if distance >= ZERO else distance - x0
             if after and o > over:
                 over = o
-            if after and ae > band:
+            unsettled = after and ae > band
+            if unsettled:
                 settle = t_k + dt
             if abs(u) > umax:
                 umax = abs(u)
@@ -381,8 +383,8 @@ def _numba_kernel(dtype_name: str):
             status[i] = NONFINITE
         else:
             status[i] = OK
-        for j, val in enumerate((math.sqrt(sq / n), mx, last, over, settle - duration, umax, nsat / n, amax,
-                                 effort, NAN)):
+        settling = INF if unsettled else settle - duration  # inf: not settled in the window
+        for j, val in enumerate((math.sqrt(sq / n), mx, last, over, settling, umax, nsat / n, amax, effort, NAN)):
             out[j, i] = val
         for j, val in enumerate((math.sqrt(s_pos / n), math.sqrt(s_vel / n), nees, s_nees_exc / n, s_nis / used,
                                  s_nis_exc / used, s_skip)):
@@ -495,7 +497,7 @@ def numpy_vectorised(inp: Inputs, noise) -> dict:
     s = {k: z for k in ("pos", "vel", "nees", "nees_exc", "nis", "nis_exc", "skip", "fail", "nonfin")}
     sq, mx, over, umax, nsat, amax, effort, last = z, z, z, z, z, z, z, z
     settle = z + duration
-    bad, nonfin = np.zeros(m, bool), np.zeros(m, bool)
+    bad, nonfin, unsettled = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
     with np.errstate(all="ignore"):
         for k in range(inp.n_steps):
             w = noise[:, k, :].astype(dtype)
@@ -548,7 +550,8 @@ def numpy_vectorised(inp: Inputs, noise) -> dict:
             sq = sq + e_true * e_true
             mx = np.maximum(mx, np.abs(e_true))
             over = np.where(after, np.maximum(over, o), over)
-            settle = np.where(after & (np.abs(e_true) > band), t_k + dt, settle)
+            unsettled = after & (np.abs(e_true) > band)
+            settle = np.where(unsettled, t_k + dt, settle)
             umax = np.maximum(umax, np.abs(u))
             nsat = nsat + sat.astype(dtype)
             amax = np.maximum(amax, np.abs((n1 - x1) / dt))
@@ -564,7 +567,7 @@ def numpy_vectorised(inp: Inputs, noise) -> dict:
         status = np.where(bad | est_bad, _status.DIVERGED,
                           np.where(nonfin | ~np.isfinite(sq), _status.NONFINITE, _status.OK))
         vals = {"rms_error": np.sqrt(sq / n), "max_error": mx, "final_error": last, "overshoot": over,
-                "settling_time": settle - duration, "peak_control": umax, "saturated_share": nsat / n,
+                "settling_time": np.where(unsettled, np.inf, settle - duration), "peak_control": umax, "saturated_share": nsat / n,
                 "peak_acceleration": amax, "control_effort": effort, "residual_vibration": np.full(m, np.nan, dtype),
                 "est_rms_position": np.sqrt(s["pos"] / n), "est_rms_velocity": np.sqrt(s["vel"] / n), "nees": nees,
                 "nees_exceed": s["nees_exc"] / n, "nis": s["nis"] / used, "nis_exceed": s["nis_exc"] / used,

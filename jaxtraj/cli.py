@@ -176,8 +176,8 @@ def _cmd_simulate(args) -> int:
           f"{mv.distance:g} mm in {mv.duration:g} s, dt = {specs.loop.dt:g} s, {out['steps']} steps")
     gm, pm = out["gain_margin"], out["phase_margin_deg"]
     if out["margins_defined"]:
-        margins = (f"gain margin {'inf' if gm is None else format(gm, '.4g')}, phase margin "
-                   f"{'inf' if pm is None else format(pm, '.4g')} deg")
+        margins = (f"gain margin {'inf (no phase crossover)' if gm is None else format(gm, '.4g')}, phase margin "
+                   f"{'inf (no gain crossover)' if pm is None else format(pm, '.4g') + ' deg'}")
     else:
         margins = "gain and phase margins n/a (the discretised model is not finite)"
     print(f"  status {out['status']}; closed-loop spectral radius {out['spectral_radius']:.6f} "
@@ -189,6 +189,10 @@ def _cmd_simulate(args) -> int:
                       ("peak_acceleration", "mm/s^2"), ("control_effort", "V^2 s"),
                       ("residual_vibration", "mm (arm tip, after the move)")):
         v = out[key]
+        if key == "settling_time" and v is None and out["status"] == "ok":
+            print(f"  {'settling time':18s} none: outside the +-{out['settle_band']:g} mm band at the end of the "
+                  f"{specs.loop.settle:g} s after the move (--settle)")
+            continue
         print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
     if "est_rms_position" in out:
         s = specs.sensor

@@ -18,7 +18,9 @@ feedback ``y_k``, and is advanced with ``u_k``.
 ``record="trajectory"`` keeps the time series; ``record="metrics"`` keeps
 running sums only, so memory does not grow with the horizon. Metrics:
 RMS, maximum and final tracking error; overshoot and settling time after the
-move ends; peak |u|; share of steps saturated; peak carriage acceleration;
+move ends (when the error last came into the ``settle_band``; ``inf`` when it
+is still outside the band at the last sample, i.e. not settled within
+``loop.settle``); peak |u|; share of steps saturated; peak carriage acceleration;
 control effort ``sum(u^2) dt``; the residual vibration of the arm tip after
 the move (with :class:`jaxtraj.plant.FlexMode`; the encoder still reads the
 carriage); and a status (non-finite or diverged runs are flagged, not raised,
@@ -185,11 +187,13 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         x_new = Ad @ x + Bd @ jnp.stack([u, fc])
         a_k = (x_new[1] - x[1]) / dt
         over = jnp.where(distance >= 0, x[0] - distance, distance - x[0])
+        out_of_band = is_after & (jnp.abs(e_true) > opts.settle_band)
         acc = {
             "sq": acc["sq"] + e_true**2,
             "max": jnp.maximum(acc["max"], jnp.abs(e_true)),
             "over": jnp.where(is_after, jnp.maximum(acc["over"], over), acc["over"]),
-            "settle": jnp.where(is_after & (jnp.abs(e_true) > opts.settle_band), t_k + dt, acc["settle"]),
+            "settle": jnp.where(out_of_band, t_k + dt, acc["settle"]),
+            "unsettled": out_of_band,  # the last sample's: still outside the band when the run ends
             "umax": jnp.maximum(acc["umax"], jnp.abs(u)),
             "nsat": acc["nsat"] + sat,
             "amax": jnp.maximum(acc["amax"], jnp.abs(a_k)),
@@ -206,7 +210,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
     z = jnp.zeros((), dtype)
     acc0 = {"sq": z, "max": z, "over": z, "settle": duration + z, "umax": z, "nsat": jnp.zeros((), jnp.int32),
             "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "nonfinite": jnp.zeros((), bool),
-            "last": z}
+            "last": z, "unsettled": jnp.zeros((), bool)}
     x0 = jnp.zeros((Ad.shape[0],), dtype)
     (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
                                               (ref.position, ref.velocity, ref.acceleration, feed, load, t, after))
@@ -226,7 +230,9 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         max_error=m(acc["max"]),
         final_error=m(acc["last"]),
         overshoot=m(acc["over"]),
-        settling_time=m(acc["settle"] - duration),
+        # a loop still outside the band at its last sample has not settled in the window: inf, not the
+        # window's length (which would read as a settling time)
+        settling_time=m(jnp.where(acc["unsettled"], jnp.inf, acc["settle"] - duration)),
         peak_control=m(acc["umax"]),
         saturated_share=m(acc["nsat"].astype(dtype) / n),
         peak_acceleration=m(acc["amax"]),

@@ -121,7 +121,9 @@ def test_numba_drawing_its_own_noise_has_jaxtraj_statistics(jax64):
     assert set(got) == set(jax64)
     assert np.all(got["ekf.status"] == status.OK)
     for k, v in got.items():
-        if k not in ("ekf.residual_vibration", "ekf.status"):
+        if k == "ekf.settling_time":  # inf: still outside the band at the end (most of these noisy seeds)
+            assert np.all((v >= 0) & ~np.isnan(v)), k
+        elif k not in ("ekf.residual_vibration", "ekf.status"):
             assert np.all(np.isfinite(v)), k
     # reproducible (numba's generator is seeded per seed, whichever thread runs it); other draws than jaxtraj's
     again = BL.numba_loop_drawn(inp, STAT_SEEDS)

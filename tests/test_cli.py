@@ -355,7 +355,21 @@ def test_simulate_json(capsys):
     assert rc == 0 and d["peak_control"] <= 36.0 and d["saturated_share"] > 0
     rc, out, _ = _main(capsys, "simulate", "--kp", "5e4", "--ki", "0", "--kd", "0", "--json")
     d = json.loads(out)
-    assert d["status"] == "diverged" and not d["stable"] and d["rms_error"] is None
+    assert d["status"] == "diverged" and not d["stable"] and d["rms_error"] is None and not d["settled"]
+
+
+def test_simulate_says_when_the_loop_has_not_settled(capsys):
+    # the defaults end 0.042 mm off, outside the 0.01 mm band: no settling time (it had printed the
+    # window's 0.5 s); a window of 1 s shows the real one
+    rc, out, _ = _main(capsys, "simulate", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["status"] == "ok" and abs(d["final_error"]) > d["settle_band"] == 0.01
+    assert d["settling_time"] is None and not d["settled"]
+    rc, out, _ = _main(capsys, "simulate")
+    assert "settling time      none: outside the +-0.01 mm band at the end of the 0.5 s after the move" in out
+    rc, out, _ = _main(capsys, "simulate", "--settle", "1", "--json")
+    d = json.loads(out)
+    assert d["settled"] and 0.5 < d["settling_time"] < 1.0
 
 
 @pytest.mark.parametrize("argv,needle", [
