@@ -259,8 +259,39 @@ def check_out(args) -> None:
                            "--force to replace it, or choose another --out")
 
 
+#: the flags each benchmark reads; another one given to it has no effect and is refused
+FLAGS = {"peaks": ("n", "repeats", "loop_n", "precision"), "optimize": ("starts", "scipy_starts", "repeats"),
+         "loop": ("batches", "repeats", "loop_n"), "montecarlo": ("batches", "repeats", "loop_n"),
+         "memory": ("batches",), "cli": ()}
+#: their defaults (``batches`` and ``loop_n`` depend on the benchmark)
+DEFAULTS = {"n": 1_000_000, "repeats": 5, "starts": 10_000, "scipy_starts": 1000, "precision": "float64"}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _typed(value) -> str:
+    return " ".join(str(v) for v in value) if isinstance(value, (list, tuple)) else str(value)
+
+
+def command(args) -> str:
+    """The command that reproduces a report: ``jaxtraj bench WHAT`` and the flags given to it."""
+    given = [f" {_flag(k)} {_typed(getattr(args, k))}" for k in FLAGS[args.what] if getattr(args, k, None) is not None]
+    return f"jaxtraj bench {args.what}{''.join(given)}"
+
+
 def main(args) -> int:
     require(args.what)
+    for k in sorted({k for ks in FLAGS.values() for k in ks}):
+        if getattr(args, k, None) is not None and k not in FLAGS[args.what]:
+            takes = ", ".join(_flag(f) for f in FLAGS[args.what]) or "none of these flags"
+            raise ValueError(f"{_flag(k)} = {_typed(getattr(args, k))}: has no effect on bench {args.what} "
+                             f"(it takes {takes})")
+    args.bench_command = command(args)  # before the defaults fill in: the flags as given
+    for k, v in DEFAULTS.items():
+        if getattr(args, k, None) is None:
+            setattr(args, k, v)
     if getattr(args, "batches", None) is None:
         args.batches = {"montecarlo": [10_000], "memory": [100_000, 1_000_000]}.get(args.what, [1, 100, 10_000, 100_000])
     if getattr(args, "loop_n", None) is None:
@@ -350,7 +381,7 @@ def main_loop(args) -> int:
              "steps, float64)", "",
              f"Positional PID tracking the w = {W:g} move, metrics only (no per-step output kept); median of "
              f"{args.repeats} runs, compile apart. Backend {report['environment']['backend']}.", "",
-             *_rate_table(rows, pc_rate, "python-control"), "", "Command: `jaxtraj bench loop`"]
+             *_rate_table(rows, pc_rate, "python-control"), "", f"Command: `{args.bench_command}`"]
     return _write_report(args.out, "loop", report, lines)
 
 
@@ -573,7 +604,7 @@ def _montecarlo_lines(rows, profiles, args, dt, n_steps, env) -> list[str]:
     lines.append("| whole loop | " + " | ".join(f"{p['full_s']:.3f} | 100%" for p in profiles.values()) + " |")
     lines += ["", "The random draws alone (the same normals, summed): "
               + ", ".join(f"{k} {p['draws_alone_s']:.3f} s" for k, p in profiles.items()) + ".", "",
-              "Command: `jaxtraj bench montecarlo`"]
+              f"Command: `{args.bench_command}`"]
     return lines
 
 
@@ -630,7 +661,7 @@ def main_cli(args) -> int:
     for r in rows:
         lines.append(f"| `{r['command']}` | {r['first_s']:.2f} | {r['second_s']:.2f} | "
                      f"{r['second_s'] / base:.2f}x |")
-    lines += ["", "Command: `jaxtraj bench cli`"]
+    lines += ["", f"Command: `{args.bench_command}`"]
     return _write_report(args.out, "cli", {"rows": rows, "environment": env}, lines)
 
 
@@ -715,7 +746,7 @@ def main_memory(args) -> int:
              f"{memory.format_bytes(report['memory_budget_bytes'])} (of {memory.format_bytes(report['available_bytes'])} "
              f"available). Backend {report['environment']['backend']}.", "",
              "| seeds | peak memory | wall [s] | part files | closed-loop steps/s (wall) |", "|---|---|---|---|---|",
-             *rows, "", "Command: `jaxtraj bench memory`"]
+             *rows, "", f"Command: `{args.bench_command}`"]
     return _write_report(args.out, "memory", report, lines)
 
 
@@ -800,7 +831,7 @@ def main_optimize(args) -> int:
     sp_rate = m / sp_s
     lines += ["", "Speed-up in starts per second over SciPy: " + ", ".join(
         f"{meth} {report['methods'][meth]['starts_per_s'] / sp_rate:.3g}x" for meth in Opt.METHODS) + ".",
-        "", "Command: `jaxtraj bench optimize" + ("" if args.starts == 10_000 else f" --starts {args.starts}") + "`"]
+        "", f"Command: `{args.bench_command}`"]
     return _write_report(args.out, "optimize", report, lines)
 
 
@@ -877,7 +908,6 @@ def main_peaks(args) -> int:
         f"Compile time (once, not in the medians): {compile_s:.3f} s. Largest relative difference to the "
         f"baselines: {agree_np:.2e} (NumPy vectorised), {agree_loop:.2e} (Python loop).",
         "",
-        "Command: `jaxtraj bench peaks" + ("" if args.n == 1_000_000 else f" --n {args.n}") +
-        ("" if args.precision == "float64" else f" --precision {args.precision}") + "`",
+        f"Command: `{args.bench_command}`",
     ]
     return _write_report(args.out, _stem(args), report, lines)

@@ -148,7 +148,7 @@ def _simulate_specs(args, fields=None):
             continue
         v = S.get(specs, other)
         if (allowed is None and not v) or (allowed is not None and v not in allowed):
-            need = f"{S.flag_name(other)} > 0" if allowed is None else \
+            need = f"a nonzero {S.flag_name(other)}" if allowed is None else \
                 f"{S.flag_name(other)} {' or '.join(a.replace('_', '-') for a in allowed)}"
             raise ValueError(f"{S.flag_name(k)} = {given[k]}: has no effect without {need}")
     for k in ("move.split", "move.shape"):
@@ -237,6 +237,14 @@ def _cmd_tune(args) -> int:
     if args.robust is None and args.robust_mode_given:
         raise ValueError(f"--robust-mode = {args.robust_mode!r}: has no effect without --robust (the variants "
                          "it takes the worst or the mean over)")
+    from jaxtraj import build as B
+
+    if not B.static_of(specs).noisy:
+        for flag, given, value in (("--seeds", args.seeds_given, args.seeds),
+                                   ("--holdout", args.holdout_given, args.holdout)):
+            if given:
+                raise ValueError(f"{flag} = {value}: has no effect on a loop that draws no noise (an exact encoder, "
+                                 "no --load-noise): every seed gives the same run")
     names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
     report, _ = answers.tune(specs, names, args.objective, args.min_gain_margin, args.min_phase_margin,
                              args.u_limit, args.seeds, args.holdout, _robust(args.robust), args.robust_mode,
@@ -249,9 +257,13 @@ def _cmd_tune(args) -> int:
     print(f"  status {report['status']}; {report['feasible_starts']} of {report['starts']} starts meet every "
           f"constraint; {report['evaluations']} evaluations in {report['time_s']:.1f} s "
           f"(compile {report['compile_s']:.1f} s)")
-    print(f"  {report['objective_metric']}: {report['objective']:.6g} on {report['seeds']} training seed(s), "
-          f"{report['holdout_objective']:.6g} on {report['holdout']} held-out; the base point's "
-          f"{report['base_objective']:.6g}")
+    g = lambda v: "n/a" if v is None else format(v, ".6g")  # noqa: E731  (None: not finite)
+    if report["holdout"]:
+        seeds = f"on {report['seeds']} training seed(s), {g(report['holdout_objective'])} on {report['holdout']} held-out"
+    else:
+        seeds = "(the loop draws no noise: one run stands for every seed, and nothing is held out)"
+    print(f"  {report['objective_metric']}: {g(report['objective'])} {seeds}; the base point's "
+          f"{g(report['base_objective'])}")
     gm, pm = report["gain_margin"], report["phase_margin_deg"]
     print(f"  gain margin {'inf' if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
           f"{'inf' if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
@@ -369,10 +381,13 @@ def _spec_flags(parser, fields) -> None:
         if f.kind == "bool":
             parser.add_argument(S.flag_name(k), action="store_true", **kw)
         elif f.kind == "str" and f.choices:
+            # ekf_model is also taken as ekf-model, as a flag value is written; the help shows the latter
             choices = list(f.choices) + [c.replace("_", "-") for c in f.choices if "_" in c]
-            parser.add_argument(S.flag_name(k), choices=choices, **kw)
+            shown = "{" + ",".join(c.replace("_", "-") for c in f.choices) + "}"
+            parser.add_argument(S.flag_name(k), choices=choices, metavar=shown, **kw)
         else:
-            parser.add_argument(S.flag_name(k), type={"float": float, "int": int, "str": str}[f.kind], **kw)
+            parser.add_argument(S.flag_name(k), type={"float": float, "int": int, "str": str}[f.kind],
+                                metavar=S.flag_name(k).removeprefix("--").replace("-", "_").upper(), **kw)
 
 
 def _size(text: str) -> int:
@@ -463,8 +478,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--min-gain-margin", type=float, default=2.0, help="least gain margin, a factor (0: none)")
     tu.add_argument("--min-phase-margin", type=float, default=30.0, help="least phase margin [deg] (0: none)")
     tu.add_argument("--u-limit", type=float, default=0.0, help="most control voltage |u| [V] (0: none)")
-    tu.add_argument("--seeds", type=int, default=8, help="training noise seeds from --seed (default 8)")
-    tu.add_argument("--holdout", type=int, default=32, help="held-out seeds after them (default 32)")
+    tu.add_argument("--seeds", type=int, default=8, action=_Given,
+                    help="training noise seeds from --seed (default 8; a loop without noise runs one)")
+    tu.add_argument("--holdout", type=int, default=32, action=_Given,
+                    help="held-out seeds after them (default 32; none for a loop without noise)")
     tu.add_argument("--robust", default=None, metavar="NAME=V1,V2,..",
                     help="plant variants the objective runs on, e.g. inertia=0.7,1,1.3 (inertia, torque, friction)")
     tu.add_argument("--robust-mode", default="worst", choices=("worst", "mean"), action=_Given,
@@ -475,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--start-seed", type=int, default=0, help="key of the random starts")
     tu.add_argument("--json", action="store_true", help="print one JSON object")
     _budget_flag(tu)
-    tu.set_defaults(func=_cmd_tune, robust_mode_given=False)
+    tu.set_defaults(func=_cmd_tune, robust_mode_given=False, seeds_given=False, holdout_given=False)
 
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
     st.add_argument("name", nargs="?", default=None, help="study name or path to a .toml file")
@@ -521,17 +538,21 @@ def build_parser() -> argparse.ArgumentParser:
                          "loop: closed-loop PID steps per second; montecarlo: closed loop with the EKF over seeds; "
                          "memory: peak memory of a metrics-only Monte Carlo study against its seed count; cli: "
                          "wall time of each subcommand's first and second call (the compilation cache)")
-    be.add_argument("--n", type=int, default=1_000_000, help="parameter sets in one call (default 10^6)")
-    be.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
+    # the defaults are bench.DEFAULTS: None here tells a flag given from one left out (bench refuses a flag
+    # its benchmark does not read, and records the flags given in the report's command)
+    be.add_argument("--n", type=int, default=None, help="peaks: parameter sets in one call (default 10^6)")
+    be.add_argument("--repeats", type=int, default=None,
+                    help="peaks, optimize, loop, montecarlo: timed repeats, median reported (default 5)")
     be.add_argument("--loop-n", type=int, default=None,
-                    help="parameter sets (montecarlo: seeds) for the plain-Python baseline "
+                    help="peaks, loop, montecarlo: parameter sets (montecarlo: seeds) for the plain-Python baseline "
                          "(default 2000; montecarlo 20)")
-    be.add_argument("--starts", type=int, default=10_000, help="optimize: random starts per method (default 10^4)")
-    be.add_argument("--scipy-starts", type=int, default=1000, help="optimize: starts for the SciPy baseline")
+    be.add_argument("--starts", type=int, default=None, help="optimize: random starts per method (default 10^4)")
+    be.add_argument("--scipy-starts", type=int, default=None,
+                    help="optimize: starts for the SciPy baseline (default 1000)")
     be.add_argument("--batches", type=int, nargs="+", default=None,
                     help="loop: batch sizes (default 1 100 10000 100000); montecarlo: seed counts (default 10000); "
                          "memory: seed counts (default 100000 1000000)")
-    be.add_argument("--precision", choices=("float64", "float32"), default="float64")
+    be.add_argument("--precision", choices=("float64", "float32"), default=None, help="peaks: dtype (default float64)")
     be.add_argument("--out", type=str, default="results/bench",
                     help="folder for the report WHAT.json and WHAT.md (default results/bench)")
     be.add_argument("--force", action="store_true", help="replace an earlier report of this benchmark in --out")
@@ -578,6 +599,25 @@ def _out_flag(args, exc: OSError) -> str:
     return f"--out {out}: " if home in Path(name).resolve().parents else ""
 
 
+#: the subcommands whose errors from the layers below (``vmax = 10: ...``) are reworded to name the flag
+#: (``--vmax = 10: ...``); a study's errors name the study file's keys, which are not flags
+_FLAG_COMMANDS = ("profile", "optimize", "mintime", "simulate", "tune")
+
+
+def _as_flags(msg: str, parser: argparse.ArgumentParser, args) -> str:
+    """``msg`` with each ``NAME = `` that is the destination of one of the subcommand's flags written as
+    that flag (``min_cruise = 2`` -> ``--min-cruise = 2``), so that the line names what the user typed.
+    A dotted spec name (``move.duration``) or a name inside a word is left as it is."""
+    if args is None or getattr(args, "command", None) not in _FLAG_COMMANDS:
+        return msg
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[args.command]
+    for action in sub._actions:
+        flag = next((o for o in action.option_strings if o.startswith("--")), None)
+        if flag is not None and action.dest not in ("help",):
+            msg = re.sub(rf"(?<![\w./\-]){re.escape(action.dest)} = ", f"{flag} = ", msg)
+    return msg
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = None
@@ -605,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         print(str(exc), file=sys.stderr)
         return 2
     except ValueError as exc:  # ConfigError and ResultsError are ValueErrors
-        print(f"jaxtraj: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"jaxtraj: error: {_as_flags(_one_line(exc), parser, args)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("jaxtraj: interrupted", file=sys.stderr)

@@ -393,8 +393,9 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
             here = col(f"move.{k}")
             if (v := bad_row(~np.isclose(here, plan[k], rtol=1e-9, atol=0), f"move.{k}")) is not None:
                 fail(f"{n('move.plan')} = {m.plan!r}: its move has {k} {plan[k]:g}, this one "
-                     f"{n('move.' + k)} = {v[0]:g}; a plan is the optimum of one move (use "
-                     f"{n('move.plan')} = 'optimum' to track each move's own){where()}")
+                     f"{n('move.' + k)} = {v[0]:g}; a plan is the optimum of one move: give "
+                     f"{n('move.' + k)} = {plan[k]:g} too (the move is not read from the plan), or use "
+                     f"{n('move.plan')} = 'optimum' to track each move's own{where()}")
 
 
 def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:

@@ -152,7 +152,7 @@ def _refused(capsys, argv, needle):
 @pytest.mark.parametrize("argv,needle", [
     (["profile", "--split", "abc"], "invalid float value: 'abc'"),
     (["simulate", "--dt", "-1e-3"], "--dt = -0.001: must be a finite number > 0"),
-    (["mintime", "--amax", "-3"], "amax = -3"),
+    (["mintime", "--amax", "-3"], "error: --amax = -3"),
 ])
 def test_the_console_script_refuses_in_one_line(argv, needle):
     r = _proc(*argv)
@@ -281,6 +281,8 @@ def test_bench_small(tmp_path, capsys):
     assert r["max_relative_difference"]["numpy_vectorised"] < 1e-10
     assert r["max_relative_difference"]["python_loop"] < 1e-8
     assert r["evaluations_per_s"]["jax"] > 0
+    # the report names the command that made it, with its flags
+    assert "Command: `jaxtraj bench peaks --n 2000 --repeats 2 --loop-n 50`" in (tmp_path / "peaks.md").read_text()
 
 
 @pytest.mark.slow
@@ -302,11 +304,14 @@ def test_optimize_json(capsys):
 @pytest.mark.parametrize(
     "argv,needle",
     [
-        (["optimize", "--vmax", "50"], "vmax = 50: the velocity cap cannot be met"),
+        # the kernels' errors name the flag (--vmax), not the parameter (vmax)
+        (["optimize", "--vmax", "50"], "error: --vmax = 50: the velocity cap cannot be met"),
+        (["optimize", "--min-cruise", "2"], "error: --min-cruise = 2: must be a finite number in [0, 1.96]"),
+        (["optimize", "--distance", "0"], "error: --distance = 0: a zero move has nothing to optimise"),
         (["optimize", "--steps", "0.1", "0"], "steps[1] = 0"),
         (["optimize", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31 - 1]"),
         (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),
-        (["mintime", "--amax", "-3"], "amax = -3"),
+        (["mintime", "--amax", "-3"], "error: --amax = -3"),
         (["optimize", "--method", "gradient", "--steps", "0.1"],
          "--steps = 0.1: the subsection search's step lengths, not used by --method gradient"),
         (["optimize", "--method", "grid", "--seed", "3"], "--seed = 3: the grid has no random starts"),
@@ -385,7 +390,7 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
     (["simulate", "--load-step-time", "9"], "--load-step-time = 9: beyond the simulated horizon"),
     (["simulate", "--plan", "nope.json"], "--plan = 'nope.json': no such file"),
     # no flag without an effect in the combination given
-    (["simulate", "--load-step-time", "1"], "--load-step-time = 1.0: has no effect without --load-step > 0"),
+    (["simulate", "--load-step-time", "1"], "--load-step-time = 1.0: has no effect without a nonzero --load-step"),
     (["simulate", "--family", "cubic", "--split", "0.3"], "--split = 0.3: has no effect on the cubic family"),
     (["simulate", "--family", "cubic", "--shape", "0.6"], "--shape = 0.6: has no effect on the cubic family"),
     (["simulate", "--plan", "optimum", "--split", "0.3"], "--split = 0.3: --plan optimum sets the split and shape"),
@@ -443,6 +448,7 @@ def test_bench_loop_small(tmp_path, capsys):
     assert rc == 0 and "steps/s" in text
     r = json.loads((tmp_path / "loop.json").read_text())
     assert set(r["batches"]) == {"1", "8"} and r["python_control"]["steps_per_s"] > 0
+    assert "Command: `jaxtraj bench loop --batches 1 8 --repeats 1 --loop-n 2`" in (tmp_path / "loop.md").read_text()
 
 
 @pytest.mark.slow
@@ -479,8 +485,8 @@ def test_bench_montecarlo_compares_a_batch_beyond_numbas_with_its_largest_run():
     rows = [row("jaxtraj", 10_000, 3e7), row("jaxtraj", big, 4e7), row("numba", 10_000, 1e7, "drawn (numba)"),
             row("numba", cap, 2e7, "drawn (numba)")]
     prof = {"float64": {"full_s": 1.0, "parts_s": {"a": 1.0}, "draws_alone_s": 0.1}}
-    lines = bench._montecarlo_lines(rows, prof, SimpleNamespace(repeats=5, batches=[10_000, big]), 1e-3, 2500,
-                                    {"backend": "cpu", "cpu_count": 2})
+    args = SimpleNamespace(repeats=5, batches=[10_000, big], bench_command="jaxtraj bench montecarlo")
+    lines = bench._montecarlo_lines(rows, prof, args, 1e-3, 2500, {"backend": "cpu", "cpu_count": 2})
     table = [ln for ln in lines if ln.startswith("| jaxtraj |")]
     assert "| 3.00x |" in table[0] and "| 2.00x |" in table[1], table  # 3e7 / 1e7; 4e7 / 2e7 at the cap
     assert any(f"at most {cap:,} seeds" in ln for ln in lines)
@@ -669,3 +675,6 @@ def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path,
     # a plan file and a split together are refused: the file sets the split
     rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--split", "0.3")
     assert rc == 2 and "--plan" in err and len(err.strip().splitlines()) == 1
+    # a plan of another move: the line says which flag to give (the move is not read from the plan)
+    rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--duration", "3")
+    assert rc == 2 and "its move has duration 2, this one --duration = 3" in err and "give --duration = 2 too" in err

@@ -237,6 +237,12 @@ def test_resource_errors_are_one_line_exit_2(capsys, monkeypatch, exc, needle):
     (["bench", "loop", "--batches", "10", "-5"], "--batches = -5: must be an integer in [1, 10,000,000]"),
     (["bench", "montecarlo", "--repeats", "0"], "--repeats = 0: must be an integer in [1, 1,000]"),
     (["bench", "optimize", "--starts", str(2**40)], f"--starts = {2**40}: must be an integer in [1, 10,000,000]"),
+    # a flag another benchmark reads has no effect here
+    (["bench", "cli", "--batches", "5"], "--batches = 5: has no effect on bench cli (it takes none of these flags)"),
+    (["bench", "peaks", "--starts", "5"],
+     "--starts = 5: has no effect on bench peaks (it takes --n, --repeats, --loop-n, --precision)"),
+    (["bench", "memory", "--repeats", "2"], "--repeats = 2: has no effect on bench memory (it takes --batches)"),
+    (["bench", "montecarlo", "--precision", "float32"], "--precision = float32: has no effect on bench montecarlo"),
 ])
 def test_bench_edges_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)

@@ -372,7 +372,9 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace('study = "sweep"', 'study = "sweep"\nzip = [["move.split", "loop.dt"]]'),
      "zip[0]: 'loop.dt' is not one of the axes"),
     (lambda t: t.replace("peaks = {}", "peak = {}"), "unknown key 'outputs.peak' (did you mean 'outputs.peaks'?)"),
-    (lambda t: t.replace("peaks = {}", ""), "outputs = {}: must name at least one of peaks"),
+    (lambda t: t.replace("peaks = {}", ""), "outputs = {}; it must name at least one of peaks"),
+    (lambda t: t.replace("[outputs]\npeaks = {}\n", ""),
+     "missing: the file has no [outputs] table; it must name at least one of peaks"),
     (lambda t: t.replace("peaks = {}", 'optimum = { method = "newton" }'),
      "outputs.optimum.method = 'newton': must be one of 'search', 'adam', 'lbfgs', 'grid'"),
     (lambda t: t.replace('study = "sweep"', 'study = "swep"'), "study = 'swep' (did you mean 'sweep'?)"),
@@ -386,7 +388,7 @@ def test_study_check_and_describe(tmp_path, capsys):
     # plain --check checks the [quick] form too
     (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "--quick form: "),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
-        "zip-not-an-axis", "unknown-output", "no-output", "bad-method", "unknown-kind", "at-cross-field",
+        "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)

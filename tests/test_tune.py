@@ -119,6 +119,9 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     (["tune", "--robust-mode", "mean"], "--robust-mode = 'mean': has no effect without --robust"),
     (["tune", "--start-seed", "-1"], "--start-seed = -1: must be an integer in [0, 2**63)"),
     (["tune", "--robust", "inertia=1,1"], "--robust inertia = 1,1: name each variant once"),
+    # seeds have no effect on the default loop (an exact encoder): one run stands for every seed
+    (["tune", "--seeds", "8"], "--seeds = 8: has no effect on a loop that draws no noise"),
+    (["tune", "--holdout", "4"], "--holdout = 4: has no effect on a loop that draws no noise"),
 ])
 def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)

@@ -376,7 +376,9 @@ def describe(kind: str | None = None) -> list[str]:
                                          "take the float ones):"]
         for r in S.describe():
             unit = f" [{r['unit']}]" if r["unit"] else ""
-            lines.append(f"  {r['field']}{unit}: {r['type']}, {r['allowed']}, default {r['default']!r}. {r['doc']}")
+            # a None default is derived from the other fields; the doc says how
+            default = "" if r["default"] is None else f", default {r['default']!r}"
+            lines.append(f"  {r['field']}{unit}: {r['type']}, {r['allowed']}{default}. {r['doc']}")
         return lines
 
     def walk(schema, prefix):

@@ -79,7 +79,8 @@ DEFAULT_FIGURES = {"peaks": ("peaks.peak_acceleration",), "optimum": ("optimum.p
 
 def _outputs(raw, source) -> dict:
     if not isinstance(raw, dict) or not raw:
-        raise ConfigError(f"{source}: outputs = {raw!r}: must name at least one of " + ", ".join(OUTPUTS_SCHEMA))
+        what = "missing: the file has no [outputs] table" if raw is None else f"outputs = {raw!r}"
+        raise ConfigError(f"{source}: {what}; it must name at least one of " + ", ".join(OUTPUTS_SCHEMA))
     raw = {k: ({} if v is True else v) for k, v in raw.items() if v is not False}
     SF.check_keys(raw, OUTPUTS_SCHEMA, source, "outputs.")
     out = {}
