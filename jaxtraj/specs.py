@@ -318,17 +318,25 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
     def fail(msg):
         raise ConfigError(pre + msg)
 
+    failing = {}  # the axes' values at the row bad_row found, for where()
+
     def bad_row(mask, *names):
         """The values of ``names`` at the first row where ``mask``, or None."""
         mask = np.asarray(mask)
         if not mask.any():
             return None
         i = int(np.argmax(mask.reshape(-1))) if mask.ndim else 0
+        failing.clear()  # a scalar mask (base-point fields only) fails on every row: no row to name
+        failing.update({k: float(np.broadcast_to(v, mask.shape).reshape(-1)[i]) for k, v in rows.items()}
+                       if mask.ndim else {})
         return [float(np.broadcast_to(col(k), mask.shape).reshape(-1)[i]) if mask.ndim else float(col(k))
                 for k in names]
 
     def where():
-        return " (in a row of the axes)" if rows else ""
+        # the row by the axes' values, so that a message naming a fixed field (loop.dt) says which row fails
+        if not failing:
+            return ""
+        return " (in the row of the axes with " + ", ".join(f"{k} = {v:g}" for k, v in failing.items()) + ")"
 
     if (v := bad_row(~(col("loop.dt") < col("move.duration")), "loop.dt", "move.duration")) is not None:
         fail(f"{n('loop.dt')} = {v[0]:g}: must be below {n('move.duration')} ({v[1]:g} s){where()}")

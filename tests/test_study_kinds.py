@@ -386,7 +386,7 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace("peaks = {}", 'optimum = { method = "grid", starts = 10 }'),
      "outputs.optimum.starts = 10: the grid has no random starts"),
     # plain --check checks the [quick] form too
-    (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "--quick form: "),
+    (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "bad.toml: its --quick form: axes"),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
         "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
@@ -406,10 +406,11 @@ def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
 
 @pytest.mark.parametrize("at,axes,outputs,needles", [
     # an axis value against the base point: loop.dt = 3 s >= move.duration = 2 s
-    ('"loop.settle" = 0.1', '"loop.dt" = [0.001, 3.0]', "tracking = {}", ("loop.dt", "move.duration")),
+    ('"loop.settle" = 0.1', '"loop.dt" = [0.001, 3.0]', "tracking = {}",
+     ("loop.dt", "move.duration", "(in the row of the axes with loop.dt = 3)")),
     # two axes together: a load step at 2.4 s is beyond a 1 s move + 0.5 s settling
     ('"loop.settle" = 0.5', '"move.duration" = [1.0, 2.0]\n"loop.load_step_time" = [0.0, 2.4]', "tracking = {}",
-     ("loop.load_step_time",)),
+     ("loop.load_step_time", "(in the row of the axes with move.duration = 1, loop.load_step_time = 2.4)")),
     # the Monte Carlo paths read the range/azimuth sensor, whatever sensor.feedback says
     ('"sensor.y" = 0.0\n"seeds.count" = 2', '"controller.kp" = [50.0, 80.0]',
      'montecarlo = { paths = ["measurement", "ekf"] }', ("sensor.y",)),
@@ -422,6 +423,8 @@ def test_rows_breaking_cross_field_checks_are_refused_by_check(tmp_path, capsys,
     assert rc == 2 and len(err.strip().splitlines()) == 1, (rc, out, err)
     for n in needles:
         assert n in err, err
+    # a check of base-point fields alone fails on every row: no row is named
+    assert ("in the row" in err) == ("sensor" not in needles[0] and "filter" not in needles[0]), err
 
 
 def test_register_as_a_decorator(tmp_path):

@@ -227,7 +227,10 @@ def check_study(name_or_path: str, quick: bool = False, seeds: int | None = None
     try:
         load_study(name_or_path, True, seeds)
     except _config.ConfigError as exc:
-        raise _config.ConfigError(f"--quick form: {exc}") from None
+        # "FILE: its --quick form: what": the file first, as in every other error about it
+        msg, head = str(exc), f"{path}: "
+        rest = msg[len(head):] if msg.startswith(head) else msg
+        raise _config.ConfigError(f"{head}its --quick form: {rest}") from None
     return study, path, True
 
 
