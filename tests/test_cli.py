@@ -34,6 +34,12 @@ def _same_as_legacy(out: Path, study: str, tables: tuple, rel: float = 1e-9, cha
         new = pd.read_parquet(out / f"{name}.parquet")
         if "stable" in old and "status" in old:  # since then, a loop unstable by its poles is flagged (status 4)
             old = old.assign(status=old["status"].where(old["stable"] | (old["status"] != 0), 4))
+        for c in [c for c in old.columns if c.endswith("settling_time") and c in new.columns]:
+            # since then, a loop still outside the band at its last sample has settling_time inf; the
+            # legacy value there was the window's length, the column's largest (no loop settles later)
+            a, unsettled = old[c].to_numpy(float), np.isinf(new[c].to_numpy(float))
+            assert (a[unsettled] == np.nanmax(a)).all(), (study, name, c)
+            old = old.assign(**{c: np.where(unsettled, np.inf, a)})
         # columns may be added since; ``changed`` ones changed meaning on purpose (see the caller)
         assert [c for c in new.columns if c in old.columns] == list(old.columns) and len(new) == len(old), (study, name)
         for c in old.columns:
