@@ -359,8 +359,8 @@ def _numba_kernel(dtype_name: str):
             o = x0 - distance if distance >= ZERO else distance - x0
             if after and o > over:
                 over = o
-            unsettled = after and ae > band
-            if unsettled:
+            unsettled = ae > band  # the last sample's decides (jaxtraj.closed_loop)
+            if after and unsettled:
                 settle = t_k + dt
             if abs(u) > umax:
                 umax = abs(u)
@@ -550,8 +550,8 @@ def numpy_vectorised(inp: Inputs, noise) -> dict:
             sq = sq + e_true * e_true
             mx = np.maximum(mx, np.abs(e_true))
             over = np.where(after, np.maximum(over, o), over)
-            unsettled = after & (np.abs(e_true) > band)
-            settle = np.where(unsettled, t_k + dt, settle)
+            unsettled = np.abs(e_true) > band  # the last sample's decides (jaxtraj.closed_loop)
+            settle = np.where(after & unsettled, t_k + dt, settle)
             umax = np.maximum(umax, np.abs(u))
             nsat = nsat + sat.astype(dtype)
             amax = np.maximum(amax, np.abs((n1 - x1) / dt))

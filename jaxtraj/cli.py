@@ -239,7 +239,8 @@ def _cmd_tune(args) -> int:
                          "it takes the worst or the mean over)")
     from jaxtraj import build as B
 
-    if not B.static_of(specs).noisy:
+    noisy = B.static_of(specs).noisy
+    if not noisy:
         for flag, given, value in (("--seeds", args.seeds_given, args.seeds),
                                    ("--holdout", args.holdout_given, args.holdout)):
             if given:
@@ -258,16 +259,18 @@ def _cmd_tune(args) -> int:
           f"constraint; {report['evaluations']} evaluations in {report['time_s']:.1f} s "
           f"(compile {report['compile_s']:.1f} s)")
     g = lambda v: "n/a" if v is None else format(v, ".6g")  # noqa: E731  (None: not finite)
-    if report["holdout"]:
+    if not noisy:
+        seeds = "(the loop draws no noise: one run stands for every seed, and nothing is held out)"
+    elif report["holdout"]:
         seeds = f"on {report['seeds']} training seed(s), {g(report['holdout_objective'])} on {report['holdout']} held-out"
     else:
-        seeds = "(the loop draws no noise: one run stands for every seed, and nothing is held out)"
+        seeds = f"on {report['seeds']} training seed(s), none held out"
     print(f"  {report['objective_metric']}: {g(report['objective'])} {seeds}; the base point's "
           f"{g(report['base_objective'])}")
     gm, pm = report["gain_margin"], report["phase_margin_deg"]
     print(f"  gain margin {'inf' if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
           f"{'inf' if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
-          f"{report['spectral_radius']:.6f}, peak control {report['peak_control']:.4g} V")
+          f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V")
     return 0
 
 
@@ -605,17 +608,19 @@ _FLAG_COMMANDS = ("profile", "optimize", "mintime", "simulate", "tune")
 
 
 def _as_flags(msg: str, parser: argparse.ArgumentParser, args) -> str:
-    """``msg`` with each ``NAME = `` that is the destination of one of the subcommand's flags written as
-    that flag (``min_cruise = 2`` -> ``--min-cruise = 2``), so that the line names what the user typed.
-    A dotted spec name (``move.duration``) or a name inside a word is left as it is."""
+    """``msg`` with each ``NAME = `` of its head (the ``a = 1, b = 2`` before the first ``": "``, which
+    names what is wrong) that is the destination of one of the subcommand's flags written as that flag
+    (``min_cruise = 2`` -> ``--min-cruise = 2``), so that the line names what the user typed. The rest
+    (explanations, quoted input, derived quantities) is left as it is."""
     if args is None or getattr(args, "command", None) not in _FLAG_COMMANDS:
         return msg
+    head, sep, rest = msg.partition(": ")
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[args.command]
     for action in sub._actions:
         flag = next((o for o in action.option_strings if o.startswith("--")), None)
         if flag is not None and action.dest not in ("help",):
-            msg = re.sub(rf"(?<![\w./\-]){re.escape(action.dest)} = ", f"{flag} = ", msg)
-    return msg
+            head = re.sub(rf"(^|, ){re.escape(action.dest)} = ", rf"\g<1>{flag} = ", head)
+    return head + sep + rest
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -20,7 +20,7 @@ running sums only, so memory does not grow with the horizon. Metrics:
 RMS, maximum and final tracking error; overshoot and settling time after the
 move ends (when the error last came into the ``settle_band``; ``inf`` when it
 is still outside the band at the last sample, i.e. not settled within
-``loop.settle``); peak |u|; share of steps saturated; peak carriage acceleration;
+``loop.settle``, which may be 0); peak |u|; share of steps saturated; peak carriage acceleration;
 control effort ``sum(u^2) dt``; the residual vibration of the arm tip after
 the move (with :class:`jaxtraj.plant.FlexMode`; the encoder still reads the
 carriage); and a status (non-finite or diverged runs are flagged, not raised,
@@ -193,7 +193,9 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "max": jnp.maximum(acc["max"], jnp.abs(e_true)),
             "over": jnp.where(is_after, jnp.maximum(acc["over"], over), acc["over"]),
             "settle": jnp.where(out_of_band, t_k + dt, acc["settle"]),
-            "unsettled": out_of_band,  # the last sample's: still outside the band when the run ends
+            # the last sample's, after the move or not: outside the band when the run ends (with no
+            # sample after the move, a loop off the band at the move's end has not settled either)
+            "unsettled": jnp.abs(e_true) > opts.settle_band,
             "umax": jnp.maximum(acc["umax"], jnp.abs(u)),
             "nsat": acc["nsat"] + sat,
             "amax": jnp.maximum(acc["amax"], jnp.abs(a_k)),

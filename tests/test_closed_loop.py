@@ -68,19 +68,22 @@ def test_closed_loop_equals_plain_numpy_loop(form):
 def test_settling_time_is_when_the_error_last_came_into_the_band_or_inf(gains, n, case):
     """The plain loop's settling time: after the move, the time at which |e| came into the 0.01 mm band
     for the last time; inf when it is still outside at the last sample (not the window's length, which
-    would read as a settling time), and 0 with no sample after the move."""
+    would read as a settling time), also when no sample follows the move."""
     gains = PID.PIDGains(*(jnp.asarray(g) for g in gains))
     opts = CL.LoopOptions(dt=DT, n_steps=n)
     m, _ = _sim(PROF, DISC.Ad, DISC.Bd, gains, PID.PIDOptions(), opts, record="trajectory")
     e, _ = _numpy_loop(gains, n=n)
     t = np.arange(n) * DT
     out = (t > 2.0) & (np.abs(e) > opts.settle_band)
-    want = math.inf if out[-1] else t[np.flatnonzero(out)[-1]] + DT - 2.0 if out.any() else 0.0
+    # the last sample decides, after the move or not: with none after it, a loop off the band at the
+    # move's end has not settled either (it read 0, "settled at once")
+    off = np.abs(e[-1]) > opts.settle_band
+    want = math.inf if off else t[np.flatnonzero(out)[-1]] + DT - 2.0 if out.any() else 0.0
     assert float(m.settling_time) == pytest.approx(want, rel=0, abs=1e-12)
     assert int(m.status) == status.OK
     # each case is the one it is named for
     assert {"unsettled": want == math.inf, "settled": 0 < want < 2.0,
-            "no sample after the move": not (t > 2.0).any()}[case]
+            "no sample after the move": not (t > 2.0).any() and want == math.inf}[case]
 
 
 def test_incremental_equals_positional_while_unsaturated():

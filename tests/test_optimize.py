@@ -197,6 +197,41 @@ def test_gradient_keeps_the_best_of_every_iterate_as_a_python_loop_does(optimize
     np.testing.assert_allclose(np.asarray(r.x), xs[best], rtol=1e-10, atol=1e-12)
 
 
+def test_float32_lbfgs_evaluates_at_its_own_point():
+    """In float32 (x64 on) optax's line search evaluates at a float64 point, not at the float32 one the
+    step moves to, so minimize evaluates the value and gradient there itself: the same iterates as a
+    Python loop that does, one evaluation per step beyond the line search's."""
+    import optax
+
+    target = jnp.array([0.8, 0.3], jnp.float32)
+
+    def loss(x):
+        v = jnp.sum((x - target) ** 2 * jnp.array([1.0, 30.0], jnp.float32)) + 0.1 * jnp.sin(7 * x[0])
+        return v, v
+
+    u0, n = jnp.array([0.15, 0.9], jnp.float32), 12
+    r = G.minimize(loss, lambda u: u, u0, optimizer="lbfgs", max_iter=n, tol=0.0, log_scale=False)
+    assert r.x.dtype == jnp.float32
+    z_loss = lambda zz: loss(G._unit(zz))  # noqa: E731
+    vg = jax.value_and_grad(z_loss, has_aux=True)
+    opt = optax.lbfgs()
+    z = G._from_unit_inv(u0)
+    state, ranks, evals = opt.init(z), [], 1
+    for _ in range(n):
+        ranks.append(float(z_loss(z)[1]))
+        (v, _), g = vg(z)
+        upd, state = opt.update(g, state, z, value=v, grad=g, value_fn=lambda zz: z_loss(zz)[0])
+        evals += 1 + int(optax.tree_utils.tree_get(state, "num_linesearch_steps"))
+        z = z + upd
+        assert z.dtype == jnp.float32
+    ranks.append(float(z_loss(z)[1]))
+    # the compiled loop rounds float32 otherwise than this eager one, so the line searches may take
+    # a step more or less (25 against 27 here); but every step evaluates at its own point once and
+    # its line search at least once (reading optax's state would give about 1 + n)
+    assert 1 + 2 * n <= int(r.evaluations) <= evals + n
+    assert float(r.value) == pytest.approx(min(ranks), rel=1e-6)
+
+
 # ---------------------------------------------------------------- the grid reference
 
 

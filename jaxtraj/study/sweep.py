@@ -172,6 +172,8 @@ def _summary_stats(runs: pd.DataFrame, n: int, n_seeds: int, paths, metrics) -> 
         for m in metrics:
             x = runs[f"{p}.{m}"].to_numpy(float).reshape(n, n_seeds)
             ok = ok_p & np.isfinite(x)
+            if m == "settling_time":  # inf: not settled in the window; out of the mean, but counted
+                cols[f"montecarlo.{p}.settling_time.unsettled"] = (ok_p & np.isinf(x)).sum(axis=1)
             k, mean, lo, hi = stats(x, ok)
             cols[f"montecarlo.{p}.{m}.mean"] = mean
             cols[f"montecarlo.{p}.{m}.ci_lo"] = lo
@@ -183,7 +185,8 @@ def _summary_stats(runs: pd.DataFrame, n: int, n_seeds: int, paths, metrics) -> 
         for m in metrics:
             a = runs[f"{base}.{m}"].to_numpy(float).reshape(n, n_seeds)
             b = runs[f"{p}.{m}"].to_numpy(float).reshape(n, n_seeds)
-            d = b - a
+            with np.errstate(invalid="ignore"):  # inf - inf: two unsettled runs, left out below
+                d = b - a
             ok = both & np.isfinite(d)
             k, mean, lo, hi = stats(d, ok)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -291,7 +294,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         t = with_metric_units(t)
         out.tables[name] = (t, [f"Per row of the sweep and per feedback path over {info['counts']['seeds']} "
                                 "seeds (common random numbers): mean and 95 % Student-t CI over the OK seeds "
-                                "(flagged seeds excluded and counted in rows)."], units_of(t))
+                                "(flagged seeds excluded and counted in rows; a settling_time is inf for a "
+                                "seed not settled in the window, left out of its mean and counted in "
+                                "montecarlo.PATH.settling_time.unsettled)."], units_of(t))
     for m in _figure_metrics(cfg, df):
         out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(df, axes, m, units, title=f"{cfg['title']}: {m}")
     t = info["timings"]
