@@ -567,7 +567,8 @@ def numpy_vectorised(inp: Inputs, noise) -> dict:
         status = np.where(bad | est_bad, _status.DIVERGED,
                           np.where(nonfin | ~np.isfinite(sq), _status.NONFINITE, _status.OK))
         vals = {"rms_error": np.sqrt(sq / n), "max_error": mx, "final_error": last, "overshoot": over,
-                "settling_time": np.where(unsettled, np.inf, settle - duration), "peak_control": umax, "saturated_share": nsat / n,
+                "settling_time": np.where(unsettled, np.inf, settle - duration), "peak_control": umax,
+                "saturated_share": nsat / n,
                 "peak_acceleration": amax, "control_effort": effort, "residual_vibration": np.full(m, np.nan, dtype),
                 "est_rms_position": np.sqrt(s["pos"] / n), "est_rms_velocity": np.sqrt(s["vel"] / n), "nees": nees,
                 "nees_exceed": s["nees_exc"] / n, "nis": s["nis"] / used, "nis_exceed": s["nis_exc"] / used,

@@ -262,7 +262,8 @@ def _cmd_tune(args) -> int:
     if not noisy:
         seeds = "(the loop draws no noise: one run stands for every seed, and nothing is held out)"
     elif report["holdout"]:
-        seeds = f"on {report['seeds']} training seed(s), {g(report['holdout_objective'])} on {report['holdout']} held-out"
+        seeds = (f"on {report['seeds']} training seed(s), {g(report['holdout_objective'])} on {report['holdout']} "
+                 "held-out")
     else:
         seeds = f"on {report['seeds']} training seed(s), none held out"
     print(f"  {report['objective_metric']}: {g(report['objective'])} {seeds}; the base point's "

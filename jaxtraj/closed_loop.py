@@ -187,7 +187,8 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         x_new = Ad @ x + Bd @ jnp.stack([u, fc])
         a_k = (x_new[1] - x[1]) / dt
         over = jnp.where(distance >= 0, x[0] - distance, distance - x[0])
-        out_of_band = is_after & (jnp.abs(e_true) > opts.settle_band)
+        off_band = jnp.abs(e_true) > opts.settle_band
+        out_of_band = is_after & off_band
         acc = {
             "sq": acc["sq"] + e_true**2,
             "max": jnp.maximum(acc["max"], jnp.abs(e_true)),
@@ -195,7 +196,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "settle": jnp.where(out_of_band, t_k + dt, acc["settle"]),
             # the last sample's, after the move or not: outside the band when the run ends (with no
             # sample after the move, a loop off the band at the move's end has not settled either)
-            "unsettled": jnp.abs(e_true) > opts.settle_band,
+            "unsettled": off_band,
             "umax": jnp.maximum(acc["umax"], jnp.abs(u)),
             "nsat": acc["nsat"] + sat,
             "amax": jnp.maximum(acc["amax"], jnp.abs(a_k)),

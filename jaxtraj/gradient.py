@@ -135,33 +135,34 @@ def minimize(
     x0 = to_x(_unit(z0))
     vg = jax.value_and_grad(z_loss, has_aux=True)
 
-    reuse = False  # L-BFGS in float64: the step reads the line search's value and gradient
     if optimizer == "adam":
         opt = optax.adam(optax.exponential_decay(learning_rate, 1, decay))
-        (_, r0) = z_loss(z0)
-        opt_state = opt.init(z0)
     else:
         opt = optax.lbfgs()
         value_fn = lambda z: z_loss(z)[0]  # noqa: E731
-        # The line search leaves the value and gradient of the point it accepts
-        # in its state (optax.value_and_grad_from_state's idiom): a step reads
-        # them there instead of evaluating them again. The idiom's own
-        # lax.cond for the first step would run both branches under vmap, so
-        # the start's value and gradient go into the state here. Only in
-        # float64: with x64 on, the line search takes float32 parameters a
-        # float64 step, so the point it evaluated is not the float32 point the
-        # step moves to (its stored gradient was off by up to 3.7x in a review's
-        # capped float32 runs); float32 evaluates at the new point as before.
-        reuse = jnp.asarray(z0).dtype == jnp.float64
-        (v0, r0), g0 = vg(z0) if reuse else ((None, z_loss(z0)[1]), None)
-        opt_state = optax.tree_utils.tree_set(opt.init(z0), value=v0, grad=g0) if reuse else opt.init(z0)
+    # L-BFGS in float64: the line search leaves the value and gradient of the
+    # point it accepts in its state (optax.value_and_grad_from_state's idiom),
+    # and a step reads them there instead of evaluating them again. The
+    # idiom's own lax.cond for the first step would run both branches under
+    # vmap, so the start's value and gradient go into the state here. Not in
+    # float32: with x64 on, the line search takes float32 parameters a float64
+    # step, so the point it evaluated is not the float32 point the step moves
+    # to (its stored gradient was off by up to 3.7x in a review's capped
+    # float32 runs); there the step evaluates at its own point, as Adam does.
+    reuse = optimizer == "lbfgs" and jnp.asarray(z0).dtype == jnp.float64
+    if reuse:
+        (v0, r0), g0 = vg(z0)
+        opt_state = optax.tree_utils.tree_set(opt.init(z0), value=v0, grad=g0)
+    else:
+        (_, r0) = z_loss(z0)
+        opt_state = opt.init(z0)
 
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
     state = _State(z0, opt_state, x0, r0, r0, i32(0), i32(1), i32(0), i32(0), jnp.asarray(False),
                    jnp.asarray(False), _path_init(x0, r0, path_len))
 
     def step(s: _State) -> _State:
-        if optimizer == "adam" or not reuse:
+        if not reuse:
             (value, _), grad = vg(s.z)
         else:
             value = optax.tree_utils.tree_get(s.opt_state, "value")
@@ -182,9 +183,9 @@ def minimize(
         x_new = to_x(_unit(z_new))
         (v_new, r_new) = z_loss(z_new)  # ranks the new iterate (bookkeeping, not counted)
         better = ok & (r_new < s.best)
-        # Adam: the value and gradient at s.z; L-BFGS: the line search's steps
-        # (each a value and gradient; in float64 the last one's is the next step's)
-        evals = s.evals + (1 if optimizer == "adam" else extra + (0 if reuse else 1))
+        # the line search's steps (L-BFGS: each a value and gradient), and the
+        # step's own evaluation at s.z unless it read the line search's
+        evals = s.evals + extra + (0 if reuse else 1)
         run_skipped = jnp.where(ok, 0, s.run_skipped + 1)
         change = jnp.max(jnp.abs(z_new - s.z))
         if optimizer == "adam":
