@@ -273,6 +273,43 @@ metrics = ["peaks.peak_acceleration", "optimum.peak_acceleration", "tracking.rms
     assert (target / "sensitivity.parquet").is_file() and (target / "tornado_tracking_rms_error.png").is_file()
 
 
+def test_sensitivity_counts_the_seeds_that_have_not_settled(tmp_path):
+    """A Monte Carlo settling time is the mean over the seeds that settled (an
+    unsettled one is inf), and the seeds left out are counted at every point,
+    as a plain loop over run_one finds them. With 1 s after the move, 3 of
+    these 8 measurement-fed loops are still outside the band at the end."""
+    p = _write(tmp_path, "settle.toml", """study = "sensitivity"
+title = "settling"
+wrt = ["controller.kp"]
+metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_error"]
+[at]
+"sensor.feedback" = "measurement"
+"loop.settle" = 1.0
+"seeds.count" = 8
+""")
+    _, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    sens = out.tables["sensitivity"][0].set_index("metric")
+    oat = out.tables["one_at_a_time"][0].set_index("metric")
+    base = SF.specs_of(St.load_study(str(p))[1])
+    seen = set()
+    for where, kp in (("base", 50.0), ("low", 40.0), ("high", 60.0)):
+        t = np.array([float(B.run_one(S.replace(base, {"controller.kp": kp, "seeds.first": k}),
+                                      paths=("measurement",))["measurement"][0].settling_time) for k in range(8)])
+        n_inf = int(np.isinf(t).sum())
+        seen.add(n_inf)
+        row = oat.loc["montecarlo.measurement.settling_time"]
+        assert row[f"{where}_unsettled_seeds"] == n_inf, (where, kp)
+        _close(row[f"{where}_metric"], np.mean(t[np.isfinite(t)]), 1e-12)
+    assert 0 < min(seen) and max(seen) < 8  # some settled and some did not: the mean is over fewer seeds
+    s = sens.loc["montecarlo.measurement.settling_time"]
+    assert s["unsettled_seeds"] == oat.loc["montecarlo.measurement.settling_time", "base_unsettled_seeds"]
+    assert out.counts["most_unsettled_seeds"] == max(seen)
+    # only a settling time is counted: the RMS error is over every OK seed
+    assert pd.isna(sens.loc["montecarlo.measurement.rms_error", "unsettled_seeds"])
+    assert f"over {8 - s['unsettled_seeds']} settled seeds of 8" in "\n".join(out.summary)
+    assert "left out of its point's mean and counted" in out.tables["sensitivity"][1][0]
+
+
 # ---------------------------------------------------------------------------
 # 7. a user's own kind
 

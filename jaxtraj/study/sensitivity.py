@@ -46,7 +46,10 @@ How the derivatives are taken, and where they mean what they say:
 * **Monte Carlo metrics** are means over the same seeds at every parameter
   value (common random numbers), so the derivative is that of the sample
   mean, and the finite differences are not swamped by noise. Seeds flagged
-  at a point (diverged) are left out of that point's mean.
+  at a point (diverged) are left out of that point's mean. A seed whose loop
+  has not settled by the end of its window has ``settling_time = inf``: it is
+  left out of that point's mean too, and counted (``unsettled_seeds`` in both
+  tables, at each point), so that a mean over fewer seeds is never silent.
 """
 
 from __future__ import annotations
@@ -168,8 +171,15 @@ def _paths(metrics) -> tuple[str, ...]:
     return tuple(dict.fromkeys(paths))
 
 
+def _unsettled(metrics) -> list[str]:
+    """The Monte Carlo settling-time metrics, whose unsettled seeds (inf) are counted."""
+    return [m for m in metrics if m.startswith("montecarlo.") and m.endswith(".settling_time")]
+
+
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
-    """``f(theta) -> metrics`` for one point, ``theta`` the values of ``names``."""
+    """``f(theta) -> (metrics, unsettled)`` for one point, ``theta`` the values
+    of ``names``; ``unsettled`` counts, per metric of :func:`_unsettled`, the
+    OK seeds left out of the mean for not having settled (empty if none)."""
     paths = _paths(metrics)
     need_track = any(m.startswith("tracking.") for m in metrics)
     need_peaks = any(m.startswith("peaks.") for m in metrics)
@@ -205,12 +215,16 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                     vals[f"montecarlo.{p}.{k}"] = jnp.where(
                         jnp.sum(good) > 0, jnp.sum(jnp.where(good, x, 0.0)) / jnp.maximum(jnp.sum(good), 1), jnp.nan)
                 vals[f"montecarlo.{p}.flagged"] = (seeds.size - cnt).astype(theta.dtype)
+                # inf: not settled in the window (jaxtraj.closed_loop); out of the mean above, counted here
+                vals[f"montecarlo.{p}.settling_time.unsettled"] = jnp.sum(ok & jnp.isinf(per[p]["settling_time"]))
             if "ekf_advantage" in metrics:
                 both = (per["ekf"]["status"] == _status.OK) & (per["measurement"]["status"] == _status.OK)
                 d = per["ekf"]["rms_error"] - per["measurement"]["rms_error"]
                 vals["ekf_advantage"] = jnp.where(jnp.sum(both) > 0, jnp.sum(jnp.where(both, d, 0.0))
                                                   / jnp.maximum(jnp.sum(both), 1), jnp.nan)
-        return jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics])
+        counted = [vals[f"{m}.unsettled"] for m in _unsettled(metrics)]
+        return (jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics]),
+                jnp.stack(counted).astype(jnp.int32) if counted else jnp.zeros((0,), jnp.int32))
 
     return f
 
@@ -268,19 +282,26 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         return jnp.stack([row[f"p{i}"] for i in range(len(names))])
 
     def at_point(row, _):
-        return {f"m{j}": v for j, v in enumerate(f(theta(row)))}
+        v, unsettled = f(theta(row))
+        return {**{f"m{j}": x for j, x in enumerate(v)}, **{f"u{j}": c for j, c in enumerate(unsettled)}}
 
     def jacobian(row, _):
-        J = jax.jacfwd(f)(theta(row))
+        J = jax.jacfwd(lambda th: f(th)[0])(theta(row))
         return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
 
     run = dict(precision=cfg["precision"], progress=False, desc="sensitivity")
     pv = _sweep.run(at_point, {f"p{i}": pts[:, i] for i in range(len(names))}, **run).table
     vals = np.stack([pv[f"m{j}"].to_numpy(float) for j in range(len(metrics))], axis=1)
+    # per point and metric: the seeds left out of the mean for not having settled (-1: not a counted metric)
+    counted = _unsettled(metrics)
+    unsettled = np.full(vals.shape, -1, dtype=np.int64)
+    for k, m in enumerate(counted):
+        unsettled[:, metrics.index(m)] = pv[f"u{k}"].to_numpy()
     pj = _sweep.run(jacobian, {f"p{i}": base_theta[i:i + 1] for i in range(len(names))}, **run).table
     J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
     elapsed = time.perf_counter() - t0
     base_vals = vals[0]
+    J[~np.isfinite(base_vals), :] = np.nan  # no value, no derivative (the NaN branch's derivative is 0)
     recs, oat = [], []
     for j, m in enumerate(metrics):
         for i, n in enumerate(names):
@@ -295,6 +316,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             recs.append({"parameter": n, "metric": m, "parameter_value": p, "value": y, "derivative": J[j, i],
                          "fd_derivative": fd, "elasticity": el, "fd_elasticity": fd_el,
                          "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
+            if counted:
+                recs[-1].update({"unsettled_seeds": unsettled[0, j],
+                                 "fd_unsettled_seeds": max(unsettled[lo_k, j], unsettled[hi_k, j])})
             (lw,) = [k for k, w in enumerate(what) if w[0] == "low" and w[1][0] == i]
             (hg,) = [k for k, w in enumerate(what) if w[0] == "high" and w[1][0] == i]
             oat.append({"parameter": n, "metric": m, "low": pts[lw, i], "base": p, "high": pts[hg, i],
@@ -302,7 +326,19 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                         "swing": abs(vals[hg, j] - vals[lw, j]),
                         # per row, as in `sensitivity`: the parameters' and metrics' units differ from row to row
                         "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
-    sens = pd.DataFrame(recs)
+            if counted:
+                oat[-1].update({"low_unsettled_seeds": unsettled[lw, j], "base_unsettled_seeds": unsettled[0, j],
+                                "high_unsettled_seeds": unsettled[hg, j]})
+    sens, oat_df = pd.DataFrame(recs), pd.DataFrame(oat)
+    for df_ in (sens, oat_df):  # -1: a metric whose seeds are not counted, NA in the tables
+        for c in [c for c in df_.columns if c.endswith("unsettled_seeds")]:
+            df_[c] = df_[c].astype("Int64").mask(df_[c] < 0)
+    most_unsettled = int(unsettled.max()) if counted else 0
+    unsettled_note = (
+        f"A seed not settled in the window (settling_time inf) is left out of its point's mean and counted: "
+        f"unsettled_seeds at the base point, fd_unsettled_seeds the more of the two difference points "
+        f"(at most {most_unsettled} of {len(seeds)} seeds at any point). Where they differ, the mean is over "
+        "other seeds and the finite difference does not check the derivative." if counted else "")
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
     out.tables["sensitivity"] = (sens, [
@@ -313,16 +349,18 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         f"{st.n_steps} steps of {dt:g} s. Through the optimiser the optimum's split and shape are held fixed "
         "(envelope theorem; exact for duration and distance, see jaxtraj/study/sensitivity.py). Monte Carlo "
         f"metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
-        + (f"{nonfinite} derivatives are not finite (a flagged base point)." if nonfinite else "")],
+        + (f"{nonfinite} derivatives are not finite (a flagged base point). " if nonfinite else "")
+        + unsettled_note],
         {"parameter_value": "", "value": "", "derivative": ""})
-    oat_df = pd.DataFrame(oat)
     out.tables["one_at_a_time"] = (oat_df, [
         "Each parameter alone at its low and high value, the others at the base point: "
         + ", ".join(f"{n} [{pts[[k for k, w in enumerate(what) if w[0] == 'low' and w[1][0] == i][0], i]:.4g}, "
                     f"{pts[[k for k, w in enumerate(what) if w[0] == 'high' and w[1][0] == i][0], i]:.4g}]"
                     for i, n in enumerate(names))
         + (f" (base x (1 -+ {cfg['spread']:g}) where [range] gives none)." if len(cfg["range"]) < len(names)
-           else ".") + " swing = |high_metric - low_metric|."])
+           else ".") + " swing = |high_metric - low_metric|."
+        + (" low/base/high_unsettled_seeds: the seeds left out of each point's mean for not having settled."
+           if counted else "")])
     for m in metrics:
         out.figures[f"tornado_{m.replace('.', '_')}"] = plots.tornado(
             oat_df[oat_df["metric"] == m].to_dict("records"), m, BT.unit_of(m),
@@ -330,10 +368,14 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out.timings = {"compile_and_run": round(elapsed, 4)}
     out.counts = {"parameters": len(names), "metrics": len(metrics), "points": int(len(pts)),
                   "seeds": int(len(seeds)) if _paths(metrics) else 0, "nonfinite_derivatives": nonfinite}
+    if counted:
+        out.counts["most_unsettled_seeds"] = most_unsettled
     out.summary = [f"{len(names)} parameters x {len(metrics)} metrics at the base point ({elapsed:.2f} s):"]
     for r in recs:
         out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
-                           f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}")
+                           f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}"
+                           + (f" over {len(seeds) - r['unsettled_seeds']} settled seeds of {len(seeds)}"
+                              if r.get("unsettled_seeds", -1) > 0 else ""))
     return out
 
 
