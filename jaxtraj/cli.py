@@ -159,6 +159,12 @@ def _simulate_specs(args, fields=None):
                              "(the three-stage move's only)")
         if specs.move.plan != "split":
             raise ValueError(f"{S.flag_name(k)} = {given[k]}: --plan {specs.move.plan} sets the split and shape")
+    if "seeds.first" in given:
+        from jaxtraj import build as B
+
+        if not B.static_of(specs).noisy:
+            raise ValueError(f"{S.flag_name('seeds.first')} = {given['seeds.first']}: has no effect on a loop that "
+                             "draws no noise (an exact encoder, no --load-noise): every seed gives the same run")
     return specs
 
 

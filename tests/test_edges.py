@@ -154,6 +154,9 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["optimize", "--method", "grid", "--optimizer", "adam"], "--optimizer = 'adam': only for --method gradient"),
     (["optimize", "--method", "grid", "--starts", "5"], "--starts = 5: the grid has no starts"),
     (["profile", "--family", "cubic", "--split", "0.3"], "--split = 0.3: the cubic move has no split ratio"),
+    # the default loop (an exact encoder) draws nothing: a seed would be silently ignored
+    (["simulate", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
+    (["tune", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
     (["study", "split_sweep", "--quick", "--out", ""], "--out = '': must name a folder"),
 ])
 def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
