@@ -26,6 +26,21 @@ from jaxtraj import specs as _specs
 
 
 class _Parser(argparse.ArgumentParser):
+    """One-line errors; and which long flag sets each destination (``flags``) and
+    the subcommands' parsers (``commands``), which :func:`_as_flags` reads."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.flags: dict[str, str] = {}
+        self.commands: dict[str, _Parser] = {}
+
+    def add_argument(self, *args, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        flag = next((o for o in action.option_strings if o.startswith("--")), None)
+        if flag is not None and action.dest != "help":
+            self.flags[action.dest] = flag
+        return action
+
     def error(self, message):  # one line, exit 2 (argparse would add the usage)
         raise _UsageError(f"{self.prog}: error: {message}")
 
@@ -575,6 +590,7 @@ def build_parser() -> argparse.ArgumentParser:
             sp.add_argument("--quiet", "-q", action="store_true",
                             help="no progress on stderr (shown in a terminal, or with $JAXTRAJ_PROGRESS=1: "
                                  "each step over a second, the sweeps' bars, long compiles)")
+    p.commands = dict(sub.choices)  # each subcommand's parser, whose flags _as_flags reads
     return p
 
 
@@ -622,11 +638,8 @@ def _as_flags(msg: str, parser: argparse.ArgumentParser, args) -> str:
     if args is None or getattr(args, "command", None) not in _FLAG_COMMANDS:
         return msg
     head, sep, rest = msg.partition(": ")
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[args.command]
-    for action in sub._actions:
-        flag = next((o for o in action.option_strings if o.startswith("--")), None)
-        if flag is not None and action.dest not in ("help",):
-            head = re.sub(rf"(^|, ){re.escape(action.dest)} = ", rf"\g<1>{flag} = ", head)
+    for dest, flag in parser.commands[args.command].flags.items():
+        head = re.sub(rf"(^|, ){re.escape(dest)} = ", rf"\g<1>{flag} = ", head)
     return head + sep + rest
 
 
