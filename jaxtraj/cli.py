@@ -39,6 +39,8 @@ class _Parser(argparse.ArgumentParser):
         flag = next((o for o in action.option_strings if o.startswith("--")), None)
         if flag is not None and action.dest != "help":
             self.flags[action.dest] = flag
+            if isinstance(action.metavar, tuple):  # --knots T1 P1 T2 P2: knots.p1 is "--knots P1"
+                self.flags.update({f"{action.dest}.{m.lower()}": f"{flag} {m}" for m in action.metavar})
         return action
 
     def error(self, message):  # one line, exit 2 (argparse would add the usage)
