@@ -95,7 +95,33 @@ def profile(duration: float, distance: float, family: str = "three-stage", split
     if family == "three-stage":
         k = P.knots_of(P.Profile(*prof))
         out["knots"].update({"t1": float(k.t1), "p1": float(k.p1), "t2": float(k.t2), "p2": float(k.p2)})
+    out["warnings"] = short_stage_warnings(T, knots, split if family in ("three-stage", "trapezoid") else None)
     return out
+
+
+#: below this share of the duration a ramp's length carries a rounding that shows in the peaks' digits
+SHORT_STAGE = 1e-6
+
+
+def short_stage_warnings(duration: float, knots=None, split: float | None = None) -> list[str]:
+    """A warning where a ramp lasts under :data:`SHORT_STAGE` of the move. The
+    breakpoints are times of the whole move, so a ramp's length ``T - t2`` is
+    rounded to about eps * T: the peaks, which divide by its square and cube,
+    are then off by up to about 3 eps / ratio relative (measured: 4e-9 at a
+    split of 1e-7, 2e-4 at 1e-12; tests/test_profile.py)."""
+    if knots is not None:
+        t1, _, t2, _ = knots
+        ratio, what = min(t1, duration - t2) / duration, "the shorter ramp"
+    elif split is not None:
+        ratio, what = split, "each ramp"
+    else:
+        return []
+    if not ratio < SHORT_STAGE:
+        return []
+    eps = float(np.finfo(np.float64).eps)
+    return [f"{what} lasts {ratio:.3g} of the duration: the peaks may be off by up to about {3 * eps / ratio:.1g} "
+            f"relative (the ramp's length is rounded to about eps x duration; below {SHORT_STAGE:g} of the duration "
+            "the peaks lose digits)"]
 
 
 @functools.lru_cache(maxsize=None)

@@ -63,6 +63,8 @@ def _print_profile(out: dict) -> None:
         val = out[key]
         shown = f"{val:.6g} {unit}" if val is not None else "unbounded (impulsive)"
         print(f"  {key.replace('_', ' '):17s} {shown}")
+    for w in out["warnings"]:
+        print(f"  warning: {w}")
 
 
 def _check_move_flags(args, *fields) -> None:

@@ -398,3 +398,28 @@ def test_status_flags_inside_a_batch():
     assert int(P.knots_status(P.Knots(0.4, 10.0, 0.3, 110.0), T0, D0)) == status.INFEASIBLE
     assert int(P.knots_status(P.Knots(0.4, 10.0, 1.6, 130.0), T0, D0)) == status.INFEASIBLE
     assert int(P.knots_status(P.Knots(0.4, -10.0, 1.6, -110.0), T0, -D0)) == status.OK
+
+
+@pytest.mark.parametrize("split", [0.01, 1e-6, 1e-7, 1e-9, 1e-12])
+def test_a_ramp_under_1e6_of_the_move_is_warned_of_within_its_stated_error(split):
+    """The peaks of a move whose ramps are short against it lose digits (the
+    breakpoints are times of the whole move, so the ramp's length is rounded to
+    about eps x duration): `profile` warns below 1e-6 of the duration, with a
+    bound that holds against the closed form (shape 0.5: the ramp's
+    acceleration peaks at 1.5 v / t1, its jerk at 6 v / t1^2, v = D / (T - t1))."""
+    from jaxtraj import answers
+
+    T, D = 2.0, 120.0
+    out = answers.profile(T, D, split=split, shape=0.5)
+    t1 = split * T
+    v = D / (T - t1)
+    err = max(abs(out["peak_acceleration"] / (1.5 * v / t1) - 1), abs(out["peak_jerk"] / (6 * v / t1 ** 2) - 1))
+    eps = np.finfo(np.float64).eps
+    if split >= answers.SHORT_STAGE:
+        assert out["warnings"] == [] and err <= 1e-9, err
+    else:
+        (w,) = out["warnings"]
+        assert f"each ramp lasts {split:.3g} of the duration" in w and f"{3 * eps / split:.1g} relative" in w
+        assert err <= 3 * eps / split, (err, 3 * eps / split)
+    if split == 1e-12:
+        assert err > 1e-9  # why it warns: this far down, the digits are lost
