@@ -241,16 +241,19 @@ def loop_options(v, st: Static) -> CL.LoopOptions:
                           load_noise=v["loop.load_noise"] if st.load_noise else 0.0, noise=v["sensor.noise"])
 
 
-def track(v, st: Static, key=None, path: str | None = None, record: str = "metrics", disc=None):
+def track(v, st: Static, key=None, path: str | None = None, record: str = "metrics", disc=None, n_active=None):
     """One closed loop of the row: ``(Metrics, estimation[, Trajectory])``;
     the metrics are NaN and the status the plan's where the plan is infeasible.
-    ``disc``: the row's :func:`discrete_plant`, when the caller has it."""
+    ``disc``: the row's :func:`discrete_plant`, when the caller has it;
+    ``n_active``: the metrics over the run's first ``n_active`` of
+    ``st.n_steps`` steps (:func:`jaxtraj.closed_loop.track`)."""
     dtype = v["controller.kp"].dtype
     prof, plan_st = plan_profile(v, st)
     disc = discrete_plant(v, st, dtype) if disc is None else disc
     gains, popts = pid_parts(v, st)
     fb = feedback_path(v, st, path or st.feedback, disc)
-    out = CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, loop_options(v, st), key, record=record)
+    out = CL.track(prof, disc.Ad, disc.Bd, gains, fb, popts, loop_options(v, st), key, record=record,
+                   n_active=n_active)
     m = out[0]
     bad_plan = plan_st != _status.OK
     m = m._replace(**{k: jnp.where(bad_plan, jnp.nan, getattr(m, k)) for k in TRACKING_METRICS if k != "status"},

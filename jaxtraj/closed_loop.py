@@ -103,14 +103,20 @@ def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PI
 
 def track(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, feedback: _fb.Feedback,
           pid_opts: _pid.PIDOptions = _pid.PIDOptions(), opts: LoopOptions = LoopOptions(), key=None,
-          record: str = "metrics"):
+          record: str = "metrics", n_active=None):
     """The loop with a pluggable sensor and estimator (:mod:`jaxtraj.feedback`):
     returns ``(Metrics, estimation)``, or ``(Metrics, estimation, Trajectory)``
     with ``record="trajectory"``; ``estimation`` maps the feedback path's
     metric names (e.g. :data:`jaxtraj.feedback.ESTIMATION_METRICS`) to
     scalars. A diverged estimator sets the status to ``DIVERGED``. With
-    ``key=None`` the noise is zero."""
-    m, est, tr = _loop(profile, Ad, Bd, gains, pid_opts, opts, feedback, key, record)
+    ``key=None`` the noise is zero.
+
+    ``n_active`` (traced, at most ``opts.n_steps``): the metrics are those
+    of the run's first ``n_active`` steps, as a run of that many steps gives
+    them (the same noise: step k draws its own numbers), while the scan runs
+    ``opts.n_steps``. Points of one compiled call with different horizons
+    (the sensitivity kind's one-at-a-time durations) each get their own."""
+    m, est, tr = _loop(profile, Ad, Bd, gains, pid_opts, opts, feedback, key, record, n_active)
     return (m, est) if record == "metrics" else (m, est, tr)
 
 
@@ -136,7 +142,7 @@ def _draws_load(opts: LoopOptions, key) -> bool:
     return key is not None and not (isinstance(opts.load_noise, (int, float)) and opts.load_noise == 0)
 
 
-def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
+def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None):
     if record not in ("metrics", "trajectory"):
         raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
     dtype = Ad.dtype
@@ -171,7 +177,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
 
     def step(carry, inp):
         x, cs, fs, sums, acc = carry
-        r, v_ref, a_ref, f_k, fc, t_k, is_after = inp
+        r, v_ref, a_ref, f_k, fc, t_k, is_after, *k_live = inp
         if key is None:
             w = (jnp.zeros((), dtype),) * fb.width
         elif in_step:
@@ -206,18 +212,23 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
             "nonfinite": acc["nonfinite"] | ~jnp.all(jnp.isfinite(x_new)),
             "last": e_true,
         }
-        sums = {name: sums[name] + terms[name] for name in sums}
+        new_sums = {name: sums[name] + terms[name] for name in sums}
+        if k_live:  # beyond n_active the metrics stand as they were at its last step
+            live = k_live[0] < n_active
+            acc = jax.tree.map(lambda a, b: jnp.where(live, a, b), acc, carry[4])
+            new_sums = jax.tree.map(lambda a, b: jnp.where(live, a, b), new_sums, sums)
         out = (x[0], x[1], u, e_true, y) if record == "trajectory" else None
-        return (x_new, cs, fs, sums, acc), out
+        return (x_new, cs, fs, new_sums, acc), out
 
     z = jnp.zeros((), dtype)
     acc0 = {"sq": z, "max": z, "over": z, "settle": duration + z, "umax": z, "nsat": jnp.zeros((), jnp.int32),
             "amax": z, "effort": z, "resid": z, "bad": jnp.zeros((), bool), "nonfinite": jnp.zeros((), bool),
             "last": z, "unsettled": jnp.zeros((), bool)}
     x0 = jnp.zeros((Ad.shape[0],), dtype)
-    (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0),
-                                              (ref.position, ref.velocity, ref.acceleration, feed, load, t, after))
-    est, est_bad = fb.finish(sums, jnp.asarray(n, dtype))
+    xs = (ref.position, ref.velocity, ref.acceleration, feed, load, t, after) + ((k,) if n_active is not None else ())
+    (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0), xs)
+    n_run = n if n_active is None else jnp.asarray(n_active, dtype)  # the steps the metrics are over
+    est, est_bad = fb.finish(sums, jnp.asarray(n_run, dtype))
     # diverged: the loop left its bound (before any overflow) or the estimator diverged;
     # non-finite: NaN or inf without either (e.g. a NaN parameter in the row)
     bad = acc["bad"] | est_bad
@@ -229,7 +240,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         return jnp.where(st == _status.OK, v, nan)
 
     metrics = Metrics(
-        rms_error=m(jnp.sqrt(acc["sq"] / n)),
+        rms_error=m(jnp.sqrt(acc["sq"] / n_run)),
         max_error=m(acc["max"]),
         final_error=m(acc["last"]),
         overshoot=m(acc["over"]),
@@ -237,7 +248,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record):
         # window's length (which would read as a settling time)
         settling_time=m(jnp.where(acc["unsettled"], jnp.inf, acc["settle"] - duration)),
         peak_control=m(acc["umax"]),
-        saturated_share=m(acc["nsat"].astype(dtype) / n),
+        saturated_share=m(acc["nsat"].astype(dtype) / n_run),
         peak_acceleration=m(acc["amax"]),
         control_effort=m(acc["effort"]),
         residual_vibration=m(acc["resid"]) if flexible else jnp.full_like(acc["resid"], nan),

@@ -273,6 +273,44 @@ metrics = ["peaks.peak_acceleration", "optimum.peak_acceleration", "tracking.rms
     assert (target / "sensitivity.parquet").is_file() and (target / "tornado_tracking_rms_error.png").is_file()
 
 
+def test_sensitivity_runs_each_point_for_its_own_steps_as_simulate_does(tmp_path):
+    """With the duration among the parameters, the base point's loop runs
+    (duration + settle) / dt steps, as simulate does (it had run the longest
+    one-at-a-time point's horizon for every point: a value 8 % off simulate's),
+    and each one-at-a-time point its own, within one compiled call; the
+    derivatives are at the base point's count, which the differences check."""
+    p = _write(tmp_path, "horizon.toml", f"""study = "sensitivity"
+title = "horizon"
+wrt = ["move.duration", "controller.kp"]
+metrics = ["tracking.rms_error", "tracking.final_error", "montecarlo.measurement.rms_error"]
+[at]
+"sensor.noise" = 0.001
+"loop.settle" = {SETTLE}
+"seeds.count" = 3
+""")
+    _, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    sens = out.tables["sensitivity"][0].set_index(["metric", "parameter"])
+    oat = out.tables["one_at_a_time"][0].set_index(["metric", "parameter"])
+    base = SF.specs_of(St.load_study(str(p))[1])
+
+    def plain(T):  # a loop of its own length per seed, as simulate runs it
+        runs = [B.run_one(S.replace(base, {"move.duration": T, "seeds.first": k}), paths=("encoder", "measurement"))
+                for k in range(3)]
+        enc = runs[0]["encoder"][0]
+        return {"tracking.rms_error": float(enc.rms_error), "tracking.final_error": float(enc.final_error),
+                "montecarlo.measurement.rms_error": np.mean([float(r["measurement"][0].rms_error) for r in runs])}
+
+    for where, T in (("base", 2.0), ("low", 1.6)):  # both shorter than the call's horizon (2.4 s + settle)
+        ref = plain(T)
+        for m, want in ref.items():
+            _close(oat.loc[(m, "move.duration"), f"{where}_metric"], want, 1e-12)
+    for m in ("tracking.rms_error", "montecarlo.measurement.rms_error"):
+        assert sens.loc[(m, "move.duration"), "value"] == oat.loc[(m, "move.duration"), "base_metric"]
+        el, fd = sens.loc[(m, "move.duration"), "elasticity"], sens.loc[(m, "move.duration"), "fd_elasticity"]
+        assert abs(el) > 0.1 and el == pytest.approx(fd, rel=1e-4), (m, el, fd)
+    assert "The loops run 2100 steps of 0.001 s" in out.tables["sensitivity"][1][0]
+
+
 def test_sensitivity_counts_the_seeds_that_have_not_settled(tmp_path):
     """A Monte Carlo settling time is the mean over the seeds that settled (an
     unsettled one is inf), and the seeds left out are counted at every point,

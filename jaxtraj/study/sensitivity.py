@@ -41,8 +41,13 @@ How the derivatives are taken, and where they mean what they say:
   ``lax.scan``. Metrics that are maxima (``max_error``, ``peak_control``) are
   differentiable almost everywhere: the derivative is that of the step where
   the maximum is attained. A voltage limit makes the loop piecewise smooth in
-  the same way. Every point of a study runs the same horizon, ``n =
-  ceil((largest duration + settle) / smallest dt)`` steps.
+  the same way. A loop runs ``n = ceil((duration + settle) / dt)`` steps, as
+  ``simulate`` runs it, so the value at the base point is ``simulate``'s. The
+  count is piecewise constant in the duration, the settling window and the
+  sample time, so the derivatives and the finite differences are taken at the
+  base point's count; the one-at-a-time points each run their own (one
+  compiled call runs the longest, and each point's metrics are over its own
+  steps: :func:`jaxtraj.closed_loop.track`'s ``n_active``).
 * **Monte Carlo metrics** are means over the same seeds at every parameter
   value (common random numbers), so the derivative is that of the sample
   mean, and the finite differences are not swamped by noise. Seeds flagged
@@ -177,15 +182,17 @@ def _unsettled(metrics) -> list[str]:
 
 
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
-    """``f(theta) -> (metrics, unsettled)`` for one point, ``theta`` the values
-    of ``names``; ``unsettled`` counts, per metric of :func:`_unsettled`, the
-    OK seeds left out of the mean for not having settled (empty if none)."""
+    """``f(theta, n_active=None) -> (metrics, unsettled)`` for one point,
+    ``theta`` the values of ``names``; the loops' metrics over their first
+    ``n_active`` of ``st.n_steps`` steps (all of them if None). ``unsettled``
+    counts, per metric of :func:`_unsettled`, the OK seeds left out of the mean
+    for not having settled (empty if none)."""
     paths = _paths(metrics)
     need_track = any(m.startswith("tracking.") for m in metrics)
     need_peaks = any(m.startswith("peaks.") for m in metrics)
     need_opt = "optimum.peak_acceleration" in metrics
 
-    def f(theta):
+    def f(theta, n_active=None):
         v = {**fixed, **{n: theta[i] for i, n in enumerate(names)}}
         vals = {}
         if need_peaks:
@@ -198,13 +205,13 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
             vals["optimum.peak_acceleration"] = jnp.where(d["status"] == _status.OK, P.peak_acceleration(prof), jnp.nan)
         if need_track:
             key = B.seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
-            m, est = B.track(v, st, key)
+            m, est = B.track(v, st, key, n_active=n_active)
             vals.update({f"tracking.{k}": x for k, x in {**m._asdict(), **est}.items()})
         if paths:
             keys = jax.vmap(lambda sd: B.seed_key(v["seeds.root"], sd))(jnp.asarray(seeds, jnp.int32))
             per = {}
             for p in paths:
-                m, est = jax.vmap(lambda k: B.track(v, st, k, p))(keys)
+                m, est = jax.vmap(lambda k: B.track(v, st, k, p, n_active=n_active))(keys)
                 per[p] = {**m._asdict(), **est}
                 ok = per[p]["status"] == _status.OK
                 cnt = jnp.sum(ok)
@@ -259,13 +266,18 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     values = B.values_of(base)
     base_theta = np.array([values[n] for n in names], dtype=float)
     pts, what = _points(base_theta, names, cfg)
-    # one horizon for every point: the longest move at the finest sample time
+    # each point's own step count, (duration + settle) / dt; the base point's for the finite differences,
+    # since the derivative is taken at a fixed count (it is piecewise constant in those three fields)
     col = {n: pts[:, i] for i, n in enumerate(names)}
-    dur = float(np.max(col.get("move.duration", [base.move.duration])))
-    settle = float(np.max(col.get("loop.settle", [base.loop.settle])))
-    dt = float(np.min(col.get("loop.dt", [base.loop.dt])))
+    own = np.array([B.n_steps(*(float(col[k][j]) if k in col else float(S.get(base, k))
+                                for k in ("move.duration", "loop.settle", "loop.dt"))) for j in range(len(pts))])
+    n_base = int(own[0])
+    steps = np.where([w[0] in ("low", "high") for w in what], own, n_base)
     _check_points(base, names, pts, metrics, cfg["title"])  # checked in parse too: a no-op for a parsed config
-    st = B.static_of(base)._replace(n_steps=B.n_steps(dur, settle, dt))
+    # one compiled call runs the longest horizon; points with fewer steps take their metrics over their own
+    masked = bool(np.any(steps != n_base))
+    st = B.static_of(base)._replace(n_steps=int(steps.max()))
+    dt = float(base.loop.dt)
     fixed = {k: jnp.asarray(v, jnp.int32 if k.startswith("seeds.") else dtype) for k, v in values.items()
              if k not in names}
     seeds = np.arange(base.seeds.first, base.seeds.first + base.seeds.count)
@@ -282,22 +294,24 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         return jnp.stack([row[f"p{i}"] for i in range(len(names))])
 
     def at_point(row, _):
-        v, unsettled = f(theta(row))
+        v, unsettled = f(theta(row), row["n"] if masked else None)
         return {**{f"m{j}": x for j, x in enumerate(v)}, **{f"u{j}": c for j, c in enumerate(unsettled)}}
 
     def jacobian(row, _):
-        J = jax.jacfwd(lambda th: f(th)[0])(theta(row))
+        J = jax.jacfwd(lambda th: f(th, row["n"] if masked else None)[0])(theta(row))
         return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
 
     run = dict(precision=cfg["precision"], progress=False, desc="sensitivity")
-    pv = _sweep.run(at_point, {f"p{i}": pts[:, i] for i in range(len(names))}, **run).table
+    pv = _sweep.run(at_point, {**{f"p{i}": pts[:, i] for i in range(len(names))},
+                               **({"n": steps.astype(np.int32)} if masked else {})}, **run).table
     vals = np.stack([pv[f"m{j}"].to_numpy(float) for j in range(len(metrics))], axis=1)
     # per point and metric: the seeds left out of the mean for not having settled (-1: not a counted metric)
     counted = _unsettled(metrics)
     unsettled = np.full(vals.shape, -1, dtype=np.int64)
     for k, m in enumerate(counted):
         unsettled[:, metrics.index(m)] = pv[f"u{k}"].to_numpy()
-    pj = _sweep.run(jacobian, {f"p{i}": base_theta[i:i + 1] for i in range(len(names))}, **run).table
+    pj = _sweep.run(jacobian, {**{f"p{i}": base_theta[i:i + 1] for i in range(len(names))},
+                               **({"n": np.array([n_base], np.int32)} if masked else {})}, **run).table
     J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
     elapsed = time.perf_counter() - t0
     base_vals = vals[0]
@@ -345,8 +359,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {len(names)} parameters x "
         f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where either is 0); "
         f"fd_derivative and fd_elasticity by central differences with relative step {cfg['fd_step']:g} (absolute "
-        "where the parameter is 0). Every point runs the same horizon of "
-        f"{st.n_steps} steps of {dt:g} s. Through the optimiser the optimum's split and shape are held fixed "
+        f"where the parameter is 0). The loops run {n_base} steps of {dt:g} s, (duration + settle) / dt at the base "
+        "point, as simulate runs them; the derivatives and the differences are at that count (it is piecewise "
+        "constant in move.duration, loop.settle and loop.dt), the one-at-a-time points at their own. Through the "
+        "optimiser the optimum's split and shape are held fixed "
         "(envelope theorem; exact for duration and distance, see jaxtraj/study/sensitivity.py). Monte Carlo "
         f"metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
         + (f"{nonfinite} derivatives are not finite (a flagged base point). " if nonfinite else "")
