@@ -526,3 +526,39 @@ def test_register_as_a_decorator(tmp_path):
         REGISTRY.clear()
         REGISTRY.update(saved)
     assert "decorated" not in REGISTRY
+
+
+def test_a_rewritten_plan_file_is_another_configuration(tmp_path, capsys):
+    """A study's plan file is read when it runs, so what it holds is part of the
+    config's hash and the manifest: rewritten, it is refused over the old results
+    without --force (it had replaced them silently, under the same hash)."""
+    import json as _json
+
+    def plan(w):
+        (tmp_path / "plan.json").write_text(_json.dumps({"split": w, "shape": 0.5, "duration": 2.0, "distance": 120.0,
+                                                         "status": "ok", "form": "symmetric"}))
+
+    p = _write(tmp_path, "pf.toml", f"""study = "sweep"
+[at]
+"move.plan" = "{tmp_path / 'plan.json'}"
+[axes]
+"controller.kp" = [50.0, 80.0]
+[outputs]
+peaks = {{}}
+""")
+    out = tmp_path / "res"
+    plan(0.3)
+    assert cli.main(["study", str(p), "--out", str(out), "--no-progress"]) == 0
+    first = _json.loads((out / "manifest.json").read_text())
+    assert first["plan_files"] == {str(tmp_path / "plan.json"): {"split": 0.3, "shape": 0.5, "duration": 2.0,
+                                                                  "distance": 120.0}}
+    plan(0.4)
+    capsys.readouterr()
+    assert cli.main(["study", str(p), "--out", str(out), "--no-progress"]) == 2
+    assert "holds results of another configuration" in capsys.readouterr().err
+    assert _json.loads((out / "manifest.json").read_text()) == first  # nothing written was changed
+    assert cli.main(["study", str(p), "--out", str(out), "--no-progress", "--force"]) == 0
+    rows = pd.read_parquet(out / "rows.parquet")
+    # the plan's split 0.4 (shape 0.5): peak acceleration 1.5 D / (T^2 w (1 - w))
+    _close(rows["peaks.peak_acceleration"], np.full(2, 1.5 * 120.0 / (4 * 0.4 * 0.6)), 1e-12)
+    assert _json.loads((out / "manifest.json").read_text())["config_hash"] != first["config_hash"]

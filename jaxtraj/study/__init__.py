@@ -280,12 +280,38 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
         return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, format)
 
 
+def _plan_files(plain) -> dict:
+    """``{path: the split, shape, duration and distance it holds}`` of every
+    plan file (``move.plan`` other than "split" or "optimum") the config names."""
+    from jaxtraj import specs as S
+
+    found = {}
+
+    def walk(x, key=""):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f"{key}.{k}" if key else str(k))
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v, key)
+        elif isinstance(x, str) and (key == "plan" or key.endswith(("move.plan", "move.plan.values"))) \
+                and x not in S.PLANS:
+            plan = S.read_plan(x)
+            found[x] = {k: plan[k] for k in ("split", "shape", "duration", "distance")}
+
+    walk(plain)
+    return dict(sorted(found.items()))
+
+
 def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, fmt="png"):
     study, cfg, path = load_study(name_or_path, quick, seeds)
     stem = path.stem + ("_quick" if quick else "")
     target = Path(out) if out is not None else Path("results") / stem
     plain = _config.to_plain(cfg)
-    fingerprint = _results.config_hash(study.name, plain)
+    # a plan file is read when the study runs: what it holds is part of the configuration, so that a
+    # rewritten plan.json is another run (refused over the old results without --force, never resumed into)
+    plans = _plan_files(plain)
+    fingerprint = _results.config_hash(study.name, {**plain, "plan_files": plans} if plans else plain)
     folder = _results.OutputFolder(target, fingerprint, study.name, force=force, resume=resume)
     process, count = _distributed.process_index(), _distributed.process_count()
     if process == 0:
@@ -333,6 +359,7 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
             "source": _display_path(path),
             "quick": quick,
             "config": plain,
+            **({"plan_files": plans} if plans else {}),
             "config_hash": fingerprint,
             "command": _results.command_line(command),
             **_results.environment(),
