@@ -46,7 +46,7 @@ def unit_of(column: str) -> str:
     if column in S.FIELDS:
         return S.FIELDS[column].unit
     parts = column.split(".")
-    if parts[-1] in ("relative", "flagged", "n", "pairs"):
+    if parts[-1] in ("relative", "flagged", "n", "pairs", "unsettled") or column.endswith("unsettled_seeds"):
         return ""
     for p in reversed(parts):
         if p in UNITS:

@@ -153,3 +153,14 @@ def test_with_status_names_leaves_its_input_alone():
     assert out["ekf_status_name"].tolist() == ["ok", "diverged", "ok"] and list(df.columns) == ["ekf_status", "status"]
     plain = pd.DataFrame({"a": [1]})
     assert with_status_names(plain) is plain
+
+
+def test_seed_counts_have_no_unit():
+    """Counts of seeds beside a metric are numbers, not the metric's unit (the
+    unsettled count of a settling time had been given seconds)."""
+    from jaxtraj import batch as BT
+
+    for c in ("montecarlo.ekf.settling_time.unsettled", "montecarlo.ekf.flagged", "unsettled_seeds",
+              "fd_unsettled_seeds", "low_unsettled_seeds"):
+        assert BT.unit_of(c) == "", c
+    assert BT.unit_of("montecarlo.ekf.settling_time.mean") == "s"
