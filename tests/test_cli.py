@@ -172,6 +172,20 @@ def test_list(capsys):
     assert rc == 0 and "split_sweep" in out
 
 
+def test_list_shows_a_broken_study_file_beside_the_others(tmp_path, capsys, monkeypatch):
+    """One malformed file in ./studies/ is listed as not valid, and the others still are
+    (it had made `jaxtraj list` fail with nothing listed)."""
+    (tmp_path / "studies").mkdir()
+    (tmp_path / "studies" / "broken.toml").write_text('study = "sweep\n')
+    (tmp_path / "studies" / "nope.toml").write_text('study = "nope"\ntitle = "mine"\n')
+    monkeypatch.chdir(tmp_path)
+    rc, out, _ = _main(capsys, "list")
+    lines = {ln.split()[0]: ln for ln in out.splitlines()}
+    assert rc == 0 and "split_sweep" in lines and "paper" in lines
+    assert "(not a valid study file: not valid TOML" in lines["broken"]
+    assert "(not a valid study file: study = 'nope' is not a study kind)" in lines["nope"]
+
+
 def _small_study(tmp_path, num=40, name="mini.toml"):
     p = tmp_path / name
     p.write_text(

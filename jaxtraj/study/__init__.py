@@ -169,9 +169,16 @@ def study_files() -> list[StudyFile]:
         if name in local and name in packaged:
             same = local[name].read_bytes() == packaged[name].read_bytes()
             note = "same as the packaged one" if same else "overrides the packaged one"
-        raw = _config.read_toml(path)
-        kind = raw.get("study", "?")
-        desc = raw.get("title") or (STUDIES[kind].description if kind in STUDIES else "")
+        try:  # one broken file is listed as such, and the others still are
+            raw = _config.read_toml(path)
+            kind = raw.get("study")
+            if kind in STUDIES:
+                desc = raw.get("title") or STUDIES[kind].description
+            else:
+                desc = f"(not a valid study file: study = {kind!r} is not a study kind)" if "study" in raw else \
+                    "(not a valid study file: it names no study kind, study = ...)"
+        except _config.ConfigError as exc:
+            desc = f"(not a valid study file: {str(exc).split(': ', 1)[-1]})"
         out.append(StudyFile(name, desc, path, LOCAL if name in local else PACKAGED, note, _display_path(path)))
     return out
 
