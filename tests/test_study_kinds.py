@@ -562,3 +562,34 @@ peaks = {{}}
     # the plan's split 0.4 (shape 0.5): peak acceleration 1.5 D / (T^2 w (1 - w))
     _close(rows["peaks.peak_acceleration"], np.full(2, 1.5 * 120.0 / (4 * 0.4 * 0.6)), 1e-12)
     assert _json.loads((out / "manifest.json").read_text())["config_hash"] != first["config_hash"]
+
+
+def test_seeds_flag_sets_a_sweep_or_sensitivity_files_seed_count(tmp_path):
+    """--seeds sets seeds.count at the base point of a sweep with a Monte Carlo
+    output or a sensitivity with a Monte Carlo metric (it had been refused as
+    'has no noise seeds'), with the base point's checks; a file that draws no
+    seeds still refuses it."""
+    sweep = _write(tmp_path, "mc.toml", """study = "sweep"
+[at]
+"seeds.count" = 8
+[axes]
+"controller.kp" = [80.0, 120.0]
+[outputs]
+montecarlo = { paths = ["measurement"] }
+""")
+    sens = _write(tmp_path, "sens.toml", """study = "sensitivity"
+wrt = ["controller.kp"]
+metrics = ["montecarlo.ekf.rms_error"]
+[at]
+"seeds.first" = 2147483600
+"seeds.count" = 4
+""")
+    for p in (sweep, sens):
+        _, cfg, _ = St.load_study(str(p), seeds=3)
+        assert cfg["at"]["seeds"]["count"] == 3, p
+    with pytest.raises(ConfigError, match=r"--seeds = 100: .*seeds.first"):
+        St.load_study(str(sens), seeds=100)  # the base point's check: first + count within int32
+    plain = _write(tmp_path, "plain.toml", 'study = "sweep"\n[axes]\n"controller.kp" = [1.0, 2.0]\n'
+                                           "[outputs]\ntracking = {}\n")
+    with pytest.raises(ConfigError, match="--seeds = 3: study 'sweep' has no Monte Carlo output or metric"):
+        St.load_study(str(plain), seeds=3)

@@ -188,6 +188,14 @@ def list_studies() -> list[tuple[str, str, Path]]:
     return [(s.name, s.description, s.path) for s in study_files()]
 
 
+def _draws_seeds(cfg: dict) -> bool:
+    """A sweep or sensitivity config that draws noise seeds at its base point
+    (a Monte Carlo output, or a Monte Carlo metric)."""
+    metrics = cfg.get("metrics") or ()
+    return "montecarlo" in (cfg.get("outputs") or {}) or any(
+        str(m).startswith("montecarlo.") or m == "ekf_advantage" for m in metrics)
+
+
 def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None) -> tuple[Study, dict, Path]:
     """Find, parse and validate a study file; nothing is compiled.
 
@@ -210,13 +218,23 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
     else:
         cfg = _config.load(raw, study.schema, str(path), quick=quick)
     if seeds is not None:
-        if "count" not in cfg.get("seeds", {}):
-            raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has no noise seeds; "
-                                      "only a Monte Carlo study takes --seeds")
+        # a study of its own kind keeps its seeds in [seeds]; a sweep or sensitivity file at its base point
+        seeded_at = "at" in cfg and _draws_seeds(cfg)
+        if "count" not in cfg.get("seeds", {}) and not seeded_at:
+            what = "no Monte Carlo output or metric" if "at" in cfg else "no noise seeds"
+            raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has {what}; only a Monte Carlo "
+                                      "study takes --seeds")
         if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds < 2**31:
             # seeds are int32; how many fit is the memory budget's question (the study's check)
             raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 2**31)")
-        cfg["seeds"] = {**cfg["seeds"], "count": seeds}
+        if seeded_at:
+            at = {**cfg["at"], "seeds": {**cfg["at"].get("seeds", {}), "count": seeds}}
+            from jaxtraj import specs as S
+
+            S.parse(at, str(path), display=lambda d: "--seeds" if d == "seeds.count" else f"at.{d}")  # the checks
+            cfg["at"] = at
+        else:
+            cfg["seeds"] = {**cfg["seeds"], "count": seeds}
     if study.check is not None:
         set_precision(cfg["precision"])
         study.check(cfg, str(path))
