@@ -311,41 +311,83 @@ metrics = ["tracking.rms_error", "tracking.final_error", "montecarlo.measurement
     assert "The loops run 2100 steps of 0.001 s" in out.tables["sensitivity"][1][0]
 
 
-def test_sensitivity_counts_the_seeds_that_have_not_settled(tmp_path):
-    """A Monte Carlo settling time is the mean over the seeds that settled (an
-    unsettled one is inf), and the seeds left out are counted at every point,
-    as a plain loop over run_one finds them. With 1 s after the move, 3 of
-    these 8 measurement-fed loops are still outside the band at the end."""
+def test_sensitivity_counts_the_seeds_left_out_of_its_means(tmp_path):
+    """A Monte Carlo mean is over the OK seeds that settled; the seeds left out,
+    flagged (not OK) or not settled (settling_time inf), are counted at every
+    point, as a plain loop over run_one finds them (they had been dropped
+    silently). With 1 s after the move, 3 of these 8 measurement-fed loops are
+    still outside the band at the end; at kp 2000 (the high point) the loop is
+    unstable and every seed diverges."""
     p = _write(tmp_path, "settle.toml", """study = "sensitivity"
 title = "settling"
 wrt = ["controller.kp"]
-metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_error"]
+metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_error", "peaks.peak_velocity"]
 [at]
 "sensor.feedback" = "measurement"
 "loop.settle" = 1.0
 "seeds.count" = 8
+[range]
+"controller.kp" = [40.0, 2000.0]
 """)
     _, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
     sens = out.tables["sensitivity"][0].set_index("metric")
     oat = out.tables["one_at_a_time"][0].set_index("metric")
     base = SF.specs_of(St.load_study(str(p))[1])
     seen = set()
-    for where, kp in (("base", 50.0), ("low", 40.0), ("high", 60.0)):
-        t = np.array([float(B.run_one(S.replace(base, {"controller.kp": kp, "seeds.first": k}),
-                                      paths=("measurement",))["measurement"][0].settling_time) for k in range(8)])
-        n_inf = int(np.isinf(t).sum())
-        seen.add(n_inf)
+    for where, kp in (("base", 50.0), ("low", 40.0), ("high", 2000.0)):
+        runs = [B.run_one(S.replace(base, {"controller.kp": kp, "seeds.first": k}), paths=("measurement",))
+                ["measurement"][0] for k in range(8)]
+        ok = np.array([int(r.status) == 0 for r in runs])
+        t = np.array([float(r.settling_time) for r in runs])
+        n_inf = int((ok & np.isinf(t)).sum())
+        for m in ("montecarlo.measurement.settling_time", "montecarlo.measurement.rms_error"):
+            assert oat.loc[m, f"{where}_flagged_seeds"] == (~ok).sum(), (where, m)
         row = oat.loc["montecarlo.measurement.settling_time"]
         assert row[f"{where}_unsettled_seeds"] == n_inf, (where, kp)
-        _close(row[f"{where}_metric"], np.mean(t[np.isfinite(t)]), 1e-12)
+        if where == "high":
+            assert not ok.any() and np.isnan(row["high_metric"])
+        else:
+            seen.add(n_inf)
+            assert ok.all()
+            _close(row[f"{where}_metric"], np.mean(t[np.isfinite(t)]), 1e-12)
     assert 0 < min(seen) and max(seen) < 8  # some settled and some did not: the mean is over fewer seeds
     s = sens.loc["montecarlo.measurement.settling_time"]
     assert s["unsettled_seeds"] == oat.loc["montecarlo.measurement.settling_time", "base_unsettled_seeds"]
-    assert out.counts["most_unsettled_seeds"] == max(seen)
-    # only a settling time is counted: the RMS error is over every OK seed
+    assert out.counts["most_unsettled_seeds"] == max(seen) and out.counts["most_flagged_seeds"] == 8
+    # only a settling time is counted as unsettled, only a Monte Carlo metric as flagged
     assert pd.isna(sens.loc["montecarlo.measurement.rms_error", "unsettled_seeds"])
-    assert f"over {8 - s['unsettled_seeds']} settled seeds of 8" in "\n".join(out.summary)
-    assert "left out of its point's mean and counted" in out.tables["sensitivity"][1][0]
+    assert sens.loc["montecarlo.measurement.rms_error", "flagged_seeds"] == 0
+    assert pd.isna(sens.loc["peaks.peak_velocity", "flagged_seeds"])
+    assert f"{s['unsettled_seeds']} of 8 seeds unsettled, out of the mean" in "\n".join(out.summary)
+    assert "left out of that point's Monte Carlo mean and counted" in out.tables["sensitivity"][1][0]
+
+
+def test_sensitivity_has_no_derivative_of_an_optimum_on_its_cap(tmp_path):
+    """At vmax = 80 mm/s the paper move's optimum sits on the velocity cap: the
+    envelope theorem's derivative (and a difference of re-optimised values)
+    would be wrong (0 and 1 where optimize's values give elasticities of about
+    -1.8 and 3), so there is none, with a note; uncapped, the derivative stays."""
+    def run(vmax):
+        p = _write(tmp_path, f"cap{vmax:g}.toml", f"""study = "sensitivity"
+wrt = ["move.vmax", "move.distance"]
+metrics = ["optimum.peak_acceleration"]
+[at]
+"move.vmax" = {vmax}
+""")
+        return St.run_study(str(p), out=tmp_path / f"res{vmax:g}", progress=False)[1]
+
+    out = run(80.0)
+    s = out.tables["sensitivity"][0]
+    assert s[["derivative", "fd_derivative", "elasticity", "fd_elasticity"]].isna().all().all()
+    assert out.counts["optimum_cap_active"] is True
+    assert "A cap is active at the base point's optimum" in out.tables["sensitivity"][1][0]
+    oat = out.tables["one_at_a_time"][0].set_index("parameter")
+    assert oat.loc["move.vmax", "low_metric"] > oat.loc["move.vmax", "base_metric"]  # it does move with the cap
+    out = run(1000.0)  # far above the optimum's peak velocity: not active
+    s = out.tables["sensitivity"][0].set_index("parameter")
+    assert out.counts["optimum_cap_active"] is False
+    assert s.loc["move.distance", "elasticity"] == pytest.approx(1.0, abs=1e-9)
+    assert s.loc["move.vmax", "elasticity"] == pytest.approx(0.0, abs=1e-12)
 
 
 # ---------------------------------------------------------------------------

@@ -51,10 +51,18 @@ How the derivatives are taken, and where they mean what they say:
 * **Monte Carlo metrics** are means over the same seeds at every parameter
   value (common random numbers), so the derivative is that of the sample
   mean, and the finite differences are not swamped by noise. Seeds flagged
-  at a point (diverged) are left out of that point's mean. A seed whose loop
-  has not settled by the end of its window has ``settling_time = inf``: it is
-  left out of that point's mean too, and counted (``unsettled_seeds`` in both
-  tables, at each point), so that a mean over fewer seeds is never silent.
+  at a point (diverged) are left out of that point's mean, and so is a seed
+  whose loop has not settled by the end of its window (``settling_time =
+  inf``); both are counted at each point (``flagged_seeds``,
+  ``unsettled_seeds`` in both tables), so that a mean over fewer seeds is
+  never silent.
+* **A cap the optimum sits on** (``move.vmax``, ``move.jmax``,
+  ``move.min_cruise`` at or within 0.1 % of its bound at the base point): the
+  envelope theorem's derivative leaves out the constraint's multiplier, and
+  the finite differences of a re-optimised value are below the search's
+  resolution, so ``optimum.peak_acceleration`` then has no derivative and no
+  finite difference (NaN, with a note); the one-at-a-time table still shows
+  how the optimum moves.
 """
 
 from __future__ import annotations
@@ -176,25 +184,37 @@ def _paths(metrics) -> tuple[str, ...]:
     return tuple(dict.fromkeys(paths))
 
 
-def _unsettled(metrics) -> list[str]:
-    """The Monte Carlo settling-time metrics, whose unsettled seeds (inf) are counted."""
-    return [m for m in metrics if m.startswith("montecarlo.") and m.endswith(".settling_time")]
+#: per metric and point, the seeds left out of a Monte Carlo mean: flagged (not OK) or not settled (inf)
+COUNTS = ("flagged", "unsettled")
+#: a cap within this share of its bound at the optimum is taken as active
+CAP_ACTIVE = 1e-3
+
+
+def _counted(metrics, kind: str) -> list[int]:
+    """The indices of the metrics whose seeds of ``kind`` (:data:`COUNTS`) are counted."""
+    if kind == "flagged":
+        return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") or m == "ekf_advantage"]
+    return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") and m.endswith(".settling_time")]
 
 
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
-    """``f(theta, n_active=None) -> (metrics, unsettled)`` for one point,
+    """``f(theta, n_active=None) -> (metrics, extra)`` for one point,
     ``theta`` the values of ``names``; the loops' metrics over their first
-    ``n_active`` of ``st.n_steps`` steps (all of them if None). ``unsettled``
-    counts, per metric of :func:`_unsettled`, the OK seeds left out of the mean
-    for not having settled (empty if none)."""
+    ``n_active`` of ``st.n_steps`` steps (all of them if None). ``extra``
+    holds, for each kind of :data:`COUNTS`, the seeds of that kind per metric
+    of :func:`_counted`, and ``cap_active`` where the optimum has a cap."""
     paths = _paths(metrics)
     need_track = any(m.startswith("tracking.") for m in metrics)
     need_peaks = any(m.startswith("peaks.") for m in metrics)
     need_opt = "optimum.peak_acceleration" in metrics
+    # the caps the optimum is searched under (a static flag, or a minimum cruise that is not 0)
+    caps = [c for c, on in (("move.vmax", st.velocity_cap), ("move.jmax", st.jerk_cap),
+                            ("move.min_cruise", "move.min_cruise" in names
+                             or float(fixed.get("move.min_cruise", 0.0)) > 0)) if on] if need_opt else []
 
     def f(theta, n_active=None):
         v = {**fixed, **{n: theta[i] for i, n in enumerate(names)}}
-        vals = {}
+        vals, extra = {}, {}
         if need_peaks:
             vals.update({f"peaks.{k}": x for k, x in B._peaks(v, st).items()})
         if need_opt:
@@ -203,6 +223,15 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
             w, s = jax.lax.stop_gradient(d["split"]), jax.lax.stop_gradient(d["shape"])
             prof = P.three_stage_split(v["move.duration"], v["move.distance"], w, s, check=False)
             vals["optimum.peak_acceleration"] = jnp.where(d["status"] == _status.OK, P.peak_acceleration(prof), jnp.nan)
+            if caps:
+                on = jnp.zeros((), bool)
+                if st.velocity_cap:
+                    on |= d["peak_velocity"] >= v["move.vmax"] * (1 - CAP_ACTIVE)
+                if st.jerk_cap:
+                    on |= d["peak_jerk"] >= v["move.jmax"] * (1 - CAP_ACTIVE)
+                if "move.min_cruise" in caps:
+                    on |= (d["t2"] - d["t1"]) <= v["move.min_cruise"] * (1 + CAP_ACTIVE)
+                extra["cap_active"] = on
         if need_track:
             key = B.seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
             m, est = B.track(v, st, key, n_active=n_active)
@@ -221,7 +250,7 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                     good = ok & jnp.isfinite(x)
                     vals[f"montecarlo.{p}.{k}"] = jnp.where(
                         jnp.sum(good) > 0, jnp.sum(jnp.where(good, x, 0.0)) / jnp.maximum(jnp.sum(good), 1), jnp.nan)
-                vals[f"montecarlo.{p}.flagged"] = (seeds.size - cnt).astype(theta.dtype)
+                vals[f"montecarlo.{p}.flagged"] = seeds.size - cnt
                 # inf: not settled in the window (jaxtraj.closed_loop); out of the mean above, counted here
                 vals[f"montecarlo.{p}.settling_time.unsettled"] = jnp.sum(ok & jnp.isinf(per[p]["settling_time"]))
             if "ekf_advantage" in metrics:
@@ -229,9 +258,14 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                 d = per["ekf"]["rms_error"] - per["measurement"]["rms_error"]
                 vals["ekf_advantage"] = jnp.where(jnp.sum(both) > 0, jnp.sum(jnp.where(both, d, 0.0))
                                                   / jnp.maximum(jnp.sum(both), 1), jnp.nan)
-        counted = [vals[f"{m}.unsettled"] for m in _unsettled(metrics)]
-        return (jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics]),
-                jnp.stack(counted).astype(jnp.int32) if counted else jnp.zeros((0,), jnp.int32))
+                vals["ekf_advantage.flagged"] = seeds.size - jnp.sum(both)
+        for kind in COUNTS:
+            idx = _counted(metrics, kind)
+            if idx:
+                extra[kind] = jnp.stack([jnp.asarray(vals[f"montecarlo.{metrics[j].split('.')[1]}.{kind}"
+                                                          if kind == "flagged" and metrics[j] != "ekf_advantage"
+                                                          else f"{metrics[j]}.{kind}"], jnp.int32) for j in idx])
+        return jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics]), extra
 
     return f
 
@@ -294,8 +328,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         return jnp.stack([row[f"p{i}"] for i in range(len(names))])
 
     def at_point(row, _):
-        v, unsettled = f(theta(row), row["n"] if masked else None)
-        return {**{f"m{j}": x for j, x in enumerate(v)}, **{f"u{j}": c for j, c in enumerate(unsettled)}}
+        v, extra = f(theta(row), row["n"] if masked else None)
+        out = {f"m{j}": x for j, x in enumerate(v)}
+        for kind in COUNTS:
+            out.update({f"{kind}{k}": c for k, c in enumerate(extra.get(kind, ()))})
+        if "cap_active" in extra:
+            out["cap_active"] = extra["cap_active"]
+        return out
 
     def jacobian(row, _):
         J = jax.jacfwd(lambda th: f(th, row["n"] if masked else None)[0])(theta(row))
@@ -305,17 +344,22 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     pv = _sweep.run(at_point, {**{f"p{i}": pts[:, i] for i in range(len(names))},
                                **({"n": steps.astype(np.int32)} if masked else {})}, **run).table
     vals = np.stack([pv[f"m{j}"].to_numpy(float) for j in range(len(metrics))], axis=1)
-    # per point and metric: the seeds left out of the mean for not having settled (-1: not a counted metric)
-    counted = _unsettled(metrics)
-    unsettled = np.full(vals.shape, -1, dtype=np.int64)
-    for k, m in enumerate(counted):
-        unsettled[:, metrics.index(m)] = pv[f"u{k}"].to_numpy()
+    # per kind, point and metric: the seeds left out of the mean (-1: a metric whose seeds are not counted)
+    counts = {}
+    for kind in COUNTS:
+        if _counted(metrics, kind):
+            counts[kind] = np.full(vals.shape, -1, dtype=np.int64)
+            for k, j in enumerate(_counted(metrics, kind)):
+                counts[kind][:, j] = pv[f"{kind}{k}"].to_numpy()
+    cap_active = bool(pv["cap_active"].iloc[0]) if "cap_active" in pv else False
     pj = _sweep.run(jacobian, {**{f"p{i}": base_theta[i:i + 1] for i in range(len(names))},
                                **({"n": np.array([n_base], np.int32)} if masked else {})}, **run).table
     J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
     elapsed = time.perf_counter() - t0
     base_vals = vals[0]
     J[~np.isfinite(base_vals), :] = np.nan  # no value, no derivative (the NaN branch's derivative is 0)
+    if cap_active:  # neither the envelope theorem's derivative nor a difference of re-optimised values holds
+        J[metrics.index("optimum.peak_acceleration"), :] = np.nan
     recs, oat = [], []
     for j, m in enumerate(metrics):
         for i, n in enumerate(names):
@@ -324,15 +368,16 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             (hi_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == 1]
             step = what[hi_k][1][2]
             fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step)
+            if cap_active and m == "optimum.peak_acceleration":
+                fd = math.nan
             with np.errstate(invalid="ignore", divide="ignore"):
                 el = J[j, i] * p / y if y != 0 and p != 0 else math.nan
                 fd_el = fd * p / y if y != 0 and p != 0 else math.nan
             recs.append({"parameter": n, "metric": m, "parameter_value": p, "value": y, "derivative": J[j, i],
                          "fd_derivative": fd, "elasticity": el, "fd_elasticity": fd_el,
                          "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
-            if counted:
-                recs[-1].update({"unsettled_seeds": unsettled[0, j],
-                                 "fd_unsettled_seeds": max(unsettled[lo_k, j], unsettled[hi_k, j])})
+            for kind, c in counts.items():
+                recs[-1].update({f"{kind}_seeds": c[0, j], f"fd_{kind}_seeds": max(c[lo_k, j], c[hi_k, j])})
             (lw,) = [k for k, w in enumerate(what) if w[0] == "low" and w[1][0] == i]
             (hg,) = [k for k, w in enumerate(what) if w[0] == "high" and w[1][0] == i]
             oat.append({"parameter": n, "metric": m, "low": pts[lw, i], "base": p, "high": pts[hg, i],
@@ -340,19 +385,27 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                         "swing": abs(vals[hg, j] - vals[lw, j]),
                         # per row, as in `sensitivity`: the parameters' and metrics' units differ from row to row
                         "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
-            if counted:
-                oat[-1].update({"low_unsettled_seeds": unsettled[lw, j], "base_unsettled_seeds": unsettled[0, j],
-                                "high_unsettled_seeds": unsettled[hg, j]})
+            for kind, c in counts.items():
+                oat[-1].update({f"low_{kind}_seeds": c[lw, j], f"base_{kind}_seeds": c[0, j],
+                                f"high_{kind}_seeds": c[hg, j]})
     sens, oat_df = pd.DataFrame(recs), pd.DataFrame(oat)
     for df_ in (sens, oat_df):  # -1: a metric whose seeds are not counted, NA in the tables
-        for c in [c for c in df_.columns if c.endswith("unsettled_seeds")]:
+        for c in [c for c in df_.columns if c.endswith(tuple(f"{k}_seeds" for k in COUNTS))]:
             df_[c] = df_[c].astype("Int64").mask(df_[c] < 0)
-    most_unsettled = int(unsettled.max()) if counted else 0
-    unsettled_note = (
-        f"A seed not settled in the window (settling_time inf) is left out of its point's mean and counted: "
-        f"unsettled_seeds at the base point, fd_unsettled_seeds the more of the two difference points "
-        f"(at most {most_unsettled} of {len(seeds)} seeds at any point). Where they differ, the mean is over "
-        "other seeds and the finite difference does not check the derivative." if counted else "")
+    most = {kind: int(c.max()) for kind, c in counts.items()}
+    reason = {"flagged": "A seed flagged at a point (diverged, not finite)",
+              "unsettled": "A seed not settled in the window (settling_time inf)"}
+    count_note = " ".join(
+        f"{reason[kind]} is left out of that point's Monte Carlo mean and counted: {kind}_seeds at the base point, "
+        f"fd_{kind}_seeds the more of the two difference points (at most {most[kind]} of {len(seeds)} at any "
+        "point)." for kind in counts)
+    if count_note:
+        count_note += " Where the counts differ, the means are over other seeds and the finite difference does not " \
+                      "check the derivative. "
+    if cap_active:
+        count_note += ("A cap is active at the base point's optimum (within 0.1 % of its bound): "
+                       "optimum.peak_acceleration has no derivative and no finite difference here (the envelope "
+                       "theorem leaves out the constraint's multiplier); one_at_a_time shows how it moves.")
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
     out.tables["sensitivity"] = (sens, [
@@ -366,7 +419,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "(envelope theorem; exact for duration and distance, see jaxtraj/study/sensitivity.py). Monte Carlo "
         f"metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
         + (f"{nonfinite} derivatives are not finite (a flagged base point). " if nonfinite else "")
-        + unsettled_note],
+        + count_note],
         {"parameter_value": "", "value": "", "derivative": ""})
     out.tables["one_at_a_time"] = (oat_df, [
         "Each parameter alone at its low and high value, the others at the base point: "
@@ -375,8 +428,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                     for i, n in enumerate(names))
         + (f" (base x (1 -+ {cfg['spread']:g}) where [range] gives none)." if len(cfg["range"]) < len(names)
            else ".") + " swing = |high_metric - low_metric|."
-        + (" low/base/high_unsettled_seeds: the seeds left out of each point's mean for not having settled."
-           if counted else "")])
+        + "".join(f" low/base/high_{kind}_seeds: the {kind} seeds left out of each point's mean." for kind in counts)])
     for m in metrics:
         out.figures[f"tornado_{m.replace('.', '_')}"] = plots.tornado(
             oat_df[oat_df["metric"] == m].to_dict("records"), m, BT.unit_of(m),
@@ -384,14 +436,15 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out.timings = {"compile_and_run": round(elapsed, 4)}
     out.counts = {"parameters": len(names), "metrics": len(metrics), "points": int(len(pts)),
                   "seeds": int(len(seeds)) if _paths(metrics) else 0, "nonfinite_derivatives": nonfinite}
-    if counted:
-        out.counts["most_unsettled_seeds"] = most_unsettled
+    out.counts.update({f"most_{kind}_seeds": n for kind, n in most.items()})
+    if "optimum.peak_acceleration" in metrics:
+        out.counts["optimum_cap_active"] = cap_active
     out.summary = [f"{len(names)} parameters x {len(metrics)} metrics at the base point ({elapsed:.2f} s):"]
     for r in recs:
         out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
                            f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}"
-                           + (f" over {len(seeds) - r['unsettled_seeds']} settled seeds of {len(seeds)}"
-                              if r.get("unsettled_seeds", -1) > 0 else ""))
+                           + "".join(f"; {r[f'{kind}_seeds']} of {len(seeds)} seeds {kind}, out of the mean"
+                                     for kind in COUNTS if r.get(f"{kind}_seeds", -1) > 0))
     return out
 
 
