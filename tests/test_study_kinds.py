@@ -118,6 +118,16 @@ def test_cross_multiplies_zips_and_varies_the_last_axis_fastest():
 # 3. a sweep of the optimum: the closed form, the files, the units
 
 
+def _figure_columns_cover(path, df):
+    """Every metric column of a sweep's rows is one that [figures] metrics may
+    name (jaxtraj.study.sweep.figure_columns, checked before anything runs)."""
+    from jaxtraj.study import sweep as SW
+
+    _, cfg, _ = St.load_study(str(path))
+    shown = [c for c in df.columns if c not in cfg["axes"] and not c.endswith(".status_name")]
+    assert set(shown) <= set(SW.figure_columns(cfg["outputs"])), set(shown) - set(SW.figure_columns(cfg["outputs"]))
+
+
 def test_sweep_optimum_equals_closed_form_and_writes_units(tmp_path):
     import pyarrow.parquet as pq
 
@@ -153,6 +163,7 @@ optimum = { method = "search" }
     assert "| optimum.split |" in header  # dimensionless: no brackets
     csv = pd.read_csv(target / "rows.csv")
     _close(csv["optimum.peak_acceleration"], df["optimum.peak_acceleration"], 1e-14)
+    _figure_columns_cover(p, df)
 
 
 # ---------------------------------------------------------------------------
@@ -187,6 +198,7 @@ tracking = {{ poles = false }}
             _close(row[f"tracking.{k}"], getattr(m, k), 1e-12)
     assert steps == {2100, 1050}
     assert df["tracking.rms_error"].nunique() == 4
+    _figure_columns_cover(p, df)
 
 
 # ---------------------------------------------------------------------------
@@ -230,6 +242,7 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
     assert len(out.tables["statistics"][0]) == 12 and len(out.tables["paired"][0]) == 6
     assert (out.tables["statistics"][0]["n"] == 8).all() and (out.tables["paired"][0]["pairs"] == 8).all()
     assert (target / "statistics.parquet").is_file() and (target / "paired.md").is_file()
+    _figure_columns_cover(p, df)
 
 
 # ---------------------------------------------------------------------------
@@ -495,6 +508,10 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace("peaks = {}", 'optimum = { method = "newton" }'),
      "outputs.optimum.method = 'newton': must be one of 'search', 'adam', 'lbfgs', 'grid'"),
     (lambda t: t.replace('study = "sweep"', 'study = "swep"'), "study = 'swep' (did you mean 'sweep'?)"),
+    # a figure's metric is checked with the file (it had been refused only after the whole run)
+    (lambda t: t + '[figures]\nmetrics = ["peaks.peak_acceleraton"]\n',
+     "figures.metrics[0] = 'peaks.peak_acceleraton' (did you mean 'peaks.peak_acceleration'?): not a metric column"),
+    (lambda t: t + '[figures]\nmetrics = ["tracking.rms_error"]\n', "figures.metrics[0] = 'tracking.rms_error'"),
     (lambda t: t.replace('"controller.kp" = 80.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
     (lambda t: t.replace('"controller.kp" = 80.0', '"move.split" = 0.25'),
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
@@ -505,7 +522,8 @@ def test_study_check_and_describe(tmp_path, capsys):
     # plain --check checks the [quick] form too
     (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "bad.toml: its --quick form: axes"),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
-        "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind", "at-cross-field",
+        "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind",
+        "figure-typo", "figure-of-no-output", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)

@@ -97,6 +97,41 @@ def _outputs(raw, source) -> dict:
     return out
 
 
+def figure_columns(outputs: dict) -> list[str]:
+    """Every metric column the rows table of ``outputs`` can hold, which
+    ``[figures] metrics`` may name (checked before anything runs)."""
+    cols = []
+    if "peaks" in outputs:
+        cols += [f"peaks.{m}" for m in B.PEAK_METRICS]
+    if "optimum" in outputs:
+        cols += [f"optimum.{m}" for m in B.OPTIMUM_METRICS]
+    if "tracking" in outputs:
+        cols += [f"tracking.{m}" for m in (*B.TRACKING_METRICS, *B.ESTIMATION_METRICS, "spectral_radius", "stable",
+                                           "gain_margin", "phase_margin")]
+    if "montecarlo" in outputs:
+        paths, metrics = outputs["montecarlo"]["paths"], outputs["montecarlo"]["metrics"]
+        for p in paths:
+            cols.append(f"montecarlo.{p}.flagged")
+            cols += [f"montecarlo.{p}.{m}.{x}" for m in metrics for x in ("mean", "ci_lo", "ci_hi")]
+            cols += [f"montecarlo.{p}.settling_time.unsettled"] if "settling_time" in metrics else []
+        for p in paths[1:]:
+            cols += [f"montecarlo.{p}-{paths[0]}.{m}.{x}" for m in metrics
+                     for x in ("mean_diff", "ci_lo", "ci_hi", "relative")]
+    return cols
+
+
+def _check_figures(figs: dict, outputs: dict, source: str) -> None:
+    import difflib
+
+    valid = figure_columns(outputs)
+    for i, m in enumerate(figs["metrics"]):
+        if m not in valid:
+            near = difflib.get_close_matches(m, valid, n=1, cutoff=0.6)
+            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}{hint}: not a metric column of this sweep's "
+                              f"outputs ({', '.join(outputs)})")
+
+
 def parse(raw: dict, source: str, quick: bool = False) -> dict:
     """Validate a ``sweep`` study file (nothing compiles)."""
     raw = SF.split_quick(raw, source, quick)
@@ -113,6 +148,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     zipped = SF.parse_zip(raw.get("zip"), axes, source)
     outputs = _outputs(raw.get("outputs"), source)
     figs = _config.validate(raw.get("figures", {}), SCHEMA["figures"], source, "figures.")
+    _check_figures(figs, outputs, source)
     n = SF.n_rows(axes, zipped)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
