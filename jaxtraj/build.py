@@ -341,7 +341,12 @@ def kernel(st: Static, outputs: Outputs):
         if outputs.peaks:
             out.update({f"peaks.{n}": x for n, x in _peaks(v, st).items()})
         if outputs.optimum is not None:
-            out.update({f"optimum.{n}": x for n, x in optimum(v, st, outputs.optimum).items()})
+            opt = optimum(v, st, outputs.optimum)
+            # a flagged row's metrics are NaN (an infeasible cap's end point is not an optimum); its
+            # status and evaluations stay
+            ok = opt["status"] == _status.OK
+            out.update({f"optimum.{n}": x if n in ("status", "evaluations") else jnp.where(ok, x, jnp.nan)
+                        for n, x in opt.items()})
         disc = discrete_plant(v, st, dtype) if outputs.tracking or outputs.poles or outputs.margins else None
         if outputs.tracking:
             # a noiseless loop draws nothing: random numbers are a large share of a step's cost

@@ -166,6 +166,29 @@ optimum = { method = "search" }
     _figure_columns_cover(p, df)
 
 
+def test_an_infeasible_optimum_row_is_flagged_with_no_numbers(tmp_path):
+    """A velocity cap no three-stage move meets (1 mm/s for 120 mm in 2 s) gives a
+    flagged row whose metrics are NaN, as the table's note says, out of the
+    figures and the summary (it had kept the search's end point: 5451.6 mm/s^2
+    at split 0.01, drawn and reported as the maximum); its status and
+    evaluations stay."""
+    p = _write(tmp_path, "cap.toml", """study = "sweep"
+[axes]
+"move.vmax" = [1.0, 200.0]
+[outputs]
+optimum = {}
+""")
+    _, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    df = out.tables["rows"][0].set_index("move.vmax")
+    assert df.loc[1.0, "optimum.status"] == 1 and df.loc[1.0, "optimum.evaluations"] > 0
+    metrics = [c for c in df.columns if c.startswith("optimum.") and c.split(".")[1] not in
+               ("status", "status_name", "evaluations")]
+    assert df.loc[1.0, metrics].isna().all() and df.loc[200.0, metrics].notna().all()
+    _close(df.loc[200.0, "optimum.peak_acceleration"], 144 / 25 * 120 / 4, 1e-6)  # the cap is not active
+    assert "flagged row's metrics are NaN" in out.tables["rows"][1][1]
+    assert not any("1 mm/s" in ln or "(move.vmax 1)" in ln for ln in out.summary), out.summary
+
+
 # ---------------------------------------------------------------------------
 # 4. a tracking sweep over the sample time: one compile per step count
 
