@@ -114,6 +114,26 @@ def test_cross_multiplies_zips_and_varies_the_last_axis_fastest():
     assert full["d"].tolist()[:4] == [7.0, 8.0, 7.0, 8.0] and full["c"].tolist()[:4] == [100.0, 100.0, 200.0, 200.0]
 
 
+def test_a_zipped_group_is_drawn_as_one_axis(tmp_path):
+    """Zipped axes move together, so a figure draws them as one axis (over the
+    group's first member): with one crossed axis beside them a heatmap of two
+    axes, alone a line. Drawn as crossed, the rows had filled one diagonal of a
+    grid, every other cell grey as if flagged."""
+    def figure(extra_axis):
+        p = _write(tmp_path, f"zip{int(extra_axis)}.toml", 'study = "sweep"\nzip = [["move.split", "move.shape"]]\n'
+                   '[axes]\n"move.split" = [0.2, 0.3, 0.4]\n"move.shape" = [0.4, 0.5, 0.6]\n'
+                   + ('"move.distance" = [60.0, 120.0]\n' if extra_axis else "") + "[outputs]\npeaks = {}\n")
+        _, out = St.run_study(str(p), out=tmp_path / f"res{int(extra_axis)}", progress=False)
+        assert len(out.tables["rows"][0]) == (6 if extra_axis else 3)
+        return out.figures["sweep_peaks_peak_acceleration"]
+
+    labels = [a.get_xlabel() + " | " + a.get_ylabel() for a in figure(True).axes]
+    assert any("move.split" in t and "move.distance" in t for t in labels), labels
+    assert not any("move.shape" in t for t in labels), labels
+    ax = figure(False).axes[0]
+    assert "move.split" in ax.get_xlabel() and len(ax.lines) == 1 and len(ax.lines[0].get_xdata()) == 3
+
+
 # ---------------------------------------------------------------------------
 # 3. a sweep of the optimum: the closed form, the files, the units
 

@@ -322,7 +322,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         and v != S.FIELDS[k].default) or "the spec defaults") + "."
     notes = [f"{len(df)} rows over {', '.join(axes)} ({'zipped ' + str(cfg['zip']) + ', ' if cfg['zip'] else ''}"
              f"crossed otherwise); outputs: {', '.join(cfg['outputs'])}. " + base_note,
-             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged; a flagged row's metrics are NaN "
+             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable; a flagged row's metrics are NaN "
              "and it is left out of the figures. " + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items())
                                                       or "No row flagged.")]
     out.tables["rows"] = (with_status_names(df), notes, units)
@@ -333,8 +333,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                                 "(flagged seeds excluded and counted in rows; a settling_time is inf for a "
                                 "seed not settled in the window, left out of its mean and counted in "
                                 "montecarlo.PATH.settling_time.unsettled)."], units_of(t))
+    # a zipped group moves as one axis: drawn over its first member (crossed, its rows would fill one
+    # diagonal of a grid that is not there)
+    drawn = [a for a in axes if not any(a in g and a != g[0] for g in cfg["zip"])]
     for m in _figure_metrics(cfg, df):
-        out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(df, axes, m, units, title=f"{cfg['title']}: {m}")
+        out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(df, drawn, m, units, title=f"{cfg['title']}: {m}")
     t = info["timings"]
     out.timings = {k: round(v, 4) for k, v in t.items()}
     out.counts = {**info["counts"], **{f"flagged.{c}": k for c, k in flagged.items()}}
