@@ -197,6 +197,14 @@ def _counted(metrics, kind: str) -> list[int]:
     return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") and m.endswith(".settling_time")]
 
 
+def _count_of(metric: str, kind: str) -> str:
+    """The value of :func:`metric_function` that counts ``metric``'s seeds of ``kind``:
+    a path's flagged seeds are its own (every metric of it), unsettled ones the settling time's."""
+    if kind == "flagged" and metric != "ekf_advantage":
+        return f"montecarlo.{metric.split('.')[1]}.flagged"
+    return f"{metric}.{kind}"
+
+
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
     """``f(theta, n_active=None) -> (metrics, extra)`` for one point,
     ``theta`` the values of ``names``; the loops' metrics over their first
@@ -260,11 +268,8 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                                                   / jnp.maximum(jnp.sum(both), 1), jnp.nan)
                 vals["ekf_advantage.flagged"] = seeds.size - jnp.sum(both)
         for kind in COUNTS:
-            idx = _counted(metrics, kind)
-            if idx:
-                extra[kind] = jnp.stack([jnp.asarray(vals[f"montecarlo.{metrics[j].split('.')[1]}.{kind}"
-                                                          if kind == "flagged" and metrics[j] != "ekf_advantage"
-                                                          else f"{metrics[j]}.{kind}"], jnp.int32) for j in idx])
+            if idx := _counted(metrics, kind):
+                extra[kind] = jnp.stack([jnp.asarray(vals[_count_of(metrics[j], kind)], jnp.int32) for j in idx])
         return jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics]), extra
 
     return f
