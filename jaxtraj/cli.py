@@ -170,14 +170,7 @@ def _simulate_specs(args, fields=None):
             need = f"a nonzero {S.flag_name(other)}" if allowed is None else \
                 f"{S.flag_name(other)} {' or '.join(a.replace('_', '-') for a in allowed)}"
             raise ValueError(f"{S.flag_name(k)} = {given[k]}: has no effect without {need}")
-    for k in ("move.split", "move.shape"):
-        if k not in given:
-            continue
-        if specs.move.family != "three-stage":
-            raise ValueError(f"{S.flag_name(k)} = {given[k]}: has no effect on the {specs.move.family} family "
-                             "(the three-stage move's only)")
-        if specs.move.plan != "split":
-            raise ValueError(f"{S.flag_name(k)} = {given[k]}: --plan {specs.move.plan} sets the split and shape")
+    S.check_split_given(specs, given, display=S.flag_name)
     if "seeds.first" in given:
         from jaxtraj import build as B
 

@@ -274,6 +274,24 @@ def _name(dotted, display):
     return display(dotted) if display else dotted
 
 
+def check_split_given(specs: Specs, given: dict, source: str = "", display: Callable[[str], str] | None = None) -> None:
+    """A split or shape given (``given``: ``{dotted: value as typed, or None}``, a flag,
+    a base-point field, an axis or a parameter) where it has no effect: a
+    family without a split, or a plan that sets them (``optimum`` or a plan
+    file). No input is silently ignored: ``simulate --plan optimum --split
+    0.3`` and a sweep's ``move.split`` axis over an optimum are refused alike."""
+    pre = f"{source}: " if source else ""
+    m = specs.move
+    for k in ("move.split", "move.shape"):
+        if k not in given:
+            continue
+        what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")  # None: no value to show
+        if m.family != "three-stage":
+            raise ConfigError(f"{pre}{what}: has no effect on the {m.family} family (the three-stage move's only)")
+        if m.plan != "split":
+            raise ConfigError(f"{pre}{what}: {_name('move.plan', display)} = {m.plan!r} sets the split and shape")
+
+
 def check_envelope(specs: Specs, source: str = "", display: Callable[[str], str] | None = None) -> None:
     """The move inside the tested validity envelope (:func:`jaxtraj.profile.outside_envelope`)."""
     from jaxtraj import profile as _profile

@@ -414,7 +414,7 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
     (["simulate", "--load-step-time", "1"], "--load-step-time = 1.0: has no effect without a nonzero --load-step"),
     (["simulate", "--family", "cubic", "--split", "0.3"], "--split = 0.3: has no effect on the cubic family"),
     (["simulate", "--family", "cubic", "--shape", "0.6"], "--shape = 0.6: has no effect on the cubic family"),
-    (["simulate", "--plan", "optimum", "--split", "0.3"], "--split = 0.3: --plan optimum sets the split and shape"),
+    (["simulate", "--plan", "optimum", "--split", "0.3"], "--split = 0.3: --plan = 'optimum' sets the split and shape"),
 ])
 def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)

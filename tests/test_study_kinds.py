@@ -551,6 +551,9 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace("peaks = {}", 'optimum = { method = "newton" }'),
      "outputs.optimum.method = 'newton': must be one of 'search', 'adam', 'lbfgs', 'grid'"),
     (lambda t: t.replace('study = "sweep"', 'study = "swep"'), "study = 'swep' (did you mean 'sweep'?)"),
+    # an axis with no effect: the optimum sets the split (it had given identical rows)
+    (lambda t: t.replace("[axes]", '[at.move]\nplan = "optimum"\n[axes]'),
+     "axes.move.split = [0.2, 0.3]: at.move.plan = 'optimum' sets the split and shape"),
     # a figure's metric is checked with the file (it had been refused only after the whole run)
     (lambda t: t + '[figures]\nmetrics = ["peaks.peak_acceleraton"]\n',
      "figures.metrics[0] = 'peaks.peak_acceleraton' (did you mean 'peaks.peak_acceleration'?): not a metric column"),
@@ -566,7 +569,7 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "bad.toml: its --quick form: axes"),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
         "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind",
-        "figure-typo", "figure-of-no-output", "at-cross-field",
+        "split-axis-of-an-optimum", "figure-typo", "figure-of-no-output", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)
@@ -696,3 +699,13 @@ metrics = ["montecarlo.ekf.rms_error"]
                                            "[outputs]\ntracking = {}\n")
     with pytest.raises(ConfigError, match="--seeds = 3: study 'sweep' has no Monte Carlo output or metric"):
         St.load_study(str(plain), seeds=3)
+
+
+def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):
+    """With the plan the move's optimum, the split has no effect (its derivative
+    came out 0): refused with the file, as simulate --plan optimum --split is."""
+    p = _write(tmp_path, "s.toml", 'study = "sensitivity"\nwrt = ["move.split", "controller.kp"]\n'
+                                   'metrics = ["peaks.peak_velocity"]\n[at]\n"move.plan" = "optimum"\n')
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert f"{p}: wrt move.split: at.move.plan = 'optimum' sets the split and shape" in err, err

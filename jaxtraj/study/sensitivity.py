@@ -122,6 +122,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     if not isinstance(wrt, list) or not wrt or len(set(map(str, wrt))) != len(wrt):
         raise ConfigError(f"{source}: wrt = {wrt!r}: must be a non-empty list of distinct float spec fields, "
                           "e.g. [\"move.distance\", \"controller.kp\"]")
+    S.check_split_given(base, {**{k: S.get(base, k) for k in S.given_fields(raw.get("at", {}), source)},
+                               **{w: None for w in wrt if isinstance(w, str)}},
+                        source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}")
     for i, w in enumerate(wrt):
         f = S.field(str(w), f"{source}: wrt[{i}]")
         if w not in S.SWEEPABLE:
