@@ -111,11 +111,13 @@ def track(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, feedback: _fb.Feedba
     scalars. A diverged estimator sets the status to ``DIVERGED``. With
     ``key=None`` the noise is zero.
 
-    ``n_active`` (traced, at most ``opts.n_steps``): the metrics are those
-    of the run's first ``n_active`` steps, as a run of that many steps gives
-    them (the same noise: step k draws its own numbers), while the scan runs
-    ``opts.n_steps``. Points of one compiled call with different horizons
-    (the sensitivity kind's one-at-a-time durations) each get their own."""
+    ``n_active`` (traced, clipped to 1 ... ``opts.n_steps``): the metrics are
+    those of the run's first ``n_active`` steps, as a run of that many steps
+    gives them (the same noise: step k draws its own numbers, which needs the
+    noise drawn in the step, :func:`jaxtraj.noise.in_step`), while the scan
+    runs ``opts.n_steps``. Points of one compiled call with different
+    horizons (the sensitivity kind's one-at-a-time durations) each get their
+    own. A recorded trajectory is the whole run's."""
     m, est, tr = _loop(profile, Ad, Bd, gains, pid_opts, opts, feedback, key, record, n_active)
     return (m, est) if record == "metrics" else (m, est, tr)
 
@@ -161,6 +163,10 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None
     # jax.random.normal(key, (n, width)), row k at step k), not before the scan;
     # otherwise (another generator, or threefry not partitionable) before the scan: the same numbers
     in_step = key is None or _noise.in_step(key)
+    if n_active is not None and not in_step:
+        # drawn before the scan, the first rows of an (n, width) draw are not those of a shorter one
+        raise ValueError("n_active: a shorter horizon inside a longer run needs the noise drawn in the step "
+                         "(jax_threefry_partitionable on, the default; see jaxtraj.noise)")
     if in_step:
         feed = k  # the step's counter
         load = load_torque(opts, t)  # the deterministic part; its noise is drawn in the step too
@@ -174,6 +180,8 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None
     flexible = Ad.shape[0] == 4  # plant.state_space(..., mode=FlexMode): the arm tip is state 3
     tip = 2 if flexible else 0
     fs0, sums0 = fb.init(dtype)
+    # at least one step and at most the run's (a traced count cannot be refused here)
+    n_last = None if n_active is None else jnp.clip(jnp.asarray(n_active, jnp.int32), 1, n)
 
     def step(carry, inp):
         x, cs, fs, sums, acc = carry
@@ -214,7 +222,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None
         }
         new_sums = {name: sums[name] + terms[name] for name in sums}
         if k_live:  # beyond n_active the metrics stand as they were at its last step
-            live = k_live[0] < n_active
+            live = k_live[0] < n_last
             acc = jax.tree.map(lambda a, b: jnp.where(live, a, b), acc, carry[4])
             new_sums = jax.tree.map(lambda a, b: jnp.where(live, a, b), new_sums, sums)
         out = (x[0], x[1], u, e_true, y) if record == "trajectory" else None
@@ -227,7 +235,7 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None
     x0 = jnp.zeros((Ad.shape[0],), dtype)
     xs = (ref.position, ref.velocity, ref.acceleration, feed, load, t, after) + ((k,) if n_active is not None else ())
     (_, _, _, sums, acc), outs = jax.lax.scan(step, (x0, ctrl.init(), fs0, sums0, acc0), xs)
-    n_run = n if n_active is None else jnp.asarray(n_active, dtype)  # the steps the metrics are over
+    n_run = n if n_active is None else n_last.astype(dtype)  # the steps the metrics are over
     est, est_bad = fb.finish(sums, jnp.asarray(n_run, dtype))
     # diverged: the loop left its bound (before any overflow) or the estimator diverged;
     # non-finite: NaN or inf without either (e.g. a NaN parameter in the row)

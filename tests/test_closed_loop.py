@@ -319,3 +319,33 @@ def test_random_and_step_load_equal_a_plain_loop():
     # without a key only the deterministic part acts
     np.testing.assert_allclose(CL.load_torque(opts, t), np.where(np.asarray(t) >= 1.0, -0.02, 0.01), rtol=0,
                                atol=1e-15)
+
+
+def test_n_active_gives_the_metrics_of_a_shorter_run_on_the_same_noise():
+    """The metrics over the first n_active steps of a longer run are those of a
+    run of n_active steps (every metric, the EKF's too), to 1e-14 relative (a
+    division by a traced count against one by a constant: the last bit); a count
+    outside 1 ... n_steps is clipped to it."""
+    from jaxtraj import ekf as E
+    from jaxtraj import feedback as FB
+
+    fb = FB.ekf(E.Sensor(), DT, FB.EKFConfig(q=0.0736, P0=jnp.diag(jnp.array([0.0025, 1.0]))))
+    key = jax.random.PRNGKey(3)
+
+    @jax.jit
+    def masked(n_active):
+        return CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, fb, PID.PIDOptions(), CL.LoopOptions(dt=DT, n_steps=2100,
+                                                                                              noise=0.01), key,
+                        n_active=n_active)
+
+    def plain(n):
+        return jax.jit(lambda: CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, fb, PID.PIDOptions(),
+                                        CL.LoopOptions(dt=DT, n_steps=n, noise=0.01), key))()
+
+    for n_active, n in ((1700, 1700), (2100, 2100), (5000, 2100)):
+        (m, est), (m0, est0) = masked(n_active), plain(n)
+        for k in CL.Metrics._fields:
+            np.testing.assert_allclose(getattr(m, k), getattr(m0, k), rtol=1e-14, err_msg=f"{k} at {n_active}")
+        for k in est0:
+            np.testing.assert_allclose(est[k], est0[k], rtol=1e-14, err_msg=f"{k} at {n_active}")
+    assert np.isfinite(float(masked(0)[0].rms_error))  # clipped to one step, not 0 / 0
