@@ -286,8 +286,10 @@ def check_split_given(specs: Specs, given: dict, source: str = "", display: Call
         if k not in given:
             continue
         what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")  # None: no value to show
-        if m.family != "three-stage":
-            raise ConfigError(f"{pre}{what}: has no effect on the {m.family} family (the three-stage move's only)")
+        takes = ("three-stage", "trapezoid") if k == "move.split" else ("three-stage",)  # the trapezoid's ramps
+        if m.family not in takes:
+            raise ConfigError(f"{pre}{what}: has no effect on the {m.family} family (the "
+                              + " and ".join(takes) + (" moves'" if len(takes) > 1 else " move's") + " only)")
         if m.plan != "split":
             raise ConfigError(f"{pre}{what}: {_name('move.plan', display)} = {m.plan!r} sets the split and shape")
 

@@ -178,12 +178,14 @@ def test_list_shows_a_broken_study_file_beside_the_others(tmp_path, capsys, monk
     (tmp_path / "studies").mkdir()
     (tmp_path / "studies" / "broken.toml").write_text('study = "sweep\n')
     (tmp_path / "studies" / "nope.toml").write_text('study = "nope"\ntitle = "mine"\n')
+    (tmp_path / "studies" / "listed.toml").write_text('study = ["sweep"]\n')  # not a name: it had crashed
     monkeypatch.chdir(tmp_path)
     rc, out, _ = _main(capsys, "list")
     lines = {ln.split()[0]: ln for ln in out.splitlines()}
     assert rc == 0 and "split_sweep" in lines and "paper" in lines
     assert "(not a valid study file: not valid TOML" in lines["broken"]
     assert "(not a valid study file: study = 'nope' is not a study kind)" in lines["nope"]
+    assert "(not a valid study file: study = ['sweep'] is not a study kind)" in lines["listed"]
 
 
 def _small_study(tmp_path, num=40, name="mini.toml"):

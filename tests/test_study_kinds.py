@@ -709,3 +709,18 @@ def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):
     rc, out, err = _main(capsys, "study", str(p), "--check")
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert f"{p}: wrt move.split: at.move.plan = 'optimum' sets the split and shape" in err, err
+
+
+def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):
+    """The split is the trapezoid's ramp share too (only its shape has no effect):
+    its split axis is valid, a shape refused, in study files and on the command line."""
+    ok = _write(tmp_path, "t.toml", 'study = "sweep"\n[at]\n"move.family" = "trapezoid"\n'
+                                    '[axes]\n"move.split" = [0.2, 0.3]\n[outputs]\npeaks = {}\n')
+    St.load_study(str(ok))
+    bad = _write(tmp_path, "b.toml", 'study = "sweep"\n[at]\n"move.family" = "trapezoid"\n"move.shape" = 0.6\n'
+                                     '[axes]\n"move.split" = [0.2, 0.3]\n[outputs]\npeaks = {}\n')
+    with pytest.raises(ConfigError, match="at.move.shape = 0.6: has no effect on the trapezoid family"):
+        St.load_study(str(bad))
+    with pytest.raises(ConfigError, match=r"--split = 0.3: has no effect on the cubic family \(the three-stage and "
+                                          "trapezoid moves' only"):
+        cli._simulate_specs(cli.build_parser().parse_args(["simulate", "--family", "cubic", "--split", "0.3"]))

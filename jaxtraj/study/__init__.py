@@ -172,8 +172,9 @@ def study_files() -> list[StudyFile]:
         try:  # one broken file is listed as such, and the others still are
             raw = _config.read_toml(path)
             kind = raw.get("study")
-            if kind in STUDIES:
-                desc = raw.get("title") or STUDIES[kind].description
+            study = _kind(kind) if isinstance(kind, str) else None  # a plug-in kind too (entry points)
+            if study is not None:
+                desc = raw.get("title") or study.description
             else:
                 desc = f"(not a valid study file: study = {kind!r} is not a study kind)" if "study" in raw else \
                     "(not a valid study file: it names no study kind, study = ...)"
