@@ -536,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--num-processes", type=int, default=None, help="multi-host run: the number of processes")
     st.add_argument("--process-id", type=int, default=None, help="multi-host run: this process's index")
     st.add_argument("--no-progress", dest="quiet", action="store_true", help="the same as --quiet")
-    st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies: number of noise seeds")
+    st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies, and sweep or sensitivity files with a Monte Carlo output: number of noise seeds")
     # jaxtraj.plots.FIGURE_FORMATS, spelled out: importing matplotlib here would slow every command's start
     st.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
                     help="file format of the figures (default png); the manifest lists the files written")

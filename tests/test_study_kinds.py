@@ -695,6 +695,9 @@ metrics = ["montecarlo.ekf.rms_error"]
         assert cfg["at"]["seeds"]["count"] == 3, p
     with pytest.raises(ConfigError, match=r"--seeds = 100: .*seeds.first"):
         St.load_study(str(sens), seeds=100)  # the base point's check: first + count within int32
+    # the file's checks run on the count given, the memory budget's too (they had been skipped)
+    with pytest.raises(ConfigError, match=r"--seeds = 2000000000: .*over the memory budget"):
+        St.load_study(str(sweep), seeds=2_000_000_000)
     plain = _write(tmp_path, "plain.toml", 'study = "sweep"\n[axes]\n"controller.kp" = [1.0, 2.0]\n'
                                            "[outputs]\ntracking = {}\n")
     with pytest.raises(ConfigError, match="--seeds = 3: study 'sweep' has no Monte Carlo output or metric"):

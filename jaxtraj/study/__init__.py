@@ -229,11 +229,22 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
             # seeds are int32; how many fit is the memory budget's question (the study's check)
             raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 2**31)")
         if seeded_at:
-            at = {**cfg["at"], "seeds": {**cfg["at"].get("seeds", {}), "count": seeds}}
-            from jaxtraj import specs as S
+            # the file again, its (quick-merged) base point with this count: every check of the kind runs on
+            # it, the memory budget's included, as if the file said so
+            from jaxtraj.study import specfile as SF
 
-            S.parse(at, str(path), display=lambda d: "--seeds" if d == "seeds.count" else f"at.{d}")  # the checks
-            cfg["at"] = at
+            merged = SF.split_quick(raw, str(path), quick)
+            at = dict(merged.get("at") or {})
+            at.pop("seeds.count", None)
+            if isinstance(at.get("seeds"), dict):  # the file's own style: a [at.seeds] table or dotted names
+                at["seeds"] = {**at["seeds"], "count": seeds}
+            else:
+                at["seeds.count"] = seeds
+            merged["at"] = at
+            try:
+                cfg = study.parse(merged, str(path), False)
+            except ValueError as exc:  # a check across fields or the memory budget: said of the flag
+                raise _config.ConfigError(f"--seeds = {seeds}: {exc}") from None
         else:
             cfg["seeds"] = {**cfg["seeds"], "count": seeds}
     if study.check is not None:
