@@ -425,7 +425,7 @@ def test_sensitivity_has_no_derivative_of_an_optimum_on_its_cap(tmp_path):
     -1.8 and 3), so there is none, with a note; uncapped, the derivative stays."""
     def run(vmax):
         p = _write(tmp_path, f"cap{vmax:g}.toml", f"""study = "sensitivity"
-wrt = ["move.vmax", "move.distance"]
+wrt = ["move.vmax", "move.distance", "plant.inertia_scale"]
 metrics = ["optimum.peak_acceleration"]
 [at]
 "move.vmax" = {vmax}
@@ -433,14 +433,19 @@ metrics = ["optimum.peak_acceleration"]
         return St.run_study(str(p), out=tmp_path / f"res{vmax:g}", progress=False)[1]
 
     out = run(80.0)
-    s = out.tables["sensitivity"][0]
-    assert s[["derivative", "fd_derivative", "elasticity", "fd_elasticity"]].isna().all().all()
+    s = out.tables["sensitivity"][0].set_index("parameter")
+    cols = ["derivative", "fd_derivative", "elasticity", "fd_elasticity"]
+    assert s.loc[["move.vmax", "move.distance"], cols].isna().all().all()
+    # what the cap does not depend on keeps its exact derivative: the optimum does not move with it
+    assert (s.loc["plant.inertia_scale", cols] == 0).all()
     assert out.counts["optimum_cap_active"] is True
     assert "A cap is active at the base point's optimum" in out.tables["sensitivity"][1][0]
     oat = out.tables["one_at_a_time"][0].set_index("parameter")
     assert oat.loc["move.vmax", "low_metric"] > oat.loc["move.vmax", "base_metric"]  # it does move with the cap
+    assert "with respect to move.distance, move.vmax" in out.tables["sensitivity"][1][0]
     out = run(1000.0)  # far above the optimum's peak velocity: not active
     s = out.tables["sensitivity"][0].set_index("parameter")
+    assert s[cols].notna().all().all()
     assert out.counts["optimum_cap_active"] is False
     assert s.loc["move.distance", "elasticity"] == pytest.approx(1.0, abs=1e-9)
     assert s.loc["move.vmax", "elasticity"] == pytest.approx(0.0, abs=1e-12)

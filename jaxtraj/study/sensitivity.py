@@ -61,8 +61,9 @@ How the derivatives are taken, and where they mean what they say:
   envelope theorem's derivative leaves out the constraint's multiplier, and
   the finite differences of a re-optimised value are below the search's
   resolution, so ``optimum.peak_acceleration`` then has no derivative and no
-  finite difference (NaN, with a note); the one-at-a-time table still shows
-  how the optimum moves.
+  finite difference (NaN, with a note) with respect to what the constraint
+  depends on (:data:`CAP_DEPENDS`); the others stay exact, and the
+  one-at-a-time table still shows how the optimum moves.
 """
 
 from __future__ import annotations
@@ -200,6 +201,20 @@ def _counted(metrics, kind: str) -> list[int]:
     return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") and m.endswith(".settling_time")]
 
 
+#: what each cap's constraint depends on: where it is active, the optimum's derivative with respect to
+#: these has the constraint's multiplier in it (the others stay exact: the optimum does not move with them)
+CAP_DEPENDS = {"move.vmax": ("move.vmax", "move.distance", "move.duration"),
+               "move.jmax": ("move.jmax", "move.distance", "move.duration"),
+               "move.min_cruise": ("move.min_cruise", "move.duration")}
+
+
+def _caps(st: B.Static, names, fixed: dict) -> list[str]:
+    """The caps the optimum is searched under: a static flag, or a minimum cruise that is not 0."""
+    return [c for c, on in (("move.vmax", st.velocity_cap), ("move.jmax", st.jerk_cap),
+                            ("move.min_cruise", "move.min_cruise" in names
+                             or float(fixed.get("move.min_cruise", 0.0)) > 0)) if on]
+
+
 def _count_of(metric: str, kind: str) -> str:
     """The value of :func:`metric_function` that counts ``metric``'s seeds of ``kind``:
     a path's flagged seeds are its own (every metric of it), unsettled ones the settling time's."""
@@ -218,10 +233,7 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
     need_track = any(m.startswith("tracking.") for m in metrics)
     need_peaks = any(m.startswith("peaks.") for m in metrics)
     need_opt = "optimum.peak_acceleration" in metrics
-    # the caps the optimum is searched under (a static flag, or a minimum cruise that is not 0)
-    caps = [c for c, on in (("move.vmax", st.velocity_cap), ("move.jmax", st.jerk_cap),
-                            ("move.min_cruise", "move.min_cruise" in names
-                             or float(fixed.get("move.min_cruise", 0.0)) > 0)) if on] if need_opt else []
+    caps = _caps(st, names, fixed) if need_opt else []
 
     def f(theta, n_active=None):
         v = {**fixed, **{n: theta[i] for i, n in enumerate(names)}}
@@ -234,15 +246,11 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
             w, s = jax.lax.stop_gradient(d["split"]), jax.lax.stop_gradient(d["shape"])
             prof = P.three_stage_split(v["move.duration"], v["move.distance"], w, s, check=False)
             vals["optimum.peak_acceleration"] = jnp.where(d["status"] == _status.OK, P.peak_acceleration(prof), jnp.nan)
-            if caps:
-                on = jnp.zeros((), bool)
-                if st.velocity_cap:
-                    on |= d["peak_velocity"] >= v["move.vmax"] * (1 - CAP_ACTIVE)
-                if st.jerk_cap:
-                    on |= d["peak_jerk"] >= v["move.jmax"] * (1 - CAP_ACTIVE)
-                if "move.min_cruise" in caps:
-                    on |= (d["t2"] - d["t1"]) <= v["move.min_cruise"] * (1 + CAP_ACTIVE)
-                extra["cap_active"] = on
+            if caps:  # per cap of _caps: at (or within CAP_ACTIVE of) its bound at the optimum
+                at_bound = {"move.vmax": lambda: d["peak_velocity"] >= v["move.vmax"] * (1 - CAP_ACTIVE),
+                            "move.jmax": lambda: d["peak_jerk"] >= v["move.jmax"] * (1 - CAP_ACTIVE),
+                            "move.min_cruise": lambda: (d["t2"] - d["t1"]) <= v["move.min_cruise"] * (1 + CAP_ACTIVE)}
+                extra["cap_active"] = jnp.stack([at_bound[c]() for c in caps])
         if need_track:
             key = B.seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
             m, est = B.track(v, st, key, n_active=n_active)
@@ -340,8 +348,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         out = {f"m{j}": x for j, x in enumerate(v)}
         for kind in COUNTS:
             out.update({f"{kind}{k}": c for k, c in enumerate(extra.get(kind, ()))})
-        if "cap_active" in extra:
-            out["cap_active"] = extra["cap_active"]
+        out.update({f"cap{k}": on for k, on in enumerate(extra.get("cap_active", ()))})
         return out
 
     def jacobian(row, _):
@@ -359,15 +366,19 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             counts[kind] = np.full(vals.shape, -1, dtype=np.int64)
             for k, j in enumerate(_counted(metrics, kind)):
                 counts[kind][:, j] = pv[f"{kind}{k}"].to_numpy()
-    cap_active = bool(pv["cap_active"].iloc[0]) if "cap_active" in pv else False
+    caps = _caps(st, names, fixed) if "optimum.peak_acceleration" in metrics else []
+    active = [c for k, c in enumerate(caps) if bool(pv[f"cap{k}"].iloc[0])]  # at the base point
+    no_derivative = {n for c in active for n in CAP_DEPENDS[c]} & set(names)
+    cap_active = bool(active)
     pj = _sweep.run(jacobian, {**{f"p{i}": base_theta[i:i + 1] for i in range(len(names))},
                                **({"n": np.array([n_base], np.int32)} if masked else {})}, **run).table
     J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
     elapsed = time.perf_counter() - t0
     base_vals = vals[0]
     J[~np.isfinite(base_vals), :] = np.nan  # no value, no derivative (the NaN branch's derivative is 0)
+    fd_ok = np.isfinite(base_vals)
     if cap_active:  # neither the envelope theorem's derivative nor a difference of re-optimised values holds
-        J[metrics.index("optimum.peak_acceleration"), :] = np.nan
+        J[metrics.index("optimum.peak_acceleration"), [names.index(n) for n in sorted(no_derivative)]] = np.nan
     recs, oat = [], []
     for j, m in enumerate(metrics):
         for i, n in enumerate(names):
@@ -375,8 +386,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             (lo_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == -1]
             (hi_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == 1]
             step = what[hi_k][1][2]
-            fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step)
-            if cap_active and m == "optimum.peak_acceleration":
+            fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step) if fd_ok[j] else math.nan
+            if m == "optimum.peak_acceleration" and n in no_derivative:
                 fd = math.nan
             with np.errstate(invalid="ignore", divide="ignore"):
                 el = J[j, i] * p / y if y != 0 and p != 0 else math.nan
@@ -411,9 +422,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         count_note += " Where the counts differ, the means are over other seeds and the finite difference does not " \
                       "check the derivative. "
     if cap_active:
-        count_note += ("A cap is active at the base point's optimum (within 0.1 % of its bound): "
-                       "optimum.peak_acceleration has no derivative and no finite difference here (the envelope "
-                       "theorem leaves out the constraint's multiplier); one_at_a_time shows how it moves.")
+        count_note += (f"A cap is active at the base point's optimum ({', '.join(active)}, within 0.1 % of its bound): "
+                       "optimum.peak_acceleration has no derivative and no finite difference with respect to "
+                       f"{', '.join(sorted(no_derivative)) or 'none of the parameters'} (the envelope theorem leaves "
+                       "out the constraint's multiplier; one_at_a_time shows how it moves); the others are exact.")
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
     out.tables["sensitivity"] = (sens, [
