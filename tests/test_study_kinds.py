@@ -139,13 +139,15 @@ def test_a_zipped_group_is_drawn_as_one_axis(tmp_path):
 
 
 def _figure_columns_cover(path, df):
-    """Every metric column of a sweep's rows is one that [figures] metrics may
-    name (jaxtraj.study.sweep.figure_columns, checked before anything runs)."""
+    """The metric columns of a sweep's rows are those [figures] metrics may name
+    (jaxtraj.study.sweep.figure_columns, checked before anything runs): none
+    missing, none listed that the run does not give."""
     from jaxtraj.study import sweep as SW
 
     _, cfg, _ = St.load_study(str(path))
-    shown = [c for c in df.columns if c not in cfg["axes"] and not c.endswith(".status_name")]
-    assert set(shown) <= set(SW.figure_columns(cfg["outputs"])), set(shown) - set(SW.figure_columns(cfg["outputs"]))
+    shown = {c for c in df.columns if c not in cfg["axes"] and not c.endswith(".status_name")}
+    listed = set(SW.figure_columns(cfg["outputs"], SF.specs_of(cfg).sensor.feedback))
+    assert shown == listed, (shown - listed, listed - shown)
 
 
 def test_sweep_optimum_equals_closed_form_and_writes_units(tmp_path):
@@ -563,6 +565,8 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t + '[figures]\nmetrics = ["peaks.peak_acceleraton"]\n',
      "figures.metrics[0] = 'peaks.peak_acceleraton' (did you mean 'peaks.peak_acceleration'?): not a metric column"),
     (lambda t: t + '[figures]\nmetrics = ["tracking.rms_error"]\n', "figures.metrics[0] = 'tracking.rms_error'"),
+    (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.gain_margin"]\n',
+     "figures.metrics[0] = 'tracking.gain_margin'"),  # margins = false: not a column
     (lambda t: t.replace('"controller.kp" = 80.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
     (lambda t: t.replace('"controller.kp" = 80.0', '"move.split" = 0.25'),
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
@@ -574,7 +578,7 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "bad.toml: its --quick form: axes"),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
         "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind",
-        "split-axis-of-an-optimum", "figure-typo", "figure-of-no-output", "at-cross-field",
+        "split-axis-of-an-optimum", "figure-typo", "figure-of-no-output", "figure-not-asked-for", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)

@@ -97,17 +97,20 @@ def _outputs(raw, source) -> dict:
     return out
 
 
-def figure_columns(outputs: dict) -> list[str]:
-    """Every metric column the rows table of ``outputs`` can hold, which
-    ``[figures] metrics`` may name (checked before anything runs)."""
+def figure_columns(outputs: dict, feedback: str = "encoder") -> list[str]:
+    """The metric columns the rows table of ``outputs`` holds (with the base
+    point's ``sensor.feedback``), which ``[figures] metrics`` may name
+    (checked before anything runs)."""
     cols = []
     if "peaks" in outputs:
         cols += [f"peaks.{m}" for m in B.PEAK_METRICS]
     if "optimum" in outputs:
         cols += [f"optimum.{m}" for m in B.OPTIMUM_METRICS]
     if "tracking" in outputs:
-        cols += [f"tracking.{m}" for m in (*B.TRACKING_METRICS, *B.ESTIMATION_METRICS, "spectral_radius", "stable",
-                                           "gain_margin", "phase_margin")]
+        t = outputs["tracking"]
+        cols += [f"tracking.{m}" for m in (*B.TRACKING_METRICS, *(B.ESTIMATION_METRICS if feedback != "encoder" else ()),
+                                           *(("spectral_radius", "stable") if t.get("poles") else ()),
+                                           *(("gain_margin", "phase_margin") if t.get("margins") else ()))]
     if "montecarlo" in outputs:
         paths, metrics = outputs["montecarlo"]["paths"], outputs["montecarlo"]["metrics"]
         for p in paths:
@@ -120,10 +123,10 @@ def figure_columns(outputs: dict) -> list[str]:
     return cols
 
 
-def _check_figures(figs: dict, outputs: dict, source: str) -> None:
+def _check_figures(figs: dict, outputs: dict, feedback: str, source: str) -> None:
     import difflib
 
-    valid = figure_columns(outputs)
+    valid = figure_columns(outputs, feedback)
     for i, m in enumerate(figs["metrics"]):
         if m not in valid:
             near = difflib.get_close_matches(m, valid, n=1, cutoff=0.6)
@@ -151,7 +154,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     zipped = SF.parse_zip(raw.get("zip"), axes, source)
     outputs = _outputs(raw.get("outputs"), source)
     figs = _config.validate(raw.get("figures", {}), SCHEMA["figures"], source, "figures.")
-    _check_figures(figs, outputs, source)
+    _check_figures(figs, outputs, base.sensor.feedback, source)
     n = SF.n_rows(axes, zipped)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
