@@ -560,7 +560,7 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace('study = "sweep"', 'study = "swep"'), "study = 'swep' (did you mean 'sweep'?)"),
     # an axis with no effect: the optimum sets the split (it had given identical rows)
     (lambda t: t.replace("[axes]", '[at.move]\nplan = "optimum"\n[axes]'),
-     "axes.move.split = [0.2, 0.3]: at.move.plan = 'optimum' sets the split and shape"),
+     "axes.move.split: at.move.plan = 'optimum' sets the split and shape"),
     # a figure's metric is checked with the file (it had been refused only after the whole run)
     (lambda t: t + '[figures]\nmetrics = ["peaks.peak_acceleraton"]\n',
      "figures.metrics[0] = 'peaks.peak_acceleraton' (did you mean 'peaks.peak_acceleration'?): not a metric column"),

@@ -149,7 +149,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
         raise ConfigError(f"{source}: at.{both[0]} and axes.{both[0]}: a field is either fixed (at) or swept "
                           "(axes), not both")
     given = {k: S.get(base, k) for k in S.given_fields(raw.get("at", {}), source)}
-    given.update({k: [float(x) for x in SF.axis_arrays({k: a})[k]] for k, a in axes.items()})
+    given.update({k: None for k in axes})  # an axis is named, its values never built here (10^9 of them fit)
     S.check_split_given(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}")
     zipped = SF.parse_zip(raw.get("zip"), axes, source)
     outputs = _outputs(raw.get("outputs"), source)
