@@ -290,11 +290,7 @@ def _status_columns(df: pd.DataFrame) -> list:
 
 def _figure_metrics(cfg, df) -> list:
     chosen = list(cfg["figures"]["metrics"])
-    if chosen:
-        for m in chosen:
-            if m not in df.columns:
-                raise ConfigError(f"figures.metrics: {m!r} is not a column of this sweep; columns: "
-                                  + ", ".join(c for c in df.columns if c not in cfg["axes"]))
+    if chosen:  # checked against the outputs' columns when the file was read (_check_figures)
         return chosen
     out = []
     for k in ("peaks", "optimum", "tracking"):
