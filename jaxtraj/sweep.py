@@ -179,7 +179,8 @@ def _kernel_name(kernel) -> str:
     return f"{getattr(inner, '__module__', '?')}.{getattr(inner, '__qualname__', type(inner).__name__)}"
 
 
-def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: str) -> tuple[int, _Entry]:
+def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: str,
+          row_size: str = "") -> tuple[int, _Entry]:
     """The chunk size that fits the memory budget, and its traced kernel.
 
     The host holds the whole table (the input columns and every output
@@ -201,9 +202,11 @@ def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: 
     m = 2 * len(devs)  # as in run: a share of at least 2 rows per device
     least = _entry(kernel, m, rows, fixed, devs)
     if least.estimate + table > budget:
+        # a table well within the budget leaves a row too large: fewer rows would not help
+        advice = (f"no chunk of rows can fit; what sets a row's size: {row_size}" if row_size and 2 * table < budget
+                  else "ask for fewer rows, or fewer steps (a longer dt, a shorter move)")
         _memory.check_fits(least.estimate + table, f"{desc}: {n:,} rows, with {_memory.format_bytes(least.estimate)} "
-                           f"for a chunk of {m} while it runs", "ask for fewer rows, or fewer steps (a longer dt, "
-                           "a shorter move)", budget)
+                           f"for a chunk of {m} while it runs", advice, budget)
     # the estimate is close to linear in the chunk, with a fixed part (what all rows share)
     while entry.estimate + table > budget and size > m:
         slope = max((entry.estimate - least.estimate) / (size - m), 1.0)
@@ -240,6 +243,7 @@ def run(
     progress: bool = True,
     desc: str = "sweep",
     devices=None,
+    row_size: str = "",
 ) -> SweepResult:
     """Evaluate ``kernel`` on every row of a batch.
 
@@ -258,6 +262,8 @@ def run(
       devices: shard each chunk's batch axis over these devices (default:
         all local devices; an int takes the first n). The chunk is rounded up
         to a multiple of their number. Results do not depend on it.
+      row_size: what sets one row's size, in the caller's words (e.g. the
+        study file's fields), named when even the least chunk cannot fit.
 
     Inside a study run (:mod:`jaxtraj.parts` active) every finished chunk is
     written as a part file at once, chunks already journaled are read back
@@ -291,7 +297,7 @@ def run(
     size = -(-size // m) * m
 
     t0 = time.perf_counter()
-    size, entry = _plan(kernel, n, size, rows, fixed, devs, desc)
+    size, entry = _plan(kernel, n, size, rows, fixed, devs, desc, row_size)
     n_chunks = -(-n // size)
     call = None
     if store is not None:

@@ -205,6 +205,77 @@ def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
 
 
+ROW_TOO_LARGE = """study = "sweep"
+[at]
+"loop.dt" = 1e-5
+[axes]
+"move.duration" = [1.0, 40.0]
+[outputs]
+{outputs}
+"""
+
+
+@pytest.mark.parametrize("outputs, budget, named", [
+    ("optimum = { starts = 2147483647 }", "2G", "outputs.optimum.starts = 2,147,483,647"),
+    # the base point (2 s + 0.5 s settling: 250,000 steps, 32 MB) fits; the 40 s row's 4,050,000 do not
+    ("tracking = {}", "100M", "the 4,050,000 steps of a run"),
+])
+def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path, capsys, outputs, budget,
+                                                                          named):
+    """A row that cannot run in any chunk (docs/faults.md, case 54) is refused by
+    ``--check`` and by the run, before anything compiles, with the field that
+    sizes it; it had passed ``--check`` and been refused after tracing, with
+    "ask for fewer rows"."""
+    f = tmp_path / "row.toml"
+    f.write_text(ROW_TOO_LARGE.format(outputs=outputs))
+    for extra in (["--check"], ["--out", str(tmp_path / "out")]):
+        assert main(["study", str(f), "--memory-budget", budget, "--no-progress", *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "one row of the kernel while it runs" in err[0], err
+        assert named in err[0] and "no chunk of rows can fit" in err[0] and "fewer rows" not in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_sensitivity_point_over_the_budget_names_its_seeds_and_steps(tmp_path, capsys):
+    """A sensitivity whose every point runs 2,000 seeds, under a 1 MiB budget:
+    refused before anything compiles, naming ``at.seeds.count`` and the steps,
+    not advising fewer rows (its table is five rows)."""
+    f = tmp_path / "sens.toml"
+    f.write_text('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["montecarlo.ekf.rms_error"]\n'
+                 '[at]\n"sensor.feedback" = "ekf"\n"seeds.count" = 2000\n"loop.settle" = 0.1\n')
+    assert main(["study", str(f), "--memory-budget", "1M", "--no-progress", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "over the memory budget of 1.00 MiB" in err[0], err
+    assert "at.seeds.count = 2,000" in err[0] and "the 2,100 steps of a run" in err[0], err
+    assert "fewer rows" not in err[0] and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("outputs, specs", [
+    (B.Outputs(tracking=True), {"loop.dt": 1e-4}),
+    (B.Outputs(optimum=B.Optimum("search", "symmetric", 10**5, 0)), {}),
+])
+def test_the_row_estimate_is_a_floor_of_the_engines_least_chunk(outputs, specs):
+    """The check of one row (``batch.one_row``) agrees with what the sweep engine
+    plans by: its least chunk of two rows needs at least one row's estimate and
+    at most two (a row over the budget is a chunk the engine would refuse).
+    The tracking row grows with the steps as the reference it stores: linear
+    to 1 % from 25,000 to 250,000 steps."""
+    from jaxtraj import sweep as SW
+
+    base = S.make(**specs)
+    one = BT.one_row(base, outputs, "float64")[1]
+    st = B.static_of(base)
+    if not outputs.tracking:
+        st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
+    fixed = SW._as_fixed({k: v for k, v in B.values_of(base).items() if k != "move.duration"}, np.float64)
+    rows = SW._as_batch({"move.duration": np.array([2.0, 2.0])}, np.float64)
+    two = SW._entry(B.kernel(st, outputs), 2, rows, fixed, SW._devices(1)).estimate
+    assert one <= two <= 2 * one, (one, two)
+    if outputs.tracking:
+        ten = BT.one_row(S.replace(base, {"loop.dt": 1e-5}), outputs, "float64")[1]
+        assert ten / one == pytest.approx(250_000 / 25_000, rel=0.01), (one, ten)
+
+
 def test_the_chunk_shrinks_to_fit_the_budget_and_the_table_is_the_same():
     base = S.make(**{"move.duration": 0.2, "move.distance": 10.0, "loop.settle": 0.05})
     rows = {"controller.kp": np.linspace(100, 400, 64)}

@@ -355,7 +355,12 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         J = jax.jacfwd(lambda th: f(th, row["n"] if masked else None)[0])(theta(row))
         return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
 
-    run = dict(precision=cfg["precision"], progress=False, desc="sensitivity")
+    # what sets a point's size, named if even two points cannot fit the memory budget
+    mc = bool(_paths(metrics))
+    sized = [f"at.seeds.count = {base.seeds.count:,} (the seeds of each point's Monte Carlo means)"] if mc else []
+    if mc or any(m.startswith("tracking.") for m in metrics):
+        sized.append(f"the {int(steps.max()):,} steps of a run (move.duration + loop.settle over loop.dt)")
+    run = dict(precision=cfg["precision"], progress=False, desc="sensitivity", row_size="; ".join(sized))
     pv = _sweep.run(at_point, {**{f"p{i}": pts[:, i] for i in range(len(names))},
                                **({"n": steps.astype(np.int32)} if masked else {})}, **run).table
     vals = np.stack([pv[f"m{j}"].to_numpy(float) for j in range(len(metrics))], axis=1)

@@ -158,9 +158,15 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     n = SF.n_rows(axes, zipped)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
-    _check_size(base, outputs, n, len(axes), paths, source)
+    _check_size(base, outputs, n, len(axes), paths, common["precision"], source)
     # every row's checks across fields, here, before anything compiles (and for --check)
-    BT.check_rows(base, BT.cross(SF.axis_arrays(axes), zipped), source, paths)
+    rows = BT.cross(SF.axis_arrays(axes), zipped)
+    BT.check_rows(base, rows, source, paths)
+    det = _outputs_of(outputs)
+    if det.tracking and (steps := {k: float(f(rows[k])) for k, f in _STEP_FIELDS.items() if k in rows}):
+        # the base point's row was checked with the table; the row with the most steps too
+        worst = S.replace(base, steps)
+        _check_call(BT.one_row(worst, det, common["precision"])[1], det, B.static_of(worst).n_steps, source)
     if ("montecarlo" in outputs or "tracking" in outputs) and base.move.plan.endswith(".json") and \
             {"move.duration", "move.distance"} & set(axes):
         raise ConfigError(f"{source}: at.move.plan = {base.move.plan!r}: a plan file holds one move; it cannot "
@@ -169,16 +175,37 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             "figures": figs}
 
 
-def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, source: str) -> None:
+def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precision: str, source: str) -> None:
     """The rows table (and the Monte Carlo runs) within the memory budget, from
-    the axis sizes and the kernels' traced output columns."""
+    the axis sizes and the kernels' traced output columns, and the kernel's
+    row's call at the base point."""
     BT.check_size(n, n_axes, 0, f"{source}: axes")  # the axes alone, before tracing anything
     det = _outputs_of(outputs)
     if det.peaks or det.optimum or det.tracking:
-        BT.check_size(n, n_axes, BT.output_columns(base, det), f"{source}: axes")
+        cols, need = BT.one_row(base, det, precision)
+        BT.check_size(n, n_axes, cols, f"{source}: axes")
+        _check_call(need, det, B.static_of(base).n_steps, source)
     if paths:
         BT.check_size(n * base.seeds.count, n_axes + 2, BT.output_columns(base, paths=paths),
                       f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}")
+
+
+def _check_call(need: int, det: B.Outputs, n_steps: int, source: str) -> None:
+    """One row's call of the kernel (``need`` bytes) within the memory budget:
+    a row that cannot fit alone is refused, naming what sizes it."""
+    from jaxtraj import memory
+
+    sized = []
+    if det.optimum:
+        sized.append(f"outputs.optimum.starts = {det.optimum.starts:,} (each row's random starts)")
+    if det.tracking:
+        sized.append(f"the {n_steps:,} steps of a run (move.duration + loop.settle over loop.dt)")
+    memory.check_fits(need, f"{source}: outputs: one row of the kernel while it runs",
+                      "no chunk of rows can fit; what sets a row's size: " + "; ".join(sized))
+
+
+#: the fields that set a run's number of steps, and which end of an axis gives the most
+_STEP_FIELDS = {"move.duration": np.max, "loop.settle": np.max, "loop.dt": np.min}
 
 
 def _outputs_of(outs: dict) -> B.Outputs:
