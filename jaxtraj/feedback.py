@@ -39,11 +39,15 @@ from jaxtraj import ekf as E
 from jaxtraj._checks import check_real
 
 __all__ = ["Feedback", "EKFConfig", "encoder", "measurement", "ekf", "check_ekf_config", "draws",
-           "ESTIMATION_METRICS"]
+           "ESTIMATION_METRICS", "DEFINED_METRICS"]
 
 #: the estimation metrics every range/azimuth path reports (NaN where not defined)
 ESTIMATION_METRICS = ("est_rms_position", "est_rms_velocity", "nees", "nees_exceed", "nis", "nis_exceed",
                       "skipped_updates")
+#: the estimation metrics each path defines: the measurement path has no velocity, covariance or
+#: innovation (those are NaN) and skips no update; the encoder path reports none
+DEFINED_METRICS = {"encoder": (), "measurement": ("est_rms_position", "skipped_updates"),
+                   "ekf": ESTIMATION_METRICS, "ekf_model": ESTIMATION_METRICS}
 
 
 class Feedback(NamedTuple):
@@ -98,9 +102,8 @@ def measurement(sensor: E.Sensor) -> Feedback:
         return state, y, {"pos_sq": (y - x[0]) ** 2}
 
     def finish(sums, n):
-        nan = jnp.full_like(sums["pos_sq"], jnp.nan)
-        m = {"est_rms_position": jnp.sqrt(sums["pos_sq"] / n), "est_rms_velocity": nan, "nees": nan,
-             "nees_exceed": nan, "nis": nan, "nis_exceed": nan, "skipped_updates": jnp.zeros_like(nan)}
+        m = {k: jnp.full_like(sums["pos_sq"], jnp.nan) for k in ESTIMATION_METRICS}  # DEFINED_METRICS: these two
+        m.update(est_rms_position=jnp.sqrt(sums["pos_sq"] / n), skipped_updates=jnp.zeros_like(sums["pos_sq"]))
         return m, jnp.zeros((), bool)
 
     return Feedback("measurement", 2, init, read, lambda s, u: s, finish)

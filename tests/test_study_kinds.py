@@ -723,6 +723,36 @@ def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):
     assert f"{p}: wrt move.split: at.move.plan = 'optimum' sets the split and shape" in err, err
 
 
+@pytest.mark.parametrize("metric, feedback, named", [
+    ("tracking.nees", "encoder", "the 'encoder' path (at.sensor.feedback = 'encoder') does not estimate it"),
+    ("tracking.est_rms_velocity", "measurement", "the 'measurement' path (at.sensor.feedback = 'measurement')"),
+    ("montecarlo.measurement.nees", "ekf", "the 'measurement' path does not estimate it; its estimation metrics "
+                                           "are: est_rms_position, skipped_updates"),
+    # these two had failed after the run's compile with a KeyError traceback
+    ("montecarlo.encoder.est_rms_position", "ekf", "the 'encoder' path does not estimate it"),
+])
+def test_a_sensitivity_of_a_metric_its_path_does_not_estimate_is_refused(tmp_path, capsys, metric, feedback, named):
+    """An estimation metric that is NaN at every point (or no column at all) of
+    the path it names is refused by --check, in one line, with the path's own."""
+    p = _write(tmp_path, "s.toml", f'study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["{metric}"]\n'
+                                   f'[at]\n"sensor.feedback" = "{feedback}"\n"seeds.count" = 4\n')
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"metrics[0] = {metric!r}: {named}" in err, err
+
+
+def test_the_estimation_metrics_a_path_defines_are_those_it_computes():
+    """feedback.DEFINED_METRICS (what the sensitivity kind accepts) against one
+    closed loop of each range/azimuth path: finite exactly where defined."""
+    from jaxtraj import answers
+
+    for path in ("measurement", "ekf"):
+        got = answers.simulate(S.make(**{"sensor.feedback": path}))
+        for m in B.ESTIMATION_METRICS:
+            assert (got[m] is not None and np.isfinite(got[m])) == (m in FB.DEFINED_METRICS[path]), (path, m)
+    assert FB.DEFINED_METRICS["ekf_model"] == FB.DEFINED_METRICS["ekf"] and FB.DEFINED_METRICS["encoder"] == ()
+
+
 def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):
     """The split is the trapezoid's ramp share too (only its shape has no effect):
     its split axis is valid, a shape refused, in study files and on the command line."""

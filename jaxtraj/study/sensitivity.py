@@ -78,6 +78,7 @@ import pandas as pd
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
+from jaxtraj import feedback as FB
 from jaxtraj import plots
 from jaxtraj import profile as P
 from jaxtraj import specs as S
@@ -144,6 +145,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             hint = f" (did you mean {near[0]!r}?)" if near else ""
             raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: must be peaks.*, optimum.peak_acceleration, "
                               "tracking.*, montecarlo.PATH.* or ekf_advantage")
+        _check_defined(i, m, base.sensor.feedback, source)
     rng = raw.get("range", {})
     if not isinstance(rng, dict):
         raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")
@@ -163,6 +165,22 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     pts, _ = _points(np.array([values[n] for n in wrt], dtype=float), wrt, cfg)
     _check_points(base, wrt, pts, metrics, source)
     return cfg
+
+
+def _check_defined(i: int, metric: str, feedback: str, source: str) -> None:
+    """An estimation metric of a path that does not define it (NaN at every
+    point, or no such column) is refused: ``tracking.*`` is the base point's
+    ``sensor.feedback``, ``montecarlo.PATH.*`` the path named."""
+    parts = metric.split(".")
+    if parts[-1] not in B.ESTIMATION_METRICS:
+        return
+    path = parts[1] if parts[0] == "montecarlo" else feedback
+    defined = FB.DEFINED_METRICS[path]
+    if parts[-1] not in defined:
+        where = f"the {path!r} path" + ("" if parts[0] == "montecarlo" else f" (at.sensor.feedback = {feedback!r})")
+        raise ConfigError(f"{source}: metrics[{i}] = {metric!r}: {where} does not estimate it; its estimation "
+                          f"metrics are: {', '.join(defined) or 'none'}"
+                          + (" (give at.sensor.feedback = 'ekf')" if parts[0] != "montecarlo" else ""))
 
 
 def _check_points(base: S.Specs, names, pts: np.ndarray, metrics, source: str) -> None:
