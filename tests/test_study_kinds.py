@@ -753,6 +753,20 @@ def test_the_estimation_metrics_a_path_defines_are_those_it_computes():
     assert FB.DEFINED_METRICS["ekf_model"] == FB.DEFINED_METRICS["ekf"] and FB.DEFINED_METRICS["encoder"] == ()
 
 
+def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
+    """``--quick`` asks for a short check; a file with no ``[quick]`` table would
+    have run its full study instead, without a word. Refused in one line, by
+    ``--check`` too; the same file runs without ``--quick``."""
+    p = _write(tmp_path, "plain.toml", 'study = "sweep"\n[axes]\n"move.split" = [0.2, 0.3]\n[outputs]\npeaks = {}\n')
+    for extra in (["--check"], ["--out", str(tmp_path / "out")]):
+        rc, out, err = _main(capsys, "study", str(p), "--quick", *extra)
+        assert rc == 2 and len(err.strip().splitlines()) == 1, err
+        assert f"{p}: --quick: the file has no [quick] table" in err, err
+    assert not (tmp_path / "out").exists()
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 0 and out.strip() == f"{p}: valid 'sweep' study", (out, err)
+
+
 def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):
     """The split is the trapezoid's ramp share too (only its shape has no effect):
     its split axis is valid, a shape refused, in study files and on the command line."""

@@ -214,6 +214,10 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         raise _config.ConfigError(
             f"{path}: study = {kind!r}{hint}: must be one of {', '.join(repr(s) for s in REGISTRY)}"
         )
+    if quick and "quick" not in raw:
+        # its quick form would be the whole study, maybe hours where a quick check was asked for
+        raise _config.ConfigError(f"{path}: --quick: the file has no [quick] table, so its quick form is the full "
+                                  "study; run it without --quick, or add a [quick] table of smaller values")
     if study.parse is not None:
         cfg = study.parse(raw, str(path), quick)
     else:
