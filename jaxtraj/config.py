@@ -14,7 +14,6 @@ CI); it is validated against the same schema.
 
 from __future__ import annotations
 
-import difflib
 import math
 import tomllib
 from dataclasses import dataclass
@@ -109,6 +108,20 @@ def axis_values(axis: Axis, dtype=np.float64) -> np.ndarray:
     if axis.log:
         return np.geomspace(axis.start, axis.stop, axis.num, dtype=dtype)
     return np.linspace(axis.start, axis.stop, axis.num, dtype=dtype)
+
+
+def did_you_mean(name, candidates, cutoff: float = 0.6, show=None) -> str:
+    """`` (did you mean 'X'?)`` for the candidate nearest ``name``, or ``''``.
+    A candidate that begins with ``name`` comes first (``tracking.rms`` ->
+    ``tracking.rms_error``, where a close spelling would give ``tracking.nis``),
+    the shortest of them; else the closest spelling (difflib) above ``cutoff``.
+    ``show`` maps the candidate to its displayed form."""
+    import difflib
+
+    name, cands = str(name), [str(c) for c in candidates]
+    near = sorted((c for c in cands if c.startswith(name) and c != name), key=len)[:1] or \
+        difflib.get_close_matches(name, cands, n=1, cutoff=cutoff)
+    return f" (did you mean '{(show or str)(near[0])}'?)" if near else ""
 
 
 def _in_range(f: Field, x: float) -> bool:
@@ -206,8 +219,7 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
             _fail(source, f"{key}.values", dup, "distinct values (this one is repeated)")
         return Axis(values=tuple(out))
     for k in sorted(keys - {"start", "stop", "num", "log"}):
-        near = difflib.get_close_matches(k, ["start", "stop", "num", "values", "log"], n=1)
-        hint = f" (did you mean '{near[0]}'?)" if near else ""
+        hint = did_you_mean(k, ["start", "stop", "num", "values", "log"])
         raise ConfigError(f"{source}: unknown key '{key}.{k}'{hint}; an axis is {_AXIS_FORMS}")
     for k in ("start", "stop", "num"):
         if k not in value:
@@ -251,8 +263,7 @@ def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bo
         dotted = prefix + key
         if key not in schema:
             show = display or (lambda d: d)
-            near = difflib.get_close_matches(key, list(schema), n=1, cutoff=0.5)
-            hint = f" (did you mean '{show(prefix + near[0])}'?)" if near else ""
+            hint = did_you_mean(key, schema, 0.5, lambda k: show(prefix + k))
             valid = ", ".join(show(prefix + k) for k in schema)
             raise ConfigError(f"{source + ': ' if source else ''}unknown key '{show(dotted)}'{hint}; "
                               f"valid keys: {valid}")

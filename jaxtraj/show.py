@@ -33,12 +33,13 @@ or table, and what is allowed; the CLI prints it and exits with status 2.
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import re
 from pathlib import Path
 from typing import NamedTuple
+
+from jaxtraj.config import did_you_mean
 
 __all__ = ["ShowError", "Table", "report", "lines", "as_json", "read_manifest", "find_tables", "essentials",
            "MARKDOWN_ROWS"]
@@ -185,8 +186,7 @@ def _table_named(tables: list[Table], name: str, folder) -> Table:
         if t.name == stem:
             return t
     names = [t.name for t in tables]
-    near = difflib.get_close_matches(stem, names, n=1)
-    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    hint = did_you_mean(stem, names)
     allowed = f"must be one of {', '.join(names)}" if names else "the folder has no tables"
     raise ShowError(f"TABLE = {name!r}{hint}: no such table in {folder}; {allowed}")
 

@@ -173,10 +173,7 @@ def field(dotted: str, source: str = "") -> Field:
     """The declaration of ``group.name``; an unknown name raises with the nearest one."""
     if dotted in FIELDS:
         return FIELDS[dotted]
-    import difflib
-
-    near = difflib.get_close_matches(dotted, list(FIELDS), n=1, cutoff=0.5)
-    hint = f" (did you mean '{near[0]}'?)" if near else ""
+    hint = _config.did_you_mean(dotted, FIELDS, 0.5)
     raise ConfigError(f"{source + ': ' if source else ''}unknown spec field '{dotted}'{hint}; fields are "
                       "group.name with group one of " + ", ".join(GROUPS))
 

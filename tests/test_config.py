@@ -129,3 +129,17 @@ def test_search_vs_gradient_cross_key_checks(tmp_path):
     bad = base.replace('names = ["search", "adam", "lbfgs"]', 'names = ["search", "bfgs"]')
     with pytest.raises(C.ConfigError, match=r"methods.names\[1\] = 'bfgs': must be a non-empty list of distinct"):
         _load(tmp_path, bad)
+
+
+def test_did_you_mean_prefers_a_name_that_begins_with_what_was_typed():
+    """One helper serves every unknown-name message: a truncated name gets the
+    shortest candidate it begins (``tracking.rms`` had been told ``tracking.nis``,
+    the closer spelling), a misspelt one the closest spelling, a far one none."""
+    from jaxtraj.config import did_you_mean
+    from jaxtraj.study.sensitivity import metric_names
+
+    assert did_you_mean("tracking.rms", metric_names(), 0.5) == " (did you mean 'tracking.rms_error'?)"
+    assert did_you_mean("tracking.rms_eror", metric_names(), 0.5) == " (did you mean 'tracking.rms_error'?)"
+    assert did_you_mean("strat", ["start", "stop"]) == " (did you mean 'start'?)"
+    assert did_you_mean("zzz", ["kp", "ki"]) == ""
+    assert did_you_mean("k", ["kp", "kd"], show=lambda k: "--" + k) == " (did you mean '--kp'?)"

@@ -207,10 +207,7 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
     kind = raw.get("study")
     study = _kind(kind) if isinstance(kind, str) else None
     if study is None:
-        import difflib
-
-        near = difflib.get_close_matches(str(kind), list(REGISTRY), n=1)
-        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        hint = _config.did_you_mean(kind, REGISTRY)
         raise _config.ConfigError(
             f"{path}: study = {kind!r}{hint}: must be one of {', '.join(repr(s) for s in REGISTRY)}"
         )
@@ -436,10 +433,7 @@ def describe(kind: str | None = None) -> list[str]:
         return lines
     study = _kind(kind)
     if study is None:
-        import difflib
-
-        near = difflib.get_close_matches(kind, list(REGISTRY), n=1)
-        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        hint = _config.did_you_mean(kind, REGISTRY)
         raise _config.ConfigError(f"--describe {kind!r}{hint}: must be one of {', '.join(REGISTRY)}")
     lines = [f"study = {kind!r}: {study.description}", ""]
     if study.describe is not None:

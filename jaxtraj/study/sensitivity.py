@@ -139,10 +139,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
         raise ConfigError(f"{source}: metrics = {metrics!r}: must be a non-empty list of distinct metrics")
     for i, m in enumerate(metrics):
         if m not in valid:
-            import difflib
-
-            near = difflib.get_close_matches(str(m), valid, n=1, cutoff=0.5)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            hint = _config.did_you_mean(m, valid, 0.5)
             raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: must be peaks.*, optimum.peak_acceleration, "
                               "tracking.*, montecarlo.PATH.* or ekf_advantage")
         _check_defined(i, m, base.sensor.feedback, source)

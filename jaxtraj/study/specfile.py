@@ -16,7 +16,6 @@ A study file of these kinds::
 
 from __future__ import annotations
 
-import difflib
 
 
 from jaxtraj import config as _config
@@ -30,8 +29,7 @@ def check_keys(raw: dict, allowed: dict, source: str, prefix: str = "") -> None:
     """Unknown keys name the nearest valid one."""
     for k in raw:
         if k not in allowed:
-            near = difflib.get_close_matches(k, list(allowed), n=1, cutoff=0.5)
-            hint = f" (did you mean '{prefix}{near[0]}'?)" if near else ""
+            hint = _config.did_you_mean(k, allowed, 0.5, lambda a: prefix + a)
             raise ConfigError(f"{source}: unknown key '{prefix}{k}'{hint}; valid keys: "
                               + ", ".join(prefix + a for a in allowed))
 

@@ -124,13 +124,10 @@ def figure_columns(outputs: dict, feedback: str = "encoder") -> list[str]:
 
 
 def _check_figures(figs: dict, outputs: dict, feedback: str, source: str) -> None:
-    import difflib
-
     valid = figure_columns(outputs, feedback)
     for i, m in enumerate(figs["metrics"]):
         if m not in valid:
-            near = difflib.get_close_matches(m, valid, n=1, cutoff=0.6)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
+            hint = _config.did_you_mean(m, valid)
             raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}{hint}: not a metric column of this sweep's "
                               f"outputs ({', '.join(outputs)})")
 
