@@ -310,6 +310,8 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
     c, mv = specs.controller, specs.move
+    split, shape = (float(values["move.split"]), float(values["move.shape"])) if mv.plan != "optimum" else \
+        _tracked_optimum(st, values)
     res["warnings"] = sample_time_warnings(specs)
     res.update({
         "feedback": specs.sensor.feedback,
@@ -328,8 +330,8 @@ def simulate(specs: S.Specs, figure=None) -> dict:
         "dt": specs.loop.dt,
         "steps": st.n_steps,
         "plan": mv.plan,
-        "split": float(values["move.split"]) if mv.plan != "optimum" else None,
-        "shape": float(values["move.shape"]) if mv.plan != "optimum" else None,
+        "split": split,  # with plan 'optimum', the optimum's the loop tracked (None where it is infeasible)
+        "shape": shape,
         "seed": specs.seeds.first,
         "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
     })
@@ -374,6 +376,19 @@ def simulate_figures(specs: S.Specs, folder) -> list[str]:
     folder.mkdir(parents=True, exist_ok=True)
     return [str(folder / plots.save(plots.bode(fr, title), folder / "bode.png")),
             str(folder / plots.save(plots.nyquist(fr, title), folder / "nyquist.png"))]
+
+
+def _tracked_optimum(st: B.Static, values: dict) -> tuple:
+    """``(split, shape)`` of the optimum a loop with plan ``'optimum'`` tracks:
+    the kernel's own call (:func:`jaxtraj.build.plan_profile`'s, the default
+    :class:`jaxtraj.build.Optimum`), by itself; ``(None, None)`` where no
+    feasible move exists (the loop is flagged)."""
+    call, _ = compile_cache.program(f"simulate.optimum/{st!r}", lambda v: B.optimum(v, st, B.Optimum()), values,
+                                    estimate=False)
+    d = jax.device_get(call(values))
+    if int(d["status"]) != _status.OK:
+        return None, None
+    return float(d["split"]), float(d["shape"])
 
 
 def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):

@@ -695,6 +695,12 @@ def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path,
     own = json.loads(out)
     assert rc == 0 and own["status"] == "ok"
     assert own["rms_error"] == pytest.approx(by_hand["rms_error"], rel=1e-4)
+    # and says which split and shape it tracked (they had been null): that plan by hand is the same loop
+    assert own["plan"] == "optimum" and own["split"] == pytest.approx(opt["split"], abs=1e-6)
+    rc, out, _ = _main(capsys, "simulate", "--split", repr(own["split"]), "--shape", repr(own["shape"]), "--json")
+    assert rc == 0 and json.loads(out)["rms_error"] == pytest.approx(own["rms_error"], rel=1e-12)
+    rc, out, _ = _main(capsys, "simulate", "--plan", "optimum")
+    assert rc == 0 and f"(its optimum, w = {own['split']:g})" in out.splitlines()[0], out
     # a plan file and a split together are refused: the file sets the split
     rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--split", "0.3")
     assert rc == 2 and "--plan" in err and len(err.strip().splitlines()) == 1
