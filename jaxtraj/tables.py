@@ -51,6 +51,8 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def _cell(x, digits: int) -> str:
+    if x is pd.NA:  # a nullable column's "does not apply" (e.g. the seeds left out of a non-Monte Carlo metric)
+        return "n/a"
     if isinstance(x, (float, np.floating)):
         if math.isnan(x):
             return "NaN"

@@ -142,3 +142,16 @@ def test_bad_devices():
         S.run(k, {"x": np.arange(4.0)}, devices=n + 1, progress=False)
     with pytest.raises(ValueError, match="devices: at least one device"):
         S.run(k, {"x": np.arange(4.0)}, devices=[], progress=False)
+
+
+def test_markdown_cells_of_missing_values():
+    """NaN, inf and a nullable column's NA each read as what they mean in the
+    Markdown tables: NA (a count that does not apply) is "n/a", never pandas'
+    ``<NA>``; CSV and Parquet keep the missing value itself."""
+    import pandas as pd
+
+    from jaxtraj import tables
+
+    df = pd.DataFrame({"x": [1.5, np.nan, np.inf], "n": pd.array([3, None, 0], dtype="Int64")})
+    md = tables.to_markdown(df).splitlines()
+    assert md[2:5] == ["| 1.5 | 3 |", "| NaN | n/a |", "| inf | 0 |"], md

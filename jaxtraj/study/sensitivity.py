@@ -428,7 +428,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                 oat[-1].update({f"low_{kind}_seeds": c[lw, j], f"base_{kind}_seeds": c[0, j],
                                 f"high_{kind}_seeds": c[hg, j]})
     sens, oat_df = pd.DataFrame(recs), pd.DataFrame(oat)
-    for df_ in (sens, oat_df):  # -1: a metric whose seeds are not counted, NA in the tables
+    for df_ in (sens, oat_df):  # -1: a metric whose seeds are not counted, NA in the tables (n/a in Markdown)
         for c in [c for c in df_.columns if c.endswith(tuple(f"{k}_seeds" for k in COUNTS))]:
             df_[c] = df_[c].astype("Int64").mask(df_[c] < 0)
     most = {kind: int(c.max()) for kind, c in counts.items()}
