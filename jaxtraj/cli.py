@@ -151,10 +151,16 @@ _NEEDS = {
     "move.jmax": ("move.plan", ("optimum",)),
     "move.min_cruise": ("move.plan", ("optimum",)),
     "loop.load_step_time": ("loop.load_step", None),
+    # the derivative term's filter and input act on the kd term only
+    "controller.tf": ("controller.kd", None),
+    "controller.derivative": ("controller.kd", None),
 }
 
 
-def _simulate_specs(args, fields=None):
+def _simulate_specs(args, fields=None, tuned=()):
+    """The specs of the flags given; a flag that has no effect with the others
+    is refused (:data:`_NEEDS`), unless what it needs is among the ``tuned``
+    fields, which the descent moves (``tune --tune kd`` from ``--kd 0``)."""
     from jaxtraj import specs as S
 
     given = {k: getattr(args, k.replace(".", "__")) for k in (fields or SIMULATE_FIELDS)
@@ -163,7 +169,7 @@ def _simulate_specs(args, fields=None):
         given["sensor.feedback"] = given["sensor.feedback"].replace("-", "_")
     specs = S.parse(given, display=S.flag_name)
     for k, (other, allowed) in _NEEDS.items():
-        if k not in given:
+        if k not in given or other in tuned:
             continue
         v = S.get(specs, other)
         if (allowed is None and not v) or (allowed is not None and v not in allowed):
@@ -253,7 +259,15 @@ def _robust(text):
 def _cmd_tune(args) -> int:
     from jaxtraj import answers
 
-    specs = _simulate_specs(args, TUNE_FIELDS)
+    from jaxtraj import tune as T
+
+    names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
+    specs = _simulate_specs(args, TUNE_FIELDS, tuned={T.PARAMS[n].field for n in names if n in T.PARAMS})
+    robust = _robust(args.robust)
+    flag = robust and robust[0].replace(".", "__")
+    if robust and hasattr(args, flag):  # given: the variants replace it
+        raise ValueError(f"{_specs.flag_name(robust[0])} = {getattr(args, flag)}: has no effect with --robust "
+                         f"{args.robust} (each variant sets {_specs.flag_name(robust[0])}); give its values there")
     if args.robust is None and args.robust_mode_given:
         raise ValueError(f"--robust-mode = {args.robust_mode!r}: has no effect without --robust (the variants "
                          "it takes the worst or the mean over)")
@@ -266,9 +280,8 @@ def _cmd_tune(args) -> int:
             if given:
                 raise ValueError(f"{flag} = {value}: has no effect on a loop that draws no noise (an exact encoder, "
                                  "no --load-noise): every seed gives the same run")
-    names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
     report, _ = answers.tune(specs, names, args.objective, args.min_gain_margin, args.min_phase_margin,
-                             args.u_limit, args.seeds, args.holdout, _robust(args.robust), args.robust_mode,
+                             args.u_limit, args.seeds, args.holdout, robust, args.robust_mode,
                              args.optimizer, args.starts, args.iters, args.start_seed)
     if args.json:
         print(json.dumps(report))

@@ -417,9 +417,28 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
     (["simulate", "--family", "cubic", "--split", "0.3"], "--split = 0.3: has no effect on the cubic family"),
     (["simulate", "--family", "cubic", "--shape", "0.6"], "--shape = 0.6: has no effect on the cubic family"),
     (["simulate", "--plan", "optimum", "--split", "0.3"], "--split = 0.3: --plan = 'optimum' sets the split and shape"),
+    # the derivative term's filter and input act on the kd term only (they had given the run of --kd 0 itself)
+    (["simulate", "--kd", "0", "--tf", "0.01"], "--tf = 0.01: has no effect without a nonzero --kd"),
+    (["simulate", "--kd", "0", "--derivative", "measurement"],
+     "--derivative = measurement: has no effect without a nonzero --kd"),
+    (["tune", "--tune", "kp", "--kd", "0", "--tf", "0.01"], "--tf = 0.01: has no effect without a nonzero --kd"),
+    # the robust variants set the field: a base value given beside them had been dropped without a word
+    (["tune", "--robust", "inertia=0.7,1", "--inertia-scale", "5"],
+     "--inertia-scale = 5.0: has no effect with --robust inertia=0.7,1 (each variant sets --inertia-scale)"),
+    (["tune", "--robust", "friction=1,2", "--friction-scale", "0.5"], "--friction-scale = 0.5: has no effect with"),
 ])
 def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
+
+
+def test_a_flag_that_needs_a_tuned_field_is_taken(capsys):
+    """``tune --tune kd --kd 0 --tf T``: the descent moves kd off 0, so its filter
+    has an effect; the same flags without kd tuned are refused."""
+    args = cli.build_parser().parse_args(["tune", "--tune", "kp,kd", "--kd", "0", "--tf", "0.01"])
+    specs = cli._simulate_specs(args, cli.TUNE_FIELDS, tuned={"controller.kp", "controller.kd"})
+    assert specs.controller.tf == 0.01 and specs.controller.kd == 0
+    with pytest.raises(ValueError, match="--tf = 0.01: has no effect without a nonzero --kd"):
+        cli._simulate_specs(args, cli.TUNE_FIELDS, tuned={"controller.kp"})
 
 
 def test_pid_gains_quick_study(shipped_quick):
