@@ -53,6 +53,7 @@ __all__ = [
     "Profile",
     "Sample",
     "Peaks",
+    "UNDEFINED_PEAKS",
     "Knots",
     "three_stage",
     "three_stage_split",
@@ -416,6 +417,11 @@ def evaluate(profile: Profile, t) -> Sample:
         c = _pderiv(c)
         out.append(jnp.where(inside, _pval(c, s) / h**order, 0.0))
     return Sample(*out)
+
+
+#: the peaks a family does not have: no cruise (NaN) or a jump in the acceleration (an impulsive jerk, inf)
+UNDEFINED_PEAKS = {"three-stage": (), "cubic": ("cruise_velocity", "peak_jerk"), "quintic": ("cruise_velocity",),
+                   "trapezoid": ("peak_jerk",)}
 
 
 def cruise_velocity(profile: Profile) -> jax.Array:

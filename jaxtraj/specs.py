@@ -312,7 +312,7 @@ MAX_STEPS = 2**31 - 1
 
 
 def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
-          paths: tuple = ()) -> None:
+          paths: tuple = (), row_name: str = "the row of the axes") -> None:
     """Checks across fields, on the host (each field's own range is checked
     by :func:`parse`). Raises :class:`ConfigError`.
 
@@ -323,6 +323,7 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
         named by its values.
       paths: feedback paths run besides ``sensor.feedback`` (a Monte Carlo
         output), whose sensor and filter must be valid too.
+      row_name: what a row is, in a message (a sensitivity's rows are its points).
     """
     pre = f"{source}: " if source else ""
     n = lambda d: _name(d, display)  # noqa: E731
@@ -353,7 +354,7 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
         # the row by the axes' values, so that a message naming a fixed field (loop.dt) says which row fails
         if not failing:
             return ""
-        return " (in the row of the axes with " + ", ".join(f"{k} = {v:g}" for k, v in failing.items()) + ")"
+        return f" (in {row_name} with " + ", ".join(f"{k} = {v:g}" for k, v in failing.items()) + ")"
 
     if (v := bad_row(~(col("loop.dt") < col("move.duration")), "loop.dt", "move.duration")) is not None:
         fail(f"{n('loop.dt')} = {v[0]:g}: must be below {n('move.duration')} ({v[1]:g} s){where()}")

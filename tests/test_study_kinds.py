@@ -767,6 +767,68 @@ def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
     assert rc == 0 and out.strip() == f"{p}: valid 'sweep' study", (out, err)
 
 
+@pytest.mark.parametrize("family, peak, why", [
+    ("cubic", "peak_jerk", "its acceleration jumps: an impulsive jerk"), ("cubic", "cruise_velocity", "no cruise"),
+    ("quintic", "cruise_velocity", "no cruise"),
+    ("trapezoid", "peak_jerk", "its acceleration jumps: an impulsive jerk"),
+])
+def test_a_sensitivity_of_a_peak_the_family_does_not_have_is_refused(tmp_path, capsys, family, peak, why):
+    """It had been accepted, giving inf or NaN derivatives called "a flagged base point"."""
+    p = _write(tmp_path, "s.toml", f'study = "sensitivity"\nwrt = ["move.distance"]\nmetrics = ["peaks.{peak}"]\n'
+                                   f'[at]\n"move.family" = "{family}"\n')
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"metrics[0] = 'peaks.{peak}': the {family} family has no {peak} ({why}" in err, err
+
+
+def test_the_peaks_a_family_lacks_are_those_its_profile_does_not_give():
+    """profile.UNDEFINED_PEAKS against each family's peaks as a study computes
+    them (build's): finite exactly where the family has them (the paper's move,
+    and a short fast one)."""
+    for T, D in ((2.0, 120.0), (0.5, 10.0)):
+        for family in S.FAMILIES:
+            specs = S.make(**{"move.family": family, "move.duration": T, "move.distance": D})
+            st = B.static_of(specs)._replace(n_steps=0)
+            pk = B._peaks({k: jnp.asarray(v) for k, v in B.values_of(specs).items()}, st)
+            assert int(pk["status"]) == 0, family
+            for name in ("cruise_velocity", "peak_velocity", "peak_acceleration", "peak_jerk"):
+                assert np.isfinite(float(pk[name])) == (name not in profile.UNDEFINED_PEAKS[family]), (family, name)
+
+
+def test_sensitivity_points_and_notes_say_what_they_are(tmp_path, capsys):
+    """A negative base value's one-at-a-time points in order (low < high; they
+    had been swapped); a [range] that leaves out the base point, and a central
+    difference stepping off a field's bound, refused with the right advice; a
+    piecewise-constant metric has no derivative, with a note; a peaks-only
+    study's note speaks of no loop."""
+    neg = _write(tmp_path, "neg.toml", 'study = "sensitivity"\nwrt = ["move.distance"]\n'
+                                       'metrics = ["peaks.peak_acceleration"]\n[at]\n"move.distance" = -120.0\n')
+    _, out = St.run_study(str(neg), out=tmp_path / "neg", progress=False)
+    oat = out.tables["one_at_a_time"][0].iloc[0]
+    assert (oat["low"], oat["base"], oat["high"]) == (-144.0, -120.0, -96.0)
+    note = out.tables["sensitivity"][1][0]
+    assert "The loops run" not in note and "Monte Carlo" not in note and "No finite value" not in note, note
+    bad = _write(tmp_path, "r.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["tracking.rms_error"]\n'
+                                     '[range]\n"controller.kp" = [60.0, 70.0]\n')
+    rc, _, err = _main(capsys, "study", str(bad), "--check")
+    assert rc == 2 and "range.controller.kp = [60.0, 70.0]: must hold the base value controller.kp = 50" in err, err
+    edge = _write(tmp_path, "e.toml", 'study = "sensitivity"\nwrt = ["sensor.noise"]\nmetrics = ["tracking.rms_error"]\n'
+                                      '[range]\n"sensor.noise" = [0.0, 0.1]\n')
+    rc, _, err = _main(capsys, "study", str(edge), "--check")
+    assert rc == 2 and "wrt sensor.noise: its central difference at sensor.noise = 0 steps to -0.0001" in err, err
+    assert "move the base point (at.sensor.noise) inside the range" in err and "narrow" not in err, err
+    pc = _write(tmp_path, "pc.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\n'
+                                     'metrics = ["tracking.settling_time", "tracking.rms_error"]\n'
+                                     '[at]\n"loop.settle" = 0.5\n"controller.kp" = 300.0\n"controller.ki" = 3000.0\n'
+                                     '"controller.kd" = 1.0\n')
+    _, out = St.run_study(str(pc), out=tmp_path / "pc", progress=False)
+    sens = out.tables["sensitivity"][0].set_index("metric")
+    t = sens.loc["tracking.settling_time"]
+    assert np.isfinite(t["value"]) and np.isnan(t["derivative"]) and np.isnan(t["fd_derivative"]), t
+    assert np.isfinite(sens.loc["tracking.rms_error", "derivative"])
+    assert "tracking.settling_time: piecewise constant in the parameters" in out.tables["sensitivity"][1][0]
+
+
 def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):
     """The split is the trapezoid's ramp share too (only its shape has no effect):
     its split axis is valid, a shape refused, in study files and on the command line."""

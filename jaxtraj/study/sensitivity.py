@@ -143,6 +143,11 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: must be peaks.*, optimum.peak_acceleration, "
                               "tracking.*, montecarlo.PATH.* or ekf_advantage")
         _check_defined(i, m, base.sensor.feedback, source)
+        if m.startswith("peaks.") and m.split(".")[1] in P.UNDEFINED_PEAKS[base.move.family]:
+            raise ConfigError(f"{source}: metrics[{i}] = {m!r}: the {base.move.family} family has no "
+                              f"{m.split('.')[1]} (" + ("no cruise" if m.endswith("cruise_velocity") else
+                                                       "its acceleration jumps: an impulsive jerk")
+                              + f"); its peaks are: {', '.join(p for p in _PEAKS if p not in P.UNDEFINED_PEAKS[base.move.family])}")
     rng = raw.get("range", {})
     if not isinstance(rng, dict):
         raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")
@@ -156,11 +161,15 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             raise ConfigError(f"{source}: range.{k} = {v!r}: must be [low, high] with low < high")
         for x in v:
             _config._check_field(source, f"range.{k}", float(x), f)
+        b = S.get(base, k)
+        if b is not None and not v[0] <= b <= v[1]:  # low and high are the parameter's either side of its base
+            raise ConfigError(f"{source}: range.{k} = {v!r}: must hold the base value {k} = {b:g} "
+                              f"(low <= {b:g} <= high)")
         ranges[k] = [float(v[0]), float(v[1])]
     cfg = {**common, "at": S.to_raw(base), "wrt": list(wrt), "metrics": list(metrics), "range": ranges}
     values = B.values_of(base)
-    pts, _ = _points(np.array([values[n] for n in wrt], dtype=float), wrt, cfg)
-    _check_points(base, wrt, pts, metrics, source)
+    pts, what = _points(np.array([values[n] for n in wrt], dtype=float), wrt, cfg)
+    _check_points(base, wrt, pts, what, metrics, source)
     return cfg
 
 
@@ -180,17 +189,23 @@ def _check_defined(i: int, metric: str, feedback: str, source: str) -> None:
                           + (" (give at.sensor.feedback = 'ekf')" if parts[0] != "montecarlo" else ""))
 
 
-def _check_points(base: S.Specs, names, pts: np.ndarray, metrics, source: str) -> None:
+def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, source: str) -> None:
     """Every point of the finite differences and the one-at-a-time table is a
     valid spec (its own range, and the checks across fields)."""
-    for i, n in enumerate(names):
-        for x in np.unique(pts[:, i]):
-            if not _config._in_range(S.FIELDS[n], float(x)):
-                raise ConfigError(f"{source}: {n} = {x:g} (a point of the finite differences or of the one-at-a-time "
-                                  f"table): must be {S.FIELDS[n].allowed()}; move the base point or narrow "
-                                  "range/spread")
+    for k, (kind, how) in enumerate(what):
+        if kind == "base":
+            continue
+        i = how[0]
+        n, x = names[i], float(pts[k, i])
+        if _config._in_range(S.FIELDS[n], x):
+            continue
+        if kind == "fd":  # a central difference steps both ways: the base point sits on the field's bound
+            raise ConfigError(f"{source}: wrt {n}: its central difference at {n} = {pts[0, i]:g} steps to {x:g}, "
+                              f"outside {S.FIELDS[n].allowed()}; move the base point (at.{n}) inside the range")
+        raise ConfigError(f"{source}: {n} = {x:g} (the one-at-a-time table's {kind} point): must be "
+                          f"{S.FIELDS[n].allowed()}; narrow range.{n} or spread")
     S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
-            rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics))
+            rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics), row_name="the point")
 
 
 def _paths(metrics) -> tuple[str, ...]:
@@ -203,6 +218,9 @@ def _paths(metrics) -> tuple[str, ...]:
     return tuple(dict.fromkeys(paths))
 
 
+#: metrics piecewise constant in the parameters (a crossing time, or a count of steps or seeds): their
+#: derivative is 0 almost everywhere and says nothing, so they get none (the one-at-a-time table shows them move)
+PIECEWISE_CONSTANT = ("settling_time", "saturated_share", "skipped_updates", "nees_exceed", "nis_exceed")
 #: per metric and point, the seeds left out of a Monte Carlo mean: flagged (not OK) or not settled (inf)
 COUNTS = ("flagged", "unsettled")
 #: a cap within this share of its bound at the optimum is taken as active
@@ -313,7 +331,8 @@ def _points(base_theta: np.ndarray, names, cfg) -> tuple[np.ndarray, list]:
             pts.append(p)
             what.append(("fd", (i, sign, step)))
     for i, n in enumerate(names):
-        lo, hi = cfg["range"].get(n) or [base_theta[i] * (1 - cfg["spread"]), base_theta[i] * (1 + cfg["spread"])]
+        # sorted: a negative base value's (1 - spread) point is its high one
+        lo, hi = cfg["range"].get(n) or sorted([base_theta[i] * (1 - cfg["spread"]), base_theta[i] * (1 + cfg["spread"])])
         for label, x in (("low", lo), ("high", hi)):
             p = base_theta.copy()
             p[i] = x
@@ -338,7 +357,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                                 for k in ("move.duration", "loop.settle", "loop.dt"))) for j in range(len(pts))])
     n_base = int(own[0])
     steps = np.where([w[0] in ("low", "high") for w in what], own, n_base)
-    _check_points(base, names, pts, metrics, cfg["title"])  # checked in parse too: a no-op for a parsed config
+    _check_points(base, names, pts, what, metrics, cfg["title"])  # checked in parse too: a no-op for a parsed config
     # one compiled call runs the longest horizon; points with fewer steps take their metrics over their own
     masked = bool(np.any(steps != n_base))
     st = B.static_of(base)._replace(n_steps=int(steps.max()))
@@ -399,6 +418,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     fd_ok = np.isfinite(base_vals)
     if cap_active:  # neither the envelope theorem's derivative nor a difference of re-optimised values holds
         J[metrics.index("optimum.peak_acceleration"), [names.index(n) for n in sorted(no_derivative)]] = np.nan
+    piecewise = [m for m in metrics if m.split(".")[-1] in PIECEWISE_CONSTANT]
+    J[[metrics.index(m) for m in piecewise], :] = np.nan
+    no_value = [m for j, m in enumerate(metrics) if not np.isfinite(base_vals[j])]
     recs, oat = [], []
     for j, m in enumerate(metrics):
         for i, n in enumerate(names):
@@ -407,7 +429,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             (hi_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == 1]
             step = what[hi_k][1][2]
             fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step) if fd_ok[j] else math.nan
-            if m == "optimum.peak_acceleration" and n in no_derivative:
+            if (m == "optimum.peak_acceleration" and n in no_derivative) or m in piecewise:
                 fd = math.nan
             with np.errstate(invalid="ignore", divide="ignore"):
                 el = J[j, i] * p / y if y != 0 and p != 0 else math.nan
@@ -419,9 +441,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                 recs[-1].update({f"{kind}_seeds": c[0, j], f"fd_{kind}_seeds": max(c[lo_k, j], c[hi_k, j])})
             (lw,) = [k for k, w in enumerate(what) if w[0] == "low" and w[1][0] == i]
             (hg,) = [k for k, w in enumerate(what) if w[0] == "high" and w[1][0] == i]
+            with np.errstate(invalid="ignore"):  # inf - inf (a loop unsettled at both ends): NaN
+                swing = abs(vals[hg, j] - vals[lw, j])
             oat.append({"parameter": n, "metric": m, "low": pts[lw, i], "base": p, "high": pts[hg, i],
                         "low_metric": vals[lw, j], "base_metric": y, "high_metric": vals[hg, j],
-                        "swing": abs(vals[hg, j] - vals[lw, j]),
+                        "swing": swing,
                         # per row, as in `sensitivity`: the parameters' and metrics' units differ from row to row
                         "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
             for kind, c in counts.items():
@@ -448,18 +472,28 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                        "out the constraint's multiplier; one_at_a_time shows how it moves); the others are exact.")
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
-    out.tables["sensitivity"] = (sens, [
-        f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {len(names)} parameters x "
-        f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where either is 0); "
-        f"fd_derivative and fd_elasticity by central differences with relative step {cfg['fd_step']:g} (absolute "
-        f"where the parameter is 0). The loops run {n_base} steps of {dt:g} s, (duration + settle) / dt at the base "
-        "point, as simulate runs them; the derivatives and the differences are at that count (it is piecewise "
-        "constant in move.duration, loop.settle and loop.dt), the one-at-a-time points at their own. Through the "
-        "optimiser the optimum's split and shape are held fixed "
-        "(envelope theorem; exact for duration and distance, see jaxtraj/study/sensitivity.py). Monte Carlo "
-        f"metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
-        + (f"{nonfinite} derivatives are not finite (a flagged base point). " if nonfinite else "")
-        + count_note],
+    loops = any(m.startswith(("tracking.", "montecarlo.")) or m == "ekf_advantage" for m in metrics)
+    note = (f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {len(names)} parameters x "
+            f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where either is 0); "
+            f"fd_derivative and fd_elasticity by central differences with relative step {cfg['fd_step']:g} "
+            "(absolute where the parameter is 0). ")
+    if loops:
+        note += (f"The loops run {n_base} steps of {dt:g} s, (duration + settle) / dt at the base point, as simulate "
+                 "runs them; the derivatives and the differences are at that count (it is piecewise constant in "
+                 "move.duration, loop.settle and loop.dt), the one-at-a-time points at their own. ")
+    if "optimum.peak_acceleration" in metrics:
+        note += ("Through the optimiser the optimum's split and shape are held fixed (envelope theorem; exact for "
+                 "duration and distance, see jaxtraj/study/sensitivity.py). ")
+    if _paths(metrics):
+        note += f"Monte Carlo metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
+    if no_value:
+        note += (f"No finite value at the base point, so no derivative: {', '.join(no_value)} (a flagged loop, every "
+                 "seed left out of a mean, or a loop not settled in the window). ")
+    if piecewise:
+        note += (f"{', '.join(piecewise)}: piecewise constant in the parameters (a crossing time or a count), so a "
+                 "derivative would be 0 almost everywhere; none is given, and the one-at-a-time table shows how "
+                 f"{'it moves' if len(piecewise) == 1 else 'they move'}. ")
+    out.tables["sensitivity"] = (sens, [note + count_note],
         {"parameter_value": "", "value": "", "derivative": ""})
     out.tables["one_at_a_time"] = (oat_df, [
         "Each parameter alone at its low and high value, the others at the base point: "
