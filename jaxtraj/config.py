@@ -67,7 +67,7 @@ class Field:
             what = "a non-empty list of distinct values from " if self.kind == "str_list" else "one of "
             return what + ", ".join(repr(c) for c in self.choices)
         noun = {"float": "a finite number", "int": "an integer", "str": "a string",
-                "bool": "true or false", "axis": "axis values", "str_list": "a list of strings",
+                "bool": "true or false", "axis": "axis values", "str_list": "a non-empty list of distinct strings",
                 "matrix": "a square matrix (list of rows) of finite numbers"}[self.kind]
         # integer bounds exactly (2147483647, not 2.14748e+09)
         num = (lambda x: str(int(x))) if self.kind == "int" else (lambda x: f"{x:g}")  # noqa: E731
@@ -263,6 +263,9 @@ def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bo
         dotted = prefix + key
         if key not in schema:
             show = display or (lambda d: d)
+            if not schema:
+                raise ConfigError(f"{source + ': ' if source else ''}unknown key '{show(dotted)}': "
+                                  f"{prefix.rstrip('.') or 'this table'} takes no keys (give it as = {{}} or true)")
             hint = did_you_mean(key, schema, 0.5, lambda k: show(prefix + k))
             valid = ", ".join(show(prefix + k) for k in schema)
             raise ConfigError(f"{source + ': ' if source else ''}unknown key '{show(dotted)}'{hint}; "

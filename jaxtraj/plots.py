@@ -464,7 +464,7 @@ def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_pane
 
     y_all = np.asarray(table[metric], dtype=float)
     if not np.isfinite(y_all).any():
-        return placeholder(title or metric, f"no finite value of {metric} (every row flagged)")
+        return placeholder(title or metric, f"no finite value of {metric} in any row (see the table's status)")
     label = _label(metric, units.get(metric, ""))
     if len(axes) == 1:
         a = axes[0]

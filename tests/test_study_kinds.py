@@ -207,7 +207,7 @@ optimum = {}
                ("status", "status_name", "evaluations")]
     assert df.loc[1.0, metrics].isna().all() and df.loc[200.0, metrics].notna().all()
     _close(df.loc[200.0, "optimum.peak_acceleration"], 144 / 25 * 120 / 4, 1e-6)  # the cap is not active
-    assert "flagged row's metrics are NaN" in out.tables["rows"][1][1]
+    assert "an infeasible optimum's are NaN" in out.tables["rows"][1][1]
     assert not any("1 mm/s" in ln or "(move.vmax 1)" in ln for ln in out.summary), out.summary
 
 
@@ -576,10 +576,24 @@ def test_study_check_and_describe(tmp_path, capsys):
      "outputs.optimum.starts = 10: the grid has no random starts"),
     # plain --check checks the [quick] form too
     (lambda t: t + '[quick]\naxes = { "move.split" = [] }\n', "bad.toml: its --quick form: axes"),
+    # no output at all, an output's keys it does not take, an empty figure list: said as such
+    (lambda t: t.replace("peaks = {}", "peaks = false"), "outputs: every output is off (peaks = false)"),
+    (lambda t: t.replace("peaks = {}", "peaks = { x = 1 }"), "'outputs.peaks.x': outputs.peaks takes no keys"),
+    (lambda t: t + '[figures]\nmetrics = []\n', "figures.metrics = []: must be a non-empty list of distinct strings"),
+    # a figure of a metric no row has (it had drawn "every row flagged" where none was)
+    (lambda t: t.replace("[axes]", '[at.move]\nfamily = "cubic"\n[axes]').replace('"move.split" = [0.2, 0.3]',
+                                                                                 '"move.duration" = [1.0, 2.0]')
+     + '[figures]\nmetrics = ["peaks.peak_jerk"]\n',
+     "figures.metrics[0] = 'peaks.peak_jerk': the cubic family has no peak_jerk, so no row has a value to draw"),
+    (lambda t: t.replace("peaks = {}", "tracking = {}").replace('"controller.kp" = 80.0', '"sensor.feedback" = "measurement"')
+     + '[figures]\nmetrics = ["tracking.nees"]\n', "the 'measurement' path does not estimate nees"),
+    (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.residual_vibration"]\n',
+     "there is no arm mode (plant.mode_freq = 0) to vibrate"),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
         "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind",
         "split-axis-of-an-optimum", "figure-typo", "figure-of-no-output", "figure-not-asked-for", "at-cross-field",
-        "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form"])
+        "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form", "outputs-all-off", "output-keys",
+        "figures-empty", "figure-family-lacks", "figure-path-lacks", "figure-no-mode"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)
     assert text != _VALID
@@ -827,6 +841,31 @@ def test_sensitivity_points_and_notes_say_what_they_are(tmp_path, capsys):
     assert np.isfinite(t["value"]) and np.isnan(t["derivative"]) and np.isnan(t["fd_derivative"]), t
     assert np.isfinite(sens.loc["tracking.rms_error", "derivative"])
     assert "tracking.settling_time: piecewise constant in the parameters" in out.tables["sensitivity"][1][0]
+
+
+def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path):
+    """kp = 0 (no feedback): the loop is unstable by its poles (status 4), its
+    run finite (rms 75 mm). Its numbers stay in the table, as the note says;
+    the figures and the summary's extremes leave it out (the summary had given
+    "max 120 mm at (controller.kp 0)"). The base-point note lists every field
+    off its default, a string's too, and never the default heading; without
+    poles the note says that status 4 is not checked."""
+    text = ('study = "sweep"\n[at]\n"controller.ki" = 0.0\n"controller.kd" = 0.0\n"loop.settle" = 0.1\n'
+            '"sensor.feedback" = "measurement"\n[axes]\n"controller.kp" = [0.0, 40.0, 60.0]\n[outputs]\n'
+            'tracking = {{ poles = {poles} }}\n')
+    _, out = St.run_study(str(_write(tmp_path, "p.toml", text.format(poles="true"))), out=tmp_path / "p",
+                          progress=False)
+    df, notes, _ = out.tables["rows"]
+    assert list(df["tracking.status"]) == [4, 0, 0] and df["tracking.rms_error"].iloc[0] > 10
+    assert "A flagged row keeps its numbers in this table" in notes[1] and "status 4 is not checked" not in notes[1]
+    assert "Base point, the fields off their defaults: controller.ki = 0, controller.kd = 0, " \
+           "sensor.feedback = 'measurement', loop.settle = 0.1." in notes[0] and "heading" not in notes[0], notes[0]
+    rms = [ln for ln in out.summary if ln.strip().startswith("tracking.rms_error:")]
+    good = df["tracking.rms_error"].iloc[1:]
+    assert len(rms) == 1 and f"max {good.max():.5g} mm" in rms[0] and "kp 0)" not in rms[0], out.summary
+    _, out = St.run_study(str(_write(tmp_path, "q.toml", text.format(poles="false"))), out=tmp_path / "q",
+                          progress=False)
+    assert "Without tracking.poles = true, status 4 is not checked" in out.tables["rows"][1][1]
 
 
 def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):

@@ -29,6 +29,9 @@ def check_keys(raw: dict, allowed: dict, source: str, prefix: str = "") -> None:
     """Unknown keys name the nearest valid one."""
     for k in raw:
         if k not in allowed:
+            if not allowed:
+                raise ConfigError(f"{source}: unknown key '{prefix}{k}': {prefix.rstrip('.') or 'this table'} "
+                                  "takes no keys (give it as = {} or true)")
             hint = _config.did_you_mean(k, allowed, 0.5, lambda a: prefix + a)
             raise ConfigError(f"{source}: unknown key '{prefix}{k}'{hint}; valid keys: "
                               + ", ".join(prefix + a for a in allowed))

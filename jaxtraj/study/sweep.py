@@ -32,6 +32,8 @@ import pandas as pd
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
+from jaxtraj import feedback as FB
+from jaxtraj import profile as P
 from jaxtraj import montecarlo as MC
 from jaxtraj import plots
 from jaxtraj import specs as S
@@ -81,7 +83,11 @@ def _outputs(raw, source) -> dict:
     if not isinstance(raw, dict) or not raw:
         what = "missing: the file has no [outputs] table" if raw is None else f"outputs = {raw!r}"
         raise ConfigError(f"{source}: {what}; it must name at least one of " + ", ".join(OUTPUTS_SCHEMA))
+    off = [k for k, v in raw.items() if v is False]
     raw = {k: ({} if v is True else v) for k, v in raw.items() if v is not False}
+    if not raw:  # as a missing [outputs]: a table of the axes alone computes nothing
+        raise ConfigError(f"{source}: outputs: every output is off ({', '.join(f'{k} = false' for k in off)}); "
+                          "it must name at least one of " + ", ".join(OUTPUTS_SCHEMA))
     SF.check_keys(raw, OUTPUTS_SCHEMA, source, "outputs.")
     out = {}
     for k, v in raw.items():
@@ -123,13 +129,31 @@ def figure_columns(outputs: dict, feedback: str = "encoder") -> list[str]:
     return cols
 
 
-def _check_figures(figs: dict, outputs: dict, feedback: str, source: str) -> None:
-    valid = figure_columns(outputs, feedback)
+def _undefined(metric: str, base, axes) -> str | None:
+    """Why ``metric`` has no finite value on any row of this sweep, or None:
+    a peak the family does not have, an estimation metric its path does not
+    compute, a residual vibration without an arm mode."""
+    parts = metric.split(".")
+    if parts[0] == "peaks" and parts[1] in P.UNDEFINED_PEAKS[base.move.family]:
+        return f"the {base.move.family} family has no {parts[1]}"
+    path, name = (parts[1], parts[2]) if parts[0] == "montecarlo" and len(parts) > 3 else \
+        (base.sensor.feedback, parts[1]) if parts[0] == "tracking" else (None, None)
+    if path in FB.DEFINED_METRICS and name in B.ESTIMATION_METRICS and name not in FB.DEFINED_METRICS[path]:
+        return f"the {path!r} path does not estimate {name}"
+    if name == "residual_vibration" and base.plant.mode_freq == 0 and "plant.mode_freq" not in axes:
+        return "there is no arm mode (plant.mode_freq = 0) to vibrate"
+    return None
+
+
+def _check_figures(figs: dict, outputs: dict, base, axes, source: str) -> None:
+    valid = figure_columns(outputs, base.sensor.feedback)
     for i, m in enumerate(figs["metrics"]):
         if m not in valid:
             hint = _config.did_you_mean(m, valid)
             raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}{hint}: not a metric column of this sweep's "
                               f"outputs ({', '.join(outputs)})")
+        if why := _undefined(m, base, axes):  # a column of NaN on every row: a figure of nothing
+            raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}: {why}, so no row has a value to draw")
 
 
 def parse(raw: dict, source: str, quick: bool = False) -> dict:
@@ -151,7 +175,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     zipped = SF.parse_zip(raw.get("zip"), axes, source)
     outputs = _outputs(raw.get("outputs"), source)
     figs = _config.validate(raw.get("figures", {}), SCHEMA["figures"], source, "figures.")
-    _check_figures(figs, outputs, base.sensor.feedback, source)
+    _check_figures(figs, outputs, base, axes, source)
     n = SF.n_rows(axes, zipped)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
@@ -312,6 +336,19 @@ def _status_columns(df: pd.DataFrame) -> list:
     return [c for c in df.columns if c.endswith(".status")]
 
 
+def _without_flagged(df: pd.DataFrame) -> pd.DataFrame:
+    """The table as the figures and the summary see it: each output's metrics
+    NaN on the rows its status flags (``tracking.status`` flags ``tracking.*``)."""
+    out = df.copy()
+    for c in _status_columns(df):
+        bad = (df[c] != _status.OK).to_numpy()
+        if bad.any():
+            group = c.removesuffix("status")
+            for k in [k for k in df.columns if k.startswith(group) and k != c]:
+                out[k] = np.where(bad, np.nan, df[k].to_numpy(float))
+    return out
+
+
 def _figure_metrics(cfg, df) -> list:
     chosen = list(cfg["figures"]["metrics"])
     if chosen:  # checked against the outputs' columns when the file was read (_check_figures)
@@ -343,14 +380,19 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     flagged.update({c.removesuffix(".flagged") + " seeds": int(df[c].sum()) for c in df.columns
                     if c.startswith("montecarlo.") and c.endswith(".flagged") and df[c].sum() > 0})
     at = SF.specs_of(cfg)
-    base_note = ("Base point (every field not on an axis): " + ", ".join(
-        f"{k} = {v:g}" for k, v in B.values_of(at).items() if isinstance(v, float) and k not in axes
-        and v != S.FIELDS[k].default) or "the spec defaults") + "."
+    # every field off its default and not on an axis, whatever its kind (a heading left to its default is None)
+    given = [f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v!r}" for k, v in S.flat(at).items()
+             if k not in axes and v != S.FIELDS[k].default]
+    base_note = "Base point, the fields off their defaults: " + (", ".join(given) or "none (the spec defaults)") + "."
+    poles_note = (" Without tracking.poles = true, status 4 is not checked: a loop unstable by its poles that is "
+                  "still inside its bound at the end of the window reads 0."
+                  if "tracking" in cfg["outputs"] and not cfg["outputs"]["tracking"].get("poles") else "")
     notes = [f"{len(df)} rows over {', '.join(axes)} ({'zipped ' + str(cfg['zip']) + ', ' if cfg['zip'] else ''}"
              f"crossed otherwise); outputs: {', '.join(cfg['outputs'])}. " + base_note,
-             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable; a flagged row's metrics are NaN "
-             "and it is left out of the figures. " + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items())
-                                                      or "No row flagged.")]
+             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable. A flagged row keeps its numbers in "
+             "this table (an unstable or diverged run's, for what they are worth; an infeasible optimum's are NaN) "
+             "and is left out of the figures and the summary's extremes." + poles_note + " "
+             + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items()) or "No row flagged.")]
     out.tables["rows"] = (with_status_names(df), notes, units)
     for name, t in extra.items():
         t = with_metric_units(t)
@@ -362,15 +404,17 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     # a zipped group moves as one axis: drawn over its first member (crossed, its rows would fill one
     # diagonal of a grid that is not there)
     drawn = [a for a in axes if not any(a in g and a != g[0] for g in cfg["zip"])]
-    for m in _figure_metrics(cfg, df):
-        out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(df, drawn, m, units, title=f"{cfg['title']}: {m}")
+    shown = _without_flagged(df)
+    for m in _figure_metrics(cfg, shown):
+        out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(shown, drawn, m, units,
+                                                                  title=f"{cfg['title']}: {m}")
     t = info["timings"]
     out.timings = {k: round(v, 4) for k, v in t.items()}
     out.counts = {**info["counts"], **{f"flagged.{c}": k for c, k in flagged.items()}}
     out.summary = [f"{len(df)} rows ({info['counts']['compiles']} compile(s) {t['compile']:.2f} s, run "
                    f"{t['run']:.2f} s); " + (", ".join(f"{c} flagged {k}" for c, k in flagged.items()) or "none flagged")]
-    for m in _figure_metrics(cfg, df)[:4]:
-        v = df[m].to_numpy(float)
+    for m in _figure_metrics(cfg, shown)[:4]:
+        v = shown[m].to_numpy(float)
         if np.isfinite(v).any():
             i, j = int(np.nanargmin(v)), int(np.nanargmax(v))
             at_i = ", ".join(f"{a} {df[a].iloc[i]:.4g}" for a in axes)
