@@ -312,6 +312,8 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     c, mv = specs.controller, specs.move
     split, shape = (float(values["move.split"]), float(values["move.shape"])) if mv.plan != "optimum" else \
         _tracked_optimum(st, values)
+    if mv.family != "three-stage":  # the trapezoid has a split (its ramps' share) and no shape; the others neither
+        split, shape = (split if mv.family == "trapezoid" else None), None
     res["warnings"] = sample_time_warnings(specs)
     res.update({
         "feedback": specs.sensor.feedback,
@@ -329,6 +331,7 @@ def simulate(specs: S.Specs, figure=None) -> dict:
         "gains": {"kp": c.kp, "ki": c.ki, "kd": c.kd},
         "dt": specs.loop.dt,
         "steps": st.n_steps,
+        "family": mv.family,
         "plan": mv.plan,
         "split": split,  # with plan 'optimum', the optimum's the loop tracked (None where it is infeasible)
         "shape": shape,

@@ -198,7 +198,8 @@ def _cmd_simulate(args) -> int:
     plan = f"w = {out['split']:g}" if out["split"] is not None else "no feasible optimum"
     if out["plan"] == "optimum":
         plan = f"its optimum, {plan}"
-    print(f"{c.form} PID (kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}) tracking the three-stage move ({plan}) of "
+    move = f"the {mv.family} move" + (f" ({plan})" if mv.family in ("three-stage", "trapezoid") else "")
+    print(f"{c.form} PID (kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}) tracking {move} of "
           f"{mv.distance:g} mm in {mv.duration:g} s, dt = {specs.loop.dt:g} s, {out['steps']} steps")
     gm, pm = out["gain_margin"], out["phase_margin_deg"]
     if out["margins_defined"]:

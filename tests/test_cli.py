@@ -431,6 +431,19 @@ def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
 
 
+def test_simulate_names_the_family_it_tracks(capsys):
+    """The cubic has neither split nor shape, the trapezoid no shape: null in the
+    JSON (they had been 0.21 and 0.5), and the text names the family (it had
+    said "the three-stage move (w = 0.21)")."""
+    for family, split in (("cubic", None), ("trapezoid", 0.21)):
+        rc, out, _ = _main(capsys, "simulate", "--family", family, "--settle", "0.1", "--json")
+        d = json.loads(out)
+        assert rc == 0 and (d["family"], d["split"], d["shape"]) == (family, split, None), d
+        rc, out, _ = _main(capsys, "simulate", "--family", family, "--settle", "0.1")
+        want = "tracking the cubic move of 120 mm" if family == "cubic" else "tracking the trapezoid move (w = 0.21)"
+        assert rc == 0 and want in out.splitlines()[0], out
+
+
 def test_a_flag_that_needs_a_tuned_field_is_taken(capsys):
     """``tune --tune kd --kd 0 --tf T``: the descent moves kd off 0, so its filter
     has an effect; the same flags without kd tuned are refused."""
