@@ -183,6 +183,12 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     x = jnp.asarray(x)
     describe, _ = compile_cache.program(f"describe/{form}", _describe(form), x, prob, estimate=False)
     d = {k: float(v) for k, v in jax.device_get(describe(x, prob)).items()}
+    warnings = []
+    if form != "symmetric" and not S.knots_mirrored(d["t1"], d["p1"], d["t2"], d["p2"], duration, distance):
+        warnings.append(f"the knots-form optimum's stages are not mirror images (t1 = {d['t1']:.6g} s, t2 = "
+                        f"{d['t2']:.6g} s of {duration:g} s): its split and shape ({d['split']:.6g}, {d['shape']:.6g}) "
+                        "describe its first stage only, not a symmetric move of (0, 0.5] and (0, 1]; simulate --plan "
+                        "refuses it")
     return {
         "method": method if method != "gradient" else f"gradient ({optimizer})",
         "form": form, "duration": duration, "distance": distance,
@@ -198,6 +204,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         "feasible_starts": n_ok,
         "converged_starts": converged,
         "seed": seed,
+        "warnings": warnings,
     }
 
 

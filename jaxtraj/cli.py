@@ -111,6 +111,8 @@ def _cmd_optimize(args) -> int:
     print(f"  split {out['split']:.6g}, shape {out['shape']:.6g}; knots (t1, p1, t2, p2) = "
           f"({d['t1']:.6g}, {d['p1']:.6g}, {d['t2']:.6g}, {d['p2']:.6g})")
     print(f"  peak velocity {out['peak_velocity']:.6g} mm/s, peak jerk {out['peak_jerk']:.6g} mm/s^3")
+    for w in out["warnings"]:
+        print(f"  warning: {w}")
     print(f"  {out['starts']} starts, {out['evaluations']} objective evaluations "
           f"(median {out['median_evaluations_per_start']:.0f} per start), {out['converged_starts']} converged")
     return 0

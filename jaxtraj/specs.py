@@ -454,8 +454,7 @@ def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:
         T, D = data["duration"], data["distance"]
         try:
             t1, p1, t2, p2 = (float(kn[k]) for k in ("t1", "p1", "t2", "p2"))
-            mirrored = math.isclose(t2, T - t1, rel_tol=1e-9, abs_tol=1e-12 * T) and \
-                math.isclose(p2, D - p1, rel_tol=1e-9, abs_tol=1e-12 * abs(D))
+            mirrored = knots_mirrored(t1, p1, t2, p2, T, D)
         except (TypeError, KeyError, ValueError):
             t1 = t2 = float("nan")
             mirrored = False
@@ -464,6 +463,14 @@ def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:
                               f"mirror images (knots t1 = {t1:g}, t2 = {t2:g} of duration {T:g}); a tracked plan is "
                               "the symmetric move of a split and shape: optimise with --form symmetric")
     return data
+
+
+def knots_mirrored(t1: float, p1: float, t2: float, p2: float, duration: float, distance: float) -> bool:
+    """Whether a three-stage move's knots are mirror images (t2 = T - t1, p2 = D - p1,
+    to 1e-9): the symmetric move of a split and shape, which those two describe."""
+    T, D = duration, distance
+    return math.isclose(t2, T - t1, rel_tol=1e-9, abs_tol=1e-12 * T) and \
+        math.isclose(p2, D - p1, rel_tol=1e-9, abs_tol=1e-12 * abs(D))
 
 
 def describe(groups=None) -> list[dict]:

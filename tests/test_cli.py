@@ -318,7 +318,7 @@ def test_optimize_json(capsys):
         assert key in d
     assert d["method"] == "search" and d["status"] == "ok"
     assert d["peak_acceleration"] == pytest.approx(172.8, rel=1e-3)
-    assert d["split"] == pytest.approx(0.5, abs=1e-3)
+    assert d["split"] == pytest.approx(0.5, abs=1e-3) and d["warnings"] == []
     rc, out, _ = _main(capsys, "optimize", "--method", "grid", "--vmax", "80", "--json")
     d = json.loads(out)
     assert rc == 0 and d["peak_velocity"] <= 80.0 * (1 + 1e-12)
@@ -429,6 +429,25 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
 ])
 def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
+
+
+def test_optimize_warns_of_a_knots_optimum_that_is_no_symmetric_move(capsys):
+    """A knots-form optimum whose stages are not mirror images has a split and
+    shape of its first stage only (0.997 and 521 on this capped move, outside
+    (0, 0.5] and (0, 1], where the docs give the symmetric form's): said in
+    `warnings` and in the text, exactly where the plan reader would refuse it."""
+    from jaxtraj import specs as S
+
+    assert S.knots_mirrored(0.5, 10.0, 1.5, 110.0, 2.0, 120.0) and not S.knots_mirrored(0.5, 10.0, 1.4, 110.0, 2.0, 120.0)
+    # 4 starts, as the suite's other calls of the search (one program per form)
+    rc, out, _ = _main(capsys, "optimize", "--form", "knots", "--starts", "4", "--distance", "60", "--vmax", "100",
+                       "--json")
+    d = json.loads(out)
+    k = d["knots"]
+    assert rc == 0 and not S.knots_mirrored(k["t1"], k["p1"], k["t2"], k["p2"], 2.0, 60.0), k
+    assert len(d["warnings"]) == 1 and "stages are not mirror images" in d["warnings"][0], d
+    rc, out, _ = _main(capsys, "optimize", "--form", "knots", "--starts", "4", "--distance", "60", "--vmax", "100")
+    assert rc == 0 and "  warning: the knots-form optimum's stages are not mirror images" in out, out
 
 
 def test_simulate_names_the_family_it_tracks(capsys):
