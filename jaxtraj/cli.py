@@ -386,12 +386,16 @@ def _cmd_show(args) -> int:
                 print(line)
         sys.stdout.flush()
     except BrokenPipeError:
-        # `jaxtraj show ... | head`: the reader has what it wanted; stdout goes to devnull so that the
-        # interpreter's last flush does not fail again
-        import os
-
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _quiet_stdout()  # `jaxtraj show ... | head`: the reader has what it wanted, which is all show does
     return 0
+
+
+def _quiet_stdout() -> None:
+    """stdout to devnull after the reader of its pipe left, so that the
+    interpreter's last flush does not raise BrokenPipeError again."""
+    import os
+
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def _cmd_bench(args) -> int:
@@ -690,6 +694,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("jaxtraj: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `jaxtraj simulate ... | head -1`: the reader left; no error line to a pipe nobody reads, and stdout
+        # to devnull so that the interpreter's last flush does not fail again; SIGPIPE's status, as a Unix tool
+        _quiet_stdout()
+        return 128 + 13
     except MemoryError:
         print("jaxtraj: error: out of memory: the request does not fit this machine; ask for fewer rows, seeds, "
               "starts or steps", file=sys.stderr)

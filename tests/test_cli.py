@@ -450,6 +450,22 @@ def test_optimize_warns_of_a_knots_optimum_that_is_no_symmetric_move(capsys):
     assert rc == 0 and "  warning: the knots-form optimum's stages are not mirror images" in out, out
 
 
+def test_a_reader_that_left_the_pipe_gets_no_error_line():
+    """``jaxtraj profile | head -1`` with the reader gone before the answer is
+    printed: SIGPIPE's status (141) and nothing on stderr, not "jaxtraj: error:
+    Broken pipe; nothing already written was changed" and exit 2."""
+    import os
+
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        p = subprocess.run([sys.executable, "-m", "jaxtraj.cli", "profile"], stdout=w, stderr=subprocess.PIPE,
+                           text=True, timeout=120)
+    finally:
+        os.close(w)
+    assert p.returncode == 141 and p.stderr == "", (p.returncode, p.stderr)
+
+
 def test_simulate_names_the_family_it_tracks(capsys):
     """The cubic has neither split nor shape, the trapezoid no shape: null in the
     JSON (they had been 0.21 and 0.5), and the text names the family (it had
