@@ -234,6 +234,9 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
         _fail(source, f"{key}.num", num, f"an integer in [1, {f.max_num}]")
     if num > 1 and not start < stop:
         _fail(source, f"{key}.stop", stop, f"greater than {key}.start = {start!r}")
+    if num == 1 and stop != start:  # linspace(start, stop, 1) is start alone: the stop would be dropped
+        _fail(source, f"{key}.stop", stop, f"equal to {key}.start = {start!r} with num = 1 (one value, the start; "
+              f"give values = [{start!r}], or num >= 2)")
     log = value.get("log", False)
     if not isinstance(log, bool):
         _fail(source, f"{key}.log", log, "true or false")

@@ -55,6 +55,9 @@ def test_base_loads_with_defaults(tmp_path):
         (BASE.replace("start = 0.01", "start = 0.0"), r"sweep.split.start = 0.0: must be a finite number in \(0, 0.5\]"),
         (BASE.replace("num = 100", "num = 0"), r"sweep.split.num = 0: must be an integer in \[1, "),
         (BASE.replace("num = 100", "num = 10.5"), r"sweep.split.num = 10.5"),
+        # one value is the start: a stop beside it had been dropped without a word
+        (BASE.replace("num = 100", "num = 1"), r"sweep.split.stop = 0.5: must be equal to sweep.split.start = 0.01 "
+                                               r"with num = 1 \(one value, the start; give values = \[0.01\]"),
         (BASE.replace("start = 0.01", "start = 0.4").replace("stop = 0.5", "stop = 0.3"),
          r"sweep.split.stop = 0.3: must be greater than sweep.split.start = 0.4"),
         (BASE.replace("num = 100", "nun = 100"), r"unknown key 'sweep.split.nun' \(did you mean 'num'\?\)"),
