@@ -432,7 +432,10 @@ def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ConfigError(f"{pre}{name} = {path!r}: no such file") from None
+        # a relative path is taken from the working directory, not from the study file's folder: say where
+        where = "" if Path(path).is_absolute() else f" ({Path(path).resolve()}: a relative path is taken from the " \
+            "working directory)"
+        raise ConfigError(f"{pre}{name} = {path!r}: no such file{where}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ConfigError(f"{pre}{name} = {path!r}: not a readable JSON file ({exc})") from None
     if not isinstance(data, dict) or not all(k in data for k in ("split", "shape", "duration", "distance")):
