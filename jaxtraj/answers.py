@@ -289,11 +289,19 @@ def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
         given = ", ".join(f"--{k} = {v:g}" for k, v in (("distance", distance), ("amax", amax), ("vmax", vmax),
                                                           ("jmax", jmax)) if v is not None)
         raise ValueError(f"{given}: the shortest move would lie outside the validity envelope ({exc})") from None
+    from jaxtraj import objective as O
+
+    warnings = []
+    if m.split <= O.SPLIT_MIN * (1 + 1e-6):  # the grid's box edge: the true optimum may lie beyond it
+        warnings.append(f"the shortest move found has the least split searched ({O.SPLIT_MIN:g}: each ramp at least "
+                        f"{O.SPLIT_MIN:.0%} of the move); shorter ramps may give a shorter move (the bang-bang bound "
+                        f"is {Bd.bang_bang_duration(distance, amax, vmax):.6g} s)")
     return {
         "duration": m.duration, "split": m.split, "shape": m.shape, "peak_velocity": m.peak_velocity,
         "peak_acceleration": m.peak_acceleration, "peak_jerk": m.peak_jerk,
         "bang_bang_duration": Bd.bang_bang_duration(distance, amax, vmax),
         "scurve_duration_same_peak_jerk": Bd.scurve_duration(distance, amax, m.peak_jerk, vmax),
+        "warnings": warnings,
     }
 
 

@@ -132,6 +132,8 @@ def _cmd_mintime(args) -> int:
           f"jerk {out['peak_jerk']:.6g}")
     print(f"  bounds: bang-bang {out['bang_bang_duration']:.6g} s, S-curve with the same peak jerk "
           f"{out['scurve_duration_same_peak_jerk']:.6g} s")
+    for w in out["warnings"]:
+        print(f"  warning: {w}")
     return 0
 
 

@@ -348,7 +348,13 @@ def test_mintime_json(capsys):
     rc, out, _ = _main(capsys, "mintime", "--distance", "120", "--amax", "200", "--json")
     d = json.loads(out)
     assert rc == 0 and d["peak_acceleration"] == pytest.approx(200.0, rel=1e-9)
-    assert d["bang_bang_duration"] < d["scurve_duration_same_peak_jerk"] < d["duration"]
+    assert d["bang_bang_duration"] < d["scurve_duration_same_peak_jerk"] < d["duration"] and d["warnings"] == []
+    # a tight velocity cap: the shortest move found sits on the search box's least split, said as such
+    # (120.96 s against a bang-bang bound of 120.005 s: shorter ramps would be shorter)
+    rc, out, _ = _main(capsys, "mintime", "--distance", "120", "--amax", "200", "--vmax", "1", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["split"] == pytest.approx(0.01) and len(d["warnings"]) == 1, d
+    assert "the least split searched (0.01" in d["warnings"][0] and d["duration"] > d["bang_bang_duration"]
 
 
 @pytest.mark.slow
