@@ -139,32 +139,12 @@ def _cmd_mintime(args) -> int:
 
 #: the spec fields `simulate` takes as flags (each declared once, in jaxtraj.specs)
 SIMULATE_FIELDS = [k for k in _specs.FIELDS if k not in ("seeds.count", "seeds.root", "filter.p0")]
-#: flags that are read but apply only with other flags (refused otherwise: no input is silently ignored)
-_NEEDS = {
-    "sensor.noise": ("sensor.feedback", ("encoder",)),
-    "sensor.x": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
-    "sensor.y": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
-    "sensor.heading": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
-    "sensor.range_std": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
-    "sensor.azimuth_std": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
-    "filter.q": ("sensor.feedback", ("ekf", "ekf_model")),
-    "filter.nees_limit": ("sensor.feedback", ("ekf", "ekf_model")),
-    "controller.kb": ("controller.antiwindup", ("backcalc",)),
-    "plant.mode_damping": ("plant.mode_freq", None),
-    "move.vmax": ("move.plan", ("optimum",)),
-    "move.jmax": ("move.plan", ("optimum",)),
-    "move.min_cruise": ("move.plan", ("optimum",)),
-    "loop.load_step_time": ("loop.load_step", None),
-    # the derivative term's filter and input act on the kd term only
-    "controller.tf": ("controller.kd", None),
-    "controller.derivative": ("controller.kd", None),
-}
 
 
 def _simulate_specs(args, fields=None, tuned=()):
     """The specs of the flags given; a flag that has no effect with the others
-    is refused (:data:`_NEEDS`), unless what it needs is among the ``tuned``
-    fields, which the descent moves (``tune --tune kd`` from ``--kd 0``)."""
+    is refused (:data:`jaxtraj.specs.NEEDS`), unless what it needs is among
+    the ``tuned`` fields, which the descent moves (``tune --tune kd`` from ``--kd 0``)."""
     from jaxtraj import specs as S
 
     given = {k: getattr(args, k.replace(".", "__")) for k in (fields or SIMULATE_FIELDS)
@@ -172,14 +152,7 @@ def _simulate_specs(args, fields=None, tuned=()):
     if "sensor.feedback" in given:
         given["sensor.feedback"] = given["sensor.feedback"].replace("-", "_")
     specs = S.parse(given, display=S.flag_name)
-    for k, (other, allowed) in _NEEDS.items():
-        if k not in given or other in tuned:
-            continue
-        v = S.get(specs, other)
-        if (allowed is None and not v) or (allowed is not None and v not in allowed):
-            need = f"a nonzero {S.flag_name(other)}" if allowed is None else \
-                f"{S.flag_name(other)} {' or '.join(a.replace('_', '-') for a in allowed)}"
-            raise ValueError(f"{S.flag_name(k)} = {given[k]}: has no effect without {need}")
+    S.check_needs(specs, given, display=S.flag_name, varied=tuned)
     S.check_split_given(specs, given, display=S.flag_name)
     if "seeds.first" in given:
         from jaxtraj import build as B

@@ -42,7 +42,7 @@ from jaxtraj import paper_values as PV
 from jaxtraj.config import ConfigError, Field
 
 __all__ = ["GROUPS", "FIELDS", "Specs", "Move", "Plant", "Controller", "Sensor", "Filter", "Loop", "Seeds",
-           "parse", "make", "check", "check_envelope", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
+           "parse", "make", "check", "check_envelope", "check_split_given", "check_needs", "NEEDS", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
            "FEEDBACKS", "PLANS", "FAMILIES", "SWEEPABLE"]
 
 FEEDBACKS = ("encoder", "measurement", "ekf", "ekf_model")
@@ -289,6 +289,58 @@ def check_split_given(specs: Specs, given: dict, source: str = "", display: Call
                               + " and ".join(takes) + (" moves'" if len(takes) > 1 else " move's") + " only)")
         if m.plan != "split":
             raise ConfigError(f"{pre}{what}: {_name('move.plan', display)} = {m.plan!r} sets the split and shape")
+
+
+#: fields that apply only with another's value (``None``: a nonzero one): given without it they would be
+#: silently ignored, so they are refused (simulate's and tune's flags, a study file's base point, axes, wrt)
+NEEDS = {
+    "sensor.noise": ("sensor.feedback", ("encoder",)),
+    "sensor.x": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
+    "sensor.y": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
+    "sensor.heading": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
+    "sensor.range_std": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
+    "sensor.azimuth_std": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
+    "filter.q": ("sensor.feedback", ("ekf", "ekf_model")),
+    "filter.nees_limit": ("sensor.feedback", ("ekf", "ekf_model")),
+    "controller.kb": ("controller.antiwindup", ("backcalc",)),
+    "plant.mode_damping": ("plant.mode_freq", None),
+    "move.vmax": ("move.plan", ("optimum",)),
+    "move.jmax": ("move.plan", ("optimum",)),
+    "move.min_cruise": ("move.plan", ("optimum",)),
+    "loop.load_step_time": ("loop.load_step", None),
+    # the derivative term's filter and input act on the kd term only
+    "controller.tf": ("controller.kd", None),
+    "controller.derivative": ("controller.kd", None),
+}
+
+
+def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[str], str] | None = None,
+                varied=(), paths: tuple = (), optimum: bool = False) -> None:
+    """A field given (``given``: ``{dotted: value as typed, or None}``) where the
+    field it needs (:data:`NEEDS`) rules it out. ``varied``: fields that vary
+    (axes, parameters, tuned gains), whose base value says nothing; ``paths``:
+    the Monte Carlo paths run besides ``sensor.feedback`` (they read their own
+    sensor); ``optimum``: an optimum is computed (it reads the caps whatever the
+    plan tracked)."""
+    pre = f"{source}: " if source else ""
+    flags = display is flag_name
+    for k, (other, allowed) in NEEDS.items():
+        if k not in given or other in varied:
+            continue
+        v = get(specs, other)
+        ok = bool(v) if allowed is None else v in allowed
+        ok = ok or (other == "sensor.feedback" and any(p in allowed for p in paths)) or \
+            (other == "move.plan" and optimum)
+        if ok:
+            continue
+        if allowed is None:
+            need = f"a nonzero {_name(other, display)}"
+        elif flags:  # as typed: --feedback ekf-model
+            need = f"{_name(other, display)} {' or '.join(a.replace('_', '-') for a in allowed)}"
+        else:
+            need = f"{_name(other, display)} = " + " or ".join(repr(a) for a in allowed)
+        what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")
+        raise ConfigError(f"{pre}{what}: has no effect without {need}")
 
 
 def check_envelope(specs: Specs, source: str = "", display: Callable[[str], str] | None = None) -> None:

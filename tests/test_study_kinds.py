@@ -613,7 +613,8 @@ def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     ('"loop.settle" = 0.1', '"loop.dt" = [0.001, 3.0]', "tracking = {}",
      ("loop.dt", "move.duration", "(in the row of the axes with loop.dt = 3)")),
     # two axes together: a load step at 2.4 s is beyond a 1 s move + 0.5 s settling
-    ('"loop.settle" = 0.5', '"move.duration" = [1.0, 2.0]\n"loop.load_step_time" = [0.0, 2.4]', "tracking = {}",
+    ('"loop.settle" = 0.5\n"loop.load_step" = 0.01', '"move.duration" = [1.0, 2.0]\n"loop.load_step_time" = [0.0, 2.4]',
+     "tracking = {}",
      ("loop.load_step_time", "(in the row of the axes with move.duration = 1, loop.load_step_time = 2.4)")),
     # the Monte Carlo paths read the range/azimuth sensor, whatever sensor.feedback says
     ('"sensor.y" = 0.0\n"seeds.count" = 2', '"controller.kp" = [50.0, 80.0]',
@@ -866,6 +867,38 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     _, out = St.run_study(str(_write(tmp_path, "q.toml", text.format(poles="false"))), out=tmp_path / "q",
                           progress=False)
     assert "Without tracking.poles = true, status 4 is not checked" in out.tables["rows"][1][1]
+
+
+@pytest.mark.parametrize("text, needle", [
+    # a sweep: an axis, a base-point field (they had given identical rows, silently)
+    ('study = "sweep"\n[axes]\n"controller.kb" = [1.0, 5.0]\n[outputs]\ntracking = {}\n',
+     "axes.controller.kb: has no effect without at.controller.antiwindup = 'backcalc'"),
+    ('study = "sweep"\n[at]\n"sensor.noise" = 0.1\n"sensor.feedback" = "ekf"\n[axes]\n"controller.kp" = [1.0, 5.0]\n'
+     "[outputs]\ntracking = {}\n", "at.sensor.noise = 0.1: has no effect without at.sensor.feedback = 'encoder'"),
+    ('study = "sweep"\n[axes]\n"move.vmax" = [90.0, 100.0]\n[outputs]\npeaks = {}\n',
+     "axes.move.vmax: has no effect without at.move.plan = 'optimum'"),
+    # a sensitivity: a derivative of 0 by construction
+    ('study = "sensitivity"\nwrt = ["plant.mode_damping", "controller.kp"]\nmetrics = ["tracking.rms_error"]\n',
+     "wrt plant.mode_damping: has no effect without a nonzero at.plant.mode_freq"),
+])
+def test_a_study_field_without_an_effect_is_refused(tmp_path, capsys, text, needle):
+    """The rule of simulate's flags (specs.NEEDS) for study files too."""
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "n.toml", text)), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
+def test_a_field_read_by_a_monte_carlo_path_or_an_optimum_is_taken(tmp_path):
+    """What a study file reads whatever sensor.feedback or move.plan say: the range
+    sensor of a Monte Carlo measurement path beside an encoder-fed loop, the caps
+    of an optimum output; and a dependency that is itself an axis."""
+    for text in ('study = "sweep"\n[at]\n"sensor.range_std" = 0.1\n"seeds.count" = 2\n[axes]\n'
+                 '"controller.kp" = [1.0, 5.0]\n[outputs]\nmontecarlo = { paths = ["measurement"] }\n',
+                 'study = "sweep"\n[axes]\n"move.vmax" = [90.0, 100.0]\n[outputs]\noptimum = {}\n',
+                 'study = "sweep"\n[axes]\n"plant.mode_freq" = [0.0, 30.0]\n"plant.mode_damping" = [0.01, 0.05]\n'
+                 '[outputs]\ntracking = {}\n',
+                 'study = "sensitivity"\nwrt = ["move.vmax"]\nmetrics = ["optimum.peak_acceleration"]\n'
+                 '[at]\n"move.vmax" = 150.0\n'):
+        St.load_study(str(_write(tmp_path, "ok.toml", text)))
 
 
 def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):

@@ -124,9 +124,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     if not isinstance(wrt, list) or not wrt or len(set(map(str, wrt))) != len(wrt):
         raise ConfigError(f"{source}: wrt = {wrt!r}: must be a non-empty list of distinct float spec fields, "
                           "e.g. [\"move.distance\", \"controller.kp\"]")
-    S.check_split_given(base, {**{k: S.get(base, k) for k in S.given_fields(raw.get("at", {}), source)},
-                               **{w: None for w in wrt if isinstance(w, str)}},
-                        source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}")
+    given = {**{k: S.get(base, k) for k in S.given_fields(raw.get("at", {}), source)},
+             **{w: None for w in wrt if isinstance(w, str)}}
+    S.check_split_given(base, given, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}")
     for i, w in enumerate(wrt):
         f = S.field(str(w), f"{source}: wrt[{i}]")
         if w not in S.SWEEPABLE:
@@ -148,6 +148,10 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
                               f"{m.split('.')[1]} (" + ("no cruise" if m.endswith("cruise_velocity") else
                                                        "its acceleration jumps: an impulsive jerk")
                               + f"); its peaks are: {', '.join(p for p in _PEAKS if p not in P.UNDEFINED_PEAKS[base.move.family])}")
+    # no parameter or base-point field without an effect (a derivative of 0 by construction): the Monte
+    # Carlo paths read their own sensor, the optimum its caps
+    S.check_needs(base, given, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", varied=set(wrt),
+                  paths=_paths(metrics), optimum="optimum.peak_acceleration" in metrics)
     rng = raw.get("range", {})
     if not isinstance(rng, dict):
         raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")

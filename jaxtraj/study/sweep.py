@@ -178,6 +178,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     _check_figures(figs, outputs, base, axes, source)
     n = SF.n_rows(axes, zipped)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
+    # no field without an effect: the Monte Carlo paths read their own sensor, an optimum its caps
+    S.check_needs(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", varied=set(axes),
+                  paths=paths, optimum="optimum" in outputs)
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
     _check_size(base, outputs, n, len(axes), paths, common["precision"], source)
     # every row's checks across fields, here, before anything compiles (and for --check)
