@@ -23,7 +23,7 @@ from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj.config import ConfigError
 
-__all__ = ["cross", "check_rows", "check_size", "one_row", "output_columns", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
+__all__ = ["cross", "check_rows", "check_size", "one_row", "steps_text", "output_columns", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
 
 #: fields whose value changes the static part of a spec (see build.static_of)
 STATIC_FIELDS = ("move.duration", "loop.settle", "loop.dt", "plant.inductance", "plant.mode_freq", "move.vmax",
@@ -122,25 +122,36 @@ def output_columns(base: S.Specs, outputs: B.Outputs | None = None, paths: tuple
     return len(jax.tree_util.tree_leaves(out))
 
 
-def one_row(base: S.Specs, outputs: B.Outputs, precision: str) -> tuple[int, int]:
-    """``(columns, bytes)`` of the builder's kernel for these outputs at
-    ``base``'s static part, in ``precision``: how many columns it returns, and
-    the memory estimate of one row's call (:func:`jaxtraj.memory.estimate_jaxpr`,
-    as the sweep engine plans its chunks). Traced, nothing compiles. A row
-    over the memory budget cannot run in any chunk, however few the rows."""
+def one_row(base: S.Specs, outputs: B.Outputs | None = None, precision: str = "float64",
+            paths: tuple = ()) -> tuple[int, int]:
+    """``(columns, bytes)`` of the builder's kernel for these outputs (or one
+    seed's run of these Monte Carlo ``paths``) at ``base``'s static part, in
+    ``precision``: how many columns it returns, and the memory estimate of one
+    row's call (:func:`jaxtraj.memory.estimate_jaxpr`, as the sweep engine
+    plans its chunks). Traced, nothing compiles. A row over the memory budget
+    cannot run in any chunk, however few the rows."""
     import jax
 
     from jaxtraj import memory
 
     st = B.static_of(base)
-    if not (outputs.tracking or outputs.poles or outputs.margins):
+    if not paths and not (outputs.tracking or outputs.poles or outputs.margins):
         st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
     dt = jax.numpy.dtype(precision)
     fixed = {k: jax.ShapeDtypeStruct((), jax.numpy.int32 if k.startswith("seeds.") else dt) for k in B.values_of(base)}
     # in the run's precision (the runner enables x64 for float64 after the file is checked)
     with jax.enable_x64(precision == "float64" or jax.config.jax_enable_x64):
-        traced = jax.jit(B.kernel(st, outputs)).trace({}, fixed)
+        if paths:
+            key = jax.ShapeDtypeStruct((2,), jax.numpy.uint32)
+            traced = jax.jit(B.seed_kernel(st, tuple(paths))).trace(key, {}, fixed)
+        else:
+            traced = jax.jit(B.kernel(st, outputs)).trace({}, fixed)
     return len(jax.tree_util.tree_leaves(traced.out_info)), memory.estimate_jaxpr(traced.jaxpr)
+
+
+def steps_text(n_steps: int) -> str:
+    """What sets a closed-loop row's size, for a memory message."""
+    return f"the {n_steps:,} steps of a run (move.duration + loop.settle over loop.dt)"
 
 
 def check_size(n_rows: int, n_inputs: int, n_outputs: int, what: str) -> None:

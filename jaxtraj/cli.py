@@ -173,7 +173,7 @@ def _cmd_simulate(args) -> int:
         return 0
     mv, c = specs.move, specs.controller
     plan = f"w = {out['split']:g}" if out["split"] is not None else "no feasible optimum"
-    if out["plan"] == "optimum":
+    if out["plan"] == "optimum" and out["split"] is not None:
         plan = f"its optimum, {plan}"
     move = f"the {mv.family} move" + (f" ({plan})" if mv.family in ("three-stage", "trapezoid") else "")
     print(f"{c.form} PID (kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}) tracking {move} of "
@@ -236,11 +236,14 @@ def _robust(text):
 
 def _cmd_tune(args) -> int:
     from jaxtraj import answers
-
     from jaxtraj import tune as T
 
     names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
-    specs = _simulate_specs(args, TUNE_FIELDS, tuned={T.PARAMS[n].field for n in names if n in T.PARAMS})
+    tuned = {T.PARAMS[n].field: n for n in names if n in T.PARAMS}
+    specs = _simulate_specs(args, TUNE_FIELDS, tuned=set(tuned))
+    # a tuned field without an effect (--tune tf with --kd 0): a descent of nothing
+    _specs.check_needs(specs, dict.fromkeys(tuned), varied=set(tuned),
+                       display=lambda d: f"--tune {tuned[d]}" if d in tuned else _specs.flag_name(d))
     robust = _robust(args.robust)
     flag = robust and robust[0].replace(".", "__")
     if robust and hasattr(args, flag):  # given: the variants replace it

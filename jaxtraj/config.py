@@ -119,6 +119,8 @@ def did_you_mean(name, candidates, cutoff: float = 0.6, show=None) -> str:
     import difflib
 
     name, cands = str(name), [str(c) for c in candidates]
+    if not name.strip():  # nothing typed: every candidate would be as near
+        return ""
     near = sorted((c for c in cands if c.startswith(name) and c != name), key=len)[:1] or \
         difflib.get_close_matches(name, cands, n=1, cutoff=cutoff)
     return f" (did you mean '{(show or str)(near[0])}'?)" if near else ""

@@ -432,6 +432,7 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
     (["tune", "--robust", "inertia=0.7,1", "--inertia-scale", "5"],
      "--inertia-scale = 5.0: has no effect with --robust inertia=0.7,1 (each variant sets --inertia-scale)"),
     (["tune", "--robust", "friction=1,2", "--friction-scale", "0.5"], "--friction-scale = 0.5: has no effect with"),
+    (["tune", "--tune", "kp,tf", "--kd", "0"], "--tune tf: has no effect without a nonzero --kd"),
 ])
 def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
@@ -439,9 +440,9 @@ def test_simulate_bad_input_exit_2(argv, needle, capsys):
 
 def test_optimize_warns_of_a_knots_optimum_that_is_no_symmetric_move(capsys):
     """A knots-form optimum whose stages are not mirror images has a split and
-    shape of its first stage only (0.997 and 521 on this capped move, outside
-    (0, 0.5] and (0, 1], where the docs give the symmetric form's): said in
-    `warnings` and in the text, exactly where the plan reader would refuse it."""
+    shape of its first stage only (the docs give the symmetric form's (0, 0.5]
+    and (0, 1]; L-BFGS on this move with --vmax 100 gave 0.997 and 521): said
+    in `warnings` and in the text, exactly where the plan reader would refuse it."""
     from jaxtraj import specs as S
 
     assert S.knots_mirrored(0.5, 10.0, 1.5, 110.0, 2.0, 120.0) and not S.knots_mirrored(0.5, 10.0, 1.4, 110.0, 2.0, 120.0)
@@ -485,14 +486,23 @@ def test_simulate_names_the_family_it_tracks(capsys):
         assert rc == 0 and want in out.splitlines()[0], out
 
 
-def test_a_flag_that_needs_a_tuned_field_is_taken(capsys):
-    """``tune --tune kd --kd 0 --tf T``: the descent moves kd off 0, so its filter
-    has an effect; the same flags without kd tuned are refused."""
-    args = cli.build_parser().parse_args(["tune", "--tune", "kp,kd", "--kd", "0", "--tf", "0.01"])
-    specs = cli._simulate_specs(args, cli.TUNE_FIELDS, tuned={"controller.kp", "controller.kd"})
-    assert specs.controller.tf == 0.01 and specs.controller.kd == 0
-    with pytest.raises(ValueError, match="--tf = 0.01: has no effect without a nonzero --kd"):
-        cli._simulate_specs(args, cli.TUNE_FIELDS, tuned={"controller.kp"})
+def test_a_flag_that_needs_a_tuned_field_is_taken(capsys, monkeypatch):
+    """``tune --tune kp,kd --kd 0 --tf T`` (and ``--tune kd,tf``): the descent
+    moves kd off 0, so its filter has an effect; through the command itself,
+    the descent replaced by a stub that records what it was given."""
+    from jaxtraj import answers
+
+    got = []
+
+    def stub(specs, names, *a, **k):
+        got.append((specs, names))
+        raise ValueError("stub: not run")
+
+    monkeypatch.setattr(answers, "tune", stub)
+    for argv in (["--tune", "kp,kd", "--kd", "0", "--tf", "0.01"], ["--tune", "kd,tf", "--kd", "0"]):
+        rc, _, err = _main(capsys, "tune", *argv)
+        assert rc == 2 and "stub: not run" in err, err  # it reached the descent
+    assert got[0][0].controller.tf == 0.01 and got[0][1] == ("kp", "kd") and got[1][1] == ("kd", "tf")
 
 
 def test_pid_gains_quick_study(shipped_quick):

@@ -144,5 +144,5 @@ def test_did_you_mean_prefers_a_name_that_begins_with_what_was_typed():
     assert did_you_mean("tracking.rms", metric_names(), 0.5) == " (did you mean 'tracking.rms_error'?)"
     assert did_you_mean("tracking.rms_eror", metric_names(), 0.5) == " (did you mean 'tracking.rms_error'?)"
     assert did_you_mean("strat", ["start", "stop"]) == " (did you mean 'start'?)"
-    assert did_you_mean("zzz", ["kp", "ki"]) == ""
+    assert did_you_mean("zzz", ["kp", "ki"]) == "" and did_you_mean("", ["sweep"]) == ""
     assert did_you_mean("k", ["kp", "kd"], show=lambda k: "--" + k) == " (did you mean '--kp'?)"

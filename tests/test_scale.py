@@ -217,7 +217,7 @@ ROW_TOO_LARGE = """study = "sweep"
 
 @pytest.mark.parametrize("outputs, budget, named", [
     ("optimum = { starts = 2147483647 }", "2G", "outputs.optimum.starts = 2,147,483,647"),
-    # the base point (2 s + 0.5 s settling: 250,000 steps, 32 MB) fits; the 40 s row's 4,050,000 do not
+    # the 1 s row (1.5 s with its settling: 150,000 steps, 19 MB) fits; the 40 s row's 4,050,000 do not
     ("tracking = {}", "100M", "the 4,050,000 steps of a run"),
 ])
 def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path, capsys, outputs, budget,
@@ -234,6 +234,32 @@ def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path
         assert len(err) == 1 and "one row of the kernel while it runs" in err[0], err
         assert named in err[0] and "no chunk of rows can fit" in err[0] and "fewer rows" not in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_row_checked_is_a_row_of_the_sweep(tmp_path, capsys):
+    """The row with the most steps is found among the rows: a base point's
+    sample time that an axis replaces is no row's (100,500 steps had been
+    refused where the rows run 10,050), and zipped axes pair their values
+    (10 s with 1e-4 s is no row). One seed's run of a Monte Carlo output is
+    checked too (it had passed --check and been told "ask for fewer rows")."""
+    def check(text, budget):
+        f = tmp_path / "r.toml"
+        f.write_text(text)
+        rc = main(["study", str(f), "--check", "--memory-budget", budget])
+        return rc, capsys.readouterr().err
+
+    rc, err = check('study = "sweep"\n[at]\n"move.duration" = 100.0\n[axes]\n"loop.dt" = [0.01, 0.02]\n'
+                    "[outputs]\ntracking = {}\n", "8MB")
+    assert rc == 0, err
+    zipped = ('study = "sweep"\nzip = [["move.duration", "loop.dt"]]\n[axes]\n"move.duration" = [1.0, 10.0]\n'
+              '"loop.dt" = [1e-4, 1e-2]\n[outputs]\ntracking = {}\n')
+    assert check(zipped, "8MB")[0] == 0
+    rc, err = check(zipped, "1MB")
+    assert rc == 2 and "the 15,000 steps of a run" in err, err  # (1 + 0.5) / 1e-4, the 1 s row's
+    rc, err = check('study = "sweep"\n[at]\n"loop.dt" = 1e-5\n"seeds.count" = 4\n[axes]\n"controller.kp" = [20.0, 50.0]\n'
+                    '[outputs]\nmontecarlo = { paths = ["encoder"], metrics = ["rms_error"] }\n', "10MB")
+    assert rc == 2 and "one seed's run of the Monte Carlo kernel" in err and "the 250,000 steps" in err, err
+    assert "fewer rows" not in err
 
 
 def test_a_sensitivity_point_over_the_budget_names_its_seeds_and_steps(tmp_path, capsys):

@@ -584,16 +584,21 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace("[axes]", '[at.move]\nfamily = "cubic"\n[axes]').replace('"move.split" = [0.2, 0.3]',
                                                                                  '"move.duration" = [1.0, 2.0]')
      + '[figures]\nmetrics = ["peaks.peak_jerk"]\n',
-     "figures.metrics[0] = 'peaks.peak_jerk': the cubic family has no peak_jerk, so no row has a value to draw"),
+     "figures.metrics[0] = 'peaks.peak_jerk': the cubic family has no peak_jerk (its acceleration jumps: an "
+     "impulsive jerk), so no row has a value to draw"),
     (lambda t: t.replace("peaks = {}", "tracking = {}").replace('"controller.kp" = 80.0', '"sensor.feedback" = "measurement"')
      + '[figures]\nmetrics = ["tracking.nees"]\n', "the 'measurement' path does not estimate nees"),
     (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.residual_vibration"]\n',
      "there is no arm mode (plant.mode_freq = 0) to vibrate"),
+    (lambda t: t.replace("peaks = {}", 'montecarlo = { metrics = ["nees"] }').replace('"controller.kp" = 80.0',
+                                                                                     '"seeds.count" = 2')
+     + '[figures]\nmetrics = ["montecarlo.ekf-measurement.nees.mean_diff"]\n',
+     "'montecarlo.ekf-measurement.nees.mean_diff': the 'measurement' path does not estimate nees"),
 ], ids=["static-axis", "unknown-axis", "empty-axes", "split-out-of-range", "repeated-value", "zip-lengths",
         "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind",
         "split-axis-of-an-optimum", "figure-typo", "figure-of-no-output", "figure-not-asked-for", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form", "outputs-all-off", "output-keys",
-        "figures-empty", "figure-family-lacks", "figure-path-lacks", "figure-no-mode"])
+        "figures-empty", "figure-family-lacks", "figure-path-lacks", "figure-no-mode", "figure-paired-lacks"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)
     assert text != _VALID
@@ -739,12 +744,13 @@ def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("metric, feedback, named", [
-    ("tracking.nees", "encoder", "the 'encoder' path (at.sensor.feedback = 'encoder') does not estimate it"),
-    ("tracking.est_rms_velocity", "measurement", "the 'measurement' path (at.sensor.feedback = 'measurement')"),
-    ("montecarlo.measurement.nees", "ekf", "the 'measurement' path does not estimate it; its estimation metrics "
-                                           "are: est_rms_position, skipped_updates"),
+    ("tracking.nees", "encoder", "the 'encoder' path does not estimate nees (its estimation metrics: none) (give "
+                                 "at.sensor.feedback = 'ekf')"),
+    ("tracking.est_rms_velocity", "measurement", "the 'measurement' path does not estimate est_rms_velocity"),
+    ("montecarlo.measurement.nees", "ekf", "the 'measurement' path does not estimate nees (its estimation metrics: "
+                                           "est_rms_position, skipped_updates)"),
     # these two had failed after the run's compile with a KeyError traceback
-    ("montecarlo.encoder.est_rms_position", "ekf", "the 'encoder' path does not estimate it"),
+    ("montecarlo.encoder.est_rms_position", "ekf", "the 'encoder' path does not estimate est_rms_position"),
 ])
 def test_a_sensitivity_of_a_metric_its_path_does_not_estimate_is_refused(tmp_path, capsys, metric, feedback, named):
     """An estimation metric that is NaN at every point (or no column at all) of
@@ -831,7 +837,8 @@ def test_sensitivity_points_and_notes_say_what_they_are(tmp_path, capsys):
                                       '[range]\n"sensor.noise" = [0.0, 0.1]\n')
     rc, _, err = _main(capsys, "study", str(edge), "--check")
     assert rc == 2 and "wrt sensor.noise: its central difference at sensor.noise = 0 steps to -0.0001" in err, err
-    assert "move the base point (at.sensor.noise) inside the range" in err and "narrow" not in err, err
+    assert "move the base point (at.sensor.noise) away from the bound, or take a smaller fd_step" in err, err
+    assert "narrow" not in err
     pc = _write(tmp_path, "pc.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\n'
                                      'metrics = ["tracking.settling_time", "tracking.rms_error"]\n'
                                      '[at]\n"loop.settle" = 0.5\n"controller.kp" = 300.0\n"controller.ki" = 3000.0\n'
@@ -864,6 +871,12 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     rms = [ln for ln in out.summary if ln.strip().startswith("tracking.rms_error:")]
     good = df["tracking.rms_error"].iloc[1:]
     assert len(rms) == 1 and f"max {good.max():.5g} mm" in rms[0] and "kp 0)" not in rms[0], out.summary
+    # what the figures draw: the flagged row's metrics out, the columns that say why it is flagged kept
+    from jaxtraj.study import sweep as SW
+
+    shown = SW._without_flagged(df)
+    assert np.isnan(shown["tracking.rms_error"].iloc[0]) and shown["tracking.rms_error"].iloc[1:].notna().all()
+    assert shown["tracking.spectral_radius"].iloc[0] == df["tracking.spectral_radius"].iloc[0] >= 1
     _, out = St.run_study(str(_write(tmp_path, "q.toml", text.format(poles="false"))), out=tmp_path / "q",
                           progress=False)
     assert "Without tracking.poles = true, status 4 is not checked" in out.tables["rows"][1][1]

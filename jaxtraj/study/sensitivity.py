@@ -21,7 +21,8 @@ autodiff (``jax.jacfwd``, one pass for all parameters), the elasticity
 ``d log metric / d log parameter = derivative * parameter / metric``, and a
 central finite-difference elasticity ``fd_elasticity`` (relative step
 ``fd_step``) to check it. ``one_at_a_time`` gives the metric at a low and a
-high value of each parameter (``[range]``, or ``base * (1 -+ spread)``),
+high value of each parameter (``[range]``, or ``base * (1 - spread)`` and
+``base * (1 + spread)``, the lower of the two the low one),
 drawn as a tornado chart per metric.
 
 How the derivatives are taken, and where they mean what they say:
@@ -78,7 +79,6 @@ import pandas as pd
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
-from jaxtraj import feedback as FB
 from jaxtraj import plots
 from jaxtraj import profile as P
 from jaxtraj import specs as S
@@ -99,7 +99,8 @@ SCHEMA = {
     "wrt": "float spec fields to differentiate with respect to",
     "metrics": "metrics: peaks.*, optimum.peak_acceleration, tracking.*, montecarlo.PATH.*, ekf_advantage",
     "spread": Field("float", 0.2, lo=0.0, hi=1.0, lo_open=True, hi_open=True,
-                    doc="one-at-a-time low/high: base * (1 -+ spread) where [range] gives none"),
+                    doc="one-at-a-time low/high: base * (1 - spread) and base * (1 + spread), the lower "
+                    "the low one, where [range] gives none"),
     "range": "optional {field = [low, high]} for the one-at-a-time table",
     "fd_step": Field("float", 1e-4, lo=0.0, hi=0.1, lo_open=True, doc="relative step of the finite differences"),
 }
@@ -142,12 +143,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             hint = _config.did_you_mean(m, valid, 0.5)
             raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: must be peaks.*, optimum.peak_acceleration, "
                               "tracking.*, montecarlo.PATH.* or ekf_advantage")
-        _check_defined(i, m, base.sensor.feedback, source)
-        if m.startswith("peaks.") and m.split(".")[1] in P.UNDEFINED_PEAKS[base.move.family]:
-            raise ConfigError(f"{source}: metrics[{i}] = {m!r}: the {base.move.family} family has no "
-                              f"{m.split('.')[1]} (" + ("no cruise" if m.endswith("cruise_velocity") else
-                                                       "its acceleration jumps: an impulsive jerk")
-                              + f"); its peaks are: {', '.join(p for p in _PEAKS if p not in P.UNDEFINED_PEAKS[base.move.family])}")
+        if why := SF.undefined(m, base, wrt):  # NaN at every point (or no such column at all)
+            hint = " (give at.sensor.feedback = 'ekf')" if m.startswith("tracking.") and "estimate" in why else ""
+            raise ConfigError(f"{source}: metrics[{i}] = {m!r}: {why}{hint}")
     # no parameter or base-point field without an effect (a derivative of 0 by construction): the Monte
     # Carlo paths read their own sensor, the optimum its caps
     S.check_needs(base, given, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", varied=set(wrt),
@@ -177,22 +175,6 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     return cfg
 
 
-def _check_defined(i: int, metric: str, feedback: str, source: str) -> None:
-    """An estimation metric of a path that does not define it (NaN at every
-    point, or no such column) is refused: ``tracking.*`` is the base point's
-    ``sensor.feedback``, ``montecarlo.PATH.*`` the path named."""
-    parts = metric.split(".")
-    if parts[-1] not in B.ESTIMATION_METRICS:
-        return
-    path = parts[1] if parts[0] == "montecarlo" else feedback
-    defined = FB.DEFINED_METRICS[path]
-    if parts[-1] not in defined:
-        where = f"the {path!r} path" + ("" if parts[0] == "montecarlo" else f" (at.sensor.feedback = {feedback!r})")
-        raise ConfigError(f"{source}: metrics[{i}] = {metric!r}: {where} does not estimate it; its estimation "
-                          f"metrics are: {', '.join(defined) or 'none'}"
-                          + (" (give at.sensor.feedback = 'ekf')" if parts[0] != "montecarlo" else ""))
-
-
 def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, source: str) -> None:
     """Every point of the finite differences and the one-at-a-time table is a
     valid spec (its own range, and the checks across fields)."""
@@ -205,7 +187,8 @@ def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, so
             continue
         if kind == "fd":  # a central difference steps both ways: the base point sits on the field's bound
             raise ConfigError(f"{source}: wrt {n}: its central difference at {n} = {pts[0, i]:g} steps to {x:g}, "
-                              f"outside {S.FIELDS[n].allowed()}; move the base point (at.{n}) inside the range")
+                              f"outside its range ({S.FIELDS[n].allowed()}); move the base point (at.{n}) away "
+                              "from the bound, or take a smaller fd_step")
         raise ConfigError(f"{source}: {n} = {x:g} (the one-at-a-time table's {kind} point): must be "
                           f"{S.FIELDS[n].allowed()}; narrow range.{n} or spread")
     S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
@@ -397,7 +380,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     mc = bool(_paths(metrics))
     sized = [f"at.seeds.count = {base.seeds.count:,} (the seeds of each point's Monte Carlo means)"] if mc else []
     if mc or any(m.startswith("tracking.") for m in metrics):
-        sized.append(f"the {int(steps.max()):,} steps of a run (move.duration + loop.settle over loop.dt)")
+        sized.append(BT.steps_text(int(steps.max())))
     run = dict(precision=cfg["precision"], progress=False, desc="sensitivity", row_size="; ".join(sized))
     pv = _sweep.run(at_point, {**{f"p{i}": pts[:, i] for i in range(len(names))},
                                **({"n": steps.astype(np.int32)} if masked else {})}, **run).table
@@ -504,7 +487,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         + ", ".join(f"{n} [{pts[[k for k, w in enumerate(what) if w[0] == 'low' and w[1][0] == i][0], i]:.4g}, "
                     f"{pts[[k for k, w in enumerate(what) if w[0] == 'high' and w[1][0] == i][0], i]:.4g}]"
                     for i, n in enumerate(names))
-        + (f" (base x (1 -+ {cfg['spread']:g}) where [range] gives none)." if len(cfg["range"]) < len(names)
+        + (f" (base x (1 - {cfg['spread']:g}) and base x (1 + {cfg['spread']:g}), the lower the low one, where "
+           "[range] gives none)." if len(cfg["range"]) < len(names)
            else ".") + " swing = |high_metric - low_metric|."
         + "".join(f" low/base/high_{kind}_seeds: the {kind} seeds left out of each point's mean." for kind in counts)])
     for m in metrics:

@@ -16,9 +16,9 @@ A study file of these kinds::
 
 from __future__ import annotations
 
-
-
 from jaxtraj import config as _config
+from jaxtraj import feedback as FB
+from jaxtraj import profile as P
 from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field
 
@@ -136,3 +136,28 @@ def plain_axes(axes: dict) -> dict:
 
 def axes_from_plain(plain: dict) -> dict:
     return {k: _config.Axis(**({"values": tuple(v["values"])} if "values" in v else v)) for k, v in plain.items()}
+
+
+def undefined(metric: str, base: S.Specs, varied=()) -> str | None:
+    """Why ``metric`` (a column or metric name: ``peaks.X``, ``tracking.X``,
+    ``montecarlo.PATH.X[.stat]``, ``montecarlo.A-B.X.stat``) has no value at
+    any point of a study at ``base``, or None: a peak the family does not have,
+    an estimation metric its path does not compute, a residual vibration
+    without an arm mode (unless ``plant.mode_freq`` is among ``varied``)."""
+    parts = metric.split(".")
+    if parts[0] == "peaks" and len(parts) > 1 and parts[1] in P.UNDEFINED_PEAKS[base.move.family]:
+        why = "no cruise" if parts[1] == "cruise_velocity" else "its acceleration jumps: an impulsive jerk"
+        return f"the {base.move.family} family has no {parts[1]} ({why})"
+    if parts[0] == "montecarlo" and len(parts) > 2:
+        paths, name = parts[1].split("-"), parts[2]
+    elif parts[0] == "tracking" and len(parts) > 1:
+        paths, name = [base.sensor.feedback], parts[1]
+    else:
+        return None
+    for path in paths:
+        if path in FB.DEFINED_METRICS and name in FB.ESTIMATION_METRICS and name not in FB.DEFINED_METRICS[path]:
+            own = ", ".join(FB.DEFINED_METRICS[path]) or "none"
+            return f"the {path!r} path does not estimate {name} (its estimation metrics: {own})"
+    if name == "residual_vibration" and base.plant.mode_freq == 0 and "plant.mode_freq" not in varied:
+        return "there is no arm mode (plant.mode_freq = 0) to vibrate"
+    return None

@@ -32,8 +32,6 @@ import pandas as pd
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
-from jaxtraj import feedback as FB
-from jaxtraj import profile as P
 from jaxtraj import montecarlo as MC
 from jaxtraj import plots
 from jaxtraj import specs as S
@@ -129,22 +127,6 @@ def figure_columns(outputs: dict, feedback: str = "encoder") -> list[str]:
     return cols
 
 
-def _undefined(metric: str, base, axes) -> str | None:
-    """Why ``metric`` has no finite value on any row of this sweep, or None:
-    a peak the family does not have, an estimation metric its path does not
-    compute, a residual vibration without an arm mode."""
-    parts = metric.split(".")
-    if parts[0] == "peaks" and parts[1] in P.UNDEFINED_PEAKS[base.move.family]:
-        return f"the {base.move.family} family has no {parts[1]}"
-    path, name = (parts[1], parts[2]) if parts[0] == "montecarlo" and len(parts) > 3 else \
-        (base.sensor.feedback, parts[1]) if parts[0] == "tracking" else (None, None)
-    if path in FB.DEFINED_METRICS and name in B.ESTIMATION_METRICS and name not in FB.DEFINED_METRICS[path]:
-        return f"the {path!r} path does not estimate {name}"
-    if name == "residual_vibration" and base.plant.mode_freq == 0 and "plant.mode_freq" not in axes:
-        return "there is no arm mode (plant.mode_freq = 0) to vibrate"
-    return None
-
-
 def _check_figures(figs: dict, outputs: dict, base, axes, source: str) -> None:
     valid = figure_columns(outputs, base.sensor.feedback)
     for i, m in enumerate(figs["metrics"]):
@@ -152,7 +134,7 @@ def _check_figures(figs: dict, outputs: dict, base, axes, source: str) -> None:
             hint = _config.did_you_mean(m, valid)
             raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}{hint}: not a metric column of this sweep's "
                               f"outputs ({', '.join(outputs)})")
-        if why := _undefined(m, base, axes):  # a column of NaN on every row: a figure of nothing
+        if why := SF.undefined(m, base, axes):  # a column of NaN on every row: a figure of nothing
             raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}: {why}, so no row has a value to draw")
 
 
@@ -182,15 +164,12 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     S.check_needs(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", varied=set(axes),
                   paths=paths, optimum="optimum" in outputs)
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
-    _check_size(base, outputs, n, len(axes), paths, common["precision"], source)
+    _check_size(base, outputs, n, len(axes), paths, common["precision"], source,
+                step_axes=any(k in axes for k in _STEP_FIELDS))
     # every row's checks across fields, here, before anything compiles (and for --check)
     rows = BT.cross(SF.axis_arrays(axes), zipped)
     BT.check_rows(base, rows, source, paths)
-    det = _outputs_of(outputs)
-    if det.tracking and (steps := {k: float(f(rows[k])) for k, f in _STEP_FIELDS.items() if k in rows}):
-        # the base point's row was checked with the table; the row with the most steps too
-        worst = S.replace(base, steps)
-        _check_call(BT.one_row(worst, det, common["precision"])[1], det, B.static_of(worst).n_steps, source)
+    _check_longest_row(base, outputs, rows, paths, common["precision"], source)
     if ("montecarlo" in outputs or "tracking" in outputs) and base.move.plan.endswith(".json") and \
             {"move.duration", "move.distance"} & set(axes):
         raise ConfigError(f"{source}: at.move.plan = {base.move.plan!r}: a plan file holds one move; it cannot "
@@ -199,37 +178,62 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             "figures": figs}
 
 
-def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precision: str, source: str) -> None:
+def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precision: str, source: str,
+                step_axes: bool) -> None:
     """The rows table (and the Monte Carlo runs) within the memory budget, from
-    the axis sizes and the kernels' traced output columns, and the kernel's
-    row's call at the base point."""
+    the axis sizes and the kernels' traced output columns; and one row's call
+    at the base point, where every row runs its steps (``step_axes`` false)."""
     BT.check_size(n, n_axes, 0, f"{source}: axes")  # the axes alone, before tracing anything
     det = _outputs_of(outputs)
     if det.peaks or det.optimum or det.tracking:
         cols, need = BT.one_row(base, det, precision)
         BT.check_size(n, n_axes, cols, f"{source}: axes")
-        _check_call(need, det, B.static_of(base).n_steps, source)
+        if not step_axes:
+            _check_call(need, det, B.static_of(base).n_steps, source)
     if paths:
-        BT.check_size(n * base.seeds.count, n_axes + 2, BT.output_columns(base, paths=paths),
+        cols, need = BT.one_row(base, precision=precision, paths=paths)
+        BT.check_size(n * base.seeds.count, n_axes + 2, cols,
                       f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}")
+        if not step_axes:
+            _check_call(need, None, B.static_of(base).n_steps, source)
 
 
-def _check_call(need: int, det: B.Outputs, n_steps: int, source: str) -> None:
-    """One row's call of the kernel (``need`` bytes) within the memory budget:
-    a row that cannot fit alone is refused, naming what sizes it."""
+#: the fields that set a run's number of steps
+_STEP_FIELDS = ("move.duration", "loop.settle", "loop.dt")
+
+
+def _check_longest_row(base, outputs: dict, rows: dict, paths: tuple, precision: str, source: str) -> None:
+    """With a step field on an axis, one call of the row with the most steps
+    within the memory budget (found among the rows themselves: zipped axes
+    pair their values)."""
+    if not any(k in rows for k in _STEP_FIELDS):
+        return
+    det = _outputs_of(outputs)
+    col = {k: np.asarray(rows[k], float) if k in rows else float(S.get(base, k)) for k in _STEP_FIELDS}
+    steps = np.ceil((col["move.duration"] + col["loop.settle"]) / col["loop.dt"])
+    i = int(np.argmax(np.broadcast_to(steps, (len(next(iter(rows.values()))),))))
+    worst = S.replace(base, {k: float(rows[k][i]) for k in _STEP_FIELDS if k in rows})
+    n = B.static_of(worst).n_steps
+    if det.peaks or det.optimum or det.tracking:
+        _check_call(BT.one_row(worst, det, precision)[1], det, n, source)
+    if paths:
+        _check_call(BT.one_row(worst, precision=precision, paths=paths)[1], None, n, source)
+
+
+def _check_call(need: int, det: B.Outputs | None, n_steps: int, source: str) -> None:
+    """One row's call of the kernel (``need`` bytes; ``det`` None: one seed's run
+    of the Monte Carlo kernel) within the memory budget: a row that cannot fit
+    alone is refused, naming what sizes it."""
     from jaxtraj import memory
 
     sized = []
-    if det.optimum:
+    if det is not None and det.optimum:
         sized.append(f"outputs.optimum.starts = {det.optimum.starts:,} (each row's random starts)")
-    if det.tracking:
-        sized.append(f"the {n_steps:,} steps of a run (move.duration + loop.settle over loop.dt)")
-    memory.check_fits(need, f"{source}: outputs: one row of the kernel while it runs",
+    if det is None or det.tracking:
+        sized.append(BT.steps_text(n_steps))
+    what = "one row of the kernel" if det is not None else "one seed's run of the Monte Carlo kernel"
+    memory.check_fits(need, f"{source}: outputs: {what} while it runs",
                       "no chunk of rows can fit; what sets a row's size: " + "; ".join(sized))
-
-
-#: the fields that set a run's number of steps, and which end of an axis gives the most
-_STEP_FIELDS = {"move.duration": np.max, "loop.settle": np.max, "loop.dt": np.min}
 
 
 def _outputs_of(outs: dict) -> B.Outputs:
@@ -339,15 +343,22 @@ def _status_columns(df: pd.DataFrame) -> list:
     return [c for c in df.columns if c.endswith(".status")]
 
 
+#: the columns that say why a row is flagged (the poles and margins, the search's effort): kept in the
+#: figures and the summary, where the flagged rows are what they show
+_DIAGNOSTIC = ("spectral_radius", "stable", "gain_margin", "phase_margin", "evaluations")
+
+
 def _without_flagged(df: pd.DataFrame) -> pd.DataFrame:
     """The table as the figures and the summary see it: each output's metrics
-    NaN on the rows its status flags (``tracking.status`` flags ``tracking.*``)."""
+    NaN on the rows its status flags (``tracking.status`` flags ``tracking.*``),
+    but for the diagnostic columns (:data:`_DIAGNOSTIC`)."""
     out = df.copy()
     for c in _status_columns(df):
         bad = (df[c] != _status.OK).to_numpy()
         if bad.any():
             group = c.removesuffix("status")
-            for k in [k for k in df.columns if k.startswith(group) and k != c]:
+            for k in [k for k in df.columns if k.startswith(group) and k != c
+                      and pd.api.types.is_numeric_dtype(df[k]) and k.removeprefix(group) not in _DIAGNOSTIC]:
                 out[k] = np.where(bad, np.nan, df[k].to_numpy(float))
     return out
 
