@@ -480,6 +480,9 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     if "q" in names and specs.sensor.feedback not in ("ekf", "ekf_model"):
         raise ValueError(f"--tune = {','.join(names)}: q is the EKF's; it has no effect without --feedback ekf "
                          "or ekf-model")
+    if "tf" in names and "kd" not in names and specs.controller.kd == 0:
+        raise ValueError(f"--tune = {','.join(names)}: tf is the derivative term's filter; it has no effect with "
+                         "--kd 0 (tune kd too, or give a nonzero --kd)")
     if {"split", "shape"} & set(names) and (specs.move.family != "three-stage" or specs.move.plan != "split"):
         raise ValueError(f"--tune = {','.join(names)}: split and shape are the three-stage plan's (--plan split)")
     if objective not in Tn.OBJECTIVES:

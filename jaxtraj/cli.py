@@ -241,9 +241,6 @@ def _cmd_tune(args) -> int:
     names = tuple(n.strip() for n in args.tune.split(",") if n.strip())
     tuned = {T.PARAMS[n].field: n for n in names if n in T.PARAMS}
     specs = _simulate_specs(args, TUNE_FIELDS, tuned=set(tuned))
-    # a tuned field without an effect (--tune tf with --kd 0): a descent of nothing
-    _specs.check_needs(specs, dict.fromkeys(tuned), varied=set(tuned),
-                       display=lambda d: f"--tune {tuned[d]}" if d in tuned else _specs.flag_name(d))
     robust = _robust(args.robust)
     flag = robust and robust[0].replace(".", "__")
     if robust and hasattr(args, flag):  # given: the variants replace it
@@ -662,7 +659,9 @@ def main(argv: list[str] | None = None) -> int:
         notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
         with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
                 progress.step(_STEPS.get(args.command, args.command)):
-            return args.func(args)
+            rc = args.func(args)
+        sys.stdout.flush()  # here, so that a reader that left the pipe is met by the handler below
+        return rc
     except _UsageError as exc:
         print(str(exc), file=sys.stderr)
         return 2

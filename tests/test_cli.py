@@ -432,7 +432,8 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
     (["tune", "--robust", "inertia=0.7,1", "--inertia-scale", "5"],
      "--inertia-scale = 5.0: has no effect with --robust inertia=0.7,1 (each variant sets --inertia-scale)"),
     (["tune", "--robust", "friction=1,2", "--friction-scale", "0.5"], "--friction-scale = 0.5: has no effect with"),
-    (["tune", "--tune", "kp,tf", "--kd", "0"], "--tune tf: has no effect without a nonzero --kd"),
+    (["tune", "--tune", "kp,tf", "--kd", "0"], "--tune = kp,tf: tf is the derivative term's filter; it has no effect "
+                                               "with --kd 0 (tune kd too"),
 ])
 def test_simulate_bad_input_exit_2(argv, needle, capsys):
     _refused(capsys, argv, needle)
