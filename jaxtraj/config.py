@@ -336,6 +336,23 @@ def load(raw: dict, schema: dict, source: str, quick: bool = False) -> dict:
     return merge(cfg, override) if quick else cfg
 
 
+def toml_value(v: Any) -> str:
+    """``v`` as a study file writes it (``true``, ``"ekf"``, ``[0.5, 1.0]``,
+    ``{ start = 1, stop = 2, num = 3 }``), for the help that shows defaults."""
+    import json
+
+    v = to_plain(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }" if v else "{}"
+    return repr(v)
+
+
 def to_plain(cfg: Any) -> Any:
     """The configuration as JSON-ready builtins (axes as tables)."""
     if isinstance(cfg, dict):

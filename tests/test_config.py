@@ -134,6 +134,21 @@ def test_search_vs_gradient_cross_key_checks(tmp_path):
         _load(tmp_path, bad)
 
 
+def test_describe_shows_defaults_as_a_study_file_writes_them(capsys):
+    """``study --describe``: TOML, not Python reprs (``True``, tuples, single
+    quotes), and the axis syntax."""
+    from jaxtraj import cli
+    from jaxtraj.config import toml_value
+
+    assert toml_value(True) == "true" and toml_value(("a", "b")) == '["a", "b"]' and toml_value({}) == "{}"
+    assert toml_value(((1.0, 0.0), (0.0, 2.0))) == "[[1.0, 0.0], [0.0, 2.0]]" and toml_value(0.5) == "0.5"
+    assert cli.main(["study", "--describe", "sweep"]) == 0
+    out = capsys.readouterr().out
+    assert "  tracking = { poles = true, margins = false }" in out and 'paths = ["measurement", "ekf"]' in out
+    assert '"NAME" = { start = A, stop = B, num = N, log = false }' in out and "  peaks = {}" in out
+    assert 'default "incremental"' in out and "True" not in out and "('" not in out
+
+
 def test_did_you_mean_prefers_a_name_that_begins_with_what_was_typed():
     """One helper serves every unknown-name message: a truncated name gets the
     shortest candidate it begins (``tracking.rms`` had been told ``tracking.nis``,

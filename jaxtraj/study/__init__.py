@@ -442,7 +442,7 @@ def describe(kind: str | None = None) -> list[str]:
         for r in S.describe():
             unit = f" [{r['unit']}]" if r["unit"] else ""
             # a None default is derived from the other fields; the doc says how
-            default = "" if r["default"] is None else f", default {r['default']!r}"
+            default = "" if r["default"] is None else f", default {_config.toml_value(r['default'])}"
             lines.append(f"  {r['field']}{unit}: {r['type']}, {r['allowed']}{default}. {r['doc']}")
         return lines
 
@@ -451,7 +451,7 @@ def describe(kind: str | None = None) -> list[str]:
             if isinstance(f, dict):
                 walk(f, f"{prefix}{k}.")
             elif isinstance(f, _config.Field):
-                d = "required" if f.default is _config.REQUIRED else f"default {_config.to_plain(f.default)!r}"
+                d = "required" if f.default is _config.REQUIRED else f"default {_config.toml_value(f.default)}"
                 unit = f" [{f.unit}]" if f.unit else ""
                 lines.append(f"  {prefix}{k}{unit}: {f.allowed()}, {d}" + (f". {f.doc}" if f.doc else ""))
 

@@ -439,11 +439,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
 
 def describe() -> list[str]:
-    lines = ["study = \"sweep\"; keys: title, description, precision ('float64' or 'float32'), chunk (rows per "
+    lines = ["study = \"sweep\"; keys: title, description, precision (\"float64\" or \"float32\"), chunk (rows per "
              "compiled call), [at] (base point: any spec field below), [axes] (float spec fields), zip, "
-             "[outputs], [figures], [quick]", "", "[outputs]:"]
+             "[outputs], [figures], [quick]", "",
+             "[axes]: \"NAME\" = [V1, V2, ...] or \"NAME\" = { start = A, stop = B, num = N, log = false }; zip = "
+             "[[\"NAME1\", \"NAME2\"]] moves axes of equal length together", "", "[outputs] (with their defaults):"]
     for k, sch in OUTPUTS_SCHEMA.items():
-        lines.append(f"  {k} = {{ " + ", ".join(f"{n} = {f.default!r}" for n, f in sch.items()) + " }"
+        lines.append(f"  {k} = " + _config.toml_value({n: f.default for n, f in sch.items()})
                      + "".join(f"\n      {n}: {f.doc} ({f.allowed()})" for n, f in sch.items()))
     return lines
 
