@@ -80,6 +80,10 @@ def check_out(target: Path) -> None:
         what = "the current folder" if there == here else "a folder above the current one"
         raise ResultsError(f"--out {target}: is {what}; name a folder of its own for this study's results "
                            "(e.g. results/NAME)")
+    for up in there.parents:  # inside another run's results it would lock that folder out of its next run
+        if _read_manifest(up) is not None:
+            raise ResultsError(f"--out {target}: lies inside {up}, the results of another run (its manifest.json); "
+                               "name a folder outside it")
 
 
 def _read_manifest(folder: Path) -> dict | None:
@@ -292,9 +296,18 @@ class OutputFolder:
                 self.resumed = True
                 PartStore.clean(self.staging)  # a temporary part of a killed writer is never a part
                 return
+            if isinstance(info, dict) and info.get("config_hash") != self.fingerprint and not self.force:
+                # another configuration's unfinished work: as its finished results would be, kept without --force
+                n = len(list((self.staging / "parts").glob("*"))) if (self.staging / "parts").is_dir() else 0
+                raise ResultsError(
+                    f"--out {self.target}: {self.staging} holds the unfinished run of another configuration "
+                    f"({info.get('config_hash')}, {n} part file(s)); continue it with --resume and that "
+                    "configuration, or pass --force to discard it")
             shutil.rmtree(self.staging)
             if self.resume:
                 _note(f"{self.staging} held no resumable run (no run.json); starting afresh")
+            elif isinstance(info, dict) and info.get("config_hash") != self.fingerprint:
+                _note(f"removed the unfinished run of another configuration in {self.staging} (--force)")
             else:
                 _note(f"removed the unfinished run in {self.staging} (--resume would have continued it)")
         elif self.resume:

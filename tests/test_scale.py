@@ -105,7 +105,7 @@ def test_a_part_renamed_but_never_journaled_is_recomputed(tmp_path):
     _same(tmp_path / "out", tmp_path / "whole")
 
 
-def test_resume_refuses_a_changed_config_and_a_plain_run_cleans_the_leftover(tmp_path, capsys):
+def test_resume_refuses_a_changed_config_and_force_cleans_the_leftover(tmp_path, capsys):
     study = _study(tmp_path)
     with pytest.raises(KeyboardInterrupt):
         os.environ[parts.FAULT_ENV] = "1:INT"
@@ -119,8 +119,13 @@ def test_resume_refuses_a_changed_config_and_a_plain_run_cleans_the_leftover(tmp
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "cannot continue it" in err
     assert (tmp_path / ".out.partial" / "parts").is_dir()  # refused: nothing removed
+    # a plain run keeps another configuration's unfinished work, as it would its finished results ...
     rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"])
-    assert rc == 0 and "removed the unfinished run" in capsys.readouterr().err
+    assert rc == 2 and "holds the unfinished run of another configuration" in capsys.readouterr().err
+    assert (tmp_path / ".out.partial" / "parts").is_dir()
+    # ... and --force discards it
+    rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--force"])
+    assert rc == 0 and "removed the unfinished run of another configuration" in capsys.readouterr().err
     assert not (tmp_path / ".out.partial").exists() and len(_rows(tmp_path / "out")) == 23
 
 
@@ -234,6 +239,33 @@ def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path
         assert len(err) == 1 and "one row of the kernel while it runs" in err[0], err
         assert named in err[0] and "no chunk of rows can fit" in err[0] and "fewer rows" not in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_another_runs_work_is_kept_without_force(tmp_path, capsys, monkeypatch):
+    """Nothing written is lost: the unfinished parts of another configuration
+    in --out's staging folder are kept without --force (they had been removed
+    with a note), and an --out inside another run's results is refused (it
+    had locked that folder out of its own next run, even with --force)."""
+    peaks = 'study = "sweep"\nchunk = 2\n[axes]\n"move.split" = [0.1, 0.2, 0.3, 0.4]\n[outputs]\npeaks = {{}}\n{extra}'
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text(peaks.format(extra=""))
+    b.write_text(peaks.format(extra='[at]\n"move.distance" = 60.0\n'))
+    out = tmp_path / "out"
+    monkeypatch.setenv(parts.FAULT_ENV, "1:INT")  # a Ctrl-C right after the first part file
+    assert main(["study", str(a), "--out", str(out), "--no-progress"]) == 130
+    monkeypatch.delenv(parts.FAULT_ENV)
+    staged = tmp_path / ".out.partial"
+    assert list((staged / "parts").glob("*"))
+    capsys.readouterr()
+    assert main(["study", str(b), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "holds the unfinished run of another configuration" in err and "--force" in err, err
+    assert list((staged / "parts").glob("*")) and not out.exists()
+    assert main(["study", str(a), "--out", str(out), "--no-progress", "--resume"]) == 0  # still resumable
+    assert main(["study", str(b), "--out", str(out / "sub"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out / 'sub'}: lies inside {out}, the results of another run" in err, err
+    assert main(["study", str(b), "--out", str(out), "--no-progress", "--force"]) == 0
 
 
 def test_the_row_checked_is_a_row_of_the_sweep(tmp_path, capsys):

@@ -231,6 +231,8 @@ def _check_call(need: int, det: B.Outputs | None, n_steps: int, source: str) -> 
         sized.append(f"outputs.optimum.starts = {det.optimum.starts:,} (each row's random starts)")
     if det is None or det.tracking:
         sized.append(BT.steps_text(n_steps))
+    if not sized:  # the peaks alone: a few scalars a row, so only a budget of bytes is too small for one
+        sized.append("the peaks of one move alone (a budget of a few kilobytes cannot hold them)")
     what = "one row of the kernel" if det is not None else "one seed's run of the Monte Carlo kernel"
     memory.check_fits(need, f"{source}: outputs: {what} while it runs",
                       "no chunk of rows can fit; what sets a row's size: " + "; ".join(sized))
