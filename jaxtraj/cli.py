@@ -656,6 +656,11 @@ def main(argv: list[str] | None = None) -> int:
         # a benchmark times compiles as a first call makes them (bench cli runs its calls with their own cache)
         compile_cache.enable(args.no_cache or args.command == "bench")
         budget = getattr(args, "memory_budget", None)
+        if budget is not None and 0 < (avail := memory.available_bytes()) < budget:
+            # the budget is what the checks allow; above the machine's memory they let through a run it cannot hold
+            print(f"jaxtraj: note: --memory-budget = {memory.format_bytes(budget)} is above the memory available "
+                  f"now ({memory.format_bytes(avail)}): a run it lets through may still be killed for memory",
+                  file=sys.stderr)
         notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
         with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
                 progress.step(_STEPS.get(args.command, args.command)):

@@ -193,7 +193,7 @@ def default_budget() -> int:
 
 _UNITS = {"": 0, "K": 1, "M": 2, "G": 3, "T": 4, "P": 5}
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)(?:[eE]([+-]?\d+))?\s*(?:([KMGTP])I?B?|B)?\s*$", re.IGNORECASE)
-_ALLOWED = "must be a size such as 512M, 4G or 1.5GiB (bytes, K, M, G, T; binary multiples), > 0"
+_ALLOWED = "must be a size such as 512M, 4G or 1.5GiB (bytes, K, M, G, T, P; binary multiples), > 0"
 
 
 def parse_size(text, name: str = "--memory-budget") -> int:

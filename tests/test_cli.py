@@ -458,6 +458,13 @@ def test_optimize_warns_of_a_knots_optimum_that_is_no_symmetric_move(capsys):
     assert rc == 0 and "  warning: the knots-form optimum's stages are not mirror images" in out, out
 
 
+def test_a_memory_budget_above_the_machine_is_said_to_be(capsys):
+    """``--memory-budget 1P`` lets through a run that the machine cannot hold (an
+    optimize of 2^31 starts was killed for memory): a note on stderr says so."""
+    rc, _, err = _main(capsys, "optimize", "--starts", "4", "--memory-budget", "1P", "--json")
+    assert rc == 0 and "jaxtraj: note: --memory-budget = 1.00 PiB is above the memory available now" in err, err
+
+
 def test_a_reader_that_left_the_pipe_gets_no_error_line():
     """``jaxtraj profile | head -1`` with the reader gone before the answer is
     printed: SIGPIPE's status (141) and nothing on stderr, not "jaxtraj: error:

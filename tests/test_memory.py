@@ -47,7 +47,7 @@ def test_parse_size_names_the_field():
         M.parse_size("4X", name="study.memory")
     assert str(pytest.raises(ValueError, M.parse_size, "4X").value) == (
         "--memory-budget = '4X': must be a size such as 512M, 4G or 1.5GiB "
-        "(bytes, K, M, G, T; binary multiples), > 0")
+        "(bytes, K, M, G, T, P; binary multiples), > 0")
 
 
 @pytest.mark.parametrize("n, text", [
