@@ -305,6 +305,8 @@ def main(args) -> int:
                               for b in args.batches)):
         if not 1 <= value <= hi:
             raise ValueError(f"{flag} = {value}: must be an integer in [1, {hi:,}]")
+    if len(set(args.batches)) != len(args.batches):  # a size twice would be two rows of one measurement
+        raise ValueError(f"--batches = {' '.join(map(str, args.batches))}: give each size once")
     check_out(args)  # after the flags: a bad flag is named first, whatever the folder holds
     if args.what == "montecarlo":
         return main_montecarlo(args)

@@ -379,8 +379,9 @@ def _notes(md: str) -> list[str]:
 
 
 def _table_json(p: Path, t: Table, full: bool) -> dict:
+    absent = [f for f in t.files if not (p / f).is_file()]  # e.g. a raw table's Parquet, left out of git
     d = {"name": t.name, "files": list(t.files), "rows": t.rows, "shown": full,
-         "missing": not any((p / f).is_file() for f in t.files)}
+         "missing": len(absent) == len(t.files), "absent": absent}
     md = p / f"{t.name}.md"
     try:
         d["notes"] = _notes(md.read_text(encoding="utf-8")) if md.is_file() else []

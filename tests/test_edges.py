@@ -238,6 +238,7 @@ def test_resource_errors_are_one_line_exit_2(capsys, monkeypatch, exc, needle):
     (["bench", "peaks", "--n", "0"], "--n = 0: must be an integer in [1, 100,000,000]"),
     (["bench", "peaks", "--n", str(10**12)], f"--n = {10**12}: must be an integer in [1, 100,000,000]"),
     (["bench", "loop", "--batches", "10", "-5"], "--batches = -5: must be an integer in [1, 10,000,000]"),
+    (["bench", "loop", "--batches", "2", "2"], "--batches = 2 2: give each size once"),
     (["bench", "montecarlo", "--repeats", "0"], "--repeats = 0: must be an integer in [1, 1,000]"),
     (["bench", "optimize", "--starts", str(2**40)], f"--starts = {2**40}: must be an integer in [1, 10,000,000]"),
     # a flag another benchmark reads has no effect here

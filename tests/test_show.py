@@ -135,6 +135,10 @@ def test_a_long_table_whose_data_files_are_not_there(capsys, mine):
     assert f"Every row (100 rows) would be in {mine / 'big.parquet'}, which is not in the folder" in out
     rc, _, err = _main(capsys, "show", mine, "big", "--json")
     assert rc == 2 and "TABLE = 'big': no big.parquet or big.csv in" in err and len(err.strip().splitlines()) == 1
+    # the folder's summary says which of its files are gone ("missing" only when all are)
+    rc, out, _ = _main(capsys, "show", mine, "--json")
+    big = {t["name"]: t for t in json.loads(out)["tables"]}["big"]
+    assert rc == 0 and big["missing"] is False and sorted(big["absent"]) == ["big.csv", "big.parquet"], big
 
 
 def test_manifest_without_a_table_list(capsys, mine):
