@@ -105,21 +105,11 @@ def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
 
 def output_columns(base: S.Specs, outputs: B.Outputs | None = None, paths: tuple = ()) -> int:
     """How many columns the builder's kernel returns for these outputs (or
-    these Monte Carlo paths), from its traced output shapes (nothing compiles)."""
+    these Monte Carlo paths), from its traced output shapes (nothing compiles):
+    :func:`one_row`'s count, in the precision JAX has enabled."""
     import jax
 
-    st = B.static_of(base)
-    fixed = B.values_of(base)
-    dt = jax.numpy.float64 if jax.config.jax_enable_x64 else jax.numpy.float32
-    fx = {k: jax.ShapeDtypeStruct((), jax.numpy.int32 if k.startswith("seeds.") else dt) for k in fixed}
-    if paths:
-        key = jax.ShapeDtypeStruct((2,), jax.numpy.uint32)
-        out = jax.eval_shape(B.seed_kernel(st, tuple(paths)), key, {}, fx)
-    else:
-        if not (outputs.tracking or outputs.poles or outputs.margins):
-            st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
-        out = jax.eval_shape(B.kernel(st, outputs), {}, fx)
-    return len(jax.tree_util.tree_leaves(out))
+    return one_row(base, outputs, "float64" if jax.config.jax_enable_x64 else "float32", paths)[0]
 
 
 def one_row(base: S.Specs, outputs: B.Outputs | None = None, precision: str = "float64",
