@@ -118,6 +118,17 @@ def test_mixed_value_columns_name_their_unit(runs):
     for folder in ("paper", "split_sweep"):
         comp = pd.read_parquet(runs / folder / "paper_comparison.parquet")
         assert comp["unit"].isin(["mm/s^2", "%", "split"]).all(), folder
+        # one relative difference for every unit, the figure the verdicts' notes quote: it had been NaN
+        # on the % and split rows, whose notes gave +39.99 % and +12.09 %
+        both = comp["paper"].notna() & comp["jaxtraj"].notna() & (comp["paper"] != 0)
+        if folder == "paper":  # split_sweep's table has no split row
+            assert set(comp.loc[both, "unit"]) == {"mm/s^2", "%", "split"}
+        rel = 100 * (comp["jaxtraj"] - comp["paper"]) / comp["paper"].abs()
+        np.testing.assert_allclose(comp.loc[both, "difference_pct"], rel[both], rtol=1e-12, err_msg=folder)
+        assert comp.loc[~both, "difference_pct"].isna().all(), folder
+        if "note" in comp:
+            for d, note in zip(comp.loc[both, "difference_pct"], comp.loc[both, "note"]):
+                assert "reproduced (" not in note or f"({d:+.2f} %" in note, (folder, note)
     track = pd.read_parquet(runs / "paper" / "tracking.parquet")
     assert list(track.columns).index("unit") == list(track.columns).index("metric") + 1
     expect = {"rms_error": "mm", "max_error": "mm", "peak_control": "V", "control_effort": "V^2 s",

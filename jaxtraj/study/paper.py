@@ -94,13 +94,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                       ("reduction", "reduction by the optimisation [%]")):
         r = comp.iloc[vals["rows"][key]]
         claims.append({"claim": what, "unit": r["unit"], "paper": r["paper"], "jaxtraj": r["jaxtraj"],
-                       "difference_pct": 100 * (r["jaxtraj"] - r["paper"]) / r["paper"],
+                       "difference_pct": PC.difference_pct(r["paper"], r["jaxtraj"]),
                        "verdict": PC.verdict(r["paper"], r["jaxtraj"], tol), "evidence": r["note"]})
     opt_w, opt_s, opt_v = vals["opt"]
     # unit "split": paper_comparison's label for a split ratio, so that the two tables read alike
     claims.append({"claim": "split ratio of the optimum", "unit": "split", "paper": PV.OPTIMISED_SPLIT,
                    "jaxtraj": opt_w,
-                   "difference_pct": 100 * (opt_w - PV.OPTIMISED_SPLIT) / PV.OPTIMISED_SPLIT,
+                   "difference_pct": PC.difference_pct(PV.OPTIMISED_SPLIT, opt_w),
                    "verdict": PC.verdict(PV.OPTIMISED_SPLIT, opt_w, tol),
                    "evidence": f"refined grid ({PC.GRID_N} points per axis, {PC.GRID_REFINE} refinements): "
                                f"{opt_v:.2f} mm/s^2 at shape {opt_s:.4f}; results/search_vs_gradient/ compares "

@@ -20,7 +20,7 @@ from jaxtraj import paper_values as PV
 from jaxtraj import profile
 
 __all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "ROWS", "COLUMN_UNITS", "agrees", "verdict",
-           "relative_text", "best_at", "comparison"]
+           "difference_pct", "relative_text", "best_at", "comparison"]
 
 #: default relative tolerance of a "reproduced" verdict (the paper rounds to two or three digits)
 TOLERANCE = 0.01
@@ -52,12 +52,21 @@ def verdict(paper: float, ours: float, tol: float) -> str:
     return "reproduced" if agrees(paper, ours, tol) else "not reproduced"
 
 
+def difference_pct(paper: float, ours: float) -> float:
+    """``ours`` relative to ``paper`` in %, whatever the row's unit (a split, a percentage, mm/s^2): the
+    ``difference_pct`` column of every comparison table and the figure a verdict's note quotes; NaN where
+    a value is missing or the paper's is 0."""
+    if not (math.isfinite(paper) and math.isfinite(ours)) or paper == 0:
+        return math.nan
+    return 100 * (ours - paper) / abs(paper)
+
+
 def relative_text(paper: float, ours: float, tol: float) -> str:
     """The verdict with the relative difference and the tolerance, for a note."""
     v = verdict(paper, ours, tol)
     if v == "n/a" or paper == 0:
         return v
-    return f"{v} ({100 * (ours - paper) / abs(paper):+.2f} %, tolerance {100 * tol:g} %)"
+    return f"{v} ({difference_pct(paper, ours):+.2f} %, tolerance {100 * tol:g} %)"
 
 
 def best_at(T, D, vmax=None, min_cruise=None):
@@ -146,9 +155,8 @@ def comparison(grid_row, tolerance: float = TOLERANCE, methods: dict | None = No
     red_paper, red = 100 * (1 - a_paper1 / a_paper0), 100 * (1 - opt_v / a0)
 
     def row(q, split, shape, paper, ours, note, unit="mm/s^2"):
-        diff = 100 * (ours - paper) / paper if unit == "mm/s^2" and paper else math.nan
         return {"quantity": q, "unit": unit, "split": split, "shape": shape, "paper": paper, "jaxtraj": ours,
-                "difference_pct": diff, "note": note}
+                "difference_pct": difference_pct(paper, ours), "note": note}
 
     def side(paper, ours):
         """Where ``ours`` lies against the paper's value."""

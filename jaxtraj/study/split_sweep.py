@@ -85,9 +85,6 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
     ok = sweep_df[sweep_df["status"] == status.OK]
     best = ok.loc[ok["peak_acceleration"].idxmin()] if len(ok) else None
 
-    def pct(ours, paper):
-        return 100.0 * (ours - paper) / paper if paper else float("nan")
-
     rows = [
         {
             "quantity": "peak acceleration before optimisation [mm/s^2]",
@@ -95,7 +92,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
             "split": w0,
             "paper": p0,
             "jaxtraj": a0,
-            "difference_pct": pct(a0, p0),
+            "difference_pct": PC.difference_pct(p0, a0),
         },
         {
             "quantity": "peak acceleration after optimisation [mm/s^2]",
@@ -103,7 +100,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
             "split": w1,
             "paper": p1,
             "jaxtraj": a1,
-            "difference_pct": pct(a1, p1),
+            "difference_pct": PC.difference_pct(p1, a1),
         },
         {
             "quantity": "reduction [%]",
@@ -111,7 +108,7 @@ def _paper_table(cfg, sweep_df, tol: float = PC.TOLERANCE):
             "split": w1,
             "paper": 100.0 * (1 - p1 / p0),
             "jaxtraj": 100.0 * (1 - a1 / a0),
-            "difference_pct": float("nan"),
+            "difference_pct": PC.difference_pct(100.0 * (1 - p1 / p0), 100.0 * (1 - a1 / a0)),
         },
     ]
     if best is not None:
