@@ -420,8 +420,13 @@ def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):
         per_step = need / max(st.n_steps, 1)
         largest = int(memory.budget() / per_step)
         horizon = specs.move.duration + specs.loop.settle
-        memory.check_fits(need, f"--dt = {specs.loop.dt:g}: {st.n_steps:,} steps for {horizon:g} s",
-                          f"the largest that fits is about {largest:,} steps (--dt >= {horizon / max(largest, 1):.3g})")
+        coarsest = specs.move.duration / S.MIN_SAMPLES  # the largest --dt the specs take
+        if largest >= 1 and horizon / largest <= coarsest:
+            advice = f"the largest that fits is about {largest:,} steps (--dt >= {horizon / largest:.3g})"
+        else:  # the sample time that would fit is refused by the specs: only a larger budget helps
+            advice = (f"about {largest:,} steps fit, fewer than the {math.ceil(horizon / coarsest):,} of the "
+                      f"coarsest --dt, {coarsest:.3g} ({S.MIN_SAMPLES} samples per move): raise --memory-budget")
+        memory.check_fits(need, f"--dt = {specs.loop.dt:g}: {st.n_steps:,} steps for {horizon:g} s", advice)
     return call
 
 

@@ -286,9 +286,37 @@ def _cmd_tune(args) -> int:
     return 0
 
 
+#: what a study run takes beyond --check's flags (--quick, --seeds, --memory-budget: the check reads them),
+#: with each flag's value when left out; --describe takes none of them, nor a name
+_RUN_ONLY = {"out": ("--out", None), "force": ("--force", False), "resume": ("--resume", False),
+             "format": ("--format", "png"), "distributed": ("--distributed", False),
+             "coordinator": ("--coordinator", None), "num_processes": ("--num-processes", None),
+             "process_id": ("--process-id", None)}
+_CHECKED = {"name": ("NAME", None), "check": ("--check", False), "quick": ("--quick", False),
+            "seeds": ("--seeds", None), "memory_budget": ("--memory-budget", None)}
+
+
+def _refuse_ignored(args) -> None:
+    """A flag beside --describe or --check that would do nothing is refused, as simulate's flags without an
+    effect are: ``study paper --check --out x`` checks nothing about x and writes nothing."""
+    if args.describe is not None:
+        mode, ignored = "--describe", {**_CHECKED, **_RUN_ONLY}
+    elif args.check:
+        mode, ignored = "--check", _RUN_ONLY
+    else:
+        return
+    given = [f"the study {args.name!r}" if dest == "name" else flag for dest, (flag, unset) in ignored.items()
+             if getattr(args, dest) != unset]
+    if given:
+        what = ("prints the study kinds or one kind's keys and takes no study" if mode == "--describe" else
+                "validates the file without running it, writing nothing")
+        raise _UsageError(f"jaxtraj study: {', '.join(given)}: no effect with {mode}, which {what}")
+
+
 def _cmd_study(args) -> int:
     from jaxtraj import study as St
 
+    _refuse_ignored(args)
     if args.describe is not None:
         for line in St.describe(args.describe or None):
             print(line)
@@ -353,15 +381,12 @@ def _cmd_show(args) -> int:
     from jaxtraj import show
 
     rep = show.report(args.folder, args.table)
-    try:
-        if args.json:
-            print(json.dumps(show.as_json(rep), allow_nan=False))
-        else:
-            for line in show.lines(rep):
-                print(line)
-        sys.stdout.flush()
-    except BrokenPipeError:
-        _quiet_stdout()  # `jaxtraj show ... | head`: the reader has what it wanted, which is all show does
+    # `jaxtraj show ... | head`: main's handler gives SIGPIPE's status, as for every other subcommand
+    if args.json:
+        print(json.dumps(show.as_json(rep), allow_nan=False))
+    else:
+        for line in show.lines(rep):
+            print(line)
     return 0
 
 

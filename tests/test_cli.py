@@ -471,14 +471,16 @@ def test_a_reader_that_left_the_pipe_gets_no_error_line():
     Broken pipe; nothing already written was changed" and exit 2."""
     import os
 
-    r, w = os.pipe()
-    os.close(r)
-    try:
-        p = subprocess.run([sys.executable, "-m", "jaxtraj.cli", "profile"], stdout=w, stderr=subprocess.PIPE,
-                           text=True, timeout=120)
-    finally:
-        os.close(w)
-    assert p.returncode == 141 and p.stderr == "", (p.returncode, p.stderr)
+    # show too: it had its own handler, and exited 0
+    for argv in (["profile"], ["show", str(ROOT / "results" / "paper")]):
+        r, w = os.pipe()
+        os.close(r)
+        try:
+            p = subprocess.run([sys.executable, "-m", "jaxtraj.cli", *argv], stdout=w, stderr=subprocess.PIPE,
+                               text=True, timeout=120)
+        finally:
+            os.close(w)
+        assert p.returncode == 141 and p.stderr == "", (argv, p.returncode, p.stderr)
 
 
 def test_simulate_names_the_family_it_tracks(capsys):

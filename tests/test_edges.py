@@ -141,6 +141,8 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["optimize", "--starts", "1000000000"], "--starts = 1,000,000,000: needs an estimated"),
     (["optimize", "--starts", "100000", "--memory-budget", "10M"], "over the memory budget of 10.0 MiB (--memory-budget"),
     (["simulate", "--dt", "1e-8", "--memory-budget", "4G"], "250,000,000 steps for 2.5 s: needs an estimated"),
+    # no sample time the specs take fits: the advice is a larger budget, not a --dt the specs refuse
+    (["simulate", "--memory-budget", "1K"], "fewer than the 25 of the coarsest --dt, 0.1 (20 samples per move): raise"),
     (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest that fits is"),
     (["study", "pid_gains", "--memory-budget", "1M"], "the gain grid: a table of"),
     (["simulate", "--memory-budget", "4X"], "--memory-budget = '4X': must be a size such as 512M"),
@@ -158,6 +160,11 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["simulate", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
     (["tune", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
     (["study", "split_sweep", "--quick", "--out", ""], "--out = '': must name a folder"),
+    # beside --describe or --check, a flag that would do nothing: refused, not silently dropped
+    (["study", "paper", "--describe"], "the study 'paper': no effect with --describe"),
+    (["study", "--describe", "sweep", "--quick", "--seeds", "4"], "--quick, --seeds: no effect with --describe"),
+    (["study", "paper", "--check", "--out", "x", "--resume", "--format", "svg"],
+     "--out, --resume, --format: no effect with --check, which validates the file without running it"),
 ])
 def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)
