@@ -212,7 +212,7 @@ def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
 
 ROW_TOO_LARGE = """study = "sweep"
 [at]
-"loop.dt" = 1e-5
+{at}
 [axes]
 "move.duration" = [1.0, 40.0]
 [outputs]
@@ -220,19 +220,19 @@ ROW_TOO_LARGE = """study = "sweep"
 """
 
 
-@pytest.mark.parametrize("outputs, budget, named", [
-    ("optimum = { starts = 2147483647 }", "2G", "outputs.optimum.starts = 2,147,483,647"),
+@pytest.mark.parametrize("at, outputs, budget, named", [
+    ('"move.distance" = 120.0', "optimum = { starts = 2147483647 }", "2G", "outputs.optimum.starts = 2,147,483,647"),
     # the 1 s row (1.5 s with its settling: 150,000 steps, 19 MB) fits; the 40 s row's 4,050,000 do not
-    ("tracking = {}", "100M", "the 4,050,000 steps of a run"),
+    ('"loop.dt" = 1e-5', "tracking = {}", "100M", "the 4,050,000 steps of a run"),
 ])
-def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path, capsys, outputs, budget,
+def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path, capsys, at, outputs, budget,
                                                                           named):
     """A row that cannot run in any chunk (docs/faults.md, case 54) is refused by
     ``--check`` and by the run, before anything compiles, with the field that
     sizes it; it had passed ``--check`` and been refused after tracing, with
     "ask for fewer rows"."""
     f = tmp_path / "row.toml"
-    f.write_text(ROW_TOO_LARGE.format(outputs=outputs))
+    f.write_text(ROW_TOO_LARGE.format(at=at, outputs=outputs))
     for extra in (["--check"], ["--out", str(tmp_path / "out")]):
         assert main(["study", str(f), "--memory-budget", budget, "--no-progress", *extra]) == 2
         err = capsys.readouterr().err.strip().splitlines()

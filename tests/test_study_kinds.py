@@ -502,7 +502,7 @@ def test_register_a_users_kind_runs_through_run_study(tmp_path, capsys):
 
 _VALID = """study = "sweep"
 [at]
-"controller.kp" = 80.0
+"move.distance" = 100.0
 [axes]
 "move.split" = [0.2, 0.3]
 [outputs]
@@ -567,8 +567,8 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t + '[figures]\nmetrics = ["tracking.rms_error"]\n', "figures.metrics[0] = 'tracking.rms_error'"),
     (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.gain_margin"]\n',
      "figures.metrics[0] = 'tracking.gain_margin'"),  # margins = false: not a column
-    (lambda t: t.replace('"controller.kp" = 80.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
-    (lambda t: t.replace('"controller.kp" = 80.0', '"move.split" = 0.25'),
+    (lambda t: t.replace('"move.distance" = 100.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
+    (lambda t: t.replace('"move.distance" = 100.0', '"move.split" = 0.25'),
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
     (lambda t: t.replace("[axes]", "[at.move]\nsplit = 0.25\n[axes]"),  # a nested table names it too
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
@@ -586,11 +586,16 @@ def test_study_check_and_describe(tmp_path, capsys):
      + '[figures]\nmetrics = ["peaks.peak_jerk"]\n',
      "figures.metrics[0] = 'peaks.peak_jerk': the cubic family has no peak_jerk (its acceleration jumps: an "
      "impulsive jerk), so no row has a value to draw"),
-    (lambda t: t.replace("peaks = {}", "tracking = {}").replace('"controller.kp" = 80.0', '"sensor.feedback" = "measurement"')
+    # a field no output reads: peaks and an optimum read the move alone (identical rows, or an ignored value)
+    (lambda t: t.replace('[outputs]', '"controller.kp" = [50.0, 80.0]\n[outputs]'),
+     "axes.controller.kp: no output reads it: peaks read only the move.* fields (a tracking or montecarlo"),
+    (lambda t: t.replace('"move.distance" = 100.0', '"controller.kp" = 80.0').replace("peaks = {}", "peaks = {}\noptimum = {}"),
+     "at.controller.kp = 80.0: no output reads it: peaks and optimum read only the move.* fields"),
+    (lambda t: t.replace("peaks = {}", "tracking = {}").replace('"move.distance" = 100.0', '"sensor.feedback" = "measurement"')
      + '[figures]\nmetrics = ["tracking.nees"]\n', "the 'measurement' path does not estimate nees"),
     (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.residual_vibration"]\n',
      "there is no arm mode (plant.mode_freq = 0) to vibrate"),
-    (lambda t: t.replace("peaks = {}", 'montecarlo = { metrics = ["nees"] }').replace('"controller.kp" = 80.0',
+    (lambda t: t.replace("peaks = {}", 'montecarlo = { metrics = ["nees"] }').replace('"move.distance" = 100.0',
                                                                                      '"seeds.count" = 2')
      + '[figures]\nmetrics = ["montecarlo.ekf-measurement.nees.mean_diff"]\n',
      "'montecarlo.ekf-measurement.nees.mean_diff': the 'measurement' path does not estimate nees"),
@@ -598,7 +603,7 @@ def test_study_check_and_describe(tmp_path, capsys):
         "zip-not-an-axis", "unknown-output", "no-output", "no-outputs-table", "bad-method", "unknown-kind",
         "split-axis-of-an-optimum", "figure-typo", "figure-of-no-output", "figure-not-asked-for", "at-cross-field",
         "at-and-axis", "at-table-and-axis", "grid-starts", "bad-quick-form", "outputs-all-off", "output-keys",
-        "figures-empty", "figure-family-lacks", "figure-path-lacks", "figure-no-mode", "figure-paired-lacks"])
+        "figures-empty", "figure-family-lacks", "axis-no-output-reads", "at-no-output-reads", "figure-path-lacks", "figure-no-mode", "figure-paired-lacks"])
 def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
     text = edit(_VALID)
     assert text != _VALID
@@ -680,7 +685,8 @@ def test_a_rewritten_plan_file_is_another_configuration(tmp_path, capsys):
 "controller.kp" = [50.0, 80.0]
 [outputs]
 peaks = {{}}
-""")
+tracking = {{}}
+""")  # a plan file is one move: only a loop's fields can be swept over it, and only a loop reads them
     out = tmp_path / "res"
     plan(0.3)
     assert cli.main(["study", str(p), "--out", str(out), "--no-progress"]) == 0
