@@ -42,7 +42,8 @@ from jaxtraj import paper_values as PV
 from jaxtraj.config import ConfigError, Field
 
 __all__ = ["GROUPS", "FIELDS", "Specs", "Move", "Plant", "Controller", "Sensor", "Filter", "Loop", "Seeds",
-           "parse", "make", "check", "check_envelope", "check_split_given", "check_needs", "NEEDS", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
+           "parse", "make", "check", "check_envelope", "check_split_given", "check_needs", "NEEDS",
+           "check_read", "MOVE_ONLY", "get", "replace", "flat", "to_raw", "flag_name", "field", "describe",
            "FEEDBACKS", "PLANS", "FAMILIES", "SWEEPABLE"]
 
 FEEDBACKS = ("encoder", "measurement", "ekf", "ekf_model")
@@ -341,6 +342,28 @@ def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[
             need = f"{_name(other, display)} = " + " or ".join(repr(a) for a in allowed)
         what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")
         raise ConfigError(f"{pre}{what}: has no effect without {need}")
+
+
+#: what a study computes that reads the move's fields alone (no loop runs): ``peaks.*``, ``optimum.*``
+MOVE_ONLY = ("peaks", "optimum")
+
+
+def check_read(given: dict, readers, source: str = "", display: Callable[[str], str] | None = None,
+               noun: str = "output") -> None:
+    """A field given (``given`` as for :func:`check_needs`) that nothing computed reads: beside outputs
+    or metrics (``readers``, their names ``peaks``, ``optimum.peak_acceleration`` ...) of :data:`MOVE_ONLY`
+    alone, any field outside ``move.*`` (identical sweep rows, a derivative of 0 by construction, or a
+    value silently ignored)."""
+    readers = list(readers)
+    if not readers or any(r.split(".", 1)[0] not in MOVE_ONLY for r in readers):
+        return
+    if idle := sorted(k for k in given if not k.startswith("move.")):
+        k = idle[0]
+        what = _name(k, display) + ("" if given[k] is None else f" = {given[k]!r}")
+        names, many = " and ".join(map(repr, readers)), len(readers) > 1
+        raise ConfigError(f"{source + ': ' if source else ''}{what}: no {noun} reads it: the {noun}{'s' * many} "
+                          f"{names} read{'s' * (not many)} only the move.* fields (a tracking or montecarlo "
+                          f"{noun} runs the closed loop)")
 
 
 def check_envelope(specs: Specs, source: str = "", display: Callable[[str], str] | None = None) -> None:

@@ -588,9 +588,9 @@ def test_study_check_and_describe(tmp_path, capsys):
      "impulsive jerk), so no row has a value to draw"),
     # a field no output reads: peaks and an optimum read the move alone (identical rows, or an ignored value)
     (lambda t: t.replace('[outputs]', '"controller.kp" = [50.0, 80.0]\n[outputs]'),
-     "axes.controller.kp: no output reads it: peaks read only the move.* fields (a tracking or montecarlo"),
+     "axes.controller.kp: no output reads it: the output 'peaks' reads only the move.* fields (a tracking or "),
     (lambda t: t.replace('"move.distance" = 100.0', '"controller.kp" = 80.0').replace("peaks = {}", "peaks = {}\noptimum = {}"),
-     "at.controller.kp = 80.0: no output reads it: peaks and optimum read only the move.* fields"),
+     "at.controller.kp = 80.0: no output reads it: the outputs 'peaks' and 'optimum' read only the move.* fields"),
     (lambda t: t.replace("peaks = {}", "tracking = {}").replace('"move.distance" = 100.0', '"sensor.feedback" = "measurement"')
      + '[figures]\nmetrics = ["tracking.nees"]\n', "the 'measurement' path does not estimate nees"),
     (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.residual_vibration"]\n',
@@ -899,6 +899,9 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     # a sensitivity: a derivative of 0 by construction
     ('study = "sensitivity"\nwrt = ["plant.mode_damping", "controller.kp"]\nmetrics = ["tracking.rms_error"]\n',
      "wrt plant.mode_damping: has no effect without a nonzero at.plant.mode_freq"),
+    # a parameter no metric reads: the optimum depends on the move alone (a derivative of 0 by construction)
+    ('study = "sensitivity"\nwrt = ["move.distance", "controller.kp"]\nmetrics = ["optimum.peak_acceleration"]\n',
+     "wrt controller.kp: no metric reads it: the metric 'optimum.peak_acceleration' reads only the move.* fields"),
 ])
 def test_a_study_field_without_an_effect_is_refused(tmp_path, capsys, text, needle):
     """The rule of simulate's flags (specs.NEEDS) for study files too."""

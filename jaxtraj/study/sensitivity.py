@@ -150,6 +150,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     # Carlo paths read their own sensor, the optimum its caps
     S.check_needs(base, given, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", varied=set(wrt),
                   paths=_paths(metrics), optimum="optimum.peak_acceleration" in metrics)
+    S.check_read(given, metrics, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", noun="metric")
     rng = raw.get("range", {})
     if not isinstance(rng, dict):
         raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")

@@ -163,7 +163,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     # no field without an effect: the Monte Carlo paths read their own sensor, an optimum its caps
     S.check_needs(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", varied=set(axes),
                   paths=paths, optimum="optimum" in outputs)
-    _check_read(given, outputs, axes, source)
+    S.check_read(given, outputs, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}")
     # the tables must fit the memory budget: checked from the axis sizes, before any row is built
     _check_size(base, outputs, n, len(axes), paths, common["precision"], source,
                 step_axes=any(k in axes for k in _STEP_FIELDS))
@@ -177,22 +177,6 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
                           "be tracked over a move.duration or move.distance axis (use move.plan = 'optimum')")
     return {**common, "at": S.to_raw(base), "axes": SF.plain_axes(axes), "zip": zipped, "outputs": outputs,
             "figures": figs}
-
-
-#: the outputs that run a closed loop; the others (peaks, optimum) read the move's fields alone
-_LOOP_OUTPUTS = ("tracking", "montecarlo")
-
-
-def _check_read(given: dict, outputs: dict, axes: dict, source: str) -> None:
-    """A field no output reads is refused, as one without an effect on its path is (``specs.check_needs``):
-    an axis of ``controller.kp`` in a sweep of peaks alone gives identical rows."""
-    if any(o in outputs for o in _LOOP_OUTPUTS):
-        return
-    if idle := sorted(k for k in given if not k.startswith("move.")):
-        k = idle[0]
-        where = f"axes.{k}" if k in axes else f"at.{k} = {given[k]!r}"
-        raise ConfigError(f"{source}: {where}: no output reads it: {' and '.join(outputs)} read only the move.* "
-                          f"fields (a {' or '.join(_LOOP_OUTPUTS)} output runs the closed loop)")
 
 
 def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precision: str, source: str,
