@@ -545,8 +545,8 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
                        chunk=starts, progress=progress, desc="holdout").table
         table["holdout_objective"] = h["objective"].to_numpy()
         table["holdout_runs_ok"] = h["runs_ok"].to_numpy()
-    else:  # a noiseless loop: every seed gives the training run
-        table["holdout_objective"] = table["objective"]
+    else:  # nothing held out (a noiseless loop: every seed gives the training run): no held-out value
+        table["holdout_objective"] = np.nan
         table["holdout_runs_ok"] = np.ones(len(table), dtype=bool)
     wall = time.perf_counter() - t0
     ok = table["status"].to_numpy() == _status.OK
@@ -557,7 +557,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     for n in ("kp", "ki", "kd"):  # the gains, tuned or held
         report.setdefault(n, float(v0[Tn.PARAMS[n].field]))
     report.update({
-        "objective": finite_or_none(r["objective"]), "objective_metric": objective,
+        "objective": finite_or_none(r["objective"]), "objective_metric": Tn.objective_label(objective),
         "holdout_objective": finite_or_none(r["holdout_objective"]),
         "gain_margin": finite_or_none(r["gain_margin"]), "phase_margin_deg": finite_or_none(r["phase_margin"]),
         "spectral_radius": float(r["spectral_radius"]), "stable": bool(r["spectral_radius"] < 1.0),

@@ -518,7 +518,8 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--tune", default="kp,ki,kd", help="parameters tuned, comma-separated: "
                     "kp, ki, kd, tf, q (the EKF's), split, shape (default kp,ki,kd)")
     tu.add_argument("--objective", default="rms_error", help="tracking metric minimised, the mean over the "
-                    "training seeds (rms_error, max_error, final_error, overshoot, control_effort, peak_control)")
+                    "training seeds (rms_error, max_error, final_error (its magnitude), overshoot, control_effort, "
+                    "peak_control)")
     tu.add_argument("--min-gain-margin", type=float, default=2.0, help="least gain margin, a factor (0: none)")
     tu.add_argument("--min-phase-margin", type=float, default=30.0, help="least phase margin [deg] (0: none)")
     tu.add_argument("--u-limit", type=float, default=0.0, help="most control voltage |u| [V] (0: none)")

@@ -9,7 +9,7 @@ so no checkpointing is needed), the sampled open loop's margins and the
 closed-loop poles.
 
 **What is minimised.** The mean of one tracking metric (``objective``, e.g.
-``rms_error``) over the training seeds, on common random numbers (the same
+``rms_error``; of its magnitude for the signed ``final_error``) over the training seeds, on common random numbers (the same
 noise for every parameter value); with ``robust`` plant variants (e.g. the
 inertia at 0.7, 1 and 1.3 times nominal) the worst case or the mean over
 them. The held-out seeds are never used in training; they give the
@@ -77,7 +77,7 @@ from jaxtraj import gradient as G
 from jaxtraj import pid as PID
 from jaxtraj import status as _status
 
-__all__ = ["PARAMS", "OBJECTIVES", "MUS", "BACKOFF", "Tuning", "margins", "evaluate", "start_kernel",
+__all__ = ["PARAMS", "OBJECTIVES", "SIGNED", "objective_label", "MUS", "BACKOFF", "Tuning", "margins", "evaluate", "start_kernel",
            "point_kernel", "seed_split", "to_x", "to_u"]
 
 
@@ -100,6 +100,14 @@ PARAMS = {
 }
 #: tracking metrics that can be minimised (settling_time is piecewise constant: no gradient)
 OBJECTIVES = ("rms_error", "max_error", "final_error", "overshoot", "control_effort", "peak_control")
+#: objectives that are signed: their magnitude is minimised (a final error of -0.04 mm is not better than
+#: 0 mm, and the multiplicative penalty and the log rank need a value >= 0)
+SIGNED = ("final_error",)
+def objective_label(objective: str) -> str:
+    """What the objective's values are the mean of: ``|final_error|`` for a signed metric."""
+    return f"|{objective}|" if objective in SIGNED else objective
+
+
 #: penalty weights of the continuation rounds
 MUS = (10.0, 100.0, 1000.0)
 #: the targets are moved this far (relative) inside the feasible side during the descent
@@ -203,7 +211,8 @@ def evaluate(tun: Tuning, v0: dict, x, seeds: tuple, smooth: bool = True) -> dic
             m = jax.vmap(lambda k: B.track(vv, st, k, disc=disc)[0])(keys)
         else:  # a noiseless loop draws nothing: every seed gives the same run
             m = jax.tree.map(lambda a: a[None], B.track(vv, st, None, disc=disc)[0])
-        objs.append(jnp.mean(getattr(m, tun.objective)))
+        val = getattr(m, tun.objective)
+        objs.append(jnp.mean(jnp.abs(val) if tun.objective in SIGNED else val))
         peaks.append(jnp.max(m.peak_control))
         oks.append(jnp.all(m.status == _status.OK))
         Ad, Bd = B.loop_block(disc, st)

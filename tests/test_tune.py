@@ -88,6 +88,8 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
         assert k in r
     assert r["status"] == "ok" and r["stable"] and r["gain_margin"] >= 2.0 and r["phase_margin_deg"] >= 30.0
     assert r["objective"] < r["base_objective"]  # better than where it started (the paper's default gains)
+    # a noiseless loop holds nothing out: no held-out value (it had repeated the training objective)
+    assert r["holdout"] == 0 and r["holdout_objective"] is None and r["objective_metric"] == "rms_error"
     # simulate, with the tuned gains: the same margins, the same objective (a noiseless loop)
     sim = answers.simulate(S.make(move={"split": 0.21}, controller={"kp": r["kp"], "ki": r["ki"], "kd": r["kd"]}))
     assert sim["gain_margin"] == pytest.approx(r["gain_margin"], rel=1e-9)
@@ -104,6 +106,22 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     assert gm == pytest.approx(r["gain_margin"], rel=1e-6) and pm == pytest.approx(r["phase_margin_deg"], rel=1e-6)
     poles = np.asarray(control.poles(control.feedback(Cz * Gp, 1)))
     assert np.max(np.abs(poles)) == pytest.approx(r["spectral_radius"], rel=1e-7)
+
+
+def test_a_signed_objective_is_minimised_by_its_magnitude():
+    """final_error is signed (-0.042 mm for the paper's move and gains): the tuner's objective is the
+    mean of its magnitude. The signed mean had ranked by log of a negative number (NaN) and its
+    multiplicative penalty had rewarded a violated constraint: `tune --objective final_error` ended at
+    its start with status ok."""
+    base = S.make()
+    sim = answers.simulate(base)
+    assert sim["final_error"] < 0
+    tun = Tn.Tuning(B.static_of(base), ("kp", "ki", "kd"), objective="final_error", train=(0,))
+    v0 = B.traced_values(base, jnp.float64)
+    x = jnp.array([float(v0[Tn.PARAMS[n].field]) for n in ("kp", "ki", "kd")])
+    obj = float(jax.jit(lambda x: Tn.evaluate(tun, v0, x, tun.train)["objective"])(x))
+    assert obj == pytest.approx(abs(sim["final_error"]), rel=1e-12)
+    assert Tn.objective_label("final_error") == "|final_error|" and Tn.objective_label("rms_error") == "rms_error"
 
 
 @pytest.mark.parametrize("argv,needle", [
