@@ -354,7 +354,7 @@ def simulate(specs: S.Specs, figure=None) -> dict:
         "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
     })
     if folder is not None:
-        res["figures"] = simulate_figures(specs, folder)
+        res["figures"] = simulate_figures(specs, folder, stable=res["stable"])
     return res
 
 
@@ -376,11 +376,13 @@ def check_figure_folder(figure):
     return p
 
 
-def simulate_figures(specs: S.Specs, folder) -> list[str]:
+def simulate_figures(specs: S.Specs, folder, stable: bool = True) -> list[str]:
     """The Bode and Nyquist figures of the sampled open loop of ``specs``
     (plant x PID, the loop whose margins :func:`simulate` reports), with the
     margins marked, written to ``folder`` (created if missing) as
-    ``bode.png`` and ``nyquist.png``; returns their paths. The frequency
+    ``bode.png`` and ``nyquist.png``; returns their paths. ``stable``: whether
+    the closed loop is (a missing crossover is then an infinite margin, else
+    none). The frequency
     response is computed by :mod:`jaxtraj.frequency`, the figures only draw it."""
     from jaxtraj import frequency as Fq
     from jaxtraj import plots
@@ -392,8 +394,8 @@ def simulate_figures(specs: S.Specs, folder) -> list[str]:
     title = (f"open loop L = C G: {c.form} PID (kp {c.kp:g}, ki {c.ki:g}, kd {c.kd:g}) on the servo, "
              f"T = {specs.loop.dt:g} s")
     folder.mkdir(parents=True, exist_ok=True)
-    return [str(folder / plots.save(plots.bode(fr, title), folder / "bode.png")),
-            str(folder / plots.save(plots.nyquist(fr, title), folder / "nyquist.png"))]
+    return [str(folder / plots.save(plots.bode(fr, title, stable), folder / "bode.png")),
+            str(folder / plots.save(plots.nyquist(fr, title, stable=stable), folder / "nyquist.png"))]
 
 
 def _tracked_optimum(st: B.Static, values: dict) -> tuple:

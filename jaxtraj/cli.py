@@ -180,8 +180,11 @@ def _cmd_simulate(args) -> int:
           f"{mv.distance:g} mm in {mv.duration:g} s, dt = {specs.loop.dt:g} s, {out['steps']} steps")
     gm, pm = out["gain_margin"], out["phase_margin_deg"]
     if out["margins_defined"]:
-        margins = (f"gain margin {'inf (no phase crossover)' if gm is None else format(gm, '.4g')}, phase margin "
-                   f"{'inf (no gain crossover)' if pm is None else format(pm, '.4g') + ' deg'}")
+        # no crossover: an infinite margin of a stable loop; of an unstable one no margin at all (an "inf"
+        # beside a spectral radius of 9 would read as robustness)
+        none = "inf" if out["stable"] else "none"
+        margins = (f"gain margin {none + ' (no phase crossover)' if gm is None else format(gm, '.4g')}, phase "
+                   f"margin {none + ' (no gain crossover)' if pm is None else format(pm, '.4g') + ' deg'}")
     else:
         margins = "gain and phase margins n/a (the discretised model is not finite)"
     print(f"  status {out['status']}; closed-loop spectral radius {out['spectral_radius']:.6f} "

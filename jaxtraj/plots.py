@@ -602,14 +602,16 @@ def pareto(peak_acc, error, splits, joint=None, label="", title=""):
     return fig
 
 
-def _margin_text(gain_margin, phase_margin):
-    gm = ("inf (no phase crossover)" if gain_margin == np.inf else
+def _margin_text(gain_margin, phase_margin, stable: bool = True):
+    # no crossover: an infinite margin of a stable loop, no margin at all of an unstable one (cli's rule)
+    none = "inf" if stable else "none"
+    gm = (f"{none} (no phase crossover)" if gain_margin == np.inf else
           f"{gain_margin:.3g} ({20 * np.log10(gain_margin):.1f} dB)")
-    pm = "inf (no gain crossover)" if phase_margin == np.inf else f"{phase_margin:.1f} deg"
-    return f"gain margin {gm}, phase margin {pm}"
+    pm = f"{none} (no gain crossover)" if phase_margin == np.inf else f"{phase_margin:.1f} deg"
+    return f"gain margin {gm}, phase margin {pm}" + ("" if stable else "; the closed loop is unstable")
 
 
-def bode(fr, title: str = ""):
+def bode(fr, title: str = "", stable: bool = True):
     """Magnitude and phase of the sampled open loop against frequency, with
     the gain margin (at the phase crossover) and the phase margin (at the
     gain crossover) marked. ``fr`` is a
@@ -652,12 +654,12 @@ def bode(fr, title: str = ""):
     am.set_ylabel("|L| [dB]")
     ap.set_ylabel("arg L [deg]")
     ap.set_xlabel("frequency w [rad/s]")
-    am.set_title((title + "\n" if title else "") + _margin_text(fr.gain_margin, fr.phase_margin), fontsize=9)
+    am.set_title((title + "\n" if title else "") + _margin_text(fr.gain_margin, fr.phase_margin, stable), fontsize=9)
     fig.tight_layout()
     return fig
 
 
-def nyquist(fr, title: str = "", radius: float = 2.5):
+def nyquist(fr, title: str = "", radius: float = 2.5, stable: bool = True):
     """The Nyquist curve of the sampled open loop (positive frequencies solid,
     their mirror dashed) near the critical point -1, with the unit circle,
     the gain margin (where the curve crosses the negative real axis) and the
@@ -698,6 +700,6 @@ def nyquist(fr, title: str = "", radius: float = 2.5):
     ax.set_ylabel("Im L")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
-    ax.set_title((title + "\n" if title else "") + _margin_text(fr.gain_margin, fr.phase_margin)
+    ax.set_title((title + "\n" if title else "") + _margin_text(fr.gain_margin, fr.phase_margin, stable)
                  + f"\n(window |Re|, |Im| <= {radius:g}; |L| grows without bound as w -> 0)", fontsize=9)
     return fig

@@ -392,6 +392,21 @@ def test_simulate_json(capsys):
     assert d["status"] == "diverged" and not d["stable"] and d["rms_error"] is None and not d["settled"]
 
 
+def test_an_unstable_loop_without_crossovers_has_no_margins_not_inf(capsys):
+    """At dt = 0.1 s the default loop is unstable (spectral radius 9.17) with |L| > 1 at every frequency:
+    no crossover, which for a stable loop is an infinite margin, here none. The text and the figures'
+    titles had said "gain margin inf, phase margin inf" beside the spectral radius."""
+    from jaxtraj import plots
+
+    rc, out, _ = _main(capsys, "simulate", "--dt", "0.1")
+    line = out.splitlines()[1]
+    assert rc == 0 and "(unstable)" in line and "inf" not in line, line
+    assert "gain margin none (no phase crossover), phase margin none (no gain crossover)" in line, line
+    assert plots._margin_text(np.inf, np.inf) == "gain margin inf (no phase crossover), phase margin inf (no gain crossover)"
+    assert plots._margin_text(np.inf, 30.0, stable=False) == \
+        "gain margin none (no phase crossover), phase margin 30.0 deg; the closed loop is unstable"
+
+
 def test_simulate_says_when_the_loop_has_not_settled(capsys):
     # the defaults end 0.042 mm off, outside the 0.01 mm band: no settling time (it had printed the
     # window's 0.5 s); a window of 1 s shows the real one
