@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 
 import jax
 import jax.numpy as jnp
@@ -308,6 +309,25 @@ def mintime(distance: float, amax: float, vmax=None, jmax=None) -> dict:
 SIMULATE_OUTPUTS = B.Outputs(tracking=True, poles=True, margins=True)
 
 
+def check_optimum_caps(specs: S.Specs) -> None:
+    """A loop that tracks its move's optimum (``move.plan = 'optimum'``) under caps no move meets, or a
+    minimum cruise longer than the move allows, is refused as ``optimize`` refuses them, before anything
+    compiles: one answer of every metric n/a would say only "infeasible". (A sweep's row is flagged
+    instead, among the others.)"""
+    mv = specs.move
+    if mv.plan != "optimum" or not (mv.vmax or mv.jmax or mv.min_cruise):
+        return
+    from jaxtraj import grid as Gd
+    from jaxtraj import objective as O
+
+    try:
+        Gd.check_feasible(O.make_problem(mv.duration, mv.distance, vmax=mv.vmax or None, jmax=mv.jmax or None,
+                                         min_cruise=mv.min_cruise or None))
+    except ValueError as exc:  # the problem's names as the specs name them (move.vmax), which the CLI writes as flags
+        head, sep, rest = str(exc).partition(": ")
+        raise ValueError(re.sub(r"(^|, )(vmax|jmax|min_cruise) = ", r"\g<1>move.\g<2> = ", head) + sep + rest) from None
+
+
 def simulate(specs: S.Specs, figure=None) -> dict:
     """One closed loop of concrete specs: tracking and estimation metrics,
     the loop's poles and margins (with an exact sensor), in one jitted call
@@ -318,6 +338,7 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     (:func:`simulate_figures`); their paths are the answer's ``figures``."""
     folder = check_figure_folder(figure) if figure is not None else None  # before anything compiles
     _x64()
+    check_optimum_caps(specs)
     st = B.static_of(specs)
     values = B.traced_values(specs, jnp.float64)
     out = jax.device_get(_fitting_steps(st, values, specs)(values))
@@ -517,6 +538,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         if len(set(values)) != len(values):
             raise ValueError(f"--robust {field.split('.')[-1].removesuffix('_scale')} = "
                              f"{','.join(f'{v:g}' for v in values)}: name each variant once")
+    check_optimum_caps(specs)
     first = specs.seeds.first
     if first + seeds + holdout > 2**31:
         raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")

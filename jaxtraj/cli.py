@@ -662,7 +662,9 @@ def _as_flags(msg: str, parser: argparse.ArgumentParser, args) -> str:
         return msg
     head, sep, rest = msg.partition(": ")
     for dest, flag in parser.commands[args.command].flags.items():
-        head = re.sub(rf"(^|, ){re.escape(dest)} = ", rf"\g<1>{flag} = ", head)
+        # a spec field's flag (dest move__vmax) stands for its dotted name too (move.vmax)
+        for name in {dest, dest.replace("__", ".")}:
+            head = re.sub(rf"(^|, ){re.escape(name)} = ", rf"\g<1>{flag} = ", head)
     return head + sep + rest
 
 

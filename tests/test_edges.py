@@ -160,6 +160,10 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["simulate", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
     (["tune", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
     (["study", "split_sweep", "--quick", "--out", ""], "--out = '': must name a folder"),
+    # a tracked optimum under caps no move meets: refused as optimize refuses them (it had run, every metric n/a)
+    (["simulate", "--plan", "optimum", "--vmax", "50"], "--vmax = 50: the velocity cap cannot be met; every move"),
+    (["simulate", "--plan", "optimum", "--min-cruise", "1.99"], "--min-cruise = 1.99: must be a finite number in [0, 1.96]"),
+    (["tune", "--plan", "optimum", "--vmax", "50"], "--vmax = 50: the velocity cap cannot be met"),
     # beside --describe or --check, a flag that would do nothing: refused, not silently dropped
     (["study", "paper", "--describe"], "the study 'paper': no effect with --describe"),
     (["study", "--describe", "sweep", "--quick", "--seeds", "4"], "--quick, --seeds: no effect with --describe"),
