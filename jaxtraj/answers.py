@@ -50,8 +50,9 @@ def finite_or_none(x):
 
 
 def profile(duration: float, distance: float, family: str = "three-stage", split: float | None = None,
-            shape: float = 0.5, knots=None) -> dict:
-    """Knots, cruise velocity and exact peaks of one move."""
+            shape: float | None = None, knots=None) -> dict:
+    """Knots, cruise velocity and exact peaks of one move. ``split`` and ``shape``: None for the default
+    (0.21, 0.5); a value given is refused where it has no effect, the default's too."""
     _x64()
     from jaxtraj import profile as P
 
@@ -59,13 +60,14 @@ def profile(duration: float, distance: float, family: str = "three-stage", split
         raise ValueError(f"--knots: only for --family three-stage, not {family!r}")
     if knots is not None and split is not None:
         raise ValueError("--knots and --split: give one of them, not both")
-    if knots is not None and shape != P.DEFAULT_SHAPE:
+    if knots is not None and shape is not None:
         raise ValueError(f"--shape = {shape:g}: the knots set the ramps (--knots and --shape: give one of them)")
     if family in ("cubic", "quintic") and split is not None:
         raise ValueError(f"--split = {split:g}: the {family} move has no split ratio (only three-stage and trapezoid)")
-    if family in ("cubic", "quintic", "trapezoid") and shape != P.DEFAULT_SHAPE:
+    if family in ("cubic", "quintic", "trapezoid") and shape is not None:
         raise ValueError(f"--shape = {shape:g}: only the three-stage move has a ramp shape, not the {family}")
     split = PV.SPLIT if split is None else split
+    shape = P.DEFAULT_SHAPE if shape is None else shape
     T, D = duration, distance
     # checks on the host first, then one jitted build-and-measure call per family, the values traced
     # (a new value does not recompile; eager JAX would compile every primitive on its own)

@@ -156,6 +156,9 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["optimize", "--method", "grid", "--optimizer", "adam"], "--optimizer = 'adam': only for --method gradient"),
     (["optimize", "--method", "grid", "--starts", "5"], "--starts = 5: the grid has no starts"),
     (["profile", "--family", "cubic", "--split", "0.3"], "--split = 0.3: the cubic move has no split ratio"),
+    # given is given, the default's value too (it had been refused only when it differed from 0.5)
+    (["profile", "--family", "trapezoid", "--shape", "0.5"], "--shape = 0.5: only the three-stage move has a ramp"),
+    (["profile", "--knots", "0.42", "15.95", "1.58", "104.05", "--shape", "0.5"], "--shape = 0.5: the knots set"),
     # the default loop (an exact encoder) draws nothing: a seed would be silently ignored
     (["simulate", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
     (["tune", "--seed", "3"], "--seed = 3: has no effect on a loop that draws no noise"),
