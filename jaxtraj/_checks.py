@@ -92,4 +92,7 @@ def _fmt(x) -> str:
     x = float(x)
     if math.isnan(x) or math.isinf(x):
         return str(x)
-    return f"{x:.6g}"
+    short = f"{x:.6g}"
+    # six digits where they name the value; all of them where six would round it onto the bound it broke
+    # (split = 0.5000000001 had read "split = 0.5: must be ... in (0, 0.5]")
+    return short if float(short) == x else repr(x)

@@ -73,6 +73,7 @@ __all__ = [
     "check_knots",
     "DEFAULT_SHAPE",
     "MONOTONE_SHAPE",
+    "MIN_RAMP",
 ]
 
 #: ramp shape of the symmetric ramp: the acceleration stage covers half the
@@ -82,6 +83,11 @@ DEFAULT_SHAPE = 0.5
 #: the carriage first moves backwards. The shape's allowed range is (0, 1].
 MONOTONE_SHAPE = 0.4
 _SHAPE_MAX = 1.0
+#: the shortest ramp, as a share of the duration, that a profile is built for. The breakpoints are times
+#: of the whole move, so a ramp's length is rounded to about eps x duration, and the peaks, which divide
+#: by its square and cube, are off by about 3 eps / share relative: below 3 eps (6.7e-16) not one digit
+#: of them is right (a split of 1e-100 had given a null acceleration beside a finite jerk of 9e201)
+MIN_RAMP = 3 * float(np.finfo(np.float64).eps)
 
 
 class Profile(NamedTuple):
@@ -235,7 +241,21 @@ def check_split(duration, distance, split, shape=DEFAULT_SHAPE) -> None:
     """The checks of :func:`three_stage_split`, without building the profile."""
     check_move(duration, distance)
     check_real("split", split, lo=0.0, hi=0.5, lo_open=True)
+    _check_ramp("split", split)
     check_real("shape", shape, lo=0.0, hi=_SHAPE_MAX, lo_open=True)
+
+
+def _check_ramp(name: str, share, value=None) -> None:
+    """A concrete ramp ``share`` of the duration of at least :data:`MIN_RAMP` (``value``: what ``name``
+    holds, where the share is derived from it)."""
+    if is_traced(share):
+        return
+    arr = np.asarray(share, dtype=float)
+    if np.any(arr < MIN_RAMP):
+        shown = float(arr[arr < MIN_RAMP].flat[0]) if arr.ndim else float(arr)
+        v = shown if value is None else value
+        raise ValueError(f"{name} = {v!r}: a ramp of {shown:.3g} of the duration is rounded away against it "
+                         f"(below {MIN_RAMP:.2g}, 3 eps, no digit of the peaks is right)")
 
 
 def check_knots(knots: Knots, duration, distance) -> None:
@@ -245,6 +265,9 @@ def check_knots(knots: Knots, duration, distance) -> None:
     for n, v in (("knots.t1", t1), ("knots.p1", p1), ("knots.t2", t2), ("knots.p2", p2)):
         check_real(n, v)
     check_order(("0", "knots.t1", "knots.t2", "duration"), (0.0, t1, t2, duration), (True,) * 3)
+    if not any(is_traced(x) for x in (t1, t2, duration)):
+        _check_ramp("knots.t1", np.asarray(t1, float) / np.asarray(duration, float), t1)
+        _check_ramp("knots.t2", (np.asarray(duration, float) - np.asarray(t2, float)) / np.asarray(duration, float), t2)
     if not any(is_traced(x) for x in (distance, p1, p2)):
         # the position chain runs along the direction of the move
         if np.all(np.asarray(distance, dtype=float) < 0):
@@ -288,7 +311,7 @@ def three_stage(knots: Knots, duration, distance, check: bool = True) -> Profile
     return _three_stage(Knots(t1, p1, t2, p2), duration, distance, velocity)
 
 
-def split_knots(duration, distance, split, shape=DEFAULT_SHAPE) -> tuple[Knots, jax.Array]:
+def split_knots(duration, distance, split, shape=DEFAULT_SHAPE, check: bool = True) -> tuple[Knots, jax.Array]:
     r"""Knots and cruise velocity of the symmetric three-stage move.
 
     The acceleration and deceleration stages both last ``split * duration``
@@ -301,9 +324,13 @@ def split_knots(duration, distance, split, shape=DEFAULT_SHAPE) -> tuple[Knots, 
     ``shape = 0.5`` is the symmetric ramp (y1 = v * x1 / 2). At ``split = 0.5``
     the cruise vanishes and ``v`` stays finite.
 
+    ``check``: run :func:`check_split` on concrete values (a split of 0.7 had given knots out of order).
+
     Returns:
       ``(Knots(t1, p1, t2, p2), v)``.
     """
+    if check:
+        check_split(duration, distance, split, shape)
     duration, distance = _float(duration), _float(distance)
     split, shape = _float(split), _float(shape)
     t1 = split * duration
@@ -335,7 +362,7 @@ def three_stage_split(duration, distance, split, shape=DEFAULT_SHAPE, check: boo
     """
     if check:
         check_split(duration, distance, split, shape)
-    knots, velocity = split_knots(duration, distance, split, shape)
+    knots, velocity = split_knots(duration, distance, split, shape, check=False)
     # the deceleration ramp covers the same distance as the acceleration ramp
     return _three_stage(knots, _float(duration), _float(distance), velocity, remaining=knots.p1)
 
@@ -371,6 +398,7 @@ def trapezoid(duration, distance, split=1.0 / 3.0) -> Profile:
     """
     check_move(duration, distance)
     check_real("split", split, lo=0.0, hi=0.5, lo_open=True)
+    _check_ramp("split", split)
     duration, distance, split = _float(duration), _float(distance), _float(split)
     ta = split * duration
     v = distance / (duration - ta)

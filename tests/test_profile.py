@@ -400,7 +400,7 @@ def test_status_flags_inside_a_batch():
     assert int(P.knots_status(P.Knots(0.4, -10.0, 1.6, -110.0), T0, -D0)) == status.OK
 
 
-@pytest.mark.parametrize("split", [0.01, 1e-6, 1e-7, 1e-9, 1e-12])
+@pytest.mark.parametrize("split", [0.01, 1e-6, 1e-7, 1e-9, 1e-12, 1e-15])
 def test_a_ramp_under_1e6_of_the_move_is_warned_of_within_its_stated_error(split):
     """The peaks of a move whose ramps are short against it lose digits (the
     breakpoints are times of the whole move, so the ramp's length is rounded to
@@ -423,3 +423,32 @@ def test_a_ramp_under_1e6_of_the_move_is_warned_of_within_its_stated_error(split
         assert err <= 3 * eps / split, (err, 3 * eps / split)
     if split == 1e-12:
         assert err > 1e-9  # why it warns: this far down, the digits are lost
+
+
+def test_a_ramp_below_3_eps_of_the_move_is_refused_everywhere(capsys):
+    """Below :data:`jaxtraj.profile.MIN_RAMP` (3 eps) of the duration a ramp rounds away against it and the
+    stated error bound passes 1: no digit of the peaks is right. A split of 1e-100 had given a null
+    acceleration, called impulsive, beside a finite jerk of 9e201. Refused by the kernels' host checks, the
+    CLI and the specs (a sweep row, simulate), in one line naming the field; the floor itself is taken."""
+    from jaxtraj import cli, specs as S
+
+    assert P.MIN_RAMP == 3 * np.finfo(np.float64).eps
+    P.check_split(2.0, 120.0, P.MIN_RAMP)  # the floor is built
+    for build in (lambda: P.three_stage_split(2.0, 120.0, 1e-100), lambda: P.trapezoid(2.0, 120.0, 1e-100),
+                  lambda: P.split_knots(2.0, 120.0, 1e-100),
+                  lambda: P.three_stage(P.Knots(1.0, 60.0, 2.0 - 1e-15, 120.0 - 1e-13), 2.0, 120.0)):
+        with pytest.raises(ValueError, match="is rounded away against it"):
+            build()
+    with pytest.raises(S.ConfigError, match=r"move.split = 1e-100: a ramp of 1e-100 of the duration"):
+        S.make(move={"split": 1e-100})
+    for argv in (["profile", "--split", "1e-100"], ["simulate", "--split", "1e-100"],
+                 ["profile", "--family", "trapezoid", "--split", "1e-20"]):
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--split = 1e-" in err[0] and "no digit of the peaks is right" in err[0], err
+    # a split of 0.7 had given split_knots' knots out of order, without a word
+    with pytest.raises(ValueError, match=r"split = 0.7: must be a finite number in \(0, 0.5\]"):
+        P.split_knots(2.0, 120.0, 0.7)
+    # the value that broke the bound, not six digits of it rounded onto the bound
+    with pytest.raises(ValueError, match=r"split = 0.5000000001: must be"):
+        P.three_stage_split(2.0, 120.0, 0.5000000001)
