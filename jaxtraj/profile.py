@@ -154,9 +154,18 @@ def _pval(c: list, s):
 
 
 def _float(x) -> jax.Array:
+    """A scalar of the move in float32 or float64 (ints become the default float). A kernel builds one
+    move, so an array is refused (``jax.vmap`` builds many); so is half precision, whose 3 digits lose
+    the peaks silently (float16 had given 6.38 mm/s^2 for 271.25)."""
     x = jnp.asarray(x)
+    if x.ndim:
+        raise ValueError(f"an input of shape {x.shape}: the profile kernels build one move from scalars; "
+                         "jax.vmap them over many (README, 'Python API')")
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
+    elif jnp.finfo(x.dtype).bits < 32:
+        raise ValueError(f"an input of dtype {x.dtype}: the profile kernels compute in float32 or float64 "
+                         "(half precision keeps 3 digits, too few for the peaks)")
     return x
 
 

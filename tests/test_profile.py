@@ -452,3 +452,17 @@ def test_a_ramp_below_3_eps_of_the_move_is_refused_everywhere(capsys):
     # the value that broke the bound, not six digits of it rounded onto the bound
     with pytest.raises(ValueError, match=r"split = 0.5000000001: must be"):
         P.three_stage_split(2.0, 120.0, 0.5000000001)
+
+
+def test_an_array_or_half_precision_input_is_refused_not_miscomputed():
+    """One move from scalars: an array split had failed deep in jnp.stack ("Cannot stack arrays with
+    different numbers of dimensions"), an array duration had built peaks that `evaluate` could not use,
+    and float16 had given an acceleration of 6.38 for 271.25 mm/s^2. jax.vmap builds many."""
+    with pytest.raises(ValueError, match=r"an input of shape \(2,\): the profile kernels build one move"):
+        P.three_stage_split(2.0, 120.0, jnp.array([0.2, 0.3]))
+    with pytest.raises(ValueError, match=r"an input of shape \(2,\)"):
+        P.cubic(jnp.array([1.0, 2.0]), 120.0)
+    with pytest.raises(ValueError, match="an input of dtype float16: the profile kernels compute in float32 or"):
+        P.three_stage_split(jnp.float16(2), jnp.float16(120), jnp.float16(0.21))
+    many = jax.vmap(lambda w: P.peak_acceleration(P.three_stage_split(2.0, 120.0, w)))(jnp.array([0.2, 0.3]))
+    np.testing.assert_allclose(np.asarray(many), [1.5 * 120 / (4 * w * (1 - w)) for w in (0.2, 0.3)], rtol=1e-12)
