@@ -68,6 +68,9 @@ def min_time_grid(amax, vmax, jmax, distance):
 _min_time_grid = jax.jit(min_time_grid)
 
 
+_EPS = 2.0**-52
+
+
 def min_duration(distance, amax, vmax=None, jmax=None, *, grid=None) -> MinTime:
     """Shortest duration of a three-stage move of ``distance`` within the limits.
 
@@ -92,9 +95,20 @@ def min_duration(distance, amax, vmax=None, jmax=None, *, grid=None) -> MinTime:
     dt = jnp.result_type(float)
     arr = lambda v: jnp.asarray(jnp.inf if v is None else v, dt)  # noqa: E731
     x, T = (grid or _min_time_grid)(arr(amax), arr(vmax), arr(jmax), arr(distance))
-    T = float(T)
-    pk = P.peaks(P.three_stage_split(T, float(distance), float(x[0]), float(x[1])))
-    return MinTime(T, float(x[0]), float(x[1]), float(pk.velocity), float(pk.acceleration), float(pk.jerk))
+    T, w, s, D = float(T), float(x[0]), float(x[1]), float(distance)
+    pk = P.peaks(P.three_stage_split(T, D, w, s))
+    # the grid's duration meets the limits up to rounding (200 mm/s^2 had come out 200.00000000000009): a
+    # peak scales as T^-1 (velocity), T^-2 (acceleration), T^-3 (jerk), so T is raised by the largest
+    # excess's root and 8 eps more (the peaks' own rounding is a few eps), until every peak is at or
+    # below its limit, as promised
+    limits = [(float(amax), 2)] + [(float(v), k) for v, k in ((vmax, 1), (jmax, 3)) if v is not None]
+    for _ in range(4):
+        got = {2: float(pk.acceleration), 1: float(pk.velocity), 3: float(pk.jerk)}
+        if all(got[k] <= lim for lim, k in limits):
+            break
+        T = T * max(1.0, max((got[k] / lim) ** (1 / k) for lim, k in limits)) * (1 + 8 * _EPS)
+        pk = P.peaks(P.three_stage_split(T, D, w, s))
+    return MinTime(T, w, s, float(pk.velocity), float(pk.acceleration), float(pk.jerk))
 
 
 def bang_bang_duration(distance, amax, vmax=None) -> float:
@@ -124,8 +138,11 @@ def scurve_duration(distance, amax, jmax, vmax=None) -> float:
     D, a, j = abs(float(distance)), float(amax), float(jmax)
     if D == 0:
         return 0.0
-    # largest v with v * t_a(v) = D, acceleration limit reached or not
-    v = 0.5 * a * (-a / j + math.sqrt((a / j) ** 2 + 4.0 * D / a))
+    # largest v with v * t_a(v) = D, acceleration limit reached or not: the root a/2 (-r + sqrt(r^2 + 4 D / a))
+    # of v^2 / a + v r = D, r = a / j, written without the cancellation and without squaring r (a limit of
+    # 1e300 with vmax 0.5 had overflowed)
+    r = a / j
+    v = 2.0 * D / (r + math.hypot(r, 2.0 * math.sqrt(D / a)))
     if v < a * a / j:
         v = (D * math.sqrt(j) / 2.0) ** (2.0 / 3.0)
     if vmax is not None:

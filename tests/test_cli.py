@@ -347,7 +347,7 @@ def test_optimize_bad_input_exit_2(argv, needle, capsys):
 def test_mintime_json(capsys):
     rc, out, _ = _main(capsys, "mintime", "--distance", "120", "--amax", "200", "--json")
     d = json.loads(out)
-    assert rc == 0 and d["peak_acceleration"] == pytest.approx(200.0, rel=1e-9)
+    assert rc == 0 and d["peak_acceleration"] == pytest.approx(200.0, rel=1e-9) and d["peak_acceleration"] <= 200.0
     assert d["bang_bang_duration"] < d["scurve_duration_same_peak_jerk"] < d["duration"] and d["warnings"] == []
     # a tight velocity cap: the shortest move found sits on the search box's least split, said as such
     # (120.96 s against a bang-bang bound of 120.005 s: shorter ramps would be shorter)

@@ -93,7 +93,11 @@ def test_mintime_edges(capsys, flags):
         return
     _finite(d)
     amax = float(flags[flags.index("--amax") + 1])
-    assert d["duration"] > 0 and d["peak_acceleration"] <= amax * (1 + 1e-9)
+    # at or below each limit, exactly (the duration had met them to rounding: 200.00000000000009)
+    assert d["duration"] > 0 and d["peak_acceleration"] <= amax
+    for flag, key in (("--vmax", "peak_velocity"), ("--jmax", "peak_jerk")):
+        if flag in flags:
+            assert d[key] <= float(flags[flags.index(flag) + 1]), (flag, d)
     assert d["duration"] >= d["bang_bang_duration"] * (1 - 1e-9)
 
 

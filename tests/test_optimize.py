@@ -479,6 +479,25 @@ def test_scurve_equals_ruckig(D, a, j, v):
     assert B.scurve_duration(D, a, j, v) == pytest.approx(traj.duration, rel=1e-9)
 
 
+def test_scurve_duration_of_an_unbounded_acceleration_is_the_jerk_limited_closed_form():
+    """An acceleration limit of 1e300 had overflowed ((a / j) ** 2: `mintime --amax 1e300 --vmax 0.5` ended
+    in an internal error). Where the acceleration is never reached the rise to v takes 2 sqrt(v / j)."""
+    assert B.scurve_duration(120.0, 1e300, 1.0, 0.5) == pytest.approx(2 * math.sqrt(0.5) + 120.0 / 0.5, rel=1e-12)
+    v = (120.0 * math.sqrt(4.0) / 2.0) ** (2.0 / 3.0)  # no velocity cap: the rise and the fall meet
+    assert B.scurve_duration(120.0, 1e300, 4.0) == pytest.approx(2 * math.sqrt(v / 4.0) + 120.0 / v, rel=1e-12)
+
+
+def test_min_duration_peaks_are_at_or_below_the_limits_exactly():
+    """The grid's shortest duration met its limits to rounding: 200.00000000000009 for 200 mm/s^2; it is
+    raised by a few eps until every peak is at or below its limit, as the docstring promises."""
+    for D, a, v, j in ((120.0, 200.0, None, None), (120.0, 172.8, 110.0, None), (-1.0, 200.0, None, None),
+                       (120.0, 200.0, None, 500.0), (1e4, 1.0, None, None)):
+        m = B.min_duration(D, a, v, j)
+        assert m.peak_acceleration <= a and (v is None or m.peak_velocity <= v) and (j is None or m.peak_jerk <= j)
+        limit = max(m.peak_acceleration / a, (m.peak_velocity / v) if v else 0.0, (m.peak_jerk / j) if j else 0.0)
+        assert limit > 1 - 1e-9, (D, a, v, j, limit)  # and still the shortest: the binding limit is met
+
+
 def test_scurve_peak_acceleration_inverts_the_duration():
     a = B.scurve_peak_acceleration(120.0, 2.0, 1000.0)
     assert B.scurve_duration(120.0, a, 1000.0) == pytest.approx(2.0, rel=1e-9)
