@@ -138,7 +138,8 @@ def _measure(kind: str):
     @jax.jit
     def measure(*args):
         prof = build(*args)
-        return prof, P.peaks(prof), P.cruise_velocity(prof), P.evaluate(prof, prof.breaks).position
+        cruise = P.cruise_velocity(prof) if prof.coeffs.shape[0] == 3 else jnp.nan  # a single segment has none
+        return prof, P.peaks(prof), cruise, P.evaluate(prof, prof.breaks).position
 
     return measure
 

@@ -461,14 +461,24 @@ UNDEFINED_PEAKS = {"three-stage": (), "cubic": ("cruise_velocity", "peak_jerk"),
                    "trapezoid": ("peak_jerk",)}
 
 
+def _three_segments(profile: Profile, what: str) -> None:
+    # the segment count is static: a one-segment move (cubic, quintic) is refused at trace time, where
+    # indexing its missing segments would have clamped onto made-up knots or a velocity of 0
+    if profile.coeffs.shape[0] != 3:
+        raise ValueError(f"a profile of {profile.coeffs.shape[0]} segment(s): {what} is defined for the three-"
+                         "segment moves (three-stage, trapezoid) only")
+
+
 def cruise_velocity(profile: Profile) -> jax.Array:
     """Velocity at the end of the first segment (the cruise velocity of a
     three-stage or trapezoidal move, the peak velocity at split 0.5)."""
+    _three_segments(profile, "the cruise velocity")
     return evaluate(profile, profile.breaks[1]).velocity
 
 
 def knots_of(profile: Profile) -> Knots:
     """The knots (x1, y1, x2, y2) of a three-segment profile."""
+    _three_segments(profile, "the knots (x1, y1, x2, y2)")
     return Knots(profile.breaks[1], profile.coeffs[1, 0], profile.breaks[2], profile.coeffs[2, 0])
 
 

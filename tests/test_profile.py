@@ -466,3 +466,14 @@ def test_an_array_or_half_precision_input_is_refused_not_miscomputed():
         P.three_stage_split(jnp.float16(2), jnp.float16(120), jnp.float16(0.21))
     many = jax.vmap(lambda w: P.peak_acceleration(P.three_stage_split(2.0, 120.0, w)))(jnp.array([0.2, 0.3]))
     np.testing.assert_allclose(np.asarray(many), [1.5 * 120 / (4 * w * (1 - w)) for w in (0.2, 0.3)], rtol=1e-12)
+
+
+def test_knots_and_cruise_of_a_single_segment_are_refused():
+    """The cubic and the quintic have one segment: no knots x1..y2 and no cruise (the CLI's null). Indexing
+    their missing segments had clamped onto made-up knots and a cruise velocity of 0."""
+    for prof in (P.cubic(2.0, 120.0), P.quintic(2.0, 120.0)):
+        for f in (P.knots_of, P.cruise_velocity):
+            with pytest.raises(ValueError, match=r"a profile of 1 segment\(s\): .* three-segment moves"):
+                f(prof)
+    v = D0 / (T0 * (1 - 0.3))
+    assert float(P.cruise_velocity(P.trapezoid(T0, D0, 0.3))) == pytest.approx(v, rel=1e-12)
