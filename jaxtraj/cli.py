@@ -617,7 +617,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.IGNORECASE)
+#: a negative value (``-1e-3``, ``-inf``, a size ``-1G``), never a flag: no flag starts with a digit
+_NUMBER = re.compile(r"^-(\d|\.\d|inf$|nan$)", re.IGNORECASE)
 
 
 #: what each subcommand says it is doing when it takes over a second (a study says it step by step)

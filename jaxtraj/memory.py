@@ -194,6 +194,9 @@ def default_budget() -> int:
 _UNITS = {"": 0, "K": 1, "M": 2, "G": 3, "T": 4, "P": 5}
 _SIZE = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)(?:[eE]([+-]?\d+))?\s*(?:([KMGTP])I?B?|B)?\s*$", re.IGNORECASE)
 _ALLOWED = "must be a size such as 512M, 4G or 1.5GiB (bytes, K, M, G, T, P; binary multiples), > 0"
+#: the largest budget taken: 2**63 - 1 bytes (8 EiB), the widest count of bytes a size holds; far
+#: beyond any machine, where 1e308 had printed as a 300-digit figure
+MAX_SIZE = 2**63 - 1
 
 
 def parse_size(text, name: str = "--memory-budget") -> int:
@@ -221,6 +224,8 @@ def parse_size(text, name: str = "--memory-budget") -> int:
         n = int(value) if math.isfinite(value) else 0
     if n <= 0:
         raise ValueError(f"{name} = {text!r}: {_ALLOWED}")
+    if n > MAX_SIZE:
+        raise ValueError(f"{name} = {text!r}: at most 2**63 - 1 bytes (8 EiB)")
     return n
 
 

@@ -150,6 +150,8 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest that fits is"),
     (["study", "pid_gains", "--memory-budget", "1M"], "the gain grid: a table of"),
     (["simulate", "--memory-budget", "4X"], "--memory-budget = '4X': must be a size such as 512M"),
+    (["simulate", "--memory-budget", "-1G"], "--memory-budget = '-1G': must be a size such as 512M"),  # not a flag
+    (["simulate", "--memory-budget", "1e308"], "--memory-budget = '1e308': at most 2**63 - 1 bytes (8 EiB)"),
     (["mintime", "--amax", "1e-300"], "--distance = 120, --amax = 1e-300: the shortest move would lie outside the validity"),
     (["mintime", "--amax", "200", "--vmax", "1e-9"],
      "--distance = 120, --amax = 200, --vmax = 1e-09: the shortest move would lie outside the validity"),
