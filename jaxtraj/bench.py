@@ -294,8 +294,13 @@ def main(args) -> int:
             setattr(args, k, v)
     if getattr(args, "batches", None) is None:
         args.batches = {"montecarlo": [10_000], "memory": [100_000, 1_000_000]}.get(args.what, [1, 100, 10_000, 100_000])
-    if getattr(args, "loop_n", None) is None:
+    loop_given = getattr(args, "loop_n", None) is not None
+    if not loop_given:
         args.loop_n = 20 if args.what == "montecarlo" else 2000
+    if args.what == "peaks" and loop_given and args.loop_n > args.n >= 1:
+        # the Python loop reruns the first rows of the batch: more rows than the batch holds would be cut
+        raise ValueError(f"--loop-n = {args.loop_n}: at most --n = {args.n} (the Python loop reruns the first "
+                         "rows of the batch)")
     # each flag alone, named as typed; the batch sizes are held in memory at once (one compiled call)
     for flag, value, hi in (("--loop-n", args.loop_n, 100_000), ("--repeats", args.repeats, 1000),
                             ("--n", getattr(args, "n", 1), 100_000_000), ("--starts", getattr(args, "starts", 1),

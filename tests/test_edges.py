@@ -266,6 +266,8 @@ def test_resource_errors_are_one_line_exit_2(capsys, monkeypatch, exc, needle):
     (["bench", "peaks", "--starts", "5"],
      "--starts = 5: has no effect on bench peaks (it takes --n, --repeats, --loop-n, --precision)"),
     (["bench", "memory", "--repeats", "2"], "--repeats = 2: has no effect on bench memory (it takes --batches)"),
+    # more loop rows than the batch: they had been cut to --n without a word
+    (["bench", "peaks", "--n", "10", "--loop-n", "50"], "--loop-n = 50: at most --n = 10 (the Python loop reruns"),
     (["bench", "montecarlo", "--precision", "float32"], "--precision = float32: has no effect on bench montecarlo"),
 ])
 def test_bench_edges_one_line_exit_2(capsys, argv, needle):
