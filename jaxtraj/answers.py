@@ -383,8 +383,9 @@ def simulate(specs: S.Specs, figure=None) -> dict:
 
 
 def check_figure_folder(figure):
-    """``--figure DIR`` as a :class:`pathlib.Path`: refused (one line) when
-    it, or a folder above it, is an existing file, or when it names no folder."""
+    """``--figure DIR`` as a :class:`pathlib.Path`, created if missing: refused (one line, naming the
+    flag, before anything compiles) when it, or a folder above it, is an existing file, when it names no
+    folder, or when it cannot be made (``/proc/x`` had failed after the run, without naming the flag)."""
     from pathlib import Path
 
     if not str(figure).strip():
@@ -397,6 +398,10 @@ def check_figure_folder(figure):
             if not parent.is_dir():
                 raise ValueError(f"--figure = {str(figure)!r}: {str(parent)!r} is a file, not a folder")
             break
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--figure = {str(figure)!r}: the folder cannot be made ({exc.strerror or exc})") from None
     return p
 
 

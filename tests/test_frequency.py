@@ -114,6 +114,10 @@ def test_figure_flag_refuses_a_file_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("jaxtraj: error: --figure = ") and "file" in err and len(err.splitlines()) == 1, err
     assert f.read_text() == "x"
+    # a folder that cannot be made: refused naming the flag, before the run (it had failed after it)
+    assert cli.main(["simulate", "--figure", "/proc/jaxtraj-no-such/x"]) == 2  # /proc takes no new folder
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxtraj: error: --figure = '/proc/jaxtraj-no-such/x': the folder cannot be made"), err
 
 
 def test_figure_flag_reaches_the_answer(tmp_path, capsys, monkeypatch):
