@@ -273,6 +273,13 @@ def check_knots(knots: Knots, duration, distance) -> None:
     t1, p1, t2, p2 = knots
     for n, v in (("knots.t1", t1), ("knots.p1", p1), ("knots.t2", t2), ("knots.p2", p2)):
         check_real(n, v)
+    if not any(is_traced(x) for x in (t1, t2)) and np.any(np.asarray(t1, float) == np.asarray(t2, float)):
+        # the cruise velocity is (p2 - p1) / (t2 - t1); with no cruise the knots do not fix it: at split 0.5
+        # every ramp shape passes through (x3 / 2, y3 / 2), so optimize's knots (1, 60, 1, 60) are many moves
+        shown = float(np.asarray(t1, float).flat[0])
+        raise ValueError(f"knots.t1 = {shown:g}, knots.t2 = {shown:g}: a cruise of zero length leaves the knots "
+                         "form without its cruise velocity (every ramp shape passes through the same knots); give the split form, "
+                         "split 0.5 and a shape")
     check_order(("0", "knots.t1", "knots.t2", "duration"), (0.0, t1, t2, duration), (True,) * 3)
     if not any(is_traced(x) for x in (t1, t2, duration)):
         _check_ramp("knots.t1", np.asarray(t1, float) / np.asarray(duration, float), t1)

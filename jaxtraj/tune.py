@@ -9,8 +9,9 @@ so no checkpointing is needed), the sampled open loop's margins and the
 closed-loop poles.
 
 **What is minimised.** The mean of one tracking metric (``objective``, e.g.
-``rms_error``; of its magnitude for the signed ``final_error``) over the training seeds, on common random numbers (the same
-noise for every parameter value); with ``robust`` plant variants (e.g. the
+``rms_error``; of its magnitude for the signed ``final_error``) over the
+training seeds, on common random numbers (the same noise for every parameter
+value); with ``robust`` plant variants (e.g. the
 inertia at 0.7, 1 and 1.3 times nominal) the worst case or the mean over
 them. The held-out seeds are never used in training; they give the
 ``holdout_objective`` of the result.
@@ -77,8 +78,8 @@ from jaxtraj import gradient as G
 from jaxtraj import pid as PID
 from jaxtraj import status as _status
 
-__all__ = ["PARAMS", "OBJECTIVES", "SIGNED", "objective_label", "MUS", "BACKOFF", "Tuning", "margins", "evaluate", "start_kernel",
-           "point_kernel", "seed_split", "to_x", "to_u"]
+__all__ = ["PARAMS", "OBJECTIVES", "SIGNED", "objective_label", "MUS", "BACKOFF", "Tuning", "margins", "evaluate",
+           "start_kernel", "point_kernel", "seed_split", "to_x", "to_u"]
 
 
 class Param(NamedTuple):
