@@ -547,6 +547,11 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
             raise ValueError(f"--robust {field.split('.')[-1].removesuffix('_scale')} = "
                              f"{','.join(f'{v:g}' for v in values)}: name each variant once")
     check_optimum_caps(specs)
+    lp = specs.loop
+    if specs.move.distance == 0 and not B.static_of(specs).noisy and lp.load == 0 and lp.load_step == 0:
+        # as optimize refuses a zero move: nothing moves the loop, so every objective is 0 at every gain
+        raise ValueError("--distance = 0: a zero move without a load or noise leaves every tracking error 0 "
+                         "whatever the gains; there is nothing to tune")
     first = specs.seeds.first
     if first + seeds + holdout > 2**31:
         raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")

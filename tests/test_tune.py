@@ -140,6 +140,7 @@ def test_a_signed_objective_is_minimised_by_its_magnitude():
     # seeds have no effect on the default loop (an exact encoder): one run stands for every seed
     (["tune", "--seeds", "8"], "--seeds = 8: has no effect on a loop that draws no noise"),
     (["tune", "--holdout", "4"], "--holdout = 4: has no effect on a loop that draws no noise"),
+    (["tune", "--distance", "0"], "--distance = 0: a zero move without a load or noise leaves every tracking"),
 ])
 def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)
