@@ -598,7 +598,9 @@ def _segment_peak(profile: Profile, order: int) -> jax.Array:
         for _ in range(order):
             d = _pderiv(d)
         m = _largest([jnp.abs(_pval(d, s)) for s in _candidates(c, order)])
-        out.append(jnp.where(live, m / jnp.where(live, h, 1.0) ** order, 0.0))
+        # a segment of zero length (the cruise at split 0.5) adds nothing; one of NaN or negative length
+        # (a traced NaN or negative input, flagged by split_status) makes the peak NaN, never a peak of 0
+        out.append(jnp.where(live, m / jnp.where(live, h, 1.0) ** order, jnp.where(h == 0, 0.0, jnp.nan)))
     return _largest(out)
 
 

@@ -477,3 +477,19 @@ def test_knots_and_cruise_of_a_single_segment_are_refused():
                 f(prof)
     v = D0 / (T0 * (1 - 0.3))
     assert float(P.cruise_velocity(P.trapezoid(T0, D0, 0.3))) == pytest.approx(v, rel=1e-12)
+
+
+def test_a_traced_bad_input_gives_nan_peaks_never_zero():
+    """Inside a traced batch a NaN or out-of-range input cannot raise: split_status flags it, and its peaks
+    are NaN. A segment of NaN or negative length had been skipped as if empty, so a NaN split gave peaks
+    of 0 and a split of 0.7 finite numbers; the zero-length cruise at split 0.5 still adds nothing."""
+    w = jnp.array([jnp.nan, 0.7, -0.1, 0.3, 0.5])
+    pk = jax.vmap(lambda w: P.peaks(P.three_stage_split(T0, D0, w, check=False)))(w)
+    st = jax.vmap(lambda w: P.split_status(T0, D0, w))(w)
+    for k in ("velocity", "acceleration", "jerk"):
+        assert np.isnan(np.asarray(getattr(pk, k))[:3]).all(), k
+    assert (np.asarray(st)[:3] != status.OK).all() and (np.asarray(st)[3:] == status.OK).all()
+    assert float(pk.acceleration[3]) == pytest.approx(1.5 * D0 / (T0**2 * 0.3 * 0.7), rel=1e-12)
+    assert float(pk.acceleration[4]) == pytest.approx(1.5 * D0 / (T0**2 * 0.25), rel=1e-12)
+    neg = jax.vmap(lambda T: P.peaks(P.three_stage_split(T, D0, 0.3, check=False)).acceleration)(jnp.array([-1.0, jnp.nan]))
+    assert np.isnan(np.asarray(neg)).all()
