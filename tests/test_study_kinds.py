@@ -424,22 +424,27 @@ def test_sensitivity_has_no_derivative_of_an_optimum_on_its_cap(tmp_path):
     """At vmax = 80 mm/s the paper move's optimum sits on the velocity cap: the
     envelope theorem's derivative (and a difference of re-optimised values)
     would be wrong (0 and 1 where optimize's values give elasticities of about
-    -1.8 and 3), so there is none, with a note; uncapped, the derivative stays."""
-    def run(vmax):
-        p = _write(tmp_path, f"cap{vmax:g}.toml", f"""study = "sensitivity"
-wrt = ["move.vmax", "move.distance", "plant.inertia_scale"]
+    -1.8 and 3), so there is none, with a note; uncapped, the derivative stays.
+    A parameter the optimum does not read (the plant's inertia) is refused: its derivative would be 0 by
+    construction."""
+    def text(vmax, extra=""):
+        return f"""study = "sensitivity"
+wrt = ["move.vmax", "move.distance"{extra}]
 metrics = ["optimum.peak_acceleration"]
 [at]
 "move.vmax" = {vmax}
-""")
+"""
+
+    def run(vmax):
+        p = _write(tmp_path, f"cap{vmax:g}.toml", text(vmax))
         return St.run_study(str(p), out=tmp_path / f"res{vmax:g}", progress=False)[1]
 
+    with pytest.raises(ConfigError, match="wrt plant.inertia_scale: no metric reads it"):
+        St.load_study(str(_write(tmp_path, "inertia.toml", text(80.0, ', "plant.inertia_scale"'))))
     out = run(80.0)
     s = out.tables["sensitivity"][0].set_index("parameter")
     cols = ["derivative", "fd_derivative", "elasticity", "fd_elasticity"]
     assert s.loc[["move.vmax", "move.distance"], cols].isna().all().all()
-    # what the cap does not depend on keeps its exact derivative: the optimum does not move with it
-    assert (s.loc["plant.inertia_scale", cols] == 0).all()
     assert out.counts["optimum_cap_active"] is True
     assert "A cap is active at the base point's optimum" in out.tables["sensitivity"][1][0]
     oat = out.tables["one_at_a_time"][0].set_index("parameter")
