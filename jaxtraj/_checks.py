@@ -94,5 +94,9 @@ def _fmt(x) -> str:
         return str(x)
     short = f"{x:.6g}"
     # six digits where they name the value; all of them where six would round it onto the bound it broke
-    # (split = 0.5000000001 had read "split = 0.5: must be ... in (0, 0.5]")
-    return short if float(short) == x else repr(x)
+    # (split = 0.5000000001 had read "split = 0.5: must be ... in (0, 0.5]"); a float32 value as float32
+    # writes it (0.7, not 0.699999988079071)
+    if float(short) == x:
+        return short
+    f32 = np.float32(x)
+    return str(f32) if np.isfinite(f32) and float(f32) == x else repr(x)

@@ -26,7 +26,7 @@ from jaxtraj import specs as S
 from jaxtraj import status as _status
 
 __all__ = ["profile", "optimize", "grid_optimum", "mintime", "simulate", "simulate_figures", "check_figure_folder",
-           "finite_or_none", "GRID_N", "GRID_REFINE"]
+           "make_figure_folder", "check_optimum_caps", "finite_or_none", "GRID_N", "GRID_REFINE"]
 
 #: starts of one `optimize` call are counted in int32; how many fit in memory is the
 #: memory budget's question (jaxtraj.memory), asked before compiling
@@ -314,9 +314,9 @@ SIMULATE_OUTPUTS = B.Outputs(tracking=True, poles=True, margins=True)
 
 def check_optimum_caps(specs: S.Specs) -> None:
     """A loop that tracks its move's optimum (``move.plan = 'optimum'``) under caps no move meets, or a
-    minimum cruise longer than the move allows, is refused as ``optimize`` refuses them, before anything
-    compiles: one answer of every metric n/a would say only "infeasible". (A sweep's row is flagged
-    instead, among the others.)"""
+    minimum cruise longer than the move allows, is refused as ``optimize`` refuses them, before the loop
+    compiles (the check runs ``optimize``'s grid of the caps): one answer of every metric n/a would say
+    only "infeasible". (A sweep's row is flagged instead, among the others.)"""
     mv = specs.move
     if mv.plan != "optimum" or not (mv.vmax or mv.jmax or mv.min_cruise):
         return
@@ -344,7 +344,10 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     check_optimum_caps(specs)
     st = B.static_of(specs)
     values = B.traced_values(specs, jnp.float64)
-    out = jax.device_get(_fitting_steps(st, values, specs)(values))
+    call = _fitting_steps(st, values, specs)  # the last refusal: the memory budget
+    if folder is not None:
+        make_figure_folder(folder)
+    out = jax.device_get(call(values))
     m = {k.removeprefix("tracking."): v for k, v in out.items()}
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
@@ -383,9 +386,9 @@ def simulate(specs: S.Specs, figure=None) -> dict:
 
 
 def check_figure_folder(figure):
-    """``--figure DIR`` as a :class:`pathlib.Path`, created if missing: refused (one line, naming the
-    flag, before anything compiles) when it, or a folder above it, is an existing file, when it names no
-    folder, or when it cannot be made (``/proc/x`` had failed after the run, without naming the flag)."""
+    """``--figure DIR`` as a :class:`pathlib.Path`: refused (one line, naming the flag, before anything
+    compiles) when it, or a folder above it, is an existing file, or when it names no folder. Nothing is
+    made here (:func:`make_figure_folder`)."""
     from pathlib import Path
 
     if not str(figure).strip():
@@ -398,11 +401,19 @@ def check_figure_folder(figure):
             if not parent.is_dir():
                 raise ValueError(f"--figure = {str(figure)!r}: {str(parent)!r} is a file, not a folder")
             break
+    return p
+
+
+def make_figure_folder(figure) -> None:
+    """``--figure DIR`` made, once every other check has passed (a refused command leaves nothing behind)
+    and before the run: a folder that cannot be made (``/proc/x``) is refused naming the flag, not met
+    after the run."""
+    from pathlib import Path
+
     try:
-        p.mkdir(parents=True, exist_ok=True)
+        Path(figure).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ValueError(f"--figure = {str(figure)!r}: the folder cannot be made ({exc.strerror or exc})") from None
-    return p
 
 
 def simulate_figures(specs: S.Specs, folder, stable: bool = True) -> list[str]:
@@ -550,7 +561,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     lp = specs.loop
     if specs.move.distance == 0 and not B.static_of(specs).noisy and lp.load == 0 and lp.load_step == 0:
         # as optimize refuses a zero move: nothing moves the loop, so every objective is 0 at every gain
-        raise ValueError("--distance = 0: a zero move without a load or noise leaves every tracking error 0 "
+        raise ValueError("move.distance = 0: a zero move without a load or noise leaves every tracking error 0 "
                          "whatever the gains; there is nothing to tune")
     first = specs.seeds.first
     if first + seeds + holdout > 2**31:

@@ -158,10 +158,11 @@ def check_size(n_rows: int, n_inputs: int, n_outputs: int, what: str) -> None:
                           f"the largest that fits is {memory.largest_fitting(per_row, 0):,} rows")
 
 
-def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = ()) -> None:
+def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = (), precision: str = "float64") -> None:
     """Every row's checks across fields (:func:`jaxtraj.specs.check`, vectorised),
     naming an axis ``axes.NAME`` and any other field ``at.NAME``."""
-    S.check(base, source, display=lambda d: f"axes.{d}" if d in rows else f"at.{d}", rows=rows, paths=paths)
+    S.check(base, source, display=lambda d: f"axes.{d}" if d in rows else f"at.{d}", rows=rows, paths=paths,
+            precision=precision)
 
 
 def _fixed(base: S.Specs, rows: dict) -> dict:
@@ -172,7 +173,7 @@ def run(base: S.Specs, rows: dict, outputs: B.Outputs, *, precision: str = "floa
         progress: bool = True, desc: str = "sweep", source: str = "") -> BatchResult:
     """The deterministic outputs of every row (see :func:`jaxtraj.build.kernel`)."""
     tracking = outputs.tracking or outputs.poles or outputs.margins
-    check_rows(base, rows, source)
+    check_rows(base, rows, source, precision=precision)
     return _run_groups(base, rows, tracking, source, lambda st, r, fixed: _sweep.run(
         B.kernel(st, outputs), r, fixed, chunk=chunk, precision=precision, progress=progress, desc=desc))
 
@@ -189,7 +190,7 @@ def run_seeds(base: S.Specs, rows: dict, paths: tuple[str, ...], *, precision: s
                               + ", ".join(S.FEEDBACKS))
     if not rows:
         rows = {"move.duration": np.array([base.move.duration])}
-    check_rows(base, rows, source, paths)
+    check_rows(base, rows, source, paths, precision)
     sd = base.seeds
     seeds = np.arange(sd.first, sd.first + (count or sd.count), dtype=np.int64)
     fixed_seeds = lambda st, r, fixed: MC.run(  # noqa: E731

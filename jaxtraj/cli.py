@@ -283,8 +283,9 @@ def _cmd_tune(args) -> int:
     print(f"  {report['objective_metric']}: {g(report['objective'])} {seeds}; the base point's "
           f"{g(report['base_objective'])}")
     gm, pm = report["gain_margin"], report["phase_margin_deg"]
-    print(f"  gain margin {'inf' if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
-          f"{'inf' if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
+    none = "inf" if report["stable"] else "none"  # no crossover: simulate's rule (an unstable loop has no margin)
+    print(f"  gain margin {none if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
+          f"{none if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
           f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V")
     return 0
 
@@ -292,7 +293,7 @@ def _cmd_tune(args) -> int:
 #: what a study run takes beyond --check's flags (--quick, --seeds, --memory-budget: the check reads them),
 #: with each flag's value when left out; --describe takes none of them, nor a name
 _RUN_ONLY = {"out": ("--out", None), "force": ("--force", False), "resume": ("--resume", False),
-             "format": ("--format", "png"), "distributed": ("--distributed", False),
+             "format_given": ("--format", False), "distributed": ("--distributed", False),
              "coordinator": ("--coordinator", None), "num_processes": ("--num-processes", None),
              "process_id": ("--process-id", None)}
 _CHECKED = {"name": ("NAME", None), "check": ("--check", False), "quick": ("--quick", False),
@@ -313,6 +314,10 @@ def _refuse_ignored(args) -> None:
     if given:
         what = ("prints the study kinds or one kind's keys and takes no study" if mode == "--describe" else
                 "validates the file without running it, writing nothing")
+        from jaxtraj.study import REGISTRY
+
+        if mode == "--describe" and args.name in REGISTRY and args.describe == "":
+            what += f" (the keys of the kind {args.name!r}: jaxtraj study --describe {args.name})"
         raise _UsageError(f"jaxtraj study: {', '.join(given)}: no effect with {mode}, which {what}")
 
 
@@ -564,9 +569,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--no-progress", dest="quiet", action="store_true", help="the same as --quiet")
     st.add_argument("--seeds", type=int, default=None, help="Monte Carlo studies, and sweep or sensitivity files with a Monte Carlo output: number of noise seeds")
     # jaxtraj.plots.FIGURE_FORMATS, spelled out: importing matplotlib here would slow every command's start
-    st.add_argument("--format", choices=("png", "svg", "pdf"), default="png",
+    st.add_argument("--format", choices=("png", "svg", "pdf"), default="png", action=_Given,
                     help="file format of the figures (default png); the manifest lists the files written")
-    st.set_defaults(func=_cmd_study)
+    st.set_defaults(func=_cmd_study, format_given=False)
 
     ls = sub.add_parser("list", help="list the study files")
     ls.set_defaults(func=_cmd_list)

@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import status as _status
-from jaxtraj._checks import check_order, check_real, is_traced
+from jaxtraj._checks import _fmt, check_order, check_real, is_traced
 
 __all__ = [
     "Profile",
@@ -74,6 +74,7 @@ __all__ = [
     "DEFAULT_SHAPE",
     "MONOTONE_SHAPE",
     "MIN_RAMP",
+    "min_ramp",
 ]
 
 #: ramp shape of the symmetric ramp: the acceleration stage covers half the
@@ -87,7 +88,14 @@ _SHAPE_MAX = 1.0
 #: of the whole move, so a ramp's length is rounded to about eps x duration, and the peaks, which divide
 #: by its square and cube, are off by about 3 eps / share relative: below 3 eps (6.7e-16) not one digit
 #: of them is right (a split of 1e-100 had given a null acceleration beside a finite jerk of 9e201)
-MIN_RAMP = 3 * float(np.finfo(np.float64).eps)
+def min_ramp(dtype=None) -> float:
+    """The shortest ramp share (3 eps) a profile is built for in ``dtype`` (default: JAX's default float,
+    float64 with x64): 6.7e-16 in float64, 3.6e-7 in float32."""
+    return 3 * float(jnp.finfo(jnp.result_type(float) if dtype is None else dtype).eps)
+
+
+#: :func:`min_ramp` in float64, jaxtraj's working precision
+MIN_RAMP = min_ramp(np.float64)
 
 
 class Profile(NamedTuple):
@@ -250,21 +258,30 @@ def check_split(duration, distance, split, shape=DEFAULT_SHAPE) -> None:
     """The checks of :func:`three_stage_split`, without building the profile."""
     check_move(duration, distance)
     check_real("split", split, lo=0.0, hi=0.5, lo_open=True)
-    _check_ramp("split", split)
+    _check_ramp("split", split, dtype=_working_dtype(duration, split))
     check_real("shape", shape, lo=0.0, hi=_SHAPE_MAX, lo_open=True)
 
 
-def _check_ramp(name: str, share, value=None) -> None:
-    """A concrete ramp ``share`` of the duration of at least :data:`MIN_RAMP` (``value``: what ``name``
-    holds, where the share is derived from it)."""
+def _working_dtype(*xs):
+    """The float dtype a kernel builds concrete ``xs`` in (Python floats: JAX's default float)."""
+    return jnp.result_type(float, *(x for x in xs if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)))
+
+
+def _check_ramp(name: str, share, value=None, dtype=None) -> None:
+    """A concrete ramp ``share`` of the duration of at least :func:`min_ramp` of ``dtype`` (``value``: what
+    ``name`` holds, where the share is derived from it)."""
     if is_traced(share):
         return
+    floor = min_ramp(dtype)
     arr = np.asarray(share, dtype=float)
-    if np.any(arr < MIN_RAMP):
-        shown = float(arr[arr < MIN_RAMP].flat[0]) if arr.ndim else float(arr)
-        v = shown if value is None else value
-        raise ValueError(f"{name} = {v!r}: a ramp of {shown:.3g} of the duration is rounded away against it "
-                         f"(below {MIN_RAMP:.2g}, 3 eps, no digit of the peaks is right)")
+    bad = arr < floor
+    if np.any(bad):
+        i = int(np.argmax(bad.reshape(-1))) if arr.ndim else 0
+        shown = float(arr.reshape(-1)[i])
+        v = shown if value is None else float(np.asarray(value, dtype=float).reshape(-1)[i])
+        raise ValueError(f"{name} = {_fmt(v)}: a ramp of {shown:.3g} of the duration is rounded away against it "
+                         f"(below {floor:.2g}, 3 eps of {np.dtype(jnp.result_type(float) if dtype is None else dtype).name}, "
+                         "no digit of the peaks is right)")
 
 
 def check_knots(knots: Knots, duration, distance) -> None:
@@ -273,17 +290,21 @@ def check_knots(knots: Knots, duration, distance) -> None:
     t1, p1, t2, p2 = knots
     for n, v in (("knots.t1", t1), ("knots.p1", p1), ("knots.t2", t2), ("knots.p2", p2)):
         check_real(n, v)
-    if not any(is_traced(x) for x in (t1, t2)) and np.any(np.asarray(t1, float) == np.asarray(t2, float)):
-        # the cruise velocity is (p2 - p1) / (t2 - t1); with no cruise the knots do not fix it: at split 0.5
-        # every ramp shape passes through (x3 / 2, y3 / 2), so optimize's knots (1, 60, 1, 60) are many moves
-        shown = float(np.asarray(t1, float).flat[0])
-        raise ValueError(f"knots.t1 = {shown:g}, knots.t2 = {shown:g}: a cruise of zero length leaves the knots "
-                         "form without its cruise velocity (every ramp shape passes through the same knots); give the split form, "
-                         "split 0.5 and a shape")
+    if not any(is_traced(x) for x in (t1, p1, t2, p2)):
+        same = (np.asarray(t1, float) == np.asarray(t2, float)) & (np.asarray(p1, float) == np.asarray(p2, float))
+        if np.any(same):
+            # the cruise velocity is (p2 - p1) / (t2 - t1) = 0 / 0: the knots do not fix the velocity where
+            # the ramps meet (optimize's knots at split 0.5, (1, 60, 1, 60), stand for every ramp shape)
+            i = int(np.argmax(same.reshape(-1))) if same.ndim else 0
+            tt, pp = (float(np.asarray(x, float).reshape(-1)[i]) for x in (t1, p1))
+            raise ValueError(f"knots.t1 = {_fmt(tt)}, knots.t2 = {_fmt(tt)}: a cruise of zero length (p1 = p2 = "
+                             f"{_fmt(pp)}) leaves the knots form without the velocity where the ramps meet; give "
+                             "the split form (split 0.5 and a shape for the symmetric move)")
     check_order(("0", "knots.t1", "knots.t2", "duration"), (0.0, t1, t2, duration), (True,) * 3)
     if not any(is_traced(x) for x in (t1, t2, duration)):
-        _check_ramp("knots.t1", np.asarray(t1, float) / np.asarray(duration, float), t1)
-        _check_ramp("knots.t2", (np.asarray(duration, float) - np.asarray(t2, float)) / np.asarray(duration, float), t2)
+        T, dt_ = np.asarray(duration, float), _working_dtype(t1, t2, duration)
+        _check_ramp("knots.t1", np.asarray(t1, float) / T, t1, dt_)
+        _check_ramp("knots.t2", (T - np.asarray(t2, float)) / T, t2, dt_)
     if not any(is_traced(x) for x in (distance, p1, p2)):
         # the position chain runs along the direction of the move
         if np.all(np.asarray(distance, dtype=float) < 0):
@@ -414,7 +435,7 @@ def trapezoid(duration, distance, split=1.0 / 3.0) -> Profile:
     """
     check_move(duration, distance)
     check_real("split", split, lo=0.0, hi=0.5, lo_open=True)
-    _check_ramp("split", split)
+    _check_ramp("split", split, dtype=_working_dtype(duration, split))
     duration, distance, split = _float(duration), _float(distance), _float(split)
     ta = split * duration
     v = distance / (duration - ta)
@@ -472,20 +493,20 @@ def _three_segments(profile: Profile, what: str) -> None:
     # the segment count is static: a one-segment move (cubic, quintic) is refused at trace time, where
     # indexing its missing segments would have clamped onto made-up knots or a velocity of 0
     if profile.coeffs.shape[0] != 3:
-        raise ValueError(f"a profile of {profile.coeffs.shape[0]} segment(s): {what} is defined for the three-"
-                         "segment moves (three-stage, trapezoid) only")
+        raise ValueError(f"a profile of {profile.coeffs.shape[0]} segment(s) has no {what}: only the three-"
+                         "segment moves (three-stage, trapezoid) have one")
 
 
 def cruise_velocity(profile: Profile) -> jax.Array:
     """Velocity at the end of the first segment (the cruise velocity of a
     three-stage or trapezoidal move, the peak velocity at split 0.5)."""
-    _three_segments(profile, "the cruise velocity")
+    _three_segments(profile, "cruise velocity")
     return evaluate(profile, profile.breaks[1]).velocity
 
 
 def knots_of(profile: Profile) -> Knots:
     """The knots (x1, y1, x2, y2) of a three-segment profile."""
-    _three_segments(profile, "the knots (x1, y1, x2, y2)")
+    _three_segments(profile, "knots (x1, y1, x2, y2)")
     return Knots(profile.breaks[1], profile.coeffs[1, 0], profile.breaks[2], profile.coeffs[2, 0])
 
 

@@ -387,7 +387,7 @@ MAX_STEPS = 2**31 - 1
 
 
 def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
-          paths: tuple = (), row_name: str = "the row of the axes") -> None:
+          paths: tuple = (), row_name: str = "the row of the axes", precision: str = "float64") -> None:
     """Checks across fields, on the host (each field's own range is checked
     by :func:`parse`). Raises :class:`ConfigError`.
 
@@ -399,6 +399,7 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
       paths: feedback paths run besides ``sensor.feedback`` (a Monte Carlo
         output), whose sensor and filter must be valid too.
       row_name: what a row is, in a message (a sensitivity's rows are its points).
+      precision: the study's (``"float32"`` raises the shortest ramp to float32's 3 eps).
     """
     pre = f"{source}: " if source else ""
     n = lambda d: _name(d, display)  # noqa: E731
@@ -439,10 +440,11 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
                      "move.distance")) is not None:
         fail(f"{n('move.duration')} = {v[0]:g}, {n('move.distance')} = {v[1]:g}: outside the validity envelope; "
              f"must be {_profile.envelope_text((n('move.duration'), n('move.distance')))}{where()}")
+    floor = _profile.min_ramp(np.float32 if precision == "float32" else np.float64)
     if m.plan == "split" and m.family in ("three-stage", "trapezoid") and \
-            (v := bad_row(col("move.split") < _profile.MIN_RAMP, "move.split")) is not None:
+            (v := bad_row(col("move.split") < floor, "move.split")) is not None:
         fail(f"{n('move.split')} = {v[0]!r}: a ramp of {v[0]:.3g} of the duration is rounded away against it "
-             f"(below {_profile.MIN_RAMP:.2g}, 3 eps, no digit of the peaks is right){where()}")
+             f"(below {floor:.2g}, 3 eps of {precision}, no digit of the peaks is right){where()}")
     if (v := bad_row(col("move.duration") / col("loop.dt") < MIN_SAMPLES, "loop.dt", "move.duration")) is not None:
         fail(f"{n('loop.dt')} = {v[0]:g}: only {v[1] / v[0]:.3g} samples per move of {v[1]:g} s; at least "
              f"{MIN_SAMPLES} are needed (a coarser loop is not a discretisation of this move){where()}")

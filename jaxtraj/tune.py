@@ -104,6 +104,8 @@ OBJECTIVES = ("rms_error", "max_error", "final_error", "overshoot", "control_eff
 #: objectives that are signed: their magnitude is minimised (a final error of -0.04 mm is not better than
 #: 0 mm, and the multiplicative penalty and the log rank need a value >= 0)
 SIGNED = ("final_error",)
+
+
 def objective_label(objective: str) -> str:
     """What the objective's values are the mean of: ``|final_error|`` for a signed metric."""
     return f"|{objective}|" if objective in SIGNED else objective

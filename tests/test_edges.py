@@ -163,7 +163,7 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["optimize", "--method", "grid", "--starts", "5"], "--starts = 5: the grid has no starts"),
     (["profile", "--family", "cubic", "--split", "0.3"], "--split = 0.3: the cubic move has no split ratio"),
     # a zero cruise in the knots form: optimize's own knots at split 0.5, which every ramp shape passes through
-    (["profile", "--knots", "1", "60", "1", "60"], "--knots T1 = 1, --knots T2 = 1: a cruise of zero length leaves"),
+    (["profile", "--knots", "1", "60", "1", "60"], "--knots T1 = 1, --knots T2 = 1: a cruise of zero length (p1 = p2 = 60) leaves"),
     # given is given, the default's value too (it had been refused only when it differed from 0.5)
     (["profile", "--family", "trapezoid", "--shape", "0.5"], "--shape = 0.5: only the three-stage move has a ramp"),
     (["profile", "--knots", "0.42", "15.95", "1.58", "104.05", "--shape", "0.5"], "--shape = 0.5: the knots set"),
@@ -180,6 +180,8 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["study", "--describe", "sweep", "--quick", "--seeds", "4"], "--quick, --seeds: no effect with --describe"),
     (["study", "paper", "--check", "--out", "x", "--resume", "--format", "svg"],
      "--out, --resume, --format: no effect with --check, which validates the file without running it"),
+    (["study", "paper", "--check", "--format", "png"], "--format: no effect with --check"),  # given is given
+    (["study", "sweep", "--describe"], "(the keys of the kind 'sweep': jaxtraj study --describe sweep)"),
 ])
 def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)

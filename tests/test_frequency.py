@@ -114,6 +114,9 @@ def test_figure_flag_refuses_a_file_in_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert err.startswith("jaxtraj: error: --figure = ") and "file" in err and len(err.splitlines()) == 1, err
     assert f.read_text() == "x"
+    # a command refused for another reason leaves no folder behind
+    assert cli.main(["simulate", "--figure", str(tmp_path / "not" / "made"), "--plan", "optimum", "--vmax", "50"]) == 2
+    assert "--vmax = 50" in capsys.readouterr().err and not (tmp_path / "not").exists()
     # a folder that cannot be made: refused naming the flag, before the run (it had failed after it)
     assert cli.main(["simulate", "--figure", "/proc/jaxtraj-no-such/x"]) == 2  # /proc takes no new folder
     err = capsys.readouterr().err.strip()

@@ -441,6 +441,15 @@ def test_a_ramp_below_3_eps_of_the_move_is_refused_everywhere(capsys):
             build()
     with pytest.raises(S.ConfigError, match=r"move.split = 1e-100: a ramp of 1e-100 of the duration"):
         S.make(move={"split": 1e-100})
+    # in float32 the floor is float32's 3 eps (3.6e-7): a float32 study's split of 1e-9 keeps no digit either
+    assert P.min_ramp(np.float32) == 3 * np.finfo(np.float32).eps
+    S.check(S.make(move={"split": 1e-9}))
+    with pytest.raises(S.ConfigError, match=r"move.split = 1e-09: .* \(below 3.6e-07, 3 eps of float32"):
+        S.check(S.make(move={"split": 1e-9}), precision="float32")
+    with pytest.raises(ValueError, match=r"split = 1e-09: .* 3 eps of float32"):
+        P.check_split(2.0, 120.0, np.float32(1e-9))
+    with pytest.raises(ValueError, match=r"split = 0.7: must be"):  # a float32 value as float32 writes it
+        P.check_split(2.0, 120.0, np.float32(0.7))
     for argv in (["profile", "--split", "1e-100"], ["simulate", "--split", "1e-100"],
                  ["profile", "--family", "trapezoid", "--split", "1e-20"]):
         assert cli.main(argv) == 2
@@ -473,7 +482,7 @@ def test_knots_and_cruise_of_a_single_segment_are_refused():
     their missing segments had clamped onto made-up knots and a cruise velocity of 0."""
     for prof in (P.cubic(2.0, 120.0), P.quintic(2.0, 120.0)):
         for f in (P.knots_of, P.cruise_velocity):
-            with pytest.raises(ValueError, match=r"a profile of 1 segment\(s\): .* three-segment moves"):
+            with pytest.raises(ValueError, match=r"a profile of 1 segment\(s\) has no (cruise velocity|knots \(x1, y1, x2, y2\)): only the three-"):
                 f(prof)
     v = D0 / (T0 * (1 - 0.3))
     assert float(P.cruise_velocity(P.trapezoid(T0, D0, 0.3))) == pytest.approx(v, rel=1e-12)

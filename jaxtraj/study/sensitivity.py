@@ -172,11 +172,12 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     cfg = {**common, "at": S.to_raw(base), "wrt": list(wrt), "metrics": list(metrics), "range": ranges}
     values = B.values_of(base)
     pts, what = _points(np.array([values[n] for n in wrt], dtype=float), wrt, cfg)
-    _check_points(base, wrt, pts, what, metrics, source)
+    _check_points(base, wrt, pts, what, metrics, source, common["precision"])
     return cfg
 
 
-def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, source: str) -> None:
+def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, source: str,
+                  precision: str = "float64") -> None:
     """Every point of the finite differences and the one-at-a-time table is a
     valid spec (its own range, and the checks across fields)."""
     for k, (kind, how) in enumerate(what):
@@ -193,7 +194,8 @@ def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, so
         raise ConfigError(f"{source}: {n} = {x:g} (the one-at-a-time table's {kind} point): must be "
                           f"{S.FIELDS[n].allowed()}; narrow range.{n} or spread")
     S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
-            rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics), row_name="the point")
+            rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics), row_name="the point",
+            precision=precision)
 
 
 def _paths(metrics) -> tuple[str, ...]:
@@ -345,7 +347,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                                 for k in ("move.duration", "loop.settle", "loop.dt"))) for j in range(len(pts))])
     n_base = int(own[0])
     steps = np.where([w[0] in ("low", "high") for w in what], own, n_base)
-    _check_points(base, names, pts, what, metrics, cfg["title"])  # checked in parse too: a no-op for a parsed config
+    _check_points(base, names, pts, what, metrics, cfg["title"], cfg["precision"])  # checked in parse too: a no-op for a parsed config
     # one compiled call runs the longest horizon; points with fewer steps take their metrics over their own
     masked = bool(np.any(steps != n_base))
     st = B.static_of(base)._replace(n_steps=int(steps.max()))
