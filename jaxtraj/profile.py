@@ -84,14 +84,21 @@ DEFAULT_SHAPE = 0.5
 #: the carriage first moves backwards. The shape's allowed range is (0, 1].
 MONOTONE_SHAPE = 0.4
 _SHAPE_MAX = 1.0
-#: the shortest ramp, as a share of the duration, that a profile is built for. The breakpoints are times
-#: of the whole move, so a ramp's length is rounded to about eps x duration, and the peaks, which divide
-#: by its square and cube, are off by about 3 eps / share relative: below 3 eps (6.7e-16) not one digit
-#: of them is right (a split of 1e-100 had given a null acceleration beside a finite jerk of 9e201)
+
+
 def min_ramp(dtype=None) -> float:
-    """The shortest ramp share (3 eps) a profile is built for in ``dtype`` (default: JAX's default float,
-    float64 with x64): 6.7e-16 in float64, 3.6e-7 in float32."""
-    return 3 * float(jnp.finfo(jnp.result_type(float) if dtype is None else dtype).eps)
+    """The shortest ramp, as a share of the duration, that a profile is built for in ``dtype`` (default:
+    JAX's default float, float64 with x64): 3 eps, 6.7e-16 in float64 and 3.6e-7 in float32.
+
+    The breakpoints are times of the whole move, so a ramp's length is rounded to about eps x duration,
+    and the peaks, which divide by its square and cube, are off by about 3 eps / share relative: below
+    3 eps not one digit of them is right (a split of 1e-100 had given a null acceleration beside a
+    finite jerk of 9e201)."""
+    return 3 * float(jnp.finfo(_dtype_or_default(dtype)).eps)
+
+
+def _dtype_or_default(dtype):
+    return jnp.result_type(float) if dtype is None else dtype
 
 
 #: :func:`min_ramp` in float64, jaxtraj's working precision
@@ -264,7 +271,8 @@ def check_split(duration, distance, split, shape=DEFAULT_SHAPE) -> None:
 
 def _working_dtype(*xs):
     """The float dtype a kernel builds concrete ``xs`` in (Python floats: JAX's default float)."""
-    return jnp.result_type(float, *(x for x in xs if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)))
+    arrays = (x for x in xs if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating))
+    return jnp.result_type(float, *arrays)
 
 
 def _check_ramp(name: str, share, value=None, dtype=None) -> None:
@@ -279,9 +287,9 @@ def _check_ramp(name: str, share, value=None, dtype=None) -> None:
         i = int(np.argmax(bad.reshape(-1))) if arr.ndim else 0
         shown = float(arr.reshape(-1)[i])
         v = shown if value is None else float(np.asarray(value, dtype=float).reshape(-1)[i])
+        precision = np.dtype(_dtype_or_default(dtype)).name
         raise ValueError(f"{name} = {_fmt(v)}: a ramp of {shown:.3g} of the duration is rounded away against it "
-                         f"(below {floor:.2g}, 3 eps of {np.dtype(jnp.result_type(float) if dtype is None else dtype).name}, "
-                         "no digit of the peaks is right)")
+                         f"(below {floor:.2g}, 3 eps of {precision}, no digit of the peaks is right)")
 
 
 def check_knots(knots: Knots, duration, distance) -> None:
