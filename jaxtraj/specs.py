@@ -355,13 +355,24 @@ def check_read(given: dict, readers, source: str = "", display: Callable[[str], 
     alone, any field outside ``move.*`` (identical sweep rows, a derivative of 0 by construction, or a
     value silently ignored)."""
     readers = list(readers)
-    if not readers or any(r.split(".", 1)[0] not in MOVE_ONLY for r in readers):
+    pre = source + ": " if source else ""
+    kinds = {r.split(".", 1)[0] for r in readers}
+    seeded = bool(kinds & {"montecarlo", "ekf_advantage"})  # what runs over seeds.count seeds
+    for k, read, why in (
+            ("sensor.feedback", "tracking" in kinds or not seeded,
+             "the Monte Carlo paths run their own feedback (montecarlo.PATH)"),
+            ("seeds.count", seeded, "only a Monte Carlo output or metric runs over seeds; a tracking loop runs one, "
+                                    "seeds.first")):
+        if k in given and not read:
+            what = _name(k, display) + ("" if given[k] is None else f" = {given[k]!r}")
+            raise ConfigError(f"{pre}{what}: no {noun} reads it: {why}")
+    if not readers or any(r not in MOVE_ONLY for r in kinds):
         return
     if idle := sorted(k for k in given if not k.startswith("move.")):
         k = idle[0]
         what = _name(k, display) + ("" if given[k] is None else f" = {given[k]!r}")
         names, many = " and ".join(map(repr, readers)), len(readers) > 1
-        raise ConfigError(f"{source + ': ' if source else ''}{what}: no {noun} reads it: the {noun}{'s' * many} "
+        raise ConfigError(f"{pre}{what}: no {noun} reads it: the {noun}{'s' * many} "
                           f"{names} read{'s' * (not many)} only the move.* fields (a tracking or montecarlo "
                           f"{noun} runs the closed loop)")
 

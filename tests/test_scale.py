@@ -300,7 +300,7 @@ def test_a_sensitivity_point_over_the_budget_names_its_seeds_and_steps(tmp_path,
     not advising fewer rows (its table is five rows)."""
     f = tmp_path / "sens.toml"
     f.write_text('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["montecarlo.ekf.rms_error"]\n'
-                 '[at]\n"sensor.feedback" = "ekf"\n"seeds.count" = 2000\n"loop.settle" = 0.1\n')
+                 '[at]\n"seeds.count" = 2000\n"loop.settle" = 0.1\n')
     assert main(["study", str(f), "--memory-budget", "1M", "--no-progress", "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "over the memory budget of 1.00 MiB" in err[0], err

@@ -379,9 +379,8 @@ def test_sensitivity_counts_the_seeds_left_out_of_its_means(tmp_path):
     p = _write(tmp_path, "settle.toml", """study = "sensitivity"
 title = "settling"
 wrt = ["controller.kp"]
-metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_error", "peaks.peak_velocity"]
+metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_error"]
 [at]
-"sensor.feedback" = "measurement"
 "loop.settle" = 1.0
 "seeds.count" = 8
 [range]
@@ -415,7 +414,6 @@ metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_e
     # only a settling time is counted as unsettled, only a Monte Carlo metric as flagged
     assert pd.isna(sens.loc["montecarlo.measurement.rms_error", "unsettled_seeds"])
     assert sens.loc["montecarlo.measurement.rms_error", "flagged_seeds"] == 0
-    assert pd.isna(sens.loc["peaks.peak_velocity", "flagged_seeds"])
     assert f"{s['unsettled_seeds']} of 8 seeds unsettled, out of the mean" in "\n".join(out.summary)
     assert "left out of that point's Monte Carlo mean and counted" in out.tables["sensitivity"][1][0]
 
@@ -904,6 +902,19 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     # a sensitivity: a derivative of 0 by construction
     ('study = "sensitivity"\nwrt = ["plant.mode_damping", "controller.kp"]\nmetrics = ["tracking.rms_error"]\n',
      "wrt plant.mode_damping: has no effect without a nonzero at.plant.mode_freq"),
+    # base-point fields no output reads (rows byte-identical without them): the Monte Carlo paths run their
+    # own feedback; only a Monte Carlo output runs over seeds.count seeds
+    ('study = "sweep"\n[at]\n"sensor.feedback" = "ekf"\n"seeds.count" = 4\n[axes]\n"controller.kp" = [50.0, 60.0]\n'
+     '[outputs]\nmontecarlo = { paths = ["measurement", "ekf"] }\n',
+     "at.sensor.feedback = 'ekf': no output reads it: the Monte Carlo paths run their own feedback"),
+    ('study = "sweep"\n[at]\n"seeds.count" = 2\n[axes]\n"controller.kp" = [50.0, 60.0]\n[outputs]\ntracking = {}\n',
+     "at.seeds.count = 2: no output reads it: only a Monte Carlo output or metric runs over seeds"),
+    # a metric of the move alone beside parameters none of which is the move's: a block of zeros
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["peaks.peak_acceleration", "tracking.rms_error"]\n',
+     "metrics[0] = 'peaks.peak_acceleration': no parameter moves it: it reads only the move.* fields"),
+    # a relative step lost to rounding: every finite difference 0 beside the derivatives
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["tracking.rms_error"]\nfd_step = 1e-300\n',
+     "fd_step = 1e-300: must be a finite number in [1e-12, 0.1]"),
     # a parameter no metric reads: the optimum depends on the move alone (a derivative of 0 by construction)
     ('study = "sensitivity"\nwrt = ["move.distance", "controller.kp"]\nmetrics = ["optimum.peak_acceleration"]\n',
      "wrt controller.kp: no metric reads it: the metric 'optimum.peak_acceleration' reads only the move.* fields"),

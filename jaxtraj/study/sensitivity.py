@@ -102,7 +102,8 @@ SCHEMA = {
                     doc="one-at-a-time low/high: base * (1 - spread) and base * (1 + spread), the lower "
                     "the low one, where [range] gives none"),
     "range": "optional {field = [low, high]} for the one-at-a-time table",
-    "fd_step": Field("float", 1e-4, lo=0.0, hi=0.1, lo_open=True, doc="relative step of the finite differences"),
+    # below about 1e-12 a relative step is lost to rounding (50 (1 + 1e-300) is 50: every difference 0)
+    "fd_step": Field("float", 1e-4, lo=1e-12, hi=0.1, doc="relative step of the finite differences"),
 }
 
 
@@ -151,6 +152,12 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     S.check_needs(base, given, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", varied=set(wrt),
                   paths=_paths(metrics), optimum="optimum.peak_acceleration" in metrics)
     S.check_read(given, metrics, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", noun="metric")
+    # the converse: a metric of the move alone beside parameters that are none of the move's (rows of 0)
+    if not any(str(w).startswith("move.") for w in wrt):
+        for i, m in enumerate(metrics):
+            if m.split(".", 1)[0] in S.MOVE_ONLY:
+                raise ConfigError(f"{source}: metrics[{i}] = {m!r}: no parameter moves it: it reads only the move.* "
+                                  f"fields, and wrt names none ({', '.join(wrt)})")
     rng = raw.get("range", {})
     if not isinstance(rng, dict):
         raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")

@@ -65,7 +65,7 @@ OUTPUTS_SCHEMA = {
 }
 SCHEMA = {
     **common_schema(NAME),
-    "chunk": _F("int", 4096, lo=1, hi=10_000_000, doc="rows per compiled call"),
+    "chunk": _F("int", 4096, lo=1, hi=10_000_000, doc="rows per compiled call (with a Monte Carlo output, runs: rows x seeds, at most 2048)"),
     "at": "spec fields of the base point (see jaxtraj study --describe sweep)",
     "axes": "dotted float spec fields, each a list or {start, stop, num, log}",
     "zip": "groups of axes that move together, e.g. [[\"controller.kp\", \"controller.ki\"]]",
@@ -443,7 +443,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
 def describe() -> list[str]:
     lines = ["study = \"sweep\"; keys: title, description, precision (\"float64\" or \"float32\"), chunk (rows per "
-             "compiled call), [at] (base point: any spec field below), [axes] (float spec fields), zip, "
+             "compiled call; with a Monte Carlo output, rows x seeds), [at] (base point: any spec field below), [axes] (float spec fields), zip, "
              "[outputs], [figures], [quick]", "",
              "[axes]: \"NAME\" = [V1, V2, ...] or \"NAME\" = { start = A, stop = B, num = N, log = false }; zip = "
              "[[\"NAME1\", \"NAME2\"]] moves axes of equal length together", "", "[outputs] (with their defaults):"]
