@@ -363,7 +363,7 @@ def simulate(specs: S.Specs, figure=None) -> dict:
         # settling_time is None for a run that ended outside the settling band (inf) as for a flagged one
         "settled": bool(int(m["status"]) == _status.OK and np.isfinite(m["settling_time"])),
         "settle_band": CL.LoopOptions().settle_band,
-        "spectral_radius": float(m["spectral_radius"]),
+        "spectral_radius": finite_or_none(m["spectral_radius"]),  # None: a model that is not finite
         "stable": bool(m["stable"]),
         "gain_margin": finite_or_none(m["gain_margin"]),  # None: inf (no phase crossover) or not defined
         "phase_margin_deg": finite_or_none(m["phase_margin"]),
@@ -593,8 +593,12 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
                        chunk=starts, progress=progress, desc="holdout").table
         table["holdout_objective"] = h["objective"].to_numpy()
         table["holdout_runs_ok"] = h["runs_ok"].to_numpy()
+        table["holdout_peak_control"] = h["peak_control"].to_numpy()
+        table["holdout_feasible"] = h["feasible"].to_numpy()
     else:  # nothing held out (a noiseless loop: every seed gives the training run): no held-out value
         table["holdout_objective"] = np.nan
+        table["holdout_peak_control"] = np.nan
+        table["holdout_feasible"] = False
         table["holdout_runs_ok"] = np.ones(len(table), dtype=bool)
     wall = time.perf_counter() - t0
     ok = table["status"].to_numpy() == _status.OK
@@ -608,7 +612,10 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         "objective": finite_or_none(r["objective"]), "objective_metric": Tn.objective_label(objective),
         "holdout_objective": finite_or_none(r["holdout_objective"]),
         "gain_margin": finite_or_none(r["gain_margin"]), "phase_margin_deg": finite_or_none(r["phase_margin"]),
-        "spectral_radius": float(r["spectral_radius"]), "stable": bool(r["spectral_radius"] < 1.0),
+        "spectral_radius": finite_or_none(r["spectral_radius"]), "stable": bool(r["spectral_radius"] < 1.0),
+        # the constraints on the held-out seeds too (the descent saw the training seeds only)
+        "holdout_peak_control": finite_or_none(r["holdout_peak_control"]),
+        "holdout_feasible": None if not hold else bool(r["holdout_feasible"]),
         "peak_control": finite_or_none(r["peak_control"]),
         "evaluations": int(table["evaluations"].sum()), "status": _status.name(int(r["status"])) if ok.any()
         else "infeasible", "start": int(r["start"]), "starts": starts, "feasible_starts": int(ok.sum()),

@@ -187,7 +187,8 @@ def _cmd_simulate(args) -> int:
                    f"margin {none + ' (no gain crossover)' if pm is None else format(pm, '.4g') + ' deg'}")
     else:
         margins = "gain and phase margins n/a (the discretised model is not finite)"
-    print(f"  status {out['status']}; closed-loop spectral radius {out['spectral_radius']:.6f} "
+    rho = "n/a" if out["spectral_radius"] is None else format(out["spectral_radius"], ".6f")
+    print(f"  status {out['status']}; closed-loop spectral radius {rho} "
           f"({'stable' if out['stable'] else 'unstable'}); {margins}")
     for w in out["warnings"]:
         print(f"  warning: {w}")
@@ -261,6 +262,9 @@ def _cmd_tune(args) -> int:
             if given:
                 raise ValueError(f"{flag} = {value}: has no effect on a loop that draws no noise (an exact encoder, "
                                  "no --load-noise): every seed gives the same run")
+    if args.starts == 1 and args.start_seed_given:
+        raise ValueError(f"--start-seed = {args.start_seed}: has no effect with --starts 1 (the one start is the "
+                         "given point; the key draws the others)")
     report, _ = answers.tune(specs, names, args.objective, args.min_gain_margin, args.min_phase_margin,
                              args.u_limit, args.seeds, args.holdout, robust, args.robust_mode,
                              args.optimizer, args.starts, args.iters, args.start_seed)
@@ -268,7 +272,8 @@ def _cmd_tune(args) -> int:
         print(json.dumps(report))
         return 0
     tuned = ", ".join(f"{n} {report[n]:.6g}" for n in report["tuned"])
-    print(f"tuned ({report['method']}): {tuned}")
+    head = "tuned" if report["status"] == "ok" else "NOT tuned: no start meets every constraint; the least bad"
+    print(f"{head} ({report['method']}): {tuned}")
     print(f"  status {report['status']}; {report['feasible_starts']} of {report['starts']} starts meet every "
           f"constraint; {report['evaluations']} evaluations in {report['time_s']:.1f} s "
           f"(compile {report['compile_s']:.1f} s)")
@@ -286,7 +291,11 @@ def _cmd_tune(args) -> int:
     none = "inf" if report["stable"] else "none"  # no crossover: simulate's rule (an unstable loop has no margin)
     print(f"  gain margin {none if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
           f"{none if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
-          f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V")
+          f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V"
+          + (f" (<= {args.u_limit:g})" if args.u_limit else ""))
+    if report["holdout"] and report["holdout_feasible"] is False:
+        print(f"  warning: on the {report['holdout']} held-out seeds a constraint is not met (peak control "
+              f"{g(report['holdout_peak_control'])} V)")
     return 0
 
 
@@ -542,10 +551,11 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--optimizer", default="lbfgs", choices=("adam", "lbfgs"))
     tu.add_argument("--starts", type=int, default=8, help="starts, the first at the base point (default 8)")
     tu.add_argument("--iters", type=int, default=40, help="iterations per penalty round (default 40)")
-    tu.add_argument("--start-seed", type=int, default=0, help="key of the random starts")
+    tu.add_argument("--start-seed", type=int, default=0, action=_Given, help="key of the random starts")
     tu.add_argument("--json", action="store_true", help="print one JSON object")
     _budget_flag(tu)
-    tu.set_defaults(func=_cmd_tune, robust_mode_given=False, seeds_given=False, holdout_given=False)
+    tu.set_defaults(func=_cmd_tune, robust_mode_given=False, seeds_given=False, holdout_given=False,
+                    start_seed_given=False)
 
     st = sub.add_parser("study", help="run a study (studies/NAME.toml or a path)")
     st.add_argument("name", nargs="?", default=None, help="study name or path to a .toml file")

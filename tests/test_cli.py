@@ -390,6 +390,10 @@ def test_simulate_json(capsys):
     rc, out, _ = _main(capsys, "simulate", "--kp", "5e4", "--ki", "0", "--kd", "0", "--json")
     d = json.loads(out)
     assert d["status"] == "diverged" and not d["stable"] and d["rms_error"] is None and not d["settled"]
+    # a model that is not finite: no spectral radius, null and never NaN (which is not JSON)
+    rc, out, _ = _main(capsys, "simulate", "--inertia-scale", "1e-300", "--json")
+    d = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
+    assert rc == 0 and d["status"] == "nonfinite" and d["spectral_radius"] is None and not d["stable"]
 
 
 def test_an_unstable_loop_without_crossovers_has_no_margins_not_inf(capsys):

@@ -90,6 +90,7 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     assert r["objective"] < r["base_objective"]  # better than where it started (the paper's default gains)
     # a noiseless loop holds nothing out: no held-out value (it had repeated the training objective)
     assert r["holdout"] == 0 and r["holdout_objective"] is None and r["objective_metric"] == "rms_error"
+    assert r["holdout_peak_control"] is None and r["holdout_feasible"] is None
     # simulate, with the tuned gains: the same margins, the same objective (a noiseless loop)
     sim = answers.simulate(S.make(move={"split": 0.21}, controller={"kp": r["kp"], "ki": r["ki"], "kd": r["kd"]}))
     assert sim["gain_margin"] == pytest.approx(r["gain_margin"], rel=1e-9)
@@ -140,6 +141,7 @@ def test_a_signed_objective_is_minimised_by_its_magnitude():
     # seeds have no effect on the default loop (an exact encoder): one run stands for every seed
     (["tune", "--seeds", "8"], "--seeds = 8: has no effect on a loop that draws no noise"),
     (["tune", "--holdout", "4"], "--holdout = 4: has no effect on a loop that draws no noise"),
+    (["tune", "--starts", "1", "--start-seed", "5"], "--start-seed = 5: has no effect with --starts 1"),
     (["tune", "--distance", "0"], "--distance = 0: a zero move without a load or noise leaves every tracking"),
 ])
 def test_tune_bad_input_one_line_exit_2(capsys, argv, needle):
