@@ -586,6 +586,8 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     u = np.asarray(jax.device_get(jax.vmap(lambda x: Tn.to_u(names, x))(jnp.asarray(xs))))
     rows = {"start": np.arange(starts, dtype=np.int32), **{f"u.{n}": u[:, i] for i, n in enumerate(names)}}
     t0 = time.perf_counter()
+    import pandas as pd  # the sweep engine's tables are DataFrames
+
     res = _sweep.run(Tn.start_kernel(tun), rows, v0, chunk=starts, progress=progress, desc="tune")
     table = res.table
     if hold:
@@ -594,11 +596,11 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         table["holdout_objective"] = h["objective"].to_numpy()
         table["holdout_runs_ok"] = h["runs_ok"].to_numpy()
         table["holdout_peak_control"] = h["peak_control"].to_numpy()
-        table["holdout_feasible"] = h["feasible"].to_numpy()
+        table["holdout_feasible"] = pd.array(h["feasible"].to_numpy(bool), dtype="boolean")
     else:  # nothing held out (a noiseless loop: every seed gives the training run): no held-out value
         table["holdout_objective"] = np.nan
         table["holdout_peak_control"] = np.nan
-        table["holdout_feasible"] = False
+        table["holdout_feasible"] = pd.array([pd.NA] * len(table), dtype="boolean")  # nothing held out: unknown
         table["holdout_runs_ok"] = np.ones(len(table), dtype=bool)
     wall = time.perf_counter() - t0
     ok = table["status"].to_numpy() == _status.OK
