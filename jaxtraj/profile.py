@@ -75,6 +75,7 @@ __all__ = [
     "MONOTONE_SHAPE",
     "MIN_RAMP",
     "min_ramp",
+    "short_ramp_text",
 ]
 
 #: ramp shape of the symmetric ramp: the acceleration stage covers half the
@@ -287,9 +288,14 @@ def _check_ramp(name: str, share, value=None, dtype=None) -> None:
         i = int(np.argmax(bad.reshape(-1))) if arr.ndim else 0
         shown = float(arr.reshape(-1)[i])
         v = shown if value is None else float(np.asarray(value, dtype=float).reshape(-1)[i])
-        precision = np.dtype(_dtype_or_default(dtype)).name
-        raise ValueError(f"{name} = {_fmt(v)}: a ramp of {shown:.3g} of the duration is rounded away against it "
-                         f"(below {floor:.2g}, 3 eps of {precision}, no digit of the peaks is right)")
+        raise ValueError(f"{name} = {_fmt(v)}: {short_ramp_text(shown, dtype)}")
+
+
+def short_ramp_text(share: float, dtype=None) -> str:
+    """Why a ramp ``share`` under :func:`min_ramp` of ``dtype`` is refused (the kernels' and the specs' words)."""
+    precision = np.dtype(_dtype_or_default(dtype)).name
+    return (f"a ramp of {share:.3g} of the duration is rounded away against it (below {min_ramp(dtype):.2g}, "
+            f"3 eps of {precision}, no digit of the peaks is right)")
 
 
 def check_knots(knots: Knots, duration, distance) -> None:

@@ -451,11 +451,10 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
                      "move.distance")) is not None:
         fail(f"{n('move.duration')} = {v[0]:g}, {n('move.distance')} = {v[1]:g}: outside the validity envelope; "
              f"must be {_profile.envelope_text((n('move.duration'), n('move.distance')))}{where()}")
-    floor = _profile.min_ramp(np.float32 if precision == "float32" else np.float64)
+    working = np.float32 if precision == "float32" else np.float64
     if m.plan == "split" and m.family in ("three-stage", "trapezoid") and \
-            (v := bad_row(col("move.split") < floor, "move.split")) is not None:
-        fail(f"{n('move.split')} = {v[0]!r}: a ramp of {v[0]:.3g} of the duration is rounded away against it "
-             f"(below {floor:.2g}, 3 eps of {precision}, no digit of the peaks is right){where()}")
+            (v := bad_row(col("move.split") < _profile.min_ramp(working), "move.split")) is not None:
+        fail(f"{n('move.split')} = {v[0]!r}: {_profile.short_ramp_text(v[0], working)}{where()}")
     if (v := bad_row(col("move.duration") / col("loop.dt") < MIN_SAMPLES, "loop.dt", "move.duration")) is not None:
         fail(f"{n('loop.dt')} = {v[0]:g}: only {v[1] / v[0]:.3g} samples per move of {v[1]:g} s; at least "
              f"{MIN_SAMPLES} are needed (a coarser loop is not a discretisation of this move){where()}")
