@@ -432,13 +432,18 @@ def _label(name: str, unit: str) -> str:
     return f"{name} [{unit}]" if unit else name
 
 
-def _scale_of(values) -> str:
+def _scale_of(values, log: bool = False) -> str:
+    """``log`` for an axis declared log-spaced (``log = true``: its points are
+    evenly spaced on a log scale, whatever their range) or one spanning over
+    100x; ``linear`` otherwise, and wherever a value is not positive."""
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
-    return "log" if v.size > 1 and v.min() > 0 and v.max() / v.min() > 100 else "linear"
+    if v.size == 0 or v.min() <= 0:
+        return "linear"
+    return "log" if log or (v.size > 1 and v.max() / v.min() > 100) else "linear"
 
 
-def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label):
+def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label, xlog=False, ylog=False):
     """One heatmap panel over a rectangular grid; flagged (NaN) cells hatched grey."""
     finite = V[np.isfinite(V)]
     log = finite.size > 1 and finite.min() > 0 and finite.max() / finite.min() > 30
@@ -449,18 +454,29 @@ def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label):
         ax.pcolor(x, y, np.ma.masked_where(np.isfinite(V), np.ones_like(V)), hatch="///", alpha=0.0,
                   shading="auto")
     fig.colorbar(mesh, ax=ax, label=("log10 " if log else "") + label)
-    ax.set_xscale(_scale_of(x))
-    ax.set_yscale(_scale_of(y))
+    ax.set_xscale(_scale_of(x, xlog))
+    ax.set_yscale(_scale_of(y, ylog))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
 
 
-def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_panels: int = 12):
+def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_panels: int = 12,
+          log_axes=(), zipped: dict | None = None):
     """A metric over a sweep's axes: a line for one axis, a heatmap for two,
     small multiples (one heatmap of the last two axes per value of the
     others) beyond. Flagged rows (NaN) are left out of lines and hatched grey
-    in heatmaps; a placeholder says when nothing is finite."""
+    in heatmaps; a placeholder says when nothing is finite.
+
+    ``log_axes`` are drawn on a log scale (the study's ``log = true`` axes);
+    ``zipped`` maps a drawn axis to the axes that move with it, which its
+    label names."""
     import pandas as pd
+
+    zipped = zipped or {}
+
+    def axis_label(a):
+        with_ = zipped.get(a, ())
+        return _label(a, units.get(a, "")) + (f", zipped with {', '.join(with_)}" if with_ else "")
 
     y_all = np.asarray(table[metric], dtype=float)
     if not np.isfinite(y_all).any():
@@ -473,9 +489,9 @@ def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_pane
         fig, ax = plt.subplots(figsize=(6.5, 4))
         ok = np.isfinite(y)
         ax.plot(x[ok], y[ok], "-", color="C0", lw=1.5, marker="." if ok.sum() <= 60 else None)
-        ax.set_xscale(_scale_of(x))
+        ax.set_xscale(_scale_of(x, a in log_axes))
         ax.set_yscale(_scale_of(y[ok]))
-        ax.set_xlabel(_label(a, units.get(a, "")))
+        ax.set_xlabel(axis_label(a))
         ax.set_ylabel(label)
         n_bad = int((~ok).sum())
         if n_bad:
@@ -495,7 +511,7 @@ def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_pane
     for ax, (key, grp) in zip(axs.flat, shown):
         piv = pd.pivot_table(grp, index=ya, columns=xa, values=metric, aggfunc="first", dropna=False)
         _grid_panel(ax, fig, piv.columns.to_numpy(float), piv.index.to_numpy(float), piv.to_numpy(float),
-                    _label(xa, units.get(xa, "")), _label(ya, units.get(ya, "")), label)
+                    axis_label(xa), axis_label(ya), label, xa in log_axes, ya in log_axes)
         if outer:
             key = key if isinstance(key, tuple) else (key,)
             ax.set_title(", ".join(f"{a} = {k:.4g}" for a, k in zip(outer, key)), fontsize=8)

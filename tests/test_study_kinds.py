@@ -129,9 +129,30 @@ def test_a_zipped_group_is_drawn_as_one_axis(tmp_path):
 
     labels = [a.get_xlabel() + " | " + a.get_ylabel() for a in figure(True).axes]
     assert any("move.split" in t and "move.distance" in t for t in labels), labels
-    assert not any("move.shape" in t for t in labels), labels
+    # the group's other member is named in its first one's label, not drawn as an axis of its own
+    assert "move.distance [mm] | move.split, zipped with move.shape" in labels, labels
+    assert not any(t.startswith("move.shape") or "| move.shape" in t for t in labels), labels
     ax = figure(False).axes[0]
-    assert "move.split" in ax.get_xlabel() and len(ax.lines) == 1 and len(ax.lines[0].get_xdata()) == 3
+    assert ax.get_xlabel().startswith("move.split") and "zipped with move.shape" in ax.get_xlabel()
+    assert len(ax.lines) == 1 and len(ax.lines[0].get_xdata()) == 3
+
+
+def test_a_log_spaced_axis_is_drawn_on_a_log_scale(tmp_path):
+    """An axis declared ``log = true`` is drawn on a log scale whatever its
+    range (its points are evenly spaced there); a linear axis of the same
+    short range stays linear. The scale had followed the range alone (over
+    100x), so a 10x log axis was drawn linear, its points bunched at one end."""
+    def scales(log):
+        spec = "{ start = 20.0, stop = 200.0, num = 4" + (", log = true }" if log else " }")
+        p = _write(tmp_path, f"log{int(log)}.toml", 'study = "sweep"\n[axes]\n'
+                   f'"move.distance" = {spec}\n"move.duration" = [1.0, 2.0]\n[outputs]\npeaks = {{}}\n')
+        _, out = St.run_study(str(p), out=tmp_path / f"res{int(log)}", progress=False)
+        ax = out.figures["sweep_peaks_peak_acceleration"].axes[0]
+        assert ax.get_ylabel() == "move.distance [mm]", ax.get_ylabel()  # a heatmap: the last axis across
+        return ax.get_xscale(), ax.get_yscale()
+
+    assert scales(True) == ("linear", "log")
+    assert scales(False) == ("linear", "linear")
 
 
 # ---------------------------------------------------------------------------

@@ -421,10 +421,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     # a zipped group moves as one axis: drawn over its first member (crossed, its rows would fill one
     # diagonal of a grid that is not there)
     drawn = [a for a in axes if not any(a in g and a != g[0] for g in cfg["zip"])]
+    zipped = {g[0]: g[1:] for g in cfg["zip"]}  # named in the first member's label
+    log_axes = {a for a, v in cfg["axes"].items() if v.get("log")}
     shown = _without_flagged(df)
     for m in _figure_metrics(cfg, shown):
         out.figures[f"sweep_{m.replace('.', '_')}"] = plots.sweep(shown, drawn, m, units,
-                                                                  title=f"{cfg['title']}: {m}")
+                                                                  title=f"{cfg['title']}: {m}",
+                                                                  log_axes=log_axes, zipped=zipped)
     t = info["timings"]
     out.timings = {k: round(v, 4) for k, v in t.items()}
     out.counts = {**info["counts"], **{f"flagged.{c}": k for c, k in flagged.items()}}
