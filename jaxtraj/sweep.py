@@ -272,7 +272,8 @@ def run(
 
     Returns:
       :class:`SweepResult` with one table row per input row. ``compile_s`` is
-      close to 0 when an executable of the same kernel and chunk shape was cached.
+      close to 0 when an executable of the same kernel and chunk shape was cached;
+      ``run_s`` includes reading back the parts a resumed run reuses.
     """
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk = {chunk!r}: must be an integer >= 1")
@@ -305,12 +306,14 @@ def run(
         call = store.begin(name, rows, fixed, size, str(np.dtype(dtype)), n_chunks)
     mine = [c for c in range(n_chunks) if call is None or call.mine(c)]
     got: dict = {}
+    t_read = time.perf_counter()
     for c in mine if call is not None else ():
         part = call.load(c, min(size, n - c * size))
         if part is not None:
             got[c] = part
+    read_s = time.perf_counter() - t_read  # a resume's parts read back: run time, not compile time
     compiled = _compiled(entry) if len(got) < len(mine) else None
-    compile_s = time.perf_counter() - t0
+    compile_s = time.perf_counter() - t0 - read_s
 
     out_info = entry.out_info
     names = list(out_info)
@@ -341,7 +344,7 @@ def run(
                 columns[k][c * size:min((c + 1) * size, n)] = out[k]
             bar.update(min(size, n - c * size))
     bar.close()
-    run_s = time.perf_counter() - t0
+    run_s = time.perf_counter() - t0 + read_s
 
     table = pd.DataFrame({**rows, **columns})
     return SweepResult(table, compile_s, run_s, size, n_chunks, entry.estimate)

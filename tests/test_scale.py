@@ -70,7 +70,7 @@ def _manifest(folder: Path) -> dict:
     return json.loads((folder / "manifest.json").read_text())
 
 
-def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
+def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path, monkeypatch):
     study = _study(tmp_path)
     killed = _cli("study", str(study), "--out", str(tmp_path / "out"), "--no-progress",
                   env={parts.FAULT_ENV: "3:KILL"})
@@ -80,9 +80,21 @@ def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path):
     # the first part cut short: its size and checksum no longer match the journal
     first = staging / "parts" / "c0000-0000000.npz"
     first.write_bytes(first.read_bytes()[:100])
+    # reading a part back made slow: run time, not compile time (a resume's manifest had counted it as compiling)
+    load, pause = parts.CallParts.load, 2.0
+
+    def slow_load(self, *a, **k):
+        got = load(self, *a, **k)
+        if got is not None:
+            time.sleep(pause)
+        return got
+
+    monkeypatch.setattr(parts.CallParts, "load", slow_load)
     target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
+    monkeypatch.setattr(parts.CallParts, "load", load)
     m = _manifest(target)
     assert m["parts"] == {"written": 4, "reused": 2, "recomputed": 1, "resumed": True}
+    assert m["timings_s"]["run"] >= 2 * pause and m["timings_s"]["compile"] < 2 * pause, m["timings_s"]
     assert not staging.exists() and not (tmp_path / ".out.lock").exists()
     # an uninterrupted run, another chunk size and one chunk: the same tables and figures, bit for bit
     run_study(str(study), out=tmp_path / "whole", progress=False)
