@@ -502,7 +502,8 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
             if np.linalg.eigvalsh(0.5 * (P0 + P0.T)).min() <= 0:
                 fail(f"{n('filter.p0')} = {P0.tolist()}: must be positive definite")
     sd = specs.seeds
-    if sd.first + sd.count > 2**31:
+    # only a Monte Carlo path runs seeds.count seeds; a single run uses seeds.first alone (simulate, tune)
+    if paths and sd.first + sd.count > 2**31:
         fail(f"{n('seeds.count')} = {sd.count}: {n('seeds.first')} + {n('seeds.count')} must be <= 2**31")
     if m.plan.endswith(".json"):
         plan = read_plan(m.plan, source, n("move.plan"))

@@ -146,6 +146,18 @@ def test_a_filter_prior_that_is_not_a_covariance_is_refused(p0, needle):
     assert f"filter.p0 = {p0}: {needle}" in msg
 
 
+def test_the_seed_range_is_checked_where_seeds_count_seeds_run():
+    """``seeds.first + seeds.count <= 2**31`` binds a Monte Carlo run alone: a
+    single run (simulate, tune) uses ``seeds.first`` only, and ``--seed
+    2147483000`` had been refused as ``--count = 1000``, a flag those commands
+    do not have."""
+    late = S.make(seeds={"first": 2**31 - 10})
+    S.check(late)  # one run, seed 2**31 - 10
+    S.check(S.make(seeds={"first": 2**31 - 10, "count": 10}), paths=("measurement",))
+    msg = _message(lambda: S.check(late, paths=("measurement",)))
+    assert "seeds.count = 1000: seeds.first + seeds.count must be <= 2**31" in msg, msg
+
+
 def test_cross_field_messages_name_flags_through_the_cli(capsys):
     rc, _, err = _main(capsys, "simulate", "--dt", "2")
     assert rc == 2 and err.strip() == "jaxtraj: error: --dt = 2: must be below --duration (2 s)"
