@@ -500,6 +500,30 @@ def _simulate_jit(st: B.Static):
     return _JITS[st]
 
 
+def tune_starts(names: tuple, base_x, starts: int, seed: int) -> tuple[np.ndarray, list[str]]:
+    """``tune``'s starting points, ``(starts, len(names))``: the given point
+    first, the others drawn from each parameter's start range by ``seed``,
+    all clipped to the search box; and a warning for each given value the box
+    moved (a log-space gain of 0 starts on the box's floor)."""
+    from jaxtraj import tune as Tn
+
+    rng = np.random.default_rng(seed)
+    xs = [np.asarray(base_x, dtype=float)]
+    for _ in range(starts - 1):
+        x = []
+        for n in names:
+            p = Tn.PARAMS[n]
+            lo, hi = p.start
+            x.append(math.exp(rng.uniform(math.log(lo), math.log(hi))) if p.log else rng.uniform(lo, hi))
+        xs.append(np.array(x))
+    lo_box, hi_box = [Tn.PARAMS[n].box[0] for n in names], [Tn.PARAMS[n].box[1] for n in names]
+    xs = np.clip(np.stack(xs), lo_box, hi_box)
+    warnings = [f"the first start is not the given {S.flag_name(Tn.PARAMS[n].field)} {xs_i:g}: it is outside "
+                f"{n}'s search box [{lo_box[i]:g}, {hi_box[i]:g}]{' (log-spaced)' if Tn.PARAMS[n].log else ''}, so "
+                f"that start is at {xs[0, i]:g}" for i, (n, xs_i) in enumerate(zip(names, base_x)) if xs[0, i] != xs_i]
+    return xs, warnings
+
+
 def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error", min_gain_margin: float = 2.0,
          min_phase_margin: float = 30.0, u_limit: float = 0.0, seeds: int = 8, holdout: int = 32,
          robust: tuple | None = None, robust_mode: str = "worst", optimizer: str = "lbfgs", starts: int = 8,
@@ -572,17 +596,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
                     robust[0] if robust else "", tuple(float(r) for r in robust[1]) if robust else (), robust_mode,
                     train, hold, optimizer, iters, path_len=path_len)
     v0 = B.values_of(specs)
-    base_x = np.array([float(v0[Tn.PARAMS[n].field]) for n in names])
-    rng = np.random.default_rng(seed)
-    xs = [base_x]
-    for _ in range(starts - 1):
-        x = []
-        for n in names:
-            p = Tn.PARAMS[n]
-            lo, hi = p.start
-            x.append(math.exp(rng.uniform(math.log(lo), math.log(hi))) if p.log else rng.uniform(lo, hi))
-        xs.append(np.array(x))
-    xs = np.clip(np.stack(xs), [Tn.PARAMS[n].box[0] for n in names], [Tn.PARAMS[n].box[1] for n in names])
+    xs, warnings = tune_starts(names, np.array([float(v0[Tn.PARAMS[n].field]) for n in names]), starts, seed)
     u = np.asarray(jax.device_get(jax.vmap(lambda x: Tn.to_u(names, x))(jnp.asarray(xs))))
     rows = {"start": np.arange(starts, dtype=np.int32), **{f"u.{n}": u[:, i] for i, n in enumerate(names)}}
     t0 = time.perf_counter()
@@ -629,6 +643,6 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         "method": f"{optimizer}, quadratic penalty with continuation mu = {', '.join(f'{m:g}' for m in Tn.MUS)}, "
                   f"targets backed off by {Tn.BACKOFF:g}; checked exactly",
         "base_objective": finite_or_none(table["start_objective"].iloc[0]),
-        "compile_s": res.compile_s, "time_s": wall,
+        "warnings": warnings, "compile_s": res.compile_s, "time_s": wall,
     })
     return report, table

@@ -293,6 +293,8 @@ def _cmd_tune(args) -> int:
           f"{none if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
           f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V"
           + (f" (<= {args.u_limit:g})" if args.u_limit else ""))
+    for w in report["warnings"]:
+        print(f"  warning: {w}")
     if report["holdout"] and report["holdout_feasible"] is False:
         print(f"  warning: on the {report['holdout']} held-out seeds a constraint is not met (peak control "
               f"{g(report['holdout_peak_control'])} V)")

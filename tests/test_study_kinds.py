@@ -818,6 +818,33 @@ def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
     assert rc == 0 and out.strip() == f"{p}: valid 'sweep' study", (out, err)
 
 
+@pytest.mark.parametrize("body, quick, needle", [
+    ('study = "sweep"\n[axes]\n"move.split" = [0.2, 0.3]\n[outputs]\npeaks = {}\n',
+     'axes = { "move.split" = [0.2], "move.shape" = [0.5] }',
+     "quick.axes: 'move.shape' not in the file's axes (move.split)"),
+    ('study = "sweep"\n[axes]\n"move.split" = [0.2, 0.3]\n[outputs]\npeaks = {}\n',
+     'outputs = { optimum = { method = "search" } }', "quick.outputs: 'optimum' not in the file's outputs (peaks)"),
+    ('study = "sensitivity"\nwrt = ["move.distance"]\nmetrics = ["peaks.peak_acceleration"]\n',
+     'wrt = ["move.duration"]', "quick.wrt: 'move.duration' not in the file's wrt (move.distance)"),
+    ('study = "sensitivity"\nwrt = ["move.distance"]\nmetrics = ["peaks.peak_acceleration"]\n',
+     'metrics = ["peaks.peak_jerk"]', "quick.metrics: 'peaks.peak_jerk' not in the file's metrics"),
+], ids=["axis", "output", "wrt", "metric"])
+def test_a_quick_form_that_adds_to_the_study_is_refused(tmp_path, capsys, body, quick, needle):
+    """``--quick`` checks the study made smaller; a ``[quick]`` axis, output,
+    parameter or metric the full form lacks checked another study (a column the
+    full run never writes). Refused by ``--check`` of the full file too; a
+    ``[quick]`` that shrinks the same names is valid."""
+    p = _write(tmp_path, "q.toml", body + "[quick]\n" + quick + "\n")
+    for extra in ([], ["--quick"]):
+        rc, out, err = _main(capsys, "study", str(p), "--check", *extra)
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+        assert "the quick form may shrink the study, not add to it" in err, err
+    ok = _write(tmp_path, "ok.toml", body + "[quick]\n" + ('axes = { "move.split" = [0.2] }' if "sweep" in body
+                                                           else 'wrt = ["move.distance"]') + "\n")
+    rc, out, err = _main(capsys, "study", str(ok), "--check")
+    assert rc == 0 and "(and its --quick form)" in out, (out, err)
+
+
 @pytest.mark.parametrize("family, peak, why", [
     ("cubic", "peak_jerk", "its acceleration jumps: an impulsive jerk"), ("cubic", "cruise_velocity", "no cruise"),
     ("quintic", "cruise_velocity", "no cruise"),

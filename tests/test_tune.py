@@ -91,6 +91,7 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     # a noiseless loop holds nothing out: no held-out value (it had repeated the training objective)
     assert r["holdout"] == 0 and r["holdout_objective"] is None and r["objective_metric"] == "rms_error"
     assert r["holdout_peak_control"] is None and r["holdout_feasible"] is None
+    assert r["warnings"] == []  # the default gains are inside the search box
     # simulate, with the tuned gains: the same margins, the same objective (a noiseless loop)
     sim = answers.simulate(S.make(move={"split": 0.21}, controller={"kp": r["kp"], "ki": r["ki"], "kd": r["kd"]}))
     assert sim["gain_margin"] == pytest.approx(r["gain_margin"], rel=1e-9)
@@ -107,6 +108,25 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     assert gm == pytest.approx(r["gain_margin"], rel=1e-6) and pm == pytest.approx(r["phase_margin_deg"], rel=1e-6)
     poles = np.asarray(control.poles(control.feedback(Cz * Gp, 1)))
     assert np.max(np.abs(poles)) == pytest.approx(r["spectral_radius"], rel=1e-7)
+
+
+def test_a_start_outside_the_search_box_is_moved_onto_it_with_a_warning():
+    """The first start is the given point; a value outside the box (``--kd 0``
+    in log space, a huge ``--kp``) starts on the box's edge, and the report
+    says so: it had started there without a word."""
+    xs, warnings = answers.tune_starts(("kp", "ki", "kd"), np.array([2e6, 200.0, 0.0]), 4, seed=0)
+    lo, hi = np.array([Tn.PARAMS[n].box for n in ("kp", "ki", "kd")]).T
+    np.testing.assert_array_equal(xs[0], [1e6, 200.0, 1e-5])
+    assert xs.shape == (4, 3) and np.all((xs >= lo) & (xs <= hi))
+    assert warnings == [
+        "the first start is not the given --kp 2e+06: it is outside kp's search box [0.01, 1e+06] (log-spaced), so "
+        "that start is at 1e+06",
+        "the first start is not the given --kd 0: it is outside kd's search box [1e-05, 1000] (log-spaced), so that "
+        "start is at 1e-05"]
+    # inside the box: the given point itself, no warning; the drawn starts do not depend on the first
+    xs2, w2 = answers.tune_starts(("kp", "ki", "kd"), np.array([50.0, 200.0, 0.2]), 4, seed=0)
+    assert w2 == [] and xs2[0].tolist() == [50.0, 200.0, 0.2]
+    np.testing.assert_array_equal(xs2[1:], xs[1:])
 
 
 def test_a_signed_objective_is_minimised_by_its_magnitude():

@@ -10,7 +10,7 @@ A study file of these kinds::
     "controller.kp" = 80.0    # dotted, or as a table [at.controller]
     [axes]                    # sweep: dotted spec fields, each a list or {start, stop, num, log}
     "move.distance" = { start = 50.0, stop = 300.0, num = 20 }
-    [quick]                   # overrides for --quick (an axis given here replaces the file's)
+    [quick]                   # overrides for --quick (an axis given here replaces the file's; none new)
     axes = { "move.distance" = [50.0, 300.0] }
 """
 
@@ -46,6 +46,15 @@ def split_quick(raw: dict, source: str, quick: bool) -> dict:
         raise ConfigError(f"{source}: quick = {q!r}: must be a table of overrides")
     check_keys(q, {k: None for k in raw if k not in ("study",)} | {"at": None, "axes": None, "outputs": None,
                                                                    "chunk": None, "zip": None}, source, "quick.")
+    # the quick form is the same study made smaller: an axis, output, parameter or metric the full form
+    # lacks would make --quick check another study (its tables with columns the full run never writes)
+    for k in ("axes", "outputs", "wrt", "metrics"):
+        full, small = raw.get(k), q.get(k)
+        if isinstance(full, (dict, list)) and isinstance(small, (dict, list)):
+            extra = [x for x in small if isinstance(x, str) and x not in full]
+            if extra:
+                raise ConfigError(f"{source}: quick.{k}: {', '.join(map(repr, extra))} not in the file's {k} "
+                                  f"({', '.join(map(str, full))}); the quick form may shrink the study, not add to it")
     if not quick:
         return raw
 
