@@ -471,7 +471,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
     loops = any(m.startswith(("tracking.", "montecarlo.")) or m == "ekf_advantage" for m in metrics)
     note = (f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {len(names)} parameters x "
-            f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where the base value of the parameter or of the metric is 0); "
+            f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where the base value of "
+            "the parameter or of the metric is 0); "
             f"fd_derivative and fd_elasticity by central differences with relative step {cfg['fd_step']:g} "
             "(absolute where the parameter is 0). ")
     if loops:
