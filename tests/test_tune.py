@@ -184,7 +184,10 @@ def test_tuning_quick_study(tmp_path, interrupted_then_resumed):
                                                          ("joint", "gradient")}
     assert cases["feasible"].all()
     assert (cases["gain_margin"] >= 2.0).all() and (cases["phase_margin"] >= 30.0).all()
-    assert (cases["spectral_radius"] < 1.0).all() and np.isfinite(cases["holdout_objective"]).all()
+    assert (cases["spectral_radius"] < 1.0).all()
+    # both quick cases feed the PID the encoder: no noise, so nothing is held out (as tune reports it); the
+    # column had repeated the training run's objective
+    assert cases["holdout_objective"].isna().all() and "nothing held out: no noise" in text, text
     starts = pd.read_csv(out / "starts.csv")
     tuned = starts[(starts["status"] == 0) & starts["start_feasible"]]
     assert len(tuned) >= 2  # the base point of each case is feasible

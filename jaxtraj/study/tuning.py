@@ -11,7 +11,8 @@ loop stable by its poles) are minimised twice:
 * by a grid of gains (``[grid]``, the ``pid_gains`` study's box): every point
   evaluated exactly, the best that meets the constraints kept.
 
-Both are then judged on the held-out seeds (never used by either) and over the
+Both are then judged on the held-out seeds (never used by either; a case that
+draws no noise holds none out, its held-out objective empty) and over the
 robust plant variants (``[robust]``, the inertia at 0.7, 1 and 1.3 times
 nominal): the worst objective and the smallest margins over them.
 
@@ -103,9 +104,8 @@ def _tuning(cfg, case, seeds, robust=()):
 
 
 def _seeds(cfg, specs):
-    """Training and held-out seeds as the tuner takes them; a noiseless loop is judged on its one run."""
-    train, hold = Tn.seed_split(B.static_of(specs), specs.seeds.first, cfg["tune"]["seeds"], cfg["tune"]["holdout"])
-    return train, hold or train
+    """Training and held-out seeds as the tuner takes them (a noiseless loop: its one run, nothing held out)."""
+    return Tn.seed_split(B.static_of(specs), specs.seeds.first, cfg["tune"]["seeds"], cfg["tune"]["holdout"])
 
 
 def _points(cfg, case, rows: dict, seeds, robust=(), extra_fixed=None, progress=False):
@@ -132,15 +132,21 @@ def _grid(cfg, case, progress):
 
 
 def _judge(cfg, case, gains: list, extra=None):
-    """Held-out objective and robustness (worst over the inertias) of gain sets."""
+    """Held-out objective (NaN where nothing is held out: a noiseless loop, whose every seed is the training
+    run, as ``tune`` reports it) and robustness (worst over the inertias) of gain sets."""
     specs = _specs(cfg, case)
     train, hold = _seeds(cfg, specs)
     rows = {f"x.{n}": np.array([g[i] for g in gains]) for i, n in enumerate(("kp", "ki", "kd"))}
     if extra:
         rows.update({k: np.array(v) for k, v in extra.items()})
-    h = _points(cfg, case, rows, hold)
+    h = _points(cfg, case, rows, hold)["objective"].to_numpy(float) if hold else np.full(len(gains), np.nan)
     r = _points(cfg, case, rows, train, robust=tuple(axis_values(cfg["robust"]["inertia_scale"])))
     return h, r
+
+
+def _held_out(rec) -> str:
+    h = rec["holdout_objective"]
+    return "nothing held out: no noise" if np.isnan(h) else f"held out {h:.4g}"
 
 
 def _curves(table: pd.DataFrame, n_rounds: int, path_len: int) -> list:
@@ -184,7 +190,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         split = rep.get("split", cfg["move"]["split"])
         extra = {"move.split": [split]} if case == "joint" else None
         h, r = _judge(cfg, case, [tuned], extra)
-        recs.append(_case_row(case, "gradient", tuned, split, rep["objective"], h["objective"].iloc[0],
+        recs.append(_case_row(case, "gradient", tuned, split, rep["objective"], h[0],
                               rep["gain_margin"], rep["phase_margin_deg"], rep["spectral_radius"], rep["peak_control"],
                               rep["status"] == "ok", rep["evaluations"], rep["time_s"], r.iloc[0]))
         curves = _curves(st_table, len(Tn.MUS), cfg["tune"]["path_len"])
@@ -204,7 +210,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             gb = grid.iloc[b]
             gh, gr = _judge(cfg, case, [(gb["kp"], gb["ki"], gb["kd"])])
             recs.append(_case_row(case, "grid", (gb["kp"], gb["ki"], gb["kd"]), cfg["move"]["split"], gb["objective"],
-                                  gh["objective"].iloc[0], gb["gain_margin"], gb["phase_margin"],
+                                  gh[0], gb["gain_margin"], gb["phase_margin"],
                                   gb["spectral_radius"], gb["peak_control"], ok[b], len(grid), wall, gr.iloc[0]))
             grid.insert(0, "case", case)
             out.tables[f"grid_{case}"] = (grid, [f"Every gain set of the grid, {case} feedback, exactly evaluated on "
@@ -219,12 +225,12 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                       f"{tuned[2]:.3g}")
         mine = next(r_ for r_ in recs if r_["case"] == case and r_["method"] == "gradient")
         summary.append(f"{case}: tuned {', '.join(f'{n} {rep[n]:.4g}' for n in names)}: RMS {rep['objective']:.4g} mm "
-                       f"(held out {mine['holdout_objective']:.4g}); gm {rep['gain_margin']:.3g}, pm "
+                       f"({_held_out(mine)}); gm {rep['gain_margin']:.3g}, pm "
                        f"{rep['phase_margin_deg']:.3g} deg, {rep['evaluations']} evaluations, {rep['time_s']:.1f} s")
         if case != "joint":
             g = recs[-1]
             summary.append(f"{case}: grid best kp {g['kp']:.4g}, ki {g['ki']:.4g}, kd {g['kd']:.4g}: RMS "
-                           f"{g['objective']:.4g} mm (held out {g['holdout_objective']:.4g}) from {g['evaluations']} "
+                           f"{g['objective']:.4g} mm ({_held_out(g)}) from {g['evaluations']} "
                            "points")
         if case == "joint":
             out.tables["pareto"], fig = _pareto(cfg, rep, progress)
@@ -233,7 +239,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out.tables["cases"] = (cases, [
         "Per case, the gradient-tuned gains and the grid's constrained best on the same objective (mean RMS error "
         "over the training seeds) and constraints (gain margin >= {0:g}, phase margin >= {1:g} deg, stable): the "
-        "held-out objective (seeds neither saw), and over the inertia at {2}: the worst objective and the "
+        "held-out objective (seeds neither saw; empty for a case that draws no noise, whose every seed is the "
+        "training run), and over the inertia at {2}: the worst objective and the "
         "smallest margins (robust_feasible: every margin constraint met on every variant). evaluations: "
         "objective-and-gradient evaluations (tuning, all starts) or grid points; wall_s includes compiling.".format(
             cfg["constraints"]["min_gain_margin"], cfg["constraints"]["min_phase_margin"],
