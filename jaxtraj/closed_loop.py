@@ -37,6 +37,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxtraj import feedback as _fb
 from jaxtraj import noise as _noise
@@ -44,7 +45,7 @@ from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "simulate", "track", "load_torque", "LOAD_STREAM", "Stability",
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "step_acceleration", "simulate", "track", "load_torque", "LOAD_STREAM", "Stability",
            "stability", "controller_state_space", "Margins", "margins", "open_loop"]
 
 
@@ -86,6 +87,19 @@ class Trajectory(NamedTuple):
     control: jax.Array
     error: jax.Array
     feedback: jax.Array  # what the controller was fed (measured or estimated position)
+
+
+def step_acceleration(velocity, dt) -> np.ndarray:
+    """A recorded run's acceleration as its ``peak_acceleration`` takes it:
+    over each step, ``(v[k+1] - v[k]) / dt``, at the step's start (time on the
+    last axis); NaN at the last sample, whose step's end state is not recorded.
+    On the host, for figures: ``np.gradient``'s central difference averages two
+    steps, which halves a step-to-step noise, so a panel drawn from it showed
+    half the peak that the metric reports for a loop fed a noisy measurement."""
+    v = np.asarray(velocity, dtype=float)
+    a = np.full(v.shape, np.nan)
+    a[..., :-1] = np.diff(v, axis=-1) / dt
+    return a
 
 
 def simulate(profile: P.Profile, Ad, Bd, gains: _pid.PIDGains, pid_opts: _pid.PIDOptions = _pid.PIDOptions(),

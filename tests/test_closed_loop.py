@@ -349,3 +349,21 @@ def test_n_active_gives_the_metrics_of_a_shorter_run_on_the_same_noise():
         for k in est0:
             np.testing.assert_allclose(est[k], est0[k], rtol=1e-14, err_msg=f"{k} at {n_active}")
     assert np.isfinite(float(masked(0)[0].rms_error))  # clipped to one step, not 0 / 0
+
+
+def test_step_acceleration_is_the_one_the_peak_metric_takes():
+    """The figures' acceleration (Fig. 6, the pid_gains tracking panels) is the
+    metric's: a loop fed the raw range/azimuth measurement, whose voltage and
+    so acceleration jump from step to step, has its ``peak_acceleration`` as
+    the drawn peak (to 1e-9 relative). ``np.gradient``'s central difference,
+    drawn before, showed about half of it."""
+    from jaxtraj import build as B
+    from jaxtraj import specs as S
+
+    specs = S.make(sensor={"feedback": "measurement"}, loop={"settle": 0.2})
+    m, _, tr = B.run_one(specs, record="trajectory")
+    a = CL.step_acceleration(tr.velocity, specs.loop.dt)
+    assert a.shape == tr.velocity.shape and np.isnan(a[-1]) and np.isfinite(a[:-1]).all()
+    np.testing.assert_allclose(np.nanmax(np.abs(a)), float(m.peak_acceleration), rtol=1e-9)
+    smoothed = np.max(np.abs(np.gradient(np.asarray(tr.velocity), np.asarray(tr.t))))
+    assert smoothed < 0.75 * float(m.peak_acceleration), (smoothed, float(m.peak_acceleration))

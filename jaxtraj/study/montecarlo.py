@@ -22,6 +22,7 @@ import pandas as pd
 
 from jaxtraj import batch as BT
 from jaxtraj import build as B
+from jaxtraj import closed_loop as CL
 from jaxtraj import ekf as E
 from jaxtraj import montecarlo as MC
 from jaxtraj import pid as PID
@@ -331,7 +332,7 @@ def _figures(cfg, df, paths, only_fig6=False):
                     notes.append(f"  fig6: the {path} path diverged on seed {seeds[0]}; not drawn")
                     continue
                 vel = np.asarray(tr.velocity[0])
-                runs[path] = (np.asarray(tr.position[0]), vel, np.gradient(vel, t))
+                runs[path] = (np.asarray(tr.position[0]), vel, CL.step_acceleration(vel, cfg["loop"]["dt"]))
             # the raw measurement's noise passes into the voltage: its acceleration (about 10 x the plan's)
             # gets a panel of its own, so that the plan's and the estimate-fed loops' stay readable
             figs["fig6_tracking"] = plots.tracking(

@@ -18,6 +18,7 @@ import pandas as pd
 
 from jaxtraj import batch as BT
 from jaxtraj import build as B
+from jaxtraj import closed_loop as CL
 from jaxtraj import pid as PID
 from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
@@ -220,7 +221,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         _, _, tr = B.run_one(row, record="trajectory", dtype=float_dtype(cfg["precision"]))
         t = np.asarray(tr.t)
         vel = np.asarray(tr.velocity)
-        acc = np.gradient(vel, t)
+        acc = CL.step_acceleration(vel, cfg["loop"]["dt"])  # as its peak_acceleration metric takes it
         prof = profile.three_stage_split(cfg["move"]["duration"], cfg["move"]["distance"], float(b["split"]),
                                          float(b["shape"]))
         plan = _evaluate(prof, t)
