@@ -158,11 +158,12 @@ def check_size(n_rows: int, n_inputs: int, n_outputs: int, what: str) -> None:
                           f"the largest that fits is {memory.largest_fitting(per_row, 0):,} rows")
 
 
-def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = (), precision: str = "float64") -> None:
+def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = (), precision: str = "float64",
+               optimum: bool = False) -> None:
     """Every row's checks across fields (:func:`jaxtraj.specs.check`, vectorised),
     naming an axis ``axes.NAME`` and any other field ``at.NAME``."""
     S.check(base, source, display=lambda d: f"axes.{d}" if d in rows else f"at.{d}", rows=rows, paths=paths,
-            precision=precision)
+            precision=precision, optimum=optimum)
 
 
 def _fixed(base: S.Specs, rows: dict) -> dict:

@@ -368,6 +368,12 @@ def check_read(given: dict, readers, source: str = "", display: Callable[[str], 
             raise ConfigError(f"{pre}{what}: no {noun} reads it: {why}")
     if not readers or any(r not in MOVE_ONLY for r in kinds):
         return
+    if kinds == {"optimum"} and (idle := sorted(k for k in given if k in ("move.split", "move.shape", "move.plan"))):
+        k = idle[0]  # the optimum chooses the split and shape itself; no loop tracks a plan
+        what = _name(k, display) + ("" if given[k] is None else f" = {given[k]!r}")
+        why = ("no loop tracks a plan (a tracking " + noun + " would read it)" if k == "move.plan" else
+               "the optimum chooses the split and shape itself (peaks.* would read it)")
+        raise ConfigError(f"{pre}{what}: no {noun} reads it: {why}")
     if idle := sorted(k for k in given if not k.startswith("move.")):
         k = idle[0]
         what = _name(k, display) + ("" if given[k] is None else f" = {given[k]!r}")
@@ -398,7 +404,8 @@ MAX_STEPS = 2**31 - 1
 
 
 def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
-          paths: tuple = (), row_name: str = "the row of the axes", precision: str = "float64") -> None:
+          paths: tuple = (), row_name: str = "the row of the axes", precision: str = "float64",
+          optimum: bool = False) -> None:
     """Checks across fields, on the host (each field's own range is checked
     by :func:`parse`). Raises :class:`ConfigError`.
 
@@ -411,6 +418,8 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
         output), whose sensor and filter must be valid too.
       row_name: what a row is, in a message (a sensitivity's rows are its points).
       precision: the study's (``"float32"`` raises the shortest ramp to float32's 3 eps).
+      optimum: an optimum is computed (an ``optimum`` output or metric; ``move.plan =
+        'optimum'`` implies it), so a zero move is refused: every split gives it a peak of 0.
     """
     pre = f"{source}: " if source else ""
     n = lambda d: _name(d, display)  # noqa: E731
@@ -451,6 +460,10 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
                      "move.distance")) is not None:
         fail(f"{n('move.duration')} = {v[0]:g}, {n('move.distance')} = {v[1]:g}: outside the validity envelope; "
              f"must be {_profile.envelope_text((n('move.duration'), n('move.distance')))}{where()}")
+    if (optimum or m.plan == "optimum") and (v := bad_row(col("move.distance") == 0, "move.distance")) is not None:
+        # as optimize refuses it: the search would return whichever split it met first, called ok
+        fail(f"{n('move.distance')} = 0: a zero move has no optimum (every split gives it a peak of 0)"
+             + (f"; track it with {n('move.plan')} = 'split'" if m.plan == "optimum" else "") + where())
     working = np.float32 if precision == "float32" else np.float64
     if m.plan == "split" and m.family in ("three-stage", "trapezoid") and \
             (v := bad_row(col("move.split") < _profile.min_ramp(working), "move.split")) is not None:

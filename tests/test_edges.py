@@ -158,6 +158,9 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     # too coarse a sample time for the move: refused, not 5 steps with margins
     (["simulate", "--dt", "0.5"], "--dt = 0.5: only 4 samples per move of 2 s; at least 20 are needed"),
     (["simulate", "--settle", "1e300"], "a run counts at most 2**31 - 1 steps"),
+    # a zero move's optimum: whichever split the search met first, called ok
+    (["simulate", "--plan", "optimum", "--distance", "0"],
+     "--distance = 0: a zero move has no optimum (every split gives it a peak of 0); track it with --plan = 'split'"),
     # flags that would have no effect
     (["optimize", "--method", "grid", "--optimizer", "adam"], "--optimizer = 'adam': only for --method gradient"),
     (["optimize", "--method", "grid", "--starts", "5"], "--starts = 5: the grid has no starts"),

@@ -818,6 +818,34 @@ def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
     assert rc == 0 and out.strip() == f"{p}: valid 'sweep' study", (out, err)
 
 
+@pytest.mark.parametrize("body, needle", [
+    ('study = "sweep"\n[axes]\n"move.distance" = [0.0, 20.0]\n[outputs]\noptimum = {}\n',
+     "axes.move.distance = 0: a zero move has no optimum (every split gives it a peak of 0) (in the row of the "
+     "axes with move.distance = 0)"),
+    ('study = "sweep"\n[axes]\n"move.split" = [0.1, 0.2]\n[outputs]\noptimum = {}\n',
+     "axes.move.split: no output reads it: the optimum chooses the split and shape itself (peaks.* would read it)"),
+    ('study = "sweep"\n[at]\n"move.shape" = 0.4\n[axes]\n"move.duration" = [1.0, 2.0]\n[outputs]\n'
+     'optimum = {}\n', "at.move.shape = 0.4: no output reads it: the optimum chooses the split and shape itself"),
+    ('study = "sensitivity"\nwrt = ["move.split"]\nmetrics = ["optimum.peak_acceleration"]\n',
+     "wrt move.split: no metric reads it: the optimum chooses the split and shape itself"),
+    ('study = "sensitivity"\nwrt = ["move.duration"]\nmetrics = ["optimum.peak_acceleration"]\n[at]\n'
+     '"move.distance" = 0.0\n', "at.move.distance = 0: a zero move has no optimum"),
+], ids=["zero-move-row", "split-axis", "shape-at", "split-wrt", "zero-move-base"])
+def test_an_optimum_of_a_zero_move_or_beside_a_split_is_refused(tmp_path, capsys, body, needle):
+    """The optimum chooses the split and shape itself, so an axis or base value
+    of them beside the optimum alone gave identical rows (or a derivative of 0);
+    a zero move's optimum was reported ok at whichever split the search met
+    first (0.485, shape 0), and entered the summary. Both refused before anything
+    compiles; beside peaks.* (which read the split) the same axis is valid."""
+    p = _write(tmp_path, "o.toml", body)
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+    if "move.split" in body and "sweep" in body:
+        ok = _write(tmp_path, "ok.toml", body + "peaks = {}\n")
+        rc, out, err = _main(capsys, "study", str(ok), "--check")
+        assert rc == 0, err
+
+
 @pytest.mark.parametrize("body, quick, needle", [
     ('study = "sweep"\n[axes]\n"move.split" = [0.2, 0.3]\n[outputs]\npeaks = {}\n',
      'axes = { "move.split" = [0.2], "move.shape" = [0.5] }',

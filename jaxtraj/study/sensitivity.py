@@ -202,7 +202,7 @@ def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, so
                           f"{S.FIELDS[n].allowed()}; narrow range.{n} or spread")
     S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
             rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics), row_name="the point",
-            precision=precision)
+            precision=precision, optimum="optimum.peak_acceleration" in metrics)
 
 
 def _paths(metrics) -> tuple[str, ...]:

@@ -169,7 +169,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
                 step_axes=any(k in axes for k in _STEP_FIELDS))
     # every row's checks across fields, here, before anything compiles (and for --check)
     rows = BT.cross(SF.axis_arrays(axes), zipped)
-    BT.check_rows(base, rows, source, paths, common["precision"])
+    BT.check_rows(base, rows, source, paths, common["precision"], optimum="optimum" in outputs)
     _check_longest_row(base, outputs, rows, paths, common["precision"], source)
     if ("montecarlo" in outputs or "tracking" in outputs) and base.move.plan.endswith(".json") and \
             {"move.duration", "move.distance"} & set(axes):
