@@ -818,6 +818,20 @@ def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
     assert rc == 0 and out.strip() == f"{p}: valid 'sweep' study", (out, err)
 
 
+def test_a_base_value_an_axis_replaces_is_not_checked_alone(tmp_path, capsys):
+    """A sweep's checks across fields run on its rows: an axis of the voltage
+    limit beside clamping anti-windup is valid, though the base point's limit
+    (0) would not be; the file had been refused for it. A row of the axis at 0
+    is still refused, named by its row."""
+    body = ('study = "sweep"\n[axes]\n"controller.u_limit" = {}\n[at]\n"controller.antiwindup" = "clamp"\n'
+            '"loop.settle" = 0.1\n[outputs]\ntracking = {{}}\n')
+    rc, out, err = _main(capsys, "study", str(_write(tmp_path, "u.toml", body.format("[10.0, 20.0]"))), "--check")
+    assert rc == 0 and "valid 'sweep' study" in out, err
+    rc, out, err = _main(capsys, "study", str(_write(tmp_path, "u0.toml", body.format("[0.0, 20.0]"))), "--check")
+    assert rc == 2 and ("at.controller.antiwindup = 'clamp': needs a voltage limit (axes.controller.u_limit > 0) "
+                        "(in the row of the axes with controller.u_limit = 0)") in err, err
+
+
 @pytest.mark.parametrize("body, needle", [
     ('study = "sweep"\n[axes]\n"move.distance" = [0.0, 20.0]\n[outputs]\noptimum = {}\n',
      "axes.move.distance = 0: a zero move has no optimum (every split gives it a peak of 0) (in the row of the "

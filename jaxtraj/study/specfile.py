@@ -72,11 +72,15 @@ def split_quick(raw: dict, source: str, quick: bool) -> dict:
     return out
 
 
-def parse_at(raw_at, source: str) -> S.Specs:
-    """The base point: spec fields named ``at.group.name`` in messages."""
+def parse_at(raw_at, source: str, checks: bool = True) -> S.Specs:
+    """The base point: spec fields named ``at.group.name`` in messages.
+    ``checks=False`` leaves the checks across fields to the caller, who runs
+    them on every row (a sweep's axes replace base values: an axis of
+    ``controller.u_limit`` beside ``antiwindup = 'clamp'`` is valid though the
+    base point's limit is 0)."""
     if not isinstance(raw_at, dict):
         raise ConfigError(f"{source}: at = {raw_at!r}: must be a table of spec fields")
-    return S.parse(raw_at, source, display=lambda d: f"at.{d}")
+    return S.parse(raw_at, source, display=lambda d: f"at.{d}", checks=checks)
 
 
 def specs_of(cfg: dict) -> S.Specs:

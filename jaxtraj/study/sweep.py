@@ -145,7 +145,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     common = _config.validate({k: raw[k] for k in ("study", "title", "description", "precision", "chunk")
                                if k in raw}, {k: SCHEMA[k] for k in ("study", "title", "description", "precision",
                                                                      "chunk")}, source)
-    base = SF.parse_at(raw.get("at", {}), source)
+    base = SF.parse_at(raw.get("at", {}), source, checks=False)  # checked on every row below (check_rows)
     axes = SF.parse_axes(raw.get("axes"), source)
     if both := sorted(S.given_fields(raw.get("at", {}), source) & set(axes)):
         # an axis sets the field on every row: the base value would be silently dropped
