@@ -452,14 +452,15 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
             return ""
         return f" (in {row_name} with " + ", ".join(f"{k} = {v:g}" for k, v in failing.items()) + ")"
 
-    if (v := bad_row(~(col("loop.dt") < col("move.duration")), "loop.dt", "move.duration")) is not None:
-        fail(f"{n('loop.dt')} = {v[0]:g}: must be below {n('move.duration')} ({v[1]:g} s){where()}")
     from jaxtraj import profile as _profile  # the envelope is the kernel's (numpy and jax only)
 
+    # the move first: a duration outside the envelope is the move's fault, not the (default) sample time's
     if (v := bad_row(_profile.outside_envelope(col("move.duration"), col("move.distance")), "move.duration",
                      "move.distance")) is not None:
         fail(f"{n('move.duration')} = {v[0]:g}, {n('move.distance')} = {v[1]:g}: outside the validity envelope; "
              f"must be {_profile.envelope_text((n('move.duration'), n('move.distance')))}{where()}")
+    if (v := bad_row(~(col("loop.dt") < col("move.duration")), "loop.dt", "move.duration")) is not None:
+        fail(f"{n('loop.dt')} = {v[0]:g}: must be below {n('move.duration')} ({v[1]:g} s){where()}")
     if (optimum or m.plan == "optimum") and (v := bad_row(col("move.distance") == 0, "move.distance")) is not None:
         # as optimize refuses it: the search would return whichever split it met first, called ok
         fail(f"{n('move.distance')} = 0: a zero move has no optimum (every split gives it a peak of 0)"

@@ -122,9 +122,9 @@ def check_plans(cfg: dict, source: str) -> None:
     if len(cfg["move"]["splits"]) != len(cfg["move"]["shapes"]):
         raise _config.ConfigError(f"{source}: move.shapes: must have as many values as move.splits "
                                   f"({len(cfg['move']['shapes'])} vs {len(cfg['move']['splits'])})")
+    check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
     if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
         raise _config.ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
-    check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
 
 
 def check_envelope(duration, distance, source: str, names: tuple) -> None:

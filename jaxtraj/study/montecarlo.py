@@ -66,9 +66,12 @@ SCHEMA = {
     },
     "sensitivity": {  # one factor at a time, multipliers of the defaults, first plan and gain set
         "seeds": Field("int", 1000, lo=1, hi=2**31 - 1),
-        "range_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
-        "azimuth_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
-        "q": Field("axis", lo=0.0, lo_open=True, allow_empty=True),
+        "range_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True,
+                    doc="multipliers of sensor.range_std, each a row ([]: this factor left out)"),
+        "azimuth_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True,
+                    doc="multipliers of sensor.azimuth_std, each a row ([]: this factor left out)"),
+        "q": Field("axis", lo=0.0, lo_open=True, allow_empty=True,
+                    doc="multipliers of filter.q, each a row ([]: this factor left out)"),
     },
 }
 
@@ -97,6 +100,11 @@ def base_specs(cfg) -> S.Specs:
 _COLUMNS = {"move.split": "split", "move.shape": "shape", "controller.kp": "kp", "controller.ki": "ki",
             "controller.kd": "kd", "sensor.range_std": "range_std", "sensor.azimuth_std": "azimuth_std",
             "filter.q": "q"}
+
+
+#: a spec field by this study file's key (the plans and gain sets are lists)
+_FILE_KEYS = {"move.split": "move.splits", "move.shape": "move.shapes", "controller.kp": "gains.kp",
+              "controller.ki": "gains.ki", "controller.kd": "gains.kd", "controller.form": "loop.form"}
 
 
 def _short(df: pd.DataFrame) -> pd.DataFrame:
@@ -139,6 +147,14 @@ def check(cfg: dict, source: str) -> None:
     if sd["first"] + cfg["sensitivity"]["seeds"] > 2**31:
         raise ConfigError(f"{source}: sensitivity.seeds = {cfg['sensitivity']['seeds']}: seeds.first + "
                           "sensitivity.seeds must be <= 2**31")
+    # every row the run builds passes the specs' checks across fields, here (and for --check), named by this
+    # file's keys; the run would otherwise refuse it after compiling, naming fields this kind does not have
+    batch = [_rows(cfg, range(len(cfg["move"]["splits"])), range(len(g["kp"])))]
+    batch += [_rows(cfg, [0], [0], tuple(m if f == h else 1.0 for h in FACTORS))
+              for f in FACTORS for m in axis_values(cfg["sensitivity"][f])]
+    rows = {k: np.concatenate([b[k] for b in batch]) for k in batch[0] if k in S.FIELDS}
+    S.check(base_specs(cfg), source, display=lambda d: _FILE_KEYS.get(d, d), rows=rows, paths=_paths(cfg),
+            row_name="a row of the plans, gain sets and sensitivity multipliers", precision=cfg["precision"])
 
 
 def _seeds(cfg, count=None):

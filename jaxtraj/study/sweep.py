@@ -160,6 +160,10 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     _check_figures(figs, outputs, base, axes, source)
     n = SF.n_rows(axes, zipped)
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
+    # the first row's checks across fields (every axis at its first value) before any size or kernel is
+    # worked out from the base point; every row's below
+    first = {k: v[:1] for k, v in SF.axis_arrays(axes).items()}
+    BT.check_rows(base, first, source, paths, common["precision"], optimum="optimum" in outputs)
     # no field without an effect: the Monte Carlo paths read their own sensor, an optimum its caps
     S.check_needs(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", varied=set(axes),
                   paths=paths, optimum="optimum" in outputs)
