@@ -13,6 +13,7 @@ by :mod:`jaxtraj.frequency`; this module only draws.
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 
 import matplotlib
@@ -306,11 +307,16 @@ def convergence(traces: dict, best: float, title: str = "Convergence on the pape
 
 
 def _log_mesh(x, y, V, label):
-    """A figure with ``V[len(y), len(x)]`` drawn in log10 colours (non-positive and NaN cells blank)."""
+    """A figure with ``V[len(y), len(x)]`` drawn in log10 colours (non-positive and NaN cells blank), on log
+    axes where the points are positive (:func:`_cell_edges`); returns ``(fig, ax, x_edges, y_edges)``."""
     fig, ax = plt.subplots(figsize=(7, 5))
-    mesh = ax.pcolormesh(x, y, np.log10(np.where(V > 0, V, np.nan)), shading="auto", cmap="viridis")
+    xs, ys = ("log" if np.min(x) > 0 else "linear"), ("log" if np.min(y) > 0 else "linear")
+    xe, ye = _cell_edges(x, xs), _cell_edges(y, ys)
+    mesh = ax.pcolormesh(xe, ye, np.log10(np.where(V > 0, V, np.nan)), shading="flat", cmap="viridis")
     fig.colorbar(mesh, ax=ax, label=f"log10 {label}")
-    return fig, ax
+    ax.set_xscale(xs)
+    ax.set_yscale(ys)
+    return fig, ax, xe, ye
 
 
 def heatmap(x, y, values, xlabel="", ylabel="", label="", title="", mark=None, flagged="flagged"):
@@ -323,7 +329,7 @@ def heatmap(x, y, values, xlabel="", ylabel="", label="", title="", mark=None, f
     V = np.asarray(values, dtype=float)
     if not np.isfinite(V).any():
         return placeholder(title or "heatmap", "no finite value to draw (every cell flagged)")
-    fig, ax = _log_mesh(x, y, V, label)
+    fig, ax, xe, ye = _log_mesh(x, y, V, label)
     handles = []
     if mark is not None:
         (best,) = ax.plot([mark[0]], [mark[1]], "w*", ms=14, mec="k", label="best", zorder=4)
@@ -331,12 +337,10 @@ def heatmap(x, y, values, xlabel="", ylabel="", label="", title="", mark=None, f
     bad = ~np.isfinite(V)
     if bad.any():
         # pcolor (not pcolormesh): a mesh is drawn without its hatch
-        ax.pcolor(x, y, np.ma.masked_where(~bad, np.ones_like(V)), cmap=ListedColormap([FLAGGED_COLOR]),
-                  shading="auto", hatch="///", edgecolor="0.35", linewidth=0.0)
+        ax.pcolor(xe, ye, np.ma.masked_where(~bad, np.ones_like(V)), cmap=ListedColormap([FLAGGED_COLOR]),
+                  shading="flat", hatch="///", edgecolor="0.35", linewidth=0.0)
         handles.append(Patch(facecolor=FLAGGED_COLOR, edgecolor="0.35", hatch="///",
                              label=f"{flagged} ({int(bad.sum())} of {V.size} cells)"))
-    ax.set_xscale("log" if np.min(x) > 0 else "linear")
-    ax.set_yscale("log" if np.min(y) > 0 else "linear")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:
@@ -443,19 +447,39 @@ def _scale_of(values, log: bool = False) -> str:
     return "log" if log or (v.size > 1 and v.max() / v.min() > 100) else "linear"
 
 
+def _cell_edges(v, scale: str) -> np.ndarray:
+    """The edges of the cells of the sorted points ``v``: midway between
+    neighbours, on a log axis midway in log (geometric means), so that each
+    point sits inside its own cell (matplotlib's ``shading="auto"`` takes linear
+    midpoints, which on a log axis squeezed the first cell to a sliver off its
+    point); the outer edges half a step out (one point: a factor 2, or +-0.5)."""
+    v = np.asarray(v, dtype=float)
+    u = np.log10(v) if scale == "log" else v
+    if u.size == 1:
+        half = math.log10(2.0) if scale == "log" else 0.5 * (abs(u[0]) or 1.0)
+        e = np.array([u[0] - half, u[0] + half])
+    else:
+        mid = 0.5 * (u[1:] + u[:-1])
+        e = np.concatenate([[u[0] - (mid[0] - u[0])], mid, [u[-1] + (u[-1] - mid[-1])]])
+    return 10.0**e if scale == "log" else e
+
+
 def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label, xlog=False, ylog=False):
-    """One heatmap panel over a rectangular grid; flagged (NaN) cells hatched grey."""
+    """One heatmap panel over a rectangular grid (``x`` and ``y`` sorted);
+    flagged (NaN) cells hatched grey."""
     finite = V[np.isfinite(V)]
     log = finite.size > 1 and finite.min() > 0 and finite.max() / finite.min() > 30
     shown = np.log10(np.where(V > 0, V, np.nan)) if log else V
+    xs, ys = _scale_of(x, xlog), _scale_of(y, ylog)
+    xe, ye = _cell_edges(x, xs), _cell_edges(y, ys)
     ax.set_facecolor("0.8")
-    mesh = ax.pcolormesh(x, y, np.ma.masked_invalid(shown), shading="auto", cmap="viridis")
+    mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(shown), shading="flat", cmap="viridis")
     if (~np.isfinite(V)).any():
-        ax.pcolor(x, y, np.ma.masked_where(np.isfinite(V), np.ones_like(V)), hatch="///", alpha=0.0,
-                  shading="auto")
+        ax.pcolor(xe, ye, np.ma.masked_where(np.isfinite(V), np.ones_like(V)), hatch="///", alpha=0.0,
+                  shading="flat")
     fig.colorbar(mesh, ax=ax, label=("log10 " if log else "") + label)
-    ax.set_xscale(_scale_of(x, xlog))
-    ax.set_yscale(_scale_of(y, ylog))
+    ax.set_xscale(xs)
+    ax.set_yscale(ys)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
 
@@ -575,7 +599,7 @@ def tuned_on_grid(kp, ki, values, feasible, grid_best, tuned, label="", title=""
     V = np.asarray(values, dtype=float)
     if not np.isfinite(V).any():
         return placeholder(title or "grid", "no finite value to draw (every cell flagged)")
-    fig, ax = _log_mesh(kp, ki, V, label)
+    fig, ax, _, _ = _log_mesh(kp, ki, V, label)
     bad = ~np.asarray(feasible, dtype=bool)
     ax.contourf(kp, ki, bad.astype(float), levels=[0.5, 1.5], colors="none", hatches=["//"])
     if bad.any() and (~bad).any():

@@ -69,6 +69,19 @@ def test_flagged_heatmap_cells_are_drawn_grey_hatched_and_explained():
     assert not [t for t in ax.texts if mcolors.to_rgb(t.get_color()) == (1.0, 1.0, 1.0)]
 
 
+def test_a_log_axis_heatmap_puts_each_point_in_its_own_cell():
+    """The gain heatmaps (pid_gains, tuning) are drawn on log axes with cell
+    edges midway in log: linear midpoints had put the first cell of
+    [1, 100, 300] at 48-50, off its point, clipped on a log axis."""
+    V = np.arange(9.0).reshape(3, 3) + 1.0
+    fig = plots.heatmap([1.0, 100.0, 300.0], [0.01, 0.1, 1.0], V, label="e")
+    ax = fig.axes[0]
+    assert (ax.get_xscale(), ax.get_yscale()) == ("log", "log")
+    xy = ax.collections[0].get_coordinates()
+    np.testing.assert_allclose(xy[0, :, 0], [0.1, 10.0, np.sqrt(3e4), 300.0 * np.sqrt(3.0)], rtol=1e-12)
+    np.testing.assert_allclose(xy[:, 0, 1], 10.0 ** np.array([-2.5, -1.5, -0.5, 0.5]), rtol=1e-12)
+
+
 def test_tracking_draws_the_plan_on_top_and_the_raw_measurement_apart():
     t = np.linspace(0, 2, 401)
     plan = (t, np.ones_like(t), 270 * np.sin(np.pi * t))

@@ -155,6 +155,29 @@ def test_a_log_spaced_axis_is_drawn_on_a_log_scale(tmp_path):
     assert scales(False) == ("linear", "linear")
 
 
+def test_a_heatmap_cell_holds_its_point_on_a_log_axis():
+    """On a log axis the cells' edges lie midway between the points in log
+    (geometric means), so that each point sits in its own cell: matplotlib's
+    linear midpoints had drawn kp = 1 of [1, 100, 300] as a sliver at 48-50, off
+    its point, and kp = 100 over 50-200."""
+    import pandas as pd
+
+    from jaxtraj import plots
+
+    kp, split = [1.0, 100.0, 300.0], [0.1, 0.3, 0.5]
+    K, W = np.meshgrid(kp, split, indexing="ij")
+    t = pd.DataFrame({"controller.kp": K.ravel(), "move.split": W.ravel(), "m": 1.0 + K.ravel() * W.ravel()})
+    ax = plots.sweep(t, ["controller.kp", "move.split"], "m", {}).axes[0]
+    assert ax.get_yscale() == "log" and ax.get_xscale() == "linear"
+    xy = ax.collections[0].get_coordinates()  # (rows + 1, columns + 1, 2): the cells' corners
+    ye, xe = xy[:, 0, 1], xy[0, :, 0]
+    for v, lo, hi in zip(kp, ye[:-1], ye[1:]):
+        assert lo < v < hi, (v, lo, hi)
+    # log: the geometric midpoints, the outer edges half a (log) step out
+    np.testing.assert_allclose(ye, [0.1, 10.0, math.sqrt(3e4), 300.0 * math.sqrt(3.0)], rtol=1e-12)
+    np.testing.assert_allclose(xe, [0.0, 0.2, 0.4, 0.6], atol=1e-12)  # linear: midway, half a step out
+
+
 # ---------------------------------------------------------------------------
 # 3. a sweep of the optimum: the closed form, the files, the units
 
