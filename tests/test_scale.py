@@ -130,10 +130,14 @@ def test_resume_refuses_a_changed_config_and_force_cleans_the_leftover(tmp_path,
     rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--resume"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "cannot continue it" in err
+    # the advice is what works: a run without --resume is refused too (below), --force is not
+    assert "pass --force instead of --resume to discard it and start afresh" in err, err
     assert (tmp_path / ".out.partial" / "parts").is_dir()  # refused: nothing removed
     # a plain run keeps another configuration's unfinished work, as it would its finished results ...
     rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"])
-    assert rc == 2 and "holds the unfinished run of another configuration" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 2 and "holds the unfinished run of another configuration" in err
+    assert "1 finished chunk(s)" in err, err  # as the interrupt counted them: the journal is not one
     assert (tmp_path / ".out.partial" / "parts").is_dir()
     # ... and --force discards it
     rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--force"])
