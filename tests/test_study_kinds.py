@@ -331,6 +331,9 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
     assert len(out.tables["statistics"][0]) == 12 and len(out.tables["paired"][0]) == 6
     assert (out.tables["statistics"][0]["n"] == 8).all() and (out.tables["paired"][0]["pairs"] == 8).all()
     assert (target / "statistics.parquet").is_file() and (target / "paired.md").is_file()
+    # each long table says what its own columns are (paired.md had repeated the statistics note)
+    assert "mean_diff" in out.tables["paired"][1][0] and "a fraction (not %)" in out.tables["paired"][1][0]
+    assert "mean_diff" not in out.tables["statistics"][1][0]
     _figure_columns_cover(p, df)
 
 

@@ -415,13 +415,20 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
              "and is left out of the figures and the summary's extremes." + poles_note + " "
              + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items()) or "No row flagged.")]
     out.tables["rows"] = (with_status_names(df), notes, units)
+    notes_of = {
+        "statistics": f"Per row of the sweep and per feedback path over {info['counts'].get('seeds')} seeds (common "
+                      "random numbers): mean and 95 % Student-t CI over the OK seeds (flagged seeds excluded and "
+                      "counted in rows; a settling_time is inf for a seed not settled in the window, left out of its "
+                      "mean and counted in montecarlo.PATH.settling_time.unsettled).",
+        "paired": "Per row of the sweep, seed by seed on the seeds where both paths are OK and the difference is "
+                  "finite (pairs; the same noise on both, common random numbers): comparison 'P - B' is path P "
+                  "minus the first path B, mean_diff its mean with a 95 % Student-t CI (ci_lo, ci_hi), base_mean "
+                  "B's mean over the same seeds; negative: P is lower. The rows table's "
+                  "montecarlo.P-B.METRIC.relative is mean_diff / base_mean, a fraction (not %).",
+    }
     for name, t in extra.items():
         t = with_metric_units(t)
-        out.tables[name] = (t, [f"Per row of the sweep and per feedback path over {info['counts']['seeds']} "
-                                "seeds (common random numbers): mean and 95 % Student-t CI over the OK seeds "
-                                "(flagged seeds excluded and counted in rows; a settling_time is inf for a "
-                                "seed not settled in the window, left out of its mean and counted in "
-                                "montecarlo.PATH.settling_time.unsettled)."], units_of(t))
+        out.tables[name] = (t, [notes_of[name]], units_of(t))
     # a zipped group moves as one axis: drawn over its first member (crossed, its rows would fill one
     # diagonal of a grid that is not there)
     drawn = [a for a in axes if not any(a in g and a != g[0] for g in cfg["zip"])]
