@@ -986,7 +986,8 @@ def test_sensitivity_points_and_notes_say_what_they_are(tmp_path, capsys):
                                       '[range]\n"sensor.noise" = [0.0, 0.1]\n')
     rc, _, err = _main(capsys, "study", str(edge), "--check")
     assert rc == 2 and "wrt sensor.noise: its central difference at sensor.noise = 0 steps to -0.0001" in err, err
-    assert "move the base point (at.sensor.noise) away from the bound, or take a smaller fd_step" in err, err
+    # at 0 the step is absolute: no fd_step keeps it inside, so that advice is not given
+    assert err.strip().endswith("move the base point (at.sensor.noise) away from the bound"), err
     assert "narrow" not in err
     pc = _write(tmp_path, "pc.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\n'
                                      'metrics = ["tracking.settling_time", "tracking.rms_error"]\n'

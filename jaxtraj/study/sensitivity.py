@@ -195,9 +195,11 @@ def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, so
         if _config._in_range(S.FIELDS[n], x):
             continue
         if kind == "fd":  # a central difference steps both ways: the base point sits on the field's bound
+            # at 0 the step is absolute and any fd_step reaches below 0; elsewhere a smaller one may stay inside
+            smaller = "" if pts[0, i] == 0 else ", or take a smaller fd_step"
             raise ConfigError(f"{source}: wrt {n}: its central difference at {n} = {pts[0, i]:g} steps to {x:g}, "
                               f"outside its range ({S.FIELDS[n].allowed()}); move the base point (at.{n}) away "
-                              "from the bound, or take a smaller fd_step")
+                              f"from the bound{smaller}")
         raise ConfigError(f"{source}: {n} = {x:g} (the one-at-a-time table's {kind} point): must be "
                           f"{S.FIELDS[n].allowed()}; narrow range.{n} or spread")
     S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
