@@ -464,16 +464,23 @@ def _cell_edges(v, scale: str) -> np.ndarray:
     return 10.0**e if scale == "log" else e
 
 
-def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label, xlog=False, ylog=False):
+def _grid_panel(ax, fig, x, y, V, xlabel, ylabel, label, xlog=False, ylog=False, every=None):
     """One heatmap panel over a rectangular grid (``x`` and ``y`` sorted);
-    flagged (NaN) cells hatched grey."""
-    finite = V[np.isfinite(V)]
+    flagged (NaN) cells hatched grey. ``every``: the values of all the
+    figure's panels, which then share one colour scale (small multiples whose
+    colours mean the same)."""
+    finite = np.asarray(V if every is None else every, dtype=float)
+    finite = finite[np.isfinite(finite)]
     log = finite.size > 1 and finite.min() > 0 and finite.max() / finite.min() > 30
     shown = np.log10(np.where(V > 0, V, np.nan)) if log else V
+    lim = {}
+    if every is not None and finite.size:
+        lo, hi = (np.log10(finite.min()), np.log10(finite.max())) if log else (finite.min(), finite.max())
+        lim = {"vmin": lo, "vmax": hi}
     xs, ys = _scale_of(x, xlog), _scale_of(y, ylog)
     xe, ye = _cell_edges(x, xs), _cell_edges(y, ys)
     ax.set_facecolor("0.8")
-    mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(shown), shading="flat", cmap="viridis")
+    mesh = ax.pcolormesh(xe, ye, np.ma.masked_invalid(shown), shading="flat", cmap="viridis", **lim)
     if (~np.isfinite(V)).any():
         ax.pcolor(xe, ye, np.ma.masked_where(np.isfinite(V), np.ones_like(V)), hatch="///", alpha=0.0,
                   shading="flat")
@@ -532,10 +539,11 @@ def sweep(table, axes: list, metric: str, units: dict, title: str = "", max_pane
     ncol = min(3, len(shown))
     nrow = -(-len(shown) // ncol)
     fig, axs = plt.subplots(nrow, ncol, figsize=(5.2 * ncol, 4.0 * nrow), squeeze=False)
+    every = np.concatenate([np.asarray(g[metric], dtype=float) for _, g in shown]) if outer else None
     for ax, (key, grp) in zip(axs.flat, shown):
         piv = pd.pivot_table(grp, index=ya, columns=xa, values=metric, aggfunc="first", dropna=False)
         _grid_panel(ax, fig, piv.columns.to_numpy(float), piv.index.to_numpy(float), piv.to_numpy(float),
-                    axis_label(xa), axis_label(ya), label, xa in log_axes, ya in log_axes)
+                    axis_label(xa), axis_label(ya), label, xa in log_axes, ya in log_axes, every=every)
         if outer:
             key = key if isinstance(key, tuple) else (key,)
             ax.set_title(", ".join(f"{a} = {k:.4g}" for a, k in zip(outer, key)), fontsize=8)

@@ -315,6 +315,11 @@ NEEDS = {
 }
 
 
+def article(word: str) -> str:
+    """``a`` or ``an`` before ``word`` (a field kind: an int field, a str field)."""
+    return "an" if word[:1].lower() in "aeiou" else "a"
+
+
 def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[str], str] | None = None,
                 varied=(), paths: tuple = (), optimum: bool = False) -> None:
     """A field given (``given``: ``{dotted: value as typed, or None}``) where the

@@ -155,6 +155,26 @@ def test_a_log_spaced_axis_is_drawn_on_a_log_scale(tmp_path):
     assert scales(False) == ("linear", "linear")
 
 
+def test_small_multiples_share_one_colour_scale():
+    """Beyond two axes, one heatmap per value of the others: their colours
+    mean the same (one scale over every panel); each panel had been scaled to
+    its own range (0.30-0.33 beside 0.174-0.178), so that panels looked alike."""
+    import pandas as pd
+
+    from jaxtraj import plots
+
+    d, w, k = np.meshgrid([60.0, 120.0], [0.2, 0.3, 0.4], [1.0, 2.0, 3.0], indexing="ij")
+    t = pd.DataFrame({"move.distance": d.ravel(), "move.split": w.ravel(), "loop.settle": k.ravel(),
+                      "m": d.ravel() / 60.0 + 0.01 * w.ravel() * k.ravel()})
+    fig = plots.sweep(t, ["move.distance", "move.split", "loop.settle"], "m", {})
+    from matplotlib.collections import QuadMesh
+
+    panels = [a for a in fig.axes if a.get_xlabel().startswith("loop.settle")]  # not the colour bars
+    meshes = [c for a in panels for c in a.collections if isinstance(c, QuadMesh)]
+    assert len(panels) == len(meshes) == 2
+    assert meshes[0].get_clim() == meshes[1].get_clim() == pytest.approx((t["m"].min(), t["m"].max()), rel=1e-12)
+
+
 def test_a_heatmap_cell_holds_its_point_on_a_log_axis():
     """On a log axis the cells' edges lie midway between the points in log
     (geometric means), so that each point sits in its own cell: matplotlib's

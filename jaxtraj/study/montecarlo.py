@@ -254,7 +254,8 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
     out.figures.update(figs)
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(df)), **{f"{p}_flagged": int((df[f"{p}_status"] != status.OK).sum()) for p in paths}}
-    out.summary = [f"{len(df)} seeds x cases, {len(paths)} feedback paths each: compile {res.compile_s:.2f} s, run "
+    out.summary = [f"{len(seeds)} seeds x {len(df) // max(len(seeds), 1)} cases (plans and gain sets), {len(paths)} "
+                   f"feedback paths each: compile {res.compile_s:.2f} s, run "
                    f"{res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); flagged: "
                    + ", ".join(f"{p} {out.counts[p + '_flagged']}" for p in paths)]
     for _, r in pair[pair["metric"] == "rms_error"].iterrows():

@@ -132,7 +132,8 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     for i, w in enumerate(wrt):
         f = S.field(str(w), f"{source}: wrt[{i}]")
         if w not in S.SWEEPABLE:
-            raise ConfigError(f"{source}: wrt[{i}] = {w!r}: a {f.kind} field cannot be differentiated")
+            raise ConfigError(f"{source}: wrt[{i}] = {w!r}: {S.article(f.kind)} {f.kind} field cannot be "
+                              "differentiated")
         if S.get(base, w) is None:
             raise ConfigError(f"{source}: wrt[{i}] = {w!r}: has no value at the base point; give at.{w}")
     metrics = raw.get("metrics")
@@ -205,6 +206,10 @@ def _check_points(base: S.Specs, names, pts: np.ndarray, what: list, metrics, so
     S.check(base, source, display=lambda d: f"wrt {d}" if d in names else f"at.{d}",
             rows={n: pts[:, i] for i, n in enumerate(names)}, paths=_paths(metrics), row_name="the point",
             precision=precision, optimum="optimum.peak_acceleration" in metrics)
+
+
+def _count(items, noun: str) -> str:
+    return f"{len(items)} {noun}{'s' * (len(items) != 1)}"
 
 
 def _paths(metrics) -> tuple[str, ...]:
@@ -433,8 +438,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             with np.errstate(invalid="ignore", divide="ignore"):
                 el = J[j, i] * p / y if y != 0 and p != 0 else math.nan
                 fd_el = fd * p / y if y != 0 and p != 0 else math.nan
-            recs.append({"parameter": n, "metric": m, "parameter_value": p, "value": y, "derivative": J[j, i],
-                         "fd_derivative": fd, "elasticity": el, "fd_elasticity": fd_el,
+            # + 0.0: an exact zero (a metric the parameter does not move) is 0, not a signed -0
+            recs.append({"parameter": n, "metric": m, "parameter_value": p, "value": y,
+                         "derivative": float(J[j, i]) + 0.0, "fd_derivative": fd + 0.0, "elasticity": el + 0.0,
+                         "fd_elasticity": fd_el + 0.0,
                          "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
             for kind, c in counts.items():
                 recs[-1].update({f"{kind}_seeds": c[0, j], f"fd_{kind}_seeds": max(c[lo_k, j], c[hi_k, j])})
@@ -472,8 +479,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
     loops = any(m.startswith(("tracking.", "montecarlo.")) or m == "ekf_advantage" for m in metrics)
-    note = (f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {len(names)} parameters x "
-            f"{len(metrics)} metrics; elasticity = derivative x parameter / metric (NaN where the base value of "
+    note = (f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {_count(names, 'parameter')} x "
+            f"{_count(metrics, 'metric')}; elasticity = derivative x parameter / metric (NaN where the base value of "
             "the parameter or of the metric is 0); "
             f"fd_derivative and fd_elasticity by central differences with relative step {cfg['fd_step']:g} "
             "(absolute where the parameter is 0). ")
@@ -514,7 +521,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out.counts.update({f"most_{kind}_seeds": n for kind, n in most.items()})
     if "optimum.peak_acceleration" in metrics:
         out.counts["optimum_cap_active"] = cap_active
-    out.summary = [f"{len(names)} parameters x {len(metrics)} metrics at the base point ({elapsed:.2f} s):"]
+    out.summary = [f"{_count(names, 'parameter')} x {_count(metrics, 'metric')} at the base point ({elapsed:.2f} s):"]
     for r in recs:
         out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
                            f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}"

@@ -97,7 +97,8 @@ def parse_axes(raw_axes, source: str) -> dict:
     for name, val in raw_axes.items():
         f = S.field(name, f"{source}: axes")
         if name not in S.SWEEPABLE:
-            raise ConfigError(f"{source}: axes.{name}: a {f.kind} field is a static choice, not an axis; "
+            raise ConfigError(f"{source}: axes.{name}: {S.article(f.kind)} {f.kind} field is a static choice, "
+                              "not an axis; "
                               "run one study per value (axes take float fields: "
                               f"{', '.join(S.SWEEPABLE[:6])}, ...)")
         spec = Field("axis", lo=f.lo, hi=f.hi, lo_open=f.lo_open, hi_open=f.hi_open)

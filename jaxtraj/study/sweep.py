@@ -408,8 +408,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     poles_note = (" Without tracking.poles = true, status 4 is not checked: a loop unstable by its poles that is "
                   "still inside its bound at the end of the window reads 0."
                   if "tracking" in cfg["outputs"] and not cfg["outputs"]["tracking"].get("poles") else "")
-    notes = [f"{len(df)} rows over {', '.join(axes)} ({'zipped ' + str(cfg['zip']) + ', ' if cfg['zip'] else ''}"
-             f"crossed otherwise); outputs: {', '.join(cfg['outputs'])}. " + base_note,
+    how = (f" (zipped {cfg['zip']}, crossed otherwise)" if cfg["zip"] else " (crossed)") if len(axes) > 1 else ""
+    notes = [f"{len(df)} rows over {', '.join(axes)}{how}; outputs: {', '.join(cfg['outputs'])}. " + base_note,
              "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable. A flagged row keeps its numbers in "
              "this table (an unstable or diverged run's, for what they are worth; an infeasible optimum's are NaN) "
              "and is left out of the figures and the summary's extremes." + poles_note + " "
@@ -450,8 +450,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             i, j = int(np.nanargmin(v)), int(np.nanargmax(v))
             at_i = ", ".join(f"{a} {df[a].iloc[i]:.4g}" for a in axes)
             at_j = ", ".join(f"{a} {df[a].iloc[j]:.4g}" for a in axes)
-            u = units.get(m, "")
-            out.summary.append(f"  {m}: min {v[i]:.5g} {u} at ({at_i}), max {v[j]:.5g} {u} at ({at_j})")
+            u = f" {units[m]}" if units.get(m) else ""  # a unitless metric: no blank unit
+            out.summary.append(f"  {m}: min {v[i]:.5g}{u} at ({at_i}), max {v[j]:.5g}{u} at ({at_j})")
     return out
 
 
@@ -464,6 +464,8 @@ def describe() -> list[str]:
     for k, sch in OUTPUTS_SCHEMA.items():
         lines.append(f"  {k} = " + _config.toml_value({n: f.default for n, f in sch.items()})
                      + "".join(f"\n      {n}: {f.doc} ({f.allowed()})" for n, f in sch.items()))
+    lines += ["", "[figures]: metrics = [\"COLUMN\", ...]: " + SCHEMA["figures"]["metrics"].doc
+              + "; a line per metric for one axis, a heatmap for two, small multiples beyond"]
     return lines
 
 
