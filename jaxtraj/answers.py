@@ -165,7 +165,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     Sr.check_steps(steps)
     if method == "grid" and form != "symmetric":
         raise ValueError(f"--form = {form!r}: the grid covers the symmetric form only")
-    Gd.check_feasible(prob)
+    least = Gd.check_feasible(prob)
     velocity, jerk = O.needs(prob)
     how = optimizer if method == "gradient" else method
 
@@ -188,6 +188,14 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     describe, _ = compile_cache.program(f"describe/{form}", _describe(form), x, prob, estimate=False)
     d = {k: float(v) for k, v in jax.device_get(describe(x, prob)).items()}
     warnings = []
+    if int(d["status"]) != _status.OK and least is not None:
+        # caps at (or a hair above) the family's infimum: feasible in principle, a single profile in practice
+        caps = [f"{name} {have:.6g} against a cap of {cap:g} (the least any profile reaches: {lo:.6g})"
+                for name, have, cap, lo, on in (("peak velocity", d["peak_velocity"], vmax, least[0], velocity),
+                                                ("peak jerk", d["peak_jerk"], jmax, least[1], jerk)) if on]
+        warnings.append(f"no start meets the caps: the best has {'; '.join(caps)}; a cap this close to the least "
+                        "value leaves the optimiser almost no room: raise it" + ("" if how == "grid" else
+                                                                                 ", or try --method grid"))
     if form != "symmetric" and not S.knots_mirrored(d["t1"], d["p1"], d["t2"], d["p2"], duration, distance):
         warnings.append(f"the knots-form optimum's stages are not mirror images (t1 = {d['t1']:.6g} s, t2 = "
                         f"{d['t2']:.6g} s of {duration:g} s): its split and shape ({d['split']:.6g}, {d['shape']:.6g}) "

@@ -683,6 +683,8 @@ def _as_flags(msg: str, parser: argparse.ArgumentParser, args) -> str:
         # a spec field's flag (dest move__vmax) stands for its dotted name too (move.vmax)
         for name in {dest, dest.replace("__", ".")}:
             head = re.sub(rf"(^|, ){re.escape(name)} = ", rf"\g<1>{flag} = ", head)
+            # an element of a list flag: steps[1] = 0 -> --steps[1] = 0
+            head = re.sub(rf"(^|, ){re.escape(name)}(\[\d+\]) = ", rf"\g<1>{flag}\g<2> = ", head)
     return head + sep + rest
 
 

@@ -86,16 +86,19 @@ def _smallest_caps(prob):
     return vmin.value, jmin.value, both.value
 
 
-def check_feasible(prob: O.Problem) -> None:
+def check_feasible(prob: O.Problem) -> tuple[float, float] | None:
     """Raise ``ValueError`` when a concrete problem's caps cannot be met.
 
     The message names the cap, its value and the smallest value the family
     can meet for this move (within the box; found on a refined grid, so the
-    true infimum may lie a hair lower). Uncapped problems return at once.
+    true infimum may lie a hair lower). Uncapped problems return ``None`` at
+    once; capped ones the least peak velocity and jerk ``(vmin, jmin)``: a
+    cap at the infimum leaves a single profile, which a search with finite
+    steps does not hit.
     """
     velocity, jerk = O.needs(prob)
     if not (velocity or jerk):
-        return
+        return None
     vmin, jmin, both = (float(x) for x in _smallest_caps(prob))
     T, D = float(prob.duration), float(prob.distance)
     vmax, jmax = float(prob.vmax), float(prob.jmax)
@@ -104,15 +107,17 @@ def check_feasible(prob: O.Problem) -> None:
         raise ValueError(
             f"vmax = {vmax:.6g}: the velocity cap cannot be met; every move of {D:g} mm in {T:g} s needs more than "
             f"distance/duration = {bound:.6g} mm/s, and the smallest feasible value for the three-stage family is "
-            f"{vmin:.6g} mm/s"
+            f"{vmin:.6g} mm/s (an infimum: give a cap above it, with room for the optimiser)"
         )
     if jerk and jmax < jmin:
         raise ValueError(
             f"jmax = {jmax:.6g}: the jerk cap cannot be met by any three-stage profile of duration {T:g} s; "
-            f"the smallest feasible value is {jmin:.6g} mm/s^3"
+            f"the smallest feasible value is {jmin:.6g} mm/s^3 (an infimum: give a cap above it, with room for the "
+            "optimiser)"
         )
     if both > 0:
         raise ValueError(
             f"vmax = {vmax:.6g}, jmax = {jmax:.6g}: each cap can be met alone but not both at once "
             f"(smallest violation {both:.3g}); raise one of them"
         )
+    return vmin, jmin

@@ -414,7 +414,15 @@ def test_infeasible_caps_are_errors_naming_the_smallest_value():
         Gd.check_feasible(O.make_problem(T0, D0, jmax=100.0))
     with pytest.raises(ValueError, match="each cap can be met alone but not both at once"):
         Gd.check_feasible(O.make_problem(T0, D0, vmax=61.0, jmax=800.0))
-    Gd.check_feasible(O.make_problem(T0, D0, vmax=80.0))  # feasible: no error
+    assert Gd.check_feasible(O.make_problem(T0, D0, vmax=80.0))[0] == pytest.approx(60.4, abs=0.1)  # feasible
+    # at the infimum itself the cap is feasible in principle, one profile in practice: no start meets it, and
+    # the answer says why (it had read "status infeasible" a line after naming 720 as feasible)
+    from jaxtraj import answers
+
+    out = answers.optimize(T0, D0, jmax=720.0, starts=4)
+    assert out["status"] == "infeasible" and len(out["warnings"]) == 1, out
+    assert "no start meets the caps" in out["warnings"][0] and "(the least any profile reaches: 720)" in \
+        out["warnings"][0], out["warnings"]
     for kw, match in ((dict(vmax=0.0), "vmax = 0"), (dict(jmax=-1.0), "jmax = -1"),
                       (dict(min_cruise=2.5), r"min_cruise = 2.5: must be a finite number in \[0, 1.96\]")):
         with pytest.raises(ValueError, match=match):
