@@ -359,6 +359,8 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     m = {k.removeprefix("tracking."): v for k, v in out.items()}
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
+    if res.get("skipped_updates") is not None:  # a count
+        res["skipped_updates"] = int(res["skipped_updates"])
     c, mv = specs.controller, specs.move
     split, shape = (float(values["move.split"]), float(values["move.shape"])) if mv.plan != "optimum" else \
         _tracked_optimum(st, values)
@@ -386,7 +388,8 @@ def simulate(specs: S.Specs, figure=None) -> dict:
         "split": split,  # with plan 'optimum', the optimum's the loop tracked (None where it is infeasible)
         "shape": shape,
         "seed": specs.seeds.first,
-        "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s"},
+        "units": {"error": "mm", "control": "V", "acceleration": "mm/s^2", "time": "s", "velocity": "mm/s",
+                  "control_effort": "V^2 s"},
     })
     if folder is not None:
         res["figures"] = simulate_figures(specs, folder, stable=res["stable"])
@@ -508,6 +511,17 @@ def _simulate_jit(st: B.Static):
     return _JITS[st]
 
 
+#: the least value of each of tune's counts (each below 2**31)
+TUNE_COUNTS = {"--seeds": 1, "--holdout": 0, "--starts": 1, "--iters": 1}
+
+
+def check_tune_count(flag: str, val) -> None:
+    """One of ``tune``'s counts (:data:`TUNE_COUNTS`) in its range, or ``ValueError`` naming the flag."""
+    lo = TUNE_COUNTS[flag]
+    if isinstance(val, bool) or not isinstance(val, int) or not lo <= val < 2**31:
+        raise ValueError(f"{flag} = {val!r}: must be an integer in [{lo}, 2**31)")
+
+
 def tune_starts(names: tuple, base_x, starts: int, seed: int) -> tuple[np.ndarray, list[str]]:
     """``tune``'s starting points, ``(starts, len(names))``: the given point
     first, the others drawn from each parameter's start range by ``seed``,
@@ -574,10 +588,8 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         raise ValueError(f"--min-gain-margin = {min_gain_margin!r}: must be > 1 (a factor), or 0 for none")
     if min_phase_margin >= 180:
         raise ValueError(f"--min-phase-margin = {min_phase_margin!r}: must be below 180 degrees")
-    for flag, val, lo in (("--seeds", seeds, 1), ("--holdout", holdout, 0), ("--starts", starts, 1),
-                          ("--iters", iters, 1)):
-        if isinstance(val, bool) or not isinstance(val, int) or not lo <= val < 2**31:
-            raise ValueError(f"{flag} = {val!r}: must be an integer in [{lo}, 2**31)")
+    for flag, val in (("--seeds", seeds), ("--holdout", holdout), ("--starts", starts), ("--iters", iters)):
+        check_tune_count(flag, val)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
         raise ValueError(f"--start-seed = {seed!r}: must be an integer in [0, 2**63)")
     if robust_mode not in ("worst", "mean"):
@@ -586,9 +598,12 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         field, values = robust
         for r in values:
             S.parse({field: r}, display=lambda d: f"--robust {d.split('.')[-1].removesuffix('_scale')}")
+        name = field.split(".")[-1].removesuffix("_scale")
         if len(set(values)) != len(values):
-            raise ValueError(f"--robust {field.split('.')[-1].removesuffix('_scale')} = "
-                             f"{','.join(f'{v:g}' for v in values)}: name each variant once")
+            raise ValueError(f"--robust {name} = {','.join(f'{v:g}' for v in values)}: name each variant once")
+        if len(values) < 2:  # worst and mean over one plant are that plant's run
+            raise ValueError(f"--robust {name} = {values[0]:g}: one variant is a plant, not a range: give "
+                             f"{S.flag_name(field)} {values[0]:g} instead, or two or more variants")
     check_optimum_caps(specs)
     lp = specs.loop
     if specs.move.distance == 0 and not B.static_of(specs).noisy and lp.load == 0 and lp.load_step == 0:
@@ -644,7 +659,10 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         "evaluations": int(table["evaluations"].sum()), "status": _status.name(int(r["status"])) if ok.any()
         else "infeasible", "start": int(r["start"]), "starts": starts, "feasible_starts": int(ok.sum()),
         "tuned": list(names), "feedback": specs.sensor.feedback, "seeds": len(train), "holdout": len(hold),
-        "robust": {"field": tun.robust_field, "values": list(tun.robust_values), "mode": robust_mode}
+        # with variants every reported loop value is over them, each from its own worst variant
+        "robust": {"field": tun.robust_field, "values": list(tun.robust_values), "mode": robust_mode,
+                   "reported": f"objective: the {robust_mode} over the variants; gain_margin, phase_margin_deg: the "
+                               "smallest; spectral_radius, peak_control: the largest (each its own variant's)"}
         if robust else None,
         "constraints": {"min_gain_margin": min_gain_margin, "min_phase_margin_deg": min_phase_margin,
                         "u_limit": u_limit or None},

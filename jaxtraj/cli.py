@@ -128,8 +128,8 @@ def _cmd_mintime(args) -> int:
     print(f"shortest three-stage move of {args.distance:g} mm with |a| <= {args.amax:g}"
           + (f", |v| <= {args.vmax:g}" if args.vmax else "") + (f", |j| <= {args.jmax:g}" if args.jmax else ""))
     print(f"  duration {out['duration']:.6g} s at split {out['split']:.6g}, shape {out['shape']:.6g}")
-    print(f"  peaks: velocity {out['peak_velocity']:.6g}, acceleration {out['peak_acceleration']:.6g}, "
-          f"jerk {out['peak_jerk']:.6g}")
+    print(f"  peaks: velocity {out['peak_velocity']:.6g} mm/s, acceleration {out['peak_acceleration']:.6g} mm/s^2, "
+          f"jerk {out['peak_jerk']:.6g} mm/s^3")
     print(f"  bounds: bang-bang {out['bang_bang_duration']:.6g} s, S-curve with the same peak jerk "
           f"{out['scurve_duration_same_peak_jerk']:.6g} s")
     for w in out["warnings"]:
@@ -201,7 +201,8 @@ def _cmd_simulate(args) -> int:
             print(f"  {'settling time':18s} none: outside the +-{out['settle_band']:g} mm band at the end of the "
                   f"{specs.loop.settle:g} s after the move (--settle)")
             continue
-        print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
+        print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'}"
+              f"{' ' + unit if unit and v is not None else ''}")  # no unit on n/a, none blank
     if "est_rms_position" in out:
         s = specs.sensor
         print(f"  feedback: {s.feedback} (range/azimuth sensor at ({s.x:g}, {s.y:g}) mm, noise {s.range_std:g} mm / "
@@ -210,7 +211,8 @@ def _cmd_simulate(args) -> int:
         for key, unit in (("est_rms_position", "mm"), ("est_rms_velocity", "mm/s"), ("nees", "(consistent: 2)"),
                           ("nis", "(consistent: 2)"), ("skipped_updates", "")):
             v = out[key]
-            print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'} {unit}")
+            print(f"  {key.replace('_', ' '):18s} {'n/a' if v is None else f'{v:.6g}'}"
+                  f"{' ' + unit if unit and v is not None else ''}")
     if "figures" in out:
         print(f"  figures (open loop, margins marked): {', '.join(out['figures'])}")
     return 0
@@ -260,6 +262,7 @@ def _cmd_tune(args) -> int:
         for flag, given, value in (("--seeds", args.seeds_given, args.seeds),
                                    ("--holdout", args.holdout_given, args.holdout)):
             if given:
+                answers.check_tune_count(flag, value)  # out of range is said as such, before "no effect"
                 raise ValueError(f"{flag} = {value}: has no effect on a loop that draws no noise (an exact encoder, "
                                  "no --load-noise): every seed gives the same run")
     if args.starts == 1 and args.start_seed_given:
@@ -277,18 +280,25 @@ def _cmd_tune(args) -> int:
     print(f"  status {report['status']}; {report['feasible_starts']} of {report['starts']} starts meet every "
           f"constraint; {report['evaluations']} evaluations in {report['time_s']:.1f} s "
           f"(compile {report['compile_s']:.1f} s)")
+    from jaxtraj import batch as BT
+
+    unit = BT.unit_of(f"tracking.{args.objective}")
     g = lambda v: "n/a" if v is None else format(v, ".6g")  # noqa: E731  (None: not finite)
+    gu = lambda v: "n/a" if v is None else f"{v:.6g} {unit}"  # noqa: E731  (with the objective's unit)
     if not noisy:
         seeds = "(the loop draws no noise: one run stands for every seed, and nothing is held out)"
     elif report["holdout"]:
-        seeds = (f"on {report['seeds']} training seed(s), {g(report['holdout_objective'])} on {report['holdout']} "
+        seeds = (f"on {report['seeds']} training seed(s), {gu(report['holdout_objective'])} on {report['holdout']} "
                  "held-out")
     else:
         seeds = f"on {report['seeds']} training seed(s), none held out"
-    print(f"  {report['objective_metric']}: {g(report['objective'])} {seeds}; the base point's "
-          f"{g(report['base_objective'])}")
+    print(f"  {report['objective_metric']}: {gu(report['objective'])} {seeds}; the base point's "
+          f"{gu(report['base_objective'])}")
     gm, pm = report["gain_margin"], report["phase_margin_deg"]
     none = "inf" if report["stable"] else "none"  # no crossover: simulate's rule (an unstable loop has no margin)
+    if report["robust"]:
+        rb = report["robust"]
+        print(f"  over {rb['field']} = {', '.join(f'{v:g}' for v in rb['values'])}: {rb['reported']}")
     print(f"  gain margin {none if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
           f"{none if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
           f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V"

@@ -161,6 +161,12 @@ def test_a_signed_objective_is_minimised_by_its_magnitude():
     # seeds have no effect on the default loop (an exact encoder): one run stands for every seed
     (["tune", "--seeds", "8"], "--seeds = 8: has no effect on a loop that draws no noise"),
     (["tune", "--holdout", "4"], "--holdout = 4: has no effect on a loop that draws no noise"),
+    # out of range is said as such, with or without noise (it had read "has no effect")
+    (["tune", "--seeds", "-2"], "--seeds = -2: must be an integer in [1, 2**31)"),
+    (["tune", "--holdout", "-1"], "--holdout = -1: must be an integer in [0, 2**31)"),
+    # one variant is a plant, not a range: worst and mean over it are its run
+    (["tune", "--robust", "inertia=0.7"], "--robust inertia = 0.7: one variant is a plant, not a range: give "
+                                          "--inertia-scale 0.7 instead"),
     (["tune", "--starts", "1", "--start-seed", "5"], "--start-seed = 5: has no effect with --starts 1"),
     (["tune", "--distance", "0"], "--distance = 0: a zero move without a load or noise leaves every tracking"),
 ])
