@@ -767,6 +767,15 @@ def test_paper_quick_study(shipped_quick):
     for fig in ("fig4_profile.png", "fig5_profile.png", "fig6_tracking.png"):
         assert (out / fig).is_file()
     _same_as_legacy(out, "paper", ("tracking",))
+    # every row that names a split names its ramp shape (the best shape's split had NaN); at that split and
+    # shape the peak is the paper's optimised value
+    pc = pd.read_csv(out / "paper_comparison.csv")
+    assert pc["shape"].notna().all(), pc[["quantity", "split", "shape"]]
+    r = pc[pc["quantity"] == "split at which the best ramp shape gives the paper's value"].iloc[0]
+    from jaxtraj import profile as P
+
+    got = float(P.peak_acceleration(P.three_stage_split(2.0, 120.0, float(r["split"]), float(r["shape"]))))
+    assert got == pytest.approx(200.0, rel=1e-6), (got, r.to_dict())
 
 
 def test_a_knots_form_plan_that_is_not_symmetric_is_refused(tmp_path, capsys):

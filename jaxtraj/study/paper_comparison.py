@@ -141,6 +141,7 @@ def comparison(grid_row, tolerance: float = TOLERANCE, methods: dict | None = No
         else:
             hi = mid
     w_best = hi
+    s_best = best_at(T, D, min_cruise=(1 - 2 * w_best) * T)[2]  # the shape that reaches it there
     # velocity cap at the paper's optimised profile, and the cap whose optimum is the paper's value
     v1 = abs(D) / (T * (1 - w1))
     a_cap, w_cap, s_cap = best_at(T, D, vmax=v1)
@@ -177,7 +178,6 @@ def comparison(grid_row, tolerance: float = TOLERANCE, methods: dict | None = No
     sym_note = (f"solves 1.5 y3 / (x3^2 w (1 - w)) = {a_paper1:g}; {relative_text(w1, w_sym, tol)}"
                 if math.isfinite(w_sym) else
                 f"1.5 y3 / (x3^2 w (1 - w)) = {a_paper1:g} has no solution with w <= {NO_CRUISE_SPLIT:g}")
-    nan = math.nan
     rows = [
         row("peak acceleration before optimisation", w0, sym, a_paper0, a0,
             f"symmetric ramp; {relative_text(a_paper0, a0, tol)}"),
@@ -192,7 +192,7 @@ def comparison(grid_row, tolerance: float = TOLERANCE, methods: dict | None = No
             f"{opt_v:.2f} mm/s^2, the optimum; {relative_text(red_paper, red, tol)}", unit="%"),
         row("split at which the symmetric ramp gives the paper's value", w_sym, sym, w1, w_sym, sym_note,
             unit="split"),
-        row("split at which the best ramp shape gives the paper's value", w_best, nan, w1, w_best,
+        row("split at which the best ramp shape gives the paper's value", w_best, s_best, w1, w_best,
             f"split capped, shape free; {relative_text(w1, w_best, tol)}", unit="split"),
         row(f"optimum with the cruise held >= (1 - 2 x {w1:g}) x3", w1, s1_best, a_paper1, a1_best, cruise_note),
         row(f"optimum with vmax = cruise velocity at w = {w1:g} ({v1:.4g} mm/s)", w_cap, s_cap, a_paper1, a_cap,
