@@ -221,7 +221,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             F = sl.pivot(index="ki", columns="kp", values="feasible").to_numpy().astype(bool)
             out.figures[f"grid_{case}"] = plots.tuned_on_grid(
                 # the pivot's order: ascending, whatever the file's
-                np.sort(kp), np.sort(ki), V, F, (gb["kp"], gb["ki"]), (tuned[0], tuned[1]), label="mean RMS error [mm]",
+                np.sort(kp), np.sort(ki), V, F, (gb["kp"], gb["ki"]), (tuned[0], tuned[1]),
+                label="mean RMS error [mm]",
                 title=f"{case}: the grid's RMS error at kd = {gb['kd']:.3g} (the grid best's); tuned kd = "
                       f"{tuned[2]:.3g}")
         mine = next(r_ for r_ in recs if r_["case"] == case and r_["method"] == "gradient")
