@@ -67,11 +67,11 @@ SCHEMA = {
     "sensitivity": {  # one factor at a time, multipliers of the defaults, first plan and gain set
         "seeds": Field("int", 1000, lo=1, hi=2**31 - 1),
         "range_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True,
-                    doc="multipliers of sensor.range_std, each a row ([]: this factor left out)"),
+                           doc="multipliers of sensor.range_std, each a row ([]: this factor left out)"),
         "azimuth_std": Field("axis", lo=0.0, lo_open=True, allow_empty=True,
-                    doc="multipliers of sensor.azimuth_std, each a row ([]: this factor left out)"),
+                             doc="multipliers of sensor.azimuth_std, each a row ([]: this factor left out)"),
         "q": Field("axis", lo=0.0, lo_open=True, allow_empty=True,
-                    doc="multipliers of filter.q, each a row ([]: this factor left out)"),
+                   doc="multipliers of filter.q, each a row ([]: this factor left out)"),
     },
 }
 
