@@ -162,7 +162,8 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     paths = tuple(outputs["montecarlo"]["paths"]) if "montecarlo" in outputs else ()
     # the first row's checks across fields (every axis at its first value) before any size or kernel is
     # worked out from the base point; every row's below
-    first = {k: v[:1] for k, v in SF.axis_arrays(axes).items()}
+    # (each axis's first value read off its spec: an axis of 10^9 points is never built here)
+    first = {k: np.array([a.values[0] if a.values is not None else a.start], dtype=float) for k, a in axes.items()}
     BT.check_rows(base, first, source, paths, common["precision"], optimum="optimum" in outputs)
     # no field without an effect: the Monte Carlo paths read their own sensor, an optimum its caps
     S.check_needs(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", varied=set(axes),
