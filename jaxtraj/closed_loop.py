@@ -45,8 +45,8 @@ from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
 
-__all__ = ["LoopOptions", "Metrics", "Trajectory", "step_acceleration", "simulate", "track", "load_torque", "LOAD_STREAM", "Stability",
-           "stability", "controller_state_space", "Margins", "margins", "open_loop"]
+__all__ = ["LoopOptions", "Metrics", "Trajectory", "step_acceleration", "simulate", "track", "load_torque",
+           "LOAD_STREAM", "Stability", "stability", "controller_state_space", "Margins", "margins", "open_loop"]
 
 
 class LoopOptions(NamedTuple):

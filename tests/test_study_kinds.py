@@ -866,24 +866,24 @@ def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
 
 MC_FILE = ('study = "montecarlo"\n[move]\nsplits = [0.21]\nshapes = [0.5]\n{move}[loop]\nsettle = 0.1\n{loop}'
            '[gains]\nkp = [50.0]\nki = [200.0]\nkd = [0.2]\n[seeds]\ncount = 8\nchunk = 8\ntrajectories = 2\n'
-           '[sensitivity]\nseeds = 8\nrange_std = [0.5]\nazimuth_std = []\nq = [{q}]\n')
+           '[sensitivity]\nseeds = 8\nrange_std = [0.5]\nazimuth_std = []\nq = [0.1]\n')
 
 
-@pytest.mark.parametrize("move, loop, q, needle", [
-    ("", "dt = 0.2\n", "0.1", "loop.dt = 0.2: only 10 samples per move of 2 s; at least 20 are needed"),
-    ("duration = 1e-4\n", "", "0.1", "move.duration = 0.0001, move.distance = 120: outside the validity envelope"),
+@pytest.mark.parametrize("move, loop, needle", [
+    ("", "dt = 0.2\n", "loop.dt = 0.2: only 10 samples per move of 2 s; at least 20 are needed"),
+    ("duration = 1e-4\n", "", "move.duration = 0.0001, move.distance = 120: outside the validity envelope"),
 ], ids=["coarse-dt", "short-move"])
-def test_a_montecarlo_file_is_checked_row_by_row_by_check(tmp_path, capsys, move, loop, q, needle):
+def test_a_montecarlo_file_is_checked_row_by_row_by_check(tmp_path, capsys, move, loop, needle):
     """``--check`` of a montecarlo file runs the specs' checks on every row the
     run builds (plans, gain sets, sensitivity multipliers), naming this kind's
     own keys. A coarse sample time had passed ``--check`` and been refused by
     the run, after compiling, as ``at.loop.dt`` (a table this kind lacks); a
     move too short for the envelope had been blamed on the default sample time."""
-    p = _write(tmp_path, "mc.toml", MC_FILE.format(move=move, loop=loop, q=q))
+    p = _write(tmp_path, "mc.toml", MC_FILE.format(move=move, loop=loop))
     rc, out, err = _main(capsys, "study", str(p), "--check")
     assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
     assert "at." not in err and "axes." not in err, err
-    ok = _write(tmp_path, "ok.toml", MC_FILE.format(move="", loop="", q="0.1"))
+    ok = _write(tmp_path, "ok.toml", MC_FILE.format(move="", loop=""))
     rc, out, err = _main(capsys, "study", str(ok), "--check")
     assert rc == 0 and "valid 'montecarlo' study" in out, err
 
