@@ -352,18 +352,31 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     check_optimum_caps(specs)
     st = B.static_of(specs)
     values = B.traced_values(specs, jnp.float64)
-    call = _fitting_steps(st, values, specs)  # the last refusal: the memory budget
+    c, mv = specs.controller, specs.move
+    # plan 'optimum' is resolved here, as a plan file is: the optimum's own program finds the split and
+    # shape, and the loop tracks them as given ones. The loop's program is then simulate's own (shared with
+    # every --split call of the move), not a second copy of the optimum's solver compiled into it, and the
+    # split reported is the one tracked, to the bit.
+    resolve = st.plan == "optimum" and st.family in ("three-stage", "trapezoid")
+    tracked = st._replace(plan="split", velocity_cap=False, jerk_cap=False) if resolve else st
+    call = _fitting_steps(tracked, values, specs)  # the last refusal: the memory budget
     if folder is not None:
         make_figure_folder(folder)
+    if mv.plan != "optimum":
+        split, shape = float(values["move.split"]), float(values["move.shape"])
+    else:
+        split, shape = _tracked_optimum(st, values) if resolve else (None, None)
+        if resolve and split is None:  # no feasible optimum: the kernel of the plan flags the loop
+            call = _fitting_steps(st, values, specs)
+        elif resolve:
+            values = {**values, "move.split": jnp.asarray(split, jnp.float64),
+                      "move.shape": jnp.asarray(shape, jnp.float64)}
     out = jax.device_get(call(values))
     m = {k.removeprefix("tracking."): v for k, v in out.items()}
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
     if res.get("skipped_updates") is not None:  # a count
         res["skipped_updates"] = int(res["skipped_updates"])
-    c, mv = specs.controller, specs.move
-    split, shape = (float(values["move.split"]), float(values["move.shape"])) if mv.plan != "optimum" else \
-        _tracked_optimum(st, values)
     if mv.family != "three-stage":  # the trapezoid has a split (its ramps' share) and no shape; the others neither
         split, shape = (split if mv.family == "trapezoid" else None), None
     res["warnings"] = sample_time_warnings(specs)
@@ -451,11 +464,13 @@ def simulate_figures(specs: S.Specs, folder, stable: bool = True) -> list[str]:
 
 def _tracked_optimum(st: B.Static, values: dict) -> tuple:
     """``(split, shape)`` of the optimum a loop with plan ``'optimum'`` tracks:
-    the kernel's own call (:func:`jaxtraj.build.plan_profile`'s, the default
+    the call :func:`jaxtraj.build.plan_profile` makes (the default
     :class:`jaxtraj.build.Optimum`), by itself; ``(None, None)`` where no
     feasible move exists (the loop is flagged)."""
-    call, _ = compile_cache.program(f"simulate.optimum/{st!r}", lambda v: B.optimum(v, st, B.Optimum()), values,
-                                    estimate=False)
+    # the optimum reads only the caps of the static part: one program serves every sample time and loop
+    caps = (st.velocity_cap, st.jerk_cap)
+    call, _ = compile_cache.program(f"simulate.optimum/caps={caps!r}", lambda v: B.optimum(v, st, B.Optimum()),
+                                    values, estimate=False)
     d = jax.device_get(call(values))
     if int(d["status"]) != _status.OK:
         return None, None

@@ -818,10 +818,19 @@ def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path,
     assert own["rms_error"] == pytest.approx(by_hand["rms_error"], rel=1e-4)
     # and says which split and shape it tracked (they had been null): that plan by hand is the same loop
     assert own["plan"] == "optimum" and own["split"] == pytest.approx(opt["split"], abs=1e-6)
+    # the optimum is found by its own program and tracked as a given plan: the same loop to the bit
     rc, out, _ = _main(capsys, "simulate", "--split", repr(own["split"]), "--shape", repr(own["shape"]), "--json")
-    assert rc == 0 and json.loads(out)["rms_error"] == pytest.approx(own["rms_error"], rel=1e-12)
+    same = json.loads(out)
+    assert rc == 0 and {k: same[k] for k in ("rms_error", "max_error", "peak_control")} == \
+        {k: own[k] for k in ("rms_error", "max_error", "peak_control")}
     rc, out, _ = _main(capsys, "simulate", "--plan", "optimum")
     assert rc == 0 and f"(its optimum, w = {own['split']:g})" in out.splitlines()[0], out
+    # at the jerk cap's infimum the grid says feasible and the search finds no feasible move: the loop of
+    # the plan itself is run and flagged, its metrics n/a, its poles still given (they do not read the plan)
+    rc, out, _ = _main(capsys, "simulate", "--plan", "optimum", "--jmax", "720", "--json")
+    bad = json.loads(out)
+    assert rc == 0 and bad["status"] == "infeasible" and bad["split"] is None and bad["rms_error"] is None
+    assert bad["spectral_radius"] == pytest.approx(own["spectral_radius"], rel=1e-12) and bad["stable"]
     # a plan file and a split together are refused: the file sets the split
     rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--split", "0.3")
     assert rc == 2 and "--plan" in err and len(err.strip().splitlines()) == 1
