@@ -220,6 +220,15 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     }
 
 
+def _round_up(x: float, digits: int = 3) -> str:
+    """``x`` to ``digits`` significant digits, rounded up (a bound a user copies must hold)."""
+    if not (x > 0 and math.isfinite(x)):
+        return f"{x:.{digits}g}"
+    scale = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    up = math.ceil(x / scale * (1 - 1e-12)) * scale  # x already on the digits stays
+    return f"{up:.{digits}g}"
+
+
 def _fitting(name: str, fn, n: int, args_of, what: str, unit: str):
     """``fn`` on ``n`` items (``args_of(n)`` gives its argument shapes) as a
     compiled call (:func:`jaxtraj.compile_cache.program`: traced once per
@@ -230,11 +239,19 @@ def _fitting(name: str, fn, n: int, args_of, what: str, unit: str):
     from jaxtraj import memory
 
     call, need = compile_cache.program(name, fn, *args_of(n))
-    if need > memory.budget():
+    budget = memory.budget()
+    if need > budget:
         small = max(1, min(n // 2, 1000))
         base = memory.estimate(fn, *args_of(small))
         slope = max((need - base) / max(n - small, 1), 1.0)
-        largest = max(0, int(small + (memory.budget() - base) / slope))
+        largest = max(0, int(small + (budget - base) / slope))
+        # the estimate is linear only to within its buffers' alignment: the count advised is checked, so
+        # that it runs (it had been refused in turn, advising a count 2 smaller, and so on)
+        for _ in range(4):
+            at = memory.estimate(fn, *args_of(largest)) if largest >= 1 else 0
+            if at <= budget:
+                break
+            largest = min(largest - 1, int(largest * budget / at))
         memory.check_fits(need, what, f"the largest that fits is about {largest:,} {unit}" if largest >= 1 else
                           f"not even one of the {unit} fits: raise --memory-budget")
     return call
@@ -490,7 +507,16 @@ def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):
         horizon = specs.move.duration + specs.loop.settle
         coarsest = specs.move.duration / S.MIN_SAMPLES  # the largest --dt the specs take
         if largest >= 1 and horizon / largest <= coarsest:
-            advice = f"the largest that fits is about {largest:,} steps (--dt >= {horizon / largest:.3g})"
+            # the --dt advised is rounded up (to the nearest it could be a shade finer) and checked, so that
+            # it runs: the estimate is proportional to the steps only to within a fixed part
+            for _ in range(3):
+                dt = _round_up(horizon / largest)
+                steps = B.n_steps(specs.move.duration, specs.loop.settle, float(dt))
+                at = memory.estimate(_simulate_jit(st._replace(n_steps=steps)), values)
+                if at <= memory.budget():
+                    break
+                largest = max(1, min(largest - 1, int(steps * memory.budget() / at)))
+            advice = f"the largest that fits is about {largest:,} steps (--dt >= {dt})"
         else:  # the sample time that would fit is refused by the specs: only a larger budget helps
             advice = (f"about {largest:,} steps fit, fewer than the {math.ceil(horizon / coarsest):,} of the "
                       f"coarsest --dt, {coarsest:.3g} ({S.MIN_SAMPLES} samples per move): raise --memory-budget")

@@ -144,18 +144,34 @@ def steps_text(n_steps: int) -> str:
     return f"the {n_steps:,} steps of a run (move.duration + loop.settle over loop.dt)"
 
 
-def check_size(n_rows: int, n_inputs: int, n_outputs: int, what: str) -> None:
+def check_size(n_rows: int, n_inputs: int, n_outputs: int | None, what: str, count: tuple | None = None) -> None:
     """Refuse, before anything is built or compiled, a batch whose table
     cannot fit the memory budget (:func:`jaxtraj.memory.budget`): its input
     columns once and its output columns twice (the chunks and the table
-    assembled from them), 8 bytes a value."""
+    assembled from them), 8 bytes a value.
+
+    ``n_outputs=None``: the output columns are not known yet (they need a
+    trace), so the inputs alone are a floor of the table: the refusal says
+    "at least" and gives the most rows that could fit, never a count that
+    the full check would refuse in turn. ``count=(name, rows_per)``: the
+    advice names the count a user sets (``seeds.count``, each giving
+    ``rows_per`` rows), not the rows."""
     from jaxtraj import memory
 
-    per_row = 8 * (n_inputs + 2 * n_outputs)
+    per_row = 8 * (n_inputs + 2 * (n_outputs or 0))
     need = n_rows * per_row
-    if need > memory.budget():
+    if need <= memory.budget():
+        return
+    name, per = count or ("rows", 1)
+    most = memory.largest_fitting(per_row * per, 0)
+    if n_outputs is None:
+        memory.check_fits(need, f"{what}: a table of {n_rows:,} rows x at least {n_inputs} columns",
+                          f"{name} must be at most {most:,} (the output columns are not counted yet)"
+                          if count else f"at most {most:,} rows fit (the output columns are not counted yet)")
+    else:
         memory.check_fits(need, f"{what}: a table of {n_rows:,} rows x {n_inputs + n_outputs} columns",
-                          f"the largest that fits is {memory.largest_fitting(per_row, 0):,} rows")
+                          f"the largest {name} that fits is {most:,}" if count else
+                          f"the largest that fits is {most:,} rows")
 
 
 def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = (), precision: str = "float64",

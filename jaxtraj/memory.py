@@ -54,8 +54,8 @@ import jax
 import numpy as np
 from jax.extend.core import ClosedJaxpr, DropVar, Jaxpr, Literal, Var
 
-__all__ = ["DEFAULT_SHARE", "ENV_VAR", "MemoryBudgetError", "available_bytes", "default_budget", "parse_size",
-           "format_bytes", "budget", "use", "estimate", "estimate_jaxpr", "compiled_bytes", "check_fits",
+__all__ = ["DEFAULT_SHARE", "ENV_VAR", "MemoryBudgetError", "available_bytes", "budget_source", "default_budget",
+           "parse_size", "format_bytes", "budget", "use", "estimate", "estimate_jaxpr", "compiled_bytes", "check_fits",
            "largest_fitting"]
 
 #: share of the available memory a run is allowed by default
@@ -255,6 +255,17 @@ def budget() -> int:
     :func:`default_budget`."""
     b = _BUDGET.get()
     return default_budget() if b is None else b
+
+
+def budget_source() -> str:
+    """Where :func:`budget` comes from, as a refusal names it: a :func:`use`
+    block (``--memory-budget`` in the CLI), ``JAXTRAJ_MEMORY_BUDGET``, or the
+    default share of the available memory."""
+    if _BUDGET.get() is not None:
+        return "set by --memory-budget or memory.use"
+    if os.environ.get(ENV_VAR, "").strip():
+        return f"set by {ENV_VAR}; --memory-budget overrides it"
+    return f"--memory-budget, default {DEFAULT_SHARE:.0%} of the available memory"
 
 
 @contextlib.contextmanager
@@ -512,8 +523,8 @@ def check_fits(need: int, what: str, largest: str | None = None, budget_bytes: i
     b = budget() if budget_bytes is None else int(budget_bytes)
     if need <= b:
         return
-    msg = (f"{what}: needs an estimated {format_bytes(need)}, over the memory budget of {format_bytes(b)} "
-           f"(--memory-budget, default {DEFAULT_SHARE:.0%} of the available memory)")
+    source = budget_source() if budget_bytes is None or b == budget() else "the budget given"
+    msg = f"{what}: needs an estimated {format_bytes(need)}, over the memory budget of {format_bytes(b)} ({source})"
     if largest:
         msg += f"; {largest}"
     raise MemoryBudgetError(msg)

@@ -143,11 +143,11 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["optimize", "--seed", str(2**70)], f"--seed = {2**70}: must be an integer in [0, 2**63)"),
     # beyond the memory budget: refused from traced shapes, before compiling or allocating, with what fits
     (["optimize", "--starts", "1000000000"], "--starts = 1,000,000,000: needs an estimated"),
-    (["optimize", "--starts", "100000", "--memory-budget", "10M"], "over the memory budget of 10.0 MiB (--memory-budget"),
+    (["optimize", "--starts", "100000", "--memory-budget", "10M"], "over the memory budget of 10.0 MiB (set by --memory-budget"),
     (["simulate", "--dt", "1e-8", "--memory-budget", "4G"], "250,000,000 steps for 2.5 s: needs an estimated"),
     # no sample time the specs take fits: the advice is a larger budget, not a --dt the specs refuse
     (["simulate", "--memory-budget", "1K"], "fewer than the 25 of the coarsest --dt, 0.1 (20 samples per move): raise"),
-    (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest that fits is"),
+    (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest seeds.count that fits is"),
     (["study", "pid_gains", "--memory-budget", "1M"], "the gain grid: a table of"),
     (["simulate", "--memory-budget", "4X"], "--memory-budget = '4X': must be a size such as 512M"),
     (["simulate", "--memory-budget", "-1G"], "--memory-budget = '-1G': must be a size such as 512M"),  # not a flag
@@ -190,6 +190,50 @@ def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)
     err = capsys.readouterr().err
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_memory_refusals_advice_is_a_count_that_fits(capsys):
+    """The montecarlo refusal counted the per-seed table's 12 input columns only (its 54 outputs need a
+    trace), so its "largest that fits" of 44,739,242 rows was refused in turn: it now counts every column
+    and names the seeds.count that fits, which --check passes and one more it refuses."""
+    import re
+
+    argv = ["study", "montecarlo", "--check", "--memory-budget", "4G", "--seeds"]
+    assert cli.main(argv + ["100000000"]) == 2
+    err = capsys.readouterr().err
+    most = int(re.search(r"the largest seeds.count that fits is ([\d,]+)", err).group(1).replace(",", ""))
+    assert cli.main(argv + [str(most)]) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    assert cli.main(argv + [str(most + 1)]) == 2
+    assert f"the largest seeds.count that fits is {most:,}" in capsys.readouterr().err
+
+
+def test_a_count_or_sample_time_advised_by_a_refusal_fits():
+    """`optimize --starts 100000 --memory-budget 10M` advised "about 15,348 starts", which was refused in
+    turn advising 15,346, and so on; `simulate --dt 1e-8 --memory-budget 100M` advised --dt >= 3.05e-06,
+    rounded down, which was refused too. The count advised is now checked against the estimate, and the
+    sample time rounded up."""
+    import re
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxtraj import answers, memory
+
+    def fn(x):
+        return jnp.cumsum(jnp.sin(x) * x)
+
+    def args_of(n):
+        return (jax.ShapeDtypeStruct((n,), jnp.float64),)
+
+    with memory.use("100K"):
+        with pytest.raises(memory.MemoryBudgetError) as err:
+            answers._fitting("test/advised-count", fn, 10**6, args_of, "--n = 1,000,000", "items")
+        most = int(re.search(r"about ([\d,]+) items", str(err.value)).group(1).replace(",", ""))
+        assert memory.estimate(fn, *args_of(most)) <= memory.budget()  # it runs
+        assert memory.estimate(fn, *args_of(int(most * 1.01) + 1)) > memory.budget()  # and is about the most
+    assert [answers._round_up(x) for x in (3.0518e-6, 3.05e-6, 0.1, 1.2341, 999.1)] == \
+        ["3.06e-06", "3.05e-06", "0.1", "1.24", "1e+03"]
 
 
 def test_a_stiff_mode_is_discretised_exactly_not_nan(capsys):

@@ -241,7 +241,8 @@ def test_largest_fitting():
         M.largest_fitting(0, 0, 100)
 
 
-def test_check_fits():
+def test_check_fits(monkeypatch):
+    monkeypatch.delenv(M.ENV_VAR, raising=False)
     M.check_fits(100, "sweep", budget_bytes=100)  # fits: nothing
     with pytest.raises(M.MemoryBudgetError) as err:
         M.check_fits(3 * G, "sweep of 10,000,000 rows", f"the largest that fits is {1_234_567:,} rows",
@@ -249,11 +250,19 @@ def test_check_fits():
     assert isinstance(err.value, ValueError)
     assert str(err.value) == (
         "sweep of 10,000,000 rows: needs an estimated 3.00 GiB, over the memory budget of 2.00 GiB "
-        "(--memory-budget, default 50% of the available memory); the largest that fits is 1,234,567 rows")
+        "(the budget given); the largest that fits is 1,234,567 rows")
+    # the refusal names where the budget came from: it had always said "default 50% of the available memory"
+    big = 2 * M.default_budget()
+    with pytest.raises(M.MemoryBudgetError, match=r"\(--memory-budget, default 50% of the available memory\)$"):
+        M.check_fits(big, "run")
     with M.use("1M"), pytest.raises(M.MemoryBudgetError) as err:
         M.check_fits(2 * 2**20, "run")
     assert str(err.value) == ("run: needs an estimated 2.00 MiB, over the memory budget of 1.00 MiB "
-                              "(--memory-budget, default 50% of the available memory)")
+                              "(set by --memory-budget or memory.use)")
+    monkeypatch.setenv(M.ENV_VAR, "1M")
+    with pytest.raises(M.MemoryBudgetError) as err:
+        M.check_fits(2 * 2**20, "run")
+    assert str(err.value).endswith("(set by JAXTRAJ_MEMORY_BUDGET; --memory-budget overrides it)")
 
 
 def test_module_imports_only_stdlib_numpy_jax():

@@ -220,7 +220,9 @@ def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
     took = time.perf_counter() - t0
     lines = (tmp_path / "log.txt").read_text().strip().splitlines()
     assert rc == 2 and len(lines) == 2, lines  # the one-line error, then the peak
-    assert "over the memory budget of 2.00 GiB" in lines[0] and "the largest that fits is" in lines[0]
+    # the output columns are not traced yet: a floor, so the advice is a bound, never a count refused next
+    assert "over the memory budget of 2.00 GiB" in lines[0] and "at least 1 columns" in lines[0], lines[0]
+    assert "rows fit (the output columns are not counted yet)" in lines[0], lines[0]
     # refused from the axis sizes: the 10^9 rows (8 GB a column) never allocated
     assert took < 10 and 0 < kib < 1_000_000, kib
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))

@@ -142,8 +142,9 @@ def check(cfg: dict, source: str) -> None:
     # the per-seed runs table within the memory budget, before anything is built
     runs = len(cfg["move"]["splits"]) * len(g["kp"]) * sd["count"]
     what = f"{source}: seeds.count = {sd['count']:,} (x {runs // sd['count']} plans and gain sets)"
-    BT.check_size(runs, 12, 0, what)
-    BT.check_size(runs, 12, BT.output_columns(base_specs(cfg), paths=_paths(cfg)), what)
+    # the output columns take a trace (under a second): the table's real size, and a seeds.count that fits
+    BT.check_size(runs, 12, BT.output_columns(base_specs(cfg), paths=_paths(cfg)), what,
+                  count=("seeds.count", runs // sd["count"]))
     if sd["first"] + cfg["sensitivity"]["seeds"] > 2**31:
         raise ConfigError(f"{source}: sensitivity.seeds = {cfg['sensitivity']['seeds']}: seeds.first + "
                           "sensitivity.seeds must be <= 2**31")

@@ -106,7 +106,6 @@ def check(cfg: dict, source: str) -> None:
         n *= len(cfg["plant"][k])
     for k in ("kp", "ki", "kd"):
         n *= len(cfg["gains"][k])
-    BT.check_size(n, 7, 0, f"{source}: the gain grid")  # before tracing anything
     BT.check_size(n, 7, BT.output_columns(base_specs(cfg), OUTPUTS), f"{source}: the gain grid")
 
 

@@ -201,7 +201,6 @@ def _families(cfg):
 def check(cfg: dict, source: str) -> None:
     check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
     n = len(cfg["sweep"]["split"])
-    BT.check_size(n, 1, 0, f"{source}: sweep.split")  # before tracing anything
     BT.check_size(n, 1, BT.output_columns(_base(cfg), B.Outputs(peaks=True)), f"{source}: sweep.split")
 
 

@@ -189,7 +189,8 @@ def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precisio
     """The rows table (and the Monte Carlo runs) within the memory budget, from
     the axis sizes and the kernels' traced output columns; and one row's call
     at the base point, where every row runs its steps (``step_axes`` false)."""
-    BT.check_size(n, n_axes, 0, f"{source}: axes")  # the axes alone, before tracing anything
+    # the axes alone, before tracing anything: a floor (an axis of 10^9 points is refused at once)
+    BT.check_size(n, n_axes, None, f"{source}: axes")
     det = _outputs_of(outputs)
     if det.peaks or det.optimum or det.tracking:
         cols, need = BT.one_row(base, det, precision)
