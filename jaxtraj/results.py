@@ -282,11 +282,19 @@ class OutputFolder:
 
     def _prepare(self) -> None:
         if self.staging.exists():
-            info = None
+            info, unreadable = None, None
             try:
                 info = json.loads((self.staging / "run.json").read_text())
-            except (OSError, ValueError):
+            except FileNotFoundError:
                 pass
+            except (OSError, ValueError) as exc:  # present but cut or garbled: the run cannot be identified
+                unreadable = exc
+            if self.resume and (unreadable is not None or (info is not None and not isinstance(info, dict))):
+                # its parts are kept: they may be this configuration's, and discarding them on a guess loses work
+                raise ResultsError(
+                    f"--resume: {self.staging / 'run.json'} is unreadable, so the unfinished run there cannot be "
+                    "identified; its finished chunks are kept: pass --force instead of --resume to discard them "
+                    "and start afresh")
             if self.resume and isinstance(info, dict):
                 if info.get("config_hash") != self.fingerprint or info.get("jaxtraj") != jaxtraj.__version__:
                     # another configuration's work is kept without --force (below); the same one's is replaced
@@ -312,8 +320,11 @@ class OutputFolder:
                 _note(f"{self.staging} held no resumable run (no run.json); starting afresh")
             elif isinstance(info, dict) and info.get("config_hash") != self.fingerprint:
                 _note(f"removed the unfinished run of another configuration in {self.staging} (--force)")
-            else:
+            elif isinstance(info, dict):
                 _note(f"removed the unfinished run in {self.staging} (--resume would have continued it)")
+            else:  # no run.json, or one that cannot be read: nothing --resume could have continued
+                _note(f"removed the unfinished run in {self.staging} (its run.json is "
+                      f"{'unreadable' if unreadable is not None or info is not None else 'missing'})")
         elif self.resume:
             _note(f"nothing to resume for {self.target}; starting afresh")
         self.staging.mkdir()

@@ -15,6 +15,7 @@ by the kernel's metrics.
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Callable, NamedTuple
 
@@ -290,7 +291,8 @@ def run(
     name = _kernel_name(kernel)
     store = _parts.active()
     size = min(chunk, n)
-    if store is not None and (recorded := store.recorded_size(name)):
+    recorded = store.recorded_size(name) if store is not None else None
+    if recorded:
         size = recorded  # a resume keeps the chunking of the run it continues
     # every device gets the same share, and at least 2 rows: a batch of 1 is
     # compiled without its batch axis, and its float64 results differ in the last bits
@@ -299,6 +301,11 @@ def run(
 
     t0 = time.perf_counter()
     size, entry = _plan(kernel, n, size, rows, fixed, devs, desc, row_size)
+    if recorded and size != recorded:
+        # the chunks of the run resumed do not fit this budget: they cannot be read as this run's chunks
+        print(f"jaxtraj: note: {desc}: the run resumed computed chunks of {recorded:,} rows, which do not fit "
+              f"the memory budget now; its finished chunks are computed again in chunks of {size:,} rows (resume "
+              "with the budget it ran under to keep them)", file=sys.stderr)
     n_chunks = -(-n // size)
     call = None
     if store is not None:

@@ -656,6 +656,10 @@ def test_montecarlo_quick_study(tmp_path, capsys, interrupted_then_resumed):
     out = tmp_path / "mc"
     rc, text, _ = interrupted_then_resumed("study", "montecarlo", "--quick", "--out", str(out), "--no-progress")
     assert rc == 0 and "ekf - measurement RMS error" in text
+    # a resumed run's seconds ran only the chunks it computed: no rate over every step (it read 2.5x too fast)
+    m = json.loads((out / "manifest.json").read_text())
+    told = f"resumed: {m['parts']['reused']} of the "
+    assert told in text and told in (out / "runs.md").read_text() and "steps/s" not in (out / "runs.md").read_text()
     runs = pd.read_parquet(out / "runs.parquet")
     n_seeds, paths = 48, ("measurement", "ekf", "ekf_model")
     assert len(runs) == 2 * 2 * n_seeds and runs.groupby(["plan", "gain_set"])["seed"].nunique().eq(n_seeds).all()

@@ -105,6 +105,38 @@ def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path, monkeypatc
         _same(target, tmp_path / other)
 
 
+def test_a_resume_says_why_it_cannot_use_the_finished_chunks(tmp_path, capsys, monkeypatch):
+    """An unreadable run.json had been met with "held no resumable run (no run.json)" and the finished
+    chunks removed; a resume whose chunks no longer fit the budget recomputed them all without a word."""
+    from jaxtraj import sweep as SW
+
+    study = _study(tmp_path)
+    monkeypatch.setenv(parts.FAULT_ENV, "2:INT")
+    with pytest.raises(KeyboardInterrupt):
+        run_study(str(study), out=tmp_path / "out", progress=False)
+    monkeypatch.delenv(parts.FAULT_ENV)
+    capsys.readouterr()
+    staging = tmp_path / ".out.partial"
+    run_json = (staging / "run.json").read_bytes()
+    (staging / "run.json").write_text("{garbage")
+    argv = ["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--resume"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "run.json is unreadable" in err and "--force instead of" in err
+    assert len(list((staging / "parts").glob("*.npz"))) == 2  # kept
+    (staging / "run.json").write_bytes(run_json)
+    # a budget that fits 2 rows a chunk, not the 4 of the run resumed (as a smaller --memory-budget would)
+    plan = SW._plan
+    monkeypatch.setattr(SW, "_plan", lambda kernel, n, size, *a, **k: plan(kernel, n, 2, *a, **k))
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "computed chunks of 4 rows, which do not fit the memory budget now" in err, err
+    assert "computed again in chunks of 2 rows" in err and _manifest(tmp_path / "out")["parts"]["reused"] == 0
+    monkeypatch.setattr(SW, "_plan", plan)
+    run_study(str(study), out=tmp_path / "whole", progress=False)
+    _same(tmp_path / "out", tmp_path / "whole")
+
+
 def test_a_part_renamed_but_never_journaled_is_recomputed(tmp_path):
     study = _study(tmp_path)
     killed = _cli("study", str(study), "--out", str(tmp_path / "out"), "--no-progress",

@@ -8,7 +8,8 @@ from typing import Callable
 from jaxtraj import config as _config
 from jaxtraj import paper_values as _paper
 
-__all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans", "check_envelope"]
+__all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans", "check_envelope",
+           "chunks_read_back", "rate_text"]
 
 
 @dataclass
@@ -135,3 +136,26 @@ def check_envelope(duration, distance, source: str, names: tuple) -> None:
         profile.check_move(duration, distance, names)
     except ValueError as exc:
         raise _config.ConfigError(f"{source}: {exc}") from None
+
+
+def chunks_read_back() -> int:
+    """How many chunks the run in progress has read back from the parts of
+    the run it resumes (0 outside a resumable run)."""
+    from jaxtraj import parts as _parts
+
+    store = _parts.active()
+    return 0 if store is None else store.reused
+
+
+def rate_text(steps: float, res, read_back: int) -> str:
+    """``"N closed-loop steps in S s (R steps/s), compile C s"`` for a study's
+    notes and summary, from a batch result ``res`` (``run_s``, ``compile_s``,
+    ``n_chunks``). A resumed run that read ``read_back`` of its chunks back
+    ran only the rest in its seconds: it gives those and no rate (a rate of
+    every step over them had read 2.5x too fast)."""
+    if read_back:
+        return (f"{steps:.3g} closed-loop steps, resumed: {read_back} of the {res.n_chunks} chunks read back from "
+                f"the interrupted run, the rest run in {res.run_s:.2f} s (no rate: the seconds are of a share), "
+                f"compile {res.compile_s:.2f} s")
+    return (f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
+            f"compile {res.compile_s:.2f} s")

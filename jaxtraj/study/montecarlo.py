@@ -30,7 +30,8 @@ from jaxtraj import plots, profile, status
 from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
+from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plans_schema,
+                                rate_text, register)
 from jaxtraj.tables import column_units, with_metric_units, with_status_names
 from jaxtraj.sweep import float_dtype
 
@@ -185,18 +186,18 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
     n_plans, n_gains = len(cfg["move"]["splits"]), len(cfg["gains"]["kp"])
     seeds = _seeds(cfg)
     n_steps = B.static_of(base_specs(cfg)).n_steps
+    before = chunks_read_back()
     res = _run(cfg, _rows(cfg, range(n_plans), range(n_gains)), progress, NAME)
+    rate = rate_text(len(res.table) * n_steps * len(paths), res, chunks_read_back() - before)
     df = res.table
     by = ["split", "shape", "kp", "ki", "kd"]
-    steps = len(df) * n_steps * len(paths)
     out.tables["runs"] = (with_status_names(df), [
         f"One row per (plan, gain set, seed): {len(seeds)} seeds x {n_plans} plans x {n_gains} gain sets, "
         f"{n_steps} steps of {cfg['loop']['dt']:g} s, paths {', '.join(paths)} on the same noise per seed. "
         "status: 0 ok, 2 non-finite, 3 diverged (loop beyond 1000 x the distance, or the filter's time-averaged "
         f"NEES above {cfg['filter']['nees_limit']:g} or its covariance non-finite); a flagged path's tracking "
         "metrics are NaN, its estimation metrics are kept for diagnosis.",
-        f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
-        f"compile {res.compile_s:.2f} s."], column_units(df))
+        f"{rate}."], column_units(df))
     stats = with_metric_units(MC.statistics(df, paths, METRICS, by))
     out.tables["statistics"] = (stats, [
         "Per plan, gain set, feedback path and metric, over the seeds whose path is OK: mean, standard deviation, "
@@ -256,8 +257,7 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(df)), **{f"{p}_flagged": int((df[f"{p}_status"] != status.OK).sum()) for p in paths}}
     out.summary = [f"{len(seeds)} seeds x {len(df) // max(len(seeds), 1)} cases (plans and gain sets), {len(paths)} "
-                   f"feedback paths each: compile {res.compile_s:.2f} s, run "
-                   f"{res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); flagged: "
+                   f"feedback paths each: {rate}; flagged: "
                    + ", ".join(f"{p} {out.counts[p + '_flagged']}" for p in paths)]
     for _, r in pair[pair["metric"] == "rms_error"].iterrows():
         case = f"  w = {r['split']:g}, Kp {r['kp']:.4g} Ki {r['ki']:.4g} Kd {r['kd']:.4g}: {r['comparison']} "

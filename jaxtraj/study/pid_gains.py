@@ -24,7 +24,8 @@ from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, register, check_plans, common_schema, plans_schema
+from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plans_schema,
+                                rate_text, register)
 from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
@@ -121,8 +122,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     rows = {"move.split": splits[g["plan"]], "move.shape": shapes[g["plan"]], "plant.inertia_scale": g["inertia_scale"],
             "plant.torque_scale": g["torque_scale"], "controller.kp": g["kp"], "controller.ki": g["ki"],
             "controller.kd": g["kd"]}
+    before = chunks_read_back()
     res = BT.run(base, rows, OUTPUTS, precision=cfg["precision"], chunk=cfg["gains"]["chunk"], progress=progress,
                  desc=NAME)
+    read_back = chunks_read_back() - before
     # this study's tables keep their short column names (split, kp, rms_error, ...)
     res = res._replace(table=res.table.rename(columns=lambda c: _COLUMNS.get(c, c.removeprefix("tracking."))))
     df = res.table
@@ -146,8 +149,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "the poles agree with the simulation (unstable <=> diverged) is in manifest.json (counts). gain_margin (1/|L| at "
         "the phase crossover, inf: none) and phase_margin [deg] of the sampled open loop L = C G; poles and margins "
         "are those of the linear loop (no saturation).",
-        f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
-        f"compile {res.compile_s:.2f} s (with the poles and margins of every gain set).",
+        f"{rate_text(steps, res, read_back)} (with the poles and margins of every gain set).",
     ], column_units(full))
     best_rows = []
     robust = f"rms_error, GM >= {MIN_GAIN_MARGIN:g} and PM >= {MIN_PHASE_MARGIN:g} deg"
@@ -239,8 +241,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out.counts = {"rows": int(len(full)), "diverged": int((full["status"] == status.DIVERGED).sum()),
                   "unstable": int((full["status"] == status.UNSTABLE).sum()),
                   "stability_agrees_with_simulation": agree}
-    out.summary = [f"{len(full)} closed loops ({n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets): compile "
-                   f"{res.compile_s:.2f} s, run {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s); "
+    out.summary = [f"{len(full)} closed loops ({n_gain_sets} gain sets x {len(splits)} plans x {n_plants} plant sets): "
+                   f"{rate_text(steps, res, read_back)}; "
                    f"{out.counts['diverged']} diverged; poles agree with the simulation on {100 * agree:.2f} %"]
     for _, b in best.iterrows():
         out.summary.append(f"  w = {b['split']:g}, best by {b['best_by']}: Kp {b['kp']:.4g}, Ki {b['ki']:.4g}, "
