@@ -23,7 +23,13 @@ Choices made here:
   was written. For a table of up to 40 rows that is every row; for a bigger
   one it is the evenly spaced excerpt, followed by where every row is (the
   Parquet file, and the CSV where there is one). With ``--json`` every row
-  comes from the Parquet file (the CSV where there is no Parquet).
+  comes from the Parquet file (the CSV where there is no Parquet, or where
+  it does not read).
+* **Damaged files.** A table file present that does not read (a cut
+  Parquet, a Markdown without a table) is named as unreadable (``damaged``
+  in the JSON) and the table is read from the next file; a figure the
+  manifest lists that is not in the folder is named as missing. Nothing is
+  shown as read from a file it did not come from.
 * **JSON values.** NaN and infinities are ``null`` (JSON has neither), as in
   the other ``--json`` outputs.
 
@@ -65,13 +71,16 @@ class Table(NamedTuple):
       rows: its number of rows (from the Parquet footer or the CSV, else the
         Markdown's note), None when unknown.
       shown: the rows its Markdown file shows (``rows`` unless an excerpt), None
-        without a Markdown file.
+        without a Markdown file (or one that holds no table).
+      damaged: its files that are present but cannot be read (a cut or
+        garbled Parquet, CSV or Markdown file).
     """
 
     name: str
     files: tuple
     rows: int | None
     shown: int | None
+    damaged: tuple = ()
 
     @property
     def excerpt(self) -> bool:
@@ -116,29 +125,38 @@ def read_manifest(folder) -> dict:
     return m
 
 
-def _count_rows(folder: Path, stem: str, present: tuple) -> int | None:
-    """From the Parquet footer (no rows read), else the CSV; None where neither reads."""
-    try:
-        if f"{stem}.parquet" in present:
+def _count_rows(folder: Path, stem: str, present: tuple) -> tuple[int | None, tuple]:
+    """``(rows, damaged)``: the row count from the Parquet footer (no rows
+    read), else the CSV, and the data files present that did not read. A
+    damaged Parquet falls back to the CSV; None where neither reads."""
+    damaged = []
+    if f"{stem}.parquet" in present:
+        try:
             import pyarrow.parquet as pq
 
-            return int(pq.read_metadata(folder / f"{stem}.parquet").num_rows)
-        if f"{stem}.csv" in present:
+            return int(pq.read_metadata(folder / f"{stem}.parquet").num_rows), ()
+        except Exception:  # a damaged file: the CSV may still count the rows, and the folder is still shown
+            damaged.append(f"{stem}.parquet")
+    if f"{stem}.csv" in present:
+        try:
             import pandas as pd
 
-            return int(len(pd.read_csv(folder / f"{stem}.csv")))
-    except Exception:  # a damaged file: its count is n/a and the rest of the folder is still shown
-        return None
-    return None
+            return int(len(pd.read_csv(folder / f"{stem}.csv"))), tuple(damaged)
+        except Exception:
+            damaged.append(f"{stem}.csv")
+    return None, tuple(damaged)
 
 
-def _md_rows(md: str) -> tuple[int, int]:
-    """(rows shown, rows in the table) by a Markdown table's own note or its lines."""
+def _md_rows(md: str) -> tuple[int, int] | None:
+    """(rows shown, rows in the table) by a Markdown table's own note or its
+    lines; None where the text holds no table (a garbled file)."""
     m = _EXCERPT.search(md)
     if m:
         return int(m.group(1)), int(m.group(2))
     body = [ln for ln in md.splitlines() if ln.startswith("|")]
-    n = max(len(body) - 2, 0)
+    if len(body) < 2:  # no header and rule: not a table jaxtraj wrote
+        return None
+    n = len(body) - 2
     return n, n
 
 
@@ -162,17 +180,21 @@ def find_tables(folder, manifest: dict) -> tuple[list[Table], bool]:
     out = []
     for stem, fs in stems.items():
         present = tuple(f for f in fs if (p / f).is_file())
-        rows = _count_rows(p, stem, present)
+        rows, damaged = _count_rows(p, stem, present)
         shown = None
         if f"{stem}.md" in present:
             try:
-                shown, total = _md_rows((p / f"{stem}.md").read_text(encoding="utf-8"))
+                got = _md_rows((p / f"{stem}.md").read_text(encoding="utf-8"))
             except (OSError, UnicodeDecodeError):
-                total = None
-            # the raw run tables of the big studies are not committed (results/README.md): their
-            # Markdown still says how many rows they have
-            rows = total if rows is None else rows
-        out.append(Table(stem, tuple(fs), rows, shown))
+                got = None
+            if got is None:
+                damaged += (f"{stem}.md",)
+            else:
+                shown, total = got
+                # the raw run tables of the big studies are not committed (results/README.md): their
+                # Markdown still says how many rows they have
+                rows = total if rows is None else rows
+        out.append(Table(stem, tuple(fs), rows, shown, damaged))
     return out, from_manifest
 
 
@@ -254,38 +276,51 @@ def report(folder, table: str | None = None) -> dict:
 
 
 def _markdown(p: Path, t: Table) -> str:
-    """The table's Markdown as written; rendered from its data where the file is missing."""
+    """The table's Markdown as written; rendered from its data where the
+    file is missing or holds no table, with a note naming the file read."""
     md = p / f"{t.name}.md"
-    if md.is_file():
+    if md.is_file() and md.name not in t.damaged:
         try:
             return md.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as exc:
             raise ShowError(f"{md}: unreadable Markdown: {getattr(exc, 'strerror', None) or exc}") from None
     from jaxtraj.tables import to_markdown
 
-    df, units = _frame(p, t)
+    df, units, source = _frame(p, t, with_source=True)
     df = df.rename(columns={c: f"{c} [{u}]" for c, u in units.items()})
-    return to_markdown(df, max_rows=MARKDOWN_ROWS, notes=[f"(rendered from {t.name}.parquet: no {t.name}.md)"])
+    why = f"{t.name}.md holds no table" if md.is_file() else f"no {t.name}.md"
+    return to_markdown(df, max_rows=MARKDOWN_ROWS,
+                       notes=[f"(rendered from {source}{'' if source.endswith('.parquet') else ', without units'}: "
+                              f"{why})"])
 
 
-def _frame(p: Path, t: Table):
-    """Every row of the table (Parquet, else CSV) and its columns' units (from the Parquet schema)."""
+def _frame(p: Path, t: Table, with_source: bool = False):
+    """Every row of the table (Parquet, else CSV: a damaged Parquet falls back
+    to the CSV) and its columns' units (from the Parquet schema); with
+    ``with_source``, the name of the file read too."""
     import pandas as pd
 
     pq_path, csv_path = p / f"{t.name}.parquet", p / f"{t.name}.csv"
-    try:
-        if pq_path.is_file():
-            import pyarrow.parquet as pq
+    first = None
+    for path in (pq_path, csv_path):
+        if not path.is_file():
+            continue
+        try:
+            if path is pq_path:
+                import pyarrow.parquet as pq
 
-            table = pq.read_table(pq_path)
-            units = {f.name: f.metadata[b"unit"].decode() for f in table.schema
-                     if f.metadata and b"unit" in f.metadata}
-            return table.to_pandas(), units
-        if csv_path.is_file():
-            return pd.read_csv(csv_path), {}
-    except Exception as exc:  # a damaged file: one line naming it
-        bad = pq_path if pq_path.is_file() else csv_path
-        raise ShowError(f"{bad}: unreadable table: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}") from None
+                table = pq.read_table(pq_path)
+                units = {f.name: f.metadata[b"unit"].decode() for f in table.schema
+                         if f.metadata and b"unit" in f.metadata}
+                got = table.to_pandas(), units
+            else:
+                got = pd.read_csv(csv_path), {}
+            return (*got, path.name) if with_source else got
+        except Exception as exc:  # a damaged file: the next one, else one line naming the first
+            first = first or (path, exc)
+    if first is not None:
+        bad, exc = first
+        raise ShowError(f"{bad}: unreadable table: {type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
     raise ShowError(f"TABLE = {t.name!r}: no {t.name}.parquet or {t.name}.csv in {p} to read its rows from (not "
                     "committed, or removed: running the study again writes it); without --json, show prints the "
                     "rows its Markdown has")
@@ -298,7 +333,7 @@ def _command(*argv) -> str:
 
 
 def _where(p: Path, t: Table) -> str:
-    full = [f for f in (f"{t.name}.parquet", f"{t.name}.csv") if (p / f).is_file()]
+    full = [f for f in (f"{t.name}.parquet", f"{t.name}.csv") if (p / f).is_file() and f not in t.damaged]
     if full:
         return "is in " + " and ".join(str(p / f) for f in full)
     return (f"would be in {p / t.name}.parquet, which is not in the folder (not committed, or removed): "
@@ -316,10 +351,18 @@ def lines(rep: dict) -> list[str]:
             ("timings_s", e["timings_s"])]
     out += [f"  {k:12s} {_text(v)}" for k, v in keys]
     tables = rep["tables"]
-    listing = ", ".join(f"{t.name} ({_rows_text(t)})" for t in tables) or "none"
+
+    def listed(t):
+        bad = f"; {', '.join(t.damaged)} unreadable" if t.damaged else ""
+        return f"{t.name} ({_rows_text(t)}{bad})"
+
+    listing = ", ".join(listed(t) for t in tables) or "none"
     out.append(f"  {'tables':12s} {listing}" + ("" if rep["listed"] else " (found in the folder: the manifest "
                                                                          "lists none)"))
-    out.append(f"  {'figures':12s} {_text(e['figures'])}")
+    figures = e["figures"]
+    gone = [f for f in figures or () if isinstance(f, str) and not (p / Path(f).name).is_file()]
+    out.append(f"  {'figures':12s} {_text(figures)}" + (f" (missing from the folder: {', '.join(gone)})"
+                                                        if gone else ""))
     t = rep["table"]
     if t is not None:
         out += ["", f"## {t.name} ({_rows_text(t)})", ""]
@@ -332,7 +375,8 @@ def lines(rep: dict) -> list[str]:
             out += ["", f"## {t.name}: listed in manifest.json, but its files are missing"]
             continue
         if t.excerpt:
-            shown = f"its Markdown shows {t.shown} of them" if t.shown is not None else "no Markdown"
+            shown = (f"its Markdown shows {t.shown} of them" if t.shown is not None else
+                     "its Markdown holds no table" if f"{t.name}.md" in t.damaged else "no Markdown")
             out += ["", f"## {t.name} ({_rows_text(t)}; not printed, {shown}): {_command(e['folder'], t.name)}"]
             continue
         out += ["", f"## {t.name} ({_rows_text(t)})", ""]
@@ -381,10 +425,10 @@ def _notes(md: str) -> list[str]:
 def _table_json(p: Path, t: Table, full: bool) -> dict:
     absent = [f for f in t.files if not (p / f).is_file()]  # e.g. a raw table's Parquet, left out of git
     d = {"name": t.name, "files": list(t.files), "rows": t.rows, "shown": full,
-         "missing": len(absent) == len(t.files), "absent": absent}
+         "missing": len(absent) == len(t.files), "absent": absent, "damaged": list(t.damaged)}
     md = p / f"{t.name}.md"
     try:
-        d["notes"] = _notes(md.read_text(encoding="utf-8")) if md.is_file() else []
+        d["notes"] = _notes(md.read_text(encoding="utf-8")) if md.is_file() and md.name not in t.damaged else []
     except (OSError, UnicodeDecodeError):
         d["notes"] = []
     if not full:
@@ -401,7 +445,9 @@ def as_json(rep: dict) -> dict:
     their rows as records (only the named one, with every row; without a name,
     those the text prints, the others with ``records`` null)."""
     p = rep["folder"]
-    out = {**_plain(rep["essentials"]), "tables_listed": rep["listed"]}
+    figures = rep["essentials"]["figures"]
+    out = {**_plain(rep["essentials"]), "tables_listed": rep["listed"],
+           "figures_missing": [f for f in figures or () if isinstance(f, str) and not (p / Path(f).name).is_file()]}
     if rep["table"] is not None:
         out["tables"] = [_table_json(p, rep["table"], True)]
         return out

@@ -195,3 +195,45 @@ def test_error_exit_status_of_the_command(tmp_path):
     assert r.returncode == 2 and r.stdout == "" and "Traceback" not in r.stderr
     assert r.stderr.strip() == f"jaxtraj: error: FOLDER = {str(tmp_path)!r}: no manifest.json; must be a folder " \
                                "that `jaxtraj study` wrote"
+
+
+def test_damaged_or_missing_files_are_named_not_papered_over(capsys, tmp_path):
+    """A review found `show` saying untrue things of a damaged folder: "rendered from rows.parquet" when
+    there was none (it was the CSV), "Every row is in rows.parquet" when that file was garbage (while --json
+    refused it), "rows (0 rows)" and the word "garbage" printed as the table when its Markdown was garbled,
+    and deleted figures listed as if there."""
+    import shutil
+
+    src = ROOT / "results" / "least_peak_map"
+    n = len(pd.read_csv(src / "rows.csv"))
+    folders = {}
+    for name in ("no_pq_md", "bad_pq", "bad_pq_md", "no_png"):
+        folders[name] = tmp_path / name
+        shutil.copytree(src, folders[name])
+    (folders["no_pq_md"] / "rows.parquet").unlink()
+    (folders["no_pq_md"] / "rows.md").unlink()
+    (folders["bad_pq"] / "rows.parquet").write_text("garbage")
+    (folders["bad_pq_md"] / "rows.parquet").write_text("garbage")
+    (folders["bad_pq_md"] / "rows.md").write_text("garbage")
+    for png in folders["no_png"].glob("*.png"):
+        png.unlink()
+
+    rc, out, _ = _main(capsys, "show", folders["no_pq_md"], "rows")
+    assert rc == 0 and "(rendered from rows.csv, without units: no rows.md)" in out and "rows.parquet" not in out
+    rc, out, _ = _main(capsys, "show", folders["bad_pq"], "rows")
+    assert rc == 0 and f"rows ({n} rows; rows.parquet unreadable)" in out
+    assert f"Every row ({n} rows) is in {folders['bad_pq'] / 'rows.csv'}." in out, out
+    rc, out, _ = _main(capsys, "show", folders["bad_pq"], "rows", "--json")  # the CSV's rows, the damage named
+    t = json.loads(out)["tables"][0]
+    assert rc == 0 and t["damaged"] == ["rows.parquet"] and len(t["records"]) == n and t["units"] == {}
+    rc, out, _ = _main(capsys, "show", folders["bad_pq_md"], "rows")
+    assert rc == 0 and f"rows ({n} rows; rows.parquet, rows.md unreadable)" in out and "garbage" not in out
+    assert "(rendered from rows.csv, without units: rows.md holds no table)" in out, out
+    rc, out, _ = _main(capsys, "show", folders["no_png"])
+    gone = sorted(p.name for p in src.glob("*.png"))
+    assert rc == 0 and f"(missing from the folder: {', '.join(gone)})" in out, out
+    rc, out, _ = _main(capsys, "show", folders["no_png"], "--json")
+    assert json.loads(out)["figures_missing"] == gone
+    rc, out, _ = _main(capsys, "show", src, "--json")  # an intact folder: nothing named
+    d = json.loads(out)
+    assert d["figures_missing"] == [] and all(t["damaged"] == [] for t in d["tables"])
