@@ -244,9 +244,10 @@ def _fitting(name: str, fn, n: int, args_of, what: str, unit: str):
         small = max(1, min(n // 2, 1000))
         base = memory.estimate(fn, *args_of(small))
         slope = max((need - base) / max(n - small, 1), 1.0)
-        largest = max(0, int(small + (budget - base) / slope))
-        # the estimate is linear only to within its buffers' alignment: the count advised is checked, so
-        # that it runs (it had been refused in turn, advising a count 2 smaller, and so on)
+        # the estimate is linear only to within its buffers' alignment: the count advised keeps a margin of a
+        # thousandth and is checked (one more trace, a few seconds), so that it runs (it had been refused in
+        # turn, advising a count 2 smaller, and so on)
+        largest = max(0, int(small + (budget - base) / slope * (1 - 1e-3)))
         for _ in range(4):
             at = memory.estimate(fn, *args_of(largest)) if largest >= 1 else 0
             if at <= budget:
