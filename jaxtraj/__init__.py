@@ -3,8 +3,14 @@
 
 The public API is re-exported here; see ``README.md`` for the map from the
 paper's sections to the modules.
+
+The names load on first use (PEP 562): ``import jaxtraj`` does not import
+JAX, so that a command that only reads files (``jaxtraj show``, ``list``,
+``--help``) starts in a fraction of a second, and a Ctrl-C while JAX loads
+meets the CLI's handler (one line), not the import's traceback.
 """
 
+import importlib as _importlib
 from importlib.metadata import PackageNotFoundError, version as _version
 
 try:
@@ -12,42 +18,30 @@ try:
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
-from jaxtraj import bounds as bounds
-from jaxtraj import closed_loop as closed_loop
-from jaxtraj import ekf as ekf
-from jaxtraj import feedback as feedback
-from jaxtraj import gradient as gradient
-from jaxtraj import grid as grid
-from jaxtraj import objective as objective
-from jaxtraj import pid as pid
-from jaxtraj import plant as plant
-from jaxtraj import search as search
-from jaxtraj import status as status
-from jaxtraj.objective import (
-    KNOTS as KNOTS,
-    SYMMETRIC as SYMMETRIC,
-    OptResult as OptResult,
-    Problem as Problem,
-    make_problem as make_problem,
-)
-from jaxtraj.optimize import describe as describe, solve as solve, start_point as start_point
-from jaxtraj.profile import (
-    DEFAULT_SHAPE as DEFAULT_SHAPE,
-    Knots as Knots,
-    Peaks as Peaks,
-    Profile as Profile,
-    Sample as Sample,
-    cruise_velocity as cruise_velocity,
-    cubic as cubic,
-    evaluate as evaluate,
-    knots_of as knots_of,
-    knots_status as knots_status,
-    peak_acceleration as peak_acceleration,
-    peaks as peaks,
-    quintic as quintic,
-    split_knots as split_knots,
-    split_status as split_status,
-    three_stage as three_stage,
-    three_stage_split as three_stage_split,
-    trapezoid as trapezoid,
-)
+#: the modules ``jaxtraj.NAME`` gives without an import of its own
+_MODULES = ("bounds", "closed_loop", "ekf", "feedback", "gradient", "grid", "objective", "pid", "plant", "search",
+            "status")
+#: re-exported names -> the module that defines them
+_NAMES = {
+    **dict.fromkeys(("KNOTS", "SYMMETRIC", "OptResult", "Problem", "make_problem"), "objective"),
+    **dict.fromkeys(("describe", "solve", "start_point"), "optimize"),
+    **dict.fromkeys(("DEFAULT_SHAPE", "Knots", "Peaks", "Profile", "Sample", "cruise_velocity", "cubic", "evaluate",
+                     "knots_of", "knots_status", "peak_acceleration", "peaks", "quintic", "split_knots",
+                     "split_status", "three_stage", "three_stage_split", "trapezoid"), "profile"),
+}
+
+__all__ = ["__version__", *_MODULES, *_NAMES]
+
+
+def __getattr__(name: str):
+    if name in _MODULES:
+        return _importlib.import_module(f"jaxtraj.{name}")  # the import sets it as an attribute too
+    if name in _NAMES:
+        value = getattr(_importlib.import_module(f"jaxtraj.{_NAMES[name]}"), name)
+        globals()[name] = value  # once: later uses are plain attribute reads
+        return value
+    raise AttributeError(f"module 'jaxtraj' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -498,7 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--distance", type=float, default=120.0, help="move length y3 [mm] (default 120)")
     pr.add_argument("--split", type=float, default=None, help="split ratio w = x1/x3 in (0, 0.5] (default 0.21)")
     pr.add_argument("--shape", type=float, default=None,
-                    help=f"ramp shape sigma in (0, 1]: y1 = sigma v x1 (default {jaxtraj.DEFAULT_SHAPE:g})")
+                    help=f"ramp shape sigma in (0, 1]: y1 = sigma v x1 (default {_specs.FIELDS['move.shape'].default:g})")
     pr.add_argument("--knots", type=float, nargs=4, metavar=("T1", "P1", "T2", "P2"),
                     help="the paper's knots x1 y1 x2 y2 instead of --split/--shape")
     pr.add_argument("--family", choices=("three-stage", "cubic", "quintic", "trapezoid"), default="three-stage")

@@ -50,9 +50,17 @@ import os
 import re
 from typing import Iterator
 
-import jax
 import numpy as np
-from jax.extend.core import ClosedJaxpr, DropVar, Jaxpr, Literal, Var
+
+# JAX's jaxpr classes, loaded by the estimates (_load_jax): budgets and sizes need no JAX, so that the CLI
+# declares its --memory-budget flag without importing it
+ClosedJaxpr = DropVar = Jaxpr = Literal = Var = None
+
+
+def _load_jax():
+    global ClosedJaxpr, DropVar, Jaxpr, Literal, Var
+    if Var is None:
+        from jax.extend.core import ClosedJaxpr, DropVar, Jaxpr, Literal, Var
 
 __all__ = ["DEFAULT_SHARE", "ENV_VAR", "MemoryBudgetError", "available_bytes", "budget_source", "default_budget",
            "parse_size", "format_bytes", "budget", "use", "estimate", "estimate_jaxpr", "compiled_bytes", "check_fits",
@@ -460,6 +468,7 @@ def estimate_jaxpr(closed_jaxpr) -> int:
     literals, dropped outputs and tokens are 0. Primitives whose lowering
     allocates scratch the jaxpr does not show (cumulative reductions, LAPACK
     calls, batched scatters) add it to their transient."""
+    _load_jax()
     if isinstance(closed_jaxpr, ClosedJaxpr):
         return _peak(closed_jaxpr.jaxpr, {})
     if isinstance(closed_jaxpr, Jaxpr):
@@ -476,6 +485,8 @@ def estimate(fn, *args, **kwargs) -> int:
     sweep's chunk, pass the function as it will be compiled, e.g.
     ``estimate(jax.vmap(kernel, in_axes=(0, None)), rows, fixed)`` with
     ``rows`` of the chunk's length."""
+    import jax
+
     return estimate_jaxpr(jax.make_jaxpr(fn)(*args, **kwargs))
 
 
