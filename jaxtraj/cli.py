@@ -380,6 +380,10 @@ def _cmd_study(args) -> int:
     return 0
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised as a Ctrl-C is (the same cleanup) and told apart at the end: exit status 143."""
+
+
 def _sigterm_interrupts():
     """SIGTERM (a batch scheduler's stop, ``kill``) ends a study as Ctrl-C does:
     its finished parts are kept and it says how to resume. Returns a function
@@ -387,7 +391,7 @@ def _sigterm_interrupts():
     import signal
 
     def stop(signum, frame):
-        raise KeyboardInterrupt
+        raise _Terminated
 
     try:
         old = signal.signal(signal.SIGTERM, stop)
@@ -734,9 +738,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # ConfigError and ResultsError are ValueErrors
         print(f"jaxtraj: error: {_as_flags(_one_line(exc), parser, args)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("jaxtraj: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        # the shell's statuses of a process ended by the signal: 128 + SIGINT (2), 128 + SIGTERM (15)
+        term = isinstance(exc, _Terminated)
+        print(f"jaxtraj: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        return 143 if term else 130
     except BrokenPipeError:
         # `jaxtraj simulate ... | head -1`: the reader left; no error line to a pipe nobody reads, and stdout
         # to devnull so that the interpreter's last flush does not fail again; SIGPIPE's status, as a Unix tool

@@ -455,7 +455,8 @@ def test_sigterm_keeps_the_finished_parts_and_says_how_to_resume(tmp_path):
         time.sleep(0.01)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130 and "add --resume to continue" in err, err
+    # SIGTERM's own status (128 + 15), as a scheduler reads it; Ctrl-C's is 130
+    assert proc.returncode == 143 and "add --resume to continue" in err and "jaxtraj: terminated" in err, err
     kept = journal.read_text().count("\n")
     target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
     m = _manifest(target)
