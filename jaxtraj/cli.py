@@ -339,7 +339,7 @@ def _refuse_ignored(args) -> None:
 
         if mode == "--describe" and args.name in REGISTRY and args.describe == "":
             what += f" (the keys of the kind {args.name!r}: jaxtraj study --describe {args.name})"
-        raise _UsageError(f"jaxtraj study: {', '.join(given)}: no effect with {mode}, which {what}")
+        raise _UsageError(f"jaxtraj study: error: {', '.join(given)}: no effect with {mode}, which {what}")
 
 
 def _cmd_study(args) -> int:
@@ -351,7 +351,7 @@ def _cmd_study(args) -> int:
             print(line)
         return 0
     if args.name is None:
-        raise _UsageError("jaxtraj study: give a study name or file (jaxtraj list), or --describe [KIND]")
+        raise _UsageError("jaxtraj study: error: give a study name or file (jaxtraj list), or --describe [KIND]")
     if args.out is not None and not str(args.out).strip():
         raise ValueError(f"--out = {str(args.out)!r}: must name a folder (it would be the current folder)")
     if args.check:

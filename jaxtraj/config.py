@@ -198,8 +198,10 @@ _AXIS_FORMS = "a table {start = .., stop = .., num = .., log = false} or {values
 
 def _check_axis(source: str, key: str, value, f: Field) -> Axis:
     value_f = Field("float", lo=f.lo, hi=f.hi, lo_open=f.lo_open, hi_open=f.hi_open)
-    if isinstance(value, list):
+    bare = isinstance(value, list)  # `key = [..]`: its errors name the key as written, not key.values
+    if bare:
         value = {"values": value}
+    vname = key if bare else f"{key}.values"
     if not isinstance(value, dict):
         _fail(source, key, value, _AXIS_FORMS)
     keys = set(value)
@@ -209,16 +211,16 @@ def _check_axis(source: str, key: str, value, f: Field) -> Axis:
             _fail(source, f"{key}.{extra}", value[extra], "absent when 'values' is given")
         vals = value["values"]
         if not isinstance(vals, list) or (not vals and not f.allow_empty):
-            _fail(source, f"{key}.values", vals, "a non-empty list of numbers")
+            _fail(source, vname, vals, "a non-empty list of numbers")
         out = []
         for i, v in enumerate(vals):
-            x = _number(source, f"{key}.values[{i}]", v, value_f, "float")
+            x = _number(source, f"{vname}[{i}]", v, value_f, "float")
             if not _in_range(value_f, x):
-                _fail(source, f"{key}.values[{i}]", v, value_f.allowed())
+                _fail(source, f"{vname}[{i}]", v, value_f.allowed())
             out.append(float(x))
         if f.distinct and len(set(out)) != len(out):
             dup = next(x for x in out if out.count(x) > 1)
-            _fail(source, f"{key}.values", dup, "distinct values (this one is repeated)")
+            _fail(source, vname, dup, "distinct values (this one is repeated)")
         return Axis(values=tuple(out))
     for k in sorted(keys - {"start", "stop", "num", "log"}):
         hint = did_you_mean(k, ["start", "stop", "num", "values", "log"])

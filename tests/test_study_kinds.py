@@ -614,8 +614,8 @@ def test_study_check_and_describe(tmp_path, capsys):
     (lambda t: t.replace('"move.split"', '"controller.kpp"'),
      "axes: unknown spec field 'controller.kpp' (did you mean 'controller.kp'?)"),
     (lambda t: t.replace('"move.split" = [0.2, 0.3]\n', ''), "axes = {}: must be a non-empty table of spec fields"),
-    (lambda t: t.replace("[0.2, 0.3]", "[0.7]"), "axes.move.split.values[0] = 0.7: must be a finite number in (0, 0.5]"),
-    (lambda t: t.replace("[0.2, 0.3]", "[0.2, 0.2]"), "axes.move.split.values = 0.2: must be distinct values"),
+    (lambda t: t.replace("[0.2, 0.3]", "[0.7]"), "axes.move.split[0] = 0.7: must be a finite number in (0, 0.5]"),
+    (lambda t: t.replace("[0.2, 0.3]", "[0.2, 0.2]"), "axes.move.split = 0.2: must be distinct values"),
     (lambda t: t.replace('[outputs]', '"controller.ki" = [100.0, 200.0, 300.0]\n[outputs]')
      .replace('study = "sweep"', 'study = "sweep"\nzip = [["move.split", "controller.ki"]]'),
      "zip[0]: zipped axes need equal lengths, got move.split 2, controller.ki 3"),
