@@ -364,40 +364,16 @@ def _cmd_study(args) -> int:
         from jaxtraj import distributed
 
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-    restore = _sigterm_interrupts()
-    try:
-        target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
-                                      quick=args.quick, force=args.force, progress=_progress.enabled(),
-                                      seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget,
-                                      command=args.argv, format=args.format)
-    finally:
-        restore()
+    target, output = St.run_study(args.name, out=None if args.out is None else Path(args.out),
+                                  quick=args.quick, force=args.force, progress=_progress.enabled(),
+                                  seeds=args.seeds, resume=args.resume, memory_budget=args.memory_budget,
+                                  command=args.argv, format=args.format)
     if target is None:  # a process other than 0 of a distributed run: process 0 writes the results
         return 0
     for line in output.summary:
         print(line)
     print(f"results written to {target}/")
     return 0
-
-
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised as a Ctrl-C is (the same cleanup) and told apart at the end: exit status 143."""
-
-
-def _sigterm_interrupts():
-    """SIGTERM (a batch scheduler's stop, ``kill``) ends a study as Ctrl-C does:
-    its finished parts are kept and it says how to resume. Returns a function
-    that puts the previous handler back."""
-    import signal
-
-    def stop(signum, frame):
-        raise _Terminated
-
-    try:
-        old = signal.signal(signal.SIGTERM, stop)
-    except ValueError:  # not the main thread (an embedding application): leave its handler alone
-        return lambda: None
-    return lambda: signal.signal(signal.SIGTERM, old)
 
 
 def _cmd_list(args) -> int:
@@ -715,7 +691,7 @@ def main(argv: list[str] | None = None) -> int:
             _before_backend(args)
         import contextlib
 
-        from jaxtraj import compile_cache, memory, progress
+        from jaxtraj import compile_cache, interrupts, memory, progress
 
         progress.configure(quiet=args.quiet)
         # a benchmark times compiles as a first call makes them (bench cli runs its calls with their own cache)
@@ -727,9 +703,15 @@ def main(argv: list[str] | None = None) -> int:
                   f"now ({memory.format_bytes(avail)}): a run it lets through may still be killed for memory",
                   file=sys.stderr)
         notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
-        with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
-                progress.step(_STEPS.get(args.command, args.command)):
-            rc = args.func(args)
+        # Ctrl-C and SIGTERM end a run (a study keeps its finished parts and says how to resume), and are
+        # raised again where Python had swallowed them (jaxtraj.interrupts)
+        restore = interrupts.install()
+        try:
+            with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
+                    progress.step(_STEPS.get(args.command, args.command)):
+                rc = args.func(args)
+        finally:
+            restore()
         sys.stdout.flush()  # here, so that a reader that left the pipe is met by the handler below
         return rc
     except _UsageError as exc:
@@ -740,7 +722,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt as exc:
         # the shell's statuses of a process ended by the signal: 128 + SIGINT (2), 128 + SIGTERM (15)
-        term = isinstance(exc, _Terminated)
+        from jaxtraj.interrupts import Terminated
+
+        term = isinstance(exc, Terminated)
         print(f"jaxtraj: {'terminated' if term else 'interrupted'}", file=sys.stderr)
         return 143 if term else 130
     except BrokenPipeError:

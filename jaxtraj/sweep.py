@@ -27,6 +27,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm.auto import tqdm
 
 from jaxtraj import compile_cache as _compile_cache
+from jaxtraj import interrupts as _interrupts
 from jaxtraj import memory as _memory
 from jaxtraj import parts as _parts
 
@@ -328,6 +329,7 @@ def run(
     t0 = time.perf_counter()
     bar = tqdm(total=n, desc=desc, unit="row", disable=not progress, leave=False)
     for c in mine:
+        _interrupts.checkpoint()  # a Ctrl-C Python swallowed stops the run here, its finished chunks kept
         start, stop = c * size, min((c + 1) * size, n)
         if c in got:
             out = got.pop(c)

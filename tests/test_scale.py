@@ -463,6 +463,39 @@ def test_sigterm_keeps_the_finished_parts_and_says_how_to_resume(tmp_path):
     assert m["parts"]["reused"] == kept and m["parts"]["written"] == 500 - kept and len(_rows(target)) == 2000
 
 
+def test_a_ctrl_c_python_swallows_in_a_gc_callback_is_raised_at_the_next_checkpoint(capsys):
+    """Python reports a KeyboardInterrupt raised inside a garbage-collector callback as "ignored" and goes
+    on: a Ctrl-C 0.6 s into `jaxtraj study` (JAX's gc callback runs at every collection while tracing) was
+    lost, with a traceback printed, and the study ran to its end. The handler records the signal, and the
+    next checkpoint (a JAX tracing or compile event, a sweep's next chunk) raises it again, silently."""
+    import gc
+
+    from jaxtraj import interrupts
+
+    restore = interrupts.install()
+    try:
+        def in_gc(phase, info):
+            if phase == "start":
+                gc.callbacks.remove(in_gc)
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(1000):  # bytecode for the handler to run in: its exception is swallowed here
+                    pass
+
+        gc.callbacks.append(in_gc)
+        gc.collect()
+        assert interrupts._PENDING == [signal.SIGINT]
+        with pytest.raises(KeyboardInterrupt):
+            interrupts.checkpoint()
+        import jax
+
+        with pytest.raises(KeyboardInterrupt):  # a JAX event is a checkpoint
+            jax.jit(lambda x: x + 1.5)(2.0)
+        assert "Exception ignored" not in capsys.readouterr().err
+    finally:
+        restore()
+    interrupts.checkpoint()  # forgotten once the handlers are put back
+
+
 def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
     import collections
     import shutil
