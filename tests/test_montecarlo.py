@@ -184,6 +184,19 @@ def test_diverged_filter_is_flagged_not_raised():
     assert int(m2.status) == status.OK and 0.5 < float(est2["nees"]) < 2.0
 
 
+def test_the_nees_limit_alone_flags_an_inconsistent_filter():
+    """The NEES criterion by itself (the stiff loop above diverges whatever the limit): the paper's loop with
+    its filter (time-averaged NEES 5.94 on seed 0) is ok under the default limit of 100 and flagged diverged,
+    its tracking metrics NaN, under a limit of 5; nothing else differs (the limit is traced: one compile)."""
+    run = jax.jit(lambda lim, k: CL.track(PROF, DISC.Ad, DISC.Bd, GAINS, FB.ekf(SENSOR, DT, CFG._replace(nees_limit=lim)),
+                                          PID.PIDOptions(), CL.LoopOptions(dt=DT, n_steps=2500), k))
+    m, est = run(jnp.asarray(CFG.nees_limit), MC.seed_key(0, 0))
+    assert CFG.nees_limit == 100.0 and int(m.status) == status.OK and 5.0 < float(est["nees"]) < 7.0
+    m5, est5 = run(jnp.asarray(5.0), MC.seed_key(0, 0))
+    assert int(m5.status) == status.DIVERGED and math.isnan(float(m5.rms_error))
+    assert float(est5["nees"]) == float(est["nees"])  # the estimation metrics kept for diagnosis
+
+
 def test_float32_agrees_with_float64_on_the_same_noise():
     """A seed's noise is drawn in float32 for both precisions, so the two runs
     are comparable seed by seed: RMS errors agree to 1e-3, NEES to 1e-2."""

@@ -126,8 +126,9 @@ def test_bad_method_and_parameters():
 
 def test_coarse_sample_time_warns():
     A, B = Pl.state_space(Pl.paper_servo(L=2e-3), inductance=True)
-    with pytest.warns(UserWarning, match="dt is coarse"):
-        Pl.discretize(A, B, 1e-3, "euler")  # electrical pole ~ 1000 /s
+    for method in ("euler", "tustin"):  # electrical pole ~ 1000 /s: Euler may be unstable, Tustin warps it
+        with pytest.warns(UserWarning, match="dt is coarse"):
+            Pl.discretize(A, B, 1e-3, method)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         Pl.discretize(*Pl.state_space(Pl.paper_servo()), 1e-3, "euler")  # first order: fine

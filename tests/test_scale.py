@@ -137,6 +137,39 @@ def test_a_resume_says_why_it_cannot_use_the_finished_chunks(tmp_path, capsys, m
     _same(tmp_path / "out", tmp_path / "whole")
 
 
+def test_an_out_that_is_a_file_or_cannot_be_made_or_written_is_refused_in_one_line(tmp_path, capsys, monkeypatch):
+    """docs/faults.md case 32: --out an existing file, a folder under a file (its parent cannot be made)
+    and a parent the user cannot write in are each refused in one line, exit 2, before anything compiles."""
+    from jaxtraj import results
+    from jaxtraj import sweep as SW
+
+    study = _study(tmp_path)
+    monkeypatch.setattr(SW, "_compiled", lambda entry: pytest.fail("compiled before the --out check"))
+    a_file = tmp_path / "a_file"
+    a_file.write_text("mine")
+    cases = [(a_file, f"--out {a_file}: exists and is not a folder"),
+             (a_file / "sub" / "out", f"--out {a_file / 'sub' / 'out'}: cannot create {a_file / 'sub'} (")]
+    for out, needle in cases:
+        assert main(["study", str(study), "--out", str(out), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and needle in err, err
+    assert a_file.read_text() == "mine"
+    # the working folder and a folder above it (case 30)
+    monkeypatch.chdir(tmp_path)
+    for out, what in ((".", "the current folder"), ("..", "a folder above the current one"),
+                      (str(tmp_path.parent), "a folder above the current one")):
+        assert main(["study", str(study), "--out", out, "--no-progress", "--force"]) == 2
+        err = capsys.readouterr().err
+        assert f"--out {out}: is {what}; name a folder of its own" in err, err
+    # a parent without write permission (root may write anywhere, so the permission is what os.access says)
+    real = results.os.access
+    monkeypatch.setattr(results.os, "access", lambda p, mode: False if str(p) == str(tmp_path / "ro") else real(p, mode))
+    (tmp_path / "ro").mkdir()
+    assert main(["study", str(study), "--out", str(tmp_path / "ro" / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot write in {tmp_path / 'ro'} (permission denied)" in err and not list((tmp_path / "ro").iterdir())
+
+
 def test_a_part_renamed_but_never_journaled_is_recomputed(tmp_path):
     study = _study(tmp_path)
     killed = _cli("study", str(study), "--out", str(tmp_path / "out"), "--no-progress",
