@@ -380,16 +380,20 @@ def simulate(specs: S.Specs, figure=None) -> dict:
     call = _fitting_steps(tracked, values, specs)  # the last refusal: the memory budget
     if folder is not None:
         make_figure_folder(folder)
+    flag = None  # the optimum's status where it found no feasible move
     if mv.plan != "optimum":
         split, shape = float(values["move.split"]), float(values["move.shape"])
     else:
-        split, shape = _tracked_optimum(st, values) if resolve else (None, None)
-        if resolve and split is None:  # no feasible optimum: the kernel of the plan flags the loop
-            call = _fitting_steps(st, values, specs)
-        elif resolve:
-            values = {**values, "move.split": jnp.asarray(split, jnp.float64),
-                      "move.shape": jnp.asarray(shape, jnp.float64)}
+        split, shape, flag = _tracked_optimum(st, values) if resolve else (None, None, None)
+        if resolve:
+            w, s = B.HARMLESS_PLAN if flag is not None else (split, shape)
+            values = {**values, "move.split": jnp.asarray(w, jnp.float64), "move.shape": jnp.asarray(s, jnp.float64)}
     out = jax.device_get(call(values))
+    if flag is not None:
+        # no feasible optimum: the loop built at the harmless point, flagged as the kernel of the plan flags it
+        # (tracking metrics NaN, the plan's status; the poles and margins do not read the plan)
+        out = {**out, **{f"tracking.{k}": np.nan for k in B.TRACKING_METRICS if k != "status"},
+               "tracking.status": np.int32(flag)}
     m = {k.removeprefix("tracking."): v for k, v in out.items()}
     res = {k: finite_or_none(v) for k, v in m.items()
            if k not in ("status", "spectral_radius", "stable", "gain_margin", "phase_margin")}
@@ -481,18 +485,18 @@ def simulate_figures(specs: S.Specs, folder, stable: bool = True) -> list[str]:
 
 
 def _tracked_optimum(st: B.Static, values: dict) -> tuple:
-    """``(split, shape)`` of the optimum a loop with plan ``'optimum'`` tracks:
-    the call :func:`jaxtraj.build.plan_profile` makes (the default
-    :class:`jaxtraj.build.Optimum`), by itself; ``(None, None)`` where no
-    feasible move exists (the loop is flagged)."""
+    """``(split, shape, None)`` of the optimum a loop with plan ``'optimum'``
+    tracks: the call :func:`jaxtraj.build.plan_profile` makes (the default
+    :class:`jaxtraj.build.Optimum`), by itself; ``(None, None, status)``
+    where no feasible move exists (the loop is flagged)."""
     # the optimum reads only the caps of the static part: one program serves every sample time and loop
     caps = (st.velocity_cap, st.jerk_cap)
     call, _ = compile_cache.program(f"simulate.optimum/caps={caps!r}", lambda v: B.optimum(v, st, B.Optimum()),
                                     values, estimate=False)
     d = jax.device_get(call(values))
     if int(d["status"]) != _status.OK:
-        return None, None
-    return float(d["split"]), float(d["shape"])
+        return None, None, int(d["status"])
+    return float(d["split"]), float(d["shape"]), None
 
 
 def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):

@@ -51,6 +51,9 @@ __all__ = ["Static", "Optimum", "Outputs", "static_of", "values_of", "n_steps", 
            "TRACKING_METRICS", "ESTIMATION_METRICS", "OPTIMUM_METRICS", "PEAK_METRICS"]
 
 TRACKING_METRICS = CL.Metrics._fields
+#: the (split, shape) an infeasible plan's loop is built at, a harmless feasible point; its tracking metrics
+#: are then NaN and its status the plan's
+HARMLESS_PLAN = (0.25, P.DEFAULT_SHAPE)
 ESTIMATION_METRICS = FB.ESTIMATION_METRICS
 PEAK_METRICS = ("cruise_velocity", "peak_velocity", "peak_acceleration", "peak_jerk", "status")
 OPTIMUM_METRICS = ("split", "shape", "t1", "p1", "t2", "p2", "cruise_velocity", "peak_velocity",
@@ -185,8 +188,8 @@ def plan_profile(v, st: Static) -> tuple[P.Profile, jax.Array]:
     else:
         stat = P.split_status(T, D, w, s)
     ok = stat == _status.OK
-    w = jnp.where(ok, w, 0.25)
-    s = jnp.where(ok, s, P.DEFAULT_SHAPE)
+    w = jnp.where(ok, w, HARMLESS_PLAN[0])
+    s = jnp.where(ok, s, HARMLESS_PLAN[1])
     if st.family == "trapezoid":
         return P.trapezoid(T, D, w), stat.astype(jnp.int32)
     return P.three_stage_split(T, D, w, s, check=False), stat.astype(jnp.int32)

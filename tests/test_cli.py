@@ -802,7 +802,7 @@ def test_a_knots_form_plan_that_is_not_symmetric_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path, capsys):
+def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path, capsys, monkeypatch):
     # `optimize --json > plan.json` hands its split and shape to `simulate --plan` without copying by hand
     rc, out, _ = _main(capsys, "optimize", "--starts", "4", "--json")
     assert rc == 0
@@ -829,12 +829,17 @@ def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path,
         {k: own[k] for k in ("rms_error", "max_error", "peak_control")}
     rc, out, _ = _main(capsys, "simulate", "--plan", "optimum")
     assert rc == 0 and f"(its optimum, w = {own['split']:g})" in out.splitlines()[0], out
-    # at the jerk cap's infimum the grid says feasible and the search finds no feasible move: the loop of
-    # the plan itself is run and flagged, its metrics n/a, its poles still given (they do not read the plan)
-    rc, out, _ = _main(capsys, "simulate", "--plan", "optimum", "--jmax", "720", "--json")
+    # an optimum that finds no feasible move (`--jmax 720`, the cap's infimum, reaches it after 16 s of
+    # compiling the caps' grid; its answer was checked equal, key for key, to the kernel path's of the plan):
+    # the loop built at the harmless point and flagged, its metrics n/a, its poles still given
+    from jaxtraj import answers, status
+
+    monkeypatch.setattr(answers, "_tracked_optimum", lambda st, values: (None, None, status.INFEASIBLE))
+    rc, out, _ = _main(capsys, "simulate", "--plan", "optimum", "--json")
     bad = json.loads(out)
     assert rc == 0 and bad["status"] == "infeasible" and bad["split"] is None and bad["rms_error"] is None
-    assert bad["spectral_radius"] == pytest.approx(own["spectral_radius"], rel=1e-12) and bad["stable"]
+    assert bad["max_error"] is None and bad["settling_time"] is None and not bad["settled"]
+    assert bad["spectral_radius"] == own["spectral_radius"] and bad["stable"]
     # a plan file and a split together are refused: the file sets the split
     rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--split", "0.3")
     assert rc == 2 and "--plan" in err and len(err.strip().splitlines()) == 1
