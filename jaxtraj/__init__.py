@@ -11,6 +11,7 @@ meets the CLI's handler (one line), not the import's traceback.
 """
 
 import importlib as _importlib
+import importlib.util  # noqa: F401  (_importlib.util)
 from importlib.metadata import PackageNotFoundError, version as _version
 
 try:
@@ -36,6 +37,9 @@ __all__ = ["__version__", *_MODULES, *_NAMES]
 def __getattr__(name: str):
     if name in _MODULES:
         return _importlib.import_module(f"jaxtraj.{name}")  # the import sets it as an attribute too
+    if not name.startswith("_") and name not in _NAMES and _importlib.util.find_spec(f"jaxtraj.{name}"):
+        # any other submodule (jaxtraj.optimize, jaxtraj.profile), as the eager imports had made them
+        return _importlib.import_module(f"jaxtraj.{name}")
     if name in _NAMES:
         value = getattr(_importlib.import_module(f"jaxtraj.{_NAMES[name]}"), name)
         globals()[name] = value  # once: later uses are plain attribute reads

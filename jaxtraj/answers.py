@@ -511,6 +511,7 @@ def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):
         largest = int(memory.budget() / per_step)
         horizon = specs.move.duration + specs.loop.settle
         coarsest = specs.move.duration / S.MIN_SAMPLES  # the largest --dt the specs take
+        dt = None
         if largest >= 1 and horizon / largest <= coarsest:
             # the --dt advised is rounded up (to the nearest it could be a shade finer) and checked, so that
             # it runs: the estimate is proportional to the steps only to within a fixed part
@@ -521,6 +522,9 @@ def _fitting_steps(st: B.Static, values: dict, specs: S.Specs):
                 if at <= memory.budget():
                     break
                 largest = max(1, min(largest - 1, int(steps * memory.budget() / at)))
+            else:
+                dt = _round_up(horizon / largest)  # the count the last correction gave, unchecked
+        if dt is not None and float(dt) <= coarsest:
             advice = f"the largest that fits is about {largest:,} steps (--dt >= {dt})"
         else:  # the sample time that would fit is refused by the specs: only a larger budget helps
             advice = (f"about {largest:,} steps fit, fewer than the {math.ceil(horizon / coarsest):,} of the "

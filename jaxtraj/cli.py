@@ -710,6 +710,7 @@ def main(argv: list[str] | None = None) -> int:
             with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
                     progress.step(_STEPS.get(args.command, args.command)):
                 rc = args.func(args)
+            interrupts.checkpoint()  # one swallowed after the last JAX event: the command still says so
         finally:
             restore()
         sys.stdout.flush()  # here, so that a reader that left the pipe is met by the handler below

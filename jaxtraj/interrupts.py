@@ -5,10 +5,11 @@ arrives. When that is a garbage-collector callback (JAX registers one, which
 runs at every collection while a program is traced), Python reports the
 exception as "ignored" and goes on: a Ctrl-C 0.6 s into ``jaxtraj study`` was
 lost and the study ran to its end. So the handlers here also record the
-signal, and :func:`checkpoint` raises it again where it is safe: at every
-JAX tracing and compile event (a :mod:`jax.monitoring` listener) and between
-a sweep's chunks (the report Python prints of the swallowed one is left
-out). SIGTERM (a batch scheduler's stop, ``kill``) ends a run as
+signal, and :func:`checkpoint` raises it again where it is safe: as each
+JAX trace, lowering or compile ends (a :mod:`jax.monitoring` listener),
+between a sweep's chunks, and when the command returns (the report Python
+prints of the swallowed one is left out). A signal the parent set to be
+ignored stays ignored. SIGTERM (a batch scheduler's stop, ``kill``) ends a run as
 Ctrl-C does, as :class:`Terminated`, so that the CLI exits with 143, not
 Ctrl-C's 130.
 """
@@ -45,8 +46,17 @@ def checkpoint() -> None:
         _raise(_PENDING[-1])
 
 
-def _listen(*args, **kwargs) -> None:
-    checkpoint()
+#: the JAX events at which a swallowed interrupt is raised again: each is recorded as a trace, a lowering or
+#: a compile ends, where stopping leaves no JAX state half set (a plain event, such as the compilation
+#: cache's first use, is recorded between two of its settings, so none is listened to)
+_EVENTS = frozenset({"/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                     "/jax/core/compile/backend_compile_duration"})
+_DEPTH = [0]  # installs in force: a nested run (cli.main inside cli.main) leaves the outer one's in place
+
+
+def _listen(event, duration, **kwargs) -> None:
+    if event in _EVENTS:
+        checkpoint()
 
 
 def install(sigterm: bool = True):
@@ -54,11 +64,15 @@ def install(sigterm: bool = True):
     previous handlers back and forgets what was caught. Outside the main
     thread (an embedding application) nothing is changed."""
     global _LISTENING
+    if _DEPTH[0]:
+        return lambda: None
     signals = (signal.SIGINT, signal.SIGTERM) if sigterm else (signal.SIGINT,)
     try:
-        old = {s: signal.signal(s, _handler) for s in signals}
+        # a signal the parent set to be ignored (a shell script's background job ignores SIGINT) stays ignored
+        old = {s: signal.signal(s, _handler) for s in signals if signal.getsignal(s) is not signal.SIG_IGN}
     except ValueError:  # not the main thread: leave its handlers alone
         return lambda: None
+    _DEPTH[0] += 1
     hook = sys.unraisablehook
 
     def unraisable(u):
@@ -71,14 +85,14 @@ def install(sigterm: bool = True):
     if not _LISTENING:
         from jax import monitoring
 
-        monitoring.register_event_listener(_listen)
         monitoring.register_event_duration_secs_listener(_listen)
         _LISTENING = True
 
     def restore():
         for s, h in old.items():
-            signal.signal(s, h)
+            signal.signal(s, h if h is not None else signal.SIG_DFL)  # None: a handler set outside Python
         sys.unraisablehook = hook
         _PENDING.clear()
+        _DEPTH[0] -= 1
 
     return restore

@@ -289,12 +289,14 @@ class OutputFolder:
                 pass
             except (OSError, ValueError) as exc:  # present but cut or garbled: the run cannot be identified
                 unreadable = exc
-            if self.resume and (unreadable is not None or (info is not None and not isinstance(info, dict))):
-                # its parts are kept: they may be this configuration's, and discarding them on a guess loses work
+            garbled = unreadable is not None or (info is not None and not isinstance(info, dict))
+            if garbled and not self.force:
+                # its parts are kept, with --resume or without: they may be any configuration's, and
+                # discarding them on a guess loses work (an unknown run is treated as another configuration's)
                 raise ResultsError(
-                    f"--resume: {self.staging / 'run.json'} is unreadable, so the unfinished run there cannot be "
-                    "identified; its finished chunks are kept: pass --force instead of --resume to discard them "
-                    "and start afresh")
+                    f"{'--resume' if self.resume else f'--out {self.target}'}: {self.staging / 'run.json'} is "
+                    "unreadable, so the unfinished run there cannot be identified; its finished chunks are kept: "
+                    f"pass --force{' instead of --resume' if self.resume else ''} to discard them and start afresh")
             if self.resume and isinstance(info, dict):
                 if info.get("config_hash") != self.fingerprint or info.get("jaxtraj") != jaxtraj.__version__:
                     # another configuration's work is kept without --force (below); the same one's is replaced
@@ -322,9 +324,9 @@ class OutputFolder:
                 _note(f"removed the unfinished run of another configuration in {self.staging} (--force)")
             elif isinstance(info, dict):
                 _note(f"removed the unfinished run in {self.staging} (--resume would have continued it)")
-            else:  # no run.json, or one that cannot be read: nothing --resume could have continued
+            else:  # no run.json, or (with --force) one that cannot be read: nothing --resume could have continued
                 _note(f"removed the unfinished run in {self.staging} (its run.json is "
-                      f"{'unreadable' if unreadable is not None or info is not None else 'missing'})")
+                      f"{'unreadable' if garbled else 'missing'})")
         elif self.resume:
             _note(f"nothing to resume for {self.target}; starting afresh")
         self.staging.mkdir()

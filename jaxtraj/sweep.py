@@ -303,10 +303,11 @@ def run(
     t0 = time.perf_counter()
     size, entry = _plan(kernel, n, size, rows, fixed, devs, desc, row_size)
     if recorded and size != recorded:
-        # the chunks of the run resumed do not fit this budget: they cannot be read as this run's chunks
-        print(f"jaxtraj: note: {desc}: the run resumed computed chunks of {recorded:,} rows, which do not fit "
-              f"the memory budget now; its finished chunks are computed again in chunks of {size:,} rows (resume "
-              "with the budget it ran under to keep them)", file=sys.stderr)
+        # the chunks of the run resumed cannot be read as this run's chunks
+        print(f"jaxtraj: note: {desc}: the run resumed computed chunks of {recorded:,} rows, and this one's are "
+              f"{size:,} rows (they do not fit the memory budget now, or the device count changed); its finished "
+              "chunks are computed again (resume with the budget and devices it ran under to keep them)",
+              file=sys.stderr)
     n_chunks = -(-n // size)
     call = None
     if store is not None:

@@ -124,14 +124,18 @@ def test_a_resume_says_why_it_cannot_use_the_finished_chunks(tmp_path, capsys, m
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "run.json is unreadable" in err and "--force instead of" in err
     assert len(list((staging / "parts").glob("*.npz"))) == 2  # kept
+    assert main(argv[:-1]) == 2  # a plain run keeps them too, as another configuration's (only --force discards)
+    err = capsys.readouterr().err
+    assert "run.json is unreadable" in err and "pass --force to discard them" in err
+    assert len(list((staging / "parts").glob("*.npz"))) == 2
     (staging / "run.json").write_bytes(run_json)
     # a budget that fits 2 rows a chunk, not the 4 of the run resumed (as a smaller --memory-budget would)
     plan = SW._plan
     monkeypatch.setattr(SW, "_plan", lambda kernel, n, size, *a, **k: plan(kernel, n, 2, *a, **k))
     assert main(argv) == 0
     err = capsys.readouterr().err
-    assert "computed chunks of 4 rows, which do not fit the memory budget now" in err, err
-    assert "computed again in chunks of 2 rows" in err and _manifest(tmp_path / "out")["parts"]["reused"] == 0
+    assert "computed chunks of 4 rows, and this one's are 2 rows (they do not fit the memory budget now" in err, err
+    assert "chunks are computed again" in err and _manifest(tmp_path / "out")["parts"]["reused"] == 0
     monkeypatch.setattr(SW, "_plan", plan)
     run_study(str(study), out=tmp_path / "whole", progress=False)
     _same(tmp_path / "out", tmp_path / "whole")
@@ -527,6 +531,32 @@ def test_a_ctrl_c_python_swallows_in_a_gc_callback_is_raised_at_the_next_checkpo
     finally:
         restore()
     interrupts.checkpoint()  # forgotten once the handlers are put back
+    # a signal the parent ignores (a shell script's background job ignores SIGINT) stays ignored
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        restore = interrupts.install()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        restore()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_an_interrupt_swallowed_after_the_last_jax_event_still_ends_the_command(capsys, monkeypatch):
+    """A Ctrl-C swallowed after the last checkpoint (writing tables, printing) had been forgotten when the
+    handlers were put back, and the command exited 0: it is raised when the command returns."""
+    from jaxtraj import answers, interrupts
+
+    real = answers.profile
+
+    def swallowed(*a, **k):
+        interrupts._PENDING.append(signal.SIGINT)  # as the handler leaves it when Python swallows its exception
+        return real(*a, **k)
+
+    monkeypatch.setattr(answers, "profile", swallowed)
+    assert main(["profile", "--json"]) == 130
+    assert capsys.readouterr().err.strip() == "jaxtraj: interrupted"
+    monkeypatch.setattr(answers, "profile", real)
+    assert interrupts._PENDING == [] and main(["profile", "--json"]) == 0  # forgotten after it was told
 
 
 def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
