@@ -509,6 +509,9 @@ def test_a_ctrl_c_python_swallows_in_a_gc_callback_is_raised_at_the_next_checkpo
 
     from jaxtraj import interrupts
 
+    # Python's own SIGINT handler, as a CLI process has it (a pytest-xdist worker ignores SIGINT, and an
+    # ignored signal is left ignored by install)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     restore = interrupts.install()
     try:
         def in_gc(phase, info):
@@ -530,6 +533,7 @@ def test_a_ctrl_c_python_swallows_in_a_gc_callback_is_raised_at_the_next_checkpo
         assert "Exception ignored" not in capsys.readouterr().err
     finally:
         restore()
+        signal.signal(signal.SIGINT, previous)
     interrupts.checkpoint()  # forgotten once the handlers are put back
     # a signal the parent ignores (a shell script's background job ignores SIGINT) stays ignored
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
