@@ -711,6 +711,12 @@ def main(argv: list[str] | None = None) -> int:
                     progress.step(_STEPS.get(args.command, args.command)):
                 rc = args.func(args)
             interrupts.checkpoint()  # one swallowed after the last JAX event: the command still says so
+        except Exception as exc:
+            # an interrupt that library code turned into an error on its way out (np.savez cut in its ZIP
+            # writer: "Can't close the ZIP file ..."): reported as the interrupt it is, not as that error
+            if (ki := interrupts.cause(exc)) is not None:
+                raise ki from None
+            raise
         finally:
             restore()
         sys.stdout.flush()  # here, so that a reader that left the pipe is met by the handler below

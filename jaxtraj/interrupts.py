@@ -12,14 +12,24 @@ prints of the swallowed one is left out). A signal the parent set to be
 ignored stays ignored. SIGTERM (a batch scheduler's stop, ``kill``) ends a run as
 Ctrl-C does, as :class:`Terminated`, so that the CLI exits with 143, not
 Ctrl-C's 130.
+
+Two more guards keep an interrupt from turning into an error. A write that
+must not be cut halfway (a sweep's part file and its journal line) runs
+under :func:`deferred`: a signal there is recorded and raised as the block
+ends. And where one still lands inside library code that fails on its way
+out (``np.savez`` cut inside its ZIP writer's close raises "Can't close the
+ZIP file while there is an open writing handle", with the interrupt as its
+context), :func:`cause` finds the interrupt in the chain, so that the CLI
+reports it as an interrupt (exit 130 or 143), not as an error.
 """
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 
-__all__ = ["Terminated", "install", "checkpoint"]
+__all__ = ["Terminated", "install", "checkpoint", "deferred", "cause"]
 
 
 class Terminated(KeyboardInterrupt):
@@ -29,6 +39,7 @@ class Terminated(KeyboardInterrupt):
 #: signals caught and not yet raised to the end (a KeyboardInterrupt swallowed on the way stays here)
 _PENDING: list[int] = []
 _LISTENING = False
+_DEFERRED = [0]  # deferred() blocks open: a signal is recorded only, and raised as the outermost one ends
 
 
 def _raise(signum: int):
@@ -37,7 +48,32 @@ def _raise(signum: int):
 
 def _handler(signum, frame):
     _PENDING.append(signum)
-    _raise(signum)
+    if not _DEFERRED[0]:
+        _raise(signum)
+
+
+@contextlib.contextmanager
+def deferred():
+    """A block a signal does not cut: one that arrives inside is raised as the block ends (when it ends
+    without an exception of its own; otherwise that exception goes on, the signal still pending)."""
+    _DEFERRED[0] += 1
+    try:
+        yield
+    finally:
+        _DEFERRED[0] -= 1
+    if not _DEFERRED[0]:
+        checkpoint()
+
+
+def cause(exc: BaseException) -> KeyboardInterrupt | None:
+    """The interrupt ``exc`` was raised while handling (its ``__context__``/``__cause__`` chain), or None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 def checkpoint() -> None:

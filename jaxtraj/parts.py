@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxtraj import interrupts
+
 __all__ = ["PartStore", "CallParts", "active", "use", "fingerprint", "fsync_dir"]
 
 _ACTIVE: contextvars.ContextVar = contextvars.ContextVar("jaxtraj_parts", default=None)
@@ -225,7 +227,13 @@ class CallParts:
         return out
 
     def save(self, chunk: int, start: int, stop: int, size: int, name: str, arrays: dict) -> None:
-        """Write the outputs of ``chunk`` (rows ``start:stop``) atomically and journal them."""
+        """Write the outputs of ``chunk`` (rows ``start:stop``) atomically and journal them; a Ctrl-C or
+        SIGTERM meanwhile is raised once the part is journaled (a signal inside ``np.savez`` had turned
+        into a ZIP error, exit 2)."""
+        with interrupts.deferred():
+            self._save(chunk, start, stop, size, name, arrays)
+
+    def _save(self, chunk: int, start: int, stop: int, size: int, name: str, arrays: dict) -> None:
         data = _encode(arrays)
         p = self.path(chunk)
         tmp = p.with_name(p.name + f".{os.getpid()}.tmp")

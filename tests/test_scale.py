@@ -23,6 +23,7 @@ from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import specs as S
 from jaxtraj.cli import main
+from jaxtraj.interrupts import Terminated
 from jaxtraj.results import FolderLock
 from jaxtraj.study import run_study
 
@@ -561,6 +562,66 @@ def test_an_interrupt_swallowed_after_the_last_jax_event_still_ends_the_command(
     assert capsys.readouterr().err.strip() == "jaxtraj: interrupted"
     monkeypatch.setattr(answers, "profile", real)
     assert interrupts._PENDING == [] and main(["profile", "--json"]) == 0  # forgotten after it was told
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_inside_a_part_write_is_raised_once_the_part_is_journaled(tmp_path, monkeypatch, signum):
+    """The project CI of the stop-31 submission (7c84594) sent the SIGTERM test's signal while np.savez was
+    closing a ZIP entry: the interrupt cut the writer's close, the ZIP's own close then raised "Can't close
+    the ZIP file while there is an open writing handle", and the run ended as an error (exit 2), not as
+    terminated (143; docs/faults.md, case 74). A part's write is now a block no signal cuts: the signal is
+    raised once the part is on disk and journaled."""
+    import zipfile
+
+    from jaxtraj import interrupts
+
+    real_close = zipfile._ZipWriteFile.close
+    sent = []
+
+    def close_then_signalled(self):
+        if not sent:  # the signal arrives inside the first entry's close, where CI's did
+            sent.append(signum)
+            os.kill(os.getpid(), signum)
+        return real_close(self)
+
+    monkeypatch.setattr(zipfile._ZipWriteFile, "close", close_then_signalled)
+    previous = {s: signal.signal(s, signal.default_int_handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore = interrupts.install()
+    try:
+        store = parts.PartStore(tmp_path)
+        call = store.begin("k", {"x": np.arange(4.0)}, {}, 4, "float64", 1)
+        arrays = {"y": np.arange(4.0) ** 2, "ok": np.ones(4, bool)}
+        with pytest.raises(interrupts.Terminated if signum == signal.SIGTERM else KeyboardInterrupt):
+            call.save(0, 0, 4, 4, "k", arrays)
+        assert sent == [signum]
+    finally:
+        restore()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    # the part is whole and journaled: a resume reads it back instead of computing it again
+    again = parts.PartStore(tmp_path).begin("k", {"x": np.arange(4.0)}, {}, 4, "float64", 1)
+    got = again.load(0, 4)
+    assert got is not None and again.store.reused == 1
+    np.testing.assert_array_equal(got["y"], arrays["y"])
+
+
+@pytest.mark.parametrize("exc, rc, said", [(KeyboardInterrupt, 130, "interrupted"),
+                                           (Terminated, 143, "terminated")])
+def test_an_interrupt_a_library_turned_into_an_error_is_reported_as_the_interrupt(capsys, monkeypatch, exc, rc,
+                                                                                   said):
+    """An interrupt that library code turns into another error on its way out (the ZIP writer's "Can't
+    close the ZIP file ..." above, with the interrupt as its context) ends the command as the interrupt."""
+    from jaxtraj import answers
+
+    def cut(*a, **k):
+        try:
+            raise exc
+        except KeyboardInterrupt:
+            raise ValueError("Can't close the ZIP file while there is an open writing handle on it.")
+
+    monkeypatch.setattr(answers, "profile", cut)
+    assert main(["profile", "--json"]) == rc
+    assert capsys.readouterr().err.strip() == f"jaxtraj: {said}"
 
 
 def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_path, capsys, monkeypatch):

@@ -25,6 +25,7 @@ import jax
 
 from jaxtraj import config as _config
 from jaxtraj import distributed as _distributed
+from jaxtraj import interrupts as _interrupts
 from jaxtraj import memory as _memory
 from jaxtraj import parts as _parts
 from jaxtraj import progress as _progress
@@ -376,7 +377,7 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
             if not (store.written or folder.resumed):
                 folder.discard()  # nothing finished (a refusal, an early error): nothing to resume
             folder.close()
-        if isinstance(exc, KeyboardInterrupt) and store.written + store.reused:
+        if _interrupts.cause(exc) is not None and store.written + store.reused:  # an interrupt, or an error it caused
             print(f"jaxtraj: {store.written + store.reused} finished chunk(s) kept in {staging}; "
                   f"add --resume to continue", file=sys.stderr)
         raise
