@@ -687,26 +687,31 @@ def main(argv: list[str] | None = None) -> int:
         args.argv = raw  # the manifest records the command as typed
         if args.command in ("list", "show"):  # they read files only: no compile cache, no memory budget
             return args.func(args)
-        if argv is None:
-            _before_backend(args)
-        import contextlib
+        from jaxtraj import interrupts
 
-        from jaxtraj import compile_cache, interrupts, memory, progress
-
-        progress.configure(quiet=args.quiet)
-        # a benchmark times compiles as a first call makes them (bench cli runs its calls with their own cache)
-        compile_cache.enable(args.no_cache or args.command == "bench")
-        budget = getattr(args, "memory_budget", None)
-        if budget is not None and 0 < (avail := memory.available_bytes()) < budget:
-            # the budget is what the checks allow; above the machine's memory they let through a run it cannot hold
-            print(f"jaxtraj: note: --memory-budget = {memory.format_bytes(budget)} is above the memory available "
-                  f"now ({memory.format_bytes(avail)}): a run it lets through may still be killed for memory",
-                  file=sys.stderr)
-        notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
         # Ctrl-C and SIGTERM end a run (a study keeps its finished parts and says how to resume), and are
-        # raised again where Python had swallowed them (jaxtraj.interrupts)
+        # raised again where Python had swallowed them (jaxtraj.interrupts); installed before JAX loads, so
+        # that a SIGTERM while it imports ends the command as 143 too, not by the signal's default action
         restore = interrupts.install()
         try:
+            if argv is None:
+                _before_backend(args)
+            import contextlib
+
+            from jaxtraj import compile_cache, memory, progress
+
+            progress.configure(quiet=args.quiet)
+            # a benchmark times compiles as a first call makes them (bench cli runs its calls with their own cache)
+            compile_cache.enable(args.no_cache or args.command == "bench")
+            interrupts.listen()  # loads JAX: its trace and compile ends are checkpoints from here on
+            budget = getattr(args, "memory_budget", None)
+            if budget is not None and 0 < (avail := memory.available_bytes()) < budget:
+                # the budget is what the checks allow; above the machine's memory they let through a run it
+                # cannot hold
+                print(f"jaxtraj: note: --memory-budget = {memory.format_bytes(budget)} is above the memory "
+                      f"available now ({memory.format_bytes(avail)}): a run it lets through may still be killed "
+                      "for memory", file=sys.stderr)
+            notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
             with notice, memory.use(budget) if budget is not None else contextlib.nullcontext(), \
                     progress.step(_STEPS.get(args.command, args.command)):
                 rc = args.func(args)

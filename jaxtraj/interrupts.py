@@ -29,7 +29,7 @@ import contextlib
 import signal
 import sys
 
-__all__ = ["Terminated", "install", "checkpoint", "deferred", "cause"]
+__all__ = ["Terminated", "install", "listen", "checkpoint", "deferred", "cause"]
 
 
 class Terminated(KeyboardInterrupt):
@@ -95,11 +95,23 @@ def _listen(event, duration, **kwargs) -> None:
         checkpoint()
 
 
+def listen() -> None:
+    """Make JAX's trace, lowering and compile ends checkpoints (once per process; imports JAX). The CLI
+    installs the handlers before it loads JAX (so that a SIGTERM during its import ends as 143 too) and
+    calls this after; :func:`install` calls it itself where JAX is imported already."""
+    global _LISTENING
+    if _LISTENING:
+        return
+    from jax import monitoring
+
+    monitoring.register_event_duration_secs_listener(_listen)
+    _LISTENING = True
+
+
 def install(sigterm: bool = True):
     """Handle SIGINT (and SIGTERM) as above; returns a function that puts the
     previous handlers back and forgets what was caught. Outside the main
     thread (an embedding application) nothing is changed."""
-    global _LISTENING
     if _DEPTH[0]:
         return lambda: None
     signals = (signal.SIGINT, signal.SIGTERM) if sigterm else (signal.SIGINT,)
@@ -118,11 +130,8 @@ def install(sigterm: bool = True):
             hook(u)
 
     sys.unraisablehook = unraisable
-    if not _LISTENING:
-        from jax import monitoring
-
-        monitoring.register_event_duration_secs_listener(_listen)
-        _LISTENING = True
+    if "jax" in sys.modules:
+        listen()
 
     def restore():
         for s, h in old.items():

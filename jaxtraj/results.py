@@ -42,6 +42,7 @@ import jax
 import numpy as np
 
 import jaxtraj
+from jaxtraj import interrupts
 from jaxtraj.parts import PartStore, fsync_dir
 from jaxtraj.tables import atomic_write_text, umask
 
@@ -334,7 +335,14 @@ class OutputFolder:
         atomic_write_text(self.staging / "run.json", json.dumps(self._run_info(), indent=2) + "\n")
 
     def commit(self) -> Path:
-        """Swap the finished staging folder into place of the target."""
+        """Swap the finished staging folder into place of the target. A Ctrl-C or SIGTERM meanwhile is
+        raised once the swap is done (cut after the parts' removal, it had left a staging folder without
+        its run.json, which the next run removes: the finished results lost); run.json goes last, so that
+        a SIGKILL in the removal leaves a run that ``--resume`` continues."""
+        with interrupts.deferred():
+            return self._commit()
+
+    def _commit(self) -> Path:
         shutil.rmtree(self.staging / "parts", ignore_errors=True)
         (self.staging / "run.json").unlink(missing_ok=True)
         old = None

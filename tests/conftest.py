@@ -5,6 +5,14 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# settings of the user's shell that change what the tests check (progress lines on stderr, a memory budget,
+# a fault injected into every sweep, JAX's dtype or its random bits): the suite runs without them, in its
+# own process, its workers and the CLI processes it starts (they inherit the environment). The compilation
+# cache's folder (JAXTRAJ_CACHE_DIR, below) and XLA_FLAGS (an ISA a machine needs) are left as they are.
+for _name in ("JAXTRAJ_PROGRESS", "JAXTRAJ_MEMORY_BUDGET", "JAXTRAJ_FAULT_AFTER_PARTS", "JAX_ENABLE_X64",
+              "JAX_THREEFRY_PARTITIONABLE", "JAX_DEFAULT_PRNG_IMPL", "JAX_DEFAULT_MATMUL_PRECISION"):
+    os.environ.pop(_name, None)
+
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
 

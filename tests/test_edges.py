@@ -189,7 +189,14 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
 def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)
     err = capsys.readouterr().err
-    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    # the note that a --memory-budget is above the memory free now comes first where the machine has less
+    # free than the budget (a loaded CI machine): it is not part of the error
+    lines = [line for line in err.strip().splitlines() if not line.startswith(MEMORY_NOTE)]
+    assert rc == 2 and needle in err and len(lines) == 1, err
+
+
+#: the start of the note `jaxtraj --memory-budget` prints when the budget is above the memory free now
+MEMORY_NOTE = "jaxtraj: note: --memory-budget = "
 
 
 def test_a_memory_refusals_advice_is_a_count_that_fits(capsys):

@@ -12,17 +12,19 @@ from jaxtraj import cli, progress
 def shown(monkeypatch):
     monkeypatch.setenv("JAXTRAJ_PROGRESS", "1")
     monkeypatch.setattr(progress, "AFTER", 0.05)
+    # an earlier in-process cli.main with --no-progress or --quiet leaves progress configured quiet
+    progress.configure(quiet=False)
     yield
     progress.configure(quiet=False)
 
 
 def test_a_long_step_says_what_it_does_and_how_long_it_took(shown, capsys):
     with progress.step("computing the trajectories"):
-        time.sleep(0.3)
+        time.sleep(1.0)  # the timer thread says it after 0.05 s: a loaded machine has the margin
     err = capsys.readouterr().err.splitlines()
-    assert err[0] == "jaxtraj: computing the trajectories ..."
+    assert err[0] == "jaxtraj: computing the trajectories ...", err
     took = float(err[1].removeprefix("jaxtraj: computing the trajectories: ").removesuffix(" s"))
-    assert len(err) == 2 and 0.25 <= took < 5
+    assert len(err) == 2 and 0.95 <= took < 10
 
 
 def test_a_fast_step_says_nothing(shown, capsys):

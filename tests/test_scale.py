@@ -216,7 +216,9 @@ def test_resume_refuses_a_changed_config_and_force_cleans_the_leftover(tmp_path,
 
 
 def test_a_second_run_into_the_same_folder_is_refused(tmp_path, capsys):
-    study = _study(tmp_path, num=200)
+    # 500 chunks of 4, each fsynced: the first run still holds the lock when the second, which may trace
+    # its rows' kernel first, reaches it (with 50 chunks the first could end before it on a fast disk)
+    study = _study(tmp_path, num=2000)
     first = subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out",
                               str(tmp_path / "out"), "--no-progress"], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
@@ -233,7 +235,7 @@ def test_a_second_run_into_the_same_folder_is_refused(tmp_path, capsys):
     assert first.returncode == 0, first_err
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert "in use by another run" in err and f"pid {first.pid} on host {socket.gethostname()}" in err
-    assert len(_rows(tmp_path / "out")) == 200
+    assert len(_rows(tmp_path / "out")) == 2000
 
 
 def test_a_lock_left_by_a_dead_process_is_broken_and_said(tmp_path, capsys):
@@ -289,12 +291,16 @@ def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
                        tmp_path / "log.txt")
     took = time.perf_counter() - t0
     lines = (tmp_path / "log.txt").read_text().strip().splitlines()
+    # where less than the 2G budget is free now (a loaded CI machine) a note says so first: not the error
+    lines = [line for line in lines if not line.startswith("jaxtraj: note: --memory-budget = ")]
     assert rc == 2 and len(lines) == 2, lines  # the one-line error, then the peak
     # the output columns are not traced yet: a floor, so the advice is a bound, never a count refused next
     assert "over the memory budget of 2.00 GiB" in lines[0] and "at least 1 columns" in lines[0], lines[0]
     assert "rows fit (the output columns are not counted yet)" in lines[0], lines[0]
-    # refused from the axis sizes: the 10^9 rows (8 GB a column) never allocated
-    assert took < 10 and 0 < kib < 1_000_000, kib
+    # refused from the axis sizes: the 10^9 rows (8 GB a column) never allocated, and before compiling
+    # (a generous bound on a process that imports JAX and exits, for a loaded machine: the run's
+    # compile and allocation took 32 s when the check built the axes)
+    assert took < 25 and 0 < kib < 1_000_000, (took, kib)
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
 
 
@@ -603,6 +609,72 @@ def test_a_signal_inside_a_part_write_is_raised_once_the_part_is_journaled(tmp_p
     got = again.load(0, 4)
     assert got is not None and again.store.reused == 1
     np.testing.assert_array_equal(got["y"], arrays["y"])
+
+
+@pytest.fixture
+def python_handlers():
+    """Python's own SIGINT handler and SIGTERM's default, as a CLI process has them (a pytest-xdist worker
+    ignores SIGINT, and jaxtraj leaves an ignored signal ignored)."""
+    previous = {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
+                signal.SIGTERM: signal.signal(signal.SIGTERM, signal.SIG_DFL)}
+    yield
+    for s, h in previous.items():
+        signal.signal(s, h)
+
+
+def test_a_signal_while_the_results_are_swapped_in_is_raised_after_the_swap(tmp_path, capsys, monkeypatch,
+                                                                             python_handlers):
+    """The swap removed the parts, then run.json, then renamed the folder: a Ctrl-C between left a staging
+    folder without its run.json, which the next run removes, the finished results with it. It is one
+    block now: the signal is raised once the results are in place (exit 130, no resume hint, no staging)."""
+    from jaxtraj import results
+
+    real = results.OutputFolder._commit
+
+    def signalled(self):
+        os.kill(os.getpid(), signal.SIGINT)  # inside the swap, before the parts are removed
+        return real(self)
+
+    monkeypatch.setattr(results.OutputFolder, "_commit", signalled)
+    assert main(["study", str(_study(tmp_path)), "--out", str(tmp_path / "out"), "--no-progress"]) == 130
+    assert capsys.readouterr().err.strip() == "jaxtraj: interrupted"
+    assert len(_rows(tmp_path / "out")) == 22 and (tmp_path / "out" / "manifest.json").is_file()
+    assert not list(tmp_path.glob(".out*"))  # no staging folder, no lock
+
+
+def test_a_signal_while_the_tables_are_written_keeps_the_chunks_and_the_lock_is_released(tmp_path, capsys,
+                                                                                       monkeypatch):
+    """An interrupt after the sweep, while the tables are written, keeps the finished chunks and says how
+    to resume, as one during the sweep does (it had said nothing); the folder's lock is released."""
+    import jaxtraj.study as study_mod
+
+    def cut(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study_mod, "write_table", cut)
+    study = _study(tmp_path)
+    assert main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"]) == 130
+    err = capsys.readouterr().err
+    assert "6 finished chunk(s) kept in" in err and "add --resume to continue" in err, err
+    assert not (tmp_path / ".out.lock").exists() and not (tmp_path / "out").exists()
+    monkeypatch.undo()
+    target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
+    m = _manifest(target)
+    assert m["parts"]["reused"] == 6 and m["parts"]["written"] == 0 and len(_rows(target)) == 22
+
+
+def test_a_sigterm_while_jax_loads_ends_the_command_as_terminated(capsys, monkeypatch, python_handlers):
+    """The handlers were installed after JAX was loaded and the compilation cache set up: a SIGTERM there
+    (1-3 s of every first call) met the signal's default action. They come first now: exit 143."""
+    from jaxtraj import compile_cache
+
+    def signalled(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return None
+
+    monkeypatch.setattr(compile_cache, "enable", signalled)
+    assert main(["profile", "--json"]) == 143
+    assert capsys.readouterr().err.strip() == "jaxtraj: terminated"
 
 
 @pytest.mark.parametrize("exc, rc, said", [(KeyboardInterrupt, 130, "interrupted"),

@@ -359,68 +359,83 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
         except BaseException as exc:
             _distributed.announce("open", f"error: {exc}")
             raise
-        _distributed.announce("open", "ok")
-    else:
-        state = _distributed.wait_for("open")
-        if state != "ok":
-            raise _results.ResultsError(f"process 0 could not open --out {target}: {state.removeprefix('error: ')}")
-        staging = folder.staging
-    store = _parts.PartStore(staging, process, count)
-    set_precision(cfg["precision"])
-
-    t0 = time.perf_counter()
-    try:
-        with _parts.use(store):
-            output = study.run(cfg, progress)
-    except BaseException as exc:
+    try:  # from here on the lock (process 0's) is released however the run ends, a signal's too
         if process == 0:
-            if not (store.written or folder.resumed):
-                folder.discard()  # nothing finished (a refusal, an early error): nothing to resume
-            folder.close()
-        if _interrupts.cause(exc) is not None and store.written + store.reused:  # an interrupt, or an error it caused
-            print(f"jaxtraj: {store.written + store.reused} finished chunk(s) kept in {staging}; "
-                  f"add --resume to continue", file=sys.stderr)
-        raise
-    total = time.perf_counter() - t0
-    if process != 0:
-        return None, output
+            _distributed.announce("open", "ok")
+        else:
+            state = _distributed.wait_for("open")
+            if state != "ok":
+                raise _results.ResultsError(
+                    f"process 0 could not open --out {target}: {state.removeprefix('error: ')}")
+            staging = folder.staging
+        store = _parts.PartStore(staging, process, count)
+        set_precision(cfg["precision"])
 
-    try:
-        with _progress.step(f"writing {len(output.tables)} tables and {len(output.figures)} figures"):
-            files = []
-            for name, (df, notes, *units) in output.tables.items():
-                files += write_table(staging, name, df, notes=notes, units=units[0] if units else None)
-            figures = [save_figure(fig, staging / f"{stem_}.{fmt}", format=fmt)
-                       for stem_, fig in output.figures.items()]
-        manifest = {
-            "study": study.name,
-            "title": cfg["title"],
-            "source": _display_path(path),
-            "quick": quick,
-            "config": plain,
-            **({"plan_files": plans} if plans else {}),
-            "config_hash": fingerprint,
-            "command": _results.command_line(command),
-            **_results.environment(),
-            "precision": {
-                "requested": cfg["precision"],
-                "jax_enable_x64": bool(jax.config.jax_enable_x64),
-            },
-            "processes": count,
-            "memory_budget_bytes": budget,
-            "parts": {"written": store.written, "reused": store.reused, "recomputed": store.recomputed,
-                      "resumed": folder.resumed},
-            "timings_s": {**output.timings, "total": round(total, 4)},
-            "counts": output.counts,
-            "tables": files,
-            "figure_format": fmt,
-            "figures": figures,
-        }
-        _results.write_manifest(staging, manifest)
-        folder.commit()
+        t0 = time.perf_counter()
+        try:
+            with _parts.use(store):
+                output = study.run(cfg, progress)
+        except BaseException as exc:
+            if process == 0 and not (folder.resumed or _kept(staging)):
+                folder.discard()  # nothing finished (a refusal, an early error): nothing to resume
+            _resume_hint(exc, staging)
+            raise
+        total = time.perf_counter() - t0
+        if process != 0:
+            return None, output
+
+        try:
+            with _progress.step(f"writing {len(output.tables)} tables and {len(output.figures)} figures"):
+                files = []
+                for name, (df, notes, *units) in output.tables.items():
+                    files += write_table(staging, name, df, notes=notes, units=units[0] if units else None)
+                figures = [save_figure(fig, staging / f"{stem_}.{fmt}", format=fmt)
+                           for stem_, fig in output.figures.items()]
+            manifest = {
+                "study": study.name,
+                "title": cfg["title"],
+                "source": _display_path(path),
+                "quick": quick,
+                "config": plain,
+                **({"plan_files": plans} if plans else {}),
+                "config_hash": fingerprint,
+                "command": _results.command_line(command),
+                **_results.environment(),
+                "precision": {
+                    "requested": cfg["precision"],
+                    "jax_enable_x64": bool(jax.config.jax_enable_x64),
+                },
+                "processes": count,
+                "memory_budget_bytes": budget,
+                "parts": {"written": store.written, "reused": store.reused, "recomputed": store.recomputed,
+                          "resumed": folder.resumed},
+                "timings_s": {**output.timings, "total": round(total, 4)},
+                "counts": output.counts,
+                "tables": files,
+                "figure_format": fmt,
+                "figures": figures,
+            }
+            _results.write_manifest(staging, manifest)
+            folder.commit()
+        except BaseException as exc:
+            _resume_hint(exc, staging)  # an interrupt while the tables are written: the chunks are kept too
+            raise
+        return target, output
     finally:
-        folder.close()
-    return target, output
+        if process == 0:
+            folder.close()
+
+
+def _kept(staging: Path) -> int:
+    """The finished chunks on disk in ``staging`` (every process's: under ``jax.distributed`` process 0's
+    own count is not the run's)."""
+    return len(list((Path(staging) / "parts").glob("*.npz")))
+
+
+def _resume_hint(exc: BaseException, staging: Path) -> None:
+    """After an interrupt (or an error it caused) with finished chunks on disk: where they are, how to go on."""
+    if _interrupts.cause(exc) is not None and staging.is_dir() and (n := _kept(staging)):
+        print(f"jaxtraj: {n} finished chunk(s) kept in {staging}; add --resume to continue", file=sys.stderr)
 
 
 def describe(kind: str | None = None) -> list[str]:
