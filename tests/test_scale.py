@@ -82,7 +82,7 @@ def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path, monkeypatc
     first = staging / "parts" / "c0000-0000000.npz"
     first.write_bytes(first.read_bytes()[:100])
     # reading a part back made slow: run time, not compile time (a resume's manifest had counted it as compiling)
-    load, pause = parts.CallParts.load, 2.0
+    load, pause = parts.CallParts.load, 3.0  # 2 parts read back: 6 s, more than a loaded machine compiles here
 
     def slow_load(self, *a, **k):
         got = load(self, *a, **k)
