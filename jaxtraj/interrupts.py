@@ -54,15 +54,25 @@ def _handler(signum, frame):
 
 @contextlib.contextmanager
 def deferred():
-    """A block a signal does not cut: one that arrives inside is raised as the block ends (when it ends
-    without an exception of its own; otherwise that exception goes on, the signal still pending)."""
+    """A block a signal does not cut: one that arrives inside is raised as the block ends. Where the block
+    fails on its own meanwhile (a full disk under the write), the signal is raised from that error, so
+    that the run still ends as the interrupt the user asked for (exit 130 or 143). Only with the handlers
+    of :func:`install` in place (the CLI): Python's own SIGINT handler raises at once."""
     _DEFERRED[0] += 1
     try:
         yield
-    finally:
+    except BaseException as exc:
         _DEFERRED[0] -= 1
+        if _PENDING and not _DEFERRED[0] and not isinstance(exc, KeyboardInterrupt):
+            _raise_from(_PENDING[-1], exc)
+        raise
+    _DEFERRED[0] -= 1
     if not _DEFERRED[0]:
         checkpoint()
+
+
+def _raise_from(signum: int, exc: BaseException):
+    raise (Terminated if signum == signal.SIGTERM else KeyboardInterrupt)() from exc
 
 
 def cause(exc: BaseException) -> KeyboardInterrupt | None:
@@ -77,8 +87,9 @@ def cause(exc: BaseException) -> KeyboardInterrupt | None:
 
 
 def checkpoint() -> None:
-    """Raise a caught interrupt again if it was swallowed (see the module docstring); a no-op otherwise."""
-    if _PENDING:
+    """Raise a caught interrupt again if it was swallowed (see the module docstring); a no-op otherwise,
+    and inside a :func:`deferred` block (its end raises it)."""
+    if _PENDING and not _DEFERRED[0]:
         _raise(_PENDING[-1])
 
 
@@ -138,6 +149,7 @@ def install(sigterm: bool = True):
             signal.signal(s, h if h is not None else signal.SIG_DFL)  # None: a handler set outside Python
         sys.unraisablehook = hook
         _PENDING.clear()
+        _DEFERRED[0] = 0  # a block cut by a second signal as it closed is not open any more
         _DEPTH[0] -= 1
 
     return restore

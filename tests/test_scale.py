@@ -666,15 +666,46 @@ def test_a_signal_while_the_tables_are_written_keeps_the_chunks_and_the_lock_is_
 def test_a_sigterm_while_jax_loads_ends_the_command_as_terminated(capsys, monkeypatch, python_handlers):
     """The handlers were installed after JAX was loaded and the compilation cache set up: a SIGTERM there
     (1-3 s of every first call) met the signal's default action. They come first now: exit 143."""
-    from jaxtraj import compile_cache
+    from jaxtraj import compile_cache, interrupts
 
     def signalled(*a, **k):
+        # with the old order the signal met its default action here and killed the process (the worker)
+        assert signal.getsignal(signal.SIGTERM) is interrupts._handler, "handlers installed after JAX loads"
         os.kill(os.getpid(), signal.SIGTERM)
         return None
 
     monkeypatch.setattr(compile_cache, "enable", signalled)
     assert main(["profile", "--json"]) == 143
     assert capsys.readouterr().err.strip() == "jaxtraj: terminated"
+
+
+def test_a_deferred_block_raises_its_signal_at_its_end_or_from_its_own_error(python_handlers):
+    """A signal inside nested deferred blocks is raised as the outermost ends (a checkpoint inside is
+    quiet); where the block fails on its own meanwhile (a full disk under a part's write), the signal is
+    raised from that error, so that the run ends as the interrupt asked for (143), not as a disk error."""
+    from jaxtraj import interrupts
+
+    restore = interrupts.install()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts.deferred():
+                with interrupts.deferred():
+                    os.kill(os.getpid(), signal.SIGINT)
+                    interrupts.checkpoint()  # inside the block: not raised here
+                reached = True  # the inner block's end is not the outermost's
+        assert reached
+        interrupts._PENDING.clear()
+        with pytest.raises(Terminated) as got:
+            with interrupts.deferred():
+                os.kill(os.getpid(), signal.SIGTERM)
+                raise OSError(28, "No space left on device")
+        assert isinstance(got.value.__cause__, OSError) and interrupts._DEFERRED == [0]
+        interrupts._PENDING.clear()
+        with pytest.raises(OSError):  # an error with no signal is the error
+            with interrupts.deferred():
+                raise OSError(28, "No space left on device")
+    finally:
+        restore()
 
 
 @pytest.mark.parametrize("exc, rc, said", [(KeyboardInterrupt, 130, "interrupted"),
