@@ -14,9 +14,9 @@ Ctrl-C does, as :class:`Terminated`, so that the CLI exits with 143, not
 Ctrl-C's 130.
 
 Two more guards keep an interrupt from turning into an error. A write that
-must not be cut halfway (a sweep's part file and its journal line) runs
-under :func:`deferred`: a signal there is recorded and raised as the block
-ends. And where one still lands inside library code that fails on its way
+must not be cut halfway (a sweep's part file and its journal line, the swap
+of the finished results into place) runs under :func:`deferred`: a signal
+there is recorded and raised as the block ends. And where one still lands inside library code that fails on its way
 out (``np.savez`` cut inside its ZIP writer's close raises "Can't close the
 ZIP file while there is an open writing handle", with the interrupt as its
 context), :func:`cause` finds the interrupt in the chain, so that the CLI
