@@ -329,7 +329,9 @@ def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path
     f.write_text(ROW_TOO_LARGE.format(at=at, outputs=outputs))
     for extra in (["--check"], ["--out", str(tmp_path / "out")]):
         assert main(["study", str(f), "--memory-budget", budget, "--no-progress", *extra]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
+        # where less than a 2G budget is free now (a loaded CI machine) a note says so first: not the error
+        err = [line for line in capsys.readouterr().err.strip().splitlines()
+               if not line.startswith("jaxtraj: note: --memory-budget = ")]
         assert len(err) == 1 and "one row of the kernel while it runs" in err[0], err
         assert named in err[0] and "no chunk of rows can fit" in err[0] and "fewer rows" not in err[0], err
     assert not (tmp_path / "out").exists()
