@@ -332,6 +332,11 @@ def _command(*argv) -> str:
     return "jaxtraj show " + " ".join(shlex.quote(a) for a in argv)
 
 
+def _figures_missing(p: Path, figures) -> list[str]:
+    """The figures the manifest lists that are not in the folder ``p``."""
+    return [f for f in figures or () if isinstance(f, str) and not (p / Path(f).name).is_file()]
+
+
 def _where(p: Path, t: Table) -> str:
     full = [f for f in (f"{t.name}.parquet", f"{t.name}.csv") if (p / f).is_file() and f not in t.damaged]
     if full:
@@ -360,7 +365,7 @@ def lines(rep: dict) -> list[str]:
     out.append(f"  {'tables':12s} {listing}" + ("" if rep["listed"] else " (found in the folder: the manifest "
                                                                          "lists none)"))
     figures = e["figures"]
-    gone = [f for f in figures or () if isinstance(f, str) and not (p / Path(f).name).is_file()]
+    gone = _figures_missing(p, figures)
     out.append(f"  {'figures':12s} {_text(figures)}" + (f" (missing from the folder: {', '.join(gone)})"
                                                         if gone else ""))
     t = rep["table"]
@@ -447,7 +452,7 @@ def as_json(rep: dict) -> dict:
     p = rep["folder"]
     figures = rep["essentials"]["figures"]
     out = {**_plain(rep["essentials"]), "tables_listed": rep["listed"],
-           "figures_missing": [f for f in figures or () if isinstance(f, str) and not (p / Path(f).name).is_file()]}
+           "figures_missing": _figures_missing(p, figures)}
     if rep["table"] is not None:
         out["tables"] = [_table_json(p, rep["table"], True)]
         return out

@@ -44,6 +44,11 @@ tracking = {{}}
 """
 
 
+#: the start of the note `--memory-budget` adds where the budget is above the memory free now (a loaded
+#: machine): left out where a test counts the lines of a one-line error
+MEMORY_NOTE = "jaxtraj: note: --memory-budget = "
+
+
 def _study(tmp_path: Path, chunk: int = 4, num: int = 22, name: str = "s.toml") -> Path:
     p = tmp_path / name
     p.write_text(STUDY.format(chunk=chunk, num=num))
@@ -292,7 +297,7 @@ def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
     took = time.perf_counter() - t0
     lines = (tmp_path / "log.txt").read_text().strip().splitlines()
     # where less than the 2G budget is free now (a loaded CI machine) a note says so first: not the error
-    lines = [line for line in lines if not line.startswith("jaxtraj: note: --memory-budget = ")]
+    lines = [line for line in lines if not line.startswith(MEMORY_NOTE)]
     assert rc == 2 and len(lines) == 2, lines  # the one-line error, then the peak
     # the output columns are not traced yet: a floor, so the advice is a bound, never a count refused next
     assert "over the memory budget of 2.00 GiB" in lines[0] and "at least 1 columns" in lines[0], lines[0]
@@ -331,7 +336,7 @@ def test_a_row_over_the_budget_is_refused_by_check_naming_what_sizes_it(tmp_path
         assert main(["study", str(f), "--memory-budget", budget, "--no-progress", *extra]) == 2
         # where less than a 2G budget is free now (a loaded CI machine) a note says so first: not the error
         err = [line for line in capsys.readouterr().err.strip().splitlines()
-               if not line.startswith("jaxtraj: note: --memory-budget = ")]
+               if not line.startswith(MEMORY_NOTE)]
         assert len(err) == 1 and "one row of the kernel while it runs" in err[0], err
         assert named in err[0] and "no chunk of rows can fit" in err[0] and "fewer rows" not in err[0], err
     assert not (tmp_path / "out").exists()
