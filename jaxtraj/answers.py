@@ -148,10 +148,19 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
              form: str = "symmetric", starts: int = 100, seed: int = 0, steps=(0.1, 0.01, 0.001), vmax=None,
              jmax=None, min_cruise=None) -> dict:
     """The least peak acceleration of one move: the best of ``starts`` runs
-    of the search or the gradient variant, or the refined grid."""
+    of the search or the gradient variant, or the refined grid.
+
+    How the starts ended: ``converged_starts`` met the method's own stopping
+    rule, ``capped_starts`` ran to its ``iteration_cap`` (sweeps of the
+    search, steps of Adam or L-BFGS), ``nonfinite_starts`` stopped on
+    non-finite steps. Adam rarely converges at a kink of the objective (a
+    cap's penalty, the knots form's tied peaks): its gradient does not vanish
+    there, so its decaying steps settle the iterates without meeting its rule
+    (a step below 1e-9), and its answer is the best iterate seen."""
     _x64()
     from jaxtraj import grid as Gd
     from jaxtraj import objective as O
+    from jaxtraj import optimize as Opt
     from jaxtraj import search as Sr
 
     # every check on the host, before anything compiles
@@ -172,7 +181,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     if how == "grid":
         g = grid_optimum(prob, velocity, jerk)
         x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
-        n_ok, converged = 1, 1
+        n_ok, cap, ended = 1, None, {"converged": 1, "capped": 0, "nonfinite": 0}
     else:
         many = _fitting(f"optimize/{how}/{form}/{tuple(steps)}/{velocity}/{jerk}",
                         _many(how, form, tuple(steps), velocity, jerk), starts,
@@ -183,7 +192,9 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         best = int(np.argmin(value))
         x = r.x[best]
         evaluations, per_start = int(np.sum(r.evaluations)), r.evaluations
-        n_ok, converged = int(np.sum(st == 0)), int(np.sum(r.converged))
+        opts = Opt.Options(steps=tuple(steps))  # as _many's
+        n_ok, cap = int(np.sum(st == 0)), opts.iteration_cap(how)
+        ended = Opt.endings(how, r.iterations, r.converged, opts)
     x = jnp.asarray(x)
     describe, _ = compile_cache.program(f"describe/{form}", _describe(form), x, prob, estimate=False)
     d = {k: float(v) for k, v in jax.device_get(describe(x, prob)).items()}
@@ -214,7 +225,10 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         "median_evaluations_per_start": float(np.median(per_start)),
         "starts": 1 if how == "grid" else starts,
         "feasible_starts": n_ok,
-        "converged_starts": converged,
+        "converged_starts": ended["converged"],
+        "capped_starts": ended["capped"],
+        "nonfinite_starts": ended["nonfinite"],
+        "iteration_cap": cap,
         "seed": seed,
         "warnings": warnings,
     }

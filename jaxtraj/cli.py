@@ -113,8 +113,15 @@ def _cmd_optimize(args) -> int:
     print(f"  peak velocity {out['peak_velocity']:.6g} mm/s, peak jerk {out['peak_jerk']:.6g} mm/s^3")
     for w in out["warnings"]:
         print(f"  warning: {w}")
-    print(f"  {out['starts']} starts, {out['evaluations']} objective evaluations "
-          f"(median {out['median_evaluations_per_start']:.0f} per start), {out['converged_starts']} converged")
+    if out["iteration_cap"] is None:  # the grid: no starts, no stopping rule
+        print(f"  {out['evaluations']} objective evaluations")
+        return 0
+    unit = "sweep" if args.method == "search" else "step"
+    ended = [f"{out['converged_starts']} converged", f"{out['capped_starts']} at the {out['iteration_cap']}-{unit} cap"]
+    if out["nonfinite_starts"]:
+        ended.append(f"{out['nonfinite_starts']} stopped on non-finite steps")
+    print(f"  {out['starts']} start{'s' if out['starts'] != 1 else ''}, {out['evaluations']} objective evaluations "
+          f"(median {out['median_evaluations_per_start']:.0f} per start); {', '.join(ended)}")
     return 0
 
 

@@ -27,7 +27,7 @@ from jaxtraj import search as _search
 from jaxtraj import status as _status
 from jaxtraj._checks import _fmt, is_traced
 
-__all__ = ["METHODS", "Options", "solve", "describe", "start_point"]
+__all__ = ["METHODS", "Options", "solve", "describe", "start_point", "endings"]
 
 #: method names: the search, and the gradient variant with each optimiser
 METHODS = ("search", "adam", "lbfgs")
@@ -43,6 +43,25 @@ class Options(NamedTuple):
     adam_lr: float = 0.3
     adam_decay: float = 0.99
     lbfgs_iters: int = 100
+
+    def iteration_cap(self, method: str) -> int:
+        """The cap on ``OptResult.iterations`` of ``method``: sweeps of the
+        search, steps of Adam or L-BFGS. A run that is not ``converged`` ended
+        there, or (the gradient variant) on ``max_skipped`` non-finite steps."""
+        caps = {"search": self.max_sweeps, "adam": self.adam_iters, "lbfgs": self.lbfgs_iters}
+        if method not in caps:
+            raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
+        return caps[method]
+
+
+def endings(method: str, iterations, converged, opts: Options = Options()) -> dict:
+    """How a batch of runs of ``method`` ended, counted on the host:
+    ``converged`` (the method's own stopping rule), ``capped`` (ran to
+    :meth:`Options.iteration_cap`) and ``nonfinite`` (the gradient variant's
+    stop after ``max_skipped`` non-finite steps in a row)."""
+    conv = np.asarray(converged, bool)
+    capped = ~conv & (np.asarray(iterations) >= opts.iteration_cap(method))
+    return {"converged": int(conv.sum()), "capped": int(capped.sum()), "nonfinite": int((~conv & ~capped).sum())}
 
 
 def start_point(key, form: O.Form, prob: O.Problem):
@@ -97,9 +116,9 @@ def solve(method: str, form: O.Form, prob: O.Problem, u0, opts: Options = Option
         return _search.minimize(lambda x: O.merit(form, x, prob, velocity, jerk), form.from_unit(u0, prob), lo, hi,
                                 steps=opts.steps, max_sweeps=opts.max_sweeps, path_len=path_len)
     if method in _gradient.OPTIMIZERS:
-        iters = opts.adam_iters if method == "adam" else opts.lbfgs_iters
         return _gradient.minimize(lambda x: O.penalised(form, x, prob, velocity, jerk),
-                                  lambda u: form.from_unit(u, prob), u0, optimizer=method, max_iter=iters,
+                                  lambda u: form.from_unit(u, prob), u0, optimizer=method,
+                                  max_iter=opts.iteration_cap(method),
                                   learning_rate=opts.adam_lr, decay=opts.adam_decay, path_len=path_len)
     raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
 

@@ -319,9 +319,17 @@ def test_optimize_json(capsys):
     assert d["method"] == "search" and d["status"] == "ok"
     assert d["peak_acceleration"] == pytest.approx(172.8, rel=1e-3)
     assert d["split"] == pytest.approx(0.5, abs=1e-3) and d["warnings"] == []
+    # how the starts ended: the search converges on this move long before its 200 sweeps
+    assert (d["converged_starts"], d["capped_starts"], d["nonfinite_starts"], d["iteration_cap"]) == (4, 0, 0, 200), d
     rc, out, _ = _main(capsys, "optimize", "--method", "grid", "--vmax", "80", "--json")
     d = json.loads(out)
     assert rc == 0 and d["peak_velocity"] <= 80.0 * (1 + 1e-12)
+    assert d["starts"] == 1 and d["iteration_cap"] is None and d["capped_starts"] == 0
+    # the text: the grid has no starts to count; the search's starts say how they ended
+    rc, out, _ = _main(capsys, "optimize", "--method", "grid", "--vmax", "80")
+    assert rc == 0 and out.splitlines()[-1] == f"  {d['evaluations']} objective evaluations", out
+    rc, out, _ = _main(capsys, "optimize", "--duration", "2", "--distance", "120", "--starts", "4")
+    assert rc == 0 and out.splitlines()[-1].endswith("per start); 4 converged, 0 at the 200-sweep cap"), out
 
 
 @pytest.mark.parametrize(

@@ -295,13 +295,14 @@ def _solver(method):
         prob = O.Problem(T, D, vmax, jmax, min_cruise)
         u0, _ = Opt.start_point(key, O.SYMMETRIC, prob)
         r = Opt.solve(method, O.SYMMETRIC, prob, u0, velocity=True, jerk=True)
-        return r.value, r.start_value, Opt.describe(O.SYMMETRIC, r.x, prob)
+        return r.value, r.start_value, Opt.describe(O.SYMMETRIC, r.x, prob), (r.iterations, r.converged, r.skipped)
 
     return jax.jit(jax.vmap(one))
 
 
 def _solve_rows(method, T, D, vmax=np.inf, jmax=np.inf, min_cruise=0.0, seed=0, k=np.arange(ROWS)):
-    """``(value, start value, describe)`` of one start per row (row i starts from key ``k[i]`` of ``seed``)."""
+    """``(value, start value, describe, (iterations, converged, skipped))`` of one start per row (row i starts
+    from key ``k[i]`` of ``seed``)."""
     T, D, vmax, jmax, min_cruise = (jnp.broadcast_to(jnp.asarray(a, jnp.float64), (ROWS,))
                                     for a in (T, D, vmax, jmax, min_cruise))
     keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.PRNGKey(seed), k))(jnp.asarray(k))
@@ -312,7 +313,7 @@ def _best_of(method, T, D, vmax, starts):
     """Every start of every instance, ``starts`` per instance (``len(T) * starts == ROWS``)."""
     assert len(T) * starts == ROWS
     rows = np.repeat(np.arange(len(T)), starts)
-    val, start, d = _solve_rows(method, T[rows], D[rows], vmax[rows], k=np.tile(np.arange(starts), len(T)))
+    val, start, d, _ = _solve_rows(method, T[rows], D[rows], vmax[rows], k=np.tile(np.arange(starts), len(T)))
     return [np.asarray(a).reshape(len(T), starts) for a in (val, start, d["status"], d["peak_velocity"])]
 
 
@@ -336,6 +337,17 @@ def test_methods_reach_grid_optimum_paper_case_and_random_instances(method):
     assert (~np.isfinite(vmax)).sum() >= 10 and np.isfinite(vmax).sum() >= 10
 
 
+def test_endings_tell_a_stop_on_non_finite_steps_from_the_cap():
+    """A gradient run that is not converged and stopped short of its cap stopped on
+    non-finite steps (``max_skipped`` in a row); the search has no such stop."""
+    cap = Opt.Options().iteration_cap("adam")
+    assert Opt.endings("adam", [3, cap, 10, cap], [False, False, True, True]) == {"converged": 2, "capped": 1,
+                                                                                  "nonfinite": 1}
+    assert Opt.Options(max_sweeps=7).iteration_cap("search") == 7
+    with pytest.raises(ValueError, match="method = 'newton': must be one of search, adam, lbfgs"):
+        Opt.Options().iteration_cap("newton")
+
+
 def test_optimal_shape_is_scale_invariant():
     ref = _grid(O.make_problem(T0, D0))
     for T, D in ((0.01, 3.0), (50.0, 1e5), (1.0, -7.0)):
@@ -355,9 +367,17 @@ def test_optimal_shape_is_scale_invariant():
 @pytest.mark.parametrize("method", Opt.METHODS)
 def test_constraints_hold_at_the_returned_optimum(method):
     prob = O.make_problem(T0, D0, vmax=80.0, jmax=3000.0, min_cruise=0.5)
-    val, _, d = _solve_rows(method, *prob, seed=1)
+    val, _, d, (iters, conv, skipped) = _solve_rows(method, *prob, seed=1)
     ok = d["status"] == status.OK
     assert ok.mean() >= 0.75
+    # every start ended by its rule or at its cap (none skipped a step here), and the count says which;
+    # Adam's gradient does not vanish on the caps' penalty kink, so its decaying steps reach the cap
+    ended = Opt.endings(method, iters, conv)
+    cap = Opt.Options().iteration_cap(method)
+    assert np.all(skipped == 0) and np.all(conv | (iters == cap)) and np.all(iters <= cap)
+    assert ended == {"converged": int(conv.sum()), "capped": int((~conv).sum()), "nonfinite": 0}, ended
+    if method == "adam":
+        assert ended["capped"] > 0
     assert np.all(d["peak_velocity"][ok] <= 80.0 * (1 + 1e-12))
     assert np.all(d["peak_jerk"][ok] <= 3000.0 * (1 + 1e-12))
     assert np.all(d["t2"][ok] - d["t1"][ok] >= 0.5 - 1e-12)
