@@ -15,6 +15,7 @@ Bad input prints one line on stderr and exits with status 2, no traceback.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import re
 import sys
@@ -36,6 +37,8 @@ class _Parser(argparse.ArgumentParser):
 
     def add_argument(self, *args, **kwargs):
         action = super().add_argument(*args, **kwargs)
+        if action.option_strings and action.nargs != 0:  # a flag with a value: given at most once
+            action.__class__ = _once(type(action))
         flag = next((o for o in action.option_strings if o.startswith("--")), None)
         if flag is not None and action.dest != "help":
             self.flags[action.dest] = flag
@@ -49,6 +52,35 @@ class _Parser(argparse.ArgumentParser):
 
 class _UsageError(Exception):
     pass
+
+
+#: the namespace attribute in which :func:`_once`'s actions record the flags given; removed after parsing
+_GIVEN = "_flags_given"
+
+
+def _shown(values) -> str:
+    """A flag's parsed value as it reads typed: ``2.0`` -> ``2``, a list space-separated."""
+    if isinstance(values, list):
+        return " ".join(map(_shown, values))
+    text = repr(values) if isinstance(values, float) else str(values)
+    return text.removesuffix(".0")
+
+
+@functools.lru_cache(maxsize=None)
+def _once(cls: type) -> type:
+    """``cls`` refusing a second value for its flag (argparse would keep the last
+    one silently: ``--duration 2 ... --duration 3`` ran a 3 s move)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = namespace.__dict__.setdefault(_GIVEN, {})
+        if self.dest in given:
+            first, value = given[self.dest]
+            parser.error(f"{option_string} = {_shown(values)}: given again (first {first} = {_shown(value)}); "
+                         "give each flag once")
+        given[self.dest] = (option_string, values)
+        cls.__call__(self, parser, namespace, values, option_string)
+
+    return type(cls.__name__, (cls,), {"__call__": __call__})
 
 
 def _print_profile(out: dict) -> None:
@@ -691,6 +723,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         raw = sys.argv[1:] if argv is None else list(argv)
         args = parser.parse_args(_values_not_flags(raw))
+        vars(args).pop(_GIVEN, None)  # parsing's own record (_once)
         args.argv = raw  # the manifest records the command as typed
         if args.command in ("list", "show"):  # they read files only: no compile cache, no memory budget
             return args.func(args)

@@ -185,6 +185,16 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
      "--out, --resume, --format: no effect with --check, which validates the file without running it"),
     (["study", "paper", "--check", "--format", "png"], "--format: no effect with --check"),  # given is given
     (["study", "sweep", "--describe"], "(the keys of the kind 'sweep': jaxtraj study --describe sweep)"),
+    # a flag given twice: refused, not the last value kept (a 3 s move had run for `--duration 2 ... --duration 3`)
+    (["optimize", "--duration", "2", "--starts", "4", "--duration", "3"],
+     "jaxtraj optimize: error: --duration = 3: given again (first --duration = 2); give each flag once"),
+    (["optimize", "--dur", "2", "--duration=2"], "--duration = 2: given again (first --duration = 2)"),  # abbreviated
+    (["simulate", "--dt", "1e-3", "--dt", "-1e-3"], "--dt = -0.001: given again (first --dt = 0.001)"),
+    (["simulate", "--kp", "3", "--ki", "1", "--kp", "4"], "--kp = 4: given again (first --kp = 3)"),  # a spec flag
+    (["profile", "--knots", "0.5", "10", "1.5", "110", "--knots", "1", "2", "3", "4"],
+     "--knots = 1 2 3 4: given again (first --knots = 0.5 10 1.5 110)"),
+    (["optimize", "--steps", "0.1", "--steps", "0.2", "0.3"], "--steps = 0.2 0.3: given again (first --steps = 0.1)"),
+    (["study", "paper", "--out", "a", "--out", "b"], "--out = b: given again (first --out = a)"),
 ])
 def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)
