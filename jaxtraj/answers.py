@@ -207,11 +207,8 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         warnings.append(f"no start meets the caps: the best has {'; '.join(caps)}; a cap this close to the least "
                         "value leaves the optimiser almost no room: raise it" + ("" if how == "grid" else
                                                                                  ", or try --method grid"))
-    if form != "symmetric" and not S.knots_mirrored(d["t1"], d["p1"], d["t2"], d["p2"], duration, distance):
-        warnings.append(f"the knots-form optimum's stages are not mirror images (t1 = {d['t1']:.6g} s, t2 = "
-                        f"{d['t2']:.6g} s of {duration:g} s): its split and shape ({d['split']:.6g}, {d['shape']:.6g}) "
-                        "describe its first stage only, not a symmetric move of (0, 0.5] and (0, 1]; simulate --plan "
-                        "refuses it")
+    if form != "symmetric":
+        warnings += knots_warnings(d, duration, distance, min_cruise)
     return {
         "method": method if method != "gradient" else f"gradient ({optimizer})",
         "form": form, "duration": duration, "distance": distance,
@@ -232,6 +229,31 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         "seed": seed,
         "warnings": warnings,
     }
+
+
+#: a knots-form cruise shorter than this share of the duration is an optimum heading for a zero cruise
+ZERO_CRUISE = 1e-3
+
+
+def knots_warnings(d: dict, duration: float, distance: float, min_cruise=None) -> list[str]:
+    """What a knots-form optimum ``d`` (its knots, split and shape) must say:
+    a cruise of almost zero length, which the form cannot reach (its cruise
+    velocity is ``(p2 - p1) / (t2 - t1)``, and ``profile --knots`` refuses
+    ``t1 = t2``), so an optimum without a cruise (the symmetric form's split
+    0.5 of an uncapped move) is only approached; and stages that are not
+    mirror images, whose split and shape describe the first stage only."""
+    out = []
+    gap = d["t2"] - d["t1"]
+    if not min_cruise and gap < ZERO_CRUISE * duration:
+        out.append(f"the knots-form optimum's cruise lasts {gap:.3g} s of {duration:g} s: it heads for a cruise of "
+                   "zero length, which the knots form cannot reach (its cruise velocity is (p2 - p1) / (t2 - t1)); "
+                   "the symmetric form reaches one at split 0.5 (--form symmetric)")
+    if not S.knots_mirrored(d["t1"], d["p1"], d["t2"], d["p2"], duration, distance):
+        out.append(f"the knots-form optimum's stages are not mirror images (t1 = {d['t1']:.6g} s, t2 = "
+                   f"{d['t2']:.6g} s of {duration:g} s): its split and shape ({d['split']:.6g}, {d['shape']:.6g}) "
+                   "describe its first stage only, not a symmetric move of (0, 0.5] and (0, 1]; simulate --plan "
+                   "refuses it")
+    return out
 
 
 def _round_up(x: float, digits: int = 3) -> str:

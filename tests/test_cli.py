@@ -485,6 +485,27 @@ def test_optimize_warns_of_a_knots_optimum_that_is_no_symmetric_move(capsys):
     assert rc == 0 and "  warning: the knots-form optimum's stages are not mirror images" in out, out
 
 
+def test_a_knots_optimum_heading_for_a_zero_cruise_says_the_form_cannot_reach_it():
+    """The uncapped optimum has no cruise (split 0.5), which the knots form cannot
+    express (its cruise velocity is (p2 - p1) / (t2 - t1)): `optimize --form knots`
+    with L-BFGS on the default move ended at t1 = 0.999986, t2 = 0.999988 s, and
+    had warned only that its stages were not mirror images."""
+    from jaxtraj import answers
+
+    near = {"t1": 0.999986, "p1": 59.9984, "t2": 0.999988, "p2": 59.9986, "split": 0.499993, "shape": 0.545483}
+    w = answers.knots_warnings(near, 2.0, 120.0)
+    assert len(w) == 2 and w[0].startswith("the knots-form optimum's cruise lasts 2e-06 s of 2 s: it heads for a "
+                                           "cruise of zero length"), w
+    assert "stages are not mirror images" in w[1]
+    # a cruise the problem asks for is met exactly, not approached; a long cruise of mirrored stages says nothing
+    assert len(answers.knots_warnings(near | {"t2": 1.499986}, 2.0, 120.0, min_cruise=0.5)) == 1
+    assert answers.knots_warnings({"t1": 0.5, "p1": 10.0, "t2": 1.5, "p2": 110.0, "split": 0.25, "shape": 0.5},
+                                  2.0, 120.0) == []
+    edge = {"t1": 1.0, "p1": 60.0, "t2": 1.0 + 1.999e-3, "p2": 60.1, "split": 0.5, "shape": 0.5}
+    assert len(answers.knots_warnings(edge, 2.0, 120.0)) == 2  # just under the threshold, 1e-3 of the duration
+    assert len(answers.knots_warnings(edge | {"t2": 1.0 + 2.001e-3}, 2.0, 120.0)) == 1
+
+
 def test_a_memory_budget_above_the_machine_is_said_to_be(capsys):
     """``--memory-budget 1P`` lets through a run that the machine cannot hold (an
     optimize of 2^31 starts was killed for memory): a note on stderr says so."""
