@@ -416,7 +416,7 @@ def _cmd_study(args) -> int:
 
 
 def _cmd_list(args) -> int:
-    from jaxtraj.study import study_files
+    from jaxtraj.catalog import study_files  # not jaxtraj.study, which imports JAX with the study kinds
 
     # the second column says where `jaxtraj study NAME` takes the file from: ./studies wins over packaged
     for s in study_files():

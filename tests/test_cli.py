@@ -179,13 +179,30 @@ def test_list_shows_a_broken_study_file_beside_the_others(tmp_path, capsys, monk
     (tmp_path / "studies" / "broken.toml").write_text('study = "sweep\n')
     (tmp_path / "studies" / "nope.toml").write_text('study = "nope"\ntitle = "mine"\n')
     (tmp_path / "studies" / "listed.toml").write_text('study = ["sweep"]\n')  # not a name: it had crashed
+    (tmp_path / "studies" / "untitled.toml").write_text('study = "split_sweep"\n')  # described by its kind
     monkeypatch.chdir(tmp_path)
     rc, out, _ = _main(capsys, "list")
     lines = {ln.split()[0]: ln for ln in out.splitlines()}
     assert rc == 0 and "split_sweep" in lines and "paper" in lines
+    from jaxtraj.study import STUDIES
+
+    assert f"./studies  {STUDIES['split_sweep'].description}  [studies/untitled.toml]" in lines["untitled"]
     assert "(not a valid study file: not valid TOML" in lines["broken"]
     assert "(not a valid study file: study = 'nope' is not a study kind)" in lines["nope"]
     assert "(not a valid study file: study = ['sweep'] is not a study kind)" in lines["listed"]
+
+
+def test_the_built_in_kinds_are_the_modules_of_their_names():
+    """`jaxtraj list` knows the built-in kinds without importing them (and JAX): each is
+    registered by the module ``jaxtraj.study.<kind>``, and no other module of the package
+    registers one."""
+    from jaxtraj import catalog
+    from jaxtraj.study import STUDIES
+
+    ours = {k for k, st in STUDIES.items() if st.run.__module__.startswith("jaxtraj.")}
+    assert ours == set(catalog.BUILTIN_KINDS)
+    assert all(STUDIES[k].run.__module__ == f"jaxtraj.study.{k}" for k in ours), \
+        {k: STUDIES[k].run.__module__ for k in ours}
 
 
 def _small_study(tmp_path, num=40, name="mini.toml"):

@@ -240,14 +240,15 @@ def test_damaged_or_missing_files_are_named_not_papered_over(capsys, tmp_path):
 
 
 def test_show_and_help_start_without_importing_jax():
-    """`import jaxtraj` loads its names on first use: show, --help and the parser take a fraction of a
-    second (2.5-2.7 s when the package imported JAX at once), and a Ctrl-C while JAX loads meets the CLI's
-    one-line handler. The re-exported names still resolve."""
+    """`import jaxtraj` loads its names on first use: show, list, --help and the parser take a fraction of
+    a second (2.5-2.7 s when the package imported JAX at once; list 3 s while it imported the study kinds),
+    and a Ctrl-C while JAX loads meets the CLI's one-line handler. The re-exported names still resolve."""
     code = ("import sys, contextlib, io\n"
             "import jaxtraj\n"
             "from jaxtraj import cli\n"
             "with contextlib.redirect_stdout(io.StringIO()):\n"
             f"    assert cli.main(['show', {str(PAPER)!r}]) == 0\n"
+            "    assert cli.main(['list']) == 0\n"
             "    cli.build_parser().format_help()\n"
             "print('jax' in sys.modules)\n"
             "print(jaxtraj.peaks.__module__, jaxtraj.status.__name__, sorted(set(jaxtraj.__all__) - set(dir(jaxtraj))))\n")
