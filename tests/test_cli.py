@@ -66,6 +66,34 @@ def _proc(*argv, cwd=ROOT):
                           cwd=cwd, timeout=300)
 
 
+def test_a_ctrl_c_while_the_cli_loads_is_one_line_and_130(monkeypatch, capsys):
+    """The console script (`jaxtraj.console`) guards the CLI's import and its parser's
+    build, before `cli.main` installs its handlers: a Ctrl-C there had printed Python's
+    traceback. Cut here inside the import of jaxtraj.cli (a fresh process) and inside
+    the parser's build."""
+    code = ("import sys\n"
+            "class Cut:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'jaxtraj.cli':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Cut())\n"
+            "from jaxtraj import console\n"
+            "sys.exit(console.main())\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert (r.returncode, r.stdout, r.stderr) == (130, "", "jaxtraj: interrupted\n"), r.stderr
+    from jaxtraj import console
+
+    def cut():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", cut)
+    assert console.main() == 130 and capsys.readouterr().err == "jaxtraj: interrupted\n"
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts == {"jaxtraj": "jaxtraj.console:main"}
+
+
 def test_version_and_help(capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["--version"])
