@@ -428,6 +428,8 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
     """
     pre = f"{source}: " if source else ""
     n = lambda d: _name(d, display)  # noqa: E731
+    # a feedback path as the user wrote it: the flag's ekf-model, the study file's ekf_model
+    fb = lambda v: repr(v.replace("_", "-") if display is flag_name else v)  # noqa: E731
     rows = {k: np.asarray(v, dtype=float) for k, v in (rows or {}).items() if k in FIELDS}
     m, c, s = specs.move, specs.controller, specs.sensor
 
@@ -502,14 +504,15 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
     used = set(paths) | {s.feedback}
     ranged = sorted(used & set(RANGE_PATHS))
     if ranged:
-        why = (f"{n('sensor.feedback')} = {s.feedback!r}" if s.feedback in RANGE_PATHS
+        why = (f"{n('sensor.feedback')} = {fb(s.feedback)}" if s.feedback in RANGE_PATHS
                else f"the paths {', '.join(ranged)}")
         if bad_row(col("sensor.y") == 0, "sensor.y") is not None:
             fail(f"{n('sensor.y')} = 0: the sensor must be off the axis (range and azimuth are singular on it), "
                  f"with {why}{where()}")
         if "ekf_model" in used and (v := bad_row((col("plant.inductance") > 0) | (col("plant.mode_freq") > 0),
                                                  "plant.inductance", "plant.mode_freq")) is not None:
-            fail(f"{n('sensor.feedback') if s.feedback == 'ekf_model' else 'paths'} = 'ekf_model': the model-based "
+            fail(f"{n('sensor.feedback') if s.feedback == 'ekf_model' else 'paths'} = "
+                 f"{fb('ekf_model') if s.feedback == 'ekf_model' else repr('ekf_model')}: the model-based "
                  f"filter predicts the two-state servo; set {n('plant.inductance')} (= {v[0]:g}) and "
                  f"{n('plant.mode_freq')} (= {v[1]:g}) to 0{where()}")
         if used & {"ekf", "ekf_model"}:

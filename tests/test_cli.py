@@ -784,7 +784,7 @@ def test_simulate_feedback_json(capsys, feedback):
     (["simulate", "--feedback", "ekf", "--range-std", "-1"], "--range-std = -1.0: must be a finite number > 0"),
     (["simulate", "--feedback", "ekf", "--sensor-y", "0"], "--sensor-y = 0: the sensor must be off the axis"),
     (["simulate", "--feedback", "ekf", "--q", "nan"], "--q = nan: must be a finite number >= 0"),
-    (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback = 'ekf_model': the model-based"),
+    (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback = 'ekf-model': the model-based"),
     (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2147483647]"),
     (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 2**31)"),
     (["study", "pid_gains", "--seeds", "10"], "only a Monte Carlo study takes --seeds"),
