@@ -4,20 +4,14 @@
 The public API is re-exported here; see ``README.md`` for the map from the
 paper's sections to the modules.
 
-The names load on first use (PEP 562): ``import jaxtraj`` does not import
-JAX, so that a command that only reads files (``jaxtraj show``, ``list``,
+The names load on first use (PEP 562), ``__version__`` too: ``import
+jaxtraj`` does not import JAX, so that a command that only reads files (``jaxtraj show``, ``list``,
 ``--help``) starts in a fraction of a second, and a Ctrl-C while JAX loads
 meets the CLI's handler (one line), not the import's traceback.
 """
 
 import importlib as _importlib
 import importlib.util  # noqa: F401  (_importlib.util)
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("jaxtraj")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
 
 #: the modules ``jaxtraj.NAME`` gives without an import of its own
 _MODULES = ("bounds", "closed_loop", "ekf", "feedback", "gradient", "grid", "objective", "pid", "plant", "search",
@@ -34,7 +28,21 @@ _NAMES = {
 __all__ = ["__version__", *_MODULES, *_NAMES]
 
 
+def _version() -> str:
+    # importlib.metadata takes tens of milliseconds to import: read on first use, not by `import jaxtraj`
+    # (the console script imports the package before its Ctrl-C guard, jaxtraj.console)
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxtraj")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "0.0.0+unknown"
+
+
 def __getattr__(name: str):
+    if name == "__version__":
+        value = globals()["__version__"] = _version()
+        return value
     if name in _MODULES:
         return _importlib.import_module(f"jaxtraj.{name}")  # the import sets it as an attribute too
     if not name.startswith("_") and name not in _NAMES and _importlib.util.find_spec(f"jaxtraj.{name}"):

@@ -153,7 +153,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     How the starts ended: ``converged_starts`` met the method's own stopping
     rule, ``capped_starts`` ran to its ``iteration_cap`` (sweeps of the
     search, steps of Adam or L-BFGS), ``nonfinite_starts`` stopped on
-    non-finite steps. Adam rarely converges at a kink of the objective (a
+    non-finite steps (all three None for the grid, which has neither). Adam rarely converges at a kink of the objective (a
     cap's penalty, the knots form's tied peaks): its gradient does not vanish
     there, so its decaying steps settle the iterates without meeting its rule
     (a step below 1e-9), and its answer is the best iterate seen."""
@@ -181,7 +181,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     if how == "grid":
         g = grid_optimum(prob, velocity, jerk)
         x, evaluations, per_start = g.x, int(g.evaluations), [int(g.evaluations)]
-        n_ok, cap, ended = 1, None, {"converged": 1, "capped": 0, "nonfinite": 0}
+        n_ok, cap, ended = 1, None, dict.fromkeys(("converged", "capped", "nonfinite"))  # no starts, no rule
     else:
         many = _fitting(f"optimize/{how}/{form}/{tuple(steps)}/{velocity}/{jerk}",
                         _many(how, form, tuple(steps), velocity, jerk), starts,

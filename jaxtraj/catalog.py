@@ -3,7 +3,8 @@ and the ones packaged with jaxtraj (section "Studies as data" of the README).
 
 Kept apart from :mod:`jaxtraj.study`, which imports every study kind and
 with them JAX, so that ``jaxtraj list`` and a name's lookup take a fraction
-of a second; :mod:`jaxtraj.study` re-exports these names.
+of a second. :mod:`jaxtraj.study` re-exports the public names (patch them
+here, where :func:`find_study` looks them up).
 """
 
 from __future__ import annotations

@@ -39,6 +39,7 @@ class _Parser(argparse.ArgumentParser):
         action = super().add_argument(*args, **kwargs)
         if action.option_strings and action.nargs != 0:  # a flag with a value: given at most once
             action.__class__ = _once(type(action))
+            _typed(action)
         flag = next((o for o in action.option_strings if o.startswith("--")), None)
         if flag is not None and action.dest != "help":
             self.flags[action.dest] = flag
@@ -58,12 +59,20 @@ class _UsageError(Exception):
 _GIVEN = "_flags_given"
 
 
-def _shown(values) -> str:
-    """A flag's parsed value as it reads typed: ``2.0`` -> ``2``, a list space-separated."""
-    if isinstance(values, list):
-        return " ".join(map(_shown, values))
-    text = repr(values) if isinstance(values, float) else str(values)
-    return text.removesuffix(".0")
+def _typed(action) -> None:
+    """Keep the text of each value of ``action`` as typed (``action.typed``),
+    for :func:`_once`'s message: ``--memory-budget 1G``, not 1073741824."""
+    action.typed = []
+    convert = action.type
+    if convert is None:  # the values are the text
+        return
+
+    def typed(text):
+        action.typed.append(text)
+        return convert(text)
+
+    typed.__name__ = getattr(convert, "__name__", repr(convert))  # argparse's "invalid float value" names it
+    action.type = typed
 
 
 @functools.lru_cache(maxsize=None)
@@ -72,12 +81,17 @@ def _once(cls: type) -> type:
     one silently: ``--duration 2 ... --duration 3`` ran a 3 s move)."""
 
     def __call__(self, parser, namespace, values, option_string=None):
+        many = values if isinstance(values, list) else [values]
+        if self.type is not None:
+            texts = self.typed[len(self.typed) - len(many):]
+        else:
+            texts = [] if values is None or values == self.const else [str(v) for v in many]
+        self.typed.clear()
+        shown = f"{option_string} = {' '.join(texts)}" if texts else option_string
         given = namespace.__dict__.setdefault(_GIVEN, {})
         if self.dest in given:
-            first, value = given[self.dest]
-            parser.error(f"{option_string} = {_shown(values)}: given again (first {first} = {_shown(value)}); "
-                         "give each flag once")
-        given[self.dest] = (option_string, values)
+            parser.error(f"{shown}: given again (first {given[self.dest]}); give each flag once")
+        given[self.dest] = shown
         cls.__call__(self, parser, namespace, values, option_string)
 
     return type(cls.__name__, (cls,), {"__call__": __call__})

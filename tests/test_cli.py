@@ -227,8 +227,16 @@ def test_the_built_in_kinds_are_the_modules_of_their_names():
     from jaxtraj import catalog
     from jaxtraj.study import STUDIES
 
+    import pkgutil
+
+    import jaxtraj.study
+
     ours = {k for k, st in STUDIES.items() if st.run.__module__.startswith("jaxtraj.")}
     assert ours == set(catalog.BUILTIN_KINDS)
+    # a new kind's module left out of BUILTIN_KINDS would not be registered at all: every module of the
+    # package is a kind, or one of the helpers that register none
+    helpers = {"base", "paper_comparison", "specfile"}
+    assert {m.name for m in pkgutil.iter_modules(jaxtraj.study.__path__)} - helpers == ours
     assert all(STUDIES[k].run.__module__ == f"jaxtraj.study.{k}" for k in ours), \
         {k: STUDIES[k].run.__module__ for k in ours}
 
@@ -369,7 +377,7 @@ def test_optimize_json(capsys):
     rc, out, _ = _main(capsys, "optimize", "--method", "grid", "--vmax", "80", "--json")
     d = json.loads(out)
     assert rc == 0 and d["peak_velocity"] <= 80.0 * (1 + 1e-12)
-    assert d["starts"] == 1 and d["iteration_cap"] is None and d["capped_starts"] == 0
+    assert d["starts"] == 1 and d["iteration_cap"] is None and d["converged_starts"] is d["capped_starts"] is None
     # the text: the grid has no starts to count; the search's starts say how they ended
     rc, out, _ = _main(capsys, "optimize", "--method", "grid", "--vmax", "80")
     assert rc == 0 and out.splitlines()[-1] == f"  {d['evaluations']} objective evaluations", out

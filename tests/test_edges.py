@@ -189,12 +189,15 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["optimize", "--duration", "2", "--starts", "4", "--duration", "3"],
      "jaxtraj optimize: error: --duration = 3: given again (first --duration = 2); give each flag once"),
     (["optimize", "--dur", "2", "--duration=2"], "--duration = 2: given again (first --duration = 2)"),  # abbreviated
-    (["simulate", "--dt", "1e-3", "--dt", "-1e-3"], "--dt = -0.001: given again (first --dt = 0.001)"),
+    (["simulate", "--dt", "1e-3", "--dt", "-1e-3"], "--dt = -1e-3: given again (first --dt = 1e-3)"),  # as typed
+    (["simulate", "--memory-budget", "1G", "--memory-budget", "2G"], "--memory-budget = 2G: given again (first "
+                                                                      "--memory-budget = 1G)"),
+    (["study", "--describe", "--describe", "sweep"], "--describe = sweep: given again (first --describe)"),
     (["simulate", "--kp", "3", "--ki", "1", "--kp", "4"], "--kp = 4: given again (first --kp = 3)"),  # a spec flag
     (["profile", "--knots", "0.5", "10", "1.5", "110", "--knots", "1", "2", "3", "4"],
      "--knots = 1 2 3 4: given again (first --knots = 0.5 10 1.5 110)"),
     (["optimize", "--steps", "0.1", "--steps", "0.2", "0.3"], "--steps = 0.2 0.3: given again (first --steps = 0.1)"),
-    (["study", "paper", "--out", "a", "--out", "b"], "--out = b: given again (first --out = a)"),
+    (["study", "paper", "--out", "v1.0", "--out", "b"], "--out = b: given again (first --out = v1.0)"),
 ])
 def test_edge_inputs_one_line_exit_2(capsys, argv, needle):
     rc = cli.main(argv)

@@ -23,7 +23,8 @@ import jax
 
 from jaxtraj import catalog as _catalog
 # the study files by name, found without importing JAX (for `jaxtraj list`), re-exported here
-from jaxtraj.catalog import StudyFile, _display_path, find_study, list_studies, packaged_dir, study_files
+from jaxtraj.catalog import (LOCAL, PACKAGED, PACKAGED_PREFIX, StudyFile, _display_path, find_study,
+                             list_studies, packaged_dir, study_files)
 from jaxtraj import config as _config
 from jaxtraj import distributed as _distributed
 from jaxtraj import interrupts as _interrupts
@@ -37,7 +38,8 @@ from jaxtraj.plots import save as save_figure
 from jaxtraj.study.base import REGISTRY, Study, StudyOutput, common_schema, register
 
 __all__ = ["Study", "StudyOutput", "register", "run_study", "load_study", "check_study", "find_study", "list_studies",
-           "describe", "STUDIES", "REGISTRY", "common_schema", "StudyFile", "study_files", "packaged_dir"]
+           "describe", "STUDIES", "REGISTRY", "common_schema", "StudyFile", "study_files", "packaged_dir",
+           "PACKAGED_PREFIX", "LOCAL", "PACKAGED"]
 
 
 def _builtin() -> None:
