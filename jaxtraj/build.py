@@ -357,7 +357,7 @@ def kernel(st: Static, outputs: Outputs):
             m, est = track(v, st, key, disc=disc)
             out.update({f"tracking.{n}": x for n, x in m._asdict().items()})
             out.update({f"tracking.{n}": x for n, x in est.items()})
-        if outputs.poles or outputs.margins:
+        if outputs.tracking or outputs.poles or outputs.margins:
             Ad, Bd = loop_block(disc, st)
             gains, _ = pid_parts(v, st)
             # a non-finite model (a plant outside what the discretisation can hold) has no poles or
@@ -365,15 +365,20 @@ def kernel(st: Static, outputs: Outputs):
             finite = jnp.all(jnp.isfinite(Ad)) & jnp.all(jnp.isfinite(Bd))
             Ad, Bd = jnp.where(finite, Ad, 0.0), jnp.where(finite, Bd, 0.0)
             nan = jnp.full((), jnp.nan, dtype)
-            if outputs.poles:
+            if outputs.tracking or outputs.poles:
+                # the poles give the tracking status too, asked for or not: a loop unstable by its poles but
+                # still inside the divergence bound at the end of the window is flagged, not "ok" (it had been
+                # only with tracking.poles; a Jury test instead of the eigenvalues is not robust enough:
+                # results/bench/README.md, "GPU")
                 s = CL.stability(Ad, Bd, gains, v["loop.dt"], v["controller.tf"])
-                out["tracking.spectral_radius"] = jnp.where(finite, s.spectral_radius, nan)
-                out["tracking.stable"] = s.stable & finite
+                stable = s.stable & finite
+                if outputs.poles:
+                    out["tracking.spectral_radius"] = jnp.where(finite, s.spectral_radius, nan)
+                    out["tracking.stable"] = stable
                 if outputs.tracking:
-                    # unstable by its poles but still inside the divergence bound: flagged, not "ok"
                     st_ = out["tracking.status"]
-                    out["tracking.status"] = jnp.where((st_ == _status.OK) & ~out["tracking.stable"],
-                                                       _status.UNSTABLE, st_).astype(jnp.int32)
+                    out["tracking.status"] = jnp.where((st_ == _status.OK) & ~stable, _status.UNSTABLE,
+                                                       st_).astype(jnp.int32)
             if outputs.margins:
                 mg = CL.margins(Ad, Bd, gains, v["loop.dt"], v["controller.tf"])
                 out["tracking.gain_margin"] = jnp.where(finite, mg.gain_margin, nan)

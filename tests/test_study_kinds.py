@@ -1026,8 +1026,9 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     run finite (rms 75 mm). Its numbers stay in the table, as the note says;
     the figures and the summary's extremes leave it out (the summary had given
     "max 120 mm at (controller.kp 0)"). The base-point note lists every field
-    off its default, a string's too, and never the default heading; without
-    poles the note says that status 4 is not checked."""
+    off its default, a string's too, and never the default heading. Without
+    the poles' columns the row is flagged all the same (it had read 0, ok,
+    and the note had said that status 4 was not checked)."""
     text = ('study = "sweep"\n[at]\n"controller.ki" = 0.0\n"controller.kd" = 0.0\n"loop.settle" = 0.1\n'
             '"sensor.feedback" = "measurement"\n[axes]\n"controller.kp" = [0.0, 40.0, 60.0]\n[outputs]\n'
             'tracking = {{ poles = {poles} }}\n')
@@ -1035,7 +1036,7 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
                           progress=False)
     df, notes, _ = out.tables["rows"]
     assert list(df["tracking.status"]) == [4, 0, 0] and df["tracking.rms_error"].iloc[0] > 10
-    assert "A flagged row keeps its numbers in this table" in notes[1] and "status 4 is not checked" not in notes[1]
+    assert "A flagged row keeps its numbers in this table" in notes[1]
     assert "Base point, the fields off their defaults: controller.ki = 0, controller.kd = 0, " \
            "sensor.feedback = 'measurement', loop.settle = 0.1." in notes[0] and "heading" not in notes[0], notes[0]
     rms = [ln for ln in out.summary if ln.strip().startswith("tracking.rms_error:")]
@@ -1049,7 +1050,9 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     assert shown["tracking.spectral_radius"].iloc[0] == df["tracking.spectral_radius"].iloc[0] >= 1
     _, out = St.run_study(str(_write(tmp_path, "q.toml", text.format(poles="false"))), out=tmp_path / "q",
                           progress=False)
-    assert "Without tracking.poles = true, status 4 is not checked" in out.tables["rows"][1][1]
+    df, notes, _ = out.tables["rows"]
+    assert list(df["tracking.status"]) == [4, 0, 0] and "tracking.spectral_radius" not in df, df.columns
+    assert "status 4 is not checked" not in notes[1] and "tracking.status: 1 flagged" in notes[1], notes[1]
 
 
 @pytest.mark.parametrize("text, needle", [

@@ -407,14 +407,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     given = [f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v!r}" for k, v in S.flat(at).items()
              if k not in axes and v != S.FIELDS[k].default]
     base_note = "Base point, the fields off their defaults: " + (", ".join(given) or "none (the spec defaults)") + "."
-    poles_note = (" Without tracking.poles = true, status 4 is not checked: a loop unstable by its poles that is "
-                  "still inside its bound at the end of the window reads 0."
-                  if "tracking" in cfg["outputs"] and not cfg["outputs"]["tracking"].get("poles") else "")
     how = (f" (zipped {cfg['zip']}, crossed otherwise)" if cfg["zip"] else " (crossed)") if len(axes) > 1 else ""
     notes = [f"{len(df)} rows over {', '.join(axes)}{how}; outputs: {', '.join(cfg['outputs'])}. " + base_note,
              "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable. A flagged row keeps its numbers in "
              "this table (an unstable or diverged run's, for what they are worth; an infeasible optimum's are NaN) "
-             "and is left out of the figures and the summary's extremes." + poles_note + " "
+             "and is left out of the figures and the summary's extremes. "
              + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items()) or "No row flagged.")]
     out.tables["rows"] = (with_status_names(df), notes, units)
     notes_of = {
