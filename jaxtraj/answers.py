@@ -663,7 +663,11 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         raise ValueError(f"--tune = {','.join(names)}: tf is the derivative term's filter; it has no effect with "
                          "--kd 0 (tune kd too, or give a nonzero --kd)")
     if {"split", "shape"} & set(names) and (specs.move.family != "three-stage" or specs.move.plan != "split"):
-        raise ValueError(f"--tune = {','.join(names)}: split and shape are the three-stage plan's (--plan split)")
+        # name what stands in the way: the family (--family trapezoid has no split) or the plan (a file, the optimum)
+        why = (f"--family = {specs.move.family!r} has none" if specs.move.family != "three-stage" else
+               f"--plan = {specs.move.plan!r} fixes them")
+        raise ValueError(f"--tune = {','.join(names)}: split and shape are the three-stage plan's (--family "
+                         f"three-stage, --plan split); {why}")
     if objective not in Tn.OBJECTIVES:
         raise ValueError(f"--objective = {objective!r}: must be one of {', '.join(Tn.OBJECTIVES)}")
     for flag, val in (("--min-gain-margin", min_gain_margin), ("--min-phase-margin", min_phase_margin),

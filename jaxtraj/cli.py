@@ -240,7 +240,9 @@ def _cmd_simulate(args) -> int:
                    f"margin {none + ' (no gain crossover)' if pm is None else format(pm, '.4g') + ' deg'}")
     else:
         margins = "gain and phase margins n/a (the discretised model is not finite)"
-    rho = "n/a" if out["spectral_radius"] is None else format(out["spectral_radius"], ".6f")
+    rho = out["spectral_radius"]
+    # six decimals where it is near 1 (0.999998 is not 1); a huge one in four digits, not 135 (--kp 1e300)
+    rho = "n/a" if rho is None else format(rho, ".6f" if rho < 1e6 else ".4g")
     print(f"  status {out['status']}; closed-loop spectral radius {rho} "
           f"({'stable' if out['stable'] else 'unstable'}); {margins}")
     for w in out["warnings"]:

@@ -256,6 +256,8 @@ def format_bytes(n) -> str:
 # the current budget
 
 _BUDGET: contextvars.ContextVar[int | None] = contextvars.ContextVar("jaxtraj_memory_budget", default=None)
+#: where a :func:`use` block's budget came from, when it pins the default or the environment's for a run
+_SOURCE: contextvars.ContextVar[str | None] = contextvars.ContextVar("jaxtraj_memory_budget_source", default=None)
 
 
 def budget() -> int:
@@ -270,23 +272,26 @@ def budget_source() -> str:
     block (``--memory-budget`` in the CLI), ``JAXTRAJ_MEMORY_BUDGET``, or the
     default share of the available memory."""
     if _BUDGET.get() is not None:
-        return "set by --memory-budget or memory.use"
+        return _SOURCE.get() or "set by --memory-budget or memory.use"
     if os.environ.get(ENV_VAR, "").strip():
         return f"set by {ENV_VAR}; --memory-budget overrides it"
     return f"--memory-budget, default {DEFAULT_SHARE:.0%} of the available memory"
 
 
 @contextlib.contextmanager
-def use(nbytes) -> Iterator[int]:
+def use(nbytes, source: str | None = None) -> Iterator[int]:
     """``with use("4G"):`` (or bytes) sets the budget :func:`budget` returns
     inside the block (nested blocks: the innermost wins; per thread/task, as
-    a :mod:`contextvars` variable). Yields the budget in bytes."""
+    a :mod:`contextvars` variable). Yields the budget in bytes. ``source``
+    is what :func:`budget_source` says inside it (a run that pins the
+    default budget names the default, not ``--memory-budget``)."""
     b = parse_size(nbytes, name="memory budget")
-    token = _BUDGET.set(b)
+    token, named = _BUDGET.set(b), _SOURCE.set(source)
     try:
         yield b
     finally:
         _BUDGET.reset(token)
+        _SOURCE.reset(named)
 
 
 # ---------------------------------------------------------------------------

@@ -559,6 +559,13 @@ def test_a_knots_optimum_heading_for_a_zero_cruise_says_the_form_cannot_reach_it
     assert len(answers.knots_warnings(edge | {"t2": 1.0 + 2.001e-3}, 2.0, 120.0)) == 1
 
 
+def test_a_huge_spectral_radius_is_printed_in_four_digits(capsys):
+    """`simulate --kp 1e300` had printed a 135-digit spectral radius (its six decimals)."""
+    rc, out, _ = _main(capsys, "simulate", "--kp", "1e300")
+    line = next(ln for ln in out.splitlines() if "spectral radius" in ln)
+    assert rc == 0 and "closed-loop spectral radius 7.495e+134 (unstable)" in line, line
+
+
 def test_a_memory_budget_above_the_machine_is_said_to_be(capsys):
     """``--memory-budget 1P`` lets through a run that the machine cannot hold (an
     optimize of 2^31 starts was killed for memory): a note on stderr says so."""

@@ -148,6 +148,8 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     # no sample time the specs take fits: the advice is a larger budget, not a --dt the specs refuse
     (["simulate", "--memory-budget", "1K"], "fewer than the 25 of the coarsest --dt, 0.1 (20 samples per move): raise"),
     (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest seeds.count that fits is"),
+    # a study's run pins the default budget: its refusal names the default, not --memory-budget (it had)
+    (["study", "montecarlo", "--seeds", "1000000000"], "(--memory-budget, default 50% of the available memory)"),
     (["study", "pid_gains", "--memory-budget", "1M"], "the gain grid: a table of"),
     (["simulate", "--memory-budget", "4X"], "--memory-budget = '4X': must be a size such as 512M"),
     (["simulate", "--memory-budget", "-1G"], "--memory-budget = '-1G': must be a size such as 512M"),  # not a flag

@@ -263,6 +263,11 @@ def test_check_fits(monkeypatch):
     with pytest.raises(M.MemoryBudgetError) as err:
         M.check_fits(2 * 2**20, "run")
     assert str(err.value).endswith("(set by JAXTRAJ_MEMORY_BUDGET; --memory-budget overrides it)")
+    # a study pins the budget it found for its run (memory.use): its refusal still names where that came from
+    # (it had said "set by --memory-budget or memory.use" with no flag given)
+    with M.use(M.budget(), M.budget_source()), pytest.raises(M.MemoryBudgetError) as err:
+        M.check_fits(2 * 2**20, "run")
+    assert str(err.value).endswith("(set by JAXTRAJ_MEMORY_BUDGET; --memory-budget overrides it)")
 
 
 def test_module_imports_only_stdlib_numpy_jax():

@@ -154,7 +154,10 @@ def test_a_signed_objective_is_minimised_by_its_magnitude():
     (["tune", "--objective", "settling_time"], "--objective = 'settling_time': must be one of"),
     (["tune", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31)"),
     (["tune", "--u-limit", "-1"], "--u-limit = -1.0: must be a finite number >= 0"),
-    (["tune", "--plan", "optimum", "--tune", "kp,split"], "split and shape are the three-stage plan's"),
+    (["tune", "--plan", "optimum", "--tune", "kp,split"], "split and shape are the three-stage plan's (--family "
+                                                          "three-stage, --plan split); --plan = 'optimum' fixes them"),
+    # the family named, not the plan (the default, split, had been advised)
+    (["tune", "--family", "trapezoid", "--tune", "split"], "--family = 'trapezoid' has none"),
     (["tune", "--robust-mode", "mean"], "--robust-mode = 'mean': has no effect without --robust"),
     (["tune", "--start-seed", "-1"], "--start-seed = -1: must be an integer in [0, 2**63)"),
     (["tune", "--robust", "inertia=1,1"], "--robust inertia = 1,1: name each variant once"),

@@ -184,7 +184,8 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
     except ValueError as exc:
         raise _config.ConfigError(str(exc)) from None
     budget = _memory.budget() if memory_budget is None else int(memory_budget)
-    with _memory.use(budget):
+    # pinned for the run (the memory available moves while it runs); a refusal still names where it came from
+    with _memory.use(budget, None if memory_budget is not None else _memory.budget_source()):
         return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, format)
 
 
