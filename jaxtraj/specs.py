@@ -497,10 +497,14 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
         fail(f"{n('controller.antiwindup')} = {c.antiwindup!r}: needs a voltage limit ({n('controller.u_limit')} > 0)"
              + where())
     horizon = col("move.duration") + col("loop.settle")
-    if (v := bad_row(col("loop.load_step_time") > horizon, "loop.load_step_time", "move.duration",
-                     "loop.settle")) is not None:
-        fail(f"{n('loop.load_step_time')} = {v[0]:g}: beyond the simulated horizon ({v[1] + v[2]:g} s = "
-             f"{n('move.duration')} + {n('loop.settle')}){where()}")
+    # the loop's samples are t_k = k dt, k < ceil(horizon / dt) (build.n_steps): a step after the last one
+    # has no effect (2.5 s, the horizon itself, had been accepted and ignored)
+    last = (np.ceil(horizon / col("loop.dt")) - 1) * col("loop.dt")
+    if (v := bad_row(col("loop.load_step_time") > last, "loop.load_step_time", "move.duration", "loop.settle",
+                     "loop.dt")) is not None:
+        fail(f"{n('loop.load_step_time')} = {v[0]:g}: after the last sample, at "
+             f"{(math.ceil((v[1] + v[2]) / v[3]) - 1) * v[3]:.10g} s ({n('move.duration')} + {n('loop.settle')} = "
+             f"{v[1] + v[2]:g} s in steps of {n('loop.dt')} = {v[3]:g} s): the step would have no effect{where()}")
     used = set(paths) | {s.feedback}
     ranged = sorted(used & set(RANGE_PATHS))
     if ranged:

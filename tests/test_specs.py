@@ -125,8 +125,9 @@ def test_unknown_key_in_a_study_file_is_named_as_the_file_names_it(tmp_path):
      dict(plant={"mode_freq": 8.0})),
     (dict(sensor={"feedback": "ekf_model"}, plant={"inductance": 2e-3}), ("sensor.feedback", "plant.inductance"),
      dict(sensor={"feedback": "ekf"}, plant={"inductance": 2e-3})),
-    (dict(loop={"load_step_time": 2.6}), ("loop.load_step_time", "move.duration", "loop.settle"),
-     dict(loop={"load_step_time": 2.5})),
+    # after the last sample (2.499 s of a 2.5 s run in steps of 1 ms), the step would act on nothing
+    (dict(loop={"load_step_time": 2.5}), ("loop.load_step_time", "move.duration", "loop.settle", "loop.dt"),
+     dict(loop={"load_step_time": 2.499})),
 ], ids=["dt-duration", "antiwindup-u_limit", "sensor_y-feedback", "inductance-mode", "ekf_model-inductance",
         "load_step_time-horizon"])
 def test_cross_field_checks_name_both_fields(bad, names, fine):
