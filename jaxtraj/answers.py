@@ -99,7 +99,23 @@ def profile(duration: float, distance: float, family: str = "three-stage", split
         k = P.knots_of(P.Profile(*prof))
         out["knots"].update({"t1": float(k.t1), "p1": float(k.p1), "t2": float(k.t2), "p2": float(k.p2)})
     out["warnings"] = short_stage_warnings(T, knots, split if family in ("three-stage", "trapezoid") else None)
+    if family == "three-stage" and cruise != 0:
+        kn = out["knots"]
+        # each ramp's shape from the knots (a knots move's two ramps may differ)
+        out["warnings"] += reversal_warnings([
+            ("acceleration ramp's", kn["p1"] / (cruise * kn["t1"])),
+            ("deceleration ramp's", (distance - kn["p2"]) / (cruise * (duration - kn["t2"])))])
     return out
+
+
+def reversal_warnings(shapes) -> list[str]:
+    """A warning for each ``(which, shape)`` below :data:`jaxtraj.profile.MONOTONE_SHAPE`:
+    the position is then not monotone (the spec allows shapes in (0, 1])."""
+    from jaxtraj import profile as P
+
+    return [f"the {which} shape {sh:.3g} is below {P.MONOTONE_SHAPE:g}: the position is not monotone there, "
+            f"the carriage moving against the move (shapes in [{P.MONOTONE_SHAPE:g}, 1] keep it monotone)"
+            for which, sh in shapes if sh is not None and sh < P.MONOTONE_SHAPE * (1 - 1e-9)]
 
 
 #: below this share of the duration a ramp's length carries a rounding that shows in the peaks' digits
@@ -437,7 +453,7 @@ def simulate(specs: S.Specs, figure=None) -> dict:
         res["skipped_updates"] = int(res["skipped_updates"])
     if mv.family != "three-stage":  # the trapezoid has a split (its ramps' share) and no shape; the others neither
         split, shape = (split if mv.family == "trapezoid" else None), None
-    res["warnings"] = sample_time_warnings(specs)
+    res["warnings"] = sample_time_warnings(specs) + reversal_warnings([("ramps'", shape)])
     res.update({
         "feedback": specs.sensor.feedback,
         "status": _status.name(int(m["status"])),

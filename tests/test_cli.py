@@ -559,6 +559,32 @@ def test_a_knots_optimum_heading_for_a_zero_cruise_says_the_form_cannot_reach_it
     assert len(answers.knots_warnings(edge | {"t2": 1.0 + 2.001e-3}, 2.0, 120.0)) == 1
 
 
+def test_a_ramp_shape_below_the_monotone_bound_is_warned_of(capsys):
+    """`profile --shape 0.1` moved the carriage backwards (its velocity down to -33 mm/s) without
+    a word: a shape in (0, 0.4) is allowed, but the position is monotone from 0.4 on only
+    (profile.MONOTONE_SHAPE; a dense sample of the velocity says the same)."""
+    import jax.numpy as jnp
+
+    from jaxtraj import profile as P
+
+    t = jnp.linspace(0.0, 2.0, 20001)
+    for shape, warned in ((0.1, True), (0.39, True), (0.4, False), (0.5, False)):
+        rc, out, _ = _main(capsys, "profile", "--shape", str(shape), "--json")
+        w = json.loads(out)["warnings"]
+        assert rc == 0 and len(w) == (2 if warned else 0), (shape, w)
+        v = P.evaluate(P.three_stage_split(2.0, 120.0, 0.21, shape), t).velocity
+        assert (float(v.min()) < -1e-9) == warned, (shape, float(v.min()))
+    assert "the acceleration ramp's shape 0.1 is below 0.4: the position is not monotone there" in \
+        json.loads(_main(capsys, "profile", "--shape", "0.1", "--json")[1])["warnings"][0]
+    # a knots move: each ramp's own shape (5 / (105 x 0.5) = 0.0952 and 10 / (105 x 0.5) = 0.19)
+    rc, out, _ = _main(capsys, "profile", "--knots", "0.5", "5", "1.5", "110", "--json")
+    w = json.loads(out)["warnings"]
+    assert [x.split(" is below")[0] for x in w] == ["the acceleration ramp's shape 0.0952",
+                                                    "the deceleration ramp's shape 0.19"], w
+    rc, out, _ = _main(capsys, "simulate", "--shape", "0.3", "--json")
+    assert rc == 0 and any(x.startswith("the ramps' shape 0.3 is below 0.4") for x in json.loads(out)["warnings"])
+
+
 def test_a_huge_spectral_radius_is_printed_in_four_digits(capsys):
     """`simulate --kp 1e300` had printed a 135-digit spectral radius (its six decimals)."""
     rc, out, _ = _main(capsys, "simulate", "--kp", "1e300")
