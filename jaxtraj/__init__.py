@@ -5,9 +5,10 @@ The public API is re-exported here; see ``README.md`` for the map from the
 paper's sections to the modules.
 
 The names load on first use (PEP 562), ``__version__`` too: ``import
-jaxtraj`` does not import JAX, so that a command that only reads files (``jaxtraj show``, ``list``,
-``--help``) starts in a fraction of a second, and a Ctrl-C while JAX loads
-meets the CLI's handler (one line), not the import's traceback.
+jaxtraj`` does not import JAX, so that a command that only reads files
+(``jaxtraj show``, ``list``, ``--help``) starts in a fraction of a second,
+and a Ctrl-C while JAX loads meets the CLI's handler (one line), not the
+import's traceback.
 """
 
 import importlib as _importlib

@@ -169,10 +169,11 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
     How the starts ended: ``converged_starts`` met the method's own stopping
     rule, ``capped_starts`` ran to its ``iteration_cap`` (sweeps of the
     search, steps of Adam or L-BFGS), ``nonfinite_starts`` stopped on
-    non-finite steps (all three None for the grid, which has neither). Adam rarely converges at a kink of the objective (a
-    cap's penalty, the knots form's tied peaks): its gradient does not vanish
-    there, so its decaying steps settle the iterates without meeting its rule
-    (a step below 1e-9), and its answer is the best iterate seen."""
+    non-finite steps (all three None for the grid, which has neither). Adam
+    rarely converges at a kink of the objective (a cap's penalty, the knots
+    form's tied peaks): its gradient does not vanish there, so its decaying
+    steps settle the iterates without meeting its rule (a step below 1e-9),
+    and its answer is the best iterate seen."""
     _x64()
     from jaxtraj import grid as Gd
     from jaxtraj import objective as O
@@ -208,7 +209,7 @@ def optimize(duration: float, distance: float, method: str = "search", optimizer
         best = int(np.argmin(value))
         x = r.x[best]
         evaluations, per_start = int(np.sum(r.evaluations)), r.evaluations
-        opts = Opt.Options(steps=tuple(steps))  # as _many's
+        opts = _solver_options(tuple(steps))  # the options _many ran with
         n_ok, cap = int(np.sum(st == 0)), opts.iteration_cap(how)
         ended = Opt.endings(how, r.iterations, r.converged, opts)
     x = jnp.asarray(x)
@@ -316,7 +317,7 @@ def _many(how: str, form: str, steps: tuple, velocity: bool, jerk: bool):
     from jaxtraj import objective as O
     from jaxtraj import optimize as Opt
 
-    frm, opts = O.FORMS[form], Opt.Options(steps=steps)
+    frm, opts = O.FORMS[form], _solver_options(steps)
 
     @jax.jit
     def many(keys, prob):
@@ -328,6 +329,13 @@ def _many(how: str, form: str, steps: tuple, velocity: bool, jerk: bool):
         return jax.vmap(one)(keys)
 
     return many
+
+
+def _solver_options(steps: tuple):
+    """The methods' options of ``optimize`` (the defaults, the search's ``steps``)."""
+    from jaxtraj import optimize as Opt
+
+    return Opt.Options(steps=steps)
 
 
 @functools.lru_cache(maxsize=None)

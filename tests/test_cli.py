@@ -496,7 +496,8 @@ def test_simulate_says_when_the_loop_has_not_settled(capsys):
     (["simulate", "--antiwindup", "clamp"], "--antiwindup = 'clamp': needs a voltage limit (--u-limit > 0)"),
     (["simulate", "--feedback", "ekf", "--noise", "0.1"], "--noise = 0.1: has no effect without --feedback encoder"),
     (["simulate", "--range-std", "0.1"], "--range-std = 0.1: has no effect without --feedback"),
-    (["simulate", "--load-step", "1", "--load-step-time", "9"], "--load-step-time = 9: after the last sample, at 2.499 s"),
+    (["simulate", "--load-step", "1", "--load-step-time", "9"],
+     "--load-step-time = 9: after the last sample, at 2.499 s"),
     (["simulate", "--plan", "nope.json"], "--plan = 'nope.json': no such file"),
     # no flag without an effect in the combination given
     (["simulate", "--load-step-time", "1"], "--load-step-time = 1.0: has no effect without a nonzero --load-step"),
