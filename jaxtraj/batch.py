@@ -164,6 +164,11 @@ def check_size(n_rows: int, n_inputs: int, n_outputs: int | None, what: str, cou
         return
     name, per = count or ("rows", 1)
     most = memory.largest_fitting(per_row * per, 0)
+    if most == 0:  # not even one: the budget is what to change
+        memory.check_fits(need, f"{what}: a table of {n_rows:,} rows x {'at least ' if n_outputs is None else ''}"
+                          f"{n_inputs + (n_outputs or 0)} columns",
+                          f"even {name + ' = 1' if count else 'one row'} needs {memory.format_bytes(per_row * per)}: "
+                          "raise the memory budget")
     if n_outputs is None:
         memory.check_fits(need, f"{what}: a table of {n_rows:,} rows x at least {n_inputs} columns",
                           f"{name} must be at most {most:,} (the output columns are not counted yet)"

@@ -147,7 +147,14 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["simulate", "--dt", "1e-8", "--memory-budget", "4G"], "250,000,000 steps for 2.5 s: needs an estimated"),
     # no sample time the specs take fits: the advice is a larger budget, not a --dt the specs refuse
     (["simulate", "--memory-budget", "1K"], "fewer than the 25 of the coarsest --dt, 0.1 (20 samples per move): raise"),
-    (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest seeds.count that fits is"),
+    # --seeds set the count: the refusal names the flag typed, not the file's seeds.count (it had)
+    (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"],
+     "montecarlo.toml: --seeds = 100,000,000 (x 4 plans and gain sets): a table of"),
+    (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest --seeds that fits is"),
+    # not even one seed fits: the advice is a larger budget (it had said "the largest seeds.count that fits is 0")
+    (["study", "montecarlo", "--memory-budget", "1K"],
+     "(set by --memory-budget); even seeds.count = 1 needs 3.75 KiB: raise the memory budget"),
+    (["study", "montecarlo", "--memory-budget", "1K", "--seeds", "5"], "even --seeds = 1 needs 3.75 KiB: raise"),
     # a study's run pins the default budget: its refusal names the default, not --memory-budget (it had)
     (["study", "montecarlo", "--seeds", "1000000000"], "(--memory-budget, default 50% of the available memory)"),
     (["study", "pid_gains", "--memory-budget", "1M"], "the gain grid: a table of"),
@@ -217,17 +224,18 @@ MEMORY_NOTE = "jaxtraj: note: --memory-budget = "
 def test_a_memory_refusals_advice_is_a_count_that_fits(capsys):
     """The montecarlo refusal counted the per-seed table's 12 input columns only (its 54 outputs need a
     trace), so its "largest that fits" of 44,739,242 rows was refused in turn: it now counts every column
-    and names the seeds.count that fits, which --check passes and one more it refuses."""
+    and names the count that fits (as --seeds, the flag typed), which --check passes and one more it
+    refuses."""
     import re
 
     argv = ["study", "montecarlo", "--check", "--memory-budget", "4G", "--seeds"]
     assert cli.main(argv + ["100000000"]) == 2
     err = capsys.readouterr().err
-    most = int(re.search(r"the largest seeds.count that fits is ([\d,]+)", err).group(1).replace(",", ""))
+    most = int(re.search(r"the largest --seeds that fits is ([\d,]+)", err).group(1).replace(",", ""))
     assert cli.main(argv + [str(most)]) == 0, capsys.readouterr().err
     capsys.readouterr()
     assert cli.main(argv + [str(most + 1)]) == 2
-    assert f"the largest seeds.count that fits is {most:,}" in capsys.readouterr().err
+    assert f"the largest --seeds that fits is {most:,}" in capsys.readouterr().err
 
 
 def test_a_count_or_sample_time_advised_by_a_refusal_fits():

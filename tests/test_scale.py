@@ -309,6 +309,24 @@ def test_a_sweep_larger_than_the_budget_is_refused_at_once(tmp_path):
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
 
 
+def test_run_studys_own_budget_is_named_as_its_source(tmp_path):
+    """``run_study(memory_budget=...)`` pins its budget for the run: its refusal names that argument, and
+    where even one row cannot fit it advises a larger budget (it had said "the largest that fits is 0")."""
+    from jaxtraj import memory
+    from jaxtraj.study import run_study
+
+    with pytest.raises(memory.MemoryBudgetError) as err:
+        run_study("pid_gains", out=tmp_path / "out", memory_budget=100, progress=False)
+    msg = str(err.value)
+    assert "over the memory budget of 100 B (set by run_study's memory_budget)" in msg, msg
+    assert msg.endswith(": raise the memory budget") and "even one row needs" in msg, msg
+    # the budget in force, passed on as it is, keeps its own source
+    with memory.use(2048, "set by --memory-budget"), pytest.raises(memory.MemoryBudgetError) as err:
+        run_study("pid_gains", out=tmp_path / "out", memory_budget=2048, progress=False)
+    assert "(set by --memory-budget); the largest that fits is" in str(err.value), str(err.value)
+    assert not (tmp_path / "out").exists()
+
+
 ROW_TOO_LARGE = """study = "sweep"
 [at]
 {at}

@@ -184,8 +184,10 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
     except ValueError as exc:
         raise _config.ConfigError(str(exc)) from None
     budget = _memory.budget() if memory_budget is None else int(memory_budget)
-    # pinned for the run (the memory available moves while it runs); a refusal still names where it came from
-    with _memory.use(budget, None if memory_budget is not None else _memory.budget_source()):
+    # pinned for the run (the memory available moves while it runs); a refusal still names where it came from:
+    # the budget in force (the CLI's --memory-budget, the default) or this call's memory_budget
+    source = _memory.budget_source() if budget == _memory.budget() else "set by run_study's memory_budget"
+    with _memory.use(budget, source):
         return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, format)
 
 
