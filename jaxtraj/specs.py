@@ -349,6 +349,32 @@ def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[
         raise ConfigError(f"{pre}{what}: has no effect without {need}")
 
 
+#: the fields whose noise an exact-encoder path draws (the other paths read the noisy range/azimuth sensor)
+ENCODER_NOISE = ("sensor.noise", "loop.load_noise")
+
+
+def check_paths_draw(specs: Specs, paths, what: str, source: str = "", display: Callable[[str], str] | None = None,
+                     varied=(), rows: dict | None = None) -> None:
+    """A Monte Carlo output or metric (``what``, as the file names it) over ``paths``
+    that draw no noise at any row is refused: every seed would give the same run,
+    the mean its one value and the interval of zero width (``simulate --seed``
+    and ``tune --seeds`` refuse this as well). The ``encoder`` path draws only
+    :data:`ENCODER_NOISE`; the others read the noisy range/azimuth sensor.
+    ``rows``: the fields' values row by row (a sweep's axes); ``varied``: fields
+    whose base value says nothing (a sensitivity's parameters)."""
+    if not paths or any(p != "encoder" for p in paths) or set(ENCODER_NOISE) & set(varied):
+        return
+    rows = rows or {}
+    if any(np.any(np.asarray(rows.get(k, get(specs, k))) != 0) for k in ENCODER_NOISE):
+        return
+    pre = f"{source}: " if source else ""
+    fields = " and ".join(_name(k, display) for k in ENCODER_NOISE)
+    where = " at every row" if rows else ""
+    raise ConfigError(f"{pre}{what}: the encoder path draws no noise here ({fields} are 0{where}): every "
+                      "seed would give the same run; give either a nonzero value, or add a path that reads the "
+                      "range/azimuth sensor (measurement, ekf, ekf_model)")
+
+
 #: what a study computes that reads the move's fields alone (no loop runs): ``peaks.*``, ``optimum.*``
 MOVE_ONLY = ("peaks", "optimum")
 

@@ -407,8 +407,8 @@ def test_the_row_checked_is_a_row_of_the_sweep(tmp_path, capsys):
     assert check(zipped, "8MB")[0] == 0
     rc, err = check(zipped, "1MB")
     assert rc == 2 and "the 15,000 steps of a run" in err, err  # (1 + 0.5) / 1e-4, the 1 s row's
-    rc, err = check('study = "sweep"\n[at]\n"loop.dt" = 1e-5\n"seeds.count" = 4\n[axes]\n"controller.kp" = [20.0, 50.0]\n'
-                    '[outputs]\nmontecarlo = { paths = ["encoder"], metrics = ["rms_error"] }\n', "10MB")
+    rc, err = check('study = "sweep"\n[at]\n"loop.dt" = 1e-5\n"seeds.count" = 4\n"sensor.noise" = 0.01\n[axes]\n'
+                    '"controller.kp" = [20.0, 50.0]\n[outputs]\nmontecarlo = { paths = ["encoder"], metrics = ["rms_error"] }\n', "10MB")
     assert rc == 2 and "one seed's run of the Monte Carlo kernel" in err and "the 250,000 steps" in err, err
     assert "fewer rows" not in err
 

@@ -819,6 +819,37 @@ def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):
     assert f"{p}: wrt move.split: at.move.plan = 'optimum' sets the split and shape" in err, err
 
 
+_NOISELESS_SWEEP = ('study = "sweep"\n[at]\n"seeds.count" = 4\n{at}[axes]\n{axes}\n[outputs]\n'
+                    'montecarlo = {{ paths = {paths}, metrics = ["rms_error"] }}\n')
+
+
+@pytest.mark.parametrize("text, refused", [
+    # an exact encoder and no load noise: every seed gives the same run (it had run, with zero-width intervals)
+    (_NOISELESS_SWEEP.format(at="", axes='"controller.kp" = [20.0, 50.0]', paths='["encoder"]'),
+     "outputs.montecarlo.paths = ['encoder']: the encoder path draws no noise here (at.sensor.noise and "
+     "at.loop.load_noise are 0 at every row): every seed would give the same run"),
+    (_NOISELESS_SWEEP.format(at="", axes='"sensor.noise" = [0.0, 0.01]', paths='["encoder"]'), None),
+    (_NOISELESS_SWEEP.format(at='"loop.load_noise" = 0.01\n', axes='"controller.kp" = [20.0, 50.0]',
+                             paths='["encoder"]'), None),
+    (_NOISELESS_SWEEP.format(at="", axes='"controller.kp" = [20.0, 50.0]', paths='["encoder", "measurement"]'),
+     None),
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["montecarlo.encoder.rms_error"]\n'
+     '[at]\n"seeds.count" = 4\n', "metrics[0] = 'montecarlo.encoder.rms_error': the encoder path draws no noise "
+                                   "here (at.sensor.noise and at.loop.load_noise are 0): every seed"),
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["montecarlo.encoder.rms_error"]\n'
+     '[at]\n"seeds.count" = 4\n"sensor.noise" = 0.01\n', None),
+])
+def test_a_monte_carlo_output_that_draws_no_noise_is_refused(tmp_path, capsys, text, refused):
+    """A Monte Carlo output or metric over the encoder path alone, with no encoder or load noise at any
+    row, is refused by --check in one line, as ``simulate --seed`` and ``tune --seeds`` refuse it."""
+    rc = cli.main(["study", str(_write(tmp_path, "s.toml", text)), "--check"])
+    err = capsys.readouterr().err
+    if refused is None:
+        assert rc == 0, err
+    else:
+        assert rc == 2 and refused in err and len(err.strip().splitlines()) == 1, err
+
+
 @pytest.mark.parametrize("metric, feedback, named", [
     ("tracking.nees", "encoder", "the 'encoder' path does not estimate nees (its estimation metrics: none) (give "
                                  "at.sensor.feedback = 'ekf')"),

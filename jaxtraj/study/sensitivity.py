@@ -153,6 +153,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     S.check_needs(base, given, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", varied=set(wrt),
                   paths=_paths(metrics), optimum="optimum.peak_acceleration" in metrics)
     S.check_read(given, metrics, source, display=lambda d: f"wrt {d}" if d in wrt else f"at.{d}", noun="metric")
+    if seeded := [i for i, m in enumerate(metrics) if m.startswith("montecarlo.")]:
+        S.check_paths_draw(base, _paths(metrics), f"metrics[{seeded[0]}] = {metrics[seeded[0]]!r}", source,
+                           display=lambda d: f"at.{d}", varied=set(wrt))
     # the converse: a metric of the move alone beside parameters that are none of the move's (rows of 0)
     if not any(str(w).startswith("move.") for w in wrt):
         for i, m in enumerate(metrics):

@@ -175,6 +175,8 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     # every row's checks across fields, here, before anything compiles (and for --check)
     rows = BT.cross(SF.axis_arrays(axes), zipped)
     BT.check_rows(base, rows, source, paths, common["precision"], optimum="optimum" in outputs)
+    S.check_paths_draw(base, paths, f"outputs.montecarlo.paths = {list(paths)!r}", source,
+                       display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", rows=rows)
     _check_longest_row(base, outputs, rows, paths, common["precision"], source)
     if ("montecarlo" in outputs or "tracking" in outputs) and base.move.plan.endswith(".json") and \
             {"move.duration", "move.distance"} & set(axes):
