@@ -357,6 +357,26 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
     _figure_columns_cover(p, df)
 
 
+
+def test_a_one_path_monte_carlo_sweep_writes_no_paired_table(tmp_path):
+    """One path has nothing to be paired with: no paired table is written or named in the manifest (its
+    paired.md had been a table with no columns and "(no rows)"); its statistics are those of the path."""
+    p = _write(tmp_path, "one.toml", f"""study = "sweep"
+[at]
+"loop.settle" = {SETTLE}
+"seeds.count" = 4
+[axes]
+"controller.kp" = [80.0, 120.0]
+[outputs]
+montecarlo = {{ paths = ["measurement"], metrics = ["rms_error"] }}
+""")
+    target, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    assert "paired" not in out.tables and not list(target.glob("paired.*"))
+    assert not any(name.startswith("paired.") for name in json.loads((target / "manifest.json").read_text())["tables"])
+    st = out.tables["statistics"][0]
+    assert len(st) == 2 and set(st["path"]) == {"measurement"} and (st["n"] == 4).all()
+    assert not [c for c in out.tables["rows"][0].columns if "-" in c]  # no P - B columns either
+
 # ---------------------------------------------------------------------------
 # 6. sensitivity: elasticities against closed forms and finite differences
 

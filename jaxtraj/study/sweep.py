@@ -338,10 +338,11 @@ def evaluate(cfg: dict, progress: bool = True) -> tuple[pd.DataFrame, dict, dict
         tables["statistics"] = pd.DataFrame([{**{a: rows[a][i] for a in axes_cols}, "path": p, "metric": m,
                                               "n": int(k[i]), "mean": mean[i], "ci_lo": lo[i], "ci_hi": hi[i]}
                                              for (p, m, k, mean, lo, hi) in st for i in range(n)])
-        tables["paired"] = pd.DataFrame([{**{a: rows[a][i] for a in axes_cols}, "comparison": f"{p} - {b}",
-                                          "metric": m, "pairs": int(k[i]), "mean_diff": mean[i], "ci_lo": lo[i],
-                                          "ci_hi": hi[i], "base_mean": bm[i]}
-                                         for (p, b, m, k, mean, lo, hi, bm) in pr for i in range(n)])
+        if len(paths) > 1:  # one path has nothing to be paired with (its paired.md had been an empty table)
+            tables["paired"] = pd.DataFrame([{**{a: rows[a][i] for a in axes_cols}, "comparison": f"{p} - {b}",
+                                              "metric": m, "pairs": int(k[i]), "mean_diff": mean[i],
+                                              "ci_lo": lo[i], "ci_hi": hi[i], "base_mean": bm[i]}
+                                             for (p, b, m, k, mean, lo, hi, bm) in pr for i in range(n)])
         timing["compile"] += res.compile_s
         timing["run"] += res.run_s
         counts["compiles"] += res.compiles
