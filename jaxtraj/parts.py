@@ -125,6 +125,25 @@ def _fault(written: int, stage: str = "journaled") -> None:
         raise KeyboardInterrupt
 
 
+def _journal_entries(parts: Path) -> dict:
+    """The journal entries of every process in the folder ``parts``, by part
+    file name (the last line of a journal cut by a kill is skipped)."""
+    out = {}
+    for j in sorted(Path(parts).glob("journal-p*.jsonl")):
+        try:
+            text = j.read_text()
+        except OSError:
+            continue
+        for line in text.splitlines():
+            try:
+                e = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(e, dict) and "file" in e:
+                out[e["file"]] = e
+    return out
+
+
 class PartStore:
     """The part files and journals of one run, in ``folder/parts``.
 
@@ -150,23 +169,17 @@ class PartStore:
             with contextlib.suppress(OSError):
                 tmp.unlink()
 
+    @staticmethod
+    def kept(folder: Path) -> int:
+        """The finished parts in ``folder/parts`` that a resume can use: on disk
+        and journaled, by any process (a part renamed but never journaled, by a
+        kill between the two, is computed again, so it is not counted)."""
+        parts = Path(folder) / "parts"
+        return sum((parts / name).is_file() for name in _journal_entries(parts))
+
     def _entries(self) -> dict:
-        """Journal entries of every process by part file name (the last line of a
-        file cut by a kill is skipped)."""
-        out = {}
-        for j in sorted(self.folder.glob("journal-p*.jsonl")):
-            try:
-                text = j.read_text()
-            except OSError:
-                continue
-            for line in text.splitlines():
-                try:
-                    e = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if isinstance(e, dict) and "file" in e:
-                    out[e["file"]] = e
-        return out
+        """Journal entries of every process by part file name."""
+        return _journal_entries(self.folder)
 
     def begin(self, name: str, rows: dict, fixed: dict, size: int, dtype: str, n_chunks: int) -> "CallParts":
         """The parts of the next sweep call of this run."""

@@ -636,6 +636,30 @@ def test_a_signal_inside_a_part_write_is_raised_once_the_part_is_journaled(tmp_p
     np.testing.assert_array_equal(got["y"], arrays["y"])
 
 
+def test_the_chunks_said_to_be_kept_are_those_a_resume_can_use(tmp_path, capsys):
+    """The resume hint counts the parts on disk that are journaled: not one renamed but never journaled (a
+    kill between the two; a resume computes it again), nor a journal line whose file is gone (it had counted
+    every .npz file)."""
+    import json as _json
+
+    from jaxtraj import parts
+    from jaxtraj import study as study_mod
+
+    store = parts.PartStore(tmp_path)
+    call = store.begin("k", {"x": np.arange(4.0)}, {}, 2, "float64", 2)
+    call.save(0, 0, 2, 2, "k", {"y": np.arange(2.0), "ok": np.ones(2, bool)})
+    folder = tmp_path / "parts"
+    (folder / "c0000-0000001.npz").write_bytes((folder / "c0000-0000000.npz").read_bytes())  # not journaled
+    with open(store.journal, "a") as fh:  # journaled, its file gone
+        fh.write(_json.dumps({"file": "c0001-0000000.npz"}) + "\n")
+    assert len(list(folder.glob("*.npz"))) == 2 and parts.PartStore.kept(tmp_path) == 1
+    study_mod._resume_hint(KeyboardInterrupt(), tmp_path)
+    assert f"jaxtraj: 1 finished chunk(s) kept in {tmp_path}; add --resume" in capsys.readouterr().err
+    # a resume reads back the journaled part and computes the other
+    again = parts.PartStore(tmp_path).begin("k", {"x": np.arange(4.0)}, {}, 2, "float64", 2)
+    assert again.load(0, 2) is not None and again.load(1, 4) is None
+
+
 @pytest.fixture
 def python_handlers():
     """Python's own SIGINT handler and SIGTERM's default, as a CLI process has them (a pytest-xdist worker

@@ -299,9 +299,9 @@ def _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget,
 
 
 def _kept(staging: Path) -> int:
-    """The finished chunks on disk in ``staging`` (every process's: under ``jax.distributed`` process 0's
-    own count is not the run's)."""
-    return len(list((Path(staging) / "parts").glob("*.npz")))
+    """The finished chunks in ``staging`` that a resume can use: on disk and journaled (every process's:
+    under ``jax.distributed`` process 0's own count is not the run's)."""
+    return _parts.PartStore.kept(staging)
 
 
 def _resume_hint(exc: BaseException, staging: Path) -> None:
