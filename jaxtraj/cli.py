@@ -780,6 +780,9 @@ def main(argv: list[str] | None = None) -> int:
             # an interrupt that library code turned into an error on its way out (np.savez cut in its ZIP
             # writer: "Can't close the ZIP file ..."): reported as the interrupt it is, not as that error
             if (ki := interrupts.cause(exc)) is not None:
+                # the error itself, in a log the line names: a real fault in a cleanup (a full disk while a
+                # part is removed) is not lost behind the interrupt
+                ki.jaxtraj_log = _write_log()
                 raise ki from None
             raise
         finally:
@@ -797,7 +800,9 @@ def main(argv: list[str] | None = None) -> int:
         from jaxtraj.interrupts import Terminated
 
         term = isinstance(exc, Terminated)
-        print(f"jaxtraj: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        logged = getattr(exc, "jaxtraj_log", None)
+        print(f"jaxtraj: {'terminated' if term else 'interrupted'}"
+              + (f" (an error raised while it stopped is in {logged})" if logged else ""), file=sys.stderr)
         return 143 if term else 130
     except BrokenPipeError:
         # `jaxtraj simulate ... | head -1`: the reader left; no error line to a pipe nobody reads, and stdout

@@ -759,10 +759,11 @@ def test_a_deferred_block_raises_its_signal_at_its_end_or_from_its_own_error(pyt
 
 @pytest.mark.parametrize("exc, rc, said", [(KeyboardInterrupt, 130, "interrupted"),
                                            (Terminated, 143, "terminated")])
-def test_an_interrupt_a_library_turned_into_an_error_is_reported_as_the_interrupt(capsys, monkeypatch, exc, rc,
-                                                                                   said):
+def test_an_interrupt_a_library_turned_into_an_error_is_reported_as_the_interrupt(capsys, monkeypatch, tmp_path, exc,
+                                                                                   rc, said):
     """An interrupt that library code turns into another error on its way out (the ZIP writer's "Can't
-    close the ZIP file ..." above, with the interrupt as its context) ends the command as the interrupt."""
+    close the ZIP file ..." above, with the interrupt as its context) ends the command as the interrupt, and the
+    error's traceback is logged (it had been dropped)."""
     from jaxtraj import answers
 
     def cut(*a, **k):
@@ -772,8 +773,14 @@ def test_an_interrupt_a_library_turned_into_an_error_is_reported_as_the_interrup
             raise ValueError("Can't close the ZIP file while there is an open writing handle on it.")
 
     monkeypatch.setattr(answers, "profile", cut)
+    monkeypatch.setenv("JAXTRAJ_LOG_DIR", str(tmp_path))
     assert main(["profile", "--json"]) == rc
-    assert capsys.readouterr().err.strip() == f"jaxtraj: {said}"
+    err = capsys.readouterr().err.strip()
+    # the error itself is not lost: its traceback is in the log the line names
+    log = next(tmp_path.glob("jaxtraj-*.log"))
+    assert err == f"jaxtraj: {said} (an error raised while it stopped is in {log})", err
+    text = log.read_text()
+    assert "Can't close the ZIP file" in text and getattr(exc, "__name__", type(exc).__name__) in text, text
 
 
 def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
