@@ -18,7 +18,9 @@ Where the cache lives:
 ``--no-cache`` on any subcommand turns it off for that call. A folder that
 cannot be created or written turns it off with a one-line note (the answer
 is the same, only slower). Entries are small (a few hundred kB per
-subcommand); deleting the folder is always safe.
+subcommand); deleting the folder is always safe. Each entry is written
+whole (a temporary file renamed), and one cut short by a kill is replaced
+at the next compile (:func:`_atomic_xla_entries`).
 
 XLA's cache still needs the program, so a repeated call still traces and
 lowers it, and tracing a vmapped optimiser's while loops takes seconds on
@@ -44,6 +46,7 @@ import pickle
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 ENV_VAR = "JAXTRAJ_CACHE_DIR"
@@ -94,8 +97,64 @@ def enable(no_cache: bool = False) -> Path | None:
     # is a dozen compiles of a fraction of a second each
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _atomic_xla_entries()
     _ACTIVE[:] = [path]
     return path
+
+
+def _atomic_xla_entries() -> bool:
+    """Make XLA's cache entries whole or absent, and mend a damaged one.
+
+    JAX writes an entry in place and never writes over one that exists, so an
+    entry cut short (a process killed as it wrote) stayed: every later call
+    warned "Error reading persistent compilation cache entry", compiled
+    afresh and kept the damaged file. Here the file cache JAX makes is one
+    whose ``put`` writes a temporary file and renames it (as :func:`_write`),
+    over an entry already there (JAX puts only after a miss or a failed read
+    and a compile), with a one-line note where that entry was damaged. Reads
+    are JAX's own, at no extra cost. Reaches into ``jax._src`` (the cache has no public hook): where that
+    is not as expected, JAX's cache is left as it is and False returned."""
+    try:
+        from jax._src import compilation_cache as cc
+        from jax._src import lru_cache
+    except ImportError:
+        return False
+    make = getattr(cc, "get_file_cache", None)
+    if make is None or not hasattr(lru_cache, "LRUCache") or not hasattr(cc, "decompress_executable"):
+        return False
+    # JAX's two-line warning of the failed read: the put below mends the entry and says so in one line (set
+    # on every call: a caller's warnings.catch_warnings block, pytest's among them, restores the filters)
+    warnings.filterwarnings("ignore", message="Error reading persistent compilation cache entry",
+                            category=UserWarning)
+    if getattr(make, "jaxtraj_atomic", False):
+        return True
+
+    class AtomicEntries(lru_cache.LRUCache):
+        def put(self, key: str, value: bytes) -> None:
+            if self.eviction_enabled:  # a size limit: JAX's locked bookkeeping of sizes and access times
+                return super().put(key, value)
+            if not key:
+                raise ValueError("key cannot be empty")
+            entry = Path(str(self.path)) / f"{key}{lru_cache._CACHE_SUFFIX}"
+            if entry.exists():
+                # JAX puts after a miss or a failed read: written over either way (the same program, just
+                # compiled; another process's entry put meanwhile is as good), said where it was damaged
+                try:
+                    cc.decompress_executable(entry.read_bytes())
+                except Exception:
+                    print(f"jaxtraj: note: compilation cache: replaced a damaged entry ({entry.name})",
+                          file=sys.stderr)
+            _write(entry, value)
+
+    def get_file_cache(path):
+        made = make(path)
+        if made is not None and type(made[0]) is lru_cache.LRUCache:
+            made[0].__class__ = AtomicEntries
+        return made
+
+    get_file_cache.jaxtraj_atomic = True
+    cc.get_file_cache = get_file_cache
+    return True
 
 
 def active() -> Path | None:

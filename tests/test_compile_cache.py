@@ -213,3 +213,45 @@ def test_mintime_keeps_its_grid_search_traced_and_answers_as_min_duration(monkey
     assert second == first
     ref = Bd.min_duration(*case)  # the plain jax.jit path the studies take
     assert {k: first[k] for k in ref._fields} == ref._asdict()
+
+
+def test_a_damaged_xla_entry_is_replaced_and_entries_are_written_whole(tmp_path, capsys):
+    """JAX writes an XLA cache entry in place and never over one that exists: an entry cut short by a kill
+    stayed, and every later call warned in two lines, compiled afresh and kept it. The cache JAX makes is
+    now one that writes each entry whole (a temporary file renamed) and over a damaged one, saying so."""
+    import warnings
+
+    from jax._src import compilation_cache as cc
+
+    assert CC._atomic_xla_entries()  # this JAX has the hook (jax._src), so the cache in use is the mended one
+    cache, _ = cc.get_file_cache(str(tmp_path))
+    value = cc.compress_executable(b"an executable " * 1000)
+    cache.put("jit_probe-0a1b", value)
+    entry = tmp_path / "jit_probe-0a1b-cache"
+    assert entry.read_bytes() == value and sorted(p.name for p in tmp_path.iterdir()) == [entry.name]
+    entry.write_bytes(value[: len(value) // 2])  # cut short, as by a process killed while it wrote
+    cache.put("jit_probe-0a1b", value)
+    assert entry.read_bytes() == value
+    assert capsys.readouterr().err == f"jaxtraj: note: compilation cache: replaced a damaged entry ({entry.name})\n"
+    cache.put("jit_probe-0a1b", value)  # a whole entry (another process's) is written over without a word
+    assert entry.read_bytes() == value and capsys.readouterr().err == ""
+
+    # end to end, in this process's own cache: the damaged entry of a program is read, compiled afresh and
+    # replaced, with the one-line note and without JAX's warning
+    if CC.active() is None:
+        pytest.skip("the compilation cache is off in this run")  # JAXTRAJ_CACHE_DIR=off
+
+    def cache_probe(x):
+        return x * 1.2345678901 + 0.5
+
+    x = jnp.arange(3.0)
+    want = np.asarray(jax.jit(cache_probe)(x))
+    (probe,) = CC.active().glob("jit_cache_probe-*-cache")
+    probe.write_bytes(probe.read_bytes()[:40])
+    jax.clear_caches()
+    with warnings.catch_warnings(record=True) as seen:
+        CC._atomic_xla_entries()  # its filter, as the CLI has it (pytest restores the filters of each test)
+        np.testing.assert_array_equal(np.asarray(jax.jit(cache_probe)(x)), want)
+    assert not [w for w in seen if "persistent compilation cache" in str(w.message)], [str(w.message) for w in seen]
+    assert capsys.readouterr().err == f"jaxtraj: note: compilation cache: replaced a damaged entry ({probe.name})\n"
+    cc.decompress_executable(probe.read_bytes())  # whole again
