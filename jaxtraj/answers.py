@@ -775,8 +775,9 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
         "tuned": list(names), "feedback": specs.sensor.feedback, "seeds": len(train), "holdout": len(hold),
         # with variants every reported loop value is over them, each from its own worst variant
         "robust": {"field": tun.robust_field, "values": list(tun.robust_values), "mode": robust_mode,
-                   "reported": f"objective: the {robust_mode} over the variants; gain_margin, phase_margin_deg: the "
-                               "smallest; spectral_radius, peak_control: the largest (each its own variant's)"}
+                   "reported": f"objective: the {robust_mode} over the variants; gain_margin: the one nearest 1 on "
+                               "a log scale; phase_margin_deg: the smallest; spectral_radius, peak_control: the "
+                               "largest (each its own variant's)"}
         if robust else None,
         "constraints": {"min_gain_margin": min_gain_margin, "min_phase_margin_deg": min_phase_margin,
                         "u_limit": u_limit or None},

@@ -113,6 +113,14 @@ def _print_profile(out: dict) -> None:
         print(f"  warning: {w}")
 
 
+def _lower_margin(gm, stable) -> str:
+    """What a gain margin below 1 of a stable loop is: a lower margin, the loop unstable when the gains fall
+    by 1/gm (python-control's margin, the phase crossover's nearest 1 on a log scale)."""
+    if gm is None or not stable or not 0 < gm < 1:
+        return ""
+    return f" (a lower margin: unstable with the gains {1 / gm:.4g}x lower)"
+
+
 def _check_move_flags(args, *fields) -> None:
     """The move's flags through the spec declarations (ranges, envelope), named as typed."""
     given = {f"move.{k}": getattr(args, k) for k in ("duration", "distance", *fields) if getattr(args, k) is not None}
@@ -236,7 +244,8 @@ def _cmd_simulate(args) -> int:
         # no crossover: an infinite margin of a stable loop; of an unstable one no margin at all (an "inf"
         # beside a spectral radius of 9 would read as robustness)
         none = "inf" if out["stable"] else "none"
-        margins = (f"gain margin {none + ' (no phase crossover)' if gm is None else format(gm, '.4g')}, phase "
+        margins = (f"gain margin {none + ' (no phase crossover)' if gm is None else format(gm, '.4g')}"
+                   f"{_lower_margin(gm, out['stable'])}, phase "
                    f"margin {none + ' (no gain crossover)' if pm is None else format(pm, '.4g') + ' deg'}")
     else:
         margins = "gain and phase margins n/a (the discretised model is not finite)"
@@ -354,7 +363,9 @@ def _cmd_tune(args) -> int:
     if report["robust"]:
         rb = report["robust"]
         print(f"  over {rb['field']} = {', '.join(f'{v:g}' for v in rb['values'])}: {rb['reported']}")
-    print(f"  gain margin {none if gm is None else format(gm, '.4g')} (>= {args.min_gain_margin:g}), phase margin "
+    # the constraint is a factor, up or down (below 1 the margin is a lower one)
+    print(f"  gain margin {none if gm is None else format(gm, '.4g')}{_lower_margin(gm, report['stable'])} "
+          f"(>= {args.min_gain_margin:g} as a factor, up or down), phase margin "
           f"{none if pm is None else format(pm, '.4g')} deg (>= {args.min_phase_margin:g}), spectral radius "
           f"{g(report['spectral_radius'])}, peak control {g(report['peak_control'])} V"
           + (f" (<= {args.u_limit:g})" if args.u_limit else ""))

@@ -29,11 +29,17 @@ a start box (the ``pid_gains`` grid's range).
 gain margin, the phase margin (of the loop with an exact sensor, as
 ``simulate`` reports them), the peak control voltage and the spectral radius
 enter as ``mu * sum(max(0, g_i)^2)`` of normalised violations ``g_i``
-(``log(gm_min) - log(gm)``, ``(pm_min - pm) / pm_min``,
+(``log(gm_min) - |log(gm)|``, ``(pm_min - pm) / pm_min``,
 ``(u_peak - u_max) / u_max``, ``rho - 1``), with ``mu`` raised over rounds
 (:data:`MUS`) and the targets backed off by :data:`BACKOFF` inside the feasible
 side, so that the penalised optimum lies inside the constraints rather than
-on their far side. Each start's result is then checked exactly, with
+on their far side. The gain margin is python-control's, the phase crossover's
+margin nearest 1 on a log scale; below 1 it is a lower margin (the loop goes
+unstable when the gains fall by that factor), so ``gm_min`` bounds it as a
+factor either way: ``gm >= gm_min`` or ``gm <= 1 / gm_min``. (Read as
+``gm >= gm_min`` alone, a lower margin of 0.05 (a 20x drop) counted as a
+violation: the EKF case's descent had stopped where its two margins, 0.0506
+and 19.75, tied, with neither constraint near.) Each start's result is then checked exactly, with
 :func:`jaxtraj.closed_loop.margins` and the poles, without the backoff; the
 best start that meets every constraint and whose every training run is OK
 wins. A start whose loop is unstable or non-finite is flagged and dropped,
@@ -79,7 +85,7 @@ from jaxtraj import pid as PID
 from jaxtraj import status as _status
 
 __all__ = ["PARAMS", "OBJECTIVES", "SIGNED", "objective_label", "MUS", "BACKOFF", "Tuning", "margins", "evaluate",
-           "start_kernel", "point_kernel", "seed_split", "to_x", "to_u"]
+           "start_kernel", "point_kernel", "seed_split", "to_x", "to_u", "margin_factor", "nearest_one"]
 
 
 class Param(NamedTuple):
@@ -230,9 +236,25 @@ def evaluate(tun: Tuning, v0: dict, x, seeds: tuple, smooth: bool = True) -> dic
         pms.append(pm)
     objs = jnp.stack(objs)
     obj = jnp.max(objs) if tun.robust_mode == "worst" else jnp.mean(objs)
-    return {"objective": obj, "gain_margin": jnp.min(jnp.stack(gms)), "phase_margin": jnp.min(jnp.stack(pms)),
+    return {"objective": obj, "gain_margin": nearest_one(jnp.stack(gms)), "phase_margin": jnp.min(jnp.stack(pms)),
             "spectral_radius": jnp.max(jnp.stack(rhos)), "peak_control": jnp.max(jnp.stack(peaks)),
             "runs_ok": jnp.all(jnp.stack(oks))}
+
+
+def margin_factor(gm):
+    """The factor by which the gains may change, up or down, before the loop
+    goes unstable, of a gain margin ``gm`` (python-control's: below 1 a lower
+    margin): ``max(gm, 1 / gm)``."""
+    return jnp.exp(jnp.abs(jnp.log(gm)))
+
+
+def nearest_one(gms):
+    """The gain margin nearest 1 on a log scale among ``gms`` (the worst over
+    robust variants, as :func:`jaxtraj.closed_loop.margins` picks among the
+    crossings; the smallest would pick a lower margin of 0.05 over an upper
+    one of 2.5). NaN where any is NaN."""
+    worst = gms[jnp.argmin(jnp.abs(jnp.log(gms)))]
+    return jnp.where(jnp.any(jnp.isnan(gms)), jnp.nan, worst)
 
 
 def _violations(tun: Tuning, ev: dict, backoff: float):
@@ -241,7 +263,7 @@ def _violations(tun: Tuning, ev: dict, backoff: float):
     pm_t = tun.min_phase_margin * (1.0 + backoff)
     g = [ev["spectral_radius"] - (1.0 - backoff * 1e-3)]
     if tun.min_gain_margin > 0:
-        g.append(math.log(gm_t) - jnp.log(ev["gain_margin"]))
+        g.append(math.log(gm_t) - jnp.abs(jnp.log(ev["gain_margin"])))  # a factor, up or down
     if tun.min_phase_margin > 0:
         g.append((pm_t - ev["phase_margin"]) / pm_t)
     if tun.u_limit > 0:

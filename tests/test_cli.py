@@ -669,7 +669,8 @@ def test_pid_gains_quick_study(shipped_quick):
     b = pd.read_csv(out / "best_gains.csv")
     assert {"rms_error", "max_error"} <= set(b["best_by"]) and (b["rms_error"] > 0).all()
     robust = b[b["best_by"].str.contains("GM >= 2")]
-    assert ((robust["gain_margin"] >= 2) & (robust["phase_margin"] >= 30)).all()
+    # the gain margin a factor either way (below 1: a lower margin, the loop unstable when the gains fall)
+    assert ((np.abs(np.log(robust["gain_margin"])) >= np.log(2)) & (robust["phase_margin"] >= 30)).all()
     # the margins of a row are those of the sampled open loop (checked against python-control elsewhere)
     import jax
     from jaxtraj import closed_loop as CL, pid as PID, plant as Pl

@@ -86,7 +86,9 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     for k in ("kp", "ki", "kd", "objective", "holdout_objective", "gain_margin", "phase_margin_deg",
               "spectral_radius", "stable", "evaluations", "status"):
         assert k in r
-    assert r["status"] == "ok" and r["stable"] and r["gain_margin"] >= 2.0 and r["phase_margin_deg"] >= 30.0
+    # the gain margin a factor either way (below 1: a lower margin)
+    assert r["status"] == "ok" and r["stable"] and float(Tn.margin_factor(r["gain_margin"])) >= 2.0
+    assert r["phase_margin_deg"] >= 30.0
     assert r["objective"] < r["base_objective"]  # better than where it started (the paper's default gains)
     # a noiseless loop holds nothing out: no held-out value (it had repeated the training objective)
     assert r["holdout"] == 0 and r["holdout_objective"] is None and r["objective_metric"] == "rms_error"
@@ -104,10 +106,52 @@ def test_tune_json_meets_the_margins_exactly_by_simulate_and_python_control(caps
     kp, ki, kd = r["kp"], r["ki"], r["kd"]
     Cz = control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT) + control.tf([kd, -kd], [DT, 0], DT)
     gm, pm, *_ = control.stability_margins(Cz * Gp)
-    assert gm >= 2.0 and pm >= 30.0
+    assert max(gm, 1 / gm) >= 2.0 and pm >= 30.0
     assert gm == pytest.approx(r["gain_margin"], rel=1e-6) and pm == pytest.approx(r["phase_margin_deg"], rel=1e-6)
     poles = np.asarray(control.poles(control.feedback(Cz * Gp, 1)))
     assert np.max(np.abs(poles)) == pytest.approx(r["spectral_radius"], rel=1e-7)
+
+
+@pytest.mark.filterwarnings("ignore:stability_margins")
+def test_a_lower_gain_margin_is_a_factor_down_and_meets_the_constraint_as_such():
+    """A conditionally stable loop (the EKF case's tuned gains of results/tuning, stop 33) has two phase
+    crossovers, a lower margin of 0.0506 and an upper one of 19.75: the loop is stable for gains scaled by a
+    factor between them (checked by its poles, and against python-control's list of margins). The margin
+    reported is the one nearest 1 on a log scale, as python-control's; the constraint takes it as a factor
+    either way: a lower margin of 0.0506 is a 19.75x drop, which meets gm >= 2 (read as gm >= 2 alone it had
+    been a violation, and the tuner's descent had stopped where the two margins tied)."""
+    control = pytest.importorskip("control")
+    specs = S.make()
+    d = B.discrete_plant(B.traced_values(specs, jnp.float64), B.static_of(specs), jnp.float64)
+    DT, gains = 1e-3, (36.70829899438045, 1749.3380153798425, 1.2231525407922401)
+    Gp = control.ss(np.asarray(d.Ad), np.asarray(d.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
+    kp, ki, kd = gains
+    Cz = control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT) + control.tf([kd, -kd], [DT, 0], DT)
+    every = np.sort(np.asarray(control.stability_margins(Cz * Gp, returnall=True)[0]))
+    lower, upper = every[(every > 1e-3) & (every < 1)].max(), every[every > 1].min()
+    assert lower == pytest.approx(0.0506, rel=2e-3) and upper == pytest.approx(19.75, rel=2e-3), every
+
+    def radius(scale):
+        g = PID.PIDGains(*(scale * np.asarray(gains)))
+        return float(CL.stability(d.Ad, d.Bd, g, DT, 0.0).spectral_radius)
+
+    # the margins are where the loop turns unstable, scaling every gain by one factor (L scales with it)
+    assert radius(1.0) < 1 and radius(1.01 * lower) < 1 < radius(0.99 * lower)
+    assert radius(0.99 * upper) < 1 < radius(1.01 * upper)
+    mg = CL.margins(d.Ad, d.Bd, PID.PIDGains(*gains), DT, 0.0)
+    assert float(mg.gain_margin) in (pytest.approx(lower, rel=1e-6), pytest.approx(upper, rel=1e-6))
+    # as a factor either way both read 19.75, and meet the constraint; a lower margin of 0.7 (a 1.43x drop)
+    # does not, nor does an upper one of 1.5
+    tun = Tn.Tuning(B.static_of(specs), ("kp", "ki", "kd"), min_gain_margin=2.0, min_phase_margin=0.0)
+    ev = {"spectral_radius": jnp.float64(0.99), "phase_margin": jnp.float64(60.0), "peak_control": 0.0,
+          "runs_ok": True}
+    for gm, ok in ((lower, True), (upper, True), (0.7, False), (1.5, False), (0.45, True), (np.inf, True)):
+        assert bool(Tn.feasible(tun, {**ev, "gain_margin": jnp.float64(gm)})) is ok, gm
+    assert float(Tn.margin_factor(lower)) == pytest.approx(1 / lower)
+    # the worst over robust variants is the margin nearest 1 (the smallest would call 0.05 worse than 2.5)
+    assert float(Tn.nearest_one(jnp.array([0.05, 2.5, 30.0]))) == 2.5
+    assert float(Tn.nearest_one(jnp.array([0.6, 2.5]))) == 0.6
+    assert np.isnan(float(Tn.nearest_one(jnp.array([2.5, np.nan]))))
 
 
 def test_a_start_outside_the_search_box_is_moved_onto_it_with_a_warning():
@@ -192,7 +236,8 @@ def test_tuning_quick_study(tmp_path, interrupted_then_resumed):
     assert set(zip(cases["case"], cases["method"])) == {("encoder", "gradient"), ("encoder", "grid"),
                                                          ("joint", "gradient")}
     assert cases["feasible"].all()
-    assert (cases["gain_margin"] >= 2.0).all() and (cases["phase_margin"] >= 30.0).all()
+    # the gain margin a factor either way (below 1: a lower margin)
+    assert (np.abs(np.log(cases["gain_margin"])) >= np.log(2.0)).all() and (cases["phase_margin"] >= 30.0).all()
     assert (cases["spectral_radius"] < 1.0).all()
     # both quick cases feed the PID the encoder: no noise, so nothing is held out (as tune reports it); the
     # column had repeated the training run's objective

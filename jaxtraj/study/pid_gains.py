@@ -147,15 +147,18 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "kept, finite but meaningless; excluded from the best-gain tables and blank in the heatmaps). "
         "spectral_radius < 1 (stable): the sampled closed loop is stable by its poles; the share of rows on which "
         "the poles agree with the simulation (unstable <=> diverged) is in manifest.json (counts). gain_margin (1/|L| at "
-        "the phase crossover, inf: none) and phase_margin [deg] of the sampled open loop L = C G; poles and margins "
-        "are those of the linear loop (no saturation).",
+        "the phase crossover nearest 1 on a log scale, as python-control picks it; inf: none; below 1 a lower margin: "
+        "the loop goes unstable when the gains fall by that factor) and phase_margin [deg] of the sampled open loop "
+        "L = C G; poles and margins are those of the linear loop (no saturation).",
         f"{rate_text(steps, res, read_back)} (with the poles and margins of every gain set).",
     ], column_units(full))
     best_rows = []
     robust = f"rms_error, GM >= {MIN_GAIN_MARGIN:g} and PM >= {MIN_PHASE_MARGIN:g} deg"
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
         ok = grp[grp["status"] == status.OK]
-        margin_ok = ok[(ok["gain_margin"] >= MIN_GAIN_MARGIN) & (ok["phase_margin"] >= MIN_PHASE_MARGIN)]
+        # the gain margin as a factor either way (tune.margin_factor): below 1 it is a lower margin
+        factor = np.exp(np.abs(np.log(ok["gain_margin"].to_numpy(float))))
+        margin_ok = ok[(factor >= MIN_GAIN_MARGIN) & (ok["phase_margin"].to_numpy(float) >= MIN_PHASE_MARGIN)]
         for by, pool, col in (("rms_error", ok, "rms_error"), ("max_error", ok, "max_error"),
                               (robust, margin_ok, "rms_error")):
             if pool.empty:
@@ -170,8 +173,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                               "diverged": int((grp["status"] == status.DIVERGED).sum()),
                               "unstable": int((grp["status"] == status.UNSTABLE).sum())})
     best = pd.DataFrame(best_rows)
-    margins = (f"a gain margin of at least {MIN_GAIN_MARGIN:g} ({20 * np.log10(MIN_GAIN_MARGIN):.0f} dB) and a phase "
-               f"margin of at least {MIN_PHASE_MARGIN:g} deg")
+    margins = (f"a gain margin of at least {MIN_GAIN_MARGIN:g} ({20 * np.log10(MIN_GAIN_MARGIN):.0f} dB; as a factor "
+               f"either way, a lower margin at most 1/{MIN_GAIN_MARGIN:g}) and a phase margin of at least "
+               f"{MIN_PHASE_MARGIN:g} deg")
     if lim > 0:
         best_note = (f"Best gains of the grid per plan with the voltage limited to +-{lim:g} V (anti-windup "
                      f"{cfg['loop']['antiwindup']}), by RMS and by maximum tracking error over the move and the "

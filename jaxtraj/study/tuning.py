@@ -240,10 +240,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     cases = pd.DataFrame(recs)
     out.tables["cases"] = (cases, [
         "Per case, the gradient-tuned gains and the grid's constrained best on the same objective (mean RMS error "
-        "over the training seeds) and constraints (gain margin >= {0:g}, phase margin >= {1:g} deg, stable): the "
+        "over the training seeds) and constraints (gain margin >= {0:g} as a factor either way: a gain margin "
+        "below 1 is a lower margin, the loop unstable when the gains fall by that factor, and it meets the "
+        "constraint at most 1/{0:g}; phase margin >= {1:g} deg; stable): the "
         "held-out objective (seeds neither saw; empty for a case that draws no noise, whose every seed is the "
-        "training run), and over the inertia at {2}: the worst objective and the "
-        "smallest margins (robust_feasible: every margin constraint met on every variant). evaluations: "
+        "training run), and over the inertia at {2}: the worst objective and the worst margins (the gain margin "
+        "nearest 1 on a log scale, the smallest phase margin; robust_feasible: every margin constraint met on "
+        "every variant). evaluations: "
         "objective-and-gradient evaluations (tuning, all starts) or grid points; wall_s includes compiling.".format(
             cfg["constraints"]["min_gain_margin"], cfg["constraints"]["min_phase_margin"],
             ", ".join(f"{x:g}" for x in axis_values(cfg["robust"]["inertia_scale"])))],
