@@ -863,4 +863,6 @@ def _write_log() -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from jaxtraj.console import finish  # an interrupted command ends without the interpreter's finalisation
+
+    sys.exit(finish(main()))

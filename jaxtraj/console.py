@@ -10,14 +10,40 @@ traceback.
 
 from __future__ import annotations
 
+import os
 import sys
+
+#: the exit statuses of a command ended by Ctrl-C (128 + SIGINT) or SIGTERM (128 + 15)
+INTERRUPTED = (130, 143)
 
 
 def main() -> int:
     try:
         from jaxtraj import cli
 
-        return cli.main()
+        rc = cli.main()
     except KeyboardInterrupt:
         print("jaxtraj: interrupted", file=sys.stderr)
-        return 130
+        rc = 130
+    return finish(rc)
+
+
+def finish(rc: int) -> int:
+    """``rc``, or, for an interrupted command, the process ended at once with it.
+
+    A signal that lands while XLA compiles or runs leaves its native threads
+    at work: the interpreter's finalisation then tore down the runtime under
+    them and the process died of a segmentation fault (exit 139) after
+    printing "jaxtraj: terminated" (3 of 3 tries of ``timeout -s TERM 4
+    jaxtraj simulate --no-cache --feedback ekf``). Every cleanup of the
+    command (the folder's lock, the staging folder, the resume hint) has run
+    by the time :func:`jaxtraj.cli.main` returns, so an interrupted command
+    skips finalisation (``os._exit``) once its output is flushed."""
+    if rc not in INTERRUPTED:
+        return rc
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a reader that left, a closed stream: nothing more to say
+            pass
+    os._exit(rc)

@@ -512,6 +512,30 @@ metrics = ["peaks.peak_acceleration", "tracking.rms_error"]
                                       pd.read_parquet(tmp_path / "whole" / f"{name}.parquet"), check_exact=True)
 
 
+def test_a_signal_while_xla_compiles_ends_the_process_with_its_status_not_a_crash():
+    """A SIGTERM that lands while XLA compiles (sent once the compile notice says one runs) ends the command
+    with 143 and its one line; the interpreter's finalisation had then died of a segmentation fault (exit
+    139 or -11, one try in three here). An interrupted command now skips finalisation once its output is
+    flushed (``console.finish``): checked directly, an exit that runs no atexit handler, and end to end."""
+    probe = ("import atexit, sys; from jaxtraj.console import finish; atexit.register(print, 'finalised'); "
+             "print('out'); sys.exit(finish(int(sys.argv[1])))")
+    for rc, said in ((143, "out\n"), (130, "out\n"), (2, "out\nfinalised\n")):
+        done = subprocess.run([sys.executable, "-c", probe, str(rc)], capture_output=True, text=True, timeout=60)
+        assert (done.returncode, done.stdout) == (rc, said), (rc, done)
+    env = {**os.environ, "JAXTRAJ_PROGRESS": "1", "PYTHONFAULTHANDLER": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "jaxtraj", "simulate", "--no-cache", "--feedback", "ekf",
+                             "--seed", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    seen = []
+    for line in proc.stderr:  # the notice comes a second into a compile, from a timer while XLA works
+        seen.append(line)
+        if line.startswith("jaxtraj: compiling"):
+            proc.send_signal(signal.SIGTERM)
+            break
+    _, rest = proc.communicate(timeout=120)
+    err = "".join(seen) + rest
+    assert proc.returncode == 143 and "jaxtraj: terminated" in err and "Fatal Python error" not in err, err
+
+
 def test_sigterm_keeps_the_finished_parts_and_says_how_to_resume(tmp_path):
     study = _study(tmp_path, num=2000)  # 500 chunks of 4, each fsynced: seconds of running to stop in
     proc = subprocess.Popen([sys.executable, "-m", "jaxtraj.cli", "study", str(study), "--out", str(tmp_path / "out"),

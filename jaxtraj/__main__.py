@@ -1,0 +1,7 @@
+"""``python -m jaxtraj``: the ``jaxtraj`` console script (:mod:`jaxtraj.console`)."""
+
+import sys
+
+from jaxtraj.console import main
+
+sys.exit(main())
