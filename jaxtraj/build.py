@@ -270,6 +270,24 @@ def loop_block(disc: Pl.Discrete, st: Static):
     return disc.Ad[:n, :n], disc.Bd[:n]
 
 
+def flag_unstable(m: CL.Metrics, v, st: Static, disc: Pl.Discrete) -> CL.Metrics:
+    """The tracking metrics of :func:`track` with the row's closed-loop poles
+    taken into its status: a loop unstable by its poles (or with a non-finite
+    model) but still inside the divergence bound at the end of the window is
+    ``UNSTABLE`` and its metrics NaN, as a diverged one's are (finite numbers
+    of an unstable loop mean nothing; a sensitivity had differentiated them).
+    No gradient flows through the poles (``stop_gradient``): they only flag."""
+    sg = jax.lax.stop_gradient
+    Ad, Bd = loop_block(disc, st)
+    gains, _ = pid_parts(v, st)
+    finite = jnp.all(jnp.isfinite(Ad)) & jnp.all(jnp.isfinite(Bd))
+    Ad, Bd = sg(jnp.where(finite, Ad, 0.0)), sg(jnp.where(finite, Bd, 0.0))
+    s = CL.stability(Ad, Bd, PID.PIDGains(*(sg(g) for g in gains)), sg(v["loop.dt"]), sg(v["controller.tf"]))
+    bad = (m.status == _status.OK) & ~(s.stable & finite)
+    return m._replace(**{k: jnp.where(bad, jnp.nan, getattr(m, k)) for k in TRACKING_METRICS if k != "status"},
+                      status=jnp.where(bad, _status.UNSTABLE, m.status).astype(jnp.int32))
+
+
 def _peaks(v, st: Static) -> dict:
     prof, stat = plan_profile(v, st)
     pk = P.peaks(prof)

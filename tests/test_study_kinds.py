@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from jaxtraj import answers
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import cli
@@ -416,6 +417,33 @@ metrics = ["peaks.peak_acceleration", "optimum.peak_acceleration", "tracking.rms
     assert len(oat) == 16 and ((oat["low"] < oat["base"]) & (oat["base"] < oat["high"])).all()
     _close(oat["low"] / oat["base"], np.full(16, 0.8), 1e-12)  # spread 0.2
     assert (target / "sensitivity.parquet").is_file() and (target / "tornado_tracking_rms_error.png").is_file()
+
+
+def test_a_sensitivity_point_whose_loop_is_unstable_by_its_poles_is_flagged_not_differentiated(tmp_path):
+    """kp = 1 with the default ki and kd: unstable by its poles (simulate says so), yet its run stays inside the
+    divergence bound to the end of a short window, so its RMS error was finite and had been differentiated
+    (elasticity -0.154) and set the one-at-a-time swing. The point is now flagged: its tracking metrics NaN,
+    no derivative, and the notes and summary say where the loop is flagged and why."""
+    sim = answers.simulate(S.make(controller={"kp": 1.0}, loop={"settle": 0.1}))
+    assert sim["status"] == "unstable" and not sim["stable"] and np.isfinite(sim["rms_error"])
+    base = _write(tmp_path, "u.toml", 'study = "sensitivity"\nwrt = ["controller.ki"]\nmetrics = ["tracking.rms_error"]\n'
+                                      '[at]\n"loop.settle" = 0.1\n"controller.kp" = 1.0\n')
+    _, out = St.run_study(str(base), out=tmp_path / "u", progress=False)
+    sens, oat = out.tables["sensitivity"][0].iloc[0], out.tables["one_at_a_time"][0].iloc[0]
+    assert np.isnan(sens["value"]) and np.isnan(sens["derivative"]) and np.isnan(sens["fd_derivative"])
+    assert np.isnan(oat["base_metric"]) and np.isnan(oat["swing"])
+    note = out.tables["sensitivity"][1][0]
+    assert "The tracking loop is flagged at the base point (unstable)" in note, note
+    assert "(the base point's loop is unstable)" in out.summary[1], out.summary
+    # a stable base point whose low one-at-a-time point is unstable: that value alone is NaN
+    ranged = _write(tmp_path, "r.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\n'
+                                        'metrics = ["tracking.rms_error"]\n[at]\n"loop.settle" = 0.1\n'
+                                        '[range]\n"controller.kp" = [1.0, 300.0]\n')
+    _, out = St.run_study(str(ranged), out=tmp_path / "r", progress=False)
+    sens, oat = out.tables["sensitivity"][0].iloc[0], out.tables["one_at_a_time"][0].iloc[0]
+    assert np.isfinite(sens["derivative"]) and sens["derivative"] == pytest.approx(sens["fd_derivative"], rel=1e-4)
+    assert np.isnan(oat["low_metric"]) and np.isfinite(oat["high_metric"]) and np.isnan(oat["swing"])
+    assert out.summary[-1] == "  the tracking loop is flagged at the low point of controller.kp (unstable): NaN there"
 
 
 def test_sensitivity_runs_each_point_for_its_own_steps_as_simulate_does(tmp_path):

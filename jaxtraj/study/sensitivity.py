@@ -293,8 +293,14 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                 extra["cap_active"] = jnp.stack([at_bound[c]() for c in caps])
         if need_track:
             key = B.seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
-            m, est = B.track(v, st, key, n_active=n_active)
+            disc = B.discrete_plant(v, st, v["controller.kp"].dtype)
+            m, est = B.track(v, st, key, n_active=n_active, disc=disc)
+            # a point unstable by its poles is flagged, its metrics NaN: no derivative, no one-at-a-time value
+            # (a bounded run of an unstable loop had been differentiated as if it meant something)
+            m = B.flag_unstable(m, v, st, disc)
+            est = {k: jnp.where(m.status == _status.UNSTABLE, jnp.nan, x) for k, x in est.items()}
             vals.update({f"tracking.{k}": x for k, x in {**m._asdict(), **est}.items()})
+            extra["tracking_status"] = m.status
         if paths:
             keys = jax.vmap(lambda sd: B.seed_key(v["seeds.root"], sd))(jnp.asarray(seeds, jnp.int32))
             per = {}
@@ -390,6 +396,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         for kind in COUNTS:
             out.update({f"{kind}{k}": c for k, c in enumerate(extra.get(kind, ()))})
         out.update({f"cap{k}": on for k, on in enumerate(extra.get("cap_active", ()))})
+        if "tracking_status" in extra:
+            out["tracking_status"] = extra["tracking_status"]
         return out
 
     def jacobian(row, _):
@@ -428,6 +436,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     piecewise = [m for m in metrics if m.split(".")[-1] in PIECEWISE_CONSTANT]
     J[[metrics.index(m) for m in piecewise], :] = np.nan
     no_value = [m for j, m in enumerate(metrics) if not np.isfinite(base_vals[j])]
+    # the points whose tracking loop is flagged (diverged, non-finite, unstable by its poles): named in the notes
+    tstatus = pv["tracking_status"].to_numpy() if "tracking_status" in pv else np.zeros(len(pts), int)
+    flagged_at = []
+    for k, w in enumerate(what):
+        if int(tstatus[k]) != _status.OK and w[0] in ("base", "low", "high"):
+            where = "the base point" if w[0] == "base" else f"the {w[0]} point of {names[w[1][0]]}"
+            flagged_at.append(f"{where} ({_status.name(int(tstatus[k]))})")
     recs, oat = [], []
     for j, m in enumerate(metrics):
         for i, n in enumerate(names):
@@ -496,6 +511,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                  "duration and distance, see jaxtraj/study/sensitivity.py). ")
     if _paths(metrics):
         note += f"Monte Carlo metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
+    if flagged_at:
+        note += (f"The tracking loop is flagged at {', '.join(flagged_at)}: its tracking.* metrics are NaN there "
+                 "(a loop unstable by its poles, or diverged, has no meaningful value). ")
     if no_value:
         note += (f"No finite value at the base point, so no derivative: {', '.join(no_value)} (a flagged loop, every "
                  "seed left out of a mean, or a loop not settled in the window). ")
@@ -529,7 +547,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
                            f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}"
                            + "".join(f"; {r[f'{kind}_seeds']} of {len(seeds)} seeds {kind}, out of the mean"
-                                     for kind in COUNTS if r.get(f"{kind}_seeds", -1) > 0))
+                                     for kind in COUNTS if r.get(f"{kind}_seeds", -1) > 0)
+                           + (f" (the base point's loop is {_status.name(int(tstatus[0]))})"
+                              if r["metric"].startswith("tracking.") and int(tstatus[0]) != _status.OK else ""))
+    if flagged_at:
+        out.summary.append(f"  the tracking loop is flagged at {', '.join(flagged_at)}: NaN there")
     return out
 
 
