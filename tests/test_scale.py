@@ -327,6 +327,34 @@ def test_run_studys_own_budget_is_named_as_its_source(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_sweeps_advised_count_beside_its_chunk_or_its_seeds_is_one_that_runs(tmp_path, capsys):
+    """--check had passed 9,709 tracking rows under 2M that the run then refused beside its chunk of two rows
+    ("ask for fewer rows"), and a Monte Carlo sweep's advice counted rows x seeds (349,525 rows advised,
+    refused with the same advice): both now advise a count of the axes' rows that --check passes and runs."""
+    import re
+
+    def check(text, budget, run=False):
+        f = tmp_path / "s.toml"
+        f.write_text(text)
+        argv = ["study", str(f), "--memory-budget", budget, "--no-progress"]
+        rc = main(argv + (["--out", str(tmp_path / "out"), "--force"] if run else ["--check"]))
+        return rc, capsys.readouterr().err
+
+    track = 'study = "sweep"\n[axes]\n"controller.kp" = {{ start = 1.0, stop = 2.0, num = {} }}\n[outputs]\ntracking = {{}}\n'
+    rc, err = check(track.format(9709), "2M")
+    assert rc == 2 and "for a chunk of 2 while it runs" in err, err
+    most = int(re.search(r"the largest row count that fits is ([\d,]+)", err).group(1).replace(",", ""))
+    assert check(track.format(most + 1), "2M")[0] == 2
+    rc, err = check(track.format(most), "2M", run=True)
+    assert rc == 0, err
+    mc = ('study = "sweep"\n[at]\n"seeds.count" = 2000\n[axes]\n"controller.kp" = {{ start = 10.0, stop = 100.0, '
+          'num = {} }}\n[outputs]\nmontecarlo = {{ paths = ["measurement"], metrics = ["rms_error"] }}\n')
+    rc, err = check(mc.format(349525), "200M")
+    assert rc == 2 and "axes x at.seeds.count = 349,525 x 2,000" in err, err
+    most = int(re.search(r"the largest row count of the axes that fits is ([\d,]+)", err).group(1).replace(",", ""))
+    assert most < 1000 and check(mc.format(most), "200M")[0] == 0 and check(mc.format(most + 1), "200M")[0] == 2
+
+
 ROW_TOO_LARGE = """study = "sweep"
 [at]
 {at}

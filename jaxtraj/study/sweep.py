@@ -196,15 +196,41 @@ def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precisio
     det = _outputs_of(outputs)
     if det.peaks or det.optimum or det.tracking:
         cols, need = BT.one_row(base, det, precision)
-        BT.check_size(n, n_axes, cols, f"{source}: axes")
-        if not step_axes:
+        if step_axes:  # rows of other sizes: the table here, each row's call by _check_longest_row
+            BT.check_size(n, n_axes, cols, f"{source}: axes")
+        else:  # a row too large alone is said as such; else the table with its least chunk
             _check_call(need, det, B.static_of(base).n_steps, source)
+            _check_beside(n, 8 * (n_axes + 2 * cols), need, f"{source}: axes", ("row count", 1))
     if paths:
         cols, need = BT.one_row(base, precision=precision, paths=paths)
-        BT.check_size(n * base.seeds.count, n_axes + 2, cols,
-                      f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}")
-        if not step_axes:
+        # the advice in the axes' rows, each run over every seed (it had counted rows x seeds: refused again)
+        what, count = f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}", \
+            ("row count of the axes", base.seeds.count)
+        if step_axes:
+            BT.check_size(n * base.seeds.count, n_axes + 2, cols, what, count=count)
+        else:
             _check_call(need, None, B.static_of(base).n_steps, source)
+            _check_beside(n * base.seeds.count, 8 * (n_axes + 2 + 2 * cols), need, what, count)
+
+
+def _check_beside(n_rows: int, per_row: int, need: int, what: str, count: tuple) -> None:
+    """The table (``n_rows`` of ``per_row`` bytes) and the least chunk the run
+    can plan beside it, two rows, within the memory budget, as
+    :mod:`jaxtraj.sweep` plans them: ``--check`` had passed a table that the
+    run then refused beside its chunk. The chunk's estimate is taken as one
+    row's call (``need``): the traced chunk of two rows estimates the same
+    (316 KiB for the default tracking row; what two rows add is their
+    outputs, a few values). ``count``: (what the advice names, rows each), as
+    for :func:`jaxtraj.batch.check_size`."""
+    from jaxtraj import memory
+
+    chunk = need
+    name, per = count
+    most = memory.largest_fitting(per_row * per, chunk)
+    advice = (f"the largest {name} that fits is {most:,}" if most >= 1 else
+              "not one row fits beside its chunk: raise the memory budget, or ask for fewer steps")
+    memory.check_fits(n_rows * per_row + chunk, f"{what}: a table of {n_rows:,} rows, with "
+                      f"{memory.format_bytes(chunk)} for a chunk of 2 while it runs", advice)
 
 
 #: the fields that set a run's number of steps
