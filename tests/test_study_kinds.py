@@ -359,6 +359,21 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
 
 
 
+def test_a_sweeps_monte_carlo_metric_that_no_path_estimates_is_refused(tmp_path, capsys):
+    """``nees`` over the measurement path alone: every row NaN after the whole run (it had run 1,000 seeds a
+    row to that); refused by --check as the sensitivity kind refuses it. Beside a path that estimates it,
+    the other path's columns are NaN and the file is valid."""
+    text = ('study = "sweep"\n[axes]\n"controller.kp" = [40.0, 60.0]\n[outputs]\n'
+            'montecarlo = {{ paths = {}, metrics = ["rms_error", "nees"] }}\n')
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "g.toml", text.format('["measurement"]'))), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert ("outputs.montecarlo.metrics[1] = 'nees': none of the paths ['measurement'] estimates it (their "
+            "estimation metrics: measurement: est_rms_position, skipped_updates)") in err, err
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "g.toml", text.format('["measurement", "ekf"]'))),
+                       "--check")
+    assert rc == 0, err
+
+
 def test_a_one_path_monte_carlo_sweep_writes_no_paired_table(tmp_path):
     """One path has nothing to be paired with: no paired table is written or named in the manifest (its
     paired.md had been a table with no columns and "(no rows)"); its statistics are those of the path."""

@@ -32,6 +32,7 @@ import pandas as pd
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
+from jaxtraj import feedback as FB
 from jaxtraj import montecarlo as MC
 from jaxtraj import plots
 from jaxtraj import specs as S
@@ -175,6 +176,13 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     # every row's checks across fields, here, before anything compiles (and for --check)
     rows = BT.cross(SF.axis_arrays(axes), zipped)
     BT.check_rows(base, rows, source, paths, common["precision"], optimum="optimum" in outputs)
+    if paths:  # an estimation metric no path computes: every row NaN after the whole run (as sensitivity refuses)
+        for i, m in enumerate(outputs["montecarlo"]["metrics"]):
+            if m in FB.ESTIMATION_METRICS and not any(m in FB.DEFINED_METRICS[p] for p in paths):
+                own = "; ".join(f"{p}: {', '.join(FB.DEFINED_METRICS[p]) or 'none'}" for p in paths)
+                raise ConfigError(f"{source}: outputs.montecarlo.metrics[{i}] = {m!r}: none of the paths "
+                                  f"{list(paths)!r} estimates it (their estimation metrics: {own}); the ekf and "
+                                  "ekf_model paths estimate every one")
     S.check_paths_draw(base, paths, f"outputs.montecarlo.paths = {list(paths)!r}", source,
                        display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", rows=rows)
     _check_longest_row(base, outputs, rows, paths, common["precision"], source)
