@@ -215,13 +215,7 @@ def _simulate_specs(args, fields=None, tuned=()):
     specs = S.parse(given, display=S.flag_name)
     S.check_needs(specs, given, display=S.flag_name, varied=tuned)
     S.check_split_given(specs, given, display=S.flag_name)
-    if "seeds.first" in given:
-        from jaxtraj import build as B
-
-        if not B.static_of(specs).noisy:
-            raise ValueError(f"{S.flag_name('seeds.first')} = {given['seeds.first']}: has no effect on a loop that "
-                             "draws no noise (an exact encoder, no --load-noise): every seed gives the same run")
-    return specs
+    return specs  # a --seed of a loop that draws no noise is refused by check_needs, as in a study file
 
 
 def _cmd_simulate(args) -> int:

@@ -303,6 +303,7 @@ NEEDS = {
     "sensor.azimuth_std": ("sensor.feedback", ("measurement", "ekf", "ekf_model")),
     "filter.q": ("sensor.feedback", ("ekf", "ekf_model")),
     "filter.nees_limit": ("sensor.feedback", ("ekf", "ekf_model")),
+    "filter.p0": ("sensor.feedback", ("ekf", "ekf_model")),
     "controller.kb": ("controller.antiwindup", ("backcalc",)),
     "plant.mode_damping": ("plant.mode_freq", None),
     "move.vmax": ("move.plan", ("optimum",)),
@@ -347,6 +348,14 @@ def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[
             need = f"{_name(other, display)} = " + " or ".join(repr(a) for a in allowed)
         what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")
         raise ConfigError(f"{pre}{what}: has no effect without {need}")
+    # a seed of a loop that draws nothing (no Monte Carlo path beside it): every seed gives the same run
+    noise = ("sensor.feedback", *ENCODER_NOISE)
+    draws = bool(paths) or specs.sensor.feedback != "encoder" or any(get(specs, f) > 0 for f in ENCODER_NOISE)
+    for k in ("seeds.first", "seeds.root"):
+        if k in given and not draws and not set(noise) & set(varied):
+            what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")
+            raise ConfigError(f"{pre}{what}: has no effect on a loop that draws no noise (an exact encoder, no "
+                              f"{_name('loop.load_noise', display)}): every seed gives the same run")
 
 
 #: the fields whose noise an exact-encoder path draws (the other paths read the noisy range/azimuth sensor)

@@ -87,6 +87,9 @@ def test_a_ctrl_c_while_the_cli_loads_is_one_line_and_130(monkeypatch, capsys):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cli, "build_parser", cut)
+    # in this process: its status returned (an interrupted command's process ends at once: console.finish,
+    # checked in a subprocess by test_a_signal_while_xla_compiles_ends_the_process_with_its_status_not_a_crash)
+    monkeypatch.setattr(console, "finish", lambda rc: rc)
     assert console.main() == 130 and capsys.readouterr().err == "jaxtraj: interrupted\n"
     import tomllib
 

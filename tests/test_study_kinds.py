@@ -1150,6 +1150,14 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
 
 
 @pytest.mark.parametrize("text, needle", [
+    # the filter's initial covariance beside an encoder-fed loop, and a seed of a loop that draws no noise
+    # (accepted before, though simulate refuses --seed there)
+    ('study = "sweep"\n[at]\n"filter.p0" = [[1.0, 2.0], [2.0, 1.0]]\n[axes]\n"controller.kp" = [40.0, 60.0]\n'
+     "[outputs]\ntracking = {}\n", "has no effect without at.sensor.feedback = 'ekf' or 'ekf_model'"),
+    ('study = "sweep"\n[at]\n"seeds.first" = 5\n[axes]\n"controller.kp" = [40.0, 60.0]\n[outputs]\ntracking = {}\n',
+     "at.seeds.first = 5: has no effect on a loop that draws no noise (an exact encoder, no at.loop.load_noise)"),
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["tracking.rms_error"]\n[at]\n"seeds.root" = 5\n',
+     "at.seeds.root = 5: has no effect on a loop that draws no noise"),
     # a sweep: an axis, a base-point field (they had given identical rows, silently)
     ('study = "sweep"\n[axes]\n"controller.kb" = [1.0, 5.0]\n[outputs]\ntracking = {}\n',
      "axes.controller.kb: has no effect without at.controller.antiwindup = 'backcalc'"),
@@ -1186,8 +1194,17 @@ def test_a_study_field_without_an_effect_is_refused(tmp_path, capsys, text, need
 def test_a_field_read_by_a_monte_carlo_path_or_an_optimum_is_taken(tmp_path):
     """What a study file reads whatever sensor.feedback or move.plan say: the range
     sensor of a Monte Carlo measurement path beside an encoder-fed loop, the caps
-    of an optimum output; and a dependency that is itself an axis."""
-    for text in ('study = "sweep"\n[at]\n"sensor.range_std" = 0.1\n"seeds.count" = 2\n[axes]\n'
+    of an optimum output; and a dependency that is itself an axis. A seed where
+    the loop draws noise: a noise axis, load noise, a noisy feedback, a Monte Carlo output."""
+    for text in ('study = "sweep"\n[at]\n"seeds.first" = 5\n[axes]\n"sensor.noise" = [0.0, 0.01]\n[outputs]\n'
+                 'tracking = {}\n',
+                 'study = "sweep"\n[at]\n"seeds.first" = 5\n"loop.load_noise" = 0.01\n[axes]\n'
+                 '"controller.kp" = [1.0, 5.0]\n[outputs]\ntracking = {}\n',
+                 'study = "sweep"\n[at]\n"seeds.root" = 5\n"sensor.feedback" = "ekf"\n[axes]\n'
+                 '"controller.kp" = [1.0, 5.0]\n[outputs]\ntracking = {}\n',
+                 'study = "sweep"\n[at]\n"seeds.first" = 5\n"seeds.count" = 2\n[axes]\n'
+                 '"controller.kp" = [1.0, 5.0]\n[outputs]\nmontecarlo = { paths = ["measurement"] }\n',
+                 'study = "sweep"\n[at]\n"sensor.range_std" = 0.1\n"seeds.count" = 2\n[axes]\n'
                  '"controller.kp" = [1.0, 5.0]\n[outputs]\nmontecarlo = { paths = ["measurement"] }\n',
                  'study = "sweep"\n[axes]\n"move.vmax" = [90.0, 100.0]\n[outputs]\noptimum = {}\n',
                  'study = "sweep"\n[axes]\n"plant.mode_freq" = [0.0, 30.0]\n"plant.mode_damping" = [0.01, 0.05]\n'
