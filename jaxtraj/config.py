@@ -193,7 +193,7 @@ def _check_field(source: str, key: str, value, f: Field):
     raise AssertionError(f.kind)
 
 
-_AXIS_FORMS = "a table {start = .., stop = .., num = .., log = false} or {values = [..]}"
+_AXIS_FORMS = "a list [V1, V2, ..], a table {start = .., stop = .., num = .., log = false} or {values = [..]}"
 
 
 def _check_axis(source: str, key: str, value, f: Field) -> Axis:
@@ -264,7 +264,8 @@ def validate(raw: dict, schema: dict, source: str, prefix: str = "", partial: bo
         flags, ``--kp``, where a study file names ``controller.kp``).
     """
     if not isinstance(raw, dict):
-        raise ConfigError(f"{source}: {prefix.rstrip('.') or 'file'} must be a table")
+        raise ConfigError(f"{source}: {prefix.rstrip('.') or 'file'} = {toml_value(raw)}: must be a table "
+                          "({ key = value, .. })")
     out: dict = {}
     for key, value in raw.items():
         dotted = prefix + key

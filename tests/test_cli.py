@@ -833,7 +833,7 @@ def test_simulate_feedback_json(capsys, feedback):
     (["simulate", "--feedback", "ekf-model", "--inductance", "0.002"], "--feedback = 'ekf-model': the model-based"),
     (["simulate", "--feedback", "ekf", "--seed", "-1"], "--seed = -1: must be an integer in [0, 2147483647]"),
     (["study", "montecarlo", "--seeds", "0"], "--seeds = 0: must be an integer in [1, 2**31)"),
-    (["study", "pid_gains", "--seeds", "10"], "only a Monte Carlo study takes --seeds"),
+    (["study", "pid_gains", "--seeds", "10"], "--seeds sets the seed count of a study that draws them"),
 ])
 def test_montecarlo_bad_input_exit_2(capsys, argv, needle):
     # in-process (the subprocess tests above show the same path prints no traceback)

@@ -68,7 +68,7 @@ def test_base_loads_with_defaults(tmp_path):
         (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", "split = [0.1, 0.9]"),
          r"sweep.split\[1\] = 0.9"),
         (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", "split = 0.2"),
-         r"sweep.split = 0.2: must be a table"),
+         r"sweep.split = 0.2: must be a list \[V1, V2, ..\], a table \{start"),  # the list form named too
         (BASE.replace("split = { start = 0.01, stop = 0.5, num = 100 }", ""), r"sweep.split is missing"),
         ("precision = 'float16'\n" + BASE, r"precision = 'float16': must be one of 'float64', 'float32'"),
         (BASE.replace('study = "split_sweep"', 'study = "split_swep"'),

@@ -359,6 +359,31 @@ montecarlo = {{ paths = ["measurement", "ekf"] }}
 
 
 
+@pytest.mark.parametrize("text, needle", [
+    # each had named a value the file does not have ("study = None", "axes = None") or left out what is allowed
+    ('[axes]\n"controller.kp" = [40.0, 60.0]\n[outputs]\ntracking = {}\n',
+     "study is missing: study = KIND names the file's kind, one of 'montecarlo',"),
+    ('study = "sweep"\n[outputs]\ntracking = {}\n', "[axes] is missing: must be a non-empty table of spec fields"),
+    ('study = "sweep"\n[axes]\n"controller.kp" = 50.0\n[outputs]\ntracking = {}\n',
+     "axes.controller.kp = 50.0: must be a list [V1, V2, ..], a table {start"),
+    ('study = "sweep"\n[axes]\n"controller.kp" = [40.0, 60.0]\n[outputs]\ntracking = 5\n',
+     "outputs.tracking = 5: must be a table ({ key = value, .. })"),
+    # a column the tracking output holds when asked for: how to have it, not the nearest name
+    ('study = "sweep"\n[axes]\n"controller.kp" = [40.0, 60.0]\n[outputs]\ntracking = { poles = false }\n'
+     '[figures]\nmetrics = ["tracking.spectral_radius"]\n',
+     "not a column of this sweep: the tracking output holds it with outputs.tracking = { poles = true }"),
+    # a tracking name a sensitivity does not differentiate: which it does (it had advised 'tracking.nis')
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["tracking.gain_margin"]\n',
+     "metrics[0] = 'tracking.gain_margin': 'gain_margin' is not a loop metric a sensitivity differentiates; "
+     "tracking.METRIC takes METRIC in rms_error, max_error,"),
+    ('study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["montecarlo.ekf.rms_eror"]\n',
+     "metrics[0] = 'montecarlo.ekf.rms_eror' (did you mean 'rms_error'?)"),
+])
+def test_a_refusal_names_what_the_file_has_and_what_is_allowed(tmp_path, capsys, text, needle):
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "r.toml", text)), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
+
+
 def test_a_sweeps_monte_carlo_metric_that_no_path_estimates_is_refused(tmp_path, capsys):
     """``nees`` over the measurement path alone: every row NaN after the whole run (it had run 1,000 seeds a
     row to that); refused by --check as the sensitivity kind refuses it. Beside a path that estimates it,
@@ -699,7 +724,9 @@ def test_study_check_and_describe(tmp_path, capsys):
      "figures.metrics[0] = 'peaks.peak_acceleraton' (did you mean 'peaks.peak_acceleration'?): not a metric column"),
     (lambda t: t + '[figures]\nmetrics = ["tracking.rms_error"]\n', "figures.metrics[0] = 'tracking.rms_error'"),
     (lambda t: t.replace("peaks = {}", "tracking = {}") + '[figures]\nmetrics = ["tracking.gain_margin"]\n',
-     "figures.metrics[0] = 'tracking.gain_margin'"),  # margins = false: not a column
+     # margins = false: not a column, and the refusal says how to have it (it had advised the nearest name)
+     "figures.metrics[0] = 'tracking.gain_margin': not a column of this sweep: the tracking output holds it with "
+     "outputs.tracking = { margins = true }"),
     (lambda t: t.replace('"move.distance" = 100.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
     (lambda t: t.replace('"move.distance" = 100.0', '"move.split" = 0.25'),
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),

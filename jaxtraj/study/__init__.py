@@ -91,10 +91,12 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
     kind = raw.get("study")
     study = _kind(kind) if isinstance(kind, str) else None
     if study is None:
+        kinds = ", ".join(repr(s) for s in REGISTRY)
+        if "study" not in raw:  # it had said "study = None"
+            raise _config.ConfigError(f"{path}: study is missing: study = KIND names the file's kind, one of {kinds} "
+                                      "(jaxtraj study --describe)")
         hint = _config.did_you_mean(kind, REGISTRY)
-        raise _config.ConfigError(
-            f"{path}: study = {kind!r}{hint}: must be one of {', '.join(repr(s) for s in REGISTRY)}"
-        )
+        raise _config.ConfigError(f"{path}: study = {kind!r}{hint}: must be one of {kinds}")
     if quick and "quick" not in raw:
         # its quick form would be the whole study, maybe hours where a quick check was asked for
         raise _config.ConfigError(f"{path}: --quick: the file has no [quick] table, so its quick form is the full "
@@ -108,8 +110,9 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         seeded_at = "at" in cfg and _draws_seeds(cfg)
         if "count" not in cfg.get("seeds", {}) and not seeded_at:
             what = "no Monte Carlo output or metric" if "at" in cfg else "no noise seeds"
-            raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has {what}; only a Monte Carlo "
-                                      "study takes --seeds")
+            raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has {what}; --seeds sets the "
+                                      "seed count of a study that draws them (a [seeds] table, a sweep's montecarlo "
+                                      "output, a sensitivity's montecarlo.* or ekf_advantage metric)")
         if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds < 2**31:
             # seeds are int32; how many fit is the memory budget's question (the study's check)
             raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 2**31)")

@@ -142,6 +142,12 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
         raise ConfigError(f"{source}: metrics = {metrics!r}: must be a non-empty list of distinct metrics")
     for i, m in enumerate(metrics):
         if m not in valid:
+            head, _, name = str(m).rpartition(".")
+            if head == "tracking" or (head.startswith("montecarlo.") and head.count(".") == 1):
+                # a known kind with a name it does not differentiate (the margins, the poles): say which it does
+                hint = _config.did_you_mean(name, _TRACK, 0.75)  # a typo; not the nearest of any name
+                raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: {name!r} is not a loop metric a "
+                                  f"sensitivity differentiates; {head}.METRIC takes METRIC in {', '.join(_TRACK)}")
             hint = _config.did_you_mean(m, valid, 0.5)
             raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: must be peaks.*, optimum.peak_acceleration, "
                               "tracking.*, montecarlo.PATH.* or ekf_advantage")

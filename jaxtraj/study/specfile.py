@@ -91,7 +91,8 @@ def specs_of(cfg: dict) -> S.Specs:
 def parse_axes(raw_axes, source: str) -> dict:
     """``{dotted: Axis}``, each a float spec field, values in its range."""
     if not isinstance(raw_axes, dict) or not raw_axes:
-        raise ConfigError(f"{source}: axes = {raw_axes!r}: must be a non-empty table of spec fields, "
+        what = "[axes] is missing" if raw_axes is None else f"axes = {raw_axes!r}"  # it had said "axes = None"
+        raise ConfigError(f"{source}: {what}: must be a non-empty table of spec fields, "
                           "e.g. \"move.distance\" = { start = 50.0, stop = 300.0, num = 20 }")
     out = {}
     for name, val in raw_axes.items():

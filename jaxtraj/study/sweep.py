@@ -132,6 +132,12 @@ def _check_figures(figs: dict, outputs: dict, base, axes, source: str) -> None:
     valid = figure_columns(outputs, base.sensor.feedback)
     for i, m in enumerate(figs["metrics"]):
         if m not in valid:
+            # a column the tracking output holds when asked for: say how (the nearest name had been advised)
+            flag = {"spectral_radius": "poles", "stable": "poles", "gain_margin": "margins",
+                    "phase_margin": "margins"}.get(m.removeprefix("tracking.")) if m.startswith("tracking.") else None
+            if flag and "tracking" in outputs:
+                raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}: not a column of this sweep: the tracking "
+                                  f"output holds it with outputs.tracking = {{ {flag} = true }}")
             hint = _config.did_you_mean(m, valid)
             raise ConfigError(f"{source}: figures.metrics[{i}] = {m!r}{hint}: not a metric column of this sweep's "
                               f"outputs ({', '.join(outputs)})")
