@@ -384,6 +384,29 @@ def test_a_refusal_names_what_the_file_has_and_what_is_allowed(tmp_path, capsys,
     assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
 
 
+def test_two_ramp_shapes_at_one_split_are_two_plans(tmp_path, capsys):
+    """A plan is a (split, shape) pair: the montecarlo and pid_gains kinds had refused a repeated split whatever
+    the shapes ("move.splits = 0.21: must be distinct values"). Two shapes at one split are two plans, named
+    with their shapes in the summary and the figures (the heatmaps had had one name); one pair twice is
+    refused."""
+    text = ('study = "pid_gains"\n[move]\nsplits = [0.21, 0.21]\nshapes = [0.5, {}]\n[loop]\nsettle = 0.1\n'
+            '[gains]\nkp = [40.0, 80.0]\nki = [100.0, 200.0]\nkd = [0.1, 0.3]\n')
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "p.toml", text.format("0.5"))), "--check")
+    assert rc == 2 and ("move.splits, move.shapes: the plan (split 0.21, shape 0.5) is repeated: each plan must be "
+                        "a distinct (split, shape) pair") in err, err
+    shipped = (St.find_study("montecarlo")).read_text()
+    mc = _write(tmp_path, "m.toml", shipped.replace("splits = [0.21, 0.5]", "splits = [0.21, 0.21]")
+                .replace("shapes = [0.5, 0.5454545454545454]", "shapes = [0.5, 0.6]"))
+    assert "splits = [0.21, 0.21]" in mc.read_text() and "shapes = [0.5, 0.6]" in mc.read_text()
+    assert _main(capsys, "study", str(mc), "--check")[0] == 0
+    target, out = St.run_study(str(_write(tmp_path, "p.toml", text.format("0.6"))), out=tmp_path / "pg",
+                               progress=False)
+    assert {"rms_heatmap_w0.21_shape0.5", "rms_heatmap_w0.21_shape0.6"} <= set(out.figures), out.figures
+    best = out.tables["best_gains"][0]
+    assert sorted(set(best["shape"])) == [0.5, 0.6] and len(best) == 6
+    assert any(line.startswith("  w = 0.21, shape 0.6, best by rms_error") for line in out.summary), out.summary
+
+
 def test_a_sweeps_monte_carlo_metric_that_no_path_estimates_is_refused(tmp_path, capsys):
     """``nees`` over the measurement path alone: every row NaN after the whole run (it had run 1,000 seeds a
     row to that); refused by --check as the sensitivity kind refuses it. Beside a path that estimates it,

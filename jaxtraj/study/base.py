@@ -7,6 +7,7 @@ from typing import Callable
 
 from jaxtraj import config as _config
 from jaxtraj import paper_values as _paper
+from jaxtraj.config import axis_values
 
 __all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans", "check_envelope",
            "chunks_read_back", "rate_text"]
@@ -106,7 +107,8 @@ def plans_schema(pid_forms: tuple) -> dict:
         "move": {
             "duration": F("float", _paper.DURATION, lo=0.0, lo_open=True),
             "distance": F("float", _paper.DISTANCE),
-            "splits": F("axis", lo=0.0, hi=0.5, lo_open=True, doc="split ratio of each plan"),
+            "splits": F("axis", lo=0.0, hi=0.5, lo_open=True, distinct=False,
+                        doc="split ratio of each plan (a plan is a distinct (split, shape) pair)"),
             "shapes": F("axis", lo=0.0, hi=1.0, lo_open=True, distinct=False,
                         doc="ramp shape of each plan (same length)"),
         },
@@ -123,9 +125,22 @@ def check_plans(cfg: dict, source: str) -> None:
     if len(cfg["move"]["splits"]) != len(cfg["move"]["shapes"]):
         raise _config.ConfigError(f"{source}: move.shapes: must have as many values as move.splits "
                                   f"({len(cfg['move']['shapes'])} vs {len(cfg['move']['splits'])})")
+    pairs = list(zip(axis_values(cfg["move"]["splits"]).tolist(), axis_values(cfg["move"]["shapes"]).tolist()))
+    if dup := next((p for i, p in enumerate(pairs) if p in pairs[:i]), None):
+        # two ramp shapes at one split are two plans; one pair twice is the same plan twice
+        raise _config.ConfigError(f"{source}: move.splits, move.shapes: the plan (split {dup[0]:g}, shape "
+                                  f"{dup[1]:g}) is repeated: each plan must be a distinct (split, shape) pair")
     check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
     if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
         raise _config.ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+
+
+def plan_label(cfg: dict, split: float, shape: float) -> str:
+    """How a plan of :func:`plans_schema` is named in figures and summaries: ``w = 0.21``, with its shape
+    where a split is repeated among the plans (``w = 0.21, shape 0.6``)."""
+    splits = axis_values(cfg["move"]["splits"])
+    repeated = len(set(splits.tolist())) < len(splits)
+    return f"w = {split:g}" + (f", shape {shape:g}" if repeated else "")
 
 
 def check_envelope(duration, distance, source: str, names: tuple) -> None:

@@ -30,8 +30,8 @@ from jaxtraj import plots, profile, status
 from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field, axis_values
-from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plans_schema,
-                                rate_text, register)
+from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plan_label,
+                                plans_schema, rate_text, register)
 from jaxtraj.tables import column_units, with_metric_units, with_status_names
 from jaxtraj.sweep import float_dtype
 
@@ -260,7 +260,8 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
                    f"feedback paths each: {rate}; flagged: "
                    + ", ".join(f"{p} {out.counts[p + '_flagged']}" for p in paths)]
     for _, r in pair[pair["metric"] == "rms_error"].iterrows():
-        case = f"  w = {r['split']:g}, Kp {r['kp']:.4g} Ki {r['ki']:.4g} Kd {r['kd']:.4g}: {r['comparison']} "
+        case = (f"  {plan_label(cfg, r['split'], r['shape'])}, Kp {r['kp']:.4g} Ki {r['ki']:.4g} Kd {r['kd']:.4g}: "
+                f"{r['comparison']} ")
         if r["pairs"] == 0:
             out.summary.append(case + f"RMS error: no pairs (flagged on all {r['excluded']} seeds)")
             continue
@@ -303,10 +304,11 @@ def _sensitivity(cfg, paths, progress):
     inv = {short: dotted for dotted, short in _COLUMNS.items()}
     table.insert(table.columns.get_loc("value") + 1, "unit", [BT.unit_of(inv[f]) for f in table["factor"]])
     s = cfg["sensor"]
+    first = plan_label(cfg, *(float(axis_values(cfg["move"][k])[0]) for k in ("splits", "shapes")))
     notes = ["How the filters' advantage in RMS tracking error changes with one noise level at a time (others at "
              f"their defaults: range_std {s['range_std']:g} mm, azimuth_std {s['azimuth_std']:g} rad, q "
              f"{cfg['filter']['q']:g} (mm/s)^2; for q only the filters' assumed process noise changes, the truth "
-             f"is the servo). First plan (w = {axis_values(cfg['move']['splits'])[0]:g}) and first gain set, "
+             f"is the servo). First plan ({first}) and first gain set, "
              f"{sc['seeds']} seeds per row (the same seeds in every row). *_minus_measurement: paired mean "
              "difference in RMS error [mm] with 95 % CI; *_relative: that over the measurement-path mean; "
              "*_flagged: seeds diverged (excluded)."]

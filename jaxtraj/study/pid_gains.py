@@ -24,8 +24,8 @@ from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
-from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plans_schema,
-                                rate_text, register)
+from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plan_label,
+                                plans_schema, rate_text, register)
 from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
@@ -191,7 +191,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                      "edge with thin margins: the grid bounds this optimum, it does not locate an interior one. "
                      "Sensor noise (results/montecarlo/) or a voltage limit (results/pid_gains_limited/) changes "
                      "that. The plans' own need (peak voltage of the inverse-model feedforward on the nominal "
-                     "servo): " + ", ".join(f"{plan_need(cfg, w, s):.1f} V at w = {w:g}" for w, s in zip(splits, shapes))
+                     "servo): " + ", ".join(f"{plan_need(cfg, w, s):.1f} V at {plan_label(cfg, w, s)}"
+                                         for w, s in zip(splits, shapes))
                      + ".")
     if n_plants > 1:
         best_note += (f" Rows of the nominal plant (inertia_scale {nom_i:g}, torque_scale {nom_t:g}); "
@@ -208,14 +209,16 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     agree = float(((full["spectral_radius"] >= 1) == (full["status"] == status.DIVERGED)).mean())
 
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
-        b = best[(best["split"] == w) & (best["best_by"] == "rms_error")].iloc[0]
+        b = best[(best["split"] == w) & (best["shape"] == s) & (best["best_by"] == "rms_error")].iloc[0]
         sl = grp[grp["ki"] == b["ki"]]
         sl = sl.assign(rms_error=sl["rms_error"].where(sl["status"] == status.OK))  # flagged cells blank
         piv = sl.pivot_table(index="kp", columns="kd", values="rms_error")
-        out.figures[f"rms_heatmap_w{w:g}"] = plots.heatmap(
+        # the shape in the name only where a split repeats (two plans' figures had had one name)
+        name = f"rms_heatmap_w{w:g}" + (f"_shape{s:g}" if "shape" in plan_label(cfg, w, s) else "")
+        out.figures[name] = plots.heatmap(
             piv.columns.to_numpy(), piv.index.to_numpy(), piv.to_numpy(), xlabel="Kd [V s/mm]",
             ylabel="Kp [V/mm]", label="RMS tracking error [mm]",
-            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan w = {w:g}",
+            title=f"RMS error over (Kp, Kd) at Ki = {b['ki']:.4g}, plan {plan_label(cfg, w, s)}",
             mark=(b["kd"], b["kp"]), flagged="flagged: diverged or unstable by its poles (no RMS error)")
 
     t = None
@@ -230,8 +233,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         prof = profile.three_stage_split(cfg["move"]["duration"], cfg["move"]["distance"], float(b["split"]),
                                          float(b["shape"]))
         plan = _evaluate(prof, t)
-        planned = f"plan, w = {b['split']:g}"
-        tracked = (f"{plots.feedback_label('encoder')} (exact), w = {b['split']:g} (Kp {b['kp']:.3g}, "
+        planned = f"plan, {plan_label(cfg, b['split'], b['shape'])}"
+        tracked = (f"{plots.feedback_label('encoder')} (exact), {plan_label(cfg, b['split'], b['shape'])} "
+                   f"(Kp {b['kp']:.3g}, "
                    f"Ki {b['ki']:.3g}, Kd {b['kd']:.3g})")
         panels[tracked] = (np.asarray(tr.position), vel, acc)
         panels[planned] = (np.asarray(plan.position), np.asarray(plan.velocity), np.asarray(plan.acceleration))
@@ -249,8 +253,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                    f"{rate_text(steps, res, read_back)}; "
                    f"{out.counts['diverged']} diverged; poles agree with the simulation on {100 * agree:.2f} %"]
     for _, b in best.iterrows():
-        out.summary.append(f"  w = {b['split']:g}, best by {b['best_by']}: Kp {b['kp']:.4g}, Ki {b['ki']:.4g}, "
-                           f"Kd {b['kd']:.4g}: RMS {b['rms_error']:.4g} mm, max {b['max_error']:.4g} mm")
+        out.summary.append(f"  {plan_label(cfg, b['split'], b['shape'])}, best by {b['best_by']}: "
+                           f"Kp {b['kp']:.4g}, Ki {b['ki']:.4g}, Kd {b['kd']:.4g}: RMS {b['rms_error']:.4g} mm, max {b['max_error']:.4g} mm")
     return out
 
 
