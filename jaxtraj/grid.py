@@ -7,6 +7,13 @@ and its neighbours. The returned value is achieved by the returned point, so
 it bounds the optimum of the symmetric form from above; with the defaults
 (101 points, 4 refinements) the final spacing is about 1e-8 of the box, so
 the bound is tight to well below the 0.1 % that the optimisers are judged by.
+Under an active cap the optimum lies on the cap's boundary, along which the
+value is flat: the zoom follows the coarse grid's best cell, so the value
+stays tight but the point may lie off along the boundary. With vmax = 86.75
+mm/s on the paper's move the grid gives 200.0020 mm/s^2 at split 0.3674,
+against 199.9994 at split 0.3649 on the boundary itself (a line search
+along it, outside the project, stop 34): 1.3e-5 in the value, 0.0024 in the
+split. A capped optimum's split is known to less precision than its value.
 
 Also here: the pre-flight feasibility check of the caps (the smallest cap on
 velocity or jerk that a profile of the family can meet, from the same grid).
