@@ -806,8 +806,9 @@ def main(argv: list[str] | None = None) -> int:
 
         term = isinstance(exc, Terminated)
         logged = getattr(exc, "jaxtraj_log", None)
-        print(f"jaxtraj: {'terminated' if term else 'interrupted'}"
-              + (f" (an error raised while it stopped is in {logged})" if logged else ""), file=sys.stderr)
+        said = "" if not logged else (f" (an error raised while it stopped is in {logged})" if not
+                                      logged.startswith("(") else f" (an error was raised while it stopped; {logged[1:]}")
+        print(f"jaxtraj: {'terminated' if term else 'interrupted'}{said}", file=sys.stderr)
         return 143 if term else 130
     except BrokenPipeError:
         # `jaxtraj simulate ... | head -1`: the reader left; no error line to a pipe nobody reads, and stdout

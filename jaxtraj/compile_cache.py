@@ -38,12 +38,14 @@ programs.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
 import os
 import pickle
 import sys
+import tempfile
 import threading
 import time
 import warnings
@@ -98,6 +100,7 @@ def enable(no_cache: bool = False) -> Path | None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     _atomic_xla_entries()
+    _sweep_temporaries(path)
     _ACTIVE[:] = [path]
     return path
 
@@ -111,9 +114,12 @@ def _atomic_xla_entries() -> bool:
     afresh and kept the damaged file. Here the file cache JAX makes is one
     whose ``put`` writes a temporary file and renames it (as :func:`_write`),
     over an entry already there (JAX puts only after a miss or a failed read
-    and a compile), with a one-line note where that entry was damaged. Reads
-    are JAX's own, at no extra cost. Reaches into ``jax._src`` (the cache has no public hook): where that
-    is not as expected, JAX's cache is left as it is and False returned."""
+    and a compile), with a one-line note where that entry was damaged, and
+    JAX's two-line warning of the failed read is left out. Reads are JAX's
+    own, at no extra cost. A size-limited cache (``jax_compilation_cache_max_size``)
+    or one that checks its contents keeps JAX's own writes and warning. Reaches
+    into ``jax._src`` (the cache has no public hook): where that is not as
+    expected, JAX's cache is left as it is and False returned."""
     try:
         from jax._src import compilation_cache as cc
         from jax._src import lru_cache
@@ -122,17 +128,13 @@ def _atomic_xla_entries() -> bool:
     make = getattr(cc, "get_file_cache", None)
     if make is None or not hasattr(lru_cache, "LRUCache") or not hasattr(cc, "decompress_executable"):
         return False
-    # JAX's two-line warning of the failed read: the put below mends the entry and says so in one line (set
-    # on every call: a caller's warnings.catch_warnings block, pytest's among them, restores the filters)
-    warnings.filterwarnings("ignore", message="Error reading persistent compilation cache entry",
-                            category=UserWarning)
     if getattr(make, "jaxtraj_atomic", False):
+        if getattr(getattr(cc, "_cache", None), "jaxtraj_mends", False):
+            _quiet_failed_reads()  # again: a caller's warnings.catch_warnings block (pytest's) restores filters
         return True
 
     class AtomicEntries(lru_cache.LRUCache):
         def put(self, key: str, value: bytes) -> None:
-            if self.eviction_enabled:  # a size limit: JAX's locked bookkeeping of sizes and access times
-                return super().put(key, value)
             if not key:
                 raise ValueError("key cannot be empty")
             entry = Path(str(self.path)) / f"{key}{lru_cache._CACHE_SUFFIX}"
@@ -146,15 +148,40 @@ def _atomic_xla_entries() -> bool:
                           file=sys.stderr)
             _write(entry, value)
 
+    AtomicEntries.jaxtraj_mends = True
+
     def get_file_cache(path):
         made = make(path)
-        if made is not None and type(made[0]) is lru_cache.LRUCache:
+        # a plain cache only: JAX's size-limited one keeps its own locked bookkeeping, and its contents check
+        # (VerificationCache) its own writes; those keep JAX's warning too, as nothing mends their entries
+        if made is not None and type(made[0]) is lru_cache.LRUCache and not made[0].eviction_enabled:
             made[0].__class__ = AtomicEntries
+            _quiet_failed_reads()
         return made
 
     get_file_cache.jaxtraj_atomic = True
     cc.get_file_cache = get_file_cache
     return True
+
+
+def _quiet_failed_reads() -> None:
+    """JAX's two-line warning of a failed read, left out where the cache in use mends the entry at its next
+    put and says so in one line."""
+    warnings.filterwarnings("ignore", message="Error reading persistent compilation cache entry",
+                            category=UserWarning)
+
+
+def _sweep_temporaries(folder: Path, older_than: float = 3600.0) -> None:
+    """Remove the temporary files of writers killed before their rename (:func:`_write`), an hour old or
+    more (a younger one may be another process's write in progress)."""
+    now = time.time()
+    for sub in (folder, folder / "export"):
+        for tmp in sub.glob(".*.tmp"):
+            try:
+                if now - tmp.stat().st_mtime > older_than:
+                    tmp.unlink()
+            except OSError:
+                pass
 
 
 def active() -> Path | None:
@@ -298,9 +325,17 @@ def _lazy(compile_, run):
 
 def _write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
+    # a name of its own per write (two threads of one process may put one key); one a kill leaves behind is
+    # swept by enable() after an hour
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)  # atomic: a concurrent reader sees the old file or the new one
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 #: names of the inner functions that kernels are traced from, which say nothing to a user

@@ -38,9 +38,18 @@ def finish(rc: int) -> int:
     jaxtraj simulate --no-cache --feedback ekf``). Every cleanup of the
     command (the folder's lock, the staging folder, the resume hint) has run
     by the time :func:`jaxtraj.cli.main` returns, so an interrupted command
-    skips finalisation (``os._exit``) once its output is flushed."""
+    skips finalisation (``os._exit``) once its output is flushed. What it
+    skips with it: the ``atexit`` handlers, JAX's among them (a distributed
+    run's shutdown: its peers see the process end, as on a kill); jaxtraj's
+    one, the copy of the packaged studies a zip install makes, is removed
+    here."""
     if rc not in INTERRUPTED:
         return rc
+    catalog = sys.modules.get("jaxtraj.catalog")
+    for folder in getattr(catalog, "_EXTRACTED", ()):
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()

@@ -64,7 +64,7 @@ def _load_jax():
 
 __all__ = ["DEFAULT_SHARE", "ENV_VAR", "MemoryBudgetError", "available_bytes", "budget_source", "default_budget",
            "parse_size", "format_bytes", "budget", "use", "estimate", "estimate_jaxpr", "compiled_bytes", "check_fits",
-           "largest_fitting"]
+           "largest_fitting", "pinned"]
 
 #: share of the available memory a run is allowed by default
 DEFAULT_SHARE = 0.5
@@ -265,6 +265,11 @@ def budget() -> int:
     :func:`default_budget`."""
     b = _BUDGET.get()
     return default_budget() if b is None else b
+
+
+def pinned() -> int | None:
+    """The budget of the innermost :func:`use` block, or None outside one."""
+    return _BUDGET.get()
 
 
 def budget_source() -> str:

@@ -246,7 +246,8 @@ def test_a_damaged_xla_entry_is_replaced_and_entries_are_written_whole(tmp_path,
 
     x = jnp.arange(3.0)
     want = np.asarray(jax.jit(cache_probe)(x))
-    (probe,) = CC.active().glob("jit_cache_probe-*-cache")
+    # this run's entry: the newest (a user's own JAXTRAJ_CACHE_DIR may hold others, of other versions)
+    probe = max(CC.active().glob("jit_cache_probe-*-cache"), key=lambda p: p.stat().st_mtime_ns)
     probe.write_bytes(probe.read_bytes()[:40])
     jax.clear_caches()
     with warnings.catch_warnings(record=True) as seen:

@@ -343,7 +343,7 @@ def test_a_sweeps_advised_count_beside_its_chunk_or_its_seeds_is_one_that_runs(t
     track = 'study = "sweep"\n[axes]\n"controller.kp" = {{ start = 1.0, stop = 2.0, num = {} }}\n[outputs]\ntracking = {{}}\n'
     rc, err = check(track.format(9709), "2M")
     assert rc == 2 and "for a chunk of 2 while it runs" in err, err
-    most = int(re.search(r"the largest row count that fits is ([\d,]+)", err).group(1).replace(",", ""))
+    most = int(re.search(r"the largest row count of the axes that fits is ([\d,]+)", err).group(1).replace(",", ""))
     assert check(track.format(most + 1), "2M")[0] == 2
     rc, err = check(track.format(most), "2M", run=True)
     assert rc == 0, err
@@ -353,6 +353,12 @@ def test_a_sweeps_advised_count_beside_its_chunk_or_its_seeds_is_one_that_runs(t
     assert rc == 2 and "axes x at.seeds.count = 349,525 x 2,000" in err, err
     most = int(re.search(r"the largest row count of the axes that fits is ([\d,]+)", err).group(1).replace(",", ""))
     assert most < 1000 and check(mc.format(most), "200M")[0] == 0 and check(mc.format(most + 1), "200M")[0] == 2
+    # not one row of the axes fits with its seeds: the advice is a seed count, which --check then passes
+    rc, err = check(mc.format(2).replace('"seeds.count" = 2000', '"seeds.count" = 10000000'), "200M")
+    assert rc == 2 and "not one row of the axes fits with 10,000,000 seeds" in err, err
+    fit = int(re.search(r"the largest at.seeds.count that fits is ([\d,]+)", err).group(1).replace(",", ""))
+    assert check(mc.format(2).replace('"seeds.count" = 2000', f'"seeds.count" = {fit}'), "200M")[0] == 0
+    assert check(mc.format(2).replace('"seeds.count" = 2000', f'"seeds.count" = {fit + 1}'), "200M")[0] == 2
 
 
 ROW_TOO_LARGE = """study = "sweep"
@@ -553,14 +559,16 @@ def test_a_signal_while_xla_compiles_ends_the_process_with_its_status_not_a_cras
     env = {**os.environ, "JAXTRAJ_PROGRESS": "1", "PYTHONFAULTHANDLER": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "jaxtraj", "simulate", "--no-cache", "--feedback", "ekf",
                              "--seed", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    seen = []
+    seen, sent = [], False
     for line in proc.stderr:  # the notice comes a second into a compile, from a timer while XLA works
         seen.append(line)
         if line.startswith("jaxtraj: compiling"):
             proc.send_signal(signal.SIGTERM)
+            sent = True
             break
     _, rest = proc.communicate(timeout=120)
     err = "".join(seen) + rest
+    assert sent, f"no compile notice to send the signal on: {err}"
     assert proc.returncode == 143 and "jaxtraj: terminated" in err and "Fatal Python error" not in err, err
 
 

@@ -914,12 +914,33 @@ metrics = ["montecarlo.ekf.rms_error"]
     with pytest.raises(ConfigError, match=r"--seeds = 100: .*seeds.first"):
         St.load_study(str(sens), seeds=100)  # the base point's check: first + count within int32
     # the file's checks run on the count given, the memory budget's too (they had been skipped)
-    with pytest.raises(ConfigError, match=r"--seeds = 2000000000: .*over the memory budget"):
+    with pytest.raises(ConfigError, match=r"axes x --seeds = 2 x 2,000,000,000: .*over the memory budget"):
         St.load_study(str(sweep), seeds=2_000_000_000)
     plain = _write(tmp_path, "plain.toml", 'study = "sweep"\n[axes]\n"controller.kp" = [1.0, 2.0]\n'
                                            "[outputs]\ntracking = {}\n")
     with pytest.raises(ConfigError, match="--seeds = 3: study 'sweep' has no Monte Carlo output or metric"):
         St.load_study(str(plain), seeds=3)
+
+
+def test_seeds_flag_is_checked_in_the_files_place_and_a_refusal_of_the_files_own_count_is_not_its(tmp_path,
+                                                                                                  capsys):
+    """--seeds replaces the file's count before anything is checked: a file whose own count is over the
+    budget (or out of range) runs with --seeds, and a refusal names --seeds only for --seeds's value (it
+    had refused the file's 10,000,000 seeds and named them "--seeds")."""
+    big = _write(tmp_path, "mc.toml", 'study = "sweep"\n[at]\n"seeds.count" = 10000000\n[axes]\n'
+                                      '"controller.kp" = [40.0, 60.0]\n[outputs]\nmontecarlo = { paths = ["measurement"] }\n')
+    rc, _, err = _main(capsys, "study", str(big), "--check", "--memory-budget", "200M")
+    assert rc == 2 and "at.seeds.count = 2 x 10,000,000" in err and "--seeds" not in err, err
+    rc, _, err = _main(capsys, "study", str(big), "--check", "--memory-budget", "200M", "--seeds", "10")
+    assert rc == 0, err
+    rc, _, err = _main(capsys, "study", str(big), "--check", "--memory-budget", "200M", "--seeds", "5000000")
+    assert rc == 2 and "axes x --seeds = 2 x 5,000,000" in err, err
+    shipped = St.find_study("montecarlo").read_text()
+    zero = _write(tmp_path, "m0.toml", shipped.replace("count = 10000", "count = 0"))
+    assert "count = 0" in zero.read_text()
+    rc, _, err = _main(capsys, "study", str(zero), "--check")
+    assert rc == 2 and "seeds.count = 0" in err, err
+    assert _main(capsys, "study", str(zero), "--check", "--seeds", "5")[0] == 0
 
 
 def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):

@@ -15,6 +15,7 @@ function returning a :class:`StudyOutput`.
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from pathlib import Path
@@ -101,44 +102,64 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         # its quick form would be the whole study, maybe hours where a quick check was asked for
         raise _config.ConfigError(f"{path}: --quick: the file has no [quick] table, so its quick form is the full "
                                   "study; run it without --quick, or add a [quick] table of smaller values")
-    if study.parse is not None:
-        cfg = study.parse(raw, str(path), quick)
-    else:
-        cfg = _config.load(raw, study.schema, str(path), quick=quick)
     if seeds is not None:
-        # a study of its own kind keeps its seeds in [seeds]; a sweep or sensitivity file at its base point
-        seeded_at = "at" in cfg and _draws_seeds(cfg)
-        if "count" not in cfg.get("seeds", {}) and not seeded_at:
-            what = "no Monte Carlo output or metric" if "at" in cfg else "no noise seeds"
-            raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has {what}; --seeds sets the "
-                                      "seed count of a study that draws them (a [seeds] table, a sweep's montecarlo "
-                                      "output, a sensitivity's montecarlo.* or ekf_advantage metric)")
-        if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds < 2**31:
-            # seeds are int32; how many fit is the memory budget's question (the study's check)
-            raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 2**31)")
-        if seeded_at:
-            # the file again, its (quick-merged) base point with this count: every check of the kind runs on
-            # it, the memory budget's included, as if the file said so
-            from jaxtraj.study import specfile as SF
-
-            merged = SF.split_quick(raw, str(path), quick)
-            at = dict(merged.get("at") or {})
-            at.pop("seeds.count", None)
-            if isinstance(at.get("seeds"), dict):  # the file's own style: a [at.seeds] table or dotted names
-                at["seeds"] = {**at["seeds"], "count": seeds}
-            else:
-                at["seeds.count"] = seeds
-            merged["at"] = at
-            try:
-                cfg = study.parse(merged, str(path), False)
-            except ValueError as exc:  # a check across fields or the memory budget: said of the flag
-                raise _config.ConfigError(f"--seeds = {seeds}: {exc}") from None
+        raw = _with_seeds(raw, study, seeds)
+    try:
+        if study.parse is not None:
+            cfg = study.parse(raw, str(path), quick)
         else:
-            cfg["seeds"] = {**cfg["seeds"], "count": seeds}
-    if study.check is not None:
-        set_precision(cfg["precision"])
-        study.check(cfg, str(path))
+            cfg = _config.load(raw, study.schema, str(path), quick=quick)
+        if study.check is not None:
+            set_precision(cfg["precision"])
+            study.check(cfg, str(path))
+    except ValueError as exc:
+        if seeds is None:
+            raise
+        # the count in the file is --seeds's (set everywhere the file gives one): a refusal of it names the flag
+        text = re.sub(r"(?<![\w.])(?:quick\.)?(?:at\.)?seeds\.count\b", "--seeds", str(exc))
+        raise _config.ConfigError(text) from None
     return study, cfg, path
+
+
+def _with_seeds(raw: dict, study: Study, seeds: int) -> dict:
+    """``raw`` with ``--seeds`` as its seed count, wherever the file gives one (its ``[seeds]`` table or a
+    sweep's or sensitivity's base point, and their ``[quick]`` forms), before anything is checked: every
+    check of the kind runs on it, the memory budget's included, as if the file said so (the file's own
+    count had been checked first, and a refusal of it named --seeds)."""
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds < 2**31:
+        # seeds are int32; how many fit is the memory budget's question (the study's check)
+        raise _config.ConfigError(f"--seeds = {seeds!r}: must be an integer in [1, 2**31)")
+    raw = dict(raw)
+    quick = dict(raw["quick"]) if isinstance(raw.get("quick"), dict) else None
+
+    def set_count(table: dict, key: str) -> dict:
+        table = dict(table or {})
+        if key == "seeds":  # a [seeds] table
+            return {**table, "count": seeds}
+        table.pop("seeds.count", None)  # a base point: dotted or an [at.seeds] table, the file's own style
+        if isinstance(table.get("seeds"), dict):
+            table["seeds"] = {**table["seeds"], "count": seeds}
+        else:
+            table["seeds.count"] = seeds
+        return table
+
+    if "seeds" in study.schema:
+        raw["seeds"] = set_count(raw.get("seeds"), "seeds")
+        if quick is not None and isinstance(quick.get("seeds"), dict) and "count" in quick["seeds"]:
+            quick["seeds"] = set_count(quick["seeds"], "seeds")
+    elif "at" in study.schema and _draws_seeds(raw):
+        raw["at"] = set_count(raw.get("at"), "at")
+        if quick is not None and isinstance(quick.get("at"), dict) and \
+                ("seeds.count" in quick["at"] or "count" in (quick["at"].get("seeds") or {})):
+            quick["at"] = set_count(quick["at"], "at")
+    else:
+        what = "no Monte Carlo output or metric" if "at" in study.schema else "no noise seeds"
+        raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has {what}; --seeds sets the "
+                                  "seed count of a study that draws them (a [seeds] table, a sweep's montecarlo "
+                                  "output, a sensitivity's montecarlo.* or ekf_advantage metric)")
+    if quick is not None:
+        raw["quick"] = quick
+    return raw
 
 
 def check_study(name_or_path: str, quick: bool = False, seeds: int | None = None) -> tuple[Study, Path, bool]:
@@ -189,7 +210,9 @@ def run_study(name_or_path: str, out: Path | None = None, quick: bool = False, f
     budget = _memory.budget() if memory_budget is None else int(memory_budget)
     # pinned for the run (the memory available moves while it runs); a refusal still names where it came from:
     # the budget in force (the CLI's --memory-budget, the default) or this call's memory_budget
-    source = _memory.budget_source() if budget == _memory.budget() else "set by run_study's memory_budget"
+    # (decided from the argument: the default budget moves with the memory free, so two reads can differ)
+    source = _memory.budget_source() if memory_budget is None or _memory.pinned() == budget else \
+        "set by run_study's memory_budget"
     with _memory.use(budget, source):
         return _run_study(name_or_path, out, quick, force, progress, seeds, resume, budget, command, format)
 

@@ -342,7 +342,7 @@ def _figures(cfg, df, paths, only_fig6=False):
         g = [float(axis_values(cfg["gains"][k])[gi]) for k in ("kp", "ki", "kd")]
         trajs = trajectories(g)
         t = np.asarray(trajs["measurement"][1].t[0])
-        case = f"w = {w0:g}, Kp {g[0]:g} Ki {g[1]:g} Kd {g[2]:g}"
+        case = f"{plan_label(cfg, w0, s0)}, Kp {g[0]:g} Ki {g[1]:g} Kd {g[2]:g}"
         if gi == 0:
             plan = profile.evaluate(prof, t)
             runs = {}

@@ -153,7 +153,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         f"{rate_text(steps, res, read_back)} (with the poles and margins of every gain set).",
     ], column_units(full))
     best_rows = []
-    robust = f"rms_error, GM >= {MIN_GAIN_MARGIN:g} and PM >= {MIN_PHASE_MARGIN:g} deg"
+    robust = (f"rms_error, GM >= {MIN_GAIN_MARGIN:g} (or a lower GM <= 1/{MIN_GAIN_MARGIN:g}) and "
+              f"PM >= {MIN_PHASE_MARGIN:g} deg")
     for (w, s), grp in df.groupby(["split", "shape"], sort=False):
         ok = grp[grp["status"] == status.OK]
         # the gain margin as a factor either way (tune.margin_factor): below 1 it is a lower margin

@@ -143,7 +143,7 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     for i, m in enumerate(metrics):
         if m not in valid:
             head, _, name = str(m).rpartition(".")
-            if head == "tracking" or (head.startswith("montecarlo.") and head.count(".") == 1):
+            if head == "tracking" or head.removeprefix("montecarlo.") in S.FEEDBACKS and head != "montecarlo":
                 # a known kind with a name it does not differentiate (the margins, the poles): say which it does
                 hint = _config.did_you_mean(name, _TRACK, 0.75)  # a typo; not the nearest of any name
                 raise ConfigError(f"{source}: metrics[{i}] = {m!r}{hint}: {name!r} is not a loop metric a "
@@ -446,8 +446,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     tstatus = pv["tracking_status"].to_numpy() if "tracking_status" in pv else np.zeros(len(pts), int)
     flagged_at = []
     for k, w in enumerate(what):
-        if int(tstatus[k]) != _status.OK and w[0] in ("base", "low", "high"):
-            where = "the base point" if w[0] == "base" else f"the {w[0]} point of {names[w[1][0]]}"
+        if int(tstatus[k]) != _status.OK:
+            where = ("the base point" if w[0] == "base" else f"the {w[0]} point of {names[w[1][0]]}"
+                     if w[0] in ("low", "high") else
+                     f"the finite difference's {'lower' if w[1][1] < 0 else 'upper'} point in {names[w[1][0]]}")
             flagged_at.append(f"{where} ({_status.name(int(tstatus[k]))})")
     recs, oat = [], []
     for j, m in enumerate(metrics):
@@ -519,7 +521,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         note += f"Monte Carlo metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
     if flagged_at:
         note += (f"The tracking loop is flagged at {', '.join(flagged_at)}: its tracking.* metrics are NaN there "
-                 "(a loop unstable by its poles, or diverged, has no meaningful value). ")
+                 "(the status says why: an infeasible plan, a diverged run, or a loop unstable by its poles, whose "
+                 "bounded run means nothing). The Monte Carlo metrics are not flagged by the poles, which are of "
+                 "the loop with an exact sensor (each path reads its own). ")
     if no_value:
         note += (f"No finite value at the base point, so no derivative: {', '.join(no_value)} (a flagged loop, every "
                  "seed left out of a mean, or a loop not settled in the window). ")

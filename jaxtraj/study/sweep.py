@@ -210,41 +210,44 @@ def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precisio
     det = _outputs_of(outputs)
     if det.peaks or det.optimum or det.tracking:
         cols, need = BT.one_row(base, det, precision)
-        if step_axes:  # rows of other sizes: the table here, each row's call by _check_longest_row
-            BT.check_size(n, n_axes, cols, f"{source}: axes")
-        else:  # a row too large alone is said as such; else the table with its least chunk
+        if not step_axes:  # a row too large alone is said as such (rows of other sizes: _check_longest_row)
             _check_call(need, det, B.static_of(base).n_steps, source)
-            _check_beside(n, 8 * (n_axes + 2 * cols), need, f"{source}: axes", ("row count", 1))
+        _check_beside(n, 8 * (n_axes + 2 * cols), 0 if step_axes else need, f"{source}: axes")
     if paths:
         cols, need = BT.one_row(base, precision=precision, paths=paths)
         # the advice in the axes' rows, each run over every seed (it had counted rows x seeds: refused again)
-        what, count = f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}", \
-            ("row count of the axes", base.seeds.count)
-        if step_axes:
-            BT.check_size(n * base.seeds.count, n_axes + 2, cols, what, count=count)
-        else:
+        if not step_axes:
             _check_call(need, None, B.static_of(base).n_steps, source)
-            _check_beside(n * base.seeds.count, 8 * (n_axes + 2 + 2 * cols), need, what, count)
+        _check_beside(n, 8 * (n_axes + 2 + 2 * cols), 0 if step_axes else need,
+                      f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}", base.seeds.count)
 
 
-def _check_beside(n_rows: int, per_row: int, need: int, what: str, count: tuple) -> None:
-    """The table (``n_rows`` of ``per_row`` bytes) and the least chunk the run
-    can plan beside it, two rows, within the memory budget, as
-    :mod:`jaxtraj.sweep` plans them: ``--check`` had passed a table that the
-    run then refused beside its chunk. The chunk's estimate is taken as one
-    row's call (``need``): the traced chunk of two rows estimates the same
-    (316 KiB for the default tracking row; what two rows add is their
-    outputs, a few values). ``count``: (what the advice names, rows each), as
-    for :func:`jaxtraj.batch.check_size`."""
+def _check_beside(n: int, per_row: int, chunk: int, what: str, seeds: int = 0) -> None:
+    """The table (``n`` rows of the axes of ``per_row`` bytes, each over ``seeds``
+    seeds where a Monte Carlo output runs them) and ``chunk`` bytes beside it
+    within the memory budget, with advice in what a user sets: the rows of the
+    axes, or where not one fits, the seed count. ``chunk`` is the least chunk
+    the run plans, two rows (:mod:`jaxtraj.sweep`; ``--check`` had passed a
+    table that the run then refused beside it), taken as one row's call: the
+    traced chunk of two rows estimates the same (316 KiB for the default
+    tracking row; what two rows add is their outputs, a few values); 0 where
+    each row's call is checked apart (step fields on an axis)."""
     from jaxtraj import memory
 
-    chunk = need
-    name, per = count
+    per = max(seeds, 1)
     most = memory.largest_fitting(per_row * per, chunk)
-    advice = (f"the largest {name} that fits is {most:,}" if most >= 1 else
-              "not one row fits beside its chunk: raise the memory budget, or ask for fewer steps")
-    memory.check_fits(n_rows * per_row + chunk, f"{what}: a table of {n_rows:,} rows, with "
-                      f"{memory.format_bytes(chunk)} for a chunk of 2 while it runs", advice)
+    if most >= 1:
+        advice = f"the largest row count of the axes that fits is {most:,}" + (
+            f" (each over at.seeds.count = {seeds:,} seeds)" if seeds else "")
+    elif seeds and (fit := memory.largest_fitting(per_row * n, chunk)) >= 1:
+        advice = f"not one row of the axes fits with {seeds:,} seeds; with these {n:,} rows the largest " \
+                 f"at.seeds.count that fits is {fit:,}"
+    else:
+        advice = "not one row fits" + (" beside its chunk" if chunk else "") + ": raise the memory budget" + (
+            ", or ask for fewer steps" if chunk else "")
+    rows = f"{n * per:,} rows" + (f" ({n:,} rows of the axes x {seeds:,} seeds)" if seeds else "")
+    memory.check_fits(n * per * per_row + chunk, f"{what}: a table of {rows}" + (
+        f", with {memory.format_bytes(chunk)} for a chunk of 2 while it runs" if chunk else ""), advice)
 
 
 #: the fields that set a run's number of steps

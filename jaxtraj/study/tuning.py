@@ -14,7 +14,9 @@ loop stable by its poles) are minimised twice:
 Both are then judged on the held-out seeds (never used by either; a case that
 draws no noise holds none out, its held-out objective empty) and over the
 robust plant variants (``[robust]``, the inertia at 0.7, 1 and 1.3 times
-nominal): the worst objective and the smallest margins over them.
+nominal): the worst objective and the worst margins over them (the gain
+margin nearest 1 on a log scale, ``robust_worst_gain_margin``; the smallest
+phase margin).
 
 Cases: ``encoder`` (the PID fed the encoder), ``ekf`` (fed the EKF's estimate,
 whose lag the tuning has to respect; ``q`` tuned too) and ``joint`` (the plan's
@@ -174,7 +176,7 @@ def _case_row(case, method, gains, split, obj, hold, gm, pm, rho, peak, feasible
     return {"case": case, "method": method, "kp": gains[0], "ki": gains[1], "kd": gains[2], "split": split,
             "objective": obj, "holdout_objective": hold, "gain_margin": gm, "phase_margin": pm,
             "spectral_radius": rho, "peak_control": peak, "feasible": bool(feasible), "evaluations": int(evals),
-            "wall_s": wall, "robust_worst_objective": rob["objective"], "robust_min_gain_margin": rob["gain_margin"],
+            "wall_s": wall, "robust_worst_objective": rob["objective"], "robust_worst_gain_margin": rob["gain_margin"],
             "robust_min_phase_margin": rob["phase_margin"], "robust_feasible": bool(rob["feasible"])}
 
 
