@@ -941,6 +941,10 @@ def test_seeds_flag_is_checked_in_the_files_place_and_a_refusal_of_the_files_own
     rc, _, err = _main(capsys, "study", str(zero), "--check")
     assert rc == 2 and "seeds.count = 0" in err, err
     assert _main(capsys, "study", str(zero), "--check", "--seeds", "5")[0] == 0
+    # the file is read for its seeds before it is checked: keys of the wrong type are no crash
+    odd = _write(tmp_path, "odd.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = 5\n')
+    rc, _, err = _main(capsys, "study", str(odd), "--check", "--seeds", "4")
+    assert rc == 2 and "--seeds = 4: study 'sensitivity' has no Monte Carlo output or metric" in err, err
 
 
 def test_a_sensitivity_to_a_split_the_plan_sets_is_refused(tmp_path, capsys):

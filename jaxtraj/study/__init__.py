@@ -77,9 +77,9 @@ def _kind(name: str) -> Study | None:
 def _draws_seeds(cfg: dict) -> bool:
     """A sweep or sensitivity config that draws noise seeds at its base point
     (a Monte Carlo output, or a Monte Carlo metric)."""
-    metrics = cfg.get("metrics") or ()
-    return "montecarlo" in (cfg.get("outputs") or {}) or any(
-        str(m).startswith("montecarlo.") or m == "ekf_advantage" for m in metrics)
+    metrics, outputs = cfg.get("metrics"), cfg.get("outputs")  # a raw file's too: of any type, checked later
+    return (isinstance(outputs, dict) and "montecarlo" in outputs) or (isinstance(metrics, list) and any(
+        str(m).startswith("montecarlo.") or m == "ekf_advantage" for m in metrics))
 
 
 def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None) -> tuple[Study, dict, Path]:
