@@ -685,8 +685,11 @@ def test_pid_gains_quick_study(shipped_quick):
     assert r["phase_margin"] == pytest.approx(float(mg.phase_margin), rel=1e-12)
     for fig in ("fig6_pid_tracking.png", "rms_heatmap_w0.21.png", "rms_heatmap_w0.5.png"):
         assert (out / fig).is_file()
-    # stable_share counts status 0 rows, which no longer include loops unstable by their poles
-    _same_as_legacy(out, "pid_gains", ("gains", "best_gains"), changed=("stable_share",))
+    # stable_share counts status 0 rows, which no longer include loops unstable by their poles; the
+    # constrained best's label names the lower margin it takes since stop 34 (a gain margin as a factor)
+    assert set(b["best_by"]) == {"rms_error", "max_error",
+                                 "rms_error, GM >= 2 (or a lower GM <= 1/2) and PM >= 30 deg"}, set(b["best_by"])
+    _same_as_legacy(out, "pid_gains", ("gains", "best_gains"), changed=("stable_share", "best_by"))
 
 
 def test_pid_gains_voltage_limited_variant(tmp_path, capsys):
