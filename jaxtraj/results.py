@@ -303,17 +303,20 @@ class OutputFolder:
                     # another configuration's work is kept without --force (below); the same one's is replaced
                     how = ("run without --resume to start afresh" if info.get("config_hash") == self.fingerprint
                            else "pass --force instead of --resume to discard it and start afresh")
+                    # the command that started it, to tell what differs (a flag, or else the file since)
+                    was = info.get("command")
+                    started = f", started as `{was}`" if isinstance(was, str) and was.strip() else ""
                     raise ResultsError(
                         f"--resume: the unfinished run in {self.staging} is of config {info.get('config_hash')} "
-                        f"(jaxtraj {info.get('jaxtraj')}); this run is config {self.fingerprint} (jaxtraj "
-                        f"{jaxtraj.__version__}): it cannot continue it; {how}")
+                        f"(jaxtraj {info.get('jaxtraj')}{started}); this run is config {self.fingerprint} "
+                        f"(jaxtraj {jaxtraj.__version__}): it cannot continue it; {how}")
                 self.resumed = True
                 PartStore.clean(self.staging)  # a temporary part of a killed writer is never a part
                 return
             if isinstance(info, dict) and info.get("config_hash") != self.fingerprint and not self.force:
                 # another configuration's unfinished work: as its finished results would be, kept without --force
-                # the finished chunks, as the interrupted run counted them (not the journal beside them)
-                n = len(list((self.staging / "parts").glob("*.npz"))) if (self.staging / "parts").is_dir() else 0
+                # the finished chunks a resume could use, as the interrupted run's resume hint counted them
+                n = PartStore.kept(self.staging)
                 raise ResultsError(
                     f"--out {self.target}: {self.staging} holds the unfinished run of another configuration "
                     f"({info.get('config_hash')}, {n} finished chunk(s)); continue it with --resume and that "

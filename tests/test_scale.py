@@ -205,6 +205,8 @@ def test_resume_refuses_a_changed_config_and_force_cleans_the_leftover(tmp_path,
     rc = main(["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--resume"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "cannot continue it" in err
+    # the command that started the unfinished run is named, to tell what differs (here: the file since)
+    assert f", started as `{' '.join(sys.argv)[:500]}`); this run is config" in err, err
     # the advice is what works: a run without --resume is refused too (below), --force is not
     assert "pass --force instead of --resume to discard it and start afresh" in err, err
     assert (tmp_path / ".out.partial" / "parts").is_dir()  # refused: nothing removed
