@@ -270,6 +270,16 @@ def loop_block(disc: Pl.Discrete, st: Static):
     return disc.Ad[:n, :n], disc.Bd[:n]
 
 
+def guarded_loop(v, st: Static, disc: Pl.Discrete):
+    """``(Ad, Bd, gains, finite)``: the carriage block the sensor closes and the PID's gains, the block zeroed
+    where the model is not finite (a plant outside what the discretisation can hold has no poles or
+    margins: the caller's NaN, never the "inf" of a finite loop with no crossing)."""
+    Ad, Bd = loop_block(disc, st)
+    gains, _ = pid_parts(v, st)
+    finite = jnp.all(jnp.isfinite(Ad)) & jnp.all(jnp.isfinite(Bd))
+    return jnp.where(finite, Ad, 0.0), jnp.where(finite, Bd, 0.0), gains, finite
+
+
 def flag_unstable(m: CL.Metrics, v, st: Static, disc: Pl.Discrete) -> CL.Metrics:
     """The tracking metrics of :func:`track` with the row's closed-loop poles
     taken into its status: a loop unstable by its poles (or with a non-finite
@@ -278,11 +288,9 @@ def flag_unstable(m: CL.Metrics, v, st: Static, disc: Pl.Discrete) -> CL.Metrics
     of an unstable loop mean nothing; a sensitivity had differentiated them).
     No gradient flows through the poles (``stop_gradient``): they only flag."""
     sg = jax.lax.stop_gradient
-    Ad, Bd = loop_block(disc, st)
-    gains, _ = pid_parts(v, st)
-    finite = jnp.all(jnp.isfinite(Ad)) & jnp.all(jnp.isfinite(Bd))
-    Ad, Bd = sg(jnp.where(finite, Ad, 0.0)), sg(jnp.where(finite, Bd, 0.0))
-    s = CL.stability(Ad, Bd, PID.PIDGains(*(sg(g) for g in gains)), sg(v["loop.dt"]), sg(v["controller.tf"]))
+    Ad, Bd, gains, finite = guarded_loop(v, st, disc)
+    s = CL.stability(sg(Ad), sg(Bd), PID.PIDGains(*(sg(g) for g in gains)), sg(v["loop.dt"]),
+                     sg(v["controller.tf"]))
     bad = (m.status == _status.OK) & ~(s.stable & finite)
     return m._replace(**{k: jnp.where(bad, jnp.nan, getattr(m, k)) for k in TRACKING_METRICS if k != "status"},
                       status=jnp.where(bad, _status.UNSTABLE, m.status).astype(jnp.int32))
@@ -376,12 +384,7 @@ def kernel(st: Static, outputs: Outputs):
             out.update({f"tracking.{n}": x for n, x in m._asdict().items()})
             out.update({f"tracking.{n}": x for n, x in est.items()})
         if outputs.tracking or outputs.poles or outputs.margins:
-            Ad, Bd = loop_block(disc, st)
-            gains, _ = pid_parts(v, st)
-            # a non-finite model (a plant outside what the discretisation can hold) has no poles or
-            # margins: NaN, never the "inf" (no crossing) of a finite loop
-            finite = jnp.all(jnp.isfinite(Ad)) & jnp.all(jnp.isfinite(Bd))
-            Ad, Bd = jnp.where(finite, Ad, 0.0), jnp.where(finite, Bd, 0.0)
+            Ad, Bd, gains, finite = guarded_loop(v, st, disc)  # a non-finite model: NaN poles and margins
             nan = jnp.full((), jnp.nan, dtype)
             if outputs.tracking or outputs.poles:
                 # the poles give the tracking status too, asked for or not: a loop unstable by its poles but

@@ -726,9 +726,6 @@ def _as_flags(msg: str, parser: argparse.ArgumentParser, args) -> str:
     names what is wrong) that is the destination of one of the subcommand's flags written as that flag
     (``min_cruise = 2`` -> ``--min-cruise = 2``), so that the line names what the user typed. The rest
     (explanations, quoted input, derived quantities) is left as it is."""
-    if getattr(args, "command", None) == "study" and getattr(args, "seeds", None) is not None:
-        # --seeds set the file's seeds.count (at.seeds.count of a sweep or sensitivity): named as typed
-        return re.sub(r"(?<![\w.])(?:at\.)?seeds\.count\b", "--seeds", msg)
     if args is None or getattr(args, "command", None) not in _FLAG_COMMANDS:
         return msg
     head, sep, rest = msg.partition(": ")

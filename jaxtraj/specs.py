@@ -321,6 +321,10 @@ def article(word: str) -> str:
     return "an" if word[:1].lower() in "aeiou" else "a"
 
 
+#: the fields whose noise an exact-encoder path draws (the other paths read the noisy range/azimuth sensor)
+ENCODER_NOISE = ("sensor.noise", "loop.load_noise")
+
+
 def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[str], str] | None = None,
                 varied=(), paths: tuple = (), optimum: bool = False) -> None:
     """A field given (``given``: ``{dotted: value as typed, or None}``) where the
@@ -356,10 +360,6 @@ def check_needs(specs: Specs, given: dict, source: str = "", display: Callable[[
             what = _name(k, display) + ("" if given[k] is None else f" = {given[k]}")
             raise ConfigError(f"{pre}{what}: has no effect on a loop that draws no noise (an exact encoder, no "
                               f"{_name('loop.load_noise', display)}): every seed gives the same run")
-
-
-#: the fields whose noise an exact-encoder path draws (the other paths read the noisy range/azimuth sensor)
-ENCODER_NOISE = ("sensor.noise", "loop.load_noise")
 
 
 def check_paths_draw(specs: Specs, paths, what: str, source: str = "", display: Callable[[str], str] | None = None,

@@ -39,7 +39,8 @@ unstable when the gains fall by that factor), so ``gm_min`` bounds it as a
 factor either way: ``gm >= gm_min`` or ``gm <= 1 / gm_min``. (Read as
 ``gm >= gm_min`` alone, a lower margin of 0.05 (a 20x drop) counted as a
 violation: the EKF case's descent had stopped where its two margins, 0.0506
-and 19.75, tied, with neither constraint near.) Each start's result is then checked exactly, with
+and 19.75, tied, with neither constraint near.) Each start's result is then
+checked exactly, with
 :func:`jaxtraj.closed_loop.margins` and the poles, without the backoff; the
 best start that meets every constraint and whose every training run is OK
 wins. A start whose loop is unstable or non-finite is flagged and dropped,

@@ -10,7 +10,7 @@ from jaxtraj import paper_values as _paper
 from jaxtraj.config import axis_values
 
 __all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans", "check_envelope",
-           "chunks_read_back", "rate_text"]
+           "chunks_read_back", "rate_text", "plan_label", "splits_repeat"]
 
 
 @dataclass
@@ -138,9 +138,13 @@ def check_plans(cfg: dict, source: str) -> None:
 def plan_label(cfg: dict, split: float, shape: float) -> str:
     """How a plan of :func:`plans_schema` is named in figures and summaries: ``w = 0.21``, with its shape
     where a split is repeated among the plans (``w = 0.21, shape 0.6``)."""
+    return f"w = {split:g}" + (f", shape {shape:g}" if splits_repeat(cfg) else "")
+
+
+def splits_repeat(cfg: dict) -> bool:
+    """Whether a split is repeated among the plans of :func:`plans_schema` (two shapes at one split)."""
     splits = axis_values(cfg["move"]["splits"])
-    repeated = len(set(splits.tolist())) < len(splits)
-    return f"w = {split:g}" + (f", shape {shape:g}" if repeated else "")
+    return len(set(splits.tolist())) < len(splits)
 
 
 def check_envelope(duration, distance, source: str, names: tuple) -> None:

@@ -25,7 +25,7 @@ from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
 from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plan_label,
-                                plans_schema, rate_text, register)
+                                plans_schema, rate_text, register, splits_repeat)
 from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
@@ -215,7 +215,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         sl = sl.assign(rms_error=sl["rms_error"].where(sl["status"] == status.OK))  # flagged cells blank
         piv = sl.pivot_table(index="kp", columns="kd", values="rms_error")
         # the shape in the name only where a split repeats (two plans' figures had had one name)
-        name = f"rms_heatmap_w{w:g}" + (f"_shape{s:g}" if "shape" in plan_label(cfg, w, s) else "")
+        name = f"rms_heatmap_w{w:g}" + (f"_shape{s:g}" if splits_repeat(cfg) else "")
         out.figures[name] = plots.heatmap(
             piv.columns.to_numpy(), piv.index.to_numpy(), piv.to_numpy(), xlabel="Kd [V s/mm]",
             ylabel="Kp [V/mm]", label="RMS tracking error [mm]",
@@ -236,8 +236,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         plan = _evaluate(prof, t)
         planned = f"plan, {plan_label(cfg, b['split'], b['shape'])}"
         tracked = (f"{plots.feedback_label('encoder')} (exact), {plan_label(cfg, b['split'], b['shape'])} "
-                   f"(Kp {b['kp']:.3g}, "
-                   f"Ki {b['ki']:.3g}, Kd {b['kd']:.3g})")
+                   f"(Kp {b['kp']:.3g}, Ki {b['ki']:.3g}, Kd {b['kd']:.3g})")
         panels[tracked] = (np.asarray(tr.position), vel, acc)
         panels[planned] = (np.asarray(plan.position), np.asarray(plan.velocity), np.asarray(plan.acceleration))
         # each plan dashed, drawn over its tracked curve (which would hide it), in a shade of its own
@@ -255,7 +254,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                    f"{out.counts['diverged']} diverged; poles agree with the simulation on {100 * agree:.2f} %"]
     for _, b in best.iterrows():
         out.summary.append(f"  {plan_label(cfg, b['split'], b['shape'])}, best by {b['best_by']}: "
-                           f"Kp {b['kp']:.4g}, Ki {b['ki']:.4g}, Kd {b['kd']:.4g}: RMS {b['rms_error']:.4g} mm, max {b['max_error']:.4g} mm")
+                           f"Kp {b['kp']:.4g}, Ki {b['ki']:.4g}, Kd {b['kd']:.4g}: RMS {b['rms_error']:.4g} mm, "
+                           f"max {b['max_error']:.4g} mm")
     return out
 
 
