@@ -61,7 +61,8 @@ def min_time_grid(amax, vmax, jmax, distance):
         return jnp.maximum(jnp.maximum(jnp.sqrt(pk.acceleration * D / amax), pk.velocity * D / vmax),
                            jnp.cbrt(pk.jerk * D / jmax))
 
-    g = _grid.optimum(unit, 101, 4, fn=duration)
+    # the shortest move lies where two of the three terms meet, along which the 2-D zoom goes astray
+    g = _grid.optimum(unit, 101, 4, fn=duration, boundary=True)
     return g.x, g.value
 
 

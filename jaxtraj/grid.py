@@ -8,12 +8,19 @@ it bounds the optimum of the symmetric form from above; with the defaults
 (101 points, 4 refinements) the final spacing is about 1e-8 of the box, so
 the bound is tight to well below the 0.1 % that the optimisers are judged by.
 Under an active cap the optimum lies on the cap's boundary, along which the
-value is flat: the zoom follows the coarse grid's best cell, so the value
-stays tight but the point may lie off along the boundary. With vmax = 86.75
-mm/s on the paper's move the grid gives 200.0020 mm/s^2 at split 0.3674,
-against 199.9994 at split 0.3649 on the boundary itself (a line search
-along it, outside the project, stop 34): 1.3e-5 in the value, 0.0024 in the
-split. A capped optimum's split is known to less precision than its value.
+value changes slowly and across which it changes fast. There the 2-D zoom
+follows whichever grid point happens to lie nearest the boundary, not the
+best place along it: with vmax = 86.75 mm/s on the paper's move it gave
+200.0020 mm/s^2 at split 0.3674, where the boundary's optimum is 199.9994 at
+split 0.3649. So a capped problem is searched again along the boundary
+(:func:`_along_boundary`): near the 2-D optimum, the best shape at each split by
+a 1-D zoom (which locates the boundary to the zoom's final spacing), and the
+best split by a 1-D zoom of those values. The better of the two is
+returned. The shortest move of :mod:`jaxtraj.bounds` lies on such a
+boundary too, where two of its three terms meet (vmax = 70 mm/s: 2.21205 s
+at split 0.278, against 2.21192 s at split 0.266). Along the boundary the
+value is flat to first order, so a capped optimum's split is known to less
+precision than its value (about 1e-5 here, against 1e-10).
 
 Also here: the pre-flight feasibility check of the caps (the smallest cap on
 velocity or jerk that a profile of the family can meet, from the same grid).
@@ -25,6 +32,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from jaxtraj import objective as O
 from jaxtraj import profile as P
@@ -54,16 +62,18 @@ def landscape(prob: O.Problem, n: int = 201, velocity: bool = False, jerk: bool 
 
 
 def optimum(prob: O.Problem, n: int = 101, refine: int = 4, velocity: bool = False, jerk: bool = False,
-            fn=None) -> GridOptimum:
+            fn=None, boundary: bool | None = None) -> GridOptimum:
     """Best grid point of the symmetric form, refined ``refine`` times.
 
     ``n`` and ``refine`` are static. ``fn`` replaces the merit (a function of
     ``x = (split, shape)``), for other grid objectives such as the minimum
-    duration of :mod:`jaxtraj.bounds`.
+    duration of :mod:`jaxtraj.bounds`. ``boundary`` (static): search again
+    along a boundary (:func:`_along_boundary`); by default where a cap is
+    on, and not for ``fn``, whose caller says whether it has one.
     """
     box_lo, box_hi = O.SYMMETRIC.box(prob)
     lo, hi = box_lo, box_hi
-    best_x, best_v = None, None
+    best_x, best_v, coarse = None, None, None
     for _ in range(refine + 1):
         ws, ss, V = _values(prob, lo, hi, n, velocity, jerk, fn)
         k = jnp.argmin(V)
@@ -78,7 +88,65 @@ def optimum(prob: O.Problem, n: int = 101, refine: int = 4, velocity: bool = Fal
         step = (hi - lo) / (n - 1)
         lo = jnp.maximum(box_lo, best_x - 2 * step)
         hi = jnp.minimum(box_hi, best_x + 2 * step)
-    return GridOptimum(best_x, best_v, jnp.asarray(n * n * (refine + 1), jnp.int32))
+        if coarse is None:
+            coarse = step
+    evaluations = n * n * (refine + 1)
+    if fn is None and boundary is None:
+        boundary = velocity or jerk
+    if boundary:
+        f = fn or (lambda x: O.merit(O.SYMMETRIC, x, prob, velocity, jerk))
+        best_x, best_v = _along_boundary(f, box_lo, box_hi, best_x, best_v, coarse)
+        evaluations += CAP_N * (CAP_REFINE_SPLIT + 1) * CAP_N * (CAP_REFINE_SHAPE + 1)
+    return GridOptimum(best_x, best_v, jnp.asarray(evaluations, jnp.int32))
+
+
+#: the search along a boundary (:func:`_along_boundary`): points per axis of
+#: each 1-D zoom, which shrinks its window 5x a level, and the zooms'
+#: refinements. The best shape at a split is found to about 1e-10 of the
+#: window (8 coarse cells): across the boundary the merit changes fast. The
+#: split needs less: along the boundary the merit is flat to first order, so
+#: its error there is of second order in the spacing (about 1e-7 of the window).
+CAP_N, CAP_REFINE_SPLIT, CAP_REFINE_SHAPE, CAP_CELLS = 21, 5, 10, 4
+
+
+def _zoom_1d(f, lo, hi, n: int, refine: int):
+    """The least of ``f(x) -> (value, aux)`` over ``[lo, hi]``: ``n`` points,
+    zoomed ``refine`` times onto the best and its neighbours (one loop body,
+    so that the nested zooms of :func:`_along_boundary` compile once each).
+    Returns ``(x, value, aux)``."""
+    aux0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda: f(lo)[1]))
+
+    def level(_, c):
+        a, b, bx, bv, baux = c
+        xs = jnp.linspace(a, b, n)
+        vals, auxs = jax.vmap(f)(xs)
+        k = jnp.argmin(vals)
+        take = vals[k] < bv
+        bx, bv = jnp.where(take, xs[k], bx), jnp.where(take, vals[k], bv)
+        baux = jax.tree.map(lambda new, old: jnp.where(take, new[k], old), auxs, baux)
+        step = (b - a) / (n - 1)
+        return jnp.maximum(lo, bx - 2 * step), jnp.minimum(hi, bx + 2 * step), bx, bv, baux
+
+    c = lax.fori_loop(0, refine + 1, level, (lo, hi, lo, jnp.asarray(jnp.inf, lo.dtype), aux0))
+    return c[2], c[3], c[4]
+
+
+def _along_boundary(f, box_lo, box_hi, x, value, coarse):
+    """The 2-D optimum ``(x, value)`` of ``f`` searched again along a boundary
+    (a cap's, or where two terms of a maximum meet), within
+    :data:`CAP_CELLS` coarse cells (``coarse``: the first grid's spacing) of
+    ``x``: for each split the best shape, by a 1-D zoom, then the best split.
+    The better of the two points, each with its own value."""
+    lo = jnp.maximum(box_lo, x - CAP_CELLS * coarse)
+    hi = jnp.minimum(box_hi, x + CAP_CELLS * coarse)
+
+    def best_shape(w):
+        s, v, _ = _zoom_1d(lambda s: (f(jnp.stack([w, s])), ()), lo[1], hi[1], CAP_N, CAP_REFINE_SHAPE)
+        return v, s
+
+    w, v, s = _zoom_1d(best_shape, lo[0], hi[0], CAP_N, CAP_REFINE_SPLIT)
+    take = v < value
+    return jnp.where(take, jnp.stack([w, s]), x), jnp.where(take, v, value)
 
 
 @jax.jit

@@ -256,6 +256,63 @@ def test_grid_refinement_matches_a_dense_unrefined_grid():
     assert float(g.value) >= dense_min * (1 - 1e-3)
 
 
+@jax.jit
+def _peaks_and_jacobian(x, prob):
+    def peaks(x):
+        pk = P.peaks(O.SYMMETRIC.profile(x, prob))
+        return jnp.stack([pk.acceleration, pk.velocity, pk.jerk])
+
+    return peaks(x), jax.jacfwd(peaks)(x)
+
+
+def _slsqp_optimum(prob, cap: int, starts):
+    """SciPy's SLSQP on the symmetric form: least peak acceleration with peak
+    velocity (``cap`` 1) or jerk (2) at most the problem's cap, JAX's exact
+    derivatives, the best feasible end of ``starts``: ``(value, x)``."""
+    from scipy import optimize as so
+
+    limit = float(prob.vmax if cap == 1 else prob.jmax)
+    lo, hi = (np.asarray(b, float) for b in O.SYMMETRIC.box(prob))
+
+    def ev(x):
+        return tuple(np.asarray(a) for a in _peaks_and_jacobian(jnp.asarray(x), prob))
+
+    best = (math.inf, None)
+    for x0 in starts:
+        r = so.minimize(lambda x: ev(x)[0][0], x0, jac=lambda x: ev(x)[1][0], method="SLSQP", bounds=list(zip(lo, hi)),
+                        constraints=[{"type": "ineq", "fun": lambda x: 1.0 - ev(x)[0][cap] / limit,
+                                      "jac": lambda x: -ev(x)[1][cap] / limit}],
+                        options={"ftol": 1e-15, "maxiter": 200})
+        pk = ev(r.x)[0]
+        if pk[cap] <= limit * (1 + 1e-10) and pk[0] < best[0]:
+            best = (float(pk[0]), r.x)
+    return best
+
+
+@pytest.mark.parametrize("cap, limit", [("vmax", 86.75), ("vmax", 70.0), ("jmax", 900.0), ("jmax", 780.0)])
+def test_a_capped_grid_optimum_is_the_best_point_on_the_caps_boundary(cap, limit):
+    """Under an active cap the 2-D zoom had followed the grid point nearest the
+    boundary: with vmax = 86.75 on the paper's move it gave 200.00201 at split
+    0.3674, 1.3e-5 above the boundary's optimum, 199.99939 at split 0.3649
+    (1.7e-5 at vmax = 70). The grid now searches along the boundary and agrees
+    with SciPy's SLSQP to 1e-9 (measured: 2e-10 at most). Along the boundary
+    the merit is flat to first order, so the split agrees less closely: 2e-5
+    (measured: 2e-6)."""
+    prob = O.make_problem(T0, D0, **{cap: limit})
+    velocity = cap == "vmax"
+    un = _grid(O.make_problem(T0, D0))
+    pk = P.peaks(O.SYMMETRIC.profile(un.x, prob))
+    assert float(pk.velocity if velocity else pk.jerk) > limit  # the cap is active: the uncapped optimum breaks it
+    g = _grid(prob, velocity=velocity, jerk=not velocity)
+    ref, x_ref = _slsqp_optimum(prob, 1 if velocity else 2, [(0.3, 0.5), (0.45, 0.6), (0.2, 0.7)])
+    assert float(g.value) == pytest.approx(ref, rel=1e-9)
+    assert abs(float(g.x[0]) - x_ref[0]) <= 2e-5 and abs(float(g.x[1]) - x_ref[1]) <= 2e-5, (np.asarray(g.x), x_ref)
+    # the value is the returned point's own, within the cap
+    at = P.peaks(O.SYMMETRIC.profile(g.x, prob))
+    assert float(O.merit(O.SYMMETRIC, g.x, prob, velocity, not velocity)) == pytest.approx(float(g.value), rel=1e-13)
+    assert float(at.velocity if velocity else at.jerk) <= limit
+
+
 def test_knots_form_never_beats_the_symmetric_grid():
     prob = O.make_problem(T0, D0)
     g = float(_grid(prob).value)
@@ -486,6 +543,41 @@ def test_min_duration_meets_the_limit_and_nothing_shorter_does():
     assert mv.duration > m.duration
     with pytest.raises(ValueError, match="amax = 0"):
         B.min_duration(D0, 0.0)
+
+
+@pytest.mark.parametrize("vmax", [70.0, 100.0])
+def test_the_shortest_move_under_a_velocity_cap_is_slsqps(vmax):
+    """The shortest move lies where the acceleration's and the velocity's terms
+    meet; the 2-D zoom had followed the grid point nearest that ridge: 2.21205 s
+    at split 0.278 for vmax = 70, where the shortest is 2.21192 s at 0.266
+    (a review's brute force). Against SciPy's SLSQP over (split, shape, T)
+    with each term at most T (unit move: peaks scale as D / T^k), to 1e-9."""
+    from scipy import optimize as so
+
+    amax, unit = 200.0, O.make_problem(1.0, 1.0)
+    lo, hi = (np.asarray(b, float) for b in O.SYMMETRIC.box(unit))
+
+    def ev(z):
+        return tuple(np.asarray(a) for a in _peaks_and_jacobian(jnp.asarray(z[:2]), unit))
+
+    def cons(z):  # T^2 >= a D / amax, T >= v D / vmax, in units of the limits
+        (a, v, _), T = ev(z)[0], z[2]
+        return np.array([T * T - a * D0 / amax, T - v * D0 / vmax])
+
+    def cons_jac(z):
+        (da, dv, _), T = ev(z)[1], z[2]
+        return np.array([[*(-da * D0 / amax), 2 * T], [*(-dv * D0 / vmax), 1.0]])
+
+    best = math.inf
+    for x0 in [(w, s) for w in (0.1, 0.25, 0.4) for s in (0.5, 0.7)]:
+        r = so.minimize(lambda z: z[2], [*x0, 3.0], jac=lambda z: np.array([0.0, 0.0, 1.0]), method="SLSQP",
+                        bounds=[*zip(lo, hi), (0.1, 10.0)], constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                        options={"ftol": 1e-15, "maxiter": 300})
+        if np.all(cons(r.x) >= -1e-10):
+            best = min(best, float(r.x[2]))
+    m = B.min_duration(D0, amax, vmax=vmax)
+    assert m.duration == pytest.approx(best, rel=1e-9)
+    assert m.peak_velocity <= vmax * (1 + 1e-12) and m.peak_acceleration <= amax * (1 + 1e-12)
 
 
 def test_bang_bang_closed_forms():
