@@ -802,6 +802,14 @@ def test_montecarlo_quick_study(tmp_path, capsys, interrupted_then_resumed):
     assert (ok_rows["band_lo"] < 2).all() and (ok_rows["band_hi"] > 2).all()
     # a case with flagged seeds is never called consistent (the NEES of the rest is cut at the limit)
     assert not cons.loc[cons["diverged"] > 0, ["nees_consistent", "nis_consistent"]].to_numpy().any()
+    # consistent needs the mean's own 95 % CI to hold 2, not only the one-step band of an N-seed average: the
+    # paper's filter at split 0.21, Kp 50 has NIS 2.2765, CI [2.2616, 2.2913], inside the band [1.4746, 2.6042],
+    # and had been called consistent (a review)
+    for stat in ("nees", "nis"):
+        holds = (cons[f"{stat}_ci_lo"] <= 2) & (2 <= cons[f"{stat}_ci_hi"])
+        inside = (cons["band_lo"] <= cons[f"{stat}_mean"]) & (cons[f"{stat}_mean"] <= cons["band_hi"])
+        assert not (cons[f"{stat}_consistent"] & ~(holds & inside)).any(), cons
+    assert (~cons["nis_consistent"] & cons["nis_mean"].between(cons["band_lo"], cons["band_hi"])).any(), cons
     sens = pd.read_csv(out / "sensitivity.csv")
     assert list(sens["factor"]) == ["range_std", "range_std", "azimuth_std", "q"]
     # signed final errors near 0 and CI bounds of near-zero differences are the least exact: 1e-9 relative

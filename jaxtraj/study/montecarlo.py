@@ -81,6 +81,8 @@ METRICS = ("rms_error", "max_error", "final_error", "peak_control", "control_eff
 # lower is better for each (final_error is signed: its statistics are in `statistics`, not paired)
 PAIRED = ("rms_error", "max_error", "peak_control", "control_effort", "est_rms_position")
 FACTORS = ("range_std", "azimuth_std", "q")
+#: the consistent value of a 2-D NEES or NIS (its chi-square degrees of freedom)
+_CONSISTENT = 2.0
 
 
 def _paths(cfg) -> tuple[str, ...]:
@@ -229,9 +231,12 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
             lo, hi = MC.nees_band(n_ok) if n_ok else (math.nan, math.nan)
             rec["band_lo"], rec["band_hi"] = lo, hi
             # flagged seeds are cut off above the NEES limit, so a mean over the rest can only look
-            # consistent when none was flagged
-            rec["nees_consistent"] = bool(n_ok == len(grp) and lo <= rec["nees_mean"] <= hi)
-            rec["nis_consistent"] = bool(n_ok == len(grp) and lo <= rec["nis_mean"] <= hi)
+            # consistent when none was flagged. The one-step band is only a necessary condition: a
+            # time average spreads less (it had called NIS 1.9747, CI [1.9739, 1.9755], consistent), so
+            # the mean's own interval, over seeds that are independent, must hold the consistent value too
+            for stat in ("nees", "nis"):
+                rec[f"{stat}_consistent"] = bool(n_ok == len(grp) and lo <= rec[f"{stat}_mean"] <= hi
+                                                 and rec[f"{stat}_ci_lo"] <= _CONSISTENT <= rec[f"{stat}_ci_hi"])
             rec["seeds"], rec["diverged"] = n_ok, int((~ok).sum())
             cons.append(rec)
     cons = pd.DataFrame(cons)
@@ -241,8 +246,9 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
         "the mean over seeds of each run's time-averaged NEES/NIS, with its 95 % CI; a "
         "consistent filter gives 2. band_lo/band_hi: the two-sided 95 % chi-square band of an N-run average at "
         "one step (chi2(2N)/N, N the OK seeds); averaging over time as well only narrows the spread, so a mean "
-        "outside the band is "
-        "inconsistent; *_consistent is false whenever a seed was flagged. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
+        "outside the band is inconsistent, and one inside it may still be. *_consistent: the mean inside the band "
+        "and its 95 % CI holding 2 (a test of the time-averaged mean over independent seeds, which needs no "
+        "whiteness in time); false whenever a seed was flagged. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
         "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
         "so in closed loop it is not the true model; the model-based filter's prediction is."],
         column_units(cons))
