@@ -272,7 +272,7 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
             out.summary.append(case + f"RMS error: no pairs (flagged on all {r['excluded']} seeds)")
             continue
         out.summary.append(case + f"RMS error {r['mean_diff']:+.4g} mm [{r['ci_lo']:+.4g}, {r['ci_hi']:+.4g}] "
-                           f"({100 * r['relative']:+.1f} % of {r['base_mean']:.4g} mm, {r['pairs']} pairs)")
+                           f"({100 * r['relative']:+.3g} % of {r['base_mean']:.4g} mm, {r['pairs']} pairs)")
     out.summary += fig_notes
     return out
 
