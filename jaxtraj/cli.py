@@ -48,7 +48,20 @@ class _Parser(argparse.ArgumentParser):
         return action
 
     def error(self, message):  # one line, exit 2 (argparse would add the usage)
+        if message.startswith("unrecognized arguments: "):
+            message += self._nearest_flag(message.split(": ", 1)[1].split())
         raise _UsageError(f"{self.prog}: error: {message}")
+
+    def _nearest_flag(self, words) -> str:
+        """`` (did you mean '--kp'?)`` for the first unknown long flag, among the
+        subcommand's (``argv``, set by :func:`main`, names it); argparse suggests none."""
+        from jaxtraj.config import did_you_mean
+
+        flag = next((w.split("=", 1)[0] for w in words if w.startswith("--")), None)
+        if flag is None:
+            return ""
+        sub = next((self.commands[w] for w in getattr(self, "argv", ()) if w in self.commands), self)
+        return did_you_mean(flag, [o for o in sub._option_string_actions if o.startswith("--")])
 
 
 class _UsageError(Exception):
@@ -743,6 +756,7 @@ def main(argv: list[str] | None = None) -> int:
     args = None
     try:
         raw = sys.argv[1:] if argv is None else list(argv)
+        parser.argv = raw  # the subcommand whose flags an unknown one is matched against
         args = parser.parse_args(_values_not_flags(raw))
         vars(args).pop(_GIVEN, None)  # parsing's own record (_once)
         args.argv = raw  # the manifest records the command as typed

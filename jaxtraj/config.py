@@ -319,7 +319,7 @@ def read_toml(path: Path) -> dict:
     except OSError as exc:  # unreadable: permissions, a broken link, ...
         raise ConfigError(f"{path}: cannot be read ({exc.strerror or exc})") from None
     try:
-        text = data.decode("utf-8")
+        text = data.decode("utf-8-sig")  # a byte-order mark (Windows editors write one) is not TOML: dropped
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: not a UTF-8 text file (byte {exc.start}); a study file is TOML text") from None
     try:

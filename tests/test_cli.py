@@ -977,3 +977,15 @@ def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path,
     # a plan of another move: the line says which flag to give (the move is not read from the plan)
     rc, _, err = _main(capsys, "simulate", "--plan", str(plan), "--duration", "3")
     assert rc == 2 and "its move has duration 2, this one --duration = 3" in err and "give --duration = 2 too" in err
+
+
+@pytest.mark.parametrize("argv, unknown, near", [(("simulate", "--kpp", "3"), "--kpp 3", "--kp"),
+                                                 (("profile", "--duraton", "2"), "--duraton 2", "--duration"),
+                                                 (("study", "paper", "--quik"), "--quik", "--quick"),
+                                                 (("profile", "--zzz"), "--zzz", None)])
+def test_a_misspelt_flag_is_refused_naming_the_nearest_of_its_commands(capsys, argv, unknown, near):
+    """argparse names an unknown flag but suggests none, where a study file's misspelt key gets a
+    "did you mean" (a review): the nearest long flag of the same subcommand is named, in the one line."""
+    rc, out, err = _main(capsys, *argv)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and f"unrecognized arguments: {unknown}" in err, err
+    assert (f"(did you mean '{near}'?)" in err) if near else "did you mean" not in err, err

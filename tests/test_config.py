@@ -161,3 +161,35 @@ def test_did_you_mean_prefers_a_name_that_begins_with_what_was_typed():
     assert did_you_mean("strat", ["start", "stop"]) == " (did you mean 'start'?)"
     assert did_you_mean("zzz", ["kp", "ki"]) == "" and did_you_mean("", ["sweep"]) == ""
     assert did_you_mean("k", ["kp", "kd"], show=lambda k: "--" + k) == " (did you mean '--kp'?)"
+
+
+def test_a_utf8_file_with_a_byte_order_mark_reads_as_without_it(tmp_path):
+    """A UTF-8 study file from a Windows editor starts with a byte-order mark, which TOML's parser had refused
+    as "Invalid statement (at line 1, column 1)" (a review); the mark is dropped, and other encodings are still
+    refused by name."""
+    text = 'study = "sweep"\ntitle = "µm and °"\n[axes]\n"move.split" = [0.2, 0.3]\n'
+    plain, bom, utf16 = tmp_path / "plain.toml", tmp_path / "bom.toml", tmp_path / "utf16.toml"
+    plain.write_bytes(text.encode("utf-8"))
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    utf16.write_bytes(text.encode("utf-16"))
+    assert C.read_toml(bom) == C.read_toml(plain) and C.read_toml(bom)["title"] == "µm and °"
+    with pytest.raises(C.ConfigError, match="not a UTF-8 text file"):
+        C.read_toml(utf16)
+
+
+def test_an_unquoted_dotted_axis_and_an_axes_section_read_as_the_quoted_field(tmp_path):
+    """``move.distance = [...]`` unquoted in [axes], or an ``[axes.move]`` section, is TOML's nested table; it
+    had been refused as "unknown spec field 'move' (did you mean 'move.plan'?)" while [at] read the same form
+    (a review). All three forms give the same axes; an unknown field in a group is still named."""
+    from jaxtraj.study import specfile as SF
+
+    forms = ['[axes]\n"move.distance" = [10.0, 20.0]\n', "[axes]\nmove.distance = [10.0, 20.0]\n",
+             "[axes.move]\ndistance = [10.0, 20.0]\n"]
+    got = []
+    for i, form in enumerate(forms):
+        p = tmp_path / f"s{i}.toml"
+        p.write_text(f'study = "sweep"\n{form}')
+        got.append(SF.plain_axes(SF.parse_axes(C.read_toml(p)["axes"], str(p))))
+    assert got[0] == got[1] == got[2] and list(got[0]) == ["move.distance"]
+    with pytest.raises(C.ConfigError, match="unknown spec field 'move.distanse'"):
+        SF.parse_axes({"move": {"distanse": [1.0, 2.0]}}, "s.toml")

@@ -1057,6 +1057,34 @@ def test_a_montecarlo_file_is_checked_row_by_row_by_check(tmp_path, capsys, move
     assert rc == 0 and "valid 'montecarlo' study" in out, err
 
 
+PID_FILE = ('study = "pid_gains"\n[move]\nduration = 0.5\ndistance = 20.0\nsplits = [0.21, 0.5]\n'
+            'shapes = [0.5, 0.5]\n[loop]\nsettle = 0.1\n{loop}[plant]\ninertia_scale = [1.0, 1.3]\n'
+            '[gains]\nkp = {{ start = 10.0, stop = 1000.0, num = 3, log = true }}\nki = [100.0, 1000.0]\nkd = [0.1]\n')
+TUNING_FILE = ('study = "tuning"\ncases = ["encoder"]\n[move]\nduration = 0.5\ndistance = 20.0\n[loop]\n'
+               'settle = 0.1\n{loop}[tune]\nstarts = 1\niters = 2\n[grid]\nkp = [10.0]\nki = [10.0]\nkd = [0.1]\n'
+               '[robust]\ninertia_scale = [1.0]\n[pareto]\nsplits = [{split}]\n')
+
+
+@pytest.mark.parametrize("text, needle", [
+    (PID_FILE.format(loop="dt = 0.03\n"), "loop.dt = 0.03: only 16.7 samples per move of 0.5 s; at least 20"),
+    (PID_FILE.format(loop='u_limit = 0.0\nantiwindup = "clamp"\n'),
+     "loop.antiwindup = 'clamp': needs a voltage limit (loop.u_limit > 0)"),
+    (TUNING_FILE.format(loop="dt = 0.03\n", split=0.2), "loop.dt = 0.03: only 16.7 samples per move of 0.5 s"),
+], ids=["pid-coarse-dt", "pid-antiwindup", "tuning-coarse-dt"])
+def test_pid_gains_and_tuning_files_are_checked_across_fields_by_check(tmp_path, capsys, text, needle):
+    """The specs' checks across fields run for these kinds' files too, naming the file's keys (a review): a
+    pid_gains file with 16.7 samples per move, or anti-windup without a voltage limit, had passed ``--check``
+    and then been refused by the run as ``at.loop.dt`` and ``at.controller.antiwindup``, keys this kind has
+    not; a tuning file with 16.7 samples per move had run, where ``tune`` and ``simulate`` refuse it."""
+    p = _write(tmp_path, "s.toml", text)
+    rc, out, err = _main(capsys, "study", str(p), "--check")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err and str(p) in err, err
+    assert "at." not in err and "controller." not in err, err
+    for ok in (PID_FILE.format(loop=""), TUNING_FILE.format(loop="", split=0.2)):
+        rc, out, err = _main(capsys, "study", str(_write(tmp_path, "ok.toml", ok)), "--check")
+        assert rc == 0 and "valid" in out, err
+
+
 def test_a_base_value_an_axis_replaces_is_not_checked_alone(tmp_path, capsys):
     """A sweep's checks across fields run on its rows: an axis of the voltage
     limit beside clamping anti-windup is valid, though the base point's limit

@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
+
 from jaxtraj import config as _config
 from jaxtraj import paper_values as _paper
 from jaxtraj.config import axis_values
 
 __all__ = ["Study", "StudyOutput", "register", "REGISTRY", "common_schema", "plans_schema", "check_plans", "check_envelope",
-           "chunks_read_back", "rate_text", "plan_label", "splits_repeat"]
+           "chunks_read_back", "rate_text", "plan_label", "splits_repeat", "each_value"]
 
 
 @dataclass
@@ -178,3 +180,13 @@ def rate_text(steps: float, res, read_back: int) -> str:
                 f"compile {res.compile_s:.2f} s")
     return (f"{steps:.3g} closed-loop steps in {res.run_s:.2f} s ({steps / res.run_s:.3g} steps/s), "
             f"compile {res.compile_s:.2f} s")
+
+
+def each_value(cols: dict) -> dict:
+    """Rows for :func:`jaxtraj.specs.check` that hold every value of each
+    column (columns of equal length stay paired, as a plan's split and
+    shape), each padded with its first value: the checks across fields read
+    at most one grid column beside the move's, so every value is checked
+    without the grid's full product."""
+    n = max(len(v) for v in cols.values())
+    return {k: np.concatenate([np.asarray(v, float), np.full(n - len(v), float(v[0]))]) for k, v in cols.items()}

@@ -24,7 +24,8 @@ from jaxtraj import plant as Pl
 from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
-from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, plan_label,
+from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, each_value,
+                                plan_label,
                                 plans_schema, rate_text, register, splits_repeat)
 from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
@@ -108,6 +109,21 @@ def check(cfg: dict, source: str) -> None:
     for k in ("kp", "ki", "kd"):
         n *= len(cfg["gains"][k])
     BT.check_size(n, 7, BT.output_columns(base_specs(cfg), OUTPUTS), f"{source}: the gain grid")
+    # every row the run builds passes the specs' checks across fields, here (and for --check), named by this
+    # file's keys, as the montecarlo kind does; the run had refused them after --check passed, naming at.* keys
+    rows = {k: np.asarray(axis_values(cfg[sec][key]), float) for k, (sec, key) in _GRID_KEYS.items()}
+    S.check(base_specs(cfg), source, display=lambda d: _FILE_KEYS.get(d, d), rows=each_value(rows),
+            row_name="a row of the plans, plants and gains", precision=cfg["precision"])
+
+
+#: the grid's spec fields by this file's section and key
+_GRID_KEYS = {"move.split": ("move", "splits"), "move.shape": ("move", "shapes"),
+              "plant.inertia_scale": ("plant", "inertia_scale"), "plant.torque_scale": ("plant", "torque_scale"),
+              "controller.kp": ("gains", "kp"), "controller.ki": ("gains", "ki"), "controller.kd": ("gains", "kd")}
+#: a spec field by this study file's key, for the messages
+_FILE_KEYS = {**{k: f"{sec}.{key}" for k, (sec, key) in _GRID_KEYS.items()}, "controller.form": "loop.form",
+              "controller.u_limit": "loop.u_limit", "controller.antiwindup": "loop.antiwindup",
+              "plant.discretization": "loop.discretization"}
 
 
 def run(cfg: dict, progress: bool = True) -> StudyOutput:

@@ -95,7 +95,15 @@ def parse_axes(raw_axes, source: str) -> dict:
         raise ConfigError(f"{source}: {what}: must be a non-empty table of spec fields, "
                           "e.g. \"move.distance\" = { start = 50.0, stop = 300.0, num = 20 }")
     out = {}
+    # an unquoted dotted key (move.distance = [...]) or an [axes.move] section is TOML's nested table: read
+    # as the dotted field, as [at] reads it (it had been refused as "unknown spec field 'move'")
+    flat = {}
     for name, val in raw_axes.items():
+        if name in S.GROUPS and isinstance(val, dict):
+            flat.update({f"{name}.{k}": v for k, v in val.items()})
+        else:
+            flat[name] = val
+    for name, val in flat.items():
         f = S.field(name, f"{source}: axes")
         if name not in S.SWEEPABLE:
             raise ConfigError(f"{source}: axes.{name}: {S.article(f.kind)} {f.kind} field is a static choice, "

@@ -41,7 +41,7 @@ from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj import tune as Tn
 from jaxtraj.config import Field, axis_values
-from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
+from jaxtraj.study.base import Study, StudyOutput, common_schema, each_value, register
 from jaxtraj.tables import column_units, with_status_names
 
 NAME = "tuning"
@@ -292,11 +292,14 @@ def _pareto(cfg, rep, progress):
 
 def check(cfg: dict, source: str) -> None:
     from jaxtraj import batch as BT
-    from jaxtraj.config import ConfigError
 
-    check_envelope(cfg["move"]["duration"], cfg["move"]["distance"], source, ("move.duration", "move.distance"))
-    if not cfg["loop"]["dt"] < cfg["move"]["duration"]:
-        raise ConfigError(f"{source}: loop.dt = {cfg['loop']['dt']!r}: must be below move.duration")
+    # every case's loop passes the specs' checks across fields (the envelope, loop.dt below the move and its
+    # 20 samples per move, ...), at each split it tracks, as tune and simulate refuse them
+    cols = {"move.split": np.concatenate([[cfg["move"]["split"]], axis_values(cfg["pareto"]["splits"])]),
+            "plant.inertia_scale": np.asarray(axis_values(cfg["robust"]["inertia_scale"]), float)}
+    rows = each_value({k: v for k, v in cols.items() if len(v)})
+    for case in cfg["cases"]:
+        S.check(_specs(cfg, case), source, rows=rows, row_name="a row of the splits and robust variants")
     # the grid's table within the memory budget (3 gains in, 7 values out), before a point is built
     n = len(cfg["grid"]["kp"]) * len(cfg["grid"]["ki"]) * len(cfg["grid"]["kd"])
     BT.check_size(n, 3, 7, f"{source}: grid.kp x grid.ki x grid.kd")
