@@ -25,8 +25,7 @@ from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Axis, Field, axis_values
 from jaxtraj.study.base import (Study, StudyOutput, chunks_read_back, check_plans, common_schema, each_value,
-                                plan_label,
-                                plans_schema, rate_text, register, splits_repeat)
+                                plan_label, plans_schema, rate_text, register, splits_repeat)
 from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import float_dtype
 from jaxtraj.sweep import grid as make_grid
