@@ -321,7 +321,8 @@ def read_toml(path: Path) -> dict:
     try:
         text = data.decode("utf-8-sig")  # a byte-order mark (Windows editors write one) is not TOML: dropped
     except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not a UTF-8 text file (byte {exc.start}); a study file is TOML text") from None
+        at = exc.start + (3 if data.startswith(b"\xef\xbb\xbf") else 0)  # counted after the mark
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {at}); a study file is TOML text") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -20,7 +20,9 @@ returned. The shortest move of :mod:`jaxtraj.bounds` lies on such a
 boundary too, where two of its three terms meet (vmax = 70 mm/s: 2.21205 s
 at split 0.278, against 2.21192 s at split 0.266). Along the boundary the
 value is flat to first order, so a capped optimum's split is known to less
-precision than its value (about 1e-5 here, against 1e-10).
+precision than its value (about 1e-5 here, against 1e-10). In float32 the
+value returned may lie a few ulps below its point's merit evaluated alone
+(5 ulps at vmax = 86.75): the nested evaluations are fused otherwise.
 
 Also here: the pre-flight feasibility check of the caps (the smallest cap on
 velocity or jerk that a profile of the family can meet, from the same grid).
@@ -102,10 +104,10 @@ def optimum(prob: O.Problem, n: int = 101, refine: int = 4, velocity: bool = Fal
 
 #: the search along a boundary (:func:`_along_boundary`): points per axis of
 #: each 1-D zoom, which shrinks its window 5x a level, and the zooms'
-#: refinements. The best shape at a split is found to about 1e-10 of the
-#: window (8 coarse cells): across the boundary the merit changes fast. The
-#: split needs less: along the boundary the merit is flat to first order, so
-#: its error there is of second order in the spacing (about 1e-7 of the window).
+#: refinements. The final spacing is the window (8 coarse cells) / (20 x
+#: 5^refine): 5e-9 of it for the shape, across the boundary, where the merit
+#: changes fast; 1.6e-5 of it for the split, along the boundary, where the
+#: merit is flat to first order, so that its error there is of second order.
 CAP_N, CAP_REFINE_SPLIT, CAP_REFINE_SHAPE, CAP_CELLS = 21, 5, 10, 4
 
 

@@ -445,7 +445,7 @@ MAX_STEPS = 2**31 - 1
 
 def check(specs: Specs, source: str = "", display: Callable[[str], str] | None = None, rows: dict | None = None,
           paths: tuple = (), row_name: str = "the row of the axes", precision: str = "float64",
-          optimum: bool = False) -> None:
+          optimum: bool = False, row_display: Callable[[str], str] | None = None) -> None:
     """Checks across fields, on the host (each field's own range is checked
     by :func:`parse`). Raises :class:`ConfigError`.
 
@@ -457,6 +457,8 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
       paths: feedback paths run besides ``sensor.feedback`` (a Monte Carlo
         output), whose sensor and filter must be valid too.
       row_name: what a row is, in a message (a sensitivity's rows are its points).
+      row_display: how a message names a row's columns (default: the dotted field, as a sweep's axes
+        are named; a kind whose file names them otherwise gives its keys, as ``display`` does).
       precision: the study's (``"float32"`` raises the shortest ramp to float32's 3 eps).
       optimum: an optimum is computed (an ``optimum`` output or metric; ``move.plan =
         'optimum'`` implies it), so a zero move is refused: every split gives it a peak of 0.
@@ -492,7 +494,8 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
         # the row by the axes' values, so that a message naming a fixed field (loop.dt) says which row fails
         if not failing:
             return ""
-        return f" (in {row_name} with " + ", ".join(f"{k} = {v:g}" for k, v in failing.items()) + ")"
+        return f" (in {row_name} with " + ", ".join(f"{(row_display or str)(k)} = {v:g}"
+                                                    for k, v in failing.items()) + ")"
 
     from jaxtraj import profile as _profile  # the envelope is the kernel's (numpy and jax only)
 

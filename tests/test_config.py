@@ -175,6 +175,11 @@ def test_a_utf8_file_with_a_byte_order_mark_reads_as_without_it(tmp_path):
     assert C.read_toml(bom) == C.read_toml(plain) and C.read_toml(bom)["title"] == "µm and °"
     with pytest.raises(C.ConfigError, match="not a UTF-8 text file"):
         C.read_toml(utf16)
+    bad = b"\xef\xbb\xbf" + b'study = "sweep"\ntitle = "\xff"\n'  # the byte counted from the file's start
+    bom.write_bytes(bad)
+    at = bad.index(b"\xff")
+    with pytest.raises(C.ConfigError, match=rf"not a UTF-8 text file \(byte {at}\)"):
+        C.read_toml(bom)
 
 
 def test_an_unquoted_dotted_axis_and_an_axes_section_read_as_the_quoted_field(tmp_path):
@@ -193,3 +198,20 @@ def test_an_unquoted_dotted_axis_and_an_axes_section_read_as_the_quoted_field(tm
     assert got[0] == got[1] == got[2] and list(got[0]) == ["move.distance"]
     with pytest.raises(C.ConfigError, match="unknown spec field 'move.distanse'"):
         SF.parse_axes({"move": {"distanse": [1.0, 2.0]}}, "s.toml")
+
+
+def test_a_quick_axes_group_table_replaces_one_axis_and_a_field_given_twice_is_refused(tmp_path):
+    """``[quick.axes.move] distance = [10.0]`` beside ``[axes.move]`` with two axes had replaced the whole
+    group, so --quick silently lost ``move.split`` (a review); the axes merge by their dotted fields. A field
+    given quoted and as a group's key is two TOML keys, one of which had been dropped: refused."""
+    p = tmp_path / "q.toml"
+    p.write_text('study = "sweep"\n[axes.move]\ndistance = [10.0, 20.0, 30.0]\nsplit = [0.2, 0.3]\n'
+                 '[outputs]\npeaks = {}\n[quick.axes.move]\ndistance = [10.0]\n')
+    for quick, distances in ((False, [10.0, 20.0, 30.0]), (True, [10.0])):
+        axes = load_study(str(p), quick=quick)[1]["axes"]
+        assert set(axes) == {"move.distance", "move.split"}, axes
+        assert axes["move.distance"]["values"] == distances, axes
+    p.write_text('study = "sweep"\n[axes]\n"move.distance" = [10.0, 20.0]\nmove.distance = [30.0, 40.0]\n'
+                 '[outputs]\npeaks = {}\n')
+    with pytest.raises(C.ConfigError, match="axes: 'move.distance' is given twice"):
+        load_study(str(p))

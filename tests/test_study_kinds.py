@@ -1070,7 +1070,8 @@ TUNING_FILE = ('study = "tuning"\ncases = ["encoder"]\n[move]\nduration = 0.5\nd
     (PID_FILE.format(loop='u_limit = 0.0\nantiwindup = "clamp"\n'),
      "loop.antiwindup = 'clamp': needs a voltage limit (loop.u_limit > 0)"),
     (TUNING_FILE.format(loop="dt = 0.03\n", split=0.2), "loop.dt = 0.03: only 16.7 samples per move of 0.5 s"),
-], ids=["pid-coarse-dt", "pid-antiwindup", "tuning-coarse-dt"])
+    (TUNING_FILE.format(loop="", split=1e-18), "pareto.splits = 1e-18: a ramp of 1e-18 of the duration"),
+], ids=["pid-coarse-dt", "pid-antiwindup", "tuning-coarse-dt", "tuning-pareto-split"])
 def test_pid_gains_and_tuning_files_are_checked_across_fields_by_check(tmp_path, capsys, text, needle):
     """The specs' checks across fields run for these kinds' files too, naming the file's keys (a review): a
     pid_gains file with 16.7 samples per move, or anti-windup without a voltage limit, had passed ``--check``
@@ -1079,7 +1080,8 @@ def test_pid_gains_and_tuning_files_are_checked_across_fields_by_check(tmp_path,
     p = _write(tmp_path, "s.toml", text)
     rc, out, err = _main(capsys, "study", str(p), "--check")
     assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err and str(p) in err, err
-    assert "at." not in err and "controller." not in err, err
+    # a pareto split named as pareto.splits, the row too (it had read "move.split = 1e-18 ... with move.split")
+    assert "at." not in err and "controller." not in err and "move.split" not in err, err
     for ok in (PID_FILE.format(loop=""), TUNING_FILE.format(loop="", split=0.2)):
         rc, out, err = _main(capsys, "study", str(_write(tmp_path, "ok.toml", ok)), "--check")
         assert rc == 0 and "valid" in out, err

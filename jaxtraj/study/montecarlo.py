@@ -158,7 +158,8 @@ def check(cfg: dict, source: str) -> None:
               for f in FACTORS for m in axis_values(cfg["sensitivity"][f])]
     rows = {k: np.concatenate([b[k] for b in batch]) for k in batch[0] if k in S.FIELDS}
     S.check(base_specs(cfg), source, display=lambda d: _FILE_KEYS.get(d, d), rows=rows, paths=_paths(cfg),
-            row_name="a row of the plans, gain sets and sensitivity multipliers", precision=cfg["precision"])
+            row_name="a row of the plans, gain sets and sensitivity multipliers", precision=cfg["precision"],
+            row_display=lambda d: _FILE_KEYS.get(d, d))
 
 
 def _seeds(cfg, count=None):
@@ -248,7 +249,7 @@ def run(cfg: dict, progress: bool = True, figures: str = "all") -> StudyOutput:
         "one step (chi2(2N)/N, N the OK seeds); averaging over time as well only narrows the spread, so a mean "
         "outside the band is inconsistent, and one inside it may still be. *_consistent: the mean inside the band "
         "and its 95 % CI holding 2 (a test of the time-averaged mean over independent seeds, which needs no "
-        "whiteness in time); false whenever a seed was flagged. *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
+        "whiteness in time); false whenever a seed was flagged, and with one seed (no CI). *_exceed: share of steps above the 99 % chi-square(2) quantile (consistent: 0.01). The "
         "paper's constant-velocity model treats the servo's acceleration as white noise of variance q per step, "
         "so in closed loop it is not the true model; the model-based filter's prediction is."],
         column_units(cons))

@@ -22,7 +22,7 @@ from jaxtraj import profile as P
 from jaxtraj import specs as S
 from jaxtraj.config import ConfigError, Field
 
-__all__ = ["split_quick", "parse_at", "parse_axes", "axis_arrays", "check_keys", "specs_of"]
+__all__ = ["split_quick", "flat_axes", "parse_at", "parse_axes", "axis_arrays", "check_keys", "specs_of"]
 
 
 def check_keys(raw: dict, allowed: dict, source: str, prefix: str = "") -> None:
@@ -37,6 +37,27 @@ def check_keys(raw: dict, allowed: dict, source: str, prefix: str = "") -> None:
                               + ", ".join(prefix + a for a in allowed))
 
 
+def flat_axes(raw_axes, source: str, where: str):
+    """An axes table with its group tables read as dotted fields: an unquoted
+    dotted key (``move.distance = [...]``) or an ``[axes.move]`` section is
+    TOML's nested table, which [at] reads as the field (it had been refused
+    as "unknown spec field 'move'"). A field given both ways is refused: TOML
+    keeps both keys, and one would be dropped. Anything not a table is
+    returned as it is, for the caller's message."""
+    if not isinstance(raw_axes, dict):
+        return raw_axes
+    flat = {}
+    for name, val in raw_axes.items():
+        items = ({f"{name}.{k}": v for k, v in val.items()} if name in S.GROUPS and isinstance(val, dict)
+                 else {name: val})
+        for k, v in items.items():
+            if k in flat:
+                raise ConfigError(f"{source}: {where}: '{k}' is given twice (quoted, and as a key of a "
+                                  f"[{where}.{k.split('.')[0]}] table or an unquoted dotted key); give it once")
+            flat[k] = v
+    return flat
+
+
 def split_quick(raw: dict, source: str, quick: bool) -> dict:
     """``raw`` with its ``[quick]`` table applied when ``quick`` (tables merge
     key by key; an axis given in ``quick.axes`` replaces the file's)."""
@@ -44,6 +65,11 @@ def split_quick(raw: dict, source: str, quick: bool) -> dict:
     q = raw.pop("quick", {})
     if not isinstance(q, dict):
         raise ConfigError(f"{source}: quick = {q!r}: must be a table of overrides")
+    # axes by their dotted fields in both, so that [quick.axes.move] replaces one axis, not the file's group
+    if "axes" in raw:
+        raw["axes"] = flat_axes(raw["axes"], source, "axes")
+    if "axes" in q:
+        q = {**q, "axes": flat_axes(q["axes"], source, "quick.axes")}
     check_keys(q, {k: None for k in raw if k not in ("study",)} | {"at": None, "axes": None, "outputs": None,
                                                                    "chunk": None, "zip": None}, source, "quick.")
     # the quick form is the same study made smaller: an axis, output, parameter or metric the full form
@@ -95,15 +121,7 @@ def parse_axes(raw_axes, source: str) -> dict:
         raise ConfigError(f"{source}: {what}: must be a non-empty table of spec fields, "
                           "e.g. \"move.distance\" = { start = 50.0, stop = 300.0, num = 20 }")
     out = {}
-    # an unquoted dotted key (move.distance = [...]) or an [axes.move] section is TOML's nested table: read
-    # as the dotted field, as [at] reads it (it had been refused as "unknown spec field 'move'")
-    flat = {}
-    for name, val in raw_axes.items():
-        if name in S.GROUPS and isinstance(val, dict):
-            flat.update({f"{name}.{k}": v for k, v in val.items()})
-        else:
-            flat[name] = val
-    for name, val in flat.items():
+    for name, val in flat_axes(raw_axes, source, "axes").items():
         f = S.field(name, f"{source}: axes")
         if name not in S.SWEEPABLE:
             raise ConfigError(f"{source}: axes.{name}: {S.article(f.kind)} {f.kind} field is a static choice, "

@@ -294,12 +294,18 @@ def check(cfg: dict, source: str) -> None:
     from jaxtraj import batch as BT
 
     # every case's loop passes the specs' checks across fields (the envelope, loop.dt below the move and its
-    # 20 samples per move, ...), at each split it tracks, as tune and simulate refuse them
-    cols = {"move.split": np.concatenate([[cfg["move"]["split"]], axis_values(cfg["pareto"]["splits"])]),
-            "plant.inertia_scale": np.asarray(axis_values(cfg["robust"]["inertia_scale"]), float)}
-    rows = each_value({k: v for k, v in cols.items() if len(v)})
-    for case in cfg["cases"]:
-        S.check(_specs(cfg, case), source, rows=rows, row_name="a row of the splits and robust variants")
+    # 20 samples per move, ...), as tune and simulate refuse them,
+    # at each split it tracks, named by this file's keys (a pareto split as pareto.splits)
+    robust = np.asarray(axis_values(cfg["robust"]["inertia_scale"]), float)
+    row_sets = [({"move.split": [cfg["move"]["split"]], "plant.inertia_scale": robust},
+                 {"plant.inertia_scale": "robust.inertia_scale"}, "the robust variants"),
+                ({"move.split": axis_values(cfg["pareto"]["splits"])}, {"move.split": "pareto.splits"},
+                 "the pareto splits")]
+    for cols, names, what in row_sets:
+        rows = each_value({k: v for k, v in cols.items() if len(v)})
+        for case in cfg["cases"]:
+            show = lambda d, names=names: names.get(d, d)  # noqa: E731
+            S.check(_specs(cfg, case), source, display=show, rows=rows, row_name=what, row_display=show)
     # the grid's table within the memory budget (3 gains in, 7 values out), before a point is built
     n = len(cfg["grid"]["kp"]) * len(cfg["grid"]["ki"]) * len(cfg["grid"]["kd"])
     BT.check_size(n, 3, 7, f"{source}: grid.kp x grid.ki x grid.kd")
