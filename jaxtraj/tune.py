@@ -40,11 +40,10 @@ factor either way: ``gm >= gm_min`` or ``gm <= 1 / gm_min``. (Read as
 ``gm >= gm_min`` alone, a lower margin of 0.05 (a 20x drop) counted as a
 violation: the EKF case's descent had stopped where its two margins, 0.0506
 and 19.75, tied, with neither constraint near.) Each start's result is then
-checked exactly, with
-:func:`jaxtraj.closed_loop.margins` and the poles, without the backoff; the
-best start that meets every constraint and whose every training run is OK
-wins. A start whose loop is unstable or non-finite is flagged and dropped,
-never raised.
+checked exactly, with :func:`jaxtraj.closed_loop.margins` and the poles,
+without the backoff; the best start that meets every constraint and whose
+every training run is OK wins. A start whose loop is unstable or non-finite
+is flagged and dropped, never raised.
 
 **Gradients at the margins.** The margins are found by a grid and bisection,
 whose crossing frequency has no gradient. The crossing is differentiated

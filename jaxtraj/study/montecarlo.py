@@ -157,9 +157,12 @@ def check(cfg: dict, source: str) -> None:
     batch += [_rows(cfg, [0], [0], tuple(m if f == h else 1.0 for h in FACTORS))
               for f in FACTORS for m in axis_values(cfg["sensitivity"][f])]
     rows = {k: np.concatenate([b[k] for b in batch]) for k in batch[0] if k in S.FIELDS}
-    S.check(base_specs(cfg), source, display=lambda d: _FILE_KEYS.get(d, d), rows=rows, paths=_paths(cfg),
+    def named(d):
+        return _FILE_KEYS.get(d, d)
+
+    S.check(base_specs(cfg), source, display=named, rows=rows, paths=_paths(cfg),
             row_name="a row of the plans, gain sets and sensitivity multipliers", precision=cfg["precision"],
-            row_display=lambda d: _FILE_KEYS.get(d, d))
+            row_display=named)
 
 
 def _seeds(cfg, count=None):

@@ -111,9 +111,11 @@ def check(cfg: dict, source: str) -> None:
     # every row the run builds passes the specs' checks across fields, here (and for --check), named by this
     # file's keys, as the montecarlo kind does; the run had refused them after --check passed, naming at.* keys
     rows = {k: np.asarray(axis_values(cfg[sec][key]), float) for k, (sec, key) in _GRID_KEYS.items()}
-    S.check(base_specs(cfg), source, display=lambda d: _FILE_KEYS.get(d, d), rows=each_value(rows),
-            row_name="a row of the plans, plants and gains", precision=cfg["precision"],
-            row_display=lambda d: _FILE_KEYS.get(d, d))
+    def named(d):
+        return _FILE_KEYS.get(d, d)
+
+    S.check(base_specs(cfg), source, display=named, rows=each_value(rows),
+            row_name="a row of the plans, plants and gains", precision=cfg["precision"], row_display=named)
 
 
 #: the grid's spec fields by this file's section and key
