@@ -596,6 +596,57 @@ metrics = ["montecarlo.measurement.settling_time", "montecarlo.measurement.rms_e
     assert "left out of that point's Monte Carlo mean and counted" in out.tables["sensitivity"][1][0]
 
 
+def test_sensitivity_intervals_of_monte_carlo_metrics_are_students_t_over_the_seeds(tmp_path):
+    """A Monte Carlo metric's derivative is the mean of the seeds' derivatives, so its 95 % interval is
+    Student's t over them; the elasticity's, a ratio of two means, by the delta method. Checked against
+    each seed's derivative by central differences of its own loop (run_one), scipy's t quantile, and a
+    jackknife of the elasticity (the delta method's first-order equal). A metric of one loop has none."""
+    from scipy import stats
+
+    p = _write(tmp_path, "ci.toml", f"""study = "sensitivity"
+title = "intervals"
+wrt = ["controller.kp", "sensor.range_std"]
+metrics = ["tracking.rms_error", "montecarlo.ekf.rms_error", "ekf_advantage"]
+[at]
+"sensor.feedback" = "ekf"
+"loop.settle" = {SETTLE}
+"seeds.count" = 6
+""")
+    _, out = St.run_study(str(p), out=tmp_path / "res", progress=False)
+    sens = out.tables["sensitivity"][0].set_index(["metric", "parameter"])
+    base = SF.specs_of(St.load_study(str(p))[1])
+    n, h = 6, 1e-5
+
+    def seeds_at(name, value):  # each seed's EKF-fed RMS error and its paired advantage over the measurement
+        runs = [B.run_one(S.replace(base, {name: value, "seeds.first": k}), paths=("ekf", "measurement"))
+                for k in range(n)]
+        ekf = np.array([float(r["ekf"][0].rms_error) for r in runs])
+        return {"montecarlo.ekf.rms_error": ekf,
+                "ekf_advantage": ekf - np.array([float(r["measurement"][0].rms_error) for r in runs])}
+
+    t = stats.t.ppf(0.975, n - 1) / np.sqrt(n)
+    for name in ("controller.kp", "sensor.range_std"):
+        p0 = float(S.get(base, name))
+        x, lo, hi = seeds_at(name, p0), seeds_at(name, p0 * (1 - h)), seeds_at(name, p0 * (1 + h))
+        for m in x:
+            row = sens.loc[(m, name)]
+            d = (hi[m] - lo[m]) / (2 * h * p0)  # each seed's derivative
+            assert row["derivative"] == pytest.approx(d.mean(), rel=1e-5), (m, name)
+            half = t * d.std(ddof=1)
+            assert half > 0 and row["derivative_ci_hi"] - row["derivative"] == pytest.approx(half, rel=1e-4)
+            assert row["derivative"] - row["derivative_ci_lo"] == pytest.approx(half, rel=1e-4), (m, name)
+            # the elasticity's spread: the jackknife over seeds, to first order the delta method's (leaving out
+            # the mean value's own spread, p d / mean(x) alone, is 3 % to 31 % off here)
+            el = np.array([p0 * np.delete(d, i).mean() / np.delete(x[m], i).mean() for i in range(n)])
+            jack = np.sqrt((n - 1) / n * ((el - el.mean()) ** 2).sum())
+            e_half = row["elasticity_ci_hi"] - row["elasticity"]
+            assert e_half == pytest.approx(stats.t.ppf(0.975, n - 1) * jack, rel=1e-2), (m, name)  # measured 1e-3
+            assert row["elasticity"] - row["elasticity_ci_lo"] == pytest.approx(e_half, rel=1e-12)
+    for c in ("derivative_ci_lo", "derivative_ci_hi", "elasticity_ci_lo", "elasticity_ci_hi"):
+        assert sens.loc[("tracking.rms_error", "controller.kp"), c] is pd.NA  # one loop: no sampling interval
+    assert "Student-t" in out.tables["sensitivity"][1][0]
+
+
 def test_sensitivity_has_no_derivative_of_an_optimum_on_its_cap(tmp_path):
     """At vmax = 80 mm/s the paper move's optimum sits on the velocity cap: the
     envelope theorem's derivative (and a difference of re-optimised values)

@@ -56,7 +56,12 @@ How the derivatives are taken, and where they mean what they say:
   whose loop has not settled by the end of its window (``settling_time =
   inf``); both are counted at each point (``flagged_seeds``,
   ``unsettled_seeds`` in both tables), so that a mean over fewer seeds is
-  never silent.
+  never silent. The derivative of a mean is the mean of the seeds'
+  derivatives, so it has a sampling interval: ``derivative_ci_lo`` and
+  ``derivative_ci_hi`` are its 95 % Student-t interval over the seeds in the
+  base point's mean, and ``elasticity_ci_lo``/``_hi`` the elasticity's, a
+  ratio of two means, by the delta method (:func:`_spread`). They come from
+  the same forward pass as the derivative.
 * **A cap the optimum sits on** (``move.vmax``, ``move.jmax``,
   ``move.min_cruise`` at or within 0.1 % of its bound at the base point): the
   envelope theorem's derivative leaves out the constraint's multiplier, and
@@ -79,6 +84,7 @@ import pandas as pd
 from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
+from jaxtraj import montecarlo as MC
 from jaxtraj import plots
 from jaxtraj import profile as P
 from jaxtraj import specs as S
@@ -238,6 +244,8 @@ PIECEWISE_CONSTANT = ("settling_time", "saturated_share", "skipped_updates", "ne
 COUNTS = ("flagged", "unsettled")
 #: a cap within this share of its bound at the optimum is taken as active
 CAP_ACTIVE = 1e-3
+#: the sensitivity table's sampling intervals, for a metric that is a mean over seeds (:func:`_spread`)
+CI_COLUMNS = ("derivative_ci_lo", "derivative_ci_hi", "elasticity_ci_lo", "elasticity_ci_hi")
 
 
 def _counted(metrics, kind: str) -> list[int]:
@@ -245,6 +253,34 @@ def _counted(metrics, kind: str) -> list[int]:
     if kind == "flagged":
         return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") or m == "ekf_advantage"]
     return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") and m.endswith(".settling_time")]
+
+
+def _sampled(metrics) -> list[int]:
+    """The indices of the metrics that are means over seeds (``montecarlo.*``, ``ekf_advantage``): those
+    with a sampling interval."""
+    return [j for j, m in enumerate(metrics) if m.startswith("montecarlo.") or m == "ekf_advantage"]
+
+
+def _spread(d, x, ok, p):
+    """Over the seeds in a mean (``ok``), with ``d`` each seed's derivative and ``x`` its value at the
+    parameter value ``p``: the sample standard deviations of ``d`` and of the elasticity's influence
+    ``z``, and the seeds' count.
+
+    The derivative of a mean over seeds is the mean of the seeds' derivatives (common random numbers),
+    so its standard error is ``sd(d) / sqrt(n)``. The elasticity ``p D / M`` (``D``, ``M`` the means of
+    ``d`` and ``x``) is a ratio of two means; to first order in their errors (the delta method) it
+    moves as the mean of ``z = p / M (d - D) - p D / M^2 (x - M)``, whose standard error is
+    ``sd(z) / sqrt(n)``."""
+    n = jnp.sum(ok)
+
+    def mean(y):
+        return jnp.sum(jnp.where(ok, y, 0.0)) / jnp.maximum(n, 1)
+
+    def sd(y):
+        return jnp.sqrt(jnp.sum(jnp.where(ok, (y - mean(y)) ** 2, 0.0)) / jnp.maximum(n - 1, 1))
+
+    D, M = mean(d), mean(x)
+    return sd(d), sd(p / M * (d - D) - p * D / M ** 2 * (x - M)), n
 
 
 #: what each cap's constraint depends on: where it is active, the optimum's derivative with respect to
@@ -283,7 +319,7 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
 
     def f(theta, n_active=None):
         v = {**fixed, **{n: theta[i] for i, n in enumerate(names)}}
-        vals, extra = {}, {}
+        vals, extra, samples = {}, {}, {}
         if need_peaks:
             vals.update({f"peaks.{k}": x for k, x in B._peaks(v, st).items()})
         if need_opt:
@@ -321,6 +357,7 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                     good = ok & jnp.isfinite(x)
                     vals[f"montecarlo.{p}.{k}"] = jnp.where(
                         jnp.sum(good) > 0, jnp.sum(jnp.where(good, x, 0.0)) / jnp.maximum(jnp.sum(good), 1), jnp.nan)
+                    samples[f"montecarlo.{p}.{k}"] = (x, good)
                 vals[f"montecarlo.{p}.flagged"] = seeds.size - cnt
                 # inf: not settled in the window (jaxtraj.closed_loop); out of the mean above, counted here
                 vals[f"montecarlo.{p}.settling_time.unsettled"] = jnp.sum(ok & jnp.isinf(per[p]["settling_time"]))
@@ -330,9 +367,13 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
                 vals["ekf_advantage"] = jnp.where(jnp.sum(both) > 0, jnp.sum(jnp.where(both, d, 0.0))
                                                   / jnp.maximum(jnp.sum(both), 1), jnp.nan)
                 vals["ekf_advantage.flagged"] = seeds.size - jnp.sum(both)
+                samples["ekf_advantage"] = (d, both)
         for kind in COUNTS:
             if idx := _counted(metrics, kind):
                 extra[kind] = jnp.stack([jnp.asarray(vals[_count_of(metrics[j], kind)], jnp.int32) for j in idx])
+        if idx := _sampled(metrics):  # each seed's value and whether it is in the mean, for the intervals
+            extra["samples"] = jnp.stack([jnp.asarray(samples[metrics[j]][0], theta.dtype) for j in idx])
+            extra["sample_ok"] = jnp.stack([samples[metrics[j]][1] for j in idx])
         return jnp.stack([jnp.asarray(vals[m], theta.dtype) for m in metrics]), extra
 
     return f
@@ -406,9 +447,24 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             out["tracking_status"] = extra["tracking_status"]
         return out
 
+    sampled = _sampled(metrics)
+
     def jacobian(row, _):
-        J = jax.jacfwd(lambda th: f(th, row["n"] if masked else None)[0])(theta(row))
-        return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
+        th, n_active = theta(row), row["n"] if masked else None
+        if not sampled:
+            J = jax.jacfwd(lambda t: f(t, n_active)[0])(th)
+            return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
+
+        def with_seeds(t):  # the means and each seed's value, differentiated in the same forward pass
+            v, extra = f(t, n_active)
+            return (v, extra["samples"]), (extra["samples"], extra["sample_ok"])
+
+        (J, Js), (xs, ok) = jax.jacfwd(with_seeds, has_aux=True)(th)
+        out = {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
+        for k in range(len(sampled)):
+            for i in range(len(names)):
+                out[f"sdd{k}_{i}"], out[f"sde{k}_{i}"], out[f"sn{k}"] = _spread(Js[k, :, i], xs[k], ok[k], th[i])
+        return out
 
     # what sets a point's size, named if even two points cannot fit the memory budget
     mc = bool(_paths(metrics))
@@ -433,6 +489,14 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     pj = _sweep.run(jacobian, {**{f"p{i}": base_theta[i:i + 1] for i in range(len(names))},
                                **({"n": np.array([n_base], np.int32)} if masked else {})}, **run).table
     J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
+    # per metric that is a mean over seeds and parameter: the 95 % Student-t half-widths of the derivative and
+    # of the elasticity (NaN below two seeds in the mean)
+    half = {}
+    for k, j in enumerate(sampled):
+        n = int(pj[f"sn{k}"].iloc[0])
+        t = MC.t_quantile_975(n - 1) / math.sqrt(n) if n > 1 else math.nan
+        half[j] = [(t * float(pj[f"sdd{k}_{i}"].iloc[0]), t * float(pj[f"sde{k}_{i}"].iloc[0]))
+                   for i in range(len(names))]
     elapsed = time.perf_counter() - t0
     base_vals = vals[0]
     J[~np.isfinite(base_vals), :] = np.nan  # no value, no derivative (the NaN branch's derivative is 0)
@@ -469,6 +533,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                          "derivative": float(J[j, i]) + 0.0, "fd_derivative": fd + 0.0, "elasticity": el + 0.0,
                          "fd_elasticity": fd_el + 0.0,
                          "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
+            if sampled:  # NaN where the derivative or the elasticity is; n/a (below) for a metric of no seeds
+                hd, he = half[j][i] if j in half else (math.nan, math.nan)
+                d_, e_ = recs[-1]["derivative"], recs[-1]["elasticity"]
+                recs[-1].update({"derivative_ci_lo": d_ - hd, "derivative_ci_hi": d_ + hd,
+                                 "elasticity_ci_lo": e_ - he, "elasticity_ci_hi": e_ + he})
             for kind, c in counts.items():
                 recs[-1].update({f"{kind}_seeds": c[0, j], f"fd_{kind}_seeds": max(c[lo_k, j], c[hi_k, j])})
             (lw,) = [k for k, w in enumerate(what) if w[0] == "low" and w[1][0] == i]
@@ -484,6 +553,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                 oat[-1].update({f"low_{kind}_seeds": c[lw, j], f"base_{kind}_seeds": c[0, j],
                                 f"high_{kind}_seeds": c[hg, j]})
     sens, oat_df = pd.DataFrame(recs), pd.DataFrame(oat)
+    if sampled:  # n/a in the tables where a metric is not a mean over seeds (NaN stays NaN: no interval)
+        of_seeds = sens["metric"].isin([metrics[j] for j in sampled]).to_numpy()
+        for c in CI_COLUMNS:
+            sens[c] = pd.arrays.FloatingArray(sens[c].to_numpy(float), ~of_seeds)
     for df_ in (sens, oat_df):  # -1: a metric whose seeds are not counted, NA in the tables (n/a in Markdown)
         for c in [c for c in df_.columns if c.endswith(tuple(f"{k}_seeds" for k in COUNTS))]:
             df_[c] = df_[c].astype("Int64").mask(df_[c] < 0)
@@ -518,7 +591,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         note += ("Through the optimiser the optimum's split and shape are held fixed (envelope theorem; exact for "
                  "duration and distance, see jaxtraj/study/sensitivity.py). ")
     if _paths(metrics):
-        note += f"Monte Carlo metrics are means over the same {len(seeds)} seeds at every point (common random numbers). "
+        note += (f"Monte Carlo metrics are means over the same {len(seeds)} seeds at every point (common random "
+                 "numbers). derivative_ci_lo/hi and elasticity_ci_lo/hi: their 95 % Student-t intervals over the "
+                 "seeds in the base point's mean (the derivative of a mean is the mean of the seeds' derivatives; "
+                 "the elasticity, a ratio of two means, by the delta method), the spread of what other seeds "
+                 "would give; NaN with fewer than 2 seeds, n/a for a metric of one loop. ")
     if flagged_at:
         note += (f"The tracking loop is flagged at {', '.join(flagged_at)}: its tracking.* metrics are NaN there "
                  "(the status says why: an infeasible plan, a diverged run, or a loop unstable by its poles, whose "
@@ -554,8 +631,11 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         out.counts["optimum_cap_active"] = cap_active
     out.summary = [f"{_count(names, 'parameter')} x {_count(metrics, 'metric')} at the base point ({elapsed:.2f} s):"]
     for r in recs:
+        ci = (f"95 % CI {r['elasticity_ci_lo']:.4g} to {r['elasticity_ci_hi']:.4g} over the seeds, "
+              if np.isfinite(r.get("elasticity_ci_lo", math.nan)) else "")
         out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
-                           f"(finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} {r['metric_unit']}"
+                           f"({ci}finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} "
+                           f"{r['metric_unit']}"
                            + "".join(f"; {r[f'{kind}_seeds']} of {len(seeds)} seeds {kind}, out of the mean"
                                      for kind in COUNTS if r.get(f"{kind}_seeds", -1) > 0)
                            + (f" (the base point's loop is {_status.name(int(tstatus[0]))})"
