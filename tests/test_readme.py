@@ -76,3 +76,12 @@ def test_your_own_study_files_are_the_shipped_ones_and_run_as_written(tmp_path):
         r = sens[(sens["parameter"] == p) & (sens["metric"] == m)].iloc[0]
         assert float(v.replace("−", "-")) == pytest.approx(r["value"], rel=1e-3), (p, m)
         assert float(e.replace("−", "-")) == pytest.approx(r["elasticity"], rel=1e-3, abs=1e-12), (p, m)
+    cis = re.findall(r"^\| ([\w.]+) \| ([\w.]+) \|.*\| (—|(\S+) to (\S+)) \|$", sec, re.M)
+    assert len(cis) == len(shown) and sum(c[2] != "—" for c in cis) >= 2
+    for p, m, _, lo, hi in cis:  # the elasticity's interval where the metric is a mean over seeds, else none
+        r = sens[(sens["parameter"] == p) & (sens["metric"] == m)].iloc[0]
+        if not lo:
+            assert pd.isna(r["elasticity_ci_lo"]) and not m.startswith("montecarlo."), (p, m)
+            continue
+        assert float(lo) == pytest.approx(r["elasticity_ci_lo"], rel=1e-3), (p, m)
+        assert float(hi) == pytest.approx(r["elasticity_ci_hi"], rel=1e-3), (p, m)
