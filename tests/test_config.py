@@ -2,6 +2,7 @@
 value and what is allowed, before anything compiles."""
 
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -215,3 +216,27 @@ def test_a_quick_axes_group_table_replaces_one_axis_and_a_field_given_twice_is_r
                  '[outputs]\npeaks = {}\n')
     with pytest.raises(C.ConfigError, match="axes: 'move.distance' is given twice"):
         load_study(str(p))
+
+
+_SWEEP = '[axes]\n"controller.kp" = [30.0, 60.0]\n"controller.ki" = [100.0, 200.0]\n'
+_ZIP = 'zip = [["controller.kp", "controller.ki"]]\n'
+_SENS = 'wrt = ["controller.kp"]\nmetrics = ["tracking.rms_error"]\n'
+
+
+@pytest.mark.parametrize("text,needle,fixed", [
+    (f'study = "sweep"\n{_SWEEP}{_ZIP}[outputs]\ntracking = {{}}\n', "axes.zip: 'zip'",
+     f'study = "sweep"\n{_ZIP}{_SWEEP}[outputs]\ntracking = {{}}\n'),
+    (f'study = "sensitivity"\n[at]\n"sensor.feedback" = "ekf"\n{_SENS}', "at.wrt: 'wrt'",
+     f'study = "sensitivity"\n{_SENS}[at]\n"sensor.feedback" = "ekf"\n'),
+    (BASE.replace("[sweep]", 'precision = "float32"\n[sweep]'), "move.precision: 'precision'",
+     'precision = "float32"\n' + BASE),
+])
+def test_a_file_key_written_below_a_table_line_is_refused_saying_where_it_goes(tmp_path, text, needle, fixed):
+    """TOML reads every key below a [table] line as part of it: ``zip = [...]`` below [axes] is axes.zip,
+    which had been refused as "unknown spec field 'zip'; fields are group.name ..." (a new-user review, who
+    wrote it there as the README's sentence suggests). The refusal now says it is the file's key and where
+    it goes; the same file with the keys above the first table loads."""
+    with pytest.raises(C.ConfigError, match=re.escape(needle) + r" is a key of the study file, not of \[\w+\]: "
+                       r"write it above the first \[table\] line"):
+        _load(tmp_path, text)
+    _load(tmp_path, fixed)

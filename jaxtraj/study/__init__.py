@@ -33,6 +33,7 @@ from jaxtraj import memory as _memory
 from jaxtraj import parts as _parts
 from jaxtraj import progress as _progress
 from jaxtraj import results as _results
+from jaxtraj import specs as S
 from jaxtraj.tables import write_table
 from jaxtraj.plots import check_format as _check_format
 from jaxtraj.plots import save as save_figure
@@ -102,6 +103,7 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         # its quick form would be the whole study, maybe hours where a quick check was asked for
         raise _config.ConfigError(f"{path}: --quick: the file has no [quick] table, so its quick form is the full "
                                   "study; run it without --quick, or add a [quick] table of smaller values")
+    _check_placement(raw, study.schema, str(path))
     if seeds is not None:
         raw = _with_seeds(raw, study, seeds)
     try:
@@ -119,6 +121,22 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
         text = re.sub(r"(?<![\w.])(?:quick\.)?(?:at\.)?seeds\.count\b", "--seeds", str(exc))
         raise _config.ConfigError(text) from None
     return study, cfg, path
+
+
+def _check_placement(raw: dict, schema: dict, source: str) -> None:
+    """A key of the file itself written below a ``[table]`` line is refused, naming where it goes: TOML
+    reads every key after that line as part of the table (``zip = [...]`` below ``[axes]`` is ``axes.zip``,
+    which had been refused as "unknown spec field 'zip'"). ``[quick]`` takes the file's keys, and a spec
+    group's name (``[at.move]``) is a table of its own, so neither is taken for one."""
+    for table, inner in raw.items():
+        if table == "quick" or table not in schema or not isinstance(inner, dict):
+            continue
+        own = schema[table] if isinstance(schema[table], dict) else {}
+        for k in inner:
+            if k in schema and k not in own and k not in S.GROUPS:
+                raise _config.ConfigError(
+                    f"{source}: {table}.{k}: {k!r} is a key of the study file, not of [{table}]: write it above "
+                    f"the first [table] line (TOML reads every key below [{table}] as part of [{table}])")
 
 
 def _with_seeds(raw: dict, study: Study, seeds: int) -> dict:

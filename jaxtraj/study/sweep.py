@@ -504,8 +504,9 @@ def describe() -> list[str]:
     lines = ["study = \"sweep\"; keys: title, description, precision (\"float64\" or \"float32\"), chunk (rows per "
              "compiled call; with a Monte Carlo output, rows x seeds), [at] (base point: any spec field below), [axes] (float spec fields), zip, "
              "[outputs], [figures], [quick]", "",
-             "[axes]: \"NAME\" = [V1, V2, ...] or \"NAME\" = { start = A, stop = B, num = N, log = false }; zip = "
-             "[[\"NAME1\", \"NAME2\"]] moves axes of equal length together", "", "[outputs] (with their defaults):"]
+             "[axes]: \"NAME\" = [V1, V2, ...] or \"NAME\" = { start = A, stop = B, num = N, log = false }",
+             "zip = [[\"NAME1\", \"NAME2\"]] (a key of the file, above its first [table] line) moves axes of equal "
+             "length together", "", "[outputs] (with their defaults):"]
     for k, sch in OUTPUTS_SCHEMA.items():
         lines.append(f"  {k} = " + _config.toml_value({n: f.default for n, f in sch.items()})
                      + "".join(f"\n      {n}: {f.doc} ({f.allowed()})" for n, f in sch.items()))
