@@ -381,8 +381,12 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_cr
     refined by 60 bisection steps. Where several crossings exist the margin
     reported is the one ``control.stability_margins`` reports (the gain
     margin nearest 1 on a log scale, the smallest absolute phase margin;
-    checked against it, also for the three-state plant with the inductance). Cheap
-    enough to run for every gain set of a sweep."""
+    checked against it, also for the three-state plant with the inductance).
+    Nyquist, z = -1, is a phase crossover where L is negative there (python-
+    control leaves it out of its crossings): with a sample time slow against
+    the servo it is the only one, and the margin is the gains' factor that
+    puts a closed-loop pole at -1 (checked by the poles of the scaled loop).
+    Cheap enough to run for every gain set of a sweep."""
     L = open_loop(Ad, Bd, gains, dt, tf)
     dtype = Ad.dtype
     nyq = jnp.pi / dt
@@ -413,6 +417,12 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_cr
         return wc, found & select(wc)
 
     wpc, okp = crossings(im, lambda x: jnp.imag(L(x)), lambda wc: jnp.real(jax.vmap(L)(wc)) < 0)
+    # Nyquist, z = -1: L is real there, and where it is negative the Nyquist curve crosses the negative real
+    # axis at the band's end (it goes on as the mirror image), a phase crossover no sign change inside the
+    # band shows: the gains times 1/|L(-1)| put a closed-loop pole at z = -1. A loop whose phase reached
+    # -180 deg only there had been given an infinite margin 0.3 % from instability (a review).
+    wpc = jnp.append(wpc, jnp.asarray(nyq, dtype))
+    okp = jnp.append(okp, jnp.real(L(wpc[-1])) < 0)
     gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)
     wgc, okg = crossings(mag, lambda x: jnp.abs(L(x)) - 1.0, lambda wc: jnp.ones_like(wc, bool))
     pm_all = jnp.where(okg, jnp.degrees(jnp.angle(jax.vmap(L)(wgc))) % 360.0 - 180.0, jnp.inf)

@@ -462,14 +462,15 @@ def test_simulate_json(capsys):
 
 def test_an_unstable_loop_without_crossovers_has_no_margins_not_inf(capsys):
     """At dt = 0.1 s the default loop is unstable (spectral radius 9.17) with |L| > 1 at every frequency:
-    no crossover, which for a stable loop is an infinite margin, here none. The text and the figures'
-    titles had said "gain margin inf, phase margin inf" beside the spectral radius."""
+    no gain crossover, which for a stable loop is an infinite margin, here none. The text and the figures'
+    titles had said "gain margin inf, phase margin inf" beside the spectral radius. Its one phase
+    crossover is at Nyquist (L(-1) = -3.38): a lower gain margin, 0.296, below which the loop is stable."""
     from jaxtraj import plots
 
     rc, out, _ = _main(capsys, "simulate", "--dt", "0.1")
     line = out.splitlines()[1]
     assert rc == 0 and "(unstable)" in line and "inf" not in line, line
-    assert "gain margin none (no phase crossover), phase margin none (no gain crossover)" in line, line
+    assert "gain margin 0.296, phase margin none (no gain crossover)" in line, line
     assert plots._margin_text(np.inf, np.inf) == "gain margin inf (no phase crossover), phase margin inf (no gain crossover)"
     assert plots._margin_text(np.inf, 30.0, stable=False) == \
         "gain margin none (no phase crossover), phase margin 30.0 deg; the closed loop is unstable"

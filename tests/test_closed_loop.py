@@ -217,6 +217,38 @@ def test_margins_equal_python_control(kp, ki, kd, tf):
 
 
 @pytest.mark.filterwarnings("ignore:stability_margins")
+@pytest.mark.parametrize("dt,inertia,kp,ki,kd", [(1e-2, 0.1, 187.0, 374.0, 0.0), (1e-2, 0.1, 97.7, 4196.0, 0.0),
+                                                 (1e-3, 0.01, 30.0, 60.0, 0.0), (1e-3, 1.0, 50.0, 200.0, 0.2)])
+def test_the_gain_margin_is_where_scaled_gains_go_unstable_a_crossover_at_nyquist_included(dt, inertia, kp, ki, kd):
+    """With a sample time slow against the servo, the phase reaches -180 deg only at Nyquist, z = -1, where L is
+    real and negative: no sign change of Im L inside the band, and the margin had been inf for a loop 0.3 %
+    from unstable (a review: dt 1e-2 at a tenth of the inertia). The reference is the definition: the gains
+    times the margin put a closed-loop pole on the unit circle (the spectral radius of the poles crosses 1
+    there, to 1e-6), and at Nyquist the margin is 1/|L(-1)| of python-control's own transfer function.
+    python-control's stability_margins leaves z = -1 out of its crossings (an angle in [0, pi)), so it is
+    not the reference here; the last case, whose crossover lies inside the band, is as it reports."""
+    control = pytest.importorskip("control")
+    A, B = Pl.state_space(Pl.paper_servo()._replace(Bm=Pl.paper_servo().Bm * inertia))
+    d = Pl.discretize(A, B, dt)
+    g = PID.PIDGains(kp, ki, kd)
+    mg = jax.jit(CL.margins)(d.Ad, d.Bd, g, dt)
+    gm = float(mg.gain_margin)
+    assert np.isfinite(gm) and gm > 1
+
+    def radius(k):
+        return float(CL.stability(d.Ad, d.Bd, PID.PIDGains(kp * k, ki * k, kd * k), dt).spectral_radius)
+
+    assert radius(1.0) < 1 and radius(gm * (1 - 1e-6)) < 1 < radius(gm * (1 + 1e-6)), (gm, radius(gm))
+    Gp = control.ss(np.asarray(d.Ad), np.asarray(d.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), dt)
+    Cz = control.tf([kp], [1], dt) + control.tf([ki * dt, 0], [1, -1], dt) + control.tf([kd, -kd], [dt, 0], dt)
+    at_nyquist = complex(control.evalfr(Cz * Gp, -1.0))
+    if float(mg.phase_crossover) == pytest.approx(math.pi / dt, rel=1e-12):
+        assert at_nyquist.real < 0 and gm == pytest.approx(1 / abs(at_nyquist), rel=1e-9)
+    else:
+        assert gm == pytest.approx(control.stability_margins(Cz * Gp)[0], rel=1e-7)
+
+
+@pytest.mark.filterwarnings("ignore:stability_margins")
 def test_margins_with_several_phase_crossings_pick_as_python_control():
     """Kp 1, Ki 44.6, Kd 0.886 has two phase crossovers (GM 0.029 and 28.07):
     python-control reports the one nearest 1 on a log scale, and so do we."""

@@ -165,7 +165,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "kept, finite but meaningless; excluded from the best-gain tables and blank in the heatmaps). "
         "spectral_radius < 1 (stable): the sampled closed loop is stable by its poles; the share of rows on which "
         "the poles agree with the simulation (unstable <=> diverged) is in manifest.json (counts). gain_margin (1/|L| at "
-        "the phase crossover nearest 1 on a log scale, as python-control picks it; inf: none; below 1 a lower margin: "
+        "the phase crossover nearest 1 on a log scale, as python-control picks it, Nyquist's z = -1 among them where L "
+        "is negative there, which python-control leaves out; inf: none; below 1 a lower margin: "
         "the loop goes unstable when the gains fall by that factor) and phase_margin [deg] of the sampled open loop "
         "L = C G; poles and margins are those of the linear loop (no saturation).",
         f"{rate_text(steps, res, read_back)} (with the poles and margins of every gain set).",
