@@ -15,7 +15,7 @@ so ``G(s) = N1 / (Hm s + 1)`` from voltage to velocity (eq. 26) and
 **Defaults.** Table 1 gives Am = 0.926 N m/A, Bm = 53.321e-4 kg m^2 and
 fm = 9.361e-5 N m s/rad but neither R nor Ae. They are chosen so that eq. (24)
 gives the paper's N1 = 1.95 and Hm = 0.0236 exactly (eq. 37):
-``R = Hm Am / (N1 Bm)`` = 2.1019 ohm and ``Ae = 1/N1 - R fm / Am`` =
+``R = Hm Am / (N1 Bm)`` = 2.1018 ohm and ``Ae = 1/N1 - R fm / Am`` =
 0.51261 V s/rad. The inductance defaults to 0 (the paper's first-order
 model). The paper applies G(s) to the carriage position in millimetres
 directly, so the default lead-screw pitch is 2 pi mm per revolution (1 mm per
@@ -212,6 +212,10 @@ def _balance(M, sweeps: int = 8):
     return jax.lax.fori_loop(0, sweeps, sweep, jnp.zeros(n, M.dtype))
 
 
+#: the 1-norm up to which JAX's highest Pade approximant is accurate to rounding (Higham 2005), per dtype
+_PADE_NORM = {"float64": 5.371920351148152, "float32": 3.925724783138660}
+
+
 def _expm(M):
     """``expm(M)`` of the zero-order hold, exact for stiff and fast modes.
 
@@ -219,11 +223,29 @@ def _expm(M):
     default) left a stiff or fast mode (a 10 kHz arm mode at 1 ms) as NaN, and
     many squarings of a badly balanced matrix lose digits (1.5e-5 relative at
     10 kHz). Balancing first (``expm(M) = D expm(D^-1 M D) D^-1``) brings the
-    norm of that case from 4e6 to 70, and the result to scipy's within 1e-8
-    relative; up to ``MAX_SQUARINGS`` squarings cover any balanced norm below
-    1e20."""
+    norm of that case from 4e6 to 70; up to ``MAX_SQUARINGS`` squarings cover
+    any balanced norm below 1e20.
+
+    The scaling is done here, not by ``jax.scipy.linalg.expm``: JAX halves the
+    matrix ``floor(log2(||M|| / theta))`` times, which leaves its norm up to
+    twice the Pade approximant's bound ``theta``, where Higham's rule takes the
+    ceiling. An undamped 10 kHz mode at 10 ms (balanced norm 655) then came
+    out 6.7e-11 off in the balanced frame and 5.7e-3 of the largest entry after
+    it (a review, against a 60-digit reference). Scaled by the ceiling, JAX's
+    expm takes no squaring of its own, and the squarings below restore it:
+    5.2e-9 there (scipy: 1.7e-9). A matrix already within the bound runs as before,
+    bit for bit."""
     d = _balance(M)
-    E = jsl.expm(M * jnp.exp2(d[None, :] - d[:, None]), max_squarings=MAX_SQUARINGS)
+    Mb = M * jnp.exp2(d[None, :] - d[:, None])
+    theta = _PADE_NORM[jnp.dtype(M.dtype).name]
+    s = jnp.maximum(0.0, jnp.ceil(jnp.log2(jnp.linalg.norm(Mb, 1) / theta)))
+    E = jsl.expm(Mb / jnp.exp2(s).astype(M.dtype), max_squarings=0)
+
+    def square(E, i):
+        return jnp.where(i < s, jnp.dot(E, E, precision=jax.lax.Precision.HIGHEST), E), None
+
+    E, _ = jax.lax.scan(square, E, jnp.arange(MAX_SQUARINGS, dtype=s.dtype))
+    E = jnp.where(s > MAX_SQUARINGS, jnp.nan, E)  # beyond the squarings allowed: NaN, as JAX's expm gives
     return E * jnp.exp2(d[:, None] - d[None, :])
 
 

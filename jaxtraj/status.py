@@ -2,8 +2,11 @@
 
 Inside ``jit(vmap(...))`` nothing can raise, so every kernel that can meet an
 infeasible or non-finite case returns one of these codes beside its metrics.
-Rows whose status is not ``OK`` get NaN metrics and are excluded (and counted)
-by the statistics of the study layer; the other rows of the batch are untouched.
+Rows whose status is not ``OK`` get NaN metrics, except ``UNSTABLE`` ones, which
+keep their finite metrics, flagged (the sensitivity kind blanks those too: it
+differentiates nothing of a run that means nothing). Either way they are
+excluded (and counted) by the statistics of the study layer; the other rows of
+the batch are untouched.
 """
 
 OK = 0

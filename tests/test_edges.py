@@ -283,6 +283,24 @@ def test_a_stiff_mode_is_discretised_exactly_not_nan(capsys):
     assert d["status"] == "ok" and d["margins_defined"] and d["gain_margin"] is not None
 
 
+@pytest.mark.parametrize("freq,damping,dt", [(1e4, 0.0, 1e-2), (1e4, 0.0, 1e-3), (5e3, 0.0, 1e-2), (1e4, 0.02, 1e-2)])
+def test_an_undamped_mode_far_above_nyquist_is_discretised_to_scipys_digits(freq, damping, dt):
+    """JAX's expm scales by 2^floor(log2(|M| / theta)), leaving the norm up to twice its Pade bound: an undamped
+    10 kHz mode at 10 ms (balanced norm 655) had come out 5.7e-3 of the largest entry off (a review, against a
+    60-digit reference). Scaled by the ceiling it is 5.2e-9 off that reference (scipy: 1.7e-9), and within
+    3e-8 of scipy's cont2discrete here (measured 1.05e-8 at most)."""
+    import numpy as np
+    import scipy.signal
+
+    from jaxtraj import plant as Pl
+
+    A, B = Pl.state_space(Pl.paper_servo(), mode=Pl.FlexMode(freq, damping))
+    d = Pl.discretize(A, B, dt)
+    Ad, Bd, *_ = scipy.signal.cont2discrete((np.asarray(A), np.asarray(B), np.eye(4), np.zeros((4, 2))), dt)
+    assert np.abs(np.asarray(d.Ad) - Ad).max() <= 3e-8 * np.abs(Ad).max()
+    assert np.abs(np.asarray(d.Bd) - Bd).max() <= 3e-8 * np.abs(Bd).max()
+
+
 def test_study_file_problems_are_one_line(tmp_path, capsys):
     cases = {
         "tiny.toml": ('study = "split_sweep"\n[move]\nduration = 1e-300\n[sweep]\nsplit = [0.2, 0.3]\n',

@@ -1286,7 +1286,8 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
                           progress=False)
     df, notes, _ = out.tables["rows"]
     assert list(df["tracking.status"]) == [4, 0, 0] and df["tracking.rms_error"].iloc[0] > 10
-    assert "A flagged row keeps its numbers in this table" in notes[1]
+    assert "An unstable row keeps its numbers in this table" in notes[1]
+    assert "a diverged run's and an infeasible optimum's are NaN" in notes[1]  # as a diverged row is (below)
     assert "Base point, the fields off their defaults: controller.ki = 0, controller.kd = 0, " \
            "sensor.feedback = 'measurement', loop.settle = 0.1." in notes[0] and "heading" not in notes[0], notes[0]
     rms = [ln for ln in out.summary if ln.strip().startswith("tracking.rms_error:")]
@@ -1303,6 +1304,11 @@ def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path)
     df, notes, _ = out.tables["rows"]
     assert list(df["tracking.status"]) == [4, 0, 0] and "tracking.spectral_radius" not in df, df.columns
     assert "status 4 is not checked" not in notes[1] and "tracking.status: 1 flagged" in notes[1], notes[1]
+    # a diverged row's numbers are NaN, as the note says (it had said a diverged run kept them; a review)
+    _, out = St.run_study(str(_write(tmp_path, "d.toml", text.replace("[0.0, 40.0, 60.0]", "[40.0, 5e4, 60.0]")
+                                     .format(poles="false"))), out=tmp_path / "d", progress=False)
+    df = out.tables["rows"][0]
+    assert list(df["tracking.status"]) == [0, 3, 0] and df["tracking.rms_error"].isna().tolist() == [False, True, False]
 
 
 @pytest.mark.parametrize("text, needle", [

@@ -455,9 +455,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     base_note = "Base point, the fields off their defaults: " + (", ".join(given) or "none (the spec defaults)") + "."
     how = (f" (zipped {cfg['zip']}, crossed otherwise)" if cfg["zip"] else " (crossed)") if len(axes) > 1 else ""
     notes = [f"{len(df)} rows over {', '.join(axes)}{how}; outputs: {', '.join(cfg['outputs'])}. " + base_note,
-             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable. A flagged row keeps its numbers in "
-             "this table (an unstable or diverged run's, for what they are worth; an infeasible optimum's are NaN) "
-             "and is left out of the figures and the summary's extremes. "
+             "status: 0 ok, 1 infeasible, 2 non-finite, 3 diverged, 4 unstable. An unstable row keeps its numbers "
+             "in this table (a run unstable by its poles but not yet past its bound, for what they are worth; a "
+             "diverged run's and an infeasible optimum's are NaN); a flagged row is left out of the figures and the summary's extremes. "
              + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items()) or "No row flagged.")]
     out.tables["rows"] = (with_status_names(df), notes, units)
     notes_of = {
