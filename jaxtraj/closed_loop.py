@@ -355,6 +355,21 @@ def _det(M):
     return total
 
 
+def _det_scale(M):
+    """The sum of the magnitudes of the terms of :func:`_det`'s expansion: the
+    scale its rounding error is relative to (a determinant far below it is a
+    rounding of 0)."""
+    M = jnp.abs(M)
+    n = M.shape[0]
+    if n == 1:
+        return M[0, 0]
+    total = 0.0
+    for j in range(n):
+        minor = jnp.concatenate([M[1:, :j], M[1:, j + 1:]], axis=1)
+        total = total + M[0, j] * _det_scale(minor)
+    return total
+
+
 def open_loop(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0):
     """``L(w) = C(e^{jw dt}) G(e^{jw dt})``, a function of frequency ``w`` [rad/s].
     ``G(z) = [1, 0, ..] (zI - Ad)^{-1} b`` by Cramer's rule (plants of up to a
@@ -420,9 +435,15 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_cr
     # Nyquist, z = -1: L is real there, and where it is negative the Nyquist curve crosses the negative real
     # axis at the band's end (it goes on as the mirror image), a phase crossover no sign change inside the
     # band shows: the gains times 1/|L(-1)| put a closed-loop pole at z = -1. A loop whose phase reached
-    # -180 deg only there had been given an infinite margin 0.3 % from instability (a review).
+    # -180 deg only there had been given an infinite margin 0.3 % from instability (a review). Not where
+    # G(-1) is a rounding of 0: a Tustin plant has its zeros at z = -1, and the sign of the rounding had
+    # given margins of 1e21 (the numerator of G(-1) is 11 eps of its terms' scale at most there, against
+    # 3.5e-5 and more for a held plant)
+    n = Ad.shape[0]
+    num = (-jnp.eye(n, dtype=dtype) - Ad).at[:, 0].set(Bd[:, 0])
+    zero_at_nyq = jnp.abs(_det(num)) <= 64 * jnp.finfo(dtype).eps * _det_scale(num)
     wpc = jnp.append(wpc, jnp.asarray(nyq, dtype))
-    okp = jnp.append(okp, jnp.real(L(wpc[-1])) < 0)
+    okp = jnp.append(okp, (jnp.real(L(wpc[-1])) < 0) & ~zero_at_nyq)
     gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)
     wgc, okg = crossings(mag, lambda x: jnp.abs(L(x)) - 1.0, lambda wc: jnp.ones_like(wc, bool))
     pm_all = jnp.where(okg, jnp.degrees(jnp.angle(jax.vmap(L)(wgc))) % 360.0 - 180.0, jnp.inf)

@@ -74,11 +74,17 @@ def fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def fingerprint(name: str, rows: dict, fixed: dict, size: int, dtype: str) -> str:
+def fingerprint(name: str, rows: dict, fixed: dict, size: int, dtype: str, outputs: dict | None = None) -> str:
     """A hash of what a sweep call computes: its kernel's name, its input
-    columns (their bytes), its fixed values, its chunk size and dtype."""
+    columns (their bytes), its fixed values, its chunk size and dtype, and the
+    names, dtypes and shapes of its outputs (``{name: array or aval}``): a
+    part a kernel of other outputs wrote (an earlier jaxtraj, the same version
+    number) is computed again, not read as this call's (a resume had stopped on
+    an internal error: KeyError of a column the old kernel did not return)."""
     h = hashlib.sha256()
     h.update(json.dumps([name, size, dtype]).encode())
+    for k in sorted(outputs or {}):
+        h.update(f"out {k}:{np.dtype(outputs[k].dtype)}:{tuple(np.shape(outputs[k]))}".encode())
     for k in sorted(rows):
         col = np.ascontiguousarray(rows[k])
         h.update(f"{k}:{col.dtype}:{col.shape}".encode())
@@ -181,11 +187,12 @@ class PartStore:
         """Journal entries of every process by part file name."""
         return _journal_entries(self.folder)
 
-    def begin(self, name: str, rows: dict, fixed: dict, size: int, dtype: str, n_chunks: int) -> "CallParts":
-        """The parts of the next sweep call of this run."""
+    def begin(self, name: str, rows: dict, fixed: dict, size: int, dtype: str, n_chunks: int,
+              outputs: dict | None = None) -> "CallParts":
+        """The parts of the next sweep call of this run (``outputs``: the kernel's, see :func:`fingerprint`)."""
         call = self._calls
         self._calls += 1
-        fp = fingerprint(name, rows, fixed, size, dtype)
+        fp = fingerprint(name, rows, fixed, size, dtype, outputs)
         return CallParts(self, call, fp, n_chunks)
 
     def recorded_size(self, name: str) -> int | None:

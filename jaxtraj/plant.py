@@ -224,7 +224,8 @@ def _expm(M):
     many squarings of a badly balanced matrix lose digits (1.5e-5 relative at
     10 kHz). Balancing first (``expm(M) = D expm(D^-1 M D) D^-1``) brings the
     norm of that case from 4e6 to 70; up to ``MAX_SQUARINGS`` squarings cover
-    any balanced norm below 1e20.
+    any balanced norm up to ``theta 2^64`` (9.9e19 in float64, 7.2e19 in
+    float32; NaN beyond).
 
     The scaling is done here, not by ``jax.scipy.linalg.expm``: JAX halves the
     matrix ``floor(log2(||M|| / theta))`` times, which leaves its norm up to

@@ -654,7 +654,7 @@ def _margin_text(gain_margin, phase_margin, stable: bool = True):
     # no crossover: an infinite margin of a stable loop, no margin at all of an unstable one (cli's rule)
     none = "inf" if stable else "none"
     gm = (f"{none} (no phase crossover)" if gain_margin == np.inf else
-          f"{gain_margin:.3g} ({20 * np.log10(gain_margin):.1f} dB)")
+          f"{gain_margin:.4g} ({20 * np.log10(gain_margin):.2f} dB)")  # the CLI's digits: 1.003, not 1
     pm = f"{none} (no gain crossover)" if phase_margin == np.inf else f"{phase_margin:.1f} deg"
     return f"gain margin {gm}, phase margin {pm}" + ("" if stable else "; the closed loop is unstable")
 

@@ -312,7 +312,7 @@ def run(
     call = None
     if store is not None:
         _check_disk(store.folder, n, entry, desc)
-        call = store.begin(name, rows, fixed, size, str(np.dtype(dtype)), n_chunks)
+        call = store.begin(name, rows, fixed, size, str(np.dtype(dtype)), n_chunks, entry.out_info)
     mine = [c for c in range(n_chunks) if call is None or call.mine(c)]
     got: dict = {}
     t_read = time.perf_counter()

@@ -472,6 +472,7 @@ def test_an_unstable_loop_without_crossovers_has_no_margins_not_inf(capsys):
     assert rc == 0 and "(unstable)" in line and "inf" not in line, line
     assert "gain margin 0.296, phase margin none (no gain crossover)" in line, line
     assert plots._margin_text(np.inf, np.inf) == "gain margin inf (no phase crossover), phase margin inf (no gain crossover)"
+    assert plots._margin_text(1.00295, 0.41).startswith("gain margin 1.003 (0.03 dB)")  # had been "1 (0.0 dB)"
     assert plots._margin_text(np.inf, 30.0, stable=False) == \
         "gain margin none (no phase crossover), phase margin 30.0 deg; the closed loop is unstable"
 

@@ -248,6 +248,22 @@ def test_the_gain_margin_is_where_scaled_gains_go_unstable_a_crossover_at_nyquis
         assert gm == pytest.approx(control.stability_margins(Cz * Gp)[0], rel=1e-7)
 
 
+@pytest.mark.parametrize("kp,ki", [(0.1, 5.0), (0.1, 50.0), (50.0, 200.0)])
+def test_a_tustin_plants_zero_at_nyquist_is_no_phase_crossover(kp, ki):
+    """The bilinear plant has its zeros at z = -1: L(-1) is 0, in floating point +-1e-18, and the sign of that
+    rounding had made Nyquist a phase crossover with a gain margin of 2.6e21 (a review). A rounding of 0 is
+    no crossover: the margin is the in-band one, or inf (python-control's too) where there is none."""
+    control = pytest.importorskip("control")
+    d = Pl.discretize(A, B, DT, "tustin")
+    mg = jax.jit(CL.margins)(d.Ad, d.Bd, PID.PIDGains(kp, ki, 0.0), DT)
+    assert float(mg.phase_crossover) != pytest.approx(math.pi / DT, rel=1e-9)
+    Gp = control.ss(np.asarray(d.Ad), np.asarray(d.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
+    Cz = control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT)
+    assert abs(complex(control.evalfr(Cz * Gp, -1.0))) < 1e-12  # the zero, as python-control finds it
+    gm = float(mg.gain_margin)
+    assert gm < 1e6 or gm == np.inf, gm  # never the reciprocal of a rounding
+
+
 @pytest.mark.filterwarnings("ignore:stability_margins")
 def test_margins_with_several_phase_crossings_pick_as_python_control():
     """Kp 1, Ki 44.6, Kd 0.886 has two phase crossovers (GM 0.029 and 28.07):

@@ -230,13 +230,18 @@ _SENS = 'wrt = ["controller.kp"]\nmetrics = ["tracking.rms_error"]\n'
      f'study = "sensitivity"\n{_SENS}[at]\n"sensor.feedback" = "ekf"\n'),
     (BASE.replace("[sweep]", 'precision = "float32"\n[sweep]'), "move.precision: 'precision'",
      'precision = "float32"\n' + BASE),
+    # in [quick] too: its own tables are checked the same way (it had said "'zip' not in the file's axes")
+    (f'study = "sweep"\n{_SWEEP}[outputs]\ntracking = {{}}\n[quick.axes]\n"controller.kp" = [30.0]\n'
+     f'"controller.ki" = [100.0]\n{_ZIP}', "quick.axes.zip: 'zip'",
+     f'study = "sweep"\n{_SWEEP}[outputs]\ntracking = {{}}\n[quick]\n{_ZIP}[quick.axes]\n'
+     '"controller.kp" = [30.0]\n"controller.ki" = [100.0]\n'),
 ])
 def test_a_file_key_written_below_a_table_line_is_refused_saying_where_it_goes(tmp_path, text, needle, fixed):
     """TOML reads every key below a [table] line as part of it: ``zip = [...]`` below [axes] is axes.zip,
     which had been refused as "unknown spec field 'zip'; fields are group.name ..." (a new-user review, who
     wrote it there as the README's sentence suggests). The refusal now says it is the file's key and where
     it goes; the same file with the keys above the first table loads."""
-    with pytest.raises(C.ConfigError, match=re.escape(needle) + r" is a key of the study file, not of \[\w+\]: "
-                       r"write it above the first \[table\] line"):
+    with pytest.raises(C.ConfigError, match=re.escape(needle) + r" is a key of (the study file|\[quick\]), "
+                       r"not of \[[\w.]+\]: write it above (the first \[table\] line|the \[quick.axes\] line)"):
         _load(tmp_path, text)
-    _load(tmp_path, fixed)
+    _load(tmp_path, fixed, quick="[quick" in fixed)

@@ -698,6 +698,33 @@ def test_a_signal_inside_a_part_write_is_raised_once_the_part_is_journaled(tmp_p
     np.testing.assert_array_equal(got["y"], arrays["y"])
 
 
+def test_a_part_of_a_kernel_with_other_outputs_is_computed_again_not_read(tmp_path):
+    """A run interrupted under an earlier jaxtraj (the same version number) left parts of a kernel of the same
+    name and inputs but fewer outputs; the resume read them as this kernel's and stopped on an internal error,
+    KeyError: 'sdd0_0' (a review: the sensitivity's Jacobian pass had gained its intervals). The outputs are in
+    the call's fingerprint: such a part is computed again; the same kernel's is read back."""
+    from jaxtraj import parts
+    from jaxtraj import sweep as SW
+
+    def kernel(row, _):
+        return {"y": row["x"] ** 2}
+
+    def wider(row, _):
+        return {"y": row["x"] ** 2, "z": row["x"] + 1}
+
+    wider.__qualname__ = kernel.__qualname__ = "k"  # one name, as one study function across two versions
+    x = {"x": np.arange(4.0)}
+    with parts.use(parts.PartStore(tmp_path)):
+        SW.run(kernel, x, chunk=2, progress=False)
+    with parts.use(parts.PartStore(tmp_path)) as store:
+        table = SW.run(wider, x, chunk=2, progress=False).table
+    assert store.reused == 0 and store.recomputed == 2
+    np.testing.assert_array_equal(table["z"], np.arange(4.0) + 1)
+    with parts.use(parts.PartStore(tmp_path)) as store:
+        again = SW.run(wider, x, chunk=2, progress=False).table
+    assert store.reused == 2 and again.equals(table)
+
+
 def test_the_chunks_said_to_be_kept_are_those_a_resume_can_use(tmp_path, capsys):
     """The resume hint counts the parts on disk that are journaled: not one renamed but never journaled (a
     kill between the two; a resume computes it again), nor a journal line whose file is gone (it had counted

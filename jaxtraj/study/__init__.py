@@ -123,20 +123,28 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
     return study, cfg, path
 
 
-def _check_placement(raw: dict, schema: dict, source: str) -> None:
+def _check_placement(raw: dict, schema: dict, source: str, prefix: str = "") -> None:
     """A key of the file itself written below a ``[table]`` line is refused, naming where it goes: TOML
     reads every key after that line as part of the table (``zip = [...]`` below ``[axes]`` is ``axes.zip``,
-    which had been refused as "unknown spec field 'zip'"). ``[quick]`` takes the file's keys, and a spec
-    group's name (``[at.move]``) is a table of its own, so neither is taken for one."""
+    which had been refused as "unknown spec field 'zip'"). ``[quick]`` takes the file's keys, so its own
+    tables are checked the same way (``[quick.axes]``); a spec group's name (``[at.move]``) is a table of
+    its own, never taken for one."""
     for table, inner in raw.items():
-        if table == "quick" or table not in schema or not isinstance(inner, dict):
+        if not isinstance(inner, dict):
+            continue
+        if table == "quick" and not prefix:
+            _check_placement(inner, schema, source, "quick.")
+            continue
+        if table not in schema:
             continue
         own = schema[table] if isinstance(schema[table], dict) else {}
         for k in inner:
             if k in schema and k not in own and k not in S.GROUPS:
+                where = "the study file, not of" if not prefix else "[quick], not of"
+                above = "the first [table] line" if not prefix else f"the [{prefix}{table}] line, in [quick]"
                 raise _config.ConfigError(
-                    f"{source}: {table}.{k}: {k!r} is a key of the study file, not of [{table}]: write it above "
-                    f"the first [table] line (TOML reads every key below [{table}] as part of [{table}])")
+                    f"{source}: {prefix}{table}.{k}: {k!r} is a key of {where} [{prefix}{table}]: write it above "
+                    f"{above} (TOML reads every key below [{prefix}{table}] as part of [{prefix}{table}])")
 
 
 def _with_seeds(raw: dict, study: Study, seeds: int) -> dict:
