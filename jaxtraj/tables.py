@@ -117,7 +117,10 @@ def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | No
     files = []
     notes = list(notes or [])
     if df.size <= CSV_MAX_CELLS:
-        atomic_write_text(folder / f"{name}.csv", df.to_csv(index=False))
+        # a nullable float column's NaN (not NA) writes as "nan" where a plain one's is an empty field: as plain
+        # floats both are empty, as every other missing number in the CSV
+        plain = df.astype({c: "float64" for c in df.columns if isinstance(df[c].dtype, pd.Float64Dtype)})
+        atomic_write_text(folder / f"{name}.csv", plain.to_csv(index=False))
         files.append(f"{name}.csv")
     else:
         notes.append(f"No CSV: {df.size:,} cells (more than {CSV_MAX_CELLS:,}); read {name}.parquet "

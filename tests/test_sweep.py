@@ -155,3 +155,20 @@ def test_markdown_cells_of_missing_values():
     df = pd.DataFrame({"x": [1.5, np.nan, np.inf], "n": pd.array([3, None, 0], dtype="Int64")})
     md = tables.to_markdown(df).splitlines()
     assert md[2:5] == ["| 1.5 | 3 |", "| NaN | n/a |", "| inf | 0 |"], md
+
+
+def test_a_nullable_float_columns_nan_and_na_are_empty_in_the_csv_as_a_plain_ones(tmp_path):
+    """The sensitivity's interval columns are nullable floats: NA where a metric is not a mean over seeds, NaN
+    where it has no interval. The CSV had written that NaN as "nan" where every other missing number is an
+    empty field (a review); the Markdown keeps the two apart (n/a, NaN) and the Parquet keeps the values."""
+    import pandas as pd
+
+    from jaxtraj import tables
+
+    ci = pd.arrays.FloatingArray(np.array([np.nan, 2.0, 0.0]), np.array([False, False, True]))
+    df = pd.DataFrame({"x": [np.nan, 1.0, 2.0], "ci": ci})
+    tables.write_table(tmp_path, "t", df)
+    assert (tmp_path / "t.csv").read_text().splitlines() == ["x,ci", ",", "1.0,2.0", "2.0,"]
+    assert tables.to_markdown(df).splitlines()[2:5] == ["| NaN | NaN |", "| 1 | 2 |", "| 2 | n/a |"]
+    back = pd.read_parquet(tmp_path / "t.parquet")
+    assert back["ci"].iloc[1] == 2.0 and back["ci"].isna().tolist() == [True, False, True]
