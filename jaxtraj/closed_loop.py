@@ -340,33 +340,23 @@ class Margins(NamedTuple):
     gain_crossover: jax.Array  # rad/s (nan: none)
 
 
-def _det(M):
+def _det(M, magnitudes: bool = False):
     """Determinant of a small square matrix by cofactor expansion (closed
-    form: no LU, which XLA compiles slowly for complex batched matrices)."""
+    form: no LU, which XLA compiles slowly for complex batched matrices).
+    ``magnitudes``: the same expansion of ``|M|`` with every sign +, the sum
+    of its terms' magnitudes: the scale the determinant's rounding error is
+    relative to (a determinant far below it is a rounding of 0)."""
+    if magnitudes:
+        M = jnp.abs(M)
     n = M.shape[0]
     if n == 1:
         return M[0, 0]
     if n == 2:
-        return M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+        return M[0, 0] * M[1, 1] + M[0, 1] * M[1, 0] if magnitudes else M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     total = 0.0
     for j in range(n):
         minor = jnp.concatenate([M[1:, :j], M[1:, j + 1:]], axis=1)
-        total = total + (-1) ** j * M[0, j] * _det(minor)
-    return total
-
-
-def _det_scale(M):
-    """The sum of the magnitudes of the terms of :func:`_det`'s expansion: the
-    scale its rounding error is relative to (a determinant far below it is a
-    rounding of 0)."""
-    M = jnp.abs(M)
-    n = M.shape[0]
-    if n == 1:
-        return M[0, 0]
-    total = 0.0
-    for j in range(n):
-        minor = jnp.concatenate([M[1:, :j], M[1:, j + 1:]], axis=1)
-        total = total + M[0, j] * _det_scale(minor)
+        total = total + (1 if magnitudes else (-1) ** j) * M[0, j] * _det(minor, magnitudes)
     return total
 
 
@@ -441,7 +431,7 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_cr
     # 3.5e-5 and more for a held plant)
     n = Ad.shape[0]
     num = (-jnp.eye(n, dtype=dtype) - Ad).at[:, 0].set(Bd[:, 0])
-    zero_at_nyq = jnp.abs(_det(num)) <= 64 * jnp.finfo(dtype).eps * _det_scale(num)
+    zero_at_nyq = jnp.abs(_det(num)) <= 64 * jnp.finfo(dtype).eps * _det(num, magnitudes=True)
     wpc = jnp.append(wpc, jnp.asarray(nyq, dtype))
     okp = jnp.append(okp, (jnp.real(L(wpc[-1])) < 0) & ~zero_at_nyq)
     gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)
