@@ -625,7 +625,7 @@ CLI_CALLS = (
     ("mintime", "mintime --distance 120 --amax 200"),
     ("simulate", "simulate"),
     ("simulate (EKF)", "simulate --feedback ekf"),
-    ("tune", "tune --starts 2 --iters 10 --holdout 4"),
+    ("tune", "tune --starts 2 --iters 10"),  # the default loop draws no noise: --holdout is refused
     ("study paper --quick", "study paper --quick --force --out {tmp}/paper_quick"),
 )
 

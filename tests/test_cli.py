@@ -702,6 +702,30 @@ def test_pid_gains_voltage_limited_variant(tmp_path, capsys):
     assert (ok["peak_control"] <= 48.0 + 1e-9).all() and (ok["saturated_share"] > 0).any()
 
 
+def test_bench_cli_times_only_calls_the_cli_accepts(tmp_path, monkeypatch):
+    """Each of bench cli's calls gets past the CLI's checks to the answer it times (its tune call had kept
+    --holdout 4 after a noiseless loop came to refuse it, so bench cli stopped there with an internal error).
+    The answers are stubbed: the check is of the command lines, not a second run of each."""
+    import shlex
+
+    from jaxtraj import answers, bench
+    from jaxtraj import study as St
+
+    class Reached(BaseException):  # not an Exception: main's handlers let it through
+        pass
+
+    def reached(*args, **kwargs):
+        raise Reached
+
+    for name in ("profile", "optimize", "mintime", "simulate", "tune"):
+        monkeypatch.setattr(answers, name, reached)
+    monkeypatch.setattr(St, "run_study", reached)
+    assert len(bench.CLI_CALLS) >= 10
+    for _, line in bench.CLI_CALLS:
+        with pytest.raises(Reached):
+            cli.main(shlex.split(line.format(tmp=tmp_path)))
+
+
 def test_bench_loop_small(tmp_path, capsys):
     rc, text, _ = _main(capsys, "bench", "loop", "--batches", "1", "8", "--repeats", "1", "--loop-n", "2",
                         "--out", str(tmp_path))
