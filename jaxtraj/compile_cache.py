@@ -31,9 +31,9 @@ NumPy and jaxtraj versions, the x64 and PRNG flags and a digest of jaxtraj's
 source files (so that an edited kernel is traced afresh), with its memory
 estimate. A repeated answer then loads it and compiles it from XLA's cache
 without tracing anything. The sweeps do the same for a kernel with a name
-(:func:`named`: the builder's kernels, tune's and search_vs_gradient's), on
-one device: a repeated ``jaxtraj study`` or ``jaxtraj tune`` loads its chunk
-programs.
+(:func:`named`: the builder's kernels, tune's, search_vs_gradient's and the
+sensitivity kind's), on one device: a repeated ``jaxtraj study`` or
+``jaxtraj tune`` loads its chunk programs.
 """
 
 from __future__ import annotations

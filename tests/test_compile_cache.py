@@ -256,3 +256,66 @@ def test_a_damaged_xla_entry_is_replaced_and_entries_are_written_whole(tmp_path,
     assert not [w for w in seen if "persistent compilation cache" in str(w.message)], [str(w.message) for w in seen]
     assert capsys.readouterr().err == f"jaxtraj: note: compilation cache: replaced a damaged entry ({probe.name})\n"
     cc.decompress_executable(probe.read_bytes())  # whole again
+
+
+def test_a_sensitivity_study_keeps_its_programs_named_by_all_they_close_over(monkeypatch, tmp_path):
+    """The sensitivity kind's two kernels (the points, the Jacobian) are kept as the sweep kind's are: run
+    again (a new process's state), the study traces nothing and writes the same tables, bit for bit. Every
+    value the kernels hold as a constant is in their name, so another base value of a field that is not
+    differentiated is another program, not the first one loaded."""
+    import pandas as pd
+
+    from jaxtraj import build as B
+    from jaxtraj import study as St
+    from jaxtraj import sweep
+    from jaxtraj.study import sensitivity as Sn
+
+    monkeypatch.setattr(CC, "_ACTIVE", [tmp_path / "cache"])
+    monkeypatch.setattr(CC, "_PROGRAMS", {})
+    monkeypatch.setattr(sweep, "_CACHE", {})
+    traces, made = [], Sn.metric_function
+
+    def counted(*args):
+        f = made(*args)
+
+        def g(theta, n_active=None):  # runs only while a program is traced
+            traces.append(1)
+            return f(theta, n_active)
+
+        return g
+
+    monkeypatch.setattr(Sn, "metric_function", counted)
+
+    def run(duration, tag):
+        p = tmp_path / f"{tag}.toml"
+        p.write_text('study = "sensitivity"\nwrt = ["move.distance", "move.split"]\n'
+                     'metrics = ["peaks.peak_acceleration", "peaks.peak_jerk"]\n'
+                     f'[at]\n"move.duration" = {duration}\n')
+        sweep._CACHE.clear()
+        CC._PROGRAMS.clear()  # as a new process
+        return St.run_study(str(p), out=tmp_path / tag, progress=False)[1].tables["sensitivity"][0]
+
+    first = run(2.0, "a")
+    n = len(traces)
+    assert n >= 2 and len(list((tmp_path / "cache" / "export").glob("*.bin"))) == 2
+    pd.testing.assert_frame_equal(run(2.0, "b"), first, check_exact=True)
+    assert len(traces) == n  # loaded, not traced
+    other = run(1.0, "c")  # the duration is a constant of the program: traced afresh, its own values
+    assert len(traces) > n and len(list((tmp_path / "cache" / "export").glob("*.bin"))) == 4
+    acc = other.set_index(["metric", "parameter"])
+    assert acc.loc[("peaks.peak_acceleration", "move.distance"), "value"] == \
+        pytest.approx(4 * first.set_index(["metric", "parameter"]).loc[
+            ("peaks.peak_acceleration", "move.distance"), "value"], rel=1e-12)  # a ~ D / T^2
+    # the name, field by field: any value, the static options, the metrics, parameters, seeds and masking
+    st = B.static_of(Sn.SF.specs_of(St.load_study(str(tmp_path / "a.toml"))[1]))
+    fixed = {"move.duration": jnp.asarray(2.0), "seeds.first": jnp.asarray(0, jnp.int32)}
+    args = (st, ["peaks.peak_acceleration"], ["move.distance"], fixed, np.arange(3), False)
+    base = Sn._program_name(*args)
+    variants = [(st._replace(n_steps=st.n_steps + 1), *args[1:]),
+                (st, ["peaks.peak_jerk"], *args[2:]), (st, args[1], ["move.split"], *args[3:]),
+                (*args[:3], {**fixed, "move.duration": jnp.asarray(2.0 + 2 ** -40)}, *args[4:]),
+                (*args[:3], {**fixed, "move.duration": jnp.asarray(2.0, jnp.float32)}, *args[4:]),
+                (*args[:3], {**fixed, "seeds.first": jnp.asarray(1, jnp.int32)}, *args[4:]),
+                (*args[:4], np.arange(1, 4), False), (*args[:5], True)]
+    names = {Sn._program_name(*v) for v in variants}
+    assert base not in names and len(names) == len(variants)

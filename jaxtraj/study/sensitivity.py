@@ -83,6 +83,7 @@ import pandas as pd
 
 from jaxtraj import batch as BT
 from jaxtraj import build as B
+from jaxtraj import compile_cache
 from jaxtraj import config as _config
 from jaxtraj import montecarlo as MC
 from jaxtraj import plots
@@ -379,6 +380,15 @@ def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: d
     return f
 
 
+def _program_name(st: B.Static, metrics, names, fixed: dict, seeds: np.ndarray, masked: bool) -> str:
+    """What :func:`metric_function`'s kernels close over, as text: the static
+    options, the metrics and parameters, every other field's value (a
+    constant in the program: ``repr`` of a float is exact) and the seeds.
+    Two runs with the same name compute the same program."""
+    values = tuple((k, str(v.dtype), repr(np.asarray(v).item())) for k, v in sorted(fixed.items()))
+    return f"{st!r}/{tuple(metrics)!r}/{tuple(names)!r}/{values!r}/{tuple(int(k) for k in seeds)!r}/{masked}"
+
+
 def _points(base_theta: np.ndarray, names, cfg) -> tuple[np.ndarray, list]:
     """Base, central-difference and one-at-a-time points, one row each."""
     h = cfg["fd_step"]
@@ -465,6 +475,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             for i in range(len(names)):
                 out[f"sdd{k}_{i}"], out[f"sde{k}_{i}"], out[f"sn{k}"] = _spread(Js[k, :, i], xs[k], ok[k], th[i])
         return out
+
+    # kept traced beside XLA's cache, as the sweep kind's kernels are (compile_cache.named): a repeated study
+    # (a resume, another base value of the same parameters) neither traces nor compiles; the name holds all
+    # that the two close over
+    name = _program_name(st, metrics, names, fixed, seeds, masked)
+    at_point = compile_cache.named(at_point, f"sensitivity.point/{name}")
+    jacobian = compile_cache.named(jacobian, f"sensitivity.jacobian/{name}")
 
     # what sets a point's size, named if even two points cannot fit the memory budget
     mc = bool(_paths(metrics))
