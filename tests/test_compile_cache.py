@@ -319,3 +319,32 @@ def test_a_sensitivity_study_keeps_its_programs_named_by_all_they_close_over(mon
                 (*args[:4], np.arange(1, 4), False), (*args[:5], True)]
     names = {Sn._program_name(*v) for v in variants}
     assert base not in names and len(names) == len(variants)
+
+
+def test_the_paper_comparisons_grids_are_computed_once_per_process(monkeypatch):
+    """The comparison's bisections ask for the same 84 refined grids at every run on the paper's case: a
+    grid already computed in this process is not computed again, and another cap, cruise or x64 setting
+    is another grid."""
+    from types import SimpleNamespace
+
+    from jaxtraj import answers
+    from jaxtraj.study import paper_comparison as PC
+
+    PC._best_at.cache_clear()
+    calls = []
+
+    def grid(prob, velocity=False):
+        calls.append((float(prob.vmax), velocity))
+        return SimpleNamespace(value=100.0 + len(calls), x=np.array([0.25, 0.5]))
+
+    monkeypatch.setattr(answers, "grid_optimum", grid)
+    try:
+        a = PC.best_at(2.0, 120.0, vmax=80.0)
+        assert PC.best_at(2.0, 120.0, vmax=80.0) == a == (101.0, 0.25, 0.5) and len(calls) == 1
+        assert PC.best_at(2.0, 120.0, vmax=81.0)[0] == 102.0 and calls[-1] == (81.0, True)
+        assert PC.best_at(2.0, 120.0, min_cruise=0.5)[0] == 103.0 and calls[-1][1] is False
+        jax.config.update("jax_enable_x64", False)
+        assert PC.best_at(2.0, 120.0, vmax=80.0)[0] == 104.0 and len(calls) == 4
+    finally:
+        jax.config.update("jax_enable_x64", True)
+        PC._best_at.cache_clear()  # the fake's values are not kept for later tests

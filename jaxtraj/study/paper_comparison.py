@@ -9,6 +9,7 @@ verdict is computed from them and from this run's values. A value is
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -72,6 +73,14 @@ def relative_text(paper: float, ours: float, tol: float) -> str:
 def best_at(T, D, vmax=None, min_cruise=None):
     """The refined-grid optimum of the symmetric form under a velocity cap or a
     minimum cruise: ``(peak acceleration, split, shape)``."""
+    return _best_at(T, D, vmax, min_cruise, bool(jax.config.jax_enable_x64))
+
+
+@functools.lru_cache(maxsize=1024)
+def _best_at(T, D, vmax, min_cruise, x64):
+    # kept per process: the comparison's two bisections are the same 84 grids at every run on the paper's
+    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes about 0.14 s
+    # (its exact peak velocity and the search along the cap); x64 in the key, as the grid's dtype follows it
     prob = O.make_problem(T, D, vmax=vmax, min_cruise=min_cruise)
     g = answers.grid_optimum(prob, velocity=vmax is not None)
     return float(g.value), float(g.x[0]), float(g.x[1])
