@@ -398,7 +398,11 @@ def _refuse_ignored(args) -> None:
     """A flag beside --describe or --check that would do nothing is refused, as simulate's flags without an
     effect are: ``study paper --check --out x`` checks nothing about x and writes nothing."""
     if args.describe is not None:
-        mode, ignored = "--describe", {**_CHECKED, **_RUN_ONLY}
+        # it compiles nothing and shows no progress: --no-cache and --quiet do nothing either (--check may
+        # compile a memory estimate, and says so on stderr)
+        quiet = next((f for f in args.argv if f in ("--quiet", "-q", "--no-progress")), "--quiet")
+        mode, ignored = "--describe", {**_CHECKED, **_RUN_ONLY, "no_cache": ("--no-cache", False),
+                                       "quiet": (quiet, False)}
     elif args.check:
         mode, ignored = "--check", _RUN_ONLY
     else:

@@ -190,6 +190,9 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     # beside --describe or --check, a flag that would do nothing: refused, not silently dropped
     (["study", "paper", "--describe"], "the study 'paper': no effect with --describe"),
     (["study", "--describe", "sweep", "--quick", "--seeds", "4"], "--quick, --seeds: no effect with --describe"),
+    (["study", "--describe", "--no-cache"], "--no-cache: no effect with --describe"),
+    (["study", "--describe", "sweep", "--no-progress"], "--no-progress: no effect with --describe"),
+    (["study", "--describe", "-q", "--no-cache"], "--no-cache, -q: no effect with --describe"),
     (["study", "paper", "--check", "--out", "x", "--resume", "--format", "svg"],
      "--out, --resume, --format: no effect with --check, which validates the file without running it"),
     (["study", "paper", "--check", "--format", "png"], "--format: no effect with --check"),  # given is given
