@@ -242,6 +242,7 @@ def test_tuning_quick_study(tmp_path, interrupted_then_resumed):
     # both quick cases feed the PID the encoder: no noise, so nothing is held out (as tune reports it); the
     # column had repeated the training run's objective
     assert cases["holdout_objective"].isna().all() and "nothing held out: no noise" in text, text
+    assert cases["q"].isna().all()  # neither quick case has a filter
     starts = pd.read_csv(out / "starts.csv")
     tuned = starts[(starts["status"] == 0) & starts["start_feasible"]]
     assert len(tuned) >= 2  # the base point of each case is feasible
@@ -252,3 +253,32 @@ def test_tuning_quick_study(tmp_path, interrupted_then_resumed):
     assert list(pareto["split"]) == [0.2, 0.4] and (pareto["peak_acceleration"].diff().dropna() < 0).all()
     for fig in ("convergence_encoder.png", "grid_encoder.png", "pareto.png"):
         assert (out / fig).is_file()
+
+
+def test_the_tuning_studys_judges_evaluate_the_tuned_loop_its_q_included():
+    """The ekf case tunes the filter's q beside the gains: the held-out objective of its `cases` row is the
+    tuned loop's, q included, as plain loops over the held-out seeds give it (it had been computed with the
+    default q, a loop that no start tuned: 0.0182 mm where the tuned loop's is 0.0149 in results/tuning). The
+    joint case's split goes to the judges the same way; the encoder case tunes the gains alone."""
+    from jaxtraj import study as St
+    from jaxtraj.study import tuning as TS
+
+    _, cfg, _ = St.load_study("tuning", quick=True)
+    rep = {"kp": 60.0, "ki": 250.0, "kd": 0.3, "q": 0.03, "split": 0.3}
+    assert TS._tuned_fields("ekf", rep) == ((60.0, 250.0, 0.3), {"filter.q": [0.03]})
+    assert TS._tuned_fields("joint", rep) == ((60.0, 250.0, 0.3), {"move.split": [0.3]})
+    assert TS._tuned_fields("encoder", rep) == ((60.0, 250.0, 0.3), None)
+    specs = TS._specs(cfg, "ekf")
+    _, hold = TS._seeds(cfg, specs)
+    assert len(hold) == cfg["tune"]["holdout"] >= 2
+
+    def plain(q):  # the mean RMS error of the EKF-fed loop over the held-out seeds, one loop each
+        at = {"controller.kp": 60.0, "controller.ki": 250.0, "controller.kd": 0.3, "filter.q": q}
+        return np.mean([float(B.run_one(S.replace(specs, {**at, "seeds.first": k}), paths=("ekf",))["ekf"][0]
+                              .rms_error) for k in hold])
+
+    gains, extra = TS._tuned_fields("ekf", rep)
+    h, _ = TS._judge(cfg, "ekf", [gains], extra)
+    want = plain(0.03)
+    assert h[0] == pytest.approx(want, rel=1e-12)
+    assert abs(plain(float(S.get(specs, "filter.q"))) - want) > 1e-3 * want  # the default q's loop is another one

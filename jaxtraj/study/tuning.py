@@ -146,6 +146,14 @@ def _judge(cfg, case, gains: list, extra=None):
     return h, r
 
 
+def _tuned_fields(case, rep) -> tuple:
+    """``(gains, extra)`` of a case's tuned loop as the judges evaluate it: the gains, and every other
+    field the case tunes (the EKF case's ``filter.q``, the joint case's ``move.split``) as row values
+    (the EKF case had been judged at the default q, its tuned gains with another filter)."""
+    extra = {Tn.PARAMS[n].field: [rep[n]] for n in _names(case) if n not in ("kp", "ki", "kd")}
+    return (rep["kp"], rep["ki"], rep["kd"]), extra or None
+
+
 def _held_out(rec) -> str:
     h = rec["holdout_objective"]
     return "nothing held out: no noise" if np.isnan(h) else f"held out {h:.4g}"
@@ -172,9 +180,9 @@ def _curves(table: pd.DataFrame, n_rounds: int, path_len: int) -> list:
     return out
 
 
-def _case_row(case, method, gains, split, obj, hold, gm, pm, rho, peak, feasible, evals, wall, rob):
+def _case_row(case, method, gains, split, q, obj, hold, gm, pm, rho, peak, feasible, evals, wall, rob):
     return {"case": case, "method": method, "kp": gains[0], "ki": gains[1], "kd": gains[2], "split": split,
-            "objective": obj, "holdout_objective": hold, "gain_margin": gm, "phase_margin": pm,
+            "q": q, "objective": obj, "holdout_objective": hold, "gain_margin": gm, "phase_margin": pm,
             "spectral_radius": rho, "peak_control": peak, "feasible": bool(feasible), "evaluations": int(evals),
             "wall_s": wall, "robust_worst_objective": rob["objective"], "robust_worst_gain_margin": rob["gain_margin"],
             "robust_min_phase_margin": rob["phase_margin"], "robust_feasible": bool(rob["feasible"])}
@@ -188,11 +196,12 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         with _progress.step(f"tuning the {case} case by gradient"):
             rep, st_table = _tune(cfg, case, progress)
         names = _names(case)
-        tuned = (rep["kp"], rep["ki"], rep["kd"])
+        tuned, extra = _tuned_fields(case, rep)
         split = rep.get("split", cfg["move"]["split"])
-        extra = {"move.split": [split]} if case == "joint" else None
+        # the filter's q where the loop has one (the grid's is the default, which it does not search)
+        q0 = float(S.get(_specs(cfg, case), "filter.q")) if case == "ekf" else math.nan
         h, r = _judge(cfg, case, [tuned], extra)
-        recs.append(_case_row(case, "gradient", tuned, split, rep["objective"], h[0],
+        recs.append(_case_row(case, "gradient", tuned, split, rep.get("q", q0), rep["objective"], h[0],
                               rep["gain_margin"], rep["phase_margin_deg"], rep["spectral_radius"], rep["peak_control"],
                               rep["status"] == "ok", rep["evaluations"], rep["time_s"], r.iloc[0]))
         curves = _curves(st_table, len(Tn.MUS), cfg["tune"]["path_len"])
@@ -211,8 +220,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             b = int(np.argmin(objective))
             gb = grid.iloc[b]
             gh, gr = _judge(cfg, case, [(gb["kp"], gb["ki"], gb["kd"])])
-            recs.append(_case_row(case, "grid", (gb["kp"], gb["ki"], gb["kd"]), cfg["move"]["split"], gb["objective"],
-                                  gh[0], gb["gain_margin"], gb["phase_margin"],
+            recs.append(_case_row(case, "grid", (gb["kp"], gb["ki"], gb["kd"]), cfg["move"]["split"], q0,
+                                  gb["objective"], gh[0], gb["gain_margin"], gb["phase_margin"],
                                   gb["spectral_radius"], gb["peak_control"], ok[b], len(grid), wall, gr.iloc[0]))
             grid.insert(0, "case", case)
             out.tables[f"grid_{case}"] = (grid, [f"Every gain set of the grid, {case} feedback, exactly evaluated on "
@@ -249,7 +258,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         "training run), and over the inertia at {2}: the worst objective and the worst margins (the gain margin "
         "nearest 1 on a log scale, the smallest phase margin; robust_feasible: every margin constraint met on "
         "every variant). evaluations: "
-        "objective-and-gradient evaluations (tuning, all starts) or grid points; wall_s includes compiling.".format(
+        "objective-and-gradient evaluations (tuning, all starts) or grid points; wall_s includes compiling. "
+        "q: the EKF's process-noise intensity that every column of the row is computed with (tuned in the ekf "
+        "case, the default in its grid row, which searches the gains only; NaN where the loop has no filter).".format(
             cfg["constraints"]["min_gain_margin"], cfg["constraints"]["min_phase_margin"],
             ", ".join(f"{x:g}" for x in axis_values(cfg["robust"]["inertia_scale"])))],
         column_units(cases, units=_UNITS))
