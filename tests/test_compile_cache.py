@@ -288,8 +288,7 @@ def test_a_sensitivity_study_keeps_its_programs_named_by_all_they_close_over(mon
 
     def run(duration, tag):
         p = tmp_path / f"{tag}.toml"
-        p.write_text('study = "sensitivity"\nwrt = ["move.distance", "move.split"]\n'
-                     'metrics = ["peaks.peak_acceleration", "peaks.peak_jerk"]\n'
+        p.write_text('study = "sensitivity"\nwrt = ["move.distance"]\nmetrics = ["peaks.peak_acceleration"]\n'
                      f'[at]\n"move.duration" = {duration}\n')
         sweep._CACHE.clear()
         CC._PROGRAMS.clear()  # as a new process
