@@ -394,13 +394,22 @@ _CHECKED = {"name": ("NAME", None), "check": ("--check", False), "quick": ("--qu
             "seeds": ("--seeds", None), "memory_budget": ("--memory-budget", None)}
 
 
+def _quiet_spelling(word: str) -> str | None:
+    """The spelling of --quiet a word of the command line is, as argparse reads it (a prefix of a long
+    flag, -q among other short flags), or None: the two long spellings share one option."""
+    if word.startswith("--"):
+        name = word.split("=", 1)[0]
+        return next((f for f in ("--quiet", "--no-progress") if len(name) > 3 and f.startswith(name)), None)
+    return "-q" if word.startswith("-") and "q" in word[1:] and not word[1:2].isdigit() else None
+
+
 def _refuse_ignored(args) -> None:
     """A flag beside --describe or --check that would do nothing is refused, as simulate's flags without an
     effect are: ``study paper --check --out x`` checks nothing about x and writes nothing."""
     if args.describe is not None:
         # it compiles nothing and shows no progress: --no-cache and --quiet do nothing either (--check may
         # compile a memory estimate, and says so on stderr)
-        quiet = next((f for f in args.argv if f in ("--quiet", "-q", "--no-progress")), "--quiet")
+        quiet = next((_quiet_spelling(f) for f in args.argv if _quiet_spelling(f)), "--quiet")
         mode, ignored = "--describe", {**_CHECKED, **_RUN_ONLY, "no_cache": ("--no-cache", False),
                                        "quiet": (quiet, False)}
     elif args.check:

@@ -340,6 +340,8 @@ def test_the_paper_comparisons_grids_are_computed_once_per_process(monkeypatch):
     try:
         a = PC.best_at(2.0, 120.0, vmax=80.0)
         assert PC.best_at(2.0, 120.0, vmax=80.0) == a == (101.0, 0.25, 0.5) and len(calls) == 1
+        # arrays and NumPy scalars are the same grid (make_problem casts them alike), not unhashable
+        assert PC.best_at(jnp.asarray(2.0), np.float64(120.0), vmax=np.array(80.0)) == a and len(calls) == 1
         assert PC.best_at(2.0, 120.0, vmax=81.0)[0] == 102.0 and calls[-1] == (81.0, True)
         assert PC.best_at(2.0, 120.0, min_cruise=0.5)[0] == 103.0 and calls[-1][1] is False
         jax.config.update("jax_enable_x64", False)

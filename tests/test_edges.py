@@ -193,6 +193,7 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["study", "--describe", "--no-cache"], "--no-cache: no effect with --describe"),
     (["study", "--describe", "sweep", "--no-progress"], "--no-progress: no effect with --describe"),
     (["study", "--describe", "-q", "--no-cache"], "--no-cache, -q: no effect with --describe"),
+    (["study", "--describe", "--no-p"], "--no-progress: no effect with --describe"),  # the spelling typed
     (["study", "paper", "--check", "--out", "x", "--resume", "--format", "svg"],
      "--out, --resume, --format: no effect with --check, which validates the file without running it"),
     (["study", "paper", "--check", "--format", "png"], "--format: no effect with --check"),  # given is given

@@ -73,7 +73,8 @@ def relative_text(paper: float, ours: float, tol: float) -> str:
 def best_at(T, D, vmax=None, min_cruise=None):
     """The refined-grid optimum of the symmetric form under a velocity cap or a
     minimum cruise: ``(peak acceleration, split, shape)``."""
-    return _best_at(T, D, vmax, min_cruise, bool(jax.config.jax_enable_x64))
+    f = (lambda v: None if v is None else float(v))  # noqa: E731  (hashable; make_problem casts them alike)
+    return _best_at(float(T), float(D), f(vmax), f(min_cruise), bool(jax.config.jax_enable_x64))
 
 
 @functools.lru_cache(maxsize=1024)
