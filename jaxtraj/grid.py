@@ -16,7 +16,11 @@ split 0.3649. So a capped problem is searched again along the boundary
 (:func:`_along_boundary`): near the 2-D optimum, the best shape at each split by
 a 1-D zoom (which locates the boundary to the zoom's final spacing), and the
 best split by a 1-D zoom of those values. The better of the two is
-returned. The shortest move of :mod:`jaxtraj.bounds` lies on such a
+returned. A cap barely met (vmax = 60.6 mm/s on the paper's move, 1.002
+times the least the family reaches) leaves a thin feasible sliver at
+splits near 0.012, where the best shape lay beyond that search's window: it
+is searched again over every shape at the same splits (:data:`WIDE_RTOL`).
+The shortest move of :mod:`jaxtraj.bounds` lies on such a
 boundary too, where two of its three terms meet (vmax = 70 mm/s: 2.21205 s
 at split 0.278, against 2.21192 s at split 0.266). Along the boundary the
 value is flat to first order, so a capped optimum's split is known to less
@@ -98,7 +102,9 @@ def optimum(prob: O.Problem, n: int = 101, refine: int = 4, velocity: bool = Fal
     if boundary:
         f = fn or (lambda x: O.merit(O.SYMMETRIC, x, prob, velocity, jerk))
         best_x, best_v = _along_boundary(f, box_lo, box_hi, best_x, best_v, coarse)
-        evaluations += CAP_N * (CAP_REFINE_SPLIT + 1) * CAP_N * (CAP_REFINE_SHAPE + 1)
+        # and over every shape at the same splits (see WIDE_RTOL)
+        best_x, best_v = _along_boundary(f, box_lo, box_hi, best_x, best_v, coarse, wide=True)
+        evaluations += CAP_N * (CAP_REFINE_SPLIT + 1) * CAP_N * (CAP_REFINE_SHAPE + 1 + WIDE_REFINE_SHAPE + 1)
     return GridOptimum(best_x, best_v, jnp.asarray(evaluations, jnp.int32))
 
 
@@ -109,6 +115,14 @@ def optimum(prob: O.Problem, n: int = 101, refine: int = 4, velocity: bool = Fal
 #: changes fast; 1.6e-5 of it for the split, along the boundary, where the
 #: merit is flat to first order, so that its error there is of second order.
 CAP_N, CAP_REFINE_SPLIT, CAP_REFINE_SHAPE, CAP_CELLS = 21, 5, 10, 4
+#: the boundary searched again over the whole shape range at the same splits, its shape zoomed
+#: WIDE_REFINE_SHAPE times (to 5e-10 of the range), and its point taken where its value is lower by more
+#: than WIDE_RTOL (relative). A cap barely met leaves a thin feasible sliver at small splits where the
+#: best shape lies beyond the window of CAP_CELLS coarse cells: T = 2 s, D = 120 mm, vmax = 60.6 mm/s
+#: (1.01 D / T) gave 4373.45 mm/s^2 at shape 0.5437 where the optimum is 4351.18 at 0.5775 (0.51 % above
+#: it; 0.76 % at 60.7). Below WIDE_RTOL the two searches found one optimum to the grid's accuracy, and
+#: the window's point (the finer one) is kept.
+WIDE_REFINE_SHAPE, WIDE_RTOL = 12, 1e-9
 
 
 def _zoom_1d(f, lo, hi, n: int, refine: int):
@@ -133,21 +147,26 @@ def _zoom_1d(f, lo, hi, n: int, refine: int):
     return c[2], c[3], c[4]
 
 
-def _along_boundary(f, box_lo, box_hi, x, value, coarse):
+def _along_boundary(f, box_lo, box_hi, x, value, coarse, wide: bool = False):
     """The 2-D optimum ``(x, value)`` of ``f`` searched again along a boundary
     (a cap's, or where two terms of a maximum meet), within
     :data:`CAP_CELLS` coarse cells (``coarse``: the first grid's spacing) of
     ``x``: for each split the best shape, by a 1-D zoom, then the best split.
-    The better of the two points, each with its own value."""
+    The better of the two points, each with its own value. ``wide``
+    (static): every shape of the box at those splits, the new point taken
+    only where it is better by more than :data:`WIDE_RTOL`."""
     lo = jnp.maximum(box_lo, x - CAP_CELLS * coarse)
     hi = jnp.minimum(box_hi, x + CAP_CELLS * coarse)
+    refine = CAP_REFINE_SHAPE
+    if wide:
+        lo, hi, refine = lo.at[1].set(box_lo[1]), hi.at[1].set(box_hi[1]), WIDE_REFINE_SHAPE
 
     def best_shape(w):
-        s, v, _ = _zoom_1d(lambda s: (f(jnp.stack([w, s])), ()), lo[1], hi[1], CAP_N, CAP_REFINE_SHAPE)
+        s, v, _ = _zoom_1d(lambda s: (f(jnp.stack([w, s])), ()), lo[1], hi[1], CAP_N, refine)
         return v, s
 
     w, v, s = _zoom_1d(best_shape, lo[0], hi[0], CAP_N, CAP_REFINE_SPLIT)
-    take = v < value
+    take = v < value * (1 - WIDE_RTOL) if wide else v < value
     return jnp.where(take, jnp.stack([w, s]), x), jnp.where(take, v, value)
 
 

@@ -313,6 +313,23 @@ def test_a_capped_grid_optimum_is_the_best_point_on_the_caps_boundary(cap, limit
     assert float(at.velocity if velocity else at.jerk) <= limit
 
 
+@pytest.mark.parametrize("limit", [60.6, 60.7])
+def test_a_barely_feasible_velocity_cap_is_searched_over_every_shape(limit):
+    """A cap just above the least peak velocity the family can reach (60.479 mm/s on the paper's move)
+    leaves a thin feasible sliver at splits near 0.012, and the best shape (0.5775) lay beyond the boundary
+    search's window of 4 coarse cells around the 2-D zoom's point: the grid gave 4373.45 mm/s^2 at vmax =
+    60.6, 0.51 % above SciPy's SLSQP (0.76 % at 60.7; a review found it). Searched again over every shape
+    at those splits, it agrees with SLSQP to 1e-7. Here the value moves about 94 times faster than the cap
+    (4373 -> 3742 mm/s^2 from 60.6 to 60.7), so SLSQP's feasibility tolerance, 1e-10 of the cap, is about
+    1e-8 of the value: SLSQP's point lies that much below the grid's (measured: 5.3e-9 at 60.6)."""
+    prob = O.make_problem(T0, D0, vmax=limit)
+    g = _grid(prob, velocity=True)
+    ref, x_ref = _slsqp_optimum(prob, 1, [(0.011, 0.55), (0.0125, 0.6), (0.014, 0.5), (0.3, 0.5)])
+    assert float(g.value) == pytest.approx(ref, rel=1e-7)
+    assert abs(float(g.x[0]) - x_ref[0]) <= 2e-5 and abs(float(g.x[1]) - x_ref[1]) <= 2e-5, (np.asarray(g.x), x_ref)
+    assert float(P.peaks(O.SYMMETRIC.profile(g.x, prob)).velocity) <= limit
+
+
 def test_knots_form_never_beats_the_symmetric_grid():
     prob = O.make_problem(T0, D0)
     g = float(_grid(prob).value)
