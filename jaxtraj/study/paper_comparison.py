@@ -80,8 +80,8 @@ def best_at(T, D, vmax=None, min_cruise=None):
 @functools.lru_cache(maxsize=1024)
 def _best_at(T, D, vmax, min_cruise, x64):
     # kept per process: the comparison's two bisections are the same 84 grids at every run on the paper's
-    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes about 0.14 s
-    # (its exact peak velocity and the search along the cap); x64 in the key, as the grid's dtype follows it
+    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes 0.14 to 0.37 s
+    # here (its exact peak velocity and the searches along the cap); x64 in the key, as the grid's dtype follows it
     prob = O.make_problem(T, D, vmax=vmax, min_cruise=min_cruise)
     g = answers.grid_optimum(prob, velocity=vmax is not None)
     return float(g.value), float(g.x[0]), float(g.x[1])
