@@ -409,7 +409,7 @@ def _refuse_ignored(args) -> None:
     if args.describe is not None:
         # it compiles nothing and shows no progress: --no-cache and --quiet do nothing either (--check may
         # compile a memory estimate, and says so on stderr)
-        quiet = next((_quiet_spelling(f) for f in args.argv if _quiet_spelling(f)), "--quiet")
+        quiet = next(filter(None, map(_quiet_spelling, args.argv)), "--quiet")
         mode, ignored = "--describe", {**_CHECKED, **_RUN_ONLY, "no_cache": ("--no-cache", False),
                                        "quiet": (quiet, False)}
     elif args.check:
