@@ -62,9 +62,11 @@ def _cell(x, digits: int) -> str:
     return str(x).replace("|", "\\|")
 
 
-def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: list[str] | None = None) -> str:
+def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: list[str] | None = None,
+                held_by: str = "the CSV and Parquet files hold") -> str:
     """A GitHub-flavoured Markdown table of ``df`` (at most ``max_rows`` rows,
-    evenly spaced, first and last included), followed by ``notes``."""
+    evenly spaced, first and last included), followed by ``notes``;
+    ``held_by`` names the files that hold every row, for a table cut short."""
     n = len(df)
     if n > max_rows:
         idx = np.unique(np.linspace(0, n - 1, max_rows).round().astype(int))
@@ -77,7 +79,7 @@ def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: li
         lines.append("| " + " | ".join(_cell(v, digits) for v in row.tolist()) + " |")
     if n > max_rows:
         lines.append("")
-        lines.append(f"Showing {len(shown)} of {n} rows, evenly spaced; the CSV and Parquet files hold all rows.")
+        lines.append(f"Showing {len(shown)} of {n} rows, evenly spaced; {held_by} all rows.")
     if n == 0:
         lines.append("")
         lines.append("(no rows)")
@@ -127,7 +129,9 @@ def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | No
                      f"(pandas.read_parquet).")
     atomic_write_bytes(folder / f"{name}.parquet", _parquet(df, units) if units else df.to_parquet(index=False))
     shown = df.rename(columns={c: f"{c} [{u}]" for c, u in units.items()})
-    atomic_write_text(folder / f"{name}.md", to_markdown(shown, max_rows=max_rows, notes=notes))
+    # a table too large for CSV is held whole by its Parquet file alone (its note had named a CSV too)
+    held_by = "the CSV and Parquet files hold" if f"{name}.csv" in files else f"{name}.parquet holds"
+    atomic_write_text(folder / f"{name}.md", to_markdown(shown, max_rows=max_rows, notes=notes, held_by=held_by))
     return files + [f"{name}.parquet", f"{name}.md"]
 
 

@@ -69,6 +69,28 @@ def test_flagged_heatmap_cells_are_drawn_grey_hatched_and_explained():
     assert not [t for t in ax.texts if mcolors.to_rgb(t.get_color()) == (1.0, 1.0, 1.0)]
 
 
+def test_the_gain_heatmap_keeps_every_kp_and_kd_an_all_flagged_row_included():
+    """pid_gains' heatmap of one Ki: a Kp row or a Kd column whose every cell is
+    flagged stays in the grid and in the legend's count (``pivot_table`` had
+    dropped them: 133 of the 500 cells drawn, 56 counted flagged of 423)."""
+    import pandas as pd
+
+    from jaxtraj.study import pid_gains
+
+    kp, kd = np.meshgrid([1.0, 10.0, 100.0], [0.01, 0.1, 1.0], indexing="ij")
+    rms = np.arange(9.0).reshape(3, 3) + 1.0
+    rms[0, :] = np.nan  # every cell of Kp 1 flagged
+    rms[:, 2] = np.nan  # and of Kd 1
+    sl = pd.DataFrame({"kp": kp.ravel(), "kd": kd.ravel(), "rms_error": rms.ravel()})
+    piv = pid_gains._rms_cells(sl)
+    assert list(piv.index) == [1.0, 10.0, 100.0] and list(piv.columns) == [0.01, 0.1, 1.0]
+    np.testing.assert_array_equal(piv.to_numpy(), rms)  # each cell its own row's value, NaN where flagged
+    fig = plots.heatmap(piv.columns.to_numpy(), piv.index.to_numpy(), piv.to_numpy(), flagged="flagged")
+    assert "flagged (5 of 9 cells)" in _legend_texts(fig)
+    with pytest.raises(ValueError):  # one row per cell: two runs of one gain set are an error, not a mean
+        pid_gains._rms_cells(pd.concat([sl, sl.iloc[:1]]))
+
+
 def test_a_log_axis_heatmap_puts_each_point_in_its_own_cell():
     """The gain heatmaps (pid_gains, tuning) are drawn on log axes with cell
     edges midway in log: linear midpoints had put the first cell of

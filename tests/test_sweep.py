@@ -127,6 +127,12 @@ def test_big_tables_get_parquet_and_markdown_but_no_csv(tmp_path, monkeypatch):
     assert tables.write_table(tmp_path, "big", big) == ["big.parquet", "big.md"]
     assert not (tmp_path / "big.csv").exists()
     assert "No CSV: 120 cells" in (tmp_path / "big.md").read_text()
+    # a table cut short names the files that hold every row: no CSV where none was written
+    assert "evenly spaced; big.parquet holds all rows." in (tmp_path / "big.md").read_text()
+    assert "CSV and Parquet" not in (tmp_path / "big.md").read_text()
+    long = pd.DataFrame({"a": np.arange(50), "b": np.arange(50.0)})  # 100 cells: a CSV, and too long to show
+    assert tables.write_table(tmp_path, "long", long) == ["long.csv", "long.parquet", "long.md"]
+    assert "evenly spaced; the CSV and Parquet files hold all rows." in (tmp_path / "long.md").read_text()
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "big.parquet"), big)
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "small.csv"), small)
 

@@ -100,6 +100,15 @@ def _robust(full: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows).reset_index(drop=True)
 
 
+def _rms_cells(sl: pd.DataFrame) -> pd.DataFrame:
+    """The RMS error of one gain slice (one Ki, one plan, the nominal plant)
+    as a Kp x Kd grid, a flagged cell NaN. Every Kp and Kd of the grid is
+    kept: ``pivot_table`` drops a row or column whose cells are all NaN, so the
+    heatmaps had shown 133 of 500 cells and counted only the drawn ones
+    flagged (56 where 423 were)."""
+    return sl.pivot(index="kp", columns="kd", values="rms_error")
+
+
 def check(cfg: dict, source: str) -> None:
     check_plans(cfg, source)
     n = len(cfg["move"]["splits"])
@@ -232,7 +241,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         b = best[(best["split"] == w) & (best["shape"] == s) & (best["best_by"] == "rms_error")].iloc[0]
         sl = grp[grp["ki"] == b["ki"]]
         sl = sl.assign(rms_error=sl["rms_error"].where(sl["status"] == status.OK))  # flagged cells blank
-        piv = sl.pivot_table(index="kp", columns="kd", values="rms_error")
+        piv = _rms_cells(sl)
         # the shape in the name only where a split repeats (two plans' figures had had one name)
         name = f"rms_heatmap_w{w:g}" + (f"_shape{s:g}" if splits_repeat(cfg) else "")
         out.figures[name] = plots.heatmap(
