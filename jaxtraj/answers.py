@@ -632,6 +632,27 @@ def check_tune_count(flag: str, val) -> None:
         raise ValueError(f"{flag} = {val!r}: must be an integer in [{lo}, 2**31)")
 
 
+def check_tune_seeds(st, seeds: int, holdout: int, flags=("--seeds", "--holdout"), source: str = "") -> None:
+    """Refuse, before a seed list is built or anything traced, training or
+    held-out seed counts that cannot fit the memory budget even at the
+    least a seed takes: a start's descent runs every training seed's loop
+    at once and its gradient keeps each of their steps (at least 8 bytes a
+    step; about 1.4 KB measured), a held-out evaluation every held-out
+    seed's loop (at least its 16 metrics). A noiseless loop draws nothing
+    and runs once. ``flags`` name the two counts as the caller's user typed
+    them (a study's ``tune.seeds``)."""
+    from jaxtraj import memory
+
+    if not st.noisy:
+        return
+    where = f"{source}: " if source else ""
+    for flag, n, per in ((flags[0], seeds, 8 * st.n_steps), (flags[1], holdout, 8 * 16)):
+        most = memory.largest_fitting(per, 0)
+        memory.check_fits(n * per, f"{where}{flag} = {n:,}: every seed's loop at once, at least "
+                          f"{memory.format_bytes(per)} a seed",
+                          f"{flag} must be at most {most:,}" if most else "not even one seed fits: raise the memory budget")
+
+
 def tune_starts(names: tuple, base_x, starts: int, seed: int) -> tuple[np.ndarray, list[str]]:
     """``tune``'s starting points, ``(starts, len(names))``: the given point
     first, the others drawn from each parameter's start range by ``seed``,
@@ -659,7 +680,8 @@ def tune_starts(names: tuple, base_x, starts: int, seed: int) -> tuple[np.ndarra
 def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error", min_gain_margin: float = 2.0,
          min_phase_margin: float = 30.0, u_limit: float = 0.0, seeds: int = 8, holdout: int = 32,
          robust: tuple | None = None, robust_mode: str = "worst", optimizer: str = "lbfgs", starts: int = 8,
-         iters: int = 40, seed: int = 0, path_len: int = 0, progress: bool = False):
+         iters: int = 40, seed: int = 0, path_len: int = 0, progress: bool = False,
+         count_flags: tuple = ("--seeds", "--holdout")):
     """Tune the loop of ``specs`` by gradient (:mod:`jaxtraj.tune`): every
     start in one compiled call, the best start that meets every constraint
     exactly, its objective on the held-out seeds. Returns ``(report, starts)``:
@@ -667,7 +689,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
 
     ``robust`` is ``(field, values)``, e.g. ``("plant.inertia_scale", (0.7,
     1.0, 1.3))``; ``seeds`` and ``holdout`` count training and held-out
-    seeds from ``specs.seeds.first``."""
+    seeds from ``specs.seeds.first``, named ``count_flags`` in a refusal."""
     import time
 
     from jaxtraj import sweep as _sweep
@@ -728,6 +750,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     if first + seeds + holdout > 2**31:
         raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")
     st = B.static_of(specs)
+    check_tune_seeds(st, seeds, holdout, count_flags)  # before the seed lists (a billion seeds had filled the memory)
     train, hold = Tn.seed_split(st, first, seeds, holdout)
     tun = Tn.Tuning(st, names, objective, float(min_gain_margin), float(min_phase_margin), float(u_limit),
                     robust[0] if robust else "", tuple(float(r) for r in robust[1]) if robust else (), robust_mode,
@@ -739,11 +762,16 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     t0 = time.perf_counter()
     import pandas as pd  # the sweep engine's tables are DataFrames
 
-    res = _sweep.run(Tn.start_kernel(tun), rows, v0, chunk=starts, progress=progress, desc="tune")
+    # a start too large for the budget is one whose seeds are too many: the refusal names them, not the rows
+    res = _sweep.run(Tn.start_kernel(tun), rows, v0, chunk=starts, progress=progress, desc="tune",
+                     row_size=f"{count_flags[0]} = {len(train):,} (a start's descent runs each training seed's loop "
+                              "and keeps its steps for the gradient)")
     table = res.table
     if hold:
         h = _sweep.run(Tn.point_kernel(tun, hold), {f"x.{n}": table[f"x.{n}"].to_numpy() for n in names}, v0,
-                       chunk=starts, progress=progress, desc="holdout").table
+                       chunk=starts, progress=progress, desc="holdout",
+                       row_size=f"{count_flags[1]} = {len(hold):,} (each start is judged on every held-out seed's "
+                                "loop)").table
         table["holdout_objective"] = h["objective"].to_numpy()
         table["holdout_runs_ok"] = h["runs_ok"].to_numpy()
         table["holdout_peak_control"] = h["peak_control"].to_numpy()

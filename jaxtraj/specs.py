@@ -212,21 +212,33 @@ def to_raw(specs: Specs) -> dict:
                 for k, v in getattr(specs, g)._asdict().items() if v is not None} for g in GROUPS}
 
 
-def _nest(raw: dict, source: str) -> dict:
-    """Accept dotted keys at the top (``{"controller.kp": 80}``) besides nested tables."""
+def _nest(raw: dict, source: str, display: Callable[[str], str] | None = None) -> dict:
+    """Accept dotted keys at the top (``{"controller.kp": 80}``) besides nested
+    tables. A field given both ways is refused: TOML keeps both keys, and the
+    later had silently replaced the other (``"controller.kp" = 80`` beside
+    ``[at.controller] kp = 90`` ran at 90)."""
+    pre = f"{source}: " if source else ""
     out: dict = {}
+
+    def put(group, name, v):
+        if name in out[group]:
+            raise ConfigError(f"{pre}{_name(f'{group}.{name}', display)}: given twice (as a quoted dotted key "
+                              f"and as a key of a {group} table); give it once")
+        out[group][name] = v
+
     for k, v in raw.items():
         if "." in k:
             group, name = k.split(".", 1)
             out.setdefault(group, {})
             if not isinstance(out[group], dict):
-                raise ConfigError(f"{source + ': ' if source else ''}{group}: must be a table")
-            out[group][name] = v
+                raise ConfigError(f"{pre}{group}: must be a table")
+            put(group, name, v)
+        elif isinstance(v, dict) and isinstance(out.get(k), dict):
+            for name, x in v.items():
+                put(k, name, x)
         else:
-            if isinstance(v, dict) and isinstance(out.get(k), dict):
-                out[k] = {**out[k], **v}
-            else:
-                out[k] = v
+            # a copy: the dotted keys after it are added to this table, not to the caller's dict
+            out[k] = dict(v) if isinstance(v, dict) else v
     return out
 
 
@@ -252,7 +264,7 @@ def parse(raw: dict, source: str = "", display: Callable[[str], str] | None = No
       ConfigError: naming the field (or flag), its value and what is allowed;
         an unknown key names the nearest valid one.
     """
-    raw = _nest(raw, source)
+    raw = _nest(raw, source, display)
     schema = {g: dict(fields) for g, fields in GROUPS.items()}
     got = _config.validate(raw, schema, source, partial=True, display=display)
     base = base or Specs()

@@ -161,6 +161,12 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["simulate", "--memory-budget", "4X"], "--memory-budget = '4X': must be a size such as 512M"),
     (["simulate", "--memory-budget", "-1G"], "--memory-budget = '-1G': must be a size such as 512M"),  # not a flag
     (["simulate", "--memory-budget", "1e308"], "--memory-budget = '1e308': at most 2**63 - 1 bytes (8 EiB)"),
+    # training or held-out seeds no memory holds: refused before their lists are built (they had filled it)
+    (["tune", "--feedback", "ekf", "--holdout", "1000000000"],
+     "--holdout = 1,000,000,000: every seed's loop at once, at least 128 B a seed: needs an estimated"),
+    (["tune", "--feedback", "ekf", "--seeds", "100000000", "--memory-budget", "4G"],
+     "--seeds = 100,000,000: every seed's loop at once, at least 19.5 KiB a seed: needs an estimated 1.82 TiB, "
+     "over the memory budget of 4.00 GiB (set by --memory-budget); --seeds must be at most 214,748"),
     (["mintime", "--amax", "1e-300"], "--distance = 120, --amax = 1e-300: the shortest move would lie outside the validity"),
     (["mintime", "--amax", "200", "--vmax", "1e-9"],
      "--distance = 120, --amax = 200, --vmax = 1e-09: the shortest move would lie outside the validity"),

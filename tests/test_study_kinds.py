@@ -1389,3 +1389,64 @@ def test_the_trapezoid_takes_a_split_and_no_shape(tmp_path):
     with pytest.raises(ConfigError, match=r"--split = 0.3: has no effect on the cubic family \(the three-stage and "
                                           "trapezoid moves' only"):
         cli._simulate_specs(cli.build_parser().parse_args(["simulate", "--family", "cubic", "--split", "0.3"]))
+
+
+def _shipped(name, *swaps):
+    text = St.find_study(name).read_text()
+    for old, new in swaps:
+        assert text.count(old) == 1, (name, old)  # the shipped file still reads as this test edits it
+        text = text.replace(old, new)
+    return text
+
+
+_SAME_GAINS = (("kp = [50.0, 300.0]", "kp = [50.0, 50.0]"), ("ki = [200.0, 3000.0]", "ki = [200.0, 200.0]"),
+               ("kd = [0.2, 1.0]", "kd = [0.2, 0.2]"))
+
+
+@pytest.mark.parametrize("name, swaps, expected", [
+    # a sensitivity table too large for the memory: refused by --check, not killed for memory after the main part
+    ("montecarlo", [("seeds = 1000\n", "seeds = 1000000000\n")],
+     "sensitivity.seeds = 1,000,000,000 (x 15 multipliers): a table of 15,000,000,000 rows"),
+    # one gain set twice: its seeds had been pooled twice in the statistics (n = 16 from 8 seeds)
+    ("montecarlo", _SAME_GAINS, "gains.kp, gains.ki, gains.kd: gain set 2 (kp 50, ki 200, kd 0.2) repeats gain set 1"),
+    ("paper", _SAME_GAINS, "gains.kp, gains.ki, gains.kd: gain set 2 (kp 50, ki 200, kd 0.2) repeats gain set 1"),
+    # multipliers of a q of 0: every row the base
+    ("montecarlo", [("q = 0.0736 ", "q = 0.0 ")], "sensitivity.q = [0.01, 0.1, 1.0, 10.0, 100.0]: multipliers of "
+                                                   "filter.q = 0 have no effect"),
+    # the bounds table's shortest move, outside the envelope: the run had stopped there at its end
+    ("search_vs_gradient", [("amax = 200.0", "amax = 1e-300")],
+     "mintime.amax = 1e-300: the shortest move of 120 mm within it (about 2.62907e+151 s) would lie outside"),
+    # a split the run's checks refuse, named as the file names it (the run had named "axes.move.split")
+    ("split_sweep", [('precision = "float64"', 'precision = "float32"'),
+                     ("split = { start = 0.005, stop = 0.5, num = 10000 }", "split = [1e-12, 0.21, 0.5]")],
+     "sweep.split = 1e-12: a ramp of 1e-12 of the duration is rounded away against it (below 3.6e-07, 3 eps of "
+     "float32"),
+    # seed counts no memory holds, before a seed list is built (a billion had filled the machine's memory)
+    ("tuning", [('cases = ["encoder", "ekf", "joint"]', 'cases = ["ekf"]'), ("holdout = 32", "holdout = 1000000000")],
+     "tune.holdout = 1,000,000,000: every seed's loop at once, at least 128 B a seed: needs an estimated"),
+])
+def test_a_study_file_its_run_would_refuse_or_misread_is_refused_by_check(tmp_path, capsys, name, swaps, expected):
+    """Each of these had passed --check (docs/faults.md 106-111)."""
+    f = _write(tmp_path, f"{name}.toml", _shipped(name, *swaps))
+    rc, _, err = _main(capsys, "study", str(f), "--check")
+    assert rc == 2 and expected in err and len(err.strip().splitlines()) == 1, err
+    rc, _, err = _main(capsys, "study", str(St.find_study(name)), "--check")  # the shipped file passes
+    assert rc == 0, err
+
+
+def test_a_base_point_field_given_twice_is_refused_and_a_dotted_range_key_is_the_field(tmp_path, capsys):
+    """``"controller.kp" = 80`` beside ``controller.kp = 90`` (or an ``[at.controller]`` table) in [at] had run
+    at 90 without a word, as [axes] no longer does (case 91); an unquoted dotted key in a sensitivity's [range]
+    had been refused as "range.move: not one of wrt"."""
+    head = 'study = "sweep"\n[outputs]\ntracking = true\n[axes]\n"controller.ki" = [100.0, 200.0]\n[at]\n"controller.kp" = 80.0\n'
+    for twice in ("controller.kp = 90.0\n", "[at.controller]\nkp = 90.0\n"):
+        rc, _, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", head + twice)), "--check")
+        assert rc == 2 and "at.controller.kp: given twice" in err, err
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")), "--check")
+    assert rc == 0, err  # two fields of one group, one each way: both kept
+    _, cfg, _ = St.load_study(str(_write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")))
+    assert (cfg["at"]["controller"]["kp"], cfg["at"]["controller"]["kd"]) == (80.0, 0.3)
+    sens = ('study = "sensitivity"\nwrt = ["move.distance", "move.duration"]\nmetrics = ["peaks.peak_acceleration"]\n'
+            "[range]\nmove.distance = [100.0, 150.0]\n")
+    _, cfg, _ = St.load_study(str(_write(tmp_path, "s.toml", sens)))
+    assert cfg["range"] == {"move.distance": [100.0, 150.0]}

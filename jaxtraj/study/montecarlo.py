@@ -130,6 +130,13 @@ def check(cfg: dict, source: str) -> None:
     if not len(g["kp"]) == len(g["ki"]) == len(g["kd"]):
         raise ConfigError(f"{source}: gains.kp, gains.ki, gains.kd: must have equal lengths (one gain set per "
                           f"element), got {len(g['kp'])}, {len(g['ki'])}, {len(g['kd'])}")
+    sets = list(zip(*(axis_values(g[k]).tolist() for k in ("kp", "ki", "kd"))))
+    if dup := next((i for i, gs in enumerate(sets) if gs in sets[:i]), None):
+        # the statistics group the runs by their gains: one set twice would pool each seed twice (n doubled,
+        # the interval ~sqrt(2) too narrow), as a plan twice is refused
+        raise ConfigError(f"{source}: gains.kp, gains.ki, gains.kd: gain set {dup + 1} (kp {sets[dup][0]:g}, ki "
+                          f"{sets[dup][1]:g}, kd {sets[dup][2]:g}) repeats gain set {sets.index(sets[dup]) + 1}: "
+                          "each gain set must be distinct")
     s = cfg["sensor"]
     try:
         E.check_sensor(E.Sensor(s["x"], s["y"], s["heading"], s["range_std"], s["azimuth_std"]))
@@ -139,18 +146,28 @@ def check(cfg: dict, source: str) -> None:
     if np.asarray(cfg["filter"]["p0"]).shape != (2, 2):
         raise ConfigError(f"{source}: filter.p0: must be 2 x 2 (position, velocity), got "
                           f"{np.asarray(cfg['filter']['p0']).shape}")
-    sd = cfg["seeds"]
+    sd, sc = cfg["seeds"], cfg["sensitivity"]
+    if cfg["filter"]["q"] == 0 and len(sc["q"]):
+        # multipliers of 0 are all 0: rows equal to the base, as an input without an effect is refused
+        raise ConfigError(f"{source}: sensitivity.q = {[float(m) for m in axis_values(sc['q'])]}: multipliers of "
+                          "filter.q = 0 have no effect; give a non-zero filter.q, or sensitivity.q = []")
     if sd["first"] + sd["count"] > 2**31:
         raise ConfigError(f"{source}: seeds.count = {sd['count']}: seeds.first + seeds.count must be <= 2**31")
+    if sd["first"] + sc["seeds"] > 2**31:
+        raise ConfigError(f"{source}: sensitivity.seeds = {sc['seeds']}: seeds.first + "
+                          "sensitivity.seeds must be <= 2**31")
     # the per-seed runs table within the memory budget, before anything is built
     runs = len(cfg["move"]["splits"]) * len(g["kp"]) * sd["count"]
     what = f"{source}: seeds.count = {sd['count']:,} (x {runs // sd['count']} plans and gain sets)"
     # the output columns take a trace (under a second): the table's real size, and a seeds.count that fits
-    BT.check_size(runs, 12, BT.output_columns(base_specs(cfg), paths=_paths(cfg)), what,
-                  count=("seeds.count", runs // sd["count"]))
-    if sd["first"] + cfg["sensitivity"]["seeds"] > 2**31:
-        raise ConfigError(f"{source}: sensitivity.seeds = {cfg['sensitivity']['seeds']}: seeds.first + "
-                          "sensitivity.seeds must be <= 2**31")
+    n_out = BT.output_columns(base_specs(cfg), paths=_paths(cfg))
+    BT.check_size(runs, 12, n_out, what, count=("seeds.count", runs // sd["count"]))
+    # and the sensitivity's, one table of sensitivity.seeds runs per multiplier (it had not been checked: a
+    # billion seeds passed --check and the run was killed for memory after the main part)
+    cases = sum(len(axis_values(sc[f])) for f in FACTORS)
+    if cases:
+        BT.check_size(cases * sc["seeds"], 13, n_out, f"{source}: sensitivity.seeds = {sc['seeds']:,} (x {cases} "
+                      "multipliers)", count=("sensitivity.seeds", cases))
     # every row the run builds passes the specs' checks across fields, here (and for --check), named by this
     # file's keys; the run would otherwise refuse it after compiling, naming fields this kind does not have
     batch = [_rows(cfg, range(len(cfg["move"]["splits"])), range(len(g["kp"])))]

@@ -391,6 +391,16 @@ def check(cfg: dict, source: str) -> None:
     n_inst = 1 + len(inst["durations"]) * len(inst["distances"]) * (1 + len(inst["vmax_ratios"]))
     BT.check_size(n_inst * m["starts"] * len(m["names"]) * len(m["forms"]), 6, 16,
                   f"{source}: instances x methods.starts")
+    # the shortest move within mintime.amax (the bounds table, after every method has run) inside the validity
+    # envelope: uncapped, the family's least peak is 144/25 |y3|/x3^2, so its duration is a closed form (the
+    # run had stopped at its end on the grid's envelope error, naming a duration and no key of this file)
+    amax = cfg["mintime"]["amax"]
+    shortest = math.sqrt(PC._OPT_FACTOR * abs(PV.DISTANCE) / amax)
+    try:
+        profile.check_move(shortest, PV.DISTANCE)
+    except ValueError as exc:
+        raise ConfigError(f"{source}: mintime.amax = {amax:g}: the shortest move of {PV.DISTANCE:g} mm within it "
+                          f"(about {shortest:.6g} s) would lie outside the validity envelope ({exc})") from None
     # the smallest cap the family meets is a fixed multiple of distance/duration
     ratios = axis_values(cfg["instances"]["vmax_ratios"])
     ratio = _smallest_vmax_ratio() if len(ratios) else 0.0

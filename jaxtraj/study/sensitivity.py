@@ -175,7 +175,9 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             if m.split(".", 1)[0] in S.MOVE_ONLY:
                 raise ConfigError(f"{source}: metrics[{i}] = {m!r}: no parameter moves it: it reads only the move.* "
                                   f"fields, and wrt names none ({', '.join(wrt)})")
-    rng = raw.get("range", {})
+    # an unquoted dotted key (move.distance = [...]) or a [range.move] table read as the field, as [axes] reads
+    # them (it had been refused as "range.move: not one of wrt")
+    rng = SF.flat_axes(raw.get("range", {}), source, "range")
     if not isinstance(rng, dict):
         raise ConfigError(f"{source}: range = {rng!r}: must be a table of [low, high] per parameter")
     ranges = {}

@@ -89,11 +89,15 @@ def _names(case: str) -> tuple:
     return {"encoder": ("kp", "ki", "kd"), "ekf": ("kp", "ki", "kd", "q"), "joint": ("kp", "ki", "kd", "split")}[case]
 
 
+#: the training and held-out seed counts as this file names them (in a refusal of their memory)
+_COUNT_KEYS = ("tune.seeds", "tune.holdout")
+
+
 def _tune(cfg, case, progress):
     t, c = cfg["tune"], cfg["constraints"]
     return answers.tune(_specs(cfg, case), _names(case), "rms_error", c["min_gain_margin"], c["min_phase_margin"],
                         0.0, t["seeds"], t["holdout"], None, "worst", t["optimizer"], t["starts"], t["iters"],
-                        t["start_seed"], path_len=t["path_len"], progress=progress)
+                        t["start_seed"], path_len=t["path_len"], progress=progress, count_flags=_COUNT_KEYS)
 
 
 def _tuning(cfg, case, seeds, robust=()):
@@ -284,7 +288,7 @@ def _pareto(cfg, rep, progress):
                             cfg["tune"]["seeds"], cfg["tune"]["holdout"], None, "worst", cfg["tune"]["optimizer"],
                             cfg["tune"]["starts"], cfg["tune"]["iters"], cfg["tune"]["start_seed"],
                             # the encoder case's path length: the same static kernel, compiled once for both
-                            path_len=cfg["tune"]["path_len"])
+                            path_len=cfg["tune"]["path_len"], count_flags=_COUNT_KEYS)
         peak = float(profile.peak_acceleration(profile.three_stage_split(cfg["move"]["duration"],
                                                                          cfg["move"]["distance"], float(w))))
         rows.append({"split": float(w), "peak_acceleration": peak, "rms_error": r["objective"], "kp": r["kp"],
@@ -317,6 +321,9 @@ def check(cfg: dict, source: str) -> None:
         for case in cfg["cases"]:
             show = lambda d, names=names: names.get(d, d)  # noqa: E731
             S.check(_specs(cfg, case), source, display=show, rows=rows, row_name=what, row_display=show)
+    for case in cfg["cases"]:  # seed counts that cannot fit, before a seed list is built (as tune refuses them)
+        answers.check_tune_seeds(B.static_of(_specs(cfg, case)), cfg["tune"]["seeds"], cfg["tune"]["holdout"],
+                                 _COUNT_KEYS, source)
     # the grid's table within the memory budget (3 gains in, 7 values out), before a point is built
     n = len(cfg["grid"]["kp"]) * len(cfg["grid"]["ki"]) * len(cfg["grid"]["kd"])
     BT.check_size(n, 3, 7, f"{source}: grid.kp x grid.ki x grid.kd")
