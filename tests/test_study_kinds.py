@@ -1438,7 +1438,8 @@ def test_a_base_point_field_given_twice_is_refused_and_a_dotted_range_key_is_the
     """``"controller.kp" = 80`` beside ``controller.kp = 90`` (or an ``[at.controller]`` table) in [at] had run
     at 90 without a word, as [axes] no longer does (case 91); an unquoted dotted key in a sensitivity's [range]
     had been refused as "range.move: not one of wrt"."""
-    head = 'study = "sweep"\n[outputs]\ntracking = true\n[axes]\n"controller.ki" = [100.0, 200.0]\n[at]\n"controller.kp" = 80.0\n'
+    head = ('study = "sweep"\n[outputs]\ntracking = true\n[axes]\n"controller.ki" = [100.0, 200.0]\n[at]\n'
+            '"controller.kp" = 80.0\n')
     for twice in ("controller.kp = 90.0\n", "[at.controller]\nkp = 90.0\n"):
         rc, _, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", head + twice)), "--check")
         assert rc == 2 and "at.controller.kp: given twice" in err, err
@@ -1450,3 +1451,21 @@ def test_a_base_point_field_given_twice_is_refused_and_a_dotted_range_key_is_the
             "[range]\nmove.distance = [100.0, 150.0]\n")
     _, cfg, _ = St.load_study(str(_write(tmp_path, "s.toml", sens)))
     assert cfg["range"] == {"move.distance": [100.0, 150.0]}
+
+
+def test_refusals_quote_the_file_as_written(tmp_path, capsys):
+    """The value and the key a refusal names are the file's: a ratio not rounded to 6 digits (1.0000001 had
+    read "= 1"), a name twice in one zip group (it had read "in two groups"), a sensitivity's [quick] key
+    as quick.KEY, and a tuning file's seeds named where they are set."""
+    svg = _shipped("search_vs_gradient", ("vmax_ratios = [1.25]", "vmax_ratios = [1.0000001]"))
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "v.toml", svg)), "--check")
+    assert rc == 2 and "instances.vmax_ratios = 1.0000001: the velocity cap cannot be met" in err, err
+    z = ('study = "sweep"\nzip = [["controller.kp", "controller.kp"]]\n[outputs]\ntracking = true\n[axes]\n'
+         '"controller.kp" = [1.0, 2.0]\n"controller.ki" = [1.0, 2.0]\n')
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "z.toml", z)), "--check")
+    assert rc == 2 and "zip[0]: 'controller.kp' is twice in this group" in err, err
+    q = 'study = "sensitivity"\nwrt = ["move.distance"]\nmetrics = ["peaks.peak_acceleration"]\n[quick]\nchunk = 4\n'
+    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "q.toml", q)), "--check")
+    assert rc == 2 and "unknown key 'quick.chunk'; valid keys: quick.title" in err, err
+    rc, _, err = _main(capsys, "study", "tuning", "--check", "--seeds", "4")
+    assert rc == 2 and "study 'tuning' has no seeds.count (its seeds are tune.seeds and tune.holdout)" in err, err

@@ -179,7 +179,10 @@ def _with_seeds(raw: dict, study: Study, seeds: int) -> dict:
                 ("seeds.count" in quick["at"] or "count" in (quick["at"].get("seeds") or {})):
             quick["at"] = set_count(quick["at"], "at")
     else:
-        what = "no Monte Carlo output or metric" if "at" in study.schema else "no noise seeds"
+        # a tuning file counts its seeds as tune.seeds and tune.holdout, which --seeds does not set
+        what = ("no Monte Carlo output or metric" if "at" in study.schema else
+                "no seeds.count (its seeds are tune.seeds and tune.holdout)" if "tune" in study.schema else
+                "no noise seeds")
         raise _config.ConfigError(f"--seeds = {seeds!r}: study {study.name!r} has {what}; --seeds sets the "
                                   "seed count of a study that draws them (a [seeds] table, a sweep's montecarlo "
                                   "output, a sensitivity's montecarlo.* or ekf_advantage metric)")

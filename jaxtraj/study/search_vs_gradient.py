@@ -406,8 +406,8 @@ def check(cfg: dict, source: str) -> None:
     ratio = _smallest_vmax_ratio() if len(ratios) else 0.0
     for r in ratios:
         if r < ratio:
-            raise ConfigError(f"{source}: instances.vmax_ratios = {r:g}: the velocity cap cannot be met; the smallest "
-                              f"feasible ratio to distance/duration is {ratio:.6g}")
+            raise ConfigError(f"{source}: instances.vmax_ratios = {float(r)!r}: the velocity cap cannot be met; the "
+                              f"smallest feasible ratio to distance/duration is {ratio:.6g}")
 
 
 @functools.lru_cache(maxsize=None)

@@ -123,7 +123,7 @@ def metric_names() -> list[str]:
 
 
 def parse(raw: dict, source: str, quick: bool = False) -> dict:
-    raw = SF.split_quick(raw, source, quick)
+    raw = SF.split_quick(raw, source, quick, allowed=SCHEMA)
     SF.check_keys(raw, SCHEMA, source)
     plain = {k: raw[k] for k in ("study", "title", "description", "precision", "spread", "fd_step") if k in raw}
     common = _config.validate(plain, {k: SCHEMA[k] for k in ("study", "title", "description", "precision",

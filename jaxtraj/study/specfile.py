@@ -58,9 +58,11 @@ def flat_axes(raw_axes, source: str, where: str):
     return flat
 
 
-def split_quick(raw: dict, source: str, quick: bool) -> dict:
+def split_quick(raw: dict, source: str, quick: bool, allowed: dict | None = None) -> dict:
     """``raw`` with its ``[quick]`` table applied when ``quick`` (tables merge
-    key by key; an axis given in ``quick.axes`` replaces the file's)."""
+    key by key; an axis given in ``quick.axes`` replaces the file's).
+    ``allowed``: the kind's top-level keys, which ``[quick]`` may set (default:
+    the file's own and a sweep's)."""
     raw = dict(raw)
     q = raw.pop("quick", {})
     if not isinstance(q, dict):
@@ -70,8 +72,10 @@ def split_quick(raw: dict, source: str, quick: bool) -> dict:
         raw["axes"] = flat_axes(raw["axes"], source, "axes")
     if "axes" in q:
         q = {**q, "axes": flat_axes(q["axes"], source, "quick.axes")}
-    check_keys(q, {k: None for k in raw if k not in ("study",)} | {"at": None, "axes": None, "outputs": None,
-                                                                   "chunk": None, "zip": None}, source, "quick.")
+    # a key of the kind's, named as quick's (a sensitivity's quick.chunk had been "unknown key 'chunk'")
+    keys = ({k: None for k in allowed} if allowed is not None else
+            {k: None for k in raw} | {"at": None, "axes": None, "outputs": None, "chunk": None, "zip": None})
+    check_keys(q, {k: None for k in keys if k not in ("study", "quick")}, source, "quick.")
     # the quick form is the same study made smaller: an axis, output, parameter or metric the full form
     # lacks would make --quick check another study (its tables with columns the full run never writes)
     for k in ("axes", "outputs", "wrt", "metrics"):
@@ -149,8 +153,9 @@ def parse_zip(raw_zip, axes: dict, source: str) -> list[list[str]]:
         for name in g:
             if name not in axes:
                 raise ConfigError(f"{source}: zip[{i}]: {name!r} is not one of the axes ({', '.join(axes)})")
-            if name in used:
-                raise ConfigError(f"{source}: zip[{i}]: {name!r} is in two groups")
+            if name in used:  # twice in one group, or in two groups
+                where = "twice in this group" if list(g).count(name) > 1 else "in two groups"
+                raise ConfigError(f"{source}: zip[{i}]: {name!r} is {where}")
             used.add(name)
         lens = {name: len(axes[name]) for name in g}
         if len(set(lens.values())) != 1:
