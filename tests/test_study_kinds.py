@@ -1111,7 +1111,7 @@ def test_a_montecarlo_file_is_checked_row_by_row_by_check(tmp_path, capsys, move
 PID_FILE = ('study = "pid_gains"\n[move]\nduration = 0.5\ndistance = 20.0\nsplits = [0.21, 0.5]\n'
             'shapes = [0.5, 0.5]\n[loop]\nsettle = 0.1\n{loop}[plant]\ninertia_scale = [1.0, 1.3]\n'
             '[gains]\nkp = {{ start = 10.0, stop = 1000.0, num = 3, log = true }}\nki = [100.0, 1000.0]\nkd = [0.1]\n')
-TUNING_FILE = ('study = "tuning"\ncases = ["encoder"]\n[move]\nduration = 0.5\ndistance = 20.0\n[loop]\n'
+TUNING_FILE = ('study = "tuning"\ncases = ["joint"]\n[move]\nduration = 0.5\ndistance = 20.0\n[loop]\n'
                'settle = 0.1\n{loop}[tune]\nstarts = 1\niters = 2\n[grid]\nkp = [10.0]\nki = [10.0]\nkd = [0.1]\n'
                '[robust]\ninertia_scale = [1.0]\n[pareto]\nsplits = [{split}]\n')
 
@@ -1422,8 +1422,14 @@ _SAME_GAINS = (("kp = [50.0, 300.0]", "kp = [50.0, 50.0]"), ("ki = [200.0, 3000.
      "sweep.split = 1e-12: a ramp of 1e-12 of the duration is rounded away against it (below 3.6e-07, 3 eps of "
      "float32"),
     # seed counts no memory holds, before a seed list is built (a billion had filled the machine's memory)
-    ("tuning", [('cases = ["encoder", "ekf", "joint"]', 'cases = ["ekf"]'), ("holdout = 32", "holdout = 1000000000")],
+    ("tuning", [('cases = ["encoder", "ekf", "joint"]', 'cases = ["ekf"]'), ("holdout = 32", "holdout = 1000000000"),
+                ("[pareto]\nsplits = [0.1, 0.2, 0.3, 0.4, 0.5]\n", "")],
      "tune.holdout = 1,000,000,000: every seed's loop at once, at least 128 B a seed: needs an estimated"),
+    # the Pareto table is the joint case's: splits without it have no effect, and it needs them
+    ("tuning", [('cases = ["encoder", "ekf", "joint"]', 'cases = ["encoder"]')],
+     "pareto.splits: has no effect: only the joint case draws the Pareto table, and cases = ['encoder'] has none"),
+    ("tuning", [("[pareto]\nsplits = [0.1, 0.2, 0.3, 0.4, 0.5]\n", "")],
+     "pareto.splits is missing: the joint case tunes the gains at each of them too"),
 ])
 def test_a_study_file_its_run_would_refuse_or_misread_is_refused_by_check(tmp_path, capsys, name, swaps, expected):
     """Each of these had passed --check (docs/faults.md 106-111)."""
@@ -1469,3 +1475,12 @@ def test_refusals_quote_the_file_as_written(tmp_path, capsys):
     assert rc == 2 and "unknown key 'quick.chunk'; valid keys: quick.title" in err, err
     rc, _, err = _main(capsys, "study", "tuning", "--check", "--seeds", "4")
     assert rc == 2 and "study 'tuning' has no seeds.count (its seeds are tune.seeds and tune.holdout)" in err, err
+
+
+def test_a_tuning_file_without_the_joint_case_needs_no_pareto_table(tmp_path, capsys):
+    """pareto.splits had been required of every tuning file, though only the joint case reads it."""
+    text = _shipped("tuning", ('cases = ["encoder", "ekf", "joint"]', 'cases = ["encoder"]'),
+                    ("[pareto]\nsplits = [0.1, 0.2, 0.3, 0.4, 0.5]\n", ""),
+                    ('cases = ["encoder", "joint"]', 'cases = ["encoder"]'), ("pareto = { splits = [0.2, 0.4] }\n", ""))
+    rc, out, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", text)), "--check")
+    assert rc == 0 and "valid 'tuning' study (and its --quick form)" in out, err

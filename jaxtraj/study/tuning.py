@@ -40,7 +40,7 @@ from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj import tune as Tn
-from jaxtraj.config import Field, axis_values
+from jaxtraj.config import Axis, ConfigError, Field, axis_values
 from jaxtraj.study.base import Study, StudyOutput, common_schema, each_value, register
 from jaxtraj.tables import column_units, with_status_names
 
@@ -71,7 +71,9 @@ SCHEMA = {
     "grid": {"kp": Field("axis", lo=0.0, lo_open=True), "ki": Field("axis", lo=0.0, lo_open=True),
              "kd": Field("axis", lo=0.0), "chunk": Field("int", 512, lo=1, hi=10_000_000)},
     "robust": {"inertia_scale": Field("axis", lo=0.0, lo_open=True, distinct=True)},
-    "pareto": {"splits": Field("axis", lo=0.0, hi=0.5, lo_open=True)},
+    # the joint case's table alone: a file without that case needs none (it had been required of every file)
+    "pareto": {"splits": Field("axis", Axis(values=()), lo=0.0, hi=0.5, lo_open=True, allow_empty=True,
+                               doc="splits the joint case's Pareto table tunes at")},
     "cases": Field("str_list", CASES, choices=CASES),
 }
 
@@ -317,10 +319,20 @@ def check(cfg: dict, source: str) -> None:
                 ({"move.split": axis_values(cfg["pareto"]["splits"])}, {"move.split": "pareto.splits"},
                  "the pareto splits")]
     for cols, names, what in row_sets:
-        rows = each_value({k: v for k, v in cols.items() if len(v)})
+        cols = {k: v for k, v in cols.items() if len(v)}
+        if not cols:  # no pareto splits (a file without the joint case)
+            continue
+        rows = each_value(cols)
         for case in cfg["cases"]:
             show = lambda d, names=names: names.get(d, d)  # noqa: E731
             S.check(_specs(cfg, case), source, display=show, rows=rows, row_name=what, row_display=show)
+    n_pareto = len(cfg["pareto"]["splits"])
+    if "joint" in cfg["cases"] and not n_pareto:
+        raise ConfigError(f"{source}: pareto.splits is missing: the joint case tunes the gains at each of them too "
+                          "(its Pareto table); give at least one split in (0, 0.5]")
+    if "joint" not in cfg["cases"] and n_pareto:
+        raise ConfigError(f"{source}: pareto.splits: has no effect: only the joint case draws the Pareto table, and "
+                          f"cases = {list(cfg['cases'])} has none; add \"joint\" or leave [pareto] out")
     for case in cfg["cases"]:  # seed counts that cannot fit, before a seed list is built (as tune refuses them)
         answers.check_tune_seeds(B.static_of(_specs(cfg, case)), cfg["tune"]["seeds"], cfg["tune"]["holdout"],
                                  _COUNT_KEYS, source)
