@@ -638,7 +638,8 @@ def check_tune_seeds(st, seeds: int, holdout: int, flags=("--seeds", "--holdout"
     least a seed takes: a start's descent runs every training seed's loop
     at once and its gradient keeps each of their steps (at least 8 bytes a
     step; about 1.4 KB measured), a held-out evaluation every held-out
-    seed's loop (at least its 16 metrics). A noiseless loop draws nothing
+    seed's loop (at least 16 values of its state and metrics; about 970 B
+    measured). A noiseless loop draws nothing
     and runs once. ``flags`` name the two counts as the caller's user typed
     them (a study's ``tune.seeds``)."""
     from jaxtraj import memory

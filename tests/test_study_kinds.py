@@ -390,7 +390,7 @@ def test_two_ramp_shapes_at_one_split_are_two_plans(tmp_path, capsys):
     with their shapes in the summary and the figures (the heatmaps had had one name); one pair twice is
     refused."""
     text = ('study = "pid_gains"\n[move]\nsplits = [0.21, 0.21]\nshapes = [0.5, {}]\n[loop]\nsettle = 0.1\n'
-            '[gains]\nkp = [40.0, 80.0]\nki = [100.0, 200.0]\nkd = [0.1, 0.3]\n')
+            '[gains]\nkp = [40.0, 80.0, 100000.0]\nki = [100.0, 200.0]\nkd = [0.1, 0.3]\n')
     rc, _, err = _main(capsys, "study", str(_write(tmp_path, "p.toml", text.format("0.5"))), "--check")
     assert rc == 2 and ("move.splits, move.shapes: the plan (split 0.21, shape 0.5) is repeated: each plan must be "
                         "a distinct (split, shape) pair") in err, err
@@ -402,6 +402,11 @@ def test_two_ramp_shapes_at_one_split_are_two_plans(tmp_path, capsys):
     target, out = St.run_study(str(_write(tmp_path, "p.toml", text.format("0.6"))), out=tmp_path / "pg",
                                progress=False)
     assert {"rms_heatmap_w0.21_shape0.5", "rms_heatmap_w0.21_shape0.6"} <= set(out.figures), out.figures
+    # Kp 1e5 diverges at every Kd: its row stays in the heatmap, flagged and counted (pivot_table had dropped it)
+    fig = out.figures["rms_heatmap_w0.21_shape0.5"]
+    assert fig.axes[0].collections[0].get_array().shape == (3, 2)
+    legend = [t.get_text() for a in fig.axes if a.get_legend() for t in a.get_legend().get_texts()]
+    assert "flagged: diverged or unstable by its poles (no RMS error) (2 of 6 cells)" in legend, legend
     best = out.tables["best_gains"][0]
     assert sorted(set(best["shape"])) == [0.5, 0.6] and len(best) == 6
     assert any(line.startswith("  w = 0.21, shape 0.6, best by rms_error") for line in out.summary), out.summary
@@ -1415,7 +1420,7 @@ _SAME_GAINS = (("kp = [50.0, 300.0]", "kp = [50.0, 50.0]"), ("ki = [200.0, 3000.
                                                    "filter.q = 0 have no effect"),
     # the bounds table's shortest move, outside the envelope: the run had stopped there at its end
     ("search_vs_gradient", [("amax = 200.0", "amax = 1e-300")],
-     "mintime.amax = 1e-300: the shortest move of 120 mm within it (about 2.62907e+151 s) would lie outside"),
+     "mintime.amax = 1e-300: the shortest move of 120 mm within it (2.62906827602479"),
     # a split the run's checks refuse, named as the file names it (the run had named "axes.move.split")
     ("split_sweep", [('precision = "float64"', 'precision = "float32"'),
                      ("split = { start = 0.005, stop = 0.5, num = 10000 }", "split = [1e-12, 0.21, 0.5]")],
@@ -1425,9 +1430,7 @@ _SAME_GAINS = (("kp = [50.0, 300.0]", "kp = [50.0, 50.0]"), ("ki = [200.0, 3000.
     ("tuning", [('cases = ["encoder", "ekf", "joint"]', 'cases = ["ekf"]'), ("holdout = 32", "holdout = 1000000000"),
                 ("[pareto]\nsplits = [0.1, 0.2, 0.3, 0.4, 0.5]\n", "")],
      "tune.holdout = 1,000,000,000: every seed's loop at once, at least 128 B a seed: needs an estimated"),
-    # the Pareto table is the joint case's: splits without it have no effect, and it needs them
-    ("tuning", [('cases = ["encoder", "ekf", "joint"]', 'cases = ["encoder"]')],
-     "pareto.splits: has no effect: only the joint case draws the Pareto table, and cases = ['encoder'] has none"),
+    # the Pareto table is the joint case's: it needs splits
     ("tuning", [("[pareto]\nsplits = [0.1, 0.2, 0.3, 0.4, 0.5]\n", "")],
      "pareto.splits is missing: the joint case tunes the gains at each of them too"),
 ])
@@ -1448,7 +1451,9 @@ def test_a_base_point_field_given_twice_is_refused_and_a_dotted_range_key_is_the
             '"controller.kp" = 80.0\n')
     for twice in ("controller.kp = 90.0\n", "[at.controller]\nkp = 90.0\n"):
         rc, _, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", head + twice)), "--check")
-        assert rc == 2 and "at.controller.kp: given twice" in err, err
+        assert rc == 2 and "at: 'controller.kp' is given twice" in err, err
+    with pytest.raises(ConfigError, match="controller.kp: given twice"):  # and by the specs' own door
+        S.make(**{"controller.kp": 80.0, "controller": {"kp": 90.0}})
     rc, _, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")), "--check")
     assert rc == 0, err  # two fields of one group, one each way: both kept
     _, cfg, _ = St.load_study(str(_write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")))
@@ -1478,9 +1483,31 @@ def test_refusals_quote_the_file_as_written(tmp_path, capsys):
 
 
 def test_a_tuning_file_without_the_joint_case_needs_no_pareto_table(tmp_path, capsys):
-    """pareto.splits had been required of every tuning file, though only the joint case reads it."""
+    """pareto.splits had been required of every tuning file, though only the joint case reads it; a [quick]
+    table that drops the joint case inherits the file's splits, and is not refused for them."""
     text = _shipped("tuning", ('cases = ["encoder", "ekf", "joint"]', 'cases = ["encoder"]'),
                     ("[pareto]\nsplits = [0.1, 0.2, 0.3, 0.4, 0.5]\n", ""),
                     ('cases = ["encoder", "joint"]', 'cases = ["encoder"]'), ("pareto = { splits = [0.2, 0.4] }\n", ""))
     rc, out, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", text)), "--check")
     assert rc == 0 and "valid 'tuning' study (and its --quick form)" in out, err
+    text = _shipped("tuning", ('cases = ["encoder", "joint"]', 'cases = ["encoder", "ekf"]'),
+                    ("pareto = { splits = [0.2, 0.4] }\n", ""))
+    rc, out, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", text)), "--check")
+    assert rc == 0 and "valid 'tuning' study (and its --quick form)" in out, err
+
+
+def test_a_quick_base_point_replaces_the_files_field_whichever_way_each_writes_it(tmp_path):
+    """[quick.at.seeds] count = 8 beside the file's "seeds.count" = 200 (or the reverse) is the quick value, not a
+    field given twice (a diff review); and it replaces that field alone (a [quick.at.seeds] table had replaced
+    the file's whole seeds group). A dotted [quick.range] key likewise replaces the file's range."""
+    head = 'study = "sensitivity"\nwrt = ["move.distance", "controller.kp"]\nmetrics = ["montecarlo.ekf.rms_error"]\n'
+    for at, quick in (('[at]\n"seeds.count" = 200\n"seeds.first" = 7\n', "[quick.at.seeds]\ncount = 8\n"),
+                      ("[at.seeds]\ncount = 200\nfirst = 7\n", '[quick.at]\n"seeds.count" = 8\n')):
+        p = _write(tmp_path, "s.toml", head + at + quick)
+        full, small = St.load_study(str(p))[1], St.load_study(str(p), quick=True)[1]
+        assert (full["at"]["seeds"]["count"], small["at"]["seeds"]["count"]) == (200, 8), (at, quick)
+        assert small["at"]["seeds"]["first"] == 7, (at, quick)
+    p = _write(tmp_path, "r.toml", head + '[range]\n"move.distance" = [100.0, 150.0]\n'
+                                         "[quick.range]\nmove.distance = [110.0, 130.0]\n")
+    assert St.load_study(str(p), quick=True)[1]["range"] == {"move.distance": [110.0, 130.0]}
+    assert St.load_study(str(p))[1]["range"] == {"move.distance": [100.0, 150.0]}

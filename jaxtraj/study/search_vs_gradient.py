@@ -245,13 +245,12 @@ def _method_table(summary: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _bounds_table(cfg, opt):
+def _bounds_table(cfg, opt, mt):
     T, D = PV.DURATION, PV.DISTANCE
     w, s, a_opt = opt
     pk = profile.peaks(profile.three_stage_split(T, D, w, s))
     j_opt = float(pk.jerk)
     amax = cfg["mintime"]["amax"]
-    mt = B.min_duration(D, amax)
     rows = [
         {"comparison": f"same move and time ({D:g} mm in {T:g} s): least peak acceleration [mm/s^2]",
          "unit": "mm/s^2", "three_stage": a_opt, "scurve_same_peak_jerk": B.scurve_peak_acceleration(D, T, j_opt),
@@ -298,6 +297,9 @@ def _paths(cfg, prob, forms=("symmetric",)):
 
 def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out = StudyOutput()
+    # the bounds table's shortest move first: an amax whose move the grid finds just outside the validity
+    # envelope (at its edges, past the closed form's check) fails here, not after every method has run
+    mt = B.min_duration(PV.DISTANCE, cfg["mintime"]["amax"])
     t0 = time.perf_counter()
     inst = _instances(cfg)
     grid = _grid_optima(cfg, inst)
@@ -328,7 +330,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     methods = {f"{r['method']}/{r['form']}": float(r["best"]) for _, r in case_best.iterrows()}
     paper_df, paper_notes, vals = PC.comparison(grid.loc[0], PC.TOLERANCE, methods)
     out.tables["paper_comparison"] = (paper_df, paper_notes, PC.COLUMN_UNITS)
-    bounds_df, bounds_notes = _bounds_table(cfg, vals["opt"])
+    bounds_df, bounds_notes = _bounds_table(cfg, vals["opt"], mt)
     out.tables["bounds"] = (bounds_df, bounds_notes)
 
     prob = O.make_problem(PV.DURATION, PV.DISTANCE)
@@ -399,8 +401,9 @@ def check(cfg: dict, source: str) -> None:
     try:
         profile.check_move(shortest, PV.DISTANCE)
     except ValueError as exc:
-        raise ConfigError(f"{source}: mintime.amax = {amax:g}: the shortest move of {PV.DISTANCE:g} mm within it "
-                          f"(about {shortest:.6g} s) would lie outside the validity envelope ({exc})") from None
+        took = f"{shortest!r} s" if math.isfinite(shortest) else "longer than any float"
+        raise ConfigError(f"{source}: mintime.amax = {float(amax)!r}: the shortest move of {PV.DISTANCE:g} mm within "
+                          f"it ({took}) would lie outside the validity envelope ({exc})") from None
     # the smallest cap the family meets is a fixed multiple of distance/duration
     ratios = axis_values(cfg["instances"]["vmax_ratios"])
     ratio = _smallest_vmax_ratio() if len(ratios) else 0.0

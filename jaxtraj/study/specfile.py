@@ -72,6 +72,15 @@ def split_quick(raw: dict, source: str, quick: bool, allowed: dict | None = None
         raw["axes"] = flat_axes(raw["axes"], source, "axes")
     if "axes" in q:
         q = {**q, "axes": flat_axes(q["axes"], source, "quick.axes")}
+    # the base point and a sensitivity's ranges too: a field is one key whichever way each table writes it, so
+    # that quick's value replaces the file's (written "seeds.count" in one and [.seeds] in the other, both had
+    # been kept, and refused as given twice), and replaces that field alone (a [quick.at.seeds] table had
+    # replaced the file's whole seeds group)
+    for key in ("at", "range"):
+        if key in raw:
+            raw[key] = flat_axes(raw[key], source, key)
+        if key in q:
+            q = {**q, key: flat_axes(q[key], source, f"quick.{key}")}
     # a key of the kind's, named as quick's (a sensitivity's quick.chunk had been "unknown key 'chunk'")
     keys = ({k: None for k in allowed} if allowed is not None else
             {k: None for k in raw} | {"at": None, "axes": None, "outputs": None, "chunk": None, "zip": None})

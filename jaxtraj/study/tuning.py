@@ -330,9 +330,7 @@ def check(cfg: dict, source: str) -> None:
     if "joint" in cfg["cases"] and not n_pareto:
         raise ConfigError(f"{source}: pareto.splits is missing: the joint case tunes the gains at each of them too "
                           "(its Pareto table); give at least one split in (0, 0.5]")
-    if "joint" not in cfg["cases"] and n_pareto:
-        raise ConfigError(f"{source}: pareto.splits: has no effect: only the joint case draws the Pareto table, and "
-                          f"cases = {list(cfg['cases'])} has none; add \"joint\" or leave [pareto] out")
+    # (splits without the joint case are not refused: a [quick] table that drops the case inherits the file's)
     for case in cfg["cases"]:  # seed counts that cannot fit, before a seed list is built (as tune refuses them)
         answers.check_tune_seeds(B.static_of(_specs(cfg, case)), cfg["tune"]["seeds"], cfg["tune"]["holdout"],
                                  _COUNT_KEYS, source)
