@@ -639,9 +639,8 @@ def check_tune_seeds(st, seeds: int, holdout: int, flags=("--seeds", "--holdout"
     at once and its gradient keeps each of their steps (at least 8 bytes a
     step; about 1.4 KB measured), a held-out evaluation every held-out
     seed's loop (at least 16 values of its state and metrics; about 970 B
-    measured). A noiseless loop draws nothing
-    and runs once. ``flags`` name the two counts as the caller's user typed
-    them (a study's ``tune.seeds``)."""
+    measured). A noiseless loop draws nothing and runs once. ``flags`` name
+    the two counts as the caller's user typed them (a study's ``tune.seeds``)."""
     from jaxtraj import memory
 
     if not st.noisy:
@@ -651,7 +650,8 @@ def check_tune_seeds(st, seeds: int, holdout: int, flags=("--seeds", "--holdout"
         most = memory.largest_fitting(per, 0)
         memory.check_fits(n * per, f"{where}{flag} = {n:,}: every seed's loop at once, at least "
                           f"{memory.format_bytes(per)} a seed",
-                          f"{flag} must be at most {most:,}" if most else "not even one seed fits: raise the memory budget")
+                          f"{flag} must be at most {most:,}" if most else
+                          "not even one seed fits: raise the memory budget")
 
 
 def tune_starts(names: tuple, base_x, starts: int, seed: int) -> tuple[np.ndarray, list[str]]:
@@ -751,7 +751,8 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     if first + seeds + holdout > 2**31:
         raise ValueError(f"--seeds = {seeds}, --holdout = {holdout}: --seed + --seeds + --holdout must be <= 2**31")
     st = B.static_of(specs)
-    check_tune_seeds(st, seeds, holdout, count_flags)  # before the seed lists (a billion seeds had filled the memory)
+    # before the seed lists are built (a billion seeds had filled the machine's memory)
+    check_tune_seeds(st, seeds, holdout, count_flags)
     train, hold = Tn.seed_split(st, first, seeds, holdout)
     tun = Tn.Tuning(st, names, objective, float(min_gain_margin), float(min_phase_margin), float(u_limit),
                     robust[0] if robust else "", tuple(float(r) for r in robust[1]) if robust else (), robust_mode,

@@ -1454,7 +1454,8 @@ def test_a_base_point_field_given_twice_is_refused_and_a_dotted_range_key_is_the
         assert rc == 2 and "at: 'controller.kp' is given twice" in err, err
     with pytest.raises(ConfigError, match="controller.kp: given twice"):  # and by the specs' own door
         S.make(**{"controller.kp": 80.0, "controller": {"kp": 90.0}})
-    rc, _, err = _main(capsys, "study", str(_write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")), "--check")
+    both_ways = _write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")
+    rc, _, err = _main(capsys, "study", str(both_ways), "--check")
     assert rc == 0, err  # two fields of one group, one each way: both kept
     _, cfg, _ = St.load_study(str(_write(tmp_path, "t.toml", head + "[at.controller]\nkd = 0.3\n")))
     assert (cfg["at"]["controller"]["kp"], cfg["at"]["controller"]["kd"]) == (80.0, 0.3)

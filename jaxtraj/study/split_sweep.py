@@ -203,7 +203,8 @@ def check(cfg: dict, source: str) -> None:
     n = len(cfg["sweep"]["split"])
     BT.check_size(n, 1, BT.output_columns(_base(cfg), B.Outputs(peaks=True)), f"{source}: sweep.split")
     # every split the run builds passes the specs' checks (the shortest ramp of the study's precision), named
-    # as this file names it: the run had refused a split of 1e-12 in float32 after --check passed, as "axes.move.split"
+    # as this file names it: the run had refused a split of 1e-12 in float32 after --check passed, as
+    # "axes.move.split"
     show = lambda d: "sweep.split" if d == "move.split" else d  # noqa: E731
     S.check(_base(cfg), source, display=show, rows={"move.split": axis_values(cfg["sweep"]["split"])},
             row_name="a row of the sweep", precision=cfg["precision"], row_display=show)
