@@ -1435,7 +1435,7 @@ _SAME_GAINS = (("kp = [50.0, 300.0]", "kp = [50.0, 50.0]"), ("ki = [200.0, 3000.
      "pareto.splits is missing: the joint case tunes the gains at each of them too"),
 ])
 def test_a_study_file_its_run_would_refuse_or_misread_is_refused_by_check(tmp_path, capsys, name, swaps, expected):
-    """Each of these had passed --check (docs/faults.md 106-111)."""
+    """Each of these had passed --check (docs/faults.md 106-111; 115 had been no file's)."""
     f = _write(tmp_path, f"{name}.toml", _shipped(name, *swaps))
     rc, _, err = _main(capsys, "study", str(f), "--check")
     assert rc == 2 and expected in err and len(err.strip().splitlines()) == 1, err
@@ -1445,7 +1445,7 @@ def test_a_study_file_its_run_would_refuse_or_misread_is_refused_by_check(tmp_pa
 
 def test_a_base_point_field_given_twice_is_refused_and_a_dotted_range_key_is_the_field(tmp_path, capsys):
     """``"controller.kp" = 80`` beside ``controller.kp = 90`` (or an ``[at.controller]`` table) in [at] had run
-    at 90 without a word, as [axes] no longer does (case 91); an unquoted dotted key in a sensitivity's [range]
+    at 90 without a word, where [axes] refused the like since case 91; an unquoted dotted key in a sensitivity's [range]
     had been refused as "range.move: not one of wrt"."""
     head = ('study = "sweep"\n[outputs]\ntracking = true\n[axes]\n"controller.ki" = [100.0, 200.0]\n[at]\n'
             '"controller.kp" = 80.0\n')
