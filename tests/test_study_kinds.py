@@ -1435,7 +1435,7 @@ _SAME_GAINS = (("kp = [50.0, 300.0]", "kp = [50.0, 50.0]"), ("ki = [200.0, 3000.
      "pareto.splits is missing: the joint case tunes the gains at each of them too"),
 ])
 def test_a_study_file_its_run_would_refuse_or_misread_is_refused_by_check(tmp_path, capsys, name, swaps, expected):
-    """Each of the first eight had passed --check (docs/faults.md 106-111); the last is 115."""
+    """Each of the first seven had passed --check (docs/faults.md 106-111); the last is 115."""
     f = _write(tmp_path, f"{name}.toml", _shipped(name, *swaps))
     rc, _, err = _main(capsys, "study", str(f), "--check")
     assert rc == 2 and expected in err and len(err.strip().splitlines()) == 1, err
