@@ -800,9 +800,11 @@ def main(argv: list[str] | None = None) -> int:
                       f"available now ({memory.format_bytes(avail)}): a run it lets through may still be killed "
                       "for memory", file=sys.stderr)
             notice = compile_cache.CompileNotice(always=True) if progress.enabled() else contextlib.nullcontext()
-            with notice, memory.use(budget, "set by --memory-budget") if budget is not None else \
-                    contextlib.nullcontext(), \
-                    progress.step(_STEPS.get(args.command, args.command)):
+            # the default budget is a share of the memory free now: pinned once for the command, so that its
+            # checks agree (read again at each, it drifted, and a sweep's refusal called it "the budget given")
+            pin = (memory.use(budget, "set by --memory-budget") if budget is not None else
+                   memory.use(memory.budget(), memory.budget_source()))
+            with notice, pin, progress.step(_STEPS.get(args.command, args.command)):
                 rc = args.func(args)
             interrupts.checkpoint()  # one swallowed after the last JAX event: the command still says so
         except Exception as exc:

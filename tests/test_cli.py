@@ -1015,3 +1015,24 @@ def test_a_misspelt_flag_is_refused_naming_the_nearest_of_its_commands(capsys, a
     rc, out, err = _main(capsys, *argv)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and f"unrecognized arguments: {unknown}" in err, err
     assert (f"(did you mean '{near}'?)" in err) if near else "did you mean" not in err, err
+
+
+def test_a_command_pins_the_default_memory_budget_once(monkeypatch, capsys):
+    """The default budget is a share of the memory free at each read: a command pins it once, so that its checks
+    agree and a refusal names its source (a tune start's refusal had read the budget twice, 11.1 and 11.0 GiB, and
+    called the default "the budget given")."""
+    from jaxtraj import memory
+
+    monkeypatch.delenv(memory.ENV_VAR, raising=False)
+    reads = iter(range(10**9, 0, -10**6))  # the memory free falls between reads
+    monkeypatch.setattr(memory, "default_budget", lambda: next(reads))
+    seen = []
+    monkeypatch.setattr(cli, "_cmd_profile", lambda args: seen.append(
+        (memory.budget(), memory.budget(), memory.budget_source())) or 0)
+    assert cli.main(["profile"]) == 0
+    assert seen == [(10**9, 10**9, "--memory-budget, default 50% of the available memory")], seen
+    seen.clear()
+    monkeypatch.setattr(cli, "_cmd_simulate", lambda args: seen.append(
+        (memory.budget(), memory.budget(), memory.budget_source())) or 0)
+    assert cli.main(["simulate", "--memory-budget", "2G"]) == 0
+    assert seen == [(2 * 2**30, 2 * 2**30, "set by --memory-budget")], seen
