@@ -29,6 +29,7 @@ step; ``jaxtraj bench cli`` each subcommand's first and second call.
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -241,6 +242,13 @@ def check_out(args) -> None:
         # a study's folder lists its files; an extra one makes the next `study --force` refuse it
         raise ResultsError(f"--out {out}: holds a study's results (manifest.json); a benchmark's report goes in a "
                            "folder of its own, e.g. results/bench")
+    # a folder it can write, before the benchmark runs (at /proc/nope it had run in full, then failed to write)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ResultsError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ResultsError(f"--out {out}: cannot write in it (permission denied)")
     stem = _stem(args)
     there = [f"{stem}{ext}" for ext in (".json", ".md") if (out / f"{stem}{ext}").exists()]
     if not there:

@@ -345,6 +345,10 @@ def test_bench_keeps_an_earlier_report_unless_forced(tmp_path, capsys):
     rc, out, err = _main(capsys, "bench", "peaks", "--n", "2000", "--out", str(study), "--force")
     assert rc == 2 and "holds a study's results (manifest.json)" in err and len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in study.iterdir()) == ["manifest.json"]
+    # a folder that cannot be made is refused before the benchmark runs (it had run in full, then failed)
+    (tmp_path / "afile").write_text("x")
+    rc, out, err = _main(capsys, "bench", "peaks", "--n", "2000", "--out", str(tmp_path / "afile" / "x"))
+    assert rc == 2 and out == "" and "afile/x: cannot create it (Not a directory)" in err, (out, err)
 
 
 def test_bench_small(tmp_path, capsys):
