@@ -654,6 +654,25 @@ def check_tune_seeds(st, seeds: int, holdout: int, flags=("--seeds", "--holdout"
                           "not even one seed fits: raise the memory budget")
 
 
+def _least_bad(tun, table) -> int:
+    """The start whose end is nearest to meeting every constraint, where none
+    does: a finite end before a non-finite one, a stable before an unstable
+    one, then the least sum of exact violations (the descent's own merit for
+    an infeasible point), then the objective. (The objective at each start's
+    starting point had picked an unstable end, spectral radius 1.02, over the
+    stable base point.)"""
+    from jaxtraj import tune as Tn
+
+    ev = {c: jnp.asarray(table[c].to_numpy(float)) for c in ("spectral_radius", "gain_margin", "phase_margin",
+                                                             "peak_control")}
+    viol = np.asarray(jax.device_get(Tn._violations(tun, ev, 0.0)))
+    excess = np.nan_to_num(np.maximum(viol, 0.0), nan=np.inf).sum(axis=0)
+    code = table["status"].to_numpy()
+    severity = np.select([code == _status.NONFINITE, code == _status.UNSTABLE], [2, 1], 0)
+    objective = np.nan_to_num(table["objective"].to_numpy(float), nan=np.inf)
+    return int(np.lexsort((objective, excess, severity))[0])
+
+
 def tune_starts(names: tuple, base_x, starts: int, seed: int) -> tuple[np.ndarray, list[str]]:
     """``tune``'s starting points, ``(starts, len(names))``: the given point
     first, the others drawn from each parameter's start range by ``seed``,
@@ -786,7 +805,7 @@ def tune(specs: S.Specs, names=("kp", "ki", "kd"), objective: str = "rms_error",
     wall = time.perf_counter() - t0
     ok = table["status"].to_numpy() == _status.OK
     objective_ok = np.where(ok, table["objective"].to_numpy(float), np.inf)
-    best = int(np.argmin(objective_ok)) if ok.any() else int(np.argmin(table["start_objective"].to_numpy()))
+    best = int(np.argmin(objective_ok)) if ok.any() else _least_bad(tun, table)
     r = table.iloc[best]
     report = {n: float(r[f"x.{n}"]) for n in names}
     for n in ("kp", "ki", "kd"):  # the gains, tuned or held

@@ -282,3 +282,30 @@ def test_the_tuning_studys_judges_evaluate_the_tuned_loop_its_q_included():
     want = plain(0.03)
     assert h[0] == pytest.approx(want, rel=1e-12)
     assert abs(plain(float(S.get(specs, "filter.q"))) - want) > 1e-3 * want  # the default q's loop is another one
+
+
+def test_where_no_start_is_feasible_the_least_bad_is_the_end_nearest_feasibility():
+    """``tune --objective peak_control --u-limit 5`` had reported as "the least bad" start 4, an unstable loop
+    (spectral radius 1.02) with no objective, picked by its objective at the start of its descent; the base
+    point's stable end was nearer. The ends rank: finite, then stable, then the least sum of exact violations
+    (the descent's merit), then the objective."""
+    import pandas as pd
+
+    from jaxtraj import status
+
+    tun = Tn.Tuning(B.static_of(S.make()), ("kp", "ki", "kd"), "peak_control", 2.0, 30.0, 5.0)
+    table = pd.DataFrame({
+        "start_objective": [1.0, 40.0, 40.0, 40.0, 2.0],
+        "objective": [np.nan, 5.29, 6.0, 5.29, np.nan],
+        "spectral_radius": [1.02, 0.99997, 0.9, 0.99997, np.nan],
+        "gain_margin": [0.46, 1823.7, 3.0, 1823.7, np.nan],
+        "phase_margin": [-6.25, 28.9, 40.0, 20.0, np.nan],
+        "peak_control": [40.0, 5.29, 6.0, 5.29, np.nan],
+        "status": [status.UNSTABLE, status.INFEASIBLE, status.INFEASIBLE, status.INFEASIBLE, status.NONFINITE],
+    })
+    # row 1: 5.8 % over the limit, 3.7 % short of the phase margin (0.095); row 2: 20 % over (0.2); row 3: 5.8 %
+    # and 33 % (0.39); row 0 unstable, row 4 not finite
+    assert answers._least_bad(tun, table) == 1
+    assert answers._least_bad(tun, table.iloc[[0, 2, 4]].reset_index(drop=True)) == 1  # stable before unstable
+    assert answers._least_bad(tun, table.iloc[[0, 4]].reset_index(drop=True)) == 0  # unstable before non-finite
+    assert int(np.argmin(table["start_objective"])) == 0  # the old pick
