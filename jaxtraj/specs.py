@@ -609,6 +609,10 @@ def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:
     if not isinstance(data, dict) or not all(k in data for k in ("split", "shape", "duration", "distance")):
         raise ConfigError(f"{pre}{name} = {path!r}: must be the output of 'jaxtraj optimize --json' "
                           "(with split, shape, duration and distance)")
+    if "family" in data:  # profile --json's: a profile of a given split and shape, not an optimum
+        raise ConfigError(f"{pre}{name} = {path!r}: holds a 'jaxtraj profile --json' output (its family key), not "
+                          "an optimum; a plan file is the output of 'jaxtraj optimize --json' (to track a given split "
+                          "and shape, give them as the split and shape instead)")
     for k in ("split", "shape", "duration", "distance"):
         v = data[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):

@@ -962,6 +962,17 @@ def test_a_knots_form_plan_that_is_not_symmetric_is_refused(tmp_path, capsys):
     assert S.read_plan(str(f))["split"] == 0.39114
 
 
+def test_a_profile_is_not_a_plan_file(tmp_path, capsys):
+    """``profile --json`` writes a split, a shape, a duration and a distance too: it had been tracked as if it
+    were an optimum (a CLI review)."""
+    rc, out, _ = _main(capsys, "profile", "--json", "--split", "0.3", "--shape", "0.9")
+    assert rc == 0
+    f = tmp_path / "p.json"
+    f.write_text(out)
+    _refused(capsys, ["simulate", "--plan", str(f), "--json"],
+             "holds a 'jaxtraj profile --json' output (its family key), not an optimum")
+
+
 @pytest.mark.slow
 def test_simulate_tracks_a_plan_file_from_optimize_and_its_own_optimum(tmp_path, capsys, monkeypatch):
     # `optimize --json > plan.json` hands its split and shape to `simulate --plan` without copying by hand
