@@ -640,20 +640,25 @@ def _segment_peak(profile: Profile, order: int) -> jax.Array:
 
 
 def _ends(profile: Profile, order: int) -> list:
-    """(live, start, end) of derivative ``order`` on every segment, in time units."""
+    """(live, start, end, rounding) of derivative ``order`` on every segment,
+    in time units; ``rounding`` bounds what the coefficients' own rounding
+    (eps of their largest, times the derivative's factors) makes of it."""
     breaks, coeffs = profile
+    eps = jnp.finfo(coeffs.dtype).eps
     out = []
     for i in range(coeffs.shape[0]):
         h = breaks[i + 1] - breaks[i]
         live = h > 0
-        d = _plist(coeffs, i)
+        c = _plist(coeffs, i)
+        d = c
         for _ in range(order):
             d = _pderiv(d)
         hs = jnp.where(live, h, 1.0) ** order
         end = d[0]
         for x in d[1:]:
             end = end + x
-        out.append((live, d[0] / hs, end / hs))
+        size = _largest([jnp.abs(x) for x in c])
+        out.append((live, d[0] / hs, end / hs, eps * (len(c) - 1) ** (2 * order) * size / hs))
     return out
 
 
@@ -669,15 +674,18 @@ def _jumps(profile: Profile, order: int, scale=None) -> jax.Array:
     breaks, coeffs = profile
     move = jnp.abs(jnp.sum(coeffs[-1]) - coeffs[0, 0]) / (breaks[-1] - breaks[0]) ** order
     scale = move if scale is None else jnp.maximum(scale, move)
-    for live, a, b in ends:
+    for live, a, b, _ in ends:
         scale = jnp.maximum(scale, jnp.where(live, jnp.maximum(jnp.abs(a), jnp.abs(b)), 0.0))
     tol = jnp.sqrt(jnp.finfo(dtype).eps) * (scale + jnp.finfo(dtype).tiny)
-    prev = jnp.zeros((), dtype)
+    # at least what rounding makes of a short segment's end values: a ramp of 2e-9 of the move holds positions
+    # near 120 mm, and its velocity's rounding (1e-5 mm/s) had read as a jump (a trapezoid's peak "impulsive")
+    prev, prev_round = jnp.zeros((), dtype), jnp.zeros((), dtype)
     jump = jnp.zeros((), bool)
-    for live, start, end in ends:
-        jump = jump | (live & (jnp.abs(start - prev) > tol))
+    for live, start, end, rounding in ends:
+        jump = jump | (live & (jnp.abs(start - prev) > jnp.maximum(tol, jnp.maximum(rounding, prev_round))))
         prev = jnp.where(live, end, prev)
-    return jump | (jnp.abs(prev) > tol)
+        prev_round = jnp.where(live, rounding, prev_round)
+    return jump | (jnp.abs(prev) > jnp.maximum(tol, prev_round))
 
 
 def peak_acceleration(profile: Profile) -> jax.Array:

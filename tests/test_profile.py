@@ -109,6 +109,25 @@ def test_family_closed_forms():
     assert math.isinf(float(tr.jerk))
 
 
+@pytest.mark.parametrize("w, rel", [(1e-9, 7e-7), (2e-9, 7e-7), (1e-12, 7e-4)])
+def test_a_short_ramps_rounding_is_no_jump(w, rel):
+    """A trapezoid's acceleration is v / t1, finite however short the ramp: at splits of 1e-9 to 1e-12 the
+    velocity's rounding at the ramp's end (positions near 120 mm over 2e-9 s: about 1e-5 mm/s) had read as a
+    jump, and the peak as "unbounded (impulsive)" (a CLI review). Within the bound the profile's warning states
+    for such a ramp; the acceleration's jumps (an impulsive jerk) are still found, and a real velocity jump
+    (a stage that ends short of its neighbour's start) still makes the peak infinite."""
+    T, D = 2.0, 120.0
+    tr = _peaks(P.trapezoid(T, D, w))
+    v = D / (T * (1 - w))
+    assert float(tr.acceleration) == pytest.approx(v / (w * T), rel=rel)
+    assert float(tr.velocity) == pytest.approx(v, rel=rel) and math.isinf(float(tr.jerk))
+    prof = P.trapezoid(T, D, w)
+    c = np.asarray(prof.coeffs).copy()
+    c[1:, 0] += 1e-3 * D  # the later stages shifted: a position jump, a velocity impulse
+    c[2, 1] += 1e-3 * D   # and the deceleration's start velocity off its cruise: a velocity jump
+    assert math.isinf(float(P.peak_acceleration(P.Profile(prof.breaks, jnp.asarray(c)))))
+
+
 def test_paper_case_value():
     # Sec. 5: x3 = 2 s, y3 = 120 mm, w = 0.21 -> "270 mm/s^2" (ours 271.25)
     a = float(_peaks(P.three_stage_split(T0, D0, 0.21)).acceleration)
