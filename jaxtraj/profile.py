@@ -666,7 +666,8 @@ def _jumps(profile: Profile, order: int, scale=None) -> jax.Array:
     """Whether derivative ``order`` jumps anywhere, the rest states before and
     after the move included. Zero-length segments are passed through. The
     tolerance is sqrt(eps) times the largest of ``scale``, the end values and
-    displacement / duration^order."""
+    displacement / duration^order, and at least what the rounding of the two
+    segments' coefficients makes of their end values (a short ramp's)."""
     ends = _ends(profile, order)
     dtype = profile.coeffs.dtype
     # the move's own magnitude, displacement / duration^order, keeps the
