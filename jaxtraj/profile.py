@@ -657,7 +657,8 @@ def _ends(profile: Profile, order: int) -> list:
         end = d[0]
         for x in d[1:]:
             end = end + x
-        size = _largest([jnp.abs(x) for x in c])
+        # one reduction (a select chain, as _largest, had made every peak's program a tenth slower to compile)
+        size = jnp.max(jnp.abs(coeffs[i]))
         out.append((live, d[0] / hs, end / hs, eps * (len(c) - 1) ** (2 * order) * size / hs))
     return out
 
