@@ -207,8 +207,8 @@ def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: 
         # a table well within the budget leaves a row too large: fewer rows would not help
         advice = (f"no chunk of rows can fit; what sets a row's size: {row_size}" if row_size and 2 * table < budget
                   else "ask for fewer rows, or fewer steps (a longer dt, a shorter move)")
-        _memory.check_fits(least.estimate + table, f"{desc}: {n:,} rows, with {_memory.format_bytes(least.estimate)} "
-                           f"for a chunk of {m} while it runs", advice, budget)
+        _memory.check_fits(least.estimate + table, f"{desc}: {n:,} row{'s' * (n != 1)}, with "
+                           f"{_memory.format_bytes(least.estimate)} for a chunk of {m} while it runs", advice, budget)
     # the estimate is close to linear in the chunk, with a fixed part (what all rows share)
     while entry.estimate + table > budget and size > m:
         slope = max((entry.estimate - least.estimate) / (size - m), 1.0)

@@ -167,6 +167,10 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["tune", "--feedback", "ekf", "--seeds", "100000000", "--memory-budget", "4G"],
      "--seeds = 100,000,000: every seed's loop at once, at least 19.5 KiB a seed: needs an estimated 1.82 TiB, "
      "over the memory budget of 4.00 GiB (set by --memory-budget); --seeds must be at most 214,748"),
+    # past that floor, a start whose descent does not fit: the sweep names the flag that sizes a row
+    (["tune", "--feedback", "ekf", "--seeds", "4000", "--starts", "1", "--memory-budget", "200M"],
+     "tune: 1 row, with 13.9 GiB for a chunk of 2 while it runs: needs an estimated 13.9 GiB, over the memory budget "
+     "of 200 MiB (set by --memory-budget); no chunk of rows can fit; what sets a row's size: --seeds = 4,000"),
     (["mintime", "--amax", "1e-300"], "--distance = 120, --amax = 1e-300: the shortest move would lie outside the validity"),
     (["mintime", "--amax", "200", "--vmax", "1e-9"],
      "--distance = 120, --amax = 200, --vmax = 1e-09: the shortest move would lie outside the validity"),
