@@ -135,13 +135,16 @@ def _in_range(f: Field, x: float) -> bool:
 
 
 def _fail(source: str, key: str, value, must: str):
-    raise ConfigError(f"{source + ': ' if source else ''}{key} = {_show(value)}: must be {must}")
+    raise ConfigError(f"{source + ': ' if source else ''}{key} = {_show(value, source)}: must be {must}")
 
 
-def _show(value) -> str:
-    # floats as the user typed them (nan, inf, 0.001), the rest as repr
+def _show(value, source: str = "") -> str:
+    # floats as the user typed them (nan, inf, 0.001), the rest as repr; a file's booleans as TOML
+    # writes them (a study file has no `True`), the Python API's (source jaxtraj.specs.make) as Python's
     if isinstance(value, float):
         return repr(value) if math.isfinite(value) else str(value)
+    if isinstance(value, bool) and source and not source.startswith("jaxtraj."):
+        return toml_value(value)
     return repr(value)
 
 

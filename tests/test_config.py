@@ -51,7 +51,7 @@ def test_base_loads_with_defaults(tmp_path):
         (BASE.replace("duration = 2.0", "duration = -1.0"), r"move.duration = -1.0: must be a finite number > 0"),
         (BASE.replace("duration = 2.0", "duration = nan"), r"move.duration = nan"),
         (BASE.replace("distance = 120.0", "distance = inf"), r"move.distance = inf: must be a finite number"),
-        (BASE.replace("duration = 2.0", "duration = true"), r"move.duration = True"),
+        (BASE.replace("duration = 2.0", "duration = true"), r"move.duration = true: must be a finite number > 0"),
         (BASE.replace("stop = 0.5", "stop = 0.6"), r"sweep.split.stop = 0.6: must be a finite number in \(0, 0.5\]"),
         (BASE.replace("start = 0.01", "start = 0.0"), r"sweep.split.start = 0.0: must be a finite number in \(0, 0.5\]"),
         (BASE.replace("num = 100", "num = 0"), r"sweep.split.num = 0: must be an integer in \[1, "),
