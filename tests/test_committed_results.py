@@ -74,3 +74,23 @@ def test_the_gallery_shows_one_existing_figure_of_every_study():
         assert (ROOT / "results" / i).is_file(), i
         m = json.loads((ROOT / "results" / Path(i).parts[0] / "manifest.json").read_text())
         assert Path(i).name in m["figures"], i
+
+
+def test_the_readme_quotes_the_committed_runs_times():
+    """Where README.md quotes a committed run's times, they are that run's: a
+    regenerated ``pid_gains`` and ``least_peak_map`` had left the README
+    quoting the runs they replaced (56 s and 7.61 s, where the committed
+    files said 67 s and 8.04 s)."""
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    gains = (ROOT / "results" / "pid_gains" / "gains.md").read_text()
+    run_s, per_s = re.search(r"closed-loop steps in ([\d.]+) s \(([\d.e+]+) steps/s\)", gains).groups()
+    quoted = re.search(r"of each, in (\d+) s, ([\d.]+)e(\d+) steps/s, compile apart, as the committed\s+`gains.md`",
+                       readme)
+    assert quoted, "README.md no longer quotes the pid_gains run's time in the form this test reads"
+    assert int(quoted[1]) == round(float(run_s)), (quoted[0], run_s)
+    assert f"{float(quoted[2]):.1f}e{int(quoted[3])}" == f"{float(per_s):.1e}".replace("e+0", "e"), (quoted[0], per_s)
+    timings = json.loads((ROOT / "results" / "least_peak_map" / "manifest.json").read_text())["timings_s"]
+    line = f"400 rows (1 compile(s) {timings['compile']:.2f} s, run {timings['run']:.2f} s)"
+    assert line in readme, line
