@@ -180,13 +180,18 @@ def test_integer_gains_become_floats():
 
 
 @pytest.mark.parametrize("kp,ki,kd,tf", [(2.0, 5.0, 0.02, 0.0), (20.0, 50.0, 0.1, 0.002), (5e4, 0.0, 0.0, 0.0),
-                                         (3.0, 0.0, 0.01, 0.001), (400.0, 2000.0, 0.0, 0.0)])
+                                         (3.0, 0.0, 0.01, 0.001), (400.0, 2000.0, 0.0, 0.0),
+                                         # no derivative action beside a filter: its mode is no pole of the loop
+                                         # (it had been 0.998 = tf / (tf + dt), the loop's slowest)
+                                         (5.0, 0.0, 0.0, 0.5), (20.0, 50.0, 0.0, 0.002)])
 def test_closed_loop_poles_equal_python_control(kp, ki, kd, tf):
     control = pytest.importorskip("control")  # a test extra: installed by `pip install -e .[test]`
     st = CL.stability(DISC.Ad, DISC.Bd, PID.PIDGains(kp, ki, kd), DT, tf)
     Gp = control.ss(np.asarray(DISC.Ad), np.asarray(DISC.Bd)[:, :1], np.array([[1.0, 0.0]]), np.zeros((1, 1)), DT)
-    Cz = (control.tf([kp], [1], DT) + control.tf([ki * DT, 0], [1, -1], DT)
-          + control.tf([kd, -kd], [tf + DT, -tf], DT))
+    # the terms the controller has (a zero term's denominator would add its pole to the reference's realisation)
+    Cz = control.tf([kp], [1], DT)
+    Cz = Cz + control.tf([ki * DT, 0], [1, -1], DT) if ki else Cz
+    Cz = Cz + control.tf([kd, -kd], [tf + DT, -tf], DT) if kd else Cz
     ref = np.asarray(control.poles(control.feedback(Cz * Gp, 1)))
     got = np.asarray(st.poles)
     ref = ref[np.abs(ref) > 1e-9]  # python-control keeps or drops the poles at 0 by its own realisation
