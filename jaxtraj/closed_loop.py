@@ -305,7 +305,8 @@ def controller_state_space(gains: _pid.PIDGains, dt, tf=0.0):
     # uncontrollable; give it a pole at 0 rather than a spurious one at 1;
     # likewise the filter's mode without derivative action (at tf / (tf + dt),
     # which had become the spectral radius of a slow loop with kd = 0, tf > 0)
-    Ac = jnp.array([[jnp.where(ki == 0, 0.0, 1.0) + z, z, z], [z, z, z], [z, -kd / den, jnp.where(kd == 0, 0.0, a) + z]])
+    Ac = jnp.array([[jnp.where(ki == 0, 0.0, 1.0) + z, z, z], [z, z, z],
+                    [z, -kd / den, jnp.where(kd == 0, 0.0, a) + z]])
     Bc = jnp.stack([ki * dt, 1.0 + z, kd / den])
     Cc = jnp.stack([1.0 + z, -kd / den, a + z])
     Dc = kp + ki * dt + kd / den
