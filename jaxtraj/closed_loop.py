@@ -385,8 +385,9 @@ def open_loop(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0):
 
 def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_crossings: int = 8) -> Margins:
     """Gain and phase margins: crossings found on a log grid of ``n_grid``
-    frequencies up to Nyquist, the first ``max_crossings`` of each kind then
-    refined by 60 bisection steps. Where several crossings exist the margin
+    frequencies from 1e-6 of Nyquist up to it, the first ``max_crossings`` of
+    each kind then refined by 60 bisection steps, and a gain crossover below
+    the grid (down to 1e-12 of Nyquist) by one bracket more. Where several crossings exist the margin
     reported is the one ``control.stability_margins`` reports (the gain
     margin nearest 1 on a log scale, the smallest absolute phase margin;
     checked against it, also for the three-state plant with the inductance).
@@ -439,6 +440,14 @@ def margins(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0, n_grid: int = 4096, max_cr
     okp = jnp.append(okp, (jnp.real(L(wpc[-1])) < 0) & ~zero_at_nyq)
     gm_all = jnp.where(okp, 1.0 / jnp.abs(jax.vmap(L)(wpc)), jnp.inf)
     wgc, okg = crossings(mag, lambda x: jnp.abs(L(x)) - 1.0, lambda wc: jnp.ones_like(wc, bool))
+    # below the grid: the plant integrates, so |L| grows without bound as w -> 0 and a low gain's crossover
+    # (about 1.95 kp rad/s on the paper's servo) can lie under the grid's first point; it had read "no
+    # crossover", an infinite phase margin (kp 0.1 at dt = 1e-5, a kernel review). One bracket of six
+    # decades more, bisected on log w, outside the grid so that the crossings in it keep their bits
+    lo_w = jnp.asarray(nyq * 1e-12, dtype)
+    below = jnp.sign(jnp.abs(L(lo_w)) - 1.0) * jnp.sign(mag[0]) < 0
+    log_w = refine(lambda x: jnp.abs(L(jnp.exp(x))) - 1.0, jnp.log(lo_w), jnp.log(w[0]))
+    wgc, okg = jnp.append(wgc, jnp.exp(log_w)), jnp.append(okg, below)
     pm_all = jnp.where(okg, jnp.degrees(jnp.angle(jax.vmap(L)(wgc))) % 360.0 - 180.0, jnp.inf)
     # python-control's choice: the gain margin closest to 1 on a log scale, the smallest |phase margin|
     ip, ig = jnp.argmin(jnp.abs(jnp.log(gm_all))), jnp.argmin(jnp.abs(pm_all))

@@ -222,6 +222,27 @@ def test_margins_equal_python_control(kp, ki, kd, tf):
 
 
 @pytest.mark.filterwarnings("ignore:stability_margins")
+@pytest.mark.parametrize("dt,kp", [(1e-5, 0.1), (1e-4, 0.1), (1e-3, 1e-5), (1e-3, 1e-8)])
+def test_a_gain_crossover_below_the_grid_is_found(dt, kp):
+    """The plant integrates, so |L| grows without bound as w -> 0 and a low gain's crossover (about
+    1.95 kp rad/s here) can lie below the grid's first frequency, 1e-6 of Nyquist: it had read "no
+    crossover", an infinite phase margin, for a stable loop (kp 0.1 at dt = 1e-5, a kernel review).
+    python-control misses it too; the reference is the definition, |L| = 1 by brentq on L evaluated
+    directly, (e^{jw dt} I - Ad)^{-1} b, with the phase margin 180 + arg L there."""
+    from scipy.optimize import brentq
+
+    d = Pl.discretize(*Pl.state_space(Pl.paper_servo()), dt)
+    mg = jax.jit(CL.margins)(d.Ad, d.Bd, PID.PIDGains(kp, 0.0, 0.0), dt)
+    Ad, b = np.asarray(d.Ad), np.asarray(d.Bd)[:, 0]
+
+    def L(w):
+        return kp * np.linalg.solve(np.exp(1j * w * dt) * np.eye(len(b)) - Ad, b)[0]
+
+    wgc = brentq(lambda w: abs(L(w)) - 1.0, 1e-12, np.pi / dt * 1e-3, xtol=1e-300, rtol=4 * np.finfo(float).eps)
+    assert float(mg.gain_crossover) == pytest.approx(wgc, rel=1e-9)
+    assert float(mg.phase_margin) == pytest.approx(np.degrees(np.angle(L(wgc))) + 180.0, rel=1e-9)
+
+
 @pytest.mark.parametrize("dt,inertia,kp,ki,kd", [(1e-2, 0.1, 187.0, 374.0, 0.0), (1e-2, 0.1, 97.7, 4196.0, 0.0),
                                                  (1e-3, 0.01, 30.0, 60.0, 0.0), (1e-3, 1.0, 50.0, 200.0, 0.2)])
 def test_the_gain_margin_is_where_scaled_gains_go_unstable_a_crossover_at_nyquist_included(dt, inertia, kp, ki, kd):
