@@ -67,9 +67,9 @@ SHAPE_MAX = 1.0
 #: exact-penalty weight of the gradient variant: merit = a + PENALTY * a_scale
 #: * (relative violation); larger than any multiplier seen on these problems
 PENALTY = 100.0
-#: offset that puts every infeasible point behind every feasible one in the
-#: lexicographic merit (in units of distance / duration^2; the feasible peak
-#: accelerations are below 1e4 of those units in the box)
+#: the least merit of an infeasible point, which puts it behind every feasible
+#: one in the lexicographic merit (in units of distance / duration^2; the
+#: feasible peak accelerations are below 1e4 of those units in the box)
 _BARRIER = 1e6
 
 
@@ -275,7 +275,10 @@ def merit(form: Form, x, prob: Problem, velocity: bool = False, jerk: bool = Fal
 
 
 def _lexicographic(ev: Evaluation, prob: Problem) -> jax.Array:
-    val = jnp.where(ev.violation > 0, _scale(prob) * (_BARRIER + ev.violation), ev.acceleration)
+    # the barrier times (1 + violation), not the barrier plus it: beside a 1e6 offset float32 resolved a
+    # violation only to about 0.07, and the search stalled at an infeasible start that any step would have
+    # improved (a velocity cap broken by 13 %, an API review); so a violation is resolved to its dtype's eps
+    val = jnp.where(ev.violation > 0, _scale(prob) * _BARRIER * (1.0 + ev.violation), ev.acceleration)
     return jnp.where(ev.ordered & jnp.isfinite(val), val, jnp.inf)
 
 

@@ -478,6 +478,22 @@ def test_solve_derives_the_cap_flags_from_a_concrete_problem(method):
     _check_capped_optimum(r.x)
 
 
+def test_in_float32_the_merit_resolves_a_small_violation_and_the_search_leaves_an_infeasible_start():
+    """The merit put an infeasible point at the barrier plus its violation: beside a 1e6 offset float32
+    resolved a violation only to about 0.07, and the search stopped at 36 of 200 infeasible starts under a
+    velocity cap, reporting the start (merit 3.0e7; an API review). The barrier times (1 + violation)
+    resolves it to float32's eps, and every start ends feasible, as in float64."""
+    prob = O.make_problem(T0, D0, vmax=80.0, dtype=jnp.float32)
+    x = jnp.array([0.3, 0.9], jnp.float32)
+    base = float(O.merit(O.SYMMETRIC, x, prob, velocity=True))
+    cap = O.make_problem(T0, D0, vmax=80.0 * (1 + 1e-5), dtype=jnp.float32)  # a violation smaller by about 1e-5
+    assert base > 1e6 * D0 / T0**2 and float(O.merit(O.SYMMETRIC, x, cap, velocity=True)) < base
+    u0 = jax.random.uniform(jax.random.key(0), (64, 2), jnp.float32)
+    r = jax.jit(jax.vmap(lambda u: Opt.solve("search", O.SYMMETRIC, prob, u, Opt.Options(max_sweeps=50))))(u0)
+    ok = jax.vmap(lambda x: Opt.describe(O.SYMMETRIC, x, prob)["status"])(r.x)
+    assert r.value.dtype == jnp.float32 and (np.asarray(ok) == status.OK).all(), np.asarray(r.value)
+
+
 def test_solve_honours_the_cap_of_a_traced_problem():
     # inside jit the caps are unknown on the host: both peaks are computed
     f = jax.jit(lambda prob, u0: Opt.solve("search", O.SYMMETRIC, prob, u0, Opt.Options(max_sweeps=50)).x)
