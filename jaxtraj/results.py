@@ -435,11 +435,24 @@ def command_line(argv: list[str] | None) -> str | None:
     return None if argv is None else shlex.join(["jaxtraj", *argv])
 
 
-def _cpu_model() -> str:
+def _cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's name, with its family, model and widest vector extension where
+    ``/proc/cpuinfo`` gives them (``AMD EPYC (family 26, model 2, avx512f)``):
+    XLA compiles for the host's instruction set, so the last bits of a result
+    can move between two CPUs of one name (a virtual machine's "AMD EPYC" is
+    several generations)."""
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+        info = {}
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())  # the first processor's
+        if "model name" in info:
+            flags = set(info.get("flags", "").split())
+            isa = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), None)
+            detail = [f"family {info['cpu family']}" if "cpu family" in info else None,
+                      f"model {info['model']}" if "model" in info else None, isa]
+            detail = [d for d in detail if d]
+            return info["model name"] + (f" ({', '.join(detail)})" if detail else "")
     except OSError:
         pass
     return platform.processor() or platform.machine()

@@ -280,6 +280,19 @@ def test_study_writes_tables_figures_manifest(tmp_path, capsys):
     assert not list(tmp_path.glob(".res.*")), "staging folders left behind"
 
 
+def test_the_manifests_cpu_tells_two_generations_of_one_name_apart(tmp_path):
+    """Two hosts both named "AMD EPYC" (a Zen 4 and a Zen 5 virtual machine) gave a committed study
+    other last bits: the manifest names the family, the model and the widest vector extension too."""
+    from jaxtraj import results as R
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\n"
+                    "flags\t\t: fpu sse4_2 avx avx2 avx512f\n\nprocessor\t: 1\ncpu family\t: 99\n")
+    assert R._cpu_model(info) == "AMD EPYC (family 26, model 2, avx512f)"
+    info.write_text("processor\t: 0\nmodel name\t: Some CPU\n")
+    assert R._cpu_model(info) == "Some CPU"
+
+
 def test_results_of_another_config_are_refused_and_kept(tmp_path, capsys):
     out = tmp_path / "res"
     assert _main(capsys, "study", str(_small_study(tmp_path)), "--out", str(out), "--no-progress")[0] == 0
