@@ -45,8 +45,10 @@ def check_real(
     finite and within the given bounds. Traced values are not checked."""
     if is_traced(value):
         return
-    arr = np.asarray(value, dtype=float)
     allowed = _describe(lo, hi, lo_open, hi_open)
+    if value is None:  # np.asarray(None, float) is NaN: the message had read "duration = nan"
+        raise ValueError(f"{name} = None: must be {allowed}")
+    arr = np.asarray(value, dtype=float)
     bad = ~np.isfinite(arr)
     if lo is not None:
         bad |= (arr <= lo) if lo_open else (arr < lo)

@@ -93,10 +93,19 @@ def min_duration(distance, amax, vmax=None, jmax=None, *, grid=None) -> MinTime:
     for name, v in (("vmax", vmax), ("jmax", jmax)):
         if v is not None:
             check_real(name, v, lo=0.0, lo_open=True)
+    if not P.DISTANCE_RANGE[0] <= abs(float(distance)) <= P.DISTANCE_RANGE[1]:
+        # named here: the profile's check had named a duration the caller never gave (docs/faults.md, case 135)
+        raise ValueError(f"distance = {float(distance):g}: outside the validity envelope; |distance| must be in "
+                         f"[{P.DISTANCE_RANGE[0]:g}, {P.DISTANCE_RANGE[1]:g}] mm")
     dt = jnp.result_type(float)
     arr = lambda v: jnp.asarray(jnp.inf if v is None else v, dt)  # noqa: E731
     x, T = (grid or _min_time_grid)(arr(amax), arr(vmax), arr(jmax), arr(distance))
     T, w, s, D = float(T), float(x[0]), float(x[1]), float(distance)
+    if P.outside_envelope(T, D):
+        given = ", ".join(f"{n} = {float(v):g}" for n, v in (("amax", amax), ("vmax", vmax), ("jmax", jmax))
+                          if v is not None)
+        raise ValueError(f"{given}: the shortest move of {D:g} mm within these limits takes {T:.3g} s, outside the "
+                         f"validity envelope (durations in [{P.DURATION_RANGE[0]:g}, {P.DURATION_RANGE[1]:g}] s)")
     pk = P.peaks(P.three_stage_split(T, D, w, s))
     # the grid's duration meets the limits up to rounding (200 mm/s^2 had come out 200.00000000000009): a
     # peak scales as T^-1 (velocity), T^-2 (acceleration), T^-3 (jerk), so T is raised by the largest
@@ -112,8 +121,18 @@ def min_duration(distance, amax, vmax=None, jmax=None, *, grid=None) -> MinTime:
     return MinTime(T, w, s, float(pk.velocity), float(pk.acceleration), float(pk.jerk))
 
 
+def _check_limits(distance, **limits) -> None:
+    """A finite distance and positive limits (a limit of 0 had divided by zero, a negative one had given a
+    duration; docs/faults.md, case 127)."""
+    check_real("distance", distance)
+    for name, v in limits.items():
+        if v is not None:
+            check_real(name, v, lo=0.0, lo_open=True)
+
+
 def bang_bang_duration(distance, amax, vmax=None) -> float:
     """Fastest rest-to-rest time with ``|a| <= amax`` (and ``|v| <= vmax``)."""
+    _check_limits(distance, amax=amax, vmax=vmax)
     D, a = abs(float(distance)), float(amax)
     if vmax is None or vmax * vmax / a >= D:
         return 2.0 * math.sqrt(D / a)
@@ -136,6 +155,7 @@ def scurve_duration(distance, amax, jmax, vmax=None) -> float:
     (``v * t_a(v) <= |distance|``, ``t_a`` the rise time) or ``vmax``; the
     duration is ``t_a(v) + |distance| / v``.
     """
+    _check_limits(distance, amax=amax, jmax=jmax, vmax=vmax)
     D, a, j = abs(float(distance)), float(amax), float(jmax)
     if D == 0:
         return 0.0
@@ -155,6 +175,7 @@ def scurve_peak_acceleration(distance, duration, jmax) -> float:
     """Least acceleration limit with which an S-curve of jerk limit ``jmax``
     does the move in ``duration`` (bisection on the monotone duration);
     ``inf`` when even an unlimited acceleration is too slow."""
+    _check_limits(distance, duration=duration, jmax=jmax)
     D, T, j = abs(float(distance)), float(duration), float(jmax)
     if scurve_duration(D, 1e30, j) > T:
         return math.inf

@@ -44,6 +44,7 @@ from jaxtraj import noise as _noise
 from jaxtraj import pid as _pid
 from jaxtraj import profile as P
 from jaxtraj import status as _status
+from jaxtraj._checks import check_real
 
 __all__ = ["LoopOptions", "Metrics", "Trajectory", "step_acceleration", "simulate", "track", "load_torque",
            "LOAD_STREAM", "Stability", "stability", "controller_state_space", "Margins", "margins", "open_loop"]
@@ -158,10 +159,38 @@ def _draws_load(opts: LoopOptions, key) -> bool:
     return key is not None and not (isinstance(opts.load_noise, (int, float)) and opts.load_noise == 0)
 
 
+def _check_loop(profile, Ad, Bd, gains, pid_opts, opts: LoopOptions):
+    """Raise ``ValueError`` for bad concrete inputs of a direct call, naming the
+    field (traced values, a sweep's rows, are not checked: the specs checked
+    them). A misspelt option (``derivative="Error"``) had run another
+    controller, and a negative ``dt`` or zero ``n_steps`` had given metrics
+    with status OK (an API review; docs/faults.md, case 126)."""
+    _pid.check_gains(gains, pid_opts, opts.dt)
+    n = opts.n_steps
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n_steps = {n!r}: must be an integer >= 1")
+    for name in ("settle_band", "noise", "load_noise", "load_step_time"):
+        check_real(name, getattr(opts, name), lo=0.0)
+    check_real("diverge", opts.diverge, lo=0.0, lo_open=True)
+    for name in ("load", "load_step"):
+        check_real(name, getattr(opts, name))
+    dtypes = {"profile": profile.coeffs.dtype, "Ad": jnp.result_type(Ad), "Bd": jnp.result_type(Bd)}
+    # a Python number or an integer gain takes the plant's dtype
+    dtypes.update({f"gains.{k}": jnp.result_type(g) for k, g in zip(gains._fields, gains)
+                   if not isinstance(g, (int, float)) and jnp.issubdtype(jnp.result_type(g), jnp.inexact)})
+    if len(set(dtypes.values())) > 1:
+        raise ValueError("the loop's arrays must share one dtype: "
+                         + ", ".join(f"{k} {jnp.dtype(v).name}" for k, v in dtypes.items()))
+
+
 def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None):
     if record not in ("metrics", "trajectory"):
         raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
+    _check_loop(profile, Ad, Bd, gains, pid_opts, opts)
     dtype = Ad.dtype
+    # Python numbers and integers take the plant's dtype (float32 gains had met a float64 scan carry)
+    gains = _pid.PIDGains(*(g if jnp.issubdtype(jnp.result_type(g), jnp.inexact) and not isinstance(g, float)
+                            else jnp.asarray(g, dtype) for g in gains))
     dt = jnp.asarray(opts.dt, dtype)
     n = int(opts.n_steps)
     ctrl = _pid.pid_controller(gains, dt, pid_opts)
@@ -292,10 +321,18 @@ class Stability(NamedTuple):
     stable: jax.Array
 
 
+def _check_sample(dt, tf) -> None:
+    # margins at dt = 0 had raised ZeroDivisionError (pi / dt), a negative dt had given margins
+    # (docs/faults.md, case 134)
+    check_real("dt", dt, lo=0.0, lo_open=True)
+    check_real("tf", tf, lo=0.0)
+
+
 def controller_state_space(gains: _pid.PIDGains, dt, tf=0.0):
     """``(Ac, Bc, Cc, Dc)`` of the positional PID (derivative on the error,
     filter ``tf``), state ``[I_{k-1}, e_{k-1}, D_{k-1}]``: ``u_k = Cc xc_k + Dc e_k``.
     The incremental form has the same transfer function while unsaturated."""
+    _check_sample(dt, tf)
     kp, ki, kd = (jnp.asarray(g, jnp.result_type(float)) for g in gains)
     dt = jnp.asarray(dt, kp.dtype)
     den = jnp.asarray(tf, kp.dtype) + dt
@@ -367,6 +404,7 @@ def open_loop(Ad, Bd, gains: _pid.PIDGains, dt, tf=0.0):
     """``L(w) = C(e^{jw dt}) G(e^{jw dt})``, a function of frequency ``w`` [rad/s].
     ``G(z) = [1, 0, ..] (zI - Ad)^{-1} b`` by Cramer's rule (plants of up to a
     few states)."""
+    _check_sample(dt, tf)
     kp, ki, kd = (jnp.asarray(g, jnp.result_type(float)) for g in gains)
     n = Ad.shape[0]
     cdt = jnp.complex128 if Ad.dtype == jnp.float64 else jnp.complex64

@@ -168,6 +168,9 @@ def position_from_measurement(sensor: Sensor, z):
 def cv_model(dt, q):
     """``(F, Q)`` of the paper's constant-velocity model (eq. 31)."""
     dt = jnp.asarray(dt)
+    if not jnp.issubdtype(dt.dtype, jnp.inexact):
+        # an integer sample time (dt = 1) had truncated q to an integer (docs/faults.md, case 128)
+        dt = dt.astype(jnp.result_type(dt, q, float))
     q = jnp.asarray(q, dt.dtype)
     z = jnp.zeros_like(q)
     F = jnp.stack([jnp.stack([1.0 + z, dt + z]), jnp.stack([z, 1.0 + z])])
@@ -363,8 +366,9 @@ def check_sensor(sensor: Sensor) -> None:
     check_real("sensor.x", sensor.x)
     check_real("sensor.y", sensor.y)
     check_real("sensor.heading", sensor.heading)
-    if not is_traced(sensor.y) and float(np.abs(sensor.y)) < MIN_RANGE * 1e3:
-        raise ValueError(f"sensor.y = {float(sensor.y):g}: the sensor must be off the axis of motion "
+    if not is_traced(sensor.y) and np.min(np.abs(np.asarray(sensor.y, float))) < MIN_RANGE * 1e3:
+        y = np.asarray(sensor.y, float).flat[np.argmin(np.abs(np.asarray(sensor.y, float)))]
+        raise ValueError(f"sensor.y = {y:g}: the sensor must be off the axis of motion "
                          "(|y| > 0), or the carriage passes through it and the azimuth is undefined")
     check_real("sensor.range_std", sensor.range_std, lo=0.0, lo_open=True)
     check_real("sensor.azimuth_std", sensor.azimuth_std, lo=0.0, lo_open=True)

@@ -93,6 +93,7 @@ def _zeros(dtype, names):
 
 def measurement(sensor: E.Sensor) -> Feedback:
     """The PID fed the position recovered from each range/azimuth measurement."""
+    E.check_sensor(sensor)  # a sensor on the axis or a negative noise level had run (docs/faults.md, case 129)
 
     def init(dtype):
         return (), _zeros(dtype, ("pos_sq",))
@@ -131,6 +132,9 @@ def ekf(sensor: E.Sensor, dt, cfg: EKFConfig, model=None) -> Feedback:
     exceeds ``cfg.nees_limit`` (the consistent value is 2). Updates skipped
     at zero range are counted (``skipped_updates``), not flagged.
     """
+    E.check_sensor(sensor)  # docs/faults.md, case 129: checked here as the specs check a sweep's rows
+    check_ekf_config(cfg)
+    check_real("dt", dt, lo=0.0, lo_open=True)
     if model is not None and (jnp.shape(model[0]) != (2, 2) or jnp.shape(model[1]) != (2,)):
         raise ValueError(f"model: the model-based filter predicts the two-state servo [position, velocity]; got Ad "
                          f"of shape {jnp.shape(model[0])} and b of shape {jnp.shape(model[1])} (use "

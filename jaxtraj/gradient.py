@@ -96,7 +96,9 @@ def minimize(
       loss: ``loss(x) -> (value, rank)``: the (penalised) value to descend and
         the merit that ranks iterates (see :func:`jaxtraj.objective.penalised`).
       to_x: the map from the unit cube onto the feasible set.
-      u0: starting point in the unit cube (shape ``(n,)``).
+      u0: starting point in the unit cube (shape ``(n,)``); a coordinate on
+        the cube's edge (0 or 1) starts sqrt(eps) inside it, where the map
+        ``u = (1 - cos z) / 2`` has a slope.
       optimizer: ``"adam"`` or ``"lbfgs"`` (static).
       max_iter: iteration cap (static).
       learning_rate: Adam's initial step in ``z``; it decays by ``decay`` per
@@ -131,7 +133,12 @@ def minimize(
             value = jnp.log(jnp.maximum(value, jnp.finfo(value.dtype).tiny))
         return value, rank
 
-    z0 = _from_unit_inv(jnp.asarray(u0))
+    # a start on the cube's edge begins sqrt(eps) inside it: there the map's slope, sin(z) / 2, is 0, and a
+    # coordinate started exactly at 0 or 1 had never moved (4545 against the optimum's 172.8 from u0 = [0, 0.5],
+    # "converged"; an API review; docs/faults.md, case 124). Every other start is its own point, bit for bit
+    u0 = jnp.asarray(u0)
+    edge = jnp.sqrt(jnp.finfo(jnp.result_type(u0, float)).eps)
+    z0 = _from_unit_inv(jnp.where(u0 <= 0, edge, jnp.where(u0 >= 1, 1 - edge, u0)))
     x0 = to_x(_unit(z0))
     vg = jax.value_and_grad(z_loss, has_aux=True)
 

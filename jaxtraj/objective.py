@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import profile as P
-from jaxtraj._checks import check_real
+from jaxtraj._checks import check_real, is_traced
 
 __all__ = [
     "Problem",
@@ -105,7 +105,17 @@ def make_problem(duration, distance, vmax=None, jmax=None, min_cruise=None, dtyp
     if jmax is not None:
         check_real("jmax", jmax, lo=0.0, lo_open=True)
     if min_cruise is not None:
-        check_real("min_cruise", min_cruise, lo=0.0, hi=(1 - 2 * SPLIT_MIN) * float(duration))
+        check_real("min_cruise", min_cruise, lo=0.0)
+        if not (is_traced(min_cruise) or is_traced(duration)):
+            # elementwise: a batch of durations (or make_problem under vmap, skipped above) had failed in float()
+            # (docs/faults.md, case 132)
+            mc, top = np.asarray(min_cruise, float), (1 - 2 * SPLIT_MIN) * np.asarray(duration, float)
+            over = np.broadcast_to(mc > top, np.broadcast_shapes(mc.shape, top.shape))
+            if np.any(over):
+                i = np.unravel_index(np.argmax(over), over.shape) if over.ndim else ()
+                m_i, t_i = float(np.broadcast_to(mc, over.shape)[i]), float(np.broadcast_to(top, over.shape)[i])
+                raise ValueError(f"min_cruise = {m_i:g}: must be a finite number in [0, {t_i:g}] (the duration "
+                                 f"less two acceleration stages of {SPLIT_MIN:g} of it)")
     dtype = dtype or jnp.result_type(float)
     f = lambda x, default: jnp.asarray(default if x is None else x, dtype)  # noqa: E731
     return Problem(f(duration, 0), f(distance, 0), f(vmax, jnp.inf), f(jmax, jnp.inf), f(min_cruise, 0.0))

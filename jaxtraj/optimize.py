@@ -111,6 +111,12 @@ def solve(method: str, form: O.Form, prob: O.Problem, u0, opts: Options = Option
     """
     velocity = _flag("vmax", prob.vmax, velocity, "velocity")
     jerk = _flag("jmax", prob.jmax, jerk, "jerk")
+    shape = jnp.shape(u0)
+    if len(shape) != 1 or shape[0] != len(form.names):
+        # a 2-vector start of the 4-knot form had run, its missing coordinates read by JAX's clamped indexing
+        # (docs/faults.md, case 125)
+        raise ValueError(f"u0 of shape {shape}: the {form.name} form's start is one point of {len(form.names)} "
+                         f"coordinates in the unit cube ({', '.join(form.names)}); vmap solve over a batch")
     if method == "search":
         lo, hi = form.box(prob)
         return _search.minimize(lambda x: O.merit(form, x, prob, velocity, jerk), form.from_unit(u0, prob), lo, hi,

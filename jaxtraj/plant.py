@@ -141,6 +141,10 @@ def state_space(p: ServoParams, inductance: bool = False, mode: FlexMode | None 
     the arm tip's position and velocity as states 3 and 4 (first-order model
     only): ``x = [p, v, q, q']``.
     """
+    check_params(p)
+    if inductance:
+        # the electrical state divides by L: L = 0 had given an A of inf (docs/faults.md, case 130)
+        check_real("plant.L", p.L, lo=0.0, lo_open=True)
     p = ServoParams(*(jnp.asarray(v, jnp.result_type(float)) for v in p))
     g = p.pitch / (2.0 * jnp.pi)  # mm per rad
     z = jnp.zeros_like(p.R)

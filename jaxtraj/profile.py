@@ -477,6 +477,7 @@ def evaluate(profile: Profile, t) -> Sample:
     (velocity, acceleration and jerk zero). At an interior break the segment
     that starts there is used; at the duration the last segment's left limit.
     """
+    _one_profile(profile, "evaluate")
     breaks, coeffs = profile
     t = jnp.asarray(t, dtype=coeffs.dtype)
     duration = breaks[-1]
@@ -503,7 +504,18 @@ UNDEFINED_PEAKS = {"three-stage": (), "cubic": ("cruise_velocity", "peak_jerk"),
                    "trapezoid": ("peak_jerk",)}
 
 
-def _three_segments(profile: Profile, what: str) -> None:
+def _one_profile(profile: Profile, what: str) -> None:
+    # shapes are static: a batch (three_stage_split vmapped, its result used outside) is refused at trace
+    # time; knots_of had read another row's breaks as its knots and peaks had raised an IndexError
+    # (docs/faults.md, case 133)
+    b, c = jnp.shape(profile.breaks), jnp.shape(profile.coeffs)
+    if len(b) != 1 or len(c) != 2 or c[0] != b[0] - 1:
+        raise ValueError(f"a profile of breaks {b} and coeffs {c}: {what} takes one move, breaks (n + 1,) and "
+                         "coeffs (n, 6); jax.vmap it over a batch of profiles")
+
+
+def _three_segments(profile: Profile, what: str, name: str) -> None:
+    _one_profile(profile, name)
     # the segment count is static: a one-segment move (cubic, quintic) is refused at trace time, where
     # indexing its missing segments would have clamped onto made-up knots or a velocity of 0
     if profile.coeffs.shape[0] != 3:
@@ -512,15 +524,20 @@ def _three_segments(profile: Profile, what: str) -> None:
 
 
 def cruise_velocity(profile: Profile) -> jax.Array:
-    """Velocity at the end of the first segment (the cruise velocity of a
-    three-stage or trapezoidal move, the peak velocity at split 0.5)."""
-    _three_segments(profile, "cruise velocity")
+    """Velocity at the end of the first segment: the cruise velocity of a
+    three-stage or trapezoidal move, where the ramps meet at split 0.5.
+
+    It is the peak velocity only where the ramp's velocity rises
+    monotonically, shape <= 0.6 (the symmetric ramp, 0.5, included); a
+    fuller ramp overshoots it (shape 1 at the paper's move: a peak of
+    90.72 mm/s against 60 at the knot). :func:`peaks` gives the peak."""
+    _three_segments(profile, "cruise velocity", "cruise_velocity")
     return evaluate(profile, profile.breaks[1]).velocity
 
 
 def knots_of(profile: Profile) -> Knots:
     """The knots (x1, y1, x2, y2) of a three-segment profile."""
-    _three_segments(profile, "knots (x1, y1, x2, y2)")
+    _three_segments(profile, "knots (x1, y1, x2, y2)", "knots_of")
     return Knots(profile.breaks[1], profile.coeffs[1, 0], profile.breaks[2], profile.coeffs[2, 0])
 
 
@@ -694,6 +711,7 @@ def peak_acceleration(profile: Profile) -> jax.Array:
     """Exact max |acceleration| over the move (``inf`` if the velocity jumps).
 
     This is the objective of the subsection search (Section 3, eq. 18)."""
+    _one_profile(profile, "peak_acceleration")
     acc = _segment_peak(profile, 2)
     return jnp.where(_jumps(profile, 1), jnp.inf, acc)
 
@@ -706,6 +724,7 @@ def peaks(profile: Profile) -> Peaks:
     time. A peak is ``inf`` where the next-lower derivative jumps, including
     the jumps from rest at the start and to rest at the end.
     """
+    _one_profile(profile, "peaks")
     vel = _segment_peak(profile, 1)
     acc = _segment_peak(profile, 2)
     jerk = _segment_peak(profile, 3)
@@ -726,7 +745,9 @@ def split_status(duration, distance, split, shape=DEFAULT_SHAPE) -> jax.Array:
         jnp.isfinite(duration)
         & (duration > 0)
         & jnp.isfinite(distance)
-        & (split > 0)
+        # a ramp under min_ramp, refused by three_stage_split, had been OK here (split 1e-20; docs/faults.md,
+        # case 131)
+        & (split >= min_ramp(jnp.result_type(duration, split)))
         & (split <= 0.5)
         & (shape > 0)
         & (shape <= _SHAPE_MAX)
@@ -741,5 +762,6 @@ def knots_status(knots: Knots, duration, distance) -> jax.Array:
     sgn = jnp.where(distance < 0, -1.0, 1.0)
     q1, q2, qd = sgn * p1, sgn * p2, sgn * distance
     finite = jnp.all(jnp.isfinite(jnp.stack([t1, p1, t2, p2, duration, distance])))
-    ok = finite & (0 < t1) & (t1 < t2) & (t2 < duration) & (0 <= q1) & (q1 <= q2) & (q2 <= qd)
+    floor = min_ramp(jnp.result_type(t1, t2, duration)) * duration  # the ramps three_stage builds (case 131)
+    ok = finite & (floor <= t1) & (t1 < t2) & (t2 <= duration - floor) & (0 <= q1) & (q1 <= q2) & (q2 <= qd)
     return jnp.where(ok, _status.OK, _status.INFEASIBLE).astype(jnp.int32)

@@ -174,6 +174,47 @@ def test_bad_gains_and_options(gains, opts, match):
         PID.check_gains(PID.PIDGains(1.0, 1.0, 0.0), PID.PIDOptions(), 0.0)
 
 
+@pytest.mark.parametrize("pid_opts,opts,match", [
+    # a misspelt option had run another controller without a word (the measurement's derivative here)
+    (PID.PIDOptions(derivative="Error"), OPTS, "derivative = 'Error': must be one of"),
+    (PID.PIDOptions(form="Positional"), OPTS, "form = 'Positional': must be one of"),
+    (PID.PIDOptions(antiwindup="clamped"), OPTS, "antiwindup = 'clamped': must be one of"),
+    (PID.PIDOptions(u_min=10.0, u_max=-10.0), OPTS, "u_min = 10, u_max = -10: the saturation band"),
+    # these had given metrics with status OK (an RMS of 0 for a negative dt, NaN for no step)
+    (PID.PIDOptions(), CL.LoopOptions(dt=-1e-3), "dt = -0.001: must be a finite number > 0"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps=0), "n_steps = 0: must be an integer >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps=2500.7), "n_steps = 2500.7: must be an integer >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(noise=-0.1), "noise = -0.1: must be a finite number >= 0"),
+    (PID.PIDOptions(), CL.LoopOptions(diverge=0.0), "diverge = 0: must be a finite number > 0"),
+])
+def test_a_direct_call_with_a_bad_option_fails_at_once_naming_it(pid_opts, opts, match):
+    with pytest.raises(ValueError, match=match):
+        CL.simulate(PROF, DISC.Ad, DISC.Bd, GAINS, pid_opts, opts)
+
+
+@pytest.mark.parametrize("f", [CL.margins, CL.stability, CL.open_loop])
+def test_the_frequency_tools_refuse_a_sample_time_that_is_not_positive(f):
+    # margins at dt = 0 had raised ZeroDivisionError (pi / dt) and a negative dt had given margins
+    for dt, match in ((0.0, "dt = 0: must be a finite number > 0"), (-1e-3, "dt = -0.001"), (math.nan, "dt = nan")):
+        with pytest.raises(ValueError, match=match):
+            f(DISC.Ad, DISC.Bd, GAINS, dt)
+    with pytest.raises(ValueError, match="tf = -0.1: must be a finite number >= 0"):
+        f(DISC.Ad, DISC.Bd, GAINS, 1e-3, tf=-0.1)
+
+
+def test_the_loops_arrays_share_one_dtype_and_python_gains_take_the_plants():
+    """A float32 plant with Python-number gains ran into a scan carry of two dtypes (a cryptic TypeError);
+    Python numbers now take the plant's dtype, and arrays of two dtypes are refused naming each."""
+    prof32 = P.three_stage_split(jnp.float32(2.0), jnp.float32(120.0), jnp.float32(0.21))
+    Ad, Bd = DISC.Ad.astype(jnp.float32), DISC.Bd.astype(jnp.float32)
+    m = CL.simulate(prof32, Ad, Bd, PID.PIDGains(2.0, 5.0, 0.02), opts=OPTS)
+    assert m.rms_error.dtype == jnp.float32 and int(m.status) == status.OK
+    ref = CL.simulate(PROF, DISC.Ad, DISC.Bd, GAINS, opts=OPTS)
+    assert float(m.rms_error) == pytest.approx(float(ref.rms_error), rel=1e-3)  # float32 against float64
+    with pytest.raises(ValueError, match="must share one dtype: profile float64, Ad float32, Bd float32"):
+        CL.simulate(PROF, Ad, Bd, PID.PIDGains(2.0, 5.0, 0.02), opts=OPTS)
+
+
 def test_integer_gains_become_floats():
     m = _sim(PROF, DISC.Ad, DISC.Bd, PID.PIDGains(10, 20, 0), PID.PIDOptions(), OPTS)
     assert int(m.status) == status.OK and np.isfinite(float(m.rms_error))

@@ -15,6 +15,7 @@ from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 from scipy.stats import chi2
 
 from jaxtraj import ekf as E
+from jaxtraj import feedback as FB
 from jaxtraj import plant as Pl
 
 DT = 1e-3
@@ -261,6 +262,37 @@ def test_chi2_quantile_closed_form():
 def test_bad_sensor(sensor, match):
     with pytest.raises(ValueError, match=match):
         E.check_sensor(sensor)
+    # the feedback paths check their sensor as the specs check a sweep's: these had run (an API review)
+    with pytest.raises(ValueError, match=match):
+        FB.measurement(sensor)
+    with pytest.raises(ValueError, match=match):
+        FB.ekf(sensor, DT, FB.EKFConfig(q=Q_VAR, P0=jnp.eye(2)))
+
+
+def test_a_batch_of_sensors_is_checked_row_by_row():
+    ys = jnp.array([80.0, 0.0, -40.0])
+    with pytest.raises(ValueError, match=r"sensor.y = 0: the sensor must be off the axis"):
+        E.check_sensor(E.Sensor(y=ys))
+    E.check_sensor(E.Sensor(y=ys.at[1].set(10.0)))  # every row off the axis: no error
+
+
+@pytest.mark.parametrize("dt,cfg,match", [
+    (DT, FB.EKFConfig(q=-1.0, P0=jnp.eye(2)), r"filter.q = -1: must be a finite number >= 0"),
+    (DT, FB.EKFConfig(q=Q_VAR, P0=-jnp.eye(2)), r"filter.P0 = .*must be positive definite"),
+    (DT, FB.EKFConfig(q=Q_VAR, P0=jnp.eye(2), nees_limit=0.0), r"filter.nees_limit = 0: must be a finite number > 0"),
+    (-DT, FB.EKFConfig(q=Q_VAR, P0=jnp.eye(2)), r"dt = -0.001: must be a finite number > 0"),
+])
+def test_the_filter_path_refuses_bad_settings_naming_them(dt, cfg, match):
+    with pytest.raises(ValueError, match=match):
+        FB.ekf(SENSOR, dt, cfg)
+
+
+def test_an_integer_sample_time_keeps_the_process_noise():
+    """cv_model(1, 0.5) had cast q to dt's integer dtype: Q = 0, a filter that trusts its model fully."""
+    F, Q = E.cv_model(1, 0.5)
+    assert float(Q[1, 1]) == 0.5 and float(F[0, 1]) == 1.0 and jnp.issubdtype(Q.dtype, jnp.floating)
+    F32, Q32 = E.cv_model(jnp.float32(1e-3), 0.5)
+    assert Q32.dtype == F32.dtype == jnp.float32  # a floating dt keeps its dtype
 
 
 @pytest.mark.parametrize("P,match", [

@@ -494,6 +494,28 @@ def test_in_float32_the_merit_resolves_a_small_violation_and_the_search_leaves_a
     assert r.value.dtype == jnp.float32 and (np.asarray(ok) == status.OK).all(), np.asarray(r.value)
 
 
+@pytest.mark.parametrize("method", Opt.METHODS)
+def test_a_start_on_the_unit_cubes_edge_moves_off_it(method):
+    """u = (1 - cos z) / 2 has no slope at u = 0 or 1: a gradient start with a coordinate exactly there had
+    never moved it (4545 against the optimum's 172.8 from u0 = [0, 0.5], reported converged; an API review).
+    Such a coordinate starts sqrt(eps) inside the cube, and every edge start reaches the grid's optimum."""
+    prob = O.make_problem(T0, D0)
+    u0 = jnp.array([[0.0, 0.5], [0.5, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    r = jax.jit(jax.vmap(lambda u: Opt.solve(method, O.SYMMETRIC, prob, u, Opt.Options(max_sweeps=60))))(u0)
+    g = float(_grid(prob).value)
+    np.testing.assert_array_less(np.asarray(r.value), g * (1 + 1e-3))  # every start within 0.1 % of the grid
+
+
+def test_solve_refuses_a_start_that_is_not_one_point_of_the_form():
+    # a 2-vector start of the 4-knot form had run, its missing coordinates read by JAX's clamped indexing
+    prob = O.make_problem(T0, D0)
+    with pytest.raises(ValueError, match=r"u0 of shape \(2,\): the knots form's start is one point of 4 "
+                                         r"coordinates in the unit cube \("):
+        Opt.solve("search", O.KNOTS, prob, jnp.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match=r"u0 of shape \(3, 2\): .*vmap solve over a batch"):
+        Opt.solve("lbfgs", O.SYMMETRIC, prob, jnp.full((3, 2), 0.5))
+
+
 def test_solve_honours_the_cap_of_a_traced_problem():
     # inside jit the caps are unknown on the host: both peaks are computed
     f = jax.jit(lambda prob, u0: Opt.solve("search", O.SYMMETRIC, prob, u0, Opt.Options(max_sweeps=50)).x)
@@ -537,6 +559,17 @@ def test_infeasible_caps_are_errors_naming_the_smallest_value():
                       (dict(min_cruise=2.5), r"min_cruise = 2.5: must be a finite number in \[0, 1.96\]")):
         with pytest.raises(ValueError, match=match):
             O.make_problem(T0, D0, **kw)
+
+
+def test_a_minimum_cruise_is_checked_row_by_row_and_under_vmap():
+    # make_problem had called float(duration): a batch of durations, or make_problem under vmap, failed there
+    T = jnp.array([2.0, 1.0, 4.0])
+    prob = O.make_problem(T, D0, min_cruise=jnp.array([0.5, 0.5, 3.0]))
+    assert prob.min_cruise.shape == (3,)
+    with pytest.raises(ValueError, match=r"min_cruise = 1.5: must be a finite number in \[0, 0.98\]"):
+        O.make_problem(T, D0, min_cruise=jnp.array([0.5, 1.5, 3.0]))
+    mc = jax.vmap(lambda t, c: O.make_problem(t, D0, min_cruise=c).min_cruise)(T, jnp.array([0.5, 0.5, 3.0]))
+    np.testing.assert_array_equal(np.asarray(mc), [0.5, 0.5, 3.0])
 
 
 def test_zero_cruise_velocity_knots_have_finite_peaks():
@@ -613,6 +646,20 @@ def test_the_shortest_move_under_a_velocity_cap_is_slsqps(vmax):
     assert m.peak_velocity <= vmax * (1 + 1e-12) and m.peak_acceleration <= amax * (1 + 1e-12)
 
 
+@pytest.mark.parametrize("call,match", [
+    (lambda: B.bang_bang_duration(120.0, 0.0), "amax = 0: must be a finite number > 0"),
+    (lambda: B.bang_bang_duration(120.0, -200.0), "amax = -200"),
+    (lambda: B.bang_bang_duration(120.0, 200.0, vmax=-5.0), "vmax = -5"),
+    (lambda: B.scurve_duration(math.nan, 200.0, 720.0), "distance = nan: must be a finite number"),
+    (lambda: B.scurve_duration(120.0, 200.0, 0.0), "jmax = 0: must be a finite number > 0"),
+    (lambda: B.scurve_peak_acceleration(120.0, -2.0, 720.0), "duration = -2: must be a finite number > 0"),
+])
+def test_the_closed_form_bounds_refuse_limits_that_are_not_positive(call, match):
+    # a zero limit had raised ZeroDivisionError and a negative one had returned a duration (an API review)
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
 def test_bang_bang_closed_forms():
     assert B.bang_bang_duration(120.0, 200.0) == pytest.approx(2 * math.sqrt(0.6))
     # with a cruise at vmax: D/v + v/a
@@ -638,6 +685,17 @@ def test_scurve_duration_of_an_unbounded_acceleration_is_the_jerk_limited_closed
     assert B.scurve_duration(120.0, 1e300, 1.0, 0.5) == pytest.approx(2 * math.sqrt(0.5) + 120.0 / 0.5, rel=1e-12)
     v = (120.0 * math.sqrt(4.0) / 2.0) ** (2.0 / 3.0)  # no velocity cap: the rise and the fall meet
     assert B.scurve_duration(120.0, 1e300, 4.0) == pytest.approx(2 * math.sqrt(v / 4.0) + 120.0 / v, rel=1e-12)
+
+
+@pytest.mark.parametrize("args,match", [
+    ((1e-300, 200.0), r"^distance = 1e-300: outside the validity envelope; \|distance\| must be in \[0.001, 1e\+06\]"),
+    ((120.0, 1e-300), r"^amax = 1e-300: the shortest move of 120 mm within these limits takes 2.63e\+151 s, outside"),
+    ((120.0, 200.0, None, 1e-300), r"^amax = 200, jmax = 1e-300: the shortest move .* takes 1.79e\+101 s"),
+])
+def test_min_duration_outside_the_envelope_names_what_was_given(args, match):
+    # the profile's check had refused "duration = 2.62907e+151, distance = 120", a duration never given
+    with pytest.raises(ValueError, match=match):
+        B.min_duration(*args)
 
 
 def test_min_duration_peaks_are_at_or_below_the_limits_exactly():

@@ -122,6 +122,11 @@ def test_bad_method_and_parameters():
                                 ("pitch", math.nan, "plant.pitch = nan")):
         with pytest.raises(ValueError, match=match):
             Pl.check_params(Pl.paper_servo()._replace(**{field: value}))
+        with pytest.raises(ValueError, match=match):  # the model checks its parameters (these had run)
+            Pl.state_space(Pl.paper_servo()._replace(**{field: value}))
+    # the electrical state divides by L: L = 0 with inductance=True had given an A of inf (an API review)
+    with pytest.raises(ValueError, match="plant.L = 0: must be a finite number > 0"):
+        Pl.state_space(Pl.paper_servo(L=0.0), inductance=True)
 
 
 def test_coarse_sample_time_warns():

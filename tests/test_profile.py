@@ -398,6 +398,8 @@ def test_grad_with_respect_to_knots():
         (lambda: P.three_stage(P.Knots(0.5, 10, 1.5, 100), T0, -D0), r"knots.p2 = 100, knots.p1 = 10: knots must satisfy distance <= knots.p2"),
         (lambda: P.trapezoid(T0, D0, 0.6), r"split = 0.6"),
         (lambda: P.cubic(-2.0, D0), r"duration = -2"),
+        # None had read as NaN ("duration = nan"; an API review)
+        (lambda: P.three_stage_split(None, D0, 0.2), r"^duration = None: must be a finite number > 0$"),
     ],
 )
 def test_bad_input_raises_naming_field(call, match):
@@ -505,6 +507,56 @@ def test_knots_and_cruise_of_a_single_segment_are_refused():
                 f(prof)
     v = D0 / (T0 * (1 - 0.3))
     assert float(P.cruise_velocity(P.trapezoid(T0, D0, 0.3))) == pytest.approx(v, rel=1e-12)
+
+
+def test_a_batch_of_profiles_is_refused_where_one_move_is_taken():
+    # a vmapped three_stage_split's result used outside vmap: knots_of had read another row's breaks as its
+    # knots, peaks had raised an IndexError (an API review)
+    batch = jax.vmap(lambda w: P.three_stage_split(T0, D0, w))(jnp.array([0.2, 0.3]))
+    for f, name in ((P.knots_of, "knots_of"), (P.peaks, "peaks"), (P.cruise_velocity, "cruise_velocity"),
+                    (P.peak_acceleration, "peak_acceleration"), (lambda p: P.evaluate(p, 0.5), "evaluate")):
+        with pytest.raises(ValueError, match=rf"a profile of breaks \(2, 4\) and coeffs \(2, 3, 6\): {name} "
+                                             r"takes one move.*jax.vmap it"):
+            f(batch)
+    kn = jax.vmap(P.knots_of)(batch)  # vmapped, each row is one move
+    assert float(kn.t1[1]) == pytest.approx(0.3 * T0, rel=1e-12)
+
+
+def test_the_cruise_velocity_is_the_peak_exactly_up_to_shape_0_6():
+    """The docstring had called it the peak at split 0.5 for every shape; above shape 0.6 the ramp's
+    velocity overshoots the knot's (shape 1: 90.72 against 60 mm/s), at every split."""
+    ws, ss = np.meshgrid([0.05, 0.3, 0.5], np.round(np.linspace(0.05, 1.0, 96), 2))
+    both = jax.jit(jax.vmap(lambda w, s: (lambda pr: (P.cruise_velocity(pr), P.peaks(pr).velocity))(
+        P.three_stage_split(T0, D0, w, s, check=False))))
+    cv, pk = map(np.asarray, both(jnp.asarray(ws.ravel()), jnp.asarray(ss.ravel())))
+    low = ss.ravel() <= 0.6
+    np.testing.assert_allclose(cv[low], pk[low], rtol=1e-12)  # the peak, to rounding
+    assert (pk[~low] > cv[~low] * (1 + 1e-9)).all()  # overshot
+    assert float(pk[(ws.ravel() == 0.5) & (ss.ravel() == 1.0)][0]) == pytest.approx(90.72, rel=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_the_status_of_a_row_is_ok_exactly_where_the_checks_pass(dtype):
+    """A split under min_ramp (1e-20) is refused by three_stage_split but had been OK in split_status, so a
+    traced batch kept a row whose peaks have no right digit (an API review); the knots form likewise."""
+    fl = P.min_ramp(dtype)
+    splits = [1e-20, fl / 2, fl * 1.01, 1e-3, 0.5, 0.5000001]
+    for w in splits:
+        try:
+            P.check_split(dtype(T0), dtype(D0), dtype(w))
+            want = status.OK
+        except ValueError:
+            want = status.INFEASIBLE
+        assert int(jax.jit(P.split_status)(dtype(T0), dtype(D0), dtype(w))) == want, (w, want)
+    for t1 in (1e-20 * T0, fl / 2 * T0, 2 * fl * T0, 0.4):
+        kn = P.Knots(dtype(t1), dtype(0.0), dtype(T0 - t1), dtype(D0))
+        try:
+            P.check_knots(kn, dtype(T0), dtype(D0))
+            want = status.OK
+        except ValueError:
+            want = status.INFEASIBLE
+        assert int(jax.jit(P.knots_status)(kn, dtype(T0), dtype(D0))) == want, (t1, want)
+    assert int(P.split_status(dtype(T0), dtype(D0), dtype(1e-20))) == status.INFEASIBLE  # the case reported
 
 
 def test_a_traced_bad_input_gives_nan_peaks_never_zero():
