@@ -842,7 +842,7 @@ def main_optimize(args) -> int:
         "|---|---|---|---|---|---|---|",
     ]
     for name, n, t_, eps, sps, me, sc in rows:
-        lines.append(f"| {name} | {n:,} | {t_:.4g} | {eps:.3g} | {sps:.3g} | {me:.0f} | {100 * sc:.1f} % |")
+        lines.append(f"| {name} | {n:,} | {t_:.4g} | {eps:.3g} | {sps:.3g} | {me:g} | {100 * sc:.1f} % |")
     sp_rate = m / sp_s
     lines += ["", "Speed-up in starts per second over SciPy: " + ", ".join(
         f"{meth} {report['methods'][meth]['starts_per_s'] / sp_rate:.3g}x" for meth in Opt.METHODS) + ".",
@@ -879,7 +879,8 @@ def main_peaks(args) -> int:
     np_s, np_all = _median_time(lambda: _numpy_vectorised(w, shape), args.repeats)
     np_vals = _numpy_vectorised(w, shape)
     m = min(args.loop_n, args.n)
-    loop_s, loop_all = _median_time(lambda: _python_loop(w[:m], shape[:m]), max(1, min(3, args.repeats)))
+    loop_repeats = max(1, min(3, args.repeats))  # the slow baseline runs at most 3 times
+    loop_s, loop_all = _median_time(lambda: _python_loop(w[:m], shape[:m]), loop_repeats)
     loop_vals = _python_loop(w[:m], shape[:m])
 
     agree_np = float(np.max(np.abs(jax_vals - np_vals) / np_vals))
@@ -909,7 +910,8 @@ def main_peaks(args) -> int:
         "",
         f"{args.n:,} parameter sets (split ratio in [{SPLIT_RANGE[0]:g}, {SPLIT_RANGE[1]:g}], ramp shape in "
         f"[{SHAPE_RANGE[0]:g}, {SHAPE_RANGE[1]:g}]) in one call, "
-        f"median of {args.repeats} runs; backend {report['environment']['backend']}, "
+        f"median of {args.repeats} runs (the Python loop: {loop_repeats}); backend "
+        f"{report['environment']['backend']}, "
         f"devices {', '.join(report['environment']['devices'])}.",
         "",
         "| method | median time [s] | evaluations/s | jaxtraj speed-up |",

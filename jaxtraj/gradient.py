@@ -134,7 +134,7 @@ def minimize(
         return value, rank
 
     # a start on the cube's edge begins sqrt(eps) inside it: there the map's slope, sin(z) / 2, is 0, and a
-    # coordinate started exactly at 0 or 1 had never moved (4545 against the optimum's 172.8 from u0 = [0, 0.5],
+    # coordinate started exactly at 0 or 1 had never moved (4545 against the grid's 172.97 from u0 = [0, 0.5],
     # "converged"; an API review; docs/faults.md, case 124). Every other start is its own point, bit for bit
     u0 = jnp.asarray(u0)
     edge = jnp.sqrt(jnp.finfo(jnp.result_type(u0, float)).eps)

@@ -581,20 +581,27 @@ def tornado(records: list, metric: str, unit: str = "", title: str = ""):
     return fig
 
 
-def tuning_convergence(curves: list, title: str = ""):
+def tuning_convergence(curves: list, title: str = "", unit: str = ""):
     """The objective of the best feasible iterate so far against the
     evaluations, one line per start; ``curves`` holds ``(evals, objective)``
-    per start (NaN until the first feasible iterate)."""
-    curves = [c for c in curves if len(c[0])]
-    if not curves:
-        return placeholder(title or "convergence", "no accepted iterate to draw")
+    per start (NaN until the first feasible iterate). A start with no
+    feasible iterate has no line; the legend names those starts apart (each
+    start keeps its own number)."""
+    drawn = [(k, c) for k, c in enumerate(curves) if len(c[0]) and np.isfinite(np.asarray(c[1], float)).any()]
+    if not drawn:
+        return placeholder(title or "convergence", "no feasible iterate to draw")
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for k, (ev, obj) in enumerate(curves):
-        ax.step(ev, obj, where="post", lw=1, alpha=0.8, label=f"start {k}" if k < 10 else None)
+    for n, (k, (ev, obj)) in enumerate(drawn):
+        ax.step(ev, obj, where="post", lw=1, alpha=0.8, label=f"start {k}" if n < 10 else None)
+    # the legend had listed starts that drew no line (a results review): they are named apart
+    none = [k for k in range(len(curves)) if k not in dict(drawn)]
+    if none:
+        ax.plot([], [], " ", label=f"no feasible iterate: start{'s' if len(none) > 1 else ''} "
+                                   + ", ".join(str(k) for k in none))
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("objective and gradient evaluations")
-    ax.set_ylabel("objective of the best feasible iterate so far")
+    ax.set_ylabel(_label("objective of the best feasible iterate so far", unit))
     ax.grid(True, alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
     ax.set_title(title, fontsize=9)

@@ -20,9 +20,13 @@ A study run (:func:`jaxtraj.study.run_study`) goes through an
   target moved aside, the staging folder renamed into its place, and the old
   one removed; an interrupted run leaves the previous results intact.
 * **Resumable.** ``--resume`` continues the run in ``.NAME.partial/`` when its
-  ``run.json`` names the same config hash and jaxtraj version (refused
-  otherwise); without ``--resume`` a leftover staging folder of a dead run is
+  ``run.json`` names the same config hash, jaxtraj version and source digest
+  (refused otherwise: parts of edited code are never mixed with the new
+  code's); without ``--resume`` a leftover staging folder of a dead run is
   removed, and the run says so. Staging folders never accumulate.
+* **Checked again at the swap.** A file put into the target while the run
+  ran is never removed: the swap is refused, the run's results kept for
+  ``--resume``. A target given as a symbolic link is written where it points.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ import numpy as np
 
 import jaxtraj
 from jaxtraj import interrupts
+from jaxtraj.compile_cache import source_digest
 from jaxtraj.parts import PartStore, fsync_dir
 from jaxtraj.tables import atomic_write_text, umask
 
@@ -229,6 +234,10 @@ class OutputFolder:
 
     def __init__(self, target: Path, fingerprint: str, study: str, *, force: bool = False, resume: bool = False):
         self.target = Path(target)
+        if self.target.is_symlink():
+            # the results go where the link points: the swap had replaced the link by a folder and left the
+            # linked one stale (a faults review; docs/faults.md, case 136)
+            self.target = self.target.resolve()
         self.fingerprint, self.study, self.force, self.resume = fingerprint, study, force, resume
         self.parent = self.target.parent
         name = self.target.name
@@ -238,7 +247,7 @@ class OutputFolder:
 
     def _run_info(self) -> dict:
         return {"study": self.study, "config_hash": self.fingerprint, "jaxtraj": jaxtraj.__version__,
-                "commit": git_commit()["commit"], **_holder()}
+                "source": source_digest(), "commit": git_commit()["commit"], **_holder()}
 
     def check(self) -> None:
         """Everything that can be checked without taking the lock."""
@@ -249,6 +258,11 @@ class OutputFolder:
             raise ResultsError(f"--out {self.target}: cannot create {self.parent} ({exc.strerror or exc})") from None
         if not os.access(self.parent, os.W_OK | os.X_OK):
             raise ResultsError(f"--out {self.target}: cannot write in {self.parent} (permission denied)")
+        if self.target.is_dir() and not os.access(self.target, os.W_OK | os.X_OK):
+            # its files could not be removed once it was swapped aside: the old copy had stayed, to be
+            # "restored" later as stale results (docs/faults.md, case 136)
+            raise ResultsError(f"--out {self.target}: is read-only, so the results it holds cannot be replaced; "
+                               "make it writable or choose another --out")
         check_target(self.target, self.fingerprint, self.force)
 
     def open(self) -> Path:
@@ -273,11 +287,13 @@ class OutputFolder:
         staging folders of the old naming are removed."""
         name = self.target.name
         for old in sorted(self.parent.glob(f".{name}.old-*")):
-            if not self.target.exists():
+            if not self.target.exists() and self.staging.exists():
                 old.rename(self.target)  # the swap was cut between its two renames: the old results come back
                 _note(f"restored {self.target} from {old.name} (a run was cut while replacing it)")
             else:
-                shutil.rmtree(old, ignore_errors=True)
+                # a finished swap's old copy (its removal was cut): never restored over a folder the user
+                # removed since (docs/faults.md, case 136)
+                _remove_old(old)
         for tmp in self.parent.glob(f".{name}.tmp-*"):
             shutil.rmtree(tmp, ignore_errors=True)
 
@@ -310,6 +326,14 @@ class OutputFolder:
                         f"--resume: the unfinished run in {self.staging} is of config {info.get('config_hash')} "
                         f"(jaxtraj {info.get('jaxtraj')}{started}); this run is config {self.fingerprint} "
                         f"(jaxtraj {jaxtraj.__version__}): it cannot continue it; {how}")
+                if info.get("source") != source_digest():
+                    # the same configuration, other code: its parts would be mixed with this code's into one
+                    # table under this commit's name (a faults review; docs/faults.md, case 138)
+                    raise ResultsError(
+                        f"--resume: the unfinished run in {self.staging} was computed by other jaxtraj source "
+                        f"code (commit {info.get('commit') or 'unknown'}; its source digest "
+                        f"{str(info.get('source') or 'unrecorded')[:12]}, this code's {source_digest()[:12]}); its "
+                        "finished chunks cannot be mixed with this code's: run without --resume to start afresh")
                 self.resumed = True
                 PartStore.clean(self.staging)  # a temporary part of a killed writer is never a part
                 return
@@ -346,8 +370,16 @@ class OutputFolder:
             return self._commit()
 
     def _commit(self) -> Path:
+        # the target again, now: a file put there while the run ran had been removed with the old results (a
+        # faults review; docs/faults.md, case 137). The run's work stays staged for --resume
+        try:
+            check_target(self.target, self.fingerprint, force=True)
+        except ResultsError as exc:
+            raise ResultsError(f"{exc} (it changed while this run ran); this run's results are kept in "
+                               f"{self.staging}: run it again with --resume to write them") from None
         shutil.rmtree(self.staging / "parts", ignore_errors=True)
         (self.staging / "run.json").unlink(missing_ok=True)
+        fsync_dir(self.staging)  # the tables' names are durable before the old results go
         old = None
         if self.target.exists():
             old = self.parent / f".{self.target.name}.old-{os.getpid()}"
@@ -355,7 +387,12 @@ class OutputFolder:
         self.staging.rename(self.target)
         fsync_dir(self.parent)
         if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+            foreign = _foreign(old)
+            if foreign:  # written in the moment between the check and the swap: kept, and said
+                _note(f"kept the previous results in {old}: they hold {', '.join(map(repr, foreign[:3]))}, "
+                      "which jaxtraj did not write")
+            else:
+                _remove_old(old)
         return self.target
 
     def discard(self) -> None:
@@ -364,6 +401,24 @@ class OutputFolder:
 
     def close(self) -> None:
         self.lock.release()
+
+
+def _foreign(folder: Path) -> list:
+    """The entries of a results folder its manifest does not list (all of them without a manifest)."""
+    manifest = _read_manifest(folder)
+    entries = sorted(p.name for p in folder.iterdir())
+    return entries if manifest is None else [e for e in entries if e not in written_files(manifest)]
+
+
+def _remove_old(old: Path) -> None:
+    """Remove a swapped-aside results folder, saying so where it cannot be (it had failed without a word)."""
+    errors = []
+    if sys.version_info >= (3, 12):
+        shutil.rmtree(old, onexc=lambda f, p, e: errors.append(f"{p}: {e}"))
+    else:
+        shutil.rmtree(old, onerror=lambda f, p, e: errors.append(f"{p}: {e[1]}"))
+    if errors:
+        _note(f"could not remove {old} ({errors[0]}); remove it by hand")
 
 
 def git_commit() -> dict:

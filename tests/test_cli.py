@@ -681,7 +681,7 @@ def test_pid_gains_quick_study(shipped_quick):
     assert not ((g["spectral_radius"] >= 1) & (g["status"] == 0)).any() and (g["status"] == 4).any()
     assert set(g["inertia_scale"]) == {0.7, 1.0}
     rob = pd.read_csv(out / "robust_gains.csv")
-    assert len(rob) == 2 and (rob["diverged"] == 0).all() and (rob["plant_sets"] == 2).all()
+    assert len(rob) == 2 and (rob["flagged"] == 0).all() and (rob["plant_sets"] == 2).all()
     assert (rob["worst_rms_error"] >= rob["nominal_rms_error"]).all()
     for _, r in rob.iterrows():  # the worst case is the max over the plant sets of that gain set
         sel = g[(g["split"] == r["split"]) & (g["kp"] == r["kp"]) & (g["ki"] == r["ki"]) & (g["kd"] == r["kd"])]

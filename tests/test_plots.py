@@ -214,10 +214,10 @@ splits = [0.21]
 shapes = [0.5]
 [loop]
 settle = 0.1
-[gains]
-kp = [50.0]
-ki = [200.0]
-kd = [0.2]
+[gains]                # the stiff set: the constant-velocity EKF's loop diverges on every seed
+kp = [50.0, 300.0]
+ki = [200.0, 3000.0]
+kd = [0.2, 1.0]
 [seeds]
 count = 8
 chunk = 8
@@ -231,8 +231,8 @@ q = []
 
 @pytest.fixture(scope="module")
 def montecarlo_svg(tmp_path_factory):
-    """One small Monte Carlo study (one case, 8 seeds, every feedback path) with SVG figures, for the
-    format and the legends."""
+    """One small Monte Carlo study (one plan, two gain sets, 8 seeds, every feedback path) with SVG figures,
+    for the format and the legends."""
     from jaxtraj import study as St
 
     folder = tmp_path_factory.mktemp("mc")
@@ -261,3 +261,27 @@ def test_montecarlo_figures_name_the_paths_in_words(montecarlo_svg):
     fig6 = output.figures["fig6_tracking"]
     assert len(fig6.axes) == 4  # the raw measurement's acceleration in its own panel
     assert plots.feedback_label("measurement") in _legend_texts(fig6)
+
+
+def test_a_path_flagged_on_every_seed_is_named_in_the_titles(montecarlo_svg):
+    """At Kp 300 the constant-velocity EKF's loop diverges on every seed: its line and its histogram had
+    been left out without a word (a results review). The titles now say so; the moderate set says nothing."""
+    _, output = montecarlo_svg
+    ekf = plots.feedback_label("ekf")
+    for stem, n in (("error_bands_gains1", 4), ("rms_histogram_gains1", 8)):
+        title = output.figures[stem].axes[0].get_title()
+        assert f"{ekf}: flagged on all {n} seeds, not drawn" in title, (stem, title)
+        legend = " ".join(_legend_texts(output.figures[stem]))
+        assert ekf not in legend and plots.feedback_label("ekf_model") in legend, (stem, legend)
+    for stem in ("error_bands_gains0", "rms_histogram_gains0"):
+        assert "not drawn" not in output.figures[stem].axes[0].get_title(), stem
+
+
+def test_the_convergence_figure_keeps_each_starts_number_and_names_those_without_a_line():
+    nan = np.full(3, np.nan)
+    curves = [(np.array([1.0, 2.0, 3.0]), nan), (np.array([1.0, 2.0, 3.0]), np.array([np.nan, 2.0, 1.5])),
+              (np.array([]), np.array([]))]
+    fig = plots.tuning_convergence(curves, "t", unit="mm")
+    assert _legend_texts(fig) == ["start 1", "no feasible iterate: starts 0, 2"]
+    assert fig.axes[0].get_ylabel() == "objective of the best feasible iterate so far [mm]"
+    assert "no feasible iterate" in _texts(plots.tuning_convergence([curves[0]], "t"))

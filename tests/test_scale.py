@@ -886,3 +886,135 @@ def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_pat
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
     assert "on disk, 1.95 KiB are free; the largest that fits is" in err
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))  # no lock, no staging left
+
+
+# ---------------------------------------------------------------- the swap, checked again (a faults review)
+
+
+def test_a_resume_refuses_the_finished_chunks_of_other_source_code(tmp_path, capsys, monkeypatch):
+    """A resume after the code changed had been accepted: the old code's chunks and the new code's went into
+    one table under the new commit's name (docs/faults.md, case 138). run.json records the source digest."""
+    from jaxtraj import results
+
+    study = _study(tmp_path)
+    monkeypatch.setenv(parts.FAULT_ENV, "2:INT")
+    with pytest.raises(KeyboardInterrupt):
+        run_study(str(study), out=tmp_path / "out", progress=False)
+    monkeypatch.delenv(parts.FAULT_ENV)
+    capsys.readouterr()
+    staging = tmp_path / ".out.partial"
+    assert json.loads((staging / "run.json").read_text())["source"] == results.source_digest()
+    monkeypatch.setattr(results, "source_digest", lambda: "f" * 64)  # the code edited since
+    argv = ["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"]
+    assert main([*argv, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "was computed by other jaxtraj source code" in err, err
+    assert "this code's ffffffffffff" in err and "run without --resume to start afresh" in err, err
+    assert len(list((staging / "parts").glob("*.npz"))) == 2  # refused: nothing removed
+    assert main(argv) == 0  # the advice works: afresh, every chunk this code's
+    assert _manifest(tmp_path / "out")["parts"] == {"written": 6, "reused": 0, "recomputed": 0, "resumed": False}
+
+
+def test_a_file_put_in_the_target_while_the_run_ran_is_never_removed(tmp_path, capsys, monkeypatch):
+    """The target was checked only when the run began: a file put there meanwhile went with the old results
+    at the swap (docs/faults.md, case 137). The swap is refused, the run's work kept for --resume."""
+    from jaxtraj import results
+
+    study, out = _study(tmp_path), tmp_path / "out"
+    argv = ["study", str(study), "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    before = (out / "rows.parquet").read_bytes()
+    real = results.OutputFolder._commit
+
+    def meanwhile(self):
+        (out / "notes.txt").write_text("mine")
+        return real(self)
+
+    monkeypatch.setattr(results.OutputFolder, "_commit", meanwhile)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "holds 'notes.txt', which its manifest does not list" in err and "(it changed while this run ran)" \
+        in err and "--resume to write them" in err, err
+    assert (out / "notes.txt").read_text() == "mine" and (out / "rows.parquet").read_bytes() == before
+    assert (tmp_path / ".out.partial" / "run.json").is_file()  # the work kept
+    # a file that slips in between the check and the swap: the previous results are kept aside, and said
+    monkeypatch.setattr(results, "check_target", lambda *a, **k: None)
+    assert main([*argv, "--resume"]) == 0
+    err = capsys.readouterr().err
+    kept = list(tmp_path.glob(".out.old-*"))
+    assert len(kept) == 1 and (kept[0] / "notes.txt").read_text() == "mine" and "kept the previous results" in err
+    assert _manifest(out)["parts"]["reused"] == 6 and not (out / "notes.txt").exists()
+
+
+def test_a_finished_swaps_leftover_is_never_restored_over_a_folder_removed_since(tmp_path, capsys):
+    """An old copy whose removal failed had been "restored" as stale results once the user removed the
+    folder (docs/faults.md, case 136); a swap cut between its renames is still undone."""
+    import shutil
+
+    study, out = _study(tmp_path), tmp_path / "out"
+    argv = ["study", str(study), "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    leftover = tmp_path / ".out.old-99999"
+    shutil.copytree(out, leftover)
+    (leftover / "rows.md").write_text("stale")
+    shutil.rmtree(out)
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "restored" not in capsys.readouterr().err and not leftover.exists()
+    assert (out / "rows.md").read_text() != "stale"
+    # cut between the two renames: the target moved aside, the finished staging folder beside it
+    shutil.copytree(out, tmp_path / ".out.partial")
+    out.rename(leftover)
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "restored" in err and "from .out.old-99999 (a run was cut while replacing it)" in err, err
+    assert not leftover.exists() and len(_rows(out)) == 22
+
+
+def test_a_read_only_target_is_refused_and_a_linked_one_is_written_where_it_points(tmp_path, capsys,
+                                                                                  monkeypatch):
+    from jaxtraj import results
+
+    study = _study(tmp_path)
+    real = tmp_path / "scratch" / "out"
+    real.parent.mkdir()
+    link = tmp_path / "out"
+    link.symlink_to(real, target_is_directory=True)
+    argv = ["study", str(study), "--out", str(link), "--no-progress"]
+    assert main(argv) == 0 and main(argv) == 0  # the second replaces the first, through the link
+    assert link.is_symlink() and (real / "rows.parquet").is_file()
+    assert not list(tmp_path.glob(".out*")) and not list(real.parent.glob(".out*"))  # no leftover
+    capsys.readouterr()
+    # a read-only target (as a user without root sees it): its files could not be removed once swapped aside
+    access, resolved = os.access, real.resolve()
+    monkeypatch.setattr(results.os, "access", lambda p, mode: False if Path(p) == resolved else access(p, mode))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"--out {resolved}: is read-only" in err and "make it writable or choose another --out" in err, err
+
+
+def test_every_file_is_flushed_before_its_rename(tmp_path, monkeypatch):
+    """A table or manifest was renamed into place unflushed: a power cut after the swap could leave it empty
+    with the old results already removed (a faults review)."""
+    from jaxtraj import tables
+
+    calls = []
+    monkeypatch.setattr(tables.os, "fsync", lambda fd: calls.append(("fsync", fd)))
+    replace = os.replace
+    monkeypatch.setattr(tables.os, "replace", lambda a, b: (calls.append(("replace", b)), replace(a, b)))
+    tables.atomic_write_text(tmp_path / "t.md", "x")
+    assert [c[0] for c in calls] == ["fsync", "replace"] and (tmp_path / "t.md").read_text() == "x"
+
+
+def test_a_resumed_split_sweep_gives_no_rate(tmp_path, monkeypatch, capsys):
+    # its summary had given rows/s over the seconds of the chunks it ran, the others read back
+    toml = tmp_path / "ss.toml"
+    toml.write_text('study = "split_sweep"\n[sweep]\nsplit = { start = 0.005, stop = 0.5, num = 600 }\nchunk = 128\n')
+    monkeypatch.setenv(parts.FAULT_ENV, "2:INT")
+    with pytest.raises(KeyboardInterrupt):
+        run_study(str(toml), out=tmp_path / "out", progress=False)
+    monkeypatch.delenv(parts.FAULT_ENV)
+    _, output = run_study(str(toml), out=tmp_path / "out", progress=False, resume=True)
+    assert "resumed: 2 of the 5 chunks read back" in output.summary[0] and "rows/s" not in output.summary[0]
+    _, fresh = run_study(str(toml), out=tmp_path / "fresh", progress=False)
+    assert "rows/s" in fresh.summary[0]

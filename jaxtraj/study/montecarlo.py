@@ -389,21 +389,35 @@ def _figures(cfg, df, paths, only_fig6=False):
                       f"(seed {seeds[0]}, {case})")
         if only_fig6:
             break
-        series, counts = {}, {}
+        series, counts, absent = {}, {}, []
         for path in _measurement_first(trajs):  # first: the baseline the lower panel subtracts
             m, tr = trajs[path]
             ok = np.asarray(m.status) == status.OK
             if ok.any():
                 series[path] = tuple(np.percentile(np.asarray(tr.error)[ok], [5, 50, 95], axis=0))
                 counts[path] = f"({ok.sum()} seeds)"
+            else:
+                absent.append(path)
+        # a path flagged on every seed has no line: the title says so (the figures had dropped the paper's EKF at
+        # Kp 300 without a word; a results review)
         figs[f"error_bands_gains{gi}"] = plots.bands(
             t, series, ylabel="tracking error r - x [mm]", notes=counts,
-            title=f"Tracking error over {n_traj} seeds, p5-p95 ({case}; flagged seeds left out)")
+            title=f"Tracking error over {n_traj} seeds, p5-p95 ({case}; flagged seeds left out"
+                  f"{_absent_note(absent, n_traj)})")
         sel = df[(df["plan"] == 0) & (df["gain_set"] == gi)]
+        kept = {p: sel.loc[sel[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in _measurement_first(paths)}
         figs[f"rms_histogram_gains{gi}"] = plots.histogram(
-            {p: sel.loc[sel[f"{p}_status"] == status.OK, f"{p}_rms_error"] for p in _measurement_first(paths)},
-            xlabel="RMS tracking error [mm]", title=f"RMS tracking error over {len(sel)} seeds ({case})")
+            kept, xlabel="RMS tracking error [mm]",
+            title=f"RMS tracking error over {len(sel)} seeds ({case}; flagged seeds left out"
+                  f"{_absent_note([p for p, v in kept.items() if not len(v)], len(sel))})")
     return figs, notes
+
+
+def _absent_note(paths, n: int) -> str:
+    """The title's words for the paths flagged on every one of ``n`` seeds (none drawn)."""
+    if not paths:
+        return ""
+    return f"; {', '.join(plots.FEEDBACK_LABELS.get(p, p) for p in paths)}: flagged on all {n} seeds, not drawn"
 
 
 STUDY = register(Study(NAME, "Monte Carlo over noise seeds: PID on the range/azimuth measurement vs on the EKF estimate "

@@ -91,11 +91,11 @@ def _robust(full: pd.DataFrame) -> pd.DataFrame:
     keys = ["split", "shape", "kp", "ki", "kd"]
     nominal = full.assign(_d=(full["inertia_scale"] - 1).abs() + (full["torque_scale"] - 1).abs())
     agg = full.groupby(keys, sort=False).agg(worst_rms_error=("rms_error", "max"), worst_max_error=("max_error", "max"),
-                                            diverged=("status", lambda s: int((s != status.OK).sum())),
+                                            flagged=("status", lambda s: int((s != status.OK).sum())),
                                             plant_sets=("status", "size")).reset_index()
     nom = nominal.loc[nominal.groupby(keys, sort=False)["_d"].idxmin(), keys + ["rms_error"]]
     agg = agg.merge(nom.rename(columns={"rms_error": "nominal_rms_error"}), on=keys)
-    eligible = agg[agg["diverged"] == 0]
+    eligible = agg[agg["flagged"] == 0]
     rows = [grp.loc[grp["worst_rms_error"].idxmin()] for _, grp in eligible.groupby(["split", "shape"], sort=False)]
     return pd.DataFrame(rows).reset_index(drop=True)
 
@@ -231,8 +231,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         rob = _robust(full)
         out.tables["robust_gains"] = (rob, [
             f"Per plan, the gain set whose worst RMS error over all {n_plants} plant sets (inertia_scale x "
-            "torque_scale) is smallest; a gain set that diverges on any plant set is not eligible. worst_rms_error "
-            "and worst_max_error over the plant sets, nominal_rms_error on the nominal plant."], column_units(rob))
+            "torque_scale) is smallest; a gain set flagged on any plant set (diverged, or unstable by its poles: "
+            "flagged counts them) is not eligible. worst_rms_error and worst_max_error over the plant sets, "
+            "nominal_rms_error on the nominal plant."], column_units(rob))
     # the stability flag must agree with the simulation's divergence status
     # the poles against the simulation: unstable by the poles <=> the run left its bound (diverged)
     agree = float(((full["spectral_radius"] >= 1) == (full["status"] == status.DIVERGED)).mean())
@@ -271,7 +272,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         styles[tracked] = {"color": f"C{i % 10}", "lw": 2.2}
         styles[planned] = {**plots.PLAN_STYLE, "color": ("k", "0.45")[i % 2]}
     out.figures["fig6_pid_tracking"] = plots.profile_curves(
-        t, panels, styles=styles, title="Paper Fig. 6 (PID part): planned vs tracked, best gains by RMS error")
+        t, panels, styles=styles,
+        # the limit is what tells the limited study's figure from the unlimited one's (a results review)
+        title=f"Paper Fig. 6 (PID part): planned vs tracked, best gains by RMS error ({limit_text})")
 
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(full)), "diverged": int((full["status"] == status.DIVERGED).sum()),

@@ -35,7 +35,7 @@ from jaxtraj import plots, profile, status
 from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study import paper_comparison as PC
-from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
+from jaxtraj.study.base import Study, StudyOutput, check_envelope, chunks_read_back, common_schema, register
 from jaxtraj.tables import column_units, with_status_names
 from jaxtraj.sweep import run as run_sweep
 
@@ -171,16 +171,20 @@ def _run_methods(cfg, inst: pd.DataFrame, progress: bool):
         }
         for form in m["forms"]:
             for method in m["names"]:
+                before = chunks_read_back()
                 res = run_sweep(_kernel(method, form, opts, capped), rows, chunk=m["chunk"],
                                 precision=cfg["precision"], progress=progress, desc=f"{method}/{form}")
+                # a resumed sweep's seconds are of the chunks it ran: no rate of every run over them
+                share = chunks_read_back() > before
                 t = res.table
                 t["method"], t["form"] = method, form
                 runs.append(t)
                 timings.append({
                     "form": form, "method": method, "velocity_cap": capped, "runs": len(t),
                     "compile_s": res.compile_s, "run_s": res.run_s,
-                    "runs_per_s": len(t) / res.run_s if res.run_s > 0 else math.inf,
-                    "evaluations_per_s": float(t["evaluations"].sum()) / res.run_s if res.run_s > 0 else math.inf,
+                    "runs_per_s": math.nan if share else len(t) / res.run_s if res.run_s > 0 else math.inf,
+                    "evaluations_per_s": (math.nan if share else float(t["evaluations"].sum()) / res.run_s
+                                          if res.run_s > 0 else math.inf),
                 })
     return pd.concat(runs, ignore_index=True), pd.DataFrame(timings)
 
@@ -320,7 +324,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                                _VALUE_UNITS)
     out.tables["timings"] = (timings, [
         "Wall time of one compiled, vmapped call over all moves of a group (capped or uncapped) and all starts; "
-        f"compile time apart. The grid optima of all moves took {t_grid:.2f} s. Machine and devices in manifest.json."],
+        f"compile time apart. The grid optima of all moves took {t_grid:.2f} s. Machine and devices in manifest.json."
+        + (" A rate is NaN where the sweep was resumed: its seconds are of the chunks it ran, not of every run."
+           if timings["runs_per_s"].isna().any() else "")],
         {"compile_s": "s", "run_s": "s", "runs_per_s": "1/s", "evaluations_per_s": "1/s"})
     paper_runs = runs[runs["instance_id"] == 0].drop(columns=["seed"])
     out.tables["paper_case_runs"] = (with_status_names(paper_runs), ["Every run on the paper's case."],

@@ -641,7 +641,9 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     for m in metrics:
         out.figures[f"tornado_{m.replace('.', '_')}"] = plots.tornado(
             oat_df[oat_df["metric"] == m].to_dict("records"), m, BT.unit_of(m),
-            title=f"{cfg['title']}: one at a time, {m}")
+            # the metric leads and the study's title is named as such: a planning metric under a title about
+            # the tracking error had read as a tracking error (a results review)
+            title=f"{m}, one parameter at a time\n(study: {cfg['title']})")
     out.timings = {"compile_and_run": round(elapsed, 4)}
     out.counts = {"parameters": len(names), "metrics": len(metrics), "points": int(len(pts)),
                   "seeds": int(len(seeds)) if _paths(metrics) else 0, "nonfinite_derivatives": nonfinite}

@@ -21,7 +21,7 @@ from jaxtraj import plots, profile, status
 from jaxtraj import specs as S
 from jaxtraj.config import Field, axis_values
 from jaxtraj.study import paper_comparison as PC
-from jaxtraj.study.base import Study, StudyOutput, check_envelope, common_schema, register
+from jaxtraj.study.base import Study, StudyOutput, check_envelope, chunks_read_back, common_schema, register
 from jaxtraj.tables import column_units, with_status_names
 
 NAME = "split_sweep"
@@ -218,7 +218,9 @@ def _base(cfg) -> S.Specs:
 
 def run(cfg: dict, progress: bool = True):
     move = cfg["move"]
+    before = chunks_read_back()
     res = peaks_table(cfg, progress)
+    read_back = chunks_read_back() - before
     df = res.table
     out = StudyOutput()
     n_flagged = int((df["status"] != status.OK).sum())
@@ -271,8 +273,11 @@ def run(cfg: dict, progress: bool = True):
     out.timings = {"compile": round(res.compile_s, 4), "run": round(res.run_s, 4)}
     out.counts = {"rows": int(len(df)), "flagged": n_flagged}
     rate = len(df) / res.run_s if res.run_s > 0 else float("inf")
+    # a resumed run's seconds are of the chunks it ran, not of every row: no rate (as base.rate_text)
+    timing = (f"resumed: {read_back} of the {res.n_chunks} chunks read back, the rest run in {res.run_s:.3f} s "
+              "(no rate: the seconds are of a share)" if read_back else f"run {res.run_s:.3f} s ({rate:.3g} rows/s)")
     out.summary = [
-        f"{len(df)} split ratios: compile {res.compile_s:.2f} s, run {res.run_s:.3f} s ({rate:.3g} rows/s)",
+        f"{len(df)} split ratios: compile {res.compile_s:.2f} s, {timing}",
         f"peak acceleration at w = {w0:g}: {a0:.2f} mm/s^2 (paper {PV.PEAK_ACCELERATION:g})",
         f"peak acceleration at w = {w1:g}: {paper_df['jaxtraj'][1]:.2f} mm/s^2 "
         f"(paper {PV.OPTIMISED_PEAK_ACCELERATION:g})",

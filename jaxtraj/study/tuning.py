@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from jaxtraj import answers
+from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import plots, profile
 from jaxtraj import progress as _progress  # `progress` is the runs' bar switch
@@ -216,7 +217,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         starts_tables.append(st_table)
         timings[f"{case}.tune"] = round(rep["time_s"], 3)
         out.figures[f"convergence_{case}"] = plots.tuning_convergence(
-            curves, f"{case}: {rep['objective_metric']} of each start's best feasible iterate ({rep['tuned']})")
+            curves, f"{case}: {rep['objective_metric']} of each start's best feasible iterate ({rep['tuned']})",
+            unit=BT.unit_of(rep["objective_metric"].strip("|")))
         if case != "joint":
             with _progress.step(f"computing the {case} case's gain grid"):
                 grid, wall, (kp, ki, kd) = _grid(cfg, case, progress)
