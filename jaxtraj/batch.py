@@ -147,8 +147,8 @@ def steps_text(n_steps: int) -> str:
 def check_size(n_rows: int, n_inputs: int, n_outputs: int | None, what: str, count: tuple | None = None) -> None:
     """Refuse, before anything is built or compiled, a batch whose table
     cannot fit the memory budget (:func:`jaxtraj.memory.budget`): its input
-    columns once and its output columns twice (the chunks and the table
-    assembled from them), 8 bytes a value.
+    and output columns, 8 bytes a value, times the copies a study holds
+    (:data:`jaxtraj.memory.TABLE_COPIES`).
 
     ``n_outputs=None``: the output columns are not known yet (they need a
     trace), so the inputs alone are a floor of the table: the refusal says
@@ -158,7 +158,7 @@ def check_size(n_rows: int, n_inputs: int, n_outputs: int | None, what: str, cou
     ``rows_per`` rows), not the rows."""
     from jaxtraj import memory
 
-    per_row = 8 * (n_inputs + 2 * (n_outputs or 0))
+    per_row = memory.table_row_bytes(8 * (n_inputs + (n_outputs or 0)))
     need = n_rows * per_row
     if need <= memory.budget():
         return

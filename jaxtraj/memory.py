@@ -64,12 +64,24 @@ def _load_jax():
 
 __all__ = ["DEFAULT_SHARE", "ENV_VAR", "MemoryBudgetError", "available_bytes", "budget_source", "default_budget",
            "parse_size", "format_bytes", "budget", "use", "estimate", "estimate_jaxpr", "compiled_bytes", "check_fits",
-           "largest_fitting", "pinned"]
+           "largest_fitting", "pinned", "TABLE_COPIES", "table_row_bytes"]
 
 #: share of the available memory a run is allowed by default
 DEFAULT_SHARE = 0.5
 #: environment variable that overrides the default budget (a size string)
 ENV_VAR = "JAXTRAJ_MEMORY_BUDGET"
+#: copies of a sweep's table (its input and output columns) that a study holds on the host at its peak: the
+#: chunks, the table assembled from them, the DataFrame, the study's derived tables, the writer's Arrow copy
+#: and a figure's points. Measured as the growth of the peak resident memory against a small run of the same
+#: study: 7.1 raw tables for split_sweep (1.5M rows of 6 values) and 5.4 for a tracking sweep (400k rows of
+#: 15; docs/faults.md, case 139). The budget had counted 1.8 (the inputs once, the outputs twice), and a run
+#: it accepted used 4x the memory it was given
+TABLE_COPIES = 8
+
+
+def table_row_bytes(value_bytes: int) -> int:
+    """The host memory a sweep's table takes per row, ``value_bytes`` a row's input and output values."""
+    return TABLE_COPIES * value_bytes
 
 
 class MemoryBudgetError(ValueError):

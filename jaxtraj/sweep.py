@@ -185,15 +185,16 @@ def _plan(kernel, n: int, size: int, rows: dict, fixed: dict, devs: list, desc: 
           row_size: str = "") -> tuple[int, _Entry]:
     """The chunk size that fits the memory budget, and its traced kernel.
 
-    The host holds the whole table (the input columns and every output
-    column, once as chunks and once assembled); a chunk's device memory is
+    The host holds the whole table (its input and output columns, as many
+    times as a study copies them: :data:`jaxtraj.memory.TABLE_COPIES`, measured); a chunk's device memory is
     the liveness estimate of its traced jaxpr (:mod:`jaxtraj.memory`). A
     table that cannot fit is refused; a chunk that cannot fit beside it is
     made smaller (the results do not depend on the chunk size)."""
     budget = _memory.budget()
     entry = _entry(kernel, size, rows, fixed, devs)
     out_avals = jax.tree.leaves(entry.out_info)
-    per_row = sum(v.dtype.itemsize for v in rows.values()) + 2 * sum(a.dtype.itemsize for a in out_avals)
+    per_row = _memory.table_row_bytes(sum(v.dtype.itemsize for v in rows.values())
+                                      + sum(a.dtype.itemsize for a in out_avals))
     table = n * per_row
     if table > budget:
         _memory.check_fits(table, f"{desc}: a table of {n:,} rows x {len(rows) + len(out_avals)} columns",

@@ -153,8 +153,8 @@ def test_study_file_edges_check_refuses_or_accepts_in_one_line(tmp_path_factory,
     (["study", "montecarlo", "--seeds", "100000000", "--memory-budget", "4G"], "the largest --seeds that fits is"),
     # not even one seed fits: the advice is a larger budget (it had said "the largest seeds.count that fits is 0")
     (["study", "montecarlo", "--memory-budget", "1K"],
-     "(set by --memory-budget); even seeds.count = 1 needs 3.75 KiB: raise the memory budget"),
-    (["study", "montecarlo", "--memory-budget", "1K", "--seeds", "5"], "even --seeds = 1 needs 3.75 KiB: raise"),
+     "(set by --memory-budget); even seeds.count = 1 needs 16.5 KiB: raise the memory budget"),
+    (["study", "montecarlo", "--memory-budget", "1K", "--seeds", "5"], "even --seeds = 1 needs 16.5 KiB: raise"),
     # a study's run pins the default budget: its refusal names the default, not --memory-budget (it had)
     (["study", "montecarlo", "--seeds", "1000000000"], "(--memory-budget, default 50% of the available memory)"),
     (["study", "pid_gains", "--memory-budget", "1M"], "the gain grid: a table of"),

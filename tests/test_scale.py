@@ -1018,3 +1018,23 @@ def test_a_resumed_split_sweep_gives_no_rate(tmp_path, monkeypatch, capsys):
     assert "resumed: 2 of the 5 chunks read back" in output.summary[0] and "rows/s" not in output.summary[0]
     _, fresh = run_study(str(toml), out=tmp_path / "fresh", progress=False)
     assert "rows/s" in fresh.summary[0]
+
+
+def test_the_budget_counts_the_copies_a_study_holds(tmp_path, capsys):
+    """A split_sweep of 1.5M splits was estimated at 126 MiB and accepted under 150M; its peak resident
+    memory grew by 611 MiB (the chunks, the assembled table, the DataFrame, the study's table, the writer's
+    Arrow copy, the figure). The table is counted as memory.TABLE_COPIES copies of its values (case 139),
+    and the advice is a count that passes."""
+    from jaxtraj import memory as M
+
+    toml = tmp_path / "ss.toml"
+    body = 'study = "split_sweep"\n[sweep]\nsplit = {{ start = 0.005, stop = 0.5, num = {n} }}\nchunk = 65536\n'
+    toml.write_text(body.format(n=1_500_000))
+    assert main(["study", str(toml), "--check", "--memory-budget", "150M"]) == 2
+    err = capsys.readouterr().err
+    need = 1_500_000 * M.TABLE_COPIES * 8 * 6  # the split and the 5 peak columns, 8 copies
+    assert f"a table of 1,500,000 rows x 6 columns: needs an estimated {M.format_bytes(need)}" in err, err
+    most = int(err.split("the largest that fits is ")[1].split(" rows")[0].replace(",", ""))
+    assert 100_000 < most and most * M.TABLE_COPIES * 48 <= 150 * 2**20, most
+    toml.write_text(body.format(n=most))
+    assert main(["study", str(toml), "--check", "--memory-budget", "150M"]) == 0, capsys.readouterr().err

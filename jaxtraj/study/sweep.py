@@ -33,6 +33,7 @@ from jaxtraj import batch as BT
 from jaxtraj import build as B
 from jaxtraj import config as _config
 from jaxtraj import feedback as FB
+from jaxtraj import memory
 from jaxtraj import montecarlo as MC
 from jaxtraj import plots
 from jaxtraj import specs as S
@@ -212,13 +213,13 @@ def _check_size(base, outputs: dict, n: int, n_axes: int, paths: tuple, precisio
         cols, need = BT.one_row(base, det, precision)
         if not step_axes:  # a row too large alone is said as such (rows of other sizes: _check_longest_row)
             _check_call(need, det, B.static_of(base).n_steps, source)
-        _check_beside(n, 8 * (n_axes + 2 * cols), 0 if step_axes else need, f"{source}: axes")
+        _check_beside(n, memory.table_row_bytes(8 * (n_axes + cols)), 0 if step_axes else need, f"{source}: axes")
     if paths:
         cols, need = BT.one_row(base, precision=precision, paths=paths)
         # the advice in the axes' rows, each run over every seed (it had counted rows x seeds: refused again)
         if not step_axes:
             _check_call(need, None, B.static_of(base).n_steps, source)
-        _check_beside(n, 8 * (n_axes + 2 + 2 * cols), 0 if step_axes else need,
+        _check_beside(n, memory.table_row_bytes(8 * (n_axes + 1 + cols)), 0 if step_axes else need,
                       f"{source}: axes x at.seeds.count = {n:,} x {base.seeds.count:,}", base.seeds.count)
 
 
@@ -232,8 +233,6 @@ def _check_beside(n: int, per_row: int, chunk: int, what: str, seeds: int = 0) -
     traced chunk of two rows estimates the same (316 KiB for the default
     tracking row; what two rows add is their outputs, a few values); 0 where
     each row's call is checked apart (step fields on an axis)."""
-    from jaxtraj import memory
-
     per = max(seeds, 1)
     most = memory.largest_fitting(per_row * per, chunk)
     if most >= 1:
