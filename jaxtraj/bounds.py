@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxtraj import grid as _grid
 from jaxtraj import objective as O
@@ -121,18 +122,23 @@ def min_duration(distance, amax, vmax=None, jmax=None, *, grid=None) -> MinTime:
     return MinTime(T, w, s, float(pk.velocity), float(pk.acceleration), float(pk.jerk))
 
 
-def _check_limits(distance, **limits) -> None:
-    """A finite distance and positive limits (a limit of 0 had divided by zero, a negative one had given a
-    duration; docs/faults.md, case 127)."""
+def _check_limits(distance, amax=None, caps=(), duration=None) -> None:
+    """A finite distance, a positive acceleration limit, caps ``(name, value)`` > 0 or inf (no cap, as
+    :func:`jaxtraj.objective.make_problem` spells it) and a duration >= 0 (a limit of 0 had divided by zero,
+    a negative one had given a duration; docs/faults.md, case 127)."""
     check_real("distance", distance)
-    for name, v in limits.items():
-        if v is not None:
+    if amax is not None:
+        check_real("amax", amax, lo=0.0, lo_open=True)
+    for name, v in caps:
+        if v is not None and not (np.ndim(v) == 0 and float(v) == math.inf):
             check_real(name, v, lo=0.0, lo_open=True)
+    if duration is not None:
+        check_real("duration", duration, lo=0.0)
 
 
 def bang_bang_duration(distance, amax, vmax=None) -> float:
     """Fastest rest-to-rest time with ``|a| <= amax`` (and ``|v| <= vmax``)."""
-    _check_limits(distance, amax=amax, vmax=vmax)
+    _check_limits(distance, amax, (("vmax", vmax),))
     D, a = abs(float(distance)), float(amax)
     if vmax is None or vmax * vmax / a >= D:
         return 2.0 * math.sqrt(D / a)
@@ -155,7 +161,7 @@ def scurve_duration(distance, amax, jmax, vmax=None) -> float:
     (``v * t_a(v) <= |distance|``, ``t_a`` the rise time) or ``vmax``; the
     duration is ``t_a(v) + |distance| / v``.
     """
-    _check_limits(distance, amax=amax, jmax=jmax, vmax=vmax)
+    _check_limits(distance, amax, (("jmax", jmax), ("vmax", vmax)))
     D, a, j = abs(float(distance)), float(amax), float(jmax)
     if D == 0:
         return 0.0
@@ -175,7 +181,7 @@ def scurve_peak_acceleration(distance, duration, jmax) -> float:
     """Least acceleration limit with which an S-curve of jerk limit ``jmax``
     does the move in ``duration`` (bisection on the monotone duration);
     ``inf`` when even an unlimited acceleration is too slow."""
-    _check_limits(distance, duration=duration, jmax=jmax)
+    _check_limits(distance, caps=(("jmax", jmax),), duration=duration)
     D, T, j = abs(float(distance)), float(duration), float(jmax)
     if scurve_duration(D, 1e30, j) > T:
         return math.inf

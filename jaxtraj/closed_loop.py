@@ -167,20 +167,19 @@ def _check_loop(profile, Ad, Bd, gains, pid_opts, opts: LoopOptions):
     with status OK (an API review; docs/faults.md, case 126)."""
     _pid.check_gains(gains, pid_opts, opts.dt)
     n = opts.n_steps
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n_steps = {n!r}: must be an integer >= 1")
+    # a whole number in any spelling (2500, 2500.0, np.int64, a concrete 0-d array) is a step count
+    whole = not isinstance(n, bool) and np.ndim(n) == 0 and np.isfinite(float(n)) and float(n) == int(float(n))
+    if not whole or float(n) < 1:
+        shown = n if isinstance(n, (int, float, bool)) else (float(n) if np.ndim(n) == 0 else np.asarray(n).tolist())
+        raise ValueError(f"n_steps = {shown!r}: must be a whole number >= 1")
     for name in ("settle_band", "noise", "load_noise", "load_step_time"):
         check_real(name, getattr(opts, name), lo=0.0)
     check_real("diverge", opts.diverge, lo=0.0, lo_open=True)
     for name in ("load", "load_step"):
         check_real(name, getattr(opts, name))
-    dtypes = {"profile": profile.coeffs.dtype, "Ad": jnp.result_type(Ad), "Bd": jnp.result_type(Bd)}
-    # a Python number or an integer gain takes the plant's dtype
-    dtypes.update({f"gains.{k}": jnp.result_type(g) for k, g in zip(gains._fields, gains)
-                   if not isinstance(g, (int, float)) and jnp.issubdtype(jnp.result_type(g), jnp.inexact)})
-    if len(set(dtypes.values())) > 1:
-        raise ValueError("the loop's arrays must share one dtype: "
-                         + ", ".join(f"{k} {jnp.dtype(v).name}" for k, v in dtypes.items()))
+    if not jnp.issubdtype(jnp.result_type(Ad), jnp.floating):
+        raise ValueError(f"Ad of dtype {jnp.dtype(jnp.result_type(Ad)).name}: the plant sets the loop's float dtype "
+                         "(float32 or float64)")
 
 
 def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None):
@@ -188,9 +187,12 @@ def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None
         raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
     _check_loop(profile, Ad, Bd, gains, pid_opts, opts)
     dtype = Ad.dtype
-    # Python numbers and integers take the plant's dtype (float32 gains had met a float64 scan carry)
-    gains = _pid.PIDGains(*(g if jnp.issubdtype(jnp.result_type(g), jnp.inexact) and not isinstance(g, float)
-                            else jnp.asarray(g, dtype) for g in gains))
+    # the loop runs in the plant's dtype: the input matrix, the gains and the plan take it (a float64 plan with
+    # a float32 plant, or float32 gains with a float64 one, had met a scan carry of two dtypes: a cryptic
+    # TypeError). Where they already share it, as in every sweep, nothing is cast
+    Bd = jnp.asarray(Bd, dtype)
+    gains = _pid.PIDGains(*(jnp.asarray(g, dtype) for g in gains))
+    profile = P.Profile(*(jnp.asarray(a, dtype) for a in profile))
     dt = jnp.asarray(opts.dt, dtype)
     n = int(opts.n_steps)
     ctrl = _pid.pid_controller(gains, dt, pid_opts)

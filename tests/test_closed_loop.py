@@ -182,8 +182,9 @@ def test_bad_gains_and_options(gains, opts, match):
     (PID.PIDOptions(u_min=10.0, u_max=-10.0), OPTS, "u_min = 10, u_max = -10: the saturation band"),
     # these had given metrics with status OK (an RMS of 0 for a negative dt, NaN for no step)
     (PID.PIDOptions(), CL.LoopOptions(dt=-1e-3), "dt = -0.001: must be a finite number > 0"),
-    (PID.PIDOptions(), CL.LoopOptions(n_steps=0), "n_steps = 0: must be an integer >= 1"),
-    (PID.PIDOptions(), CL.LoopOptions(n_steps=2500.7), "n_steps = 2500.7: must be an integer >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps=0), "n_steps = 0: must be a whole number >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps=2500.7), "n_steps = 2500.7: must be a whole number >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps=jnp.asarray(-3)), r"n_steps = -3.0: must be a whole number >= 1"),
     (PID.PIDOptions(), CL.LoopOptions(noise=-0.1), "noise = -0.1: must be a finite number >= 0"),
     (PID.PIDOptions(), CL.LoopOptions(diverge=0.0), "diverge = 0: must be a finite number > 0"),
 ])
@@ -202,17 +203,26 @@ def test_the_frequency_tools_refuse_a_sample_time_that_is_not_positive(f):
         f(DISC.Ad, DISC.Bd, GAINS, 1e-3, tf=-0.1)
 
 
-def test_the_loops_arrays_share_one_dtype_and_python_gains_take_the_plants():
-    """A float32 plant with Python-number gains ran into a scan carry of two dtypes (a cryptic TypeError);
-    Python numbers now take the plant's dtype, and arrays of two dtypes are refused naming each."""
+def test_the_loop_runs_in_the_plants_dtype_whatever_the_plans_and_gains():
+    """A float64 plan with a float32 plant (or float32 gains with a float64 one) had met a scan carry of two
+    dtypes, a cryptic TypeError; the plan, the input matrix and the gains take the plant's dtype (a first
+    fix had refused a float32 plan with a float64 plant, which ran before: a diff review)."""
     prof32 = P.three_stage_split(jnp.float32(2.0), jnp.float32(120.0), jnp.float32(0.21))
-    Ad, Bd = DISC.Ad.astype(jnp.float32), DISC.Bd.astype(jnp.float32)
-    m = CL.simulate(prof32, Ad, Bd, PID.PIDGains(2.0, 5.0, 0.02), opts=OPTS)
-    assert m.rms_error.dtype == jnp.float32 and int(m.status) == status.OK
+    Ad32, Bd32 = DISC.Ad.astype(jnp.float32), DISC.Bd.astype(jnp.float32)
     ref = CL.simulate(PROF, DISC.Ad, DISC.Bd, GAINS, opts=OPTS)
-    assert float(m.rms_error) == pytest.approx(float(ref.rms_error), rel=1e-3)  # float32 against float64
-    with pytest.raises(ValueError, match="must share one dtype: profile float64, Ad float32, Bd float32"):
-        CL.simulate(PROF, Ad, Bd, PID.PIDGains(2.0, 5.0, 0.02), opts=OPTS)
+    for prof, Ad, Bd, gains, dtype, rel in (
+            (prof32, Ad32, Bd32, PID.PIDGains(2.0, 5.0, 0.02), jnp.float32, 1e-3),  # Python gains
+            (PROF, Ad32, Bd32, GAINS, jnp.float32, 1e-3),  # a float64 plan, float64 gains, a float32 plant
+            (prof32, DISC.Ad, DISC.Bd, PID.PIDGains(*(jnp.float32(g) for g in GAINS)), jnp.float64, 1e-6),
+            (PROF, DISC.Ad, Bd32, GAINS, jnp.float64, 1e-6)):  # the input matrix takes the plant's dtype too
+        m = CL.simulate(prof, Ad, Bd, gains, opts=OPTS)
+        assert m.rms_error.dtype == dtype and int(m.status) == status.OK
+        assert float(m.rms_error) == pytest.approx(float(ref.rms_error), rel=rel)  # rounding of the inputs only
+    # a step count in any whole spelling is the same run
+    for n in (2500.0, np.int64(2500), jnp.asarray(2500)):
+        m = CL.simulate(PROF, DISC.Ad, DISC.Bd, GAINS, opts=OPTS._replace(n_steps=n))
+        assert float(m.rms_error) == float(CL.simulate(PROF, DISC.Ad, DISC.Bd, GAINS,
+                                                       opts=OPTS._replace(n_steps=2500)).rms_error)
 
 
 def test_integer_gains_become_floats():

@@ -494,7 +494,7 @@ def test_in_float32_the_merit_resolves_a_small_violation_and_the_search_leaves_a
     assert r.value.dtype == jnp.float32 and (np.asarray(ok) == status.OK).all(), np.asarray(r.value)
 
 
-@pytest.mark.parametrize("method", Opt.METHODS)
+@pytest.mark.parametrize("method", ["adam", "lbfgs"])  # the search steps in x, where an edge has no trap
 def test_a_start_on_the_unit_cubes_edge_moves_off_it(method):
     """u = (1 - cos z) / 2 has no slope at u = 0 or 1: a gradient start with a coordinate exactly there had
     never moved it (4545 against the optimum's 172.8 from u0 = [0, 0.5], reported converged; an API review).
@@ -652,12 +652,21 @@ def test_the_shortest_move_under_a_velocity_cap_is_slsqps(vmax):
     (lambda: B.bang_bang_duration(120.0, 200.0, vmax=-5.0), "vmax = -5"),
     (lambda: B.scurve_duration(math.nan, 200.0, 720.0), "distance = nan: must be a finite number"),
     (lambda: B.scurve_duration(120.0, 200.0, 0.0), "jmax = 0: must be a finite number > 0"),
-    (lambda: B.scurve_peak_acceleration(120.0, -2.0, 720.0), "duration = -2: must be a finite number > 0"),
+    (lambda: B.scurve_peak_acceleration(120.0, -2.0, 720.0), "duration = -2: must be a finite number >= 0"),
 ])
 def test_the_closed_form_bounds_refuse_limits_that_are_not_positive(call, match):
     # a zero limit had raised ZeroDivisionError and a negative one had returned a duration (an API review)
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_the_closed_form_bounds_take_an_infinite_cap_as_none():
+    # inf is how make_problem spells "no cap": a first form of the checks had refused it (a diff review)
+    assert B.bang_bang_duration(120.0, 100.0, math.inf) == B.bang_bang_duration(120.0, 100.0)
+    assert B.scurve_duration(120.0, 100.0, 1000.0, math.inf) == B.scurve_duration(120.0, 100.0, 1000.0)
+    assert B.scurve_duration(120.0, 100.0, math.inf) == pytest.approx(B.bang_bang_duration(120.0, 100.0),
+                                                                       rel=1e-12)  # no jerk limit
+    assert math.isinf(B.scurve_peak_acceleration(120.0, 0.0, 1000.0))  # no acceleration does it in no time
 
 
 def test_bang_bang_closed_forms():
