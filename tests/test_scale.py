@@ -76,6 +76,17 @@ def _manifest(folder: Path) -> dict:
     return json.loads((folder / "manifest.json").read_text())
 
 
+def _cut_after_two_chunks(tmp_path: Path, monkeypatch, capsys) -> tuple[Path, Path]:
+    """The small study, interrupted (SIGINT) once two chunks are parts: its file and the staging folder."""
+    study = _study(tmp_path)
+    monkeypatch.setenv(parts.FAULT_ENV, "2:INT")
+    with pytest.raises(KeyboardInterrupt):
+        run_study(str(study), out=tmp_path / "out", progress=False)
+    monkeypatch.delenv(parts.FAULT_ENV)
+    capsys.readouterr()
+    return study, tmp_path / ".out.partial"
+
+
 def test_sigkill_mid_sweep_then_resume_equals_uninterrupted(tmp_path, monkeypatch):
     study = _study(tmp_path)
     killed = _cli("study", str(study), "--out", str(tmp_path / "out"), "--no-progress",
@@ -116,13 +127,7 @@ def test_a_resume_says_why_it_cannot_use_the_finished_chunks(tmp_path, capsys, m
     chunks removed; a resume whose chunks no longer fit the budget recomputed them all without a word."""
     from jaxtraj import sweep as SW
 
-    study = _study(tmp_path)
-    monkeypatch.setenv(parts.FAULT_ENV, "2:INT")
-    with pytest.raises(KeyboardInterrupt):
-        run_study(str(study), out=tmp_path / "out", progress=False)
-    monkeypatch.delenv(parts.FAULT_ENV)
-    capsys.readouterr()
-    staging = tmp_path / ".out.partial"
+    study, staging = _cut_after_two_chunks(tmp_path, monkeypatch, capsys)
     run_json = (staging / "run.json").read_bytes()
     (staging / "run.json").write_text("{garbage")
     argv = ["study", str(study), "--out", str(tmp_path / "out"), "--no-progress", "--resume"]
@@ -896,13 +901,7 @@ def test_a_resume_refuses_the_finished_chunks_of_other_source_code(tmp_path, cap
     one table under the new commit's name (docs/faults.md, case 138). run.json records the source digest."""
     from jaxtraj import results
 
-    study = _study(tmp_path)
-    monkeypatch.setenv(parts.FAULT_ENV, "2:INT")
-    with pytest.raises(KeyboardInterrupt):
-        run_study(str(study), out=tmp_path / "out", progress=False)
-    monkeypatch.delenv(parts.FAULT_ENV)
-    capsys.readouterr()
-    staging = tmp_path / ".out.partial"
+    study, staging = _cut_after_two_chunks(tmp_path, monkeypatch, capsys)
     assert json.loads((staging / "run.json").read_text())["source"] == results.source_digest()
     monkeypatch.setattr(results, "source_digest", lambda: "f" * 64)  # the code edited since
     argv = ["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"]
