@@ -159,7 +159,7 @@ def _draws_load(opts: LoopOptions, key) -> bool:
     return key is not None and not (isinstance(opts.load_noise, (int, float)) and opts.load_noise == 0)
 
 
-def _check_loop(profile, Ad, Bd, gains, pid_opts, opts: LoopOptions):
+def _check_loop(Ad, gains, pid_opts, opts: LoopOptions):
     """Raise ``ValueError`` for bad concrete inputs of a direct call, naming the
     field (traced values, a sweep's rows, are not checked: the specs checked
     them). A misspelt option (``derivative="Error"``) had run another
@@ -185,7 +185,7 @@ def _check_loop(profile, Ad, Bd, gains, pid_opts, opts: LoopOptions):
 def _loop(profile, Ad, Bd, gains, pid_opts, opts, fb, key, record, n_active=None):
     if record not in ("metrics", "trajectory"):
         raise ValueError(f"record = {record!r}: must be 'metrics' or 'trajectory'")
-    _check_loop(profile, Ad, Bd, gains, pid_opts, opts)
+    _check_loop(Ad, gains, pid_opts, opts)
     dtype = Ad.dtype
     # the loop runs in the plant's dtype: the input matrix, the gains and the plan take it (a float64 plan with
     # a float32 plant, or float32 gains with a float64 one, had met a scan carry of two dtypes: a cryptic

@@ -594,7 +594,7 @@ def tuning_convergence(curves: list, title: str = "", unit: str = ""):
     for n, (k, (ev, obj)) in enumerate(drawn):
         ax.step(ev, obj, where="post", lw=1, alpha=0.8, label=f"start {k}" if n < 10 else None)
     # the legend had listed starts that drew no line (a results review): they are named apart
-    none = [k for k in range(len(curves)) if k not in dict(drawn)]
+    none = sorted(set(range(len(curves))) - {k for k, _ in drawn})
     if none:
         ax.plot([], [], " ", label=f"no feasible iterate: start{'s' if len(none) > 1 else ''} "
                                    + ", ".join(str(k) for k in none))

@@ -122,7 +122,7 @@ def check_target(target: Path, fingerprint: str, force: bool = False) -> None:
         raise ResultsError(f"--out {target}: holds files without a jaxtraj manifest ({shown}); jaxtraj replaces "
                            "only a folder a study wrote, never this one (not even with --force): choose another "
                            "--out")
-    foreign = [e for e in entries if e not in written_files(manifest)]
+    foreign = _foreign(target)
     if foreign:
         shown = ", ".join(repr(e) for e in foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise ResultsError(f"--out {target}: holds {shown}, which its manifest does not list (jaxtraj did not "

@@ -182,11 +182,15 @@ def _run_methods(cfg, inst: pd.DataFrame, progress: bool):
                 timings.append({
                     "form": form, "method": method, "velocity_cap": capped, "runs": len(t),
                     "compile_s": res.compile_s, "run_s": res.run_s,
-                    "runs_per_s": math.nan if share else len(t) / res.run_s if res.run_s > 0 else math.inf,
-                    "evaluations_per_s": (math.nan if share else float(t["evaluations"].sum()) / res.run_s
-                                          if res.run_s > 0 else math.inf),
+                    "runs_per_s": _rate(len(t), res.run_s, share),
+                    "evaluations_per_s": _rate(float(t["evaluations"].sum()), res.run_s, share),
                 })
     return pd.concat(runs, ignore_index=True), pd.DataFrame(timings)
+
+
+def _rate(count: float, run_s: float, resumed: bool) -> float:
+    """Per second of a sweep's run; NaN where it was resumed (its seconds are of a share of the chunks)."""
+    return math.nan if resumed else count / run_s if run_s > 0 else math.inf
 
 
 def _grid_optima(cfg, inst: pd.DataFrame) -> pd.DataFrame:
