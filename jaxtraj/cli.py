@@ -668,7 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("folder", metavar="FOLDER", help="a study's results folder, e.g. results/paper")
     sh.add_argument("table", metavar="TABLE", nargs="?", default=None,
                     help="one table (e.g. paper_claims, with or without .md/.csv/.parquet): its Markdown, every row "
-                         "when it has up to 40, else an excerpt and where every row is")
+                         "when it has up to 200, else an excerpt and where every row is")
     sh.add_argument("--json", action="store_true",
                     help="one JSON object: the essentials and the tables as records (TABLE: every row)")
     sh.set_defaults(func=_cmd_show)

@@ -16,11 +16,11 @@ Choices made here:
   (every stem with a ``.parquet`` or ``.csv`` file).
 * **Which tables the overview prints.** Without a table name, a table is
   printed as its Markdown file (units in the header, notes below) when that
-  file shows every row; a table whose Markdown is an excerpt (more than 40
+  file shows every row; a table whose Markdown is an excerpt (more than 200
   rows: ``Showing K of N rows``, as :func:`jaxtraj.tables.to_markdown` writes
   it) is listed by name with its row count and the command that shows it.
 * **One table.** ``show FOLDER TABLE`` prints that table's Markdown file as it
-  was written. For a table of up to 40 rows that is every row; for a bigger
+  was written. For a table of up to 200 rows that is every row; for a bigger
   one it is the evenly spaced excerpt, followed by where every row is (the
   Parquet file, and the CSV where there is one). With ``--json`` every row
   comes from the Parquet file (the CSV where there is no Parquet, or where
@@ -50,8 +50,8 @@ from jaxtraj.config import did_you_mean
 __all__ = ["ShowError", "Table", "report", "lines", "as_json", "read_manifest", "find_tables", "essentials",
            "MARKDOWN_ROWS"]
 
-#: rows a Markdown table shows in full (jaxtraj.tables.write_table's default max_rows)
-MARKDOWN_ROWS = 40
+#: rows a Markdown table shows whole (jaxtraj.tables.WHOLE_ROWS, not imported here: it would import pandas)
+MARKDOWN_ROWS = 200
 #: the files of a table (jaxtraj.tables.write_table writes them; a big table has no CSV)
 EXTENSIONS = (".csv", ".parquet", ".md")
 NA = "n/a"
@@ -289,7 +289,7 @@ def _markdown(p: Path, t: Table) -> str:
     df, units, source = _frame(p, t, with_source=True)
     df = df.rename(columns={c: f"{c} [{u}]" for c, u in units.items()})
     why = f"{t.name}.md holds no table" if md.is_file() else f"no {t.name}.md"
-    return to_markdown(df, max_rows=MARKDOWN_ROWS,
+    return to_markdown(df, whole_rows=MARKDOWN_ROWS,
                        notes=[f"(rendered from {source}{'' if source.endswith('.parquet') else ', without units'}: "
                               f"{why})"])
 

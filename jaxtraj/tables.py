@@ -2,9 +2,11 @@
 
 Every file is written to a temporary name in the same folder and renamed into
 place, so that a crash never leaves a truncated Parquet file ("magic bytes not
-found") or half a CSV behind. Markdown is for reading in a report: long tables
-are shown as evenly spaced rows with a note saying so; the CSV and Parquet
-files always hold every row. Tables above :data:`CSV_MAX_CELLS` cells (the
+found") or half a CSV behind. Markdown is for reading in a report: a table of
+up to :data:`WHOLE_ROWS` rows (every summary table of the shipped studies) is
+shown whole; a longer one (a raw per-run table) as :data:`EXCERPT_ROWS`
+evenly spaced rows with a note saying so. The CSV and Parquet files always
+hold every row. Tables above :data:`CSV_MAX_CELLS` cells (the
 raw run tables of the big studies) get no CSV, which says so in its Markdown.
 """
 
@@ -65,14 +67,22 @@ def _cell(x, digits: int) -> str:
     return str(x).replace("|", "\\|")
 
 
-def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: list[str] | None = None,
+#: a table of up to this many rows is shown whole in its Markdown: a summary table (montecarlo's 144 statistics
+#: rows, search_vs_gradient's 108 moves) cut to an excerpt could leave out the very row a reader looks for
+WHOLE_ROWS = 200
+#: the rows of a longer table's excerpt (a raw per-run table: thousands of rows), evenly spaced
+EXCERPT_ROWS = 40
+
+
+def to_markdown(df: pd.DataFrame, whole_rows: int = WHOLE_ROWS, digits: int = 6, notes: list[str] | None = None,
                 held_by: str = "the CSV and Parquet files hold") -> str:
-    """A GitHub-flavoured Markdown table of ``df`` (at most ``max_rows`` rows,
-    evenly spaced, first and last included), followed by ``notes``;
+    """A GitHub-flavoured Markdown table of ``df``, followed by ``notes``:
+    every row when it has up to ``whole_rows``, else :data:`EXCERPT_ROWS`
+    evenly spaced rows (first and last included) and a note that says so;
     ``held_by`` names the files that hold every row, for a table cut short."""
     n = len(df)
-    if n > max_rows:
-        idx = np.unique(np.linspace(0, n - 1, max_rows).round().astype(int))
+    if n > whole_rows:
+        idx = np.unique(np.linspace(0, n - 1, min(EXCERPT_ROWS, whole_rows)).round().astype(int))
         shown = df.iloc[idx]
     else:
         shown = df
@@ -80,7 +90,7 @@ def to_markdown(df: pd.DataFrame, max_rows: int = 40, digits: int = 6, notes: li
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     for _, row in shown.iterrows():
         lines.append("| " + " | ".join(_cell(v, digits) for v in row.tolist()) + " |")
-    if n > max_rows:
+    if n > whole_rows:
         lines.append("")
         lines.append(f"Showing {len(shown)} of {n} rows, evenly spaced; {held_by} all rows.")
     if n == 0:
@@ -112,7 +122,7 @@ def _parquet(df: pd.DataFrame, units: dict) -> bytes:
 
 
 def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | None = None,
-                max_rows: int = 40, units: dict | None = None) -> list[str]:
+                units: dict | None = None) -> list[str]:
     """Write ``df`` as ``name.csv`` (up to :data:`CSV_MAX_CELLS` cells),
     ``name.parquet`` and ``name.md`` in ``folder``; return the file names
     written. ``units`` (column -> unit) go into the Parquet schema's field
@@ -134,7 +144,7 @@ def write_table(folder: Path, name: str, df: pd.DataFrame, notes: list[str] | No
     shown = df.rename(columns={c: f"{c} [{u}]" for c, u in units.items()})
     # a table too large for CSV is held whole by its Parquet file alone (its note had named a CSV too)
     held_by = "the CSV and Parquet files hold" if f"{name}.csv" in files else f"{name}.parquet holds"
-    atomic_write_text(folder / f"{name}.md", to_markdown(shown, max_rows=max_rows, notes=notes, held_by=held_by))
+    atomic_write_text(folder / f"{name}.md", to_markdown(shown, notes=notes, held_by=held_by))
     return files + [f"{name}.parquet", f"{name}.md"]
 
 

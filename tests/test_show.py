@@ -35,7 +35,7 @@ def mine(tmp_path):
     short table with units and a NaN, and a long one (its Markdown an excerpt)."""
     d = tmp_path / "mine"
     small = pd.DataFrame({"kp": [50.0, 300.0], "rms_error": [0.2, np.nan], "verdict": ["holds", "fails"]})
-    big = pd.DataFrame({"seed": np.arange(100), "rms_error": np.linspace(0.1, 0.2, 100)})
+    big = pd.DataFrame({"seed": np.arange(300), "rms_error": np.linspace(0.1, 0.2, 300)})
     files = write_table(d, "small", small, notes=["A note."], units={"kp": "V/mm", "rms_error": "mm"})
     files += write_table(d, "big", big, units={"rms_error": "mm"})
     (d / "manifest.json").write_text(json.dumps({"study": "mine", "title": "an old folder", "tables": files}))
@@ -104,7 +104,7 @@ def test_older_manifest_prints_na(capsys, mine):
     assert "  study        mine" in lines and "  quick        n/a" in lines
     # the short table in full, with its units and notes; the long one named, with its command
     assert "| kp [V/mm] | rms_error [mm] | verdict |" in lines and "A note." in lines
-    assert f"## big (100 rows; not printed, its Markdown shows 40 of them): jaxtraj show {mine} big" in lines
+    assert f"## big (300 rows; not printed, its Markdown shows 40 of them): jaxtraj show {mine} big" in lines
     rc, out, _ = _main(capsys, "show", mine, "--json")
     d = json.loads(out)
     assert d["source"] is None and d["git"] == {"commit": None, "dirty": None} and d["timings_s"] is None
@@ -112,16 +112,16 @@ def test_older_manifest_prints_na(capsys, mine):
     assert small["units"] == {"kp": "V/mm", "rms_error": "mm"} and small["notes"] == ["A note."]
     assert small["records"] == [{"kp": 50.0, "rms_error": 0.2, "verdict": "holds"},
                                 {"kp": 300.0, "rms_error": None, "verdict": "fails"}]
-    assert big["records"] is None and big["rows"] == 100
+    assert big["records"] is None and big["rows"] == 300
 
 
 def test_a_long_table_by_name(capsys, mine):
     rc, out, _ = _main(capsys, "show", mine, "big")
     assert rc == 0
-    assert "Showing 40 of 100 rows" in out and f"Every row (100 rows) is in {mine / 'big.parquet'}" in out
+    assert "Showing 40 of 300 rows" in out and f"Every row (300 rows) is in {mine / 'big.parquet'}" in out
     rc, out, _ = _main(capsys, "show", mine, "big.md", "--json")
     t = json.loads(out)["tables"][0]
-    assert rc == 0 and len(t["records"]) == 100 and t["records"][-1] == {"seed": 99, "rms_error": 0.2}
+    assert rc == 0 and len(t["records"]) == 300 and t["records"][-1] == {"seed": 299, "rms_error": 0.2}
 
 
 def test_a_long_table_whose_data_files_are_not_there(capsys, mine):
@@ -129,10 +129,10 @@ def test_a_long_table_whose_data_files_are_not_there(capsys, mine):
     (mine / "big.parquet").unlink()
     (mine / "big.csv").unlink()
     rc, out, _ = _main(capsys, "show", mine)
-    assert rc == 0 and "## big (100 rows; not printed, its Markdown shows 40 of them)" in out
+    assert rc == 0 and "## big (300 rows; not printed, its Markdown shows 40 of them)" in out
     rc, out, _ = _main(capsys, "show", mine, "big")
-    assert rc == 0 and "Showing 40 of 100 rows" in out
-    assert f"Every row (100 rows) would be in {mine / 'big.parquet'}, which is not in the folder" in out
+    assert rc == 0 and "Showing 40 of 300 rows" in out
+    assert f"Every row (300 rows) would be in {mine / 'big.parquet'}, which is not in the folder" in out
     rc, _, err = _main(capsys, "show", mine, "big", "--json")
     assert rc == 2 and "TABLE = 'big': no big.parquet or big.csv in" in err and len(err.strip().splitlines()) == 1
     # the folder's summary says which of its files are gone ("missing" only when all are)
@@ -144,7 +144,7 @@ def test_a_long_table_whose_data_files_are_not_there(capsys, mine):
 def test_manifest_without_a_table_list(capsys, mine):
     (mine / "manifest.json").write_text(json.dumps({"study": "older"}))
     rc, out, _ = _main(capsys, "show", mine)
-    assert rc == 0 and "big (100 rows), small (2 rows) (found in the folder: the manifest lists none)" in out
+    assert rc == 0 and "big (300 rows), small (2 rows) (found in the folder: the manifest lists none)" in out
     assert "| kp [V/mm] | rms_error [mm] | verdict |" in out
 
 

@@ -120,17 +120,17 @@ def test_big_tables_get_parquet_and_markdown_but_no_csv(tmp_path, monkeypatch):
 
     from jaxtraj import tables
 
-    monkeypatch.setattr(tables, "CSV_MAX_CELLS", 100)
+    monkeypatch.setattr(tables, "CSV_MAX_CELLS", 500)
     small = pd.DataFrame({"a": np.arange(10), "b": np.arange(10.0)})
-    big = pd.DataFrame({"a": np.arange(60), "b": np.arange(60.0)})
+    big = pd.DataFrame({"a": np.arange(260), "b": np.arange(260.0)})
     assert tables.write_table(tmp_path, "small", small) == ["small.csv", "small.parquet", "small.md"]
     assert tables.write_table(tmp_path, "big", big) == ["big.parquet", "big.md"]
     assert not (tmp_path / "big.csv").exists()
-    assert "No CSV: 120 cells" in (tmp_path / "big.md").read_text()
+    assert "No CSV: 520 cells" in (tmp_path / "big.md").read_text()
     # a table cut short names the files that hold every row: no CSV where none was written
     assert "evenly spaced; big.parquet holds all rows." in (tmp_path / "big.md").read_text()
     assert "CSV and Parquet" not in (tmp_path / "big.md").read_text()
-    long = pd.DataFrame({"a": np.arange(50), "b": np.arange(50.0)})  # 100 cells: a CSV, and too long to show
+    long = pd.DataFrame({"a": np.arange(250), "b": np.arange(250.0)})  # 500 cells: a CSV, and too long to show
     assert tables.write_table(tmp_path, "long", long) == ["long.csv", "long.parquet", "long.md"]
     assert "evenly spaced; the CSV and Parquet files hold all rows." in (tmp_path / "long.md").read_text()
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "big.parquet"), big)
@@ -178,3 +178,20 @@ def test_a_nullable_float_columns_nan_and_na_are_empty_in_the_csv_as_a_plain_one
     assert tables.to_markdown(df).splitlines()[2:5] == ["| NaN | NaN |", "| 1 | 2 |", "| 2 | n/a |"]
     back = pd.read_parquet(tmp_path / "t.parquet")
     assert back["ci"].iloc[1] == 2.0 and back["ci"].isna().tolist() == [True, False, True]
+
+
+def test_a_summary_table_is_shown_whole_and_a_raw_one_as_an_excerpt():
+    """The Markdown of montecarlo's 144 statistics rows had been cut to 40, leaving out most gain sets' rows (a
+    results review): a table of up to ``WHOLE_ROWS`` rows is shown whole, a longer one as ``EXCERPT_ROWS`` evenly
+    spaced rows, first and last included; ``jaxtraj show`` reads the same bound."""
+    import pandas as pd
+
+    from jaxtraj import show, tables
+
+    assert show.MARKDOWN_ROWS == tables.WHOLE_ROWS == 200 and tables.EXCERPT_ROWS == 40
+    summary = tables.to_markdown(pd.DataFrame({"k": np.arange(144)})).splitlines()
+    assert summary[2:] == [f"| {k} |" for k in range(144)]  # every row, and no note
+    raw = tables.to_markdown(pd.DataFrame({"k": np.arange(201)})).splitlines()
+    rows = [int(ln.strip("| ")) for ln in raw[2:] if ln.startswith("|")]
+    assert len(rows) == 40 and rows[0] == 0 and rows[-1] == 200 and np.all(np.diff(rows) > 0)
+    assert raw[-1] == "Showing 40 of 201 rows, evenly spaced; the CSV and Parquet files hold all rows."
