@@ -847,8 +847,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as exc:  # a full disk, a read-only or vanished output folder: what the user can fix
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        kept = "".join(f"; {note}" for note in getattr(exc, "__notes__", ()))  # the finished chunks a resume uses
         print(f"jaxtraj: error: {_out_flag(args, exc)}{exc.strerror or exc}{where}; nothing already written was "
-              "changed", file=sys.stderr)
+              f"changed{kept}", file=sys.stderr)
         return 2
     except Exception as exc:  # a bug: one line and the traceback in a log, never a wall of text
         if "RESOURCE_EXHAUSTED" in str(exc) or "Out of memory" in str(exc):

@@ -40,7 +40,7 @@ import numpy as np
 
 from jaxtraj import interrupts
 
-__all__ = ["PartStore", "CallParts", "active", "use", "fingerprint", "fsync_dir"]
+__all__ = ["PartStore", "CallParts", "active", "use", "fingerprint", "fsync_dir", "named"]
 
 _ACTIVE: contextvars.ContextVar = contextvars.ContextVar("jaxtraj_parts", default=None)
 
@@ -72,6 +72,14 @@ def fsync_dir(folder: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def named(exc: OSError, path: Path) -> OSError:
+    """``exc`` naming ``path`` where it names no file (a failed ``write`` or ``fsync`` on an open file: "No
+    space left on device" and nothing else), so that the error line says where the disk filled."""
+    if exc.filename is not None:
+        return exc
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
 
 
 def fingerprint(name: str, rows: dict, fixed: dict, size: int, dtype: str, outputs: dict | None = None) -> str:
@@ -257,20 +265,29 @@ class CallParts:
         data = _encode(arrays)
         p = self.path(chunk)
         tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, p)
+        except OSError as exc:
+            # a full disk: the cut file goes (it holds the space a resume needs) and the error names the part,
+            # where a failed write names no file at all
+            tmp.unlink(missing_ok=True)
+            raise named(exc, p) from None
         fsync_dir(p.parent)
         _fault(self.store.written + 1, "renamed")
         line = json.dumps({"file": p.name, "call": self.call, "chunk": chunk, "start": start, "stop": stop,
                            "rows": stop - start, "size": size, "name": name, "fp": self.fp, "bytes": len(data),
                            "sha256": hashlib.sha256(data).hexdigest(), "process": self.store.process})
-        with open(self.store.journal, "a") as fh:
-            fh.write(line + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+        try:
+            with open(self.store.journal, "a") as fh:
+                fh.write(line + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:  # the part is on disk but not journaled: a resume computes it again
+            raise named(exc, self.store.journal) from None
         self.store.written += 1
         _fault(self.store.written)
 

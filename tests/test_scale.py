@@ -877,6 +877,58 @@ def test_an_interrupt_a_library_turned_into_an_error_is_reported_as_the_interrup
     assert "Can't close the ZIP file" in text and getattr(exc, "__name__", type(exc).__name__) in text, text
 
 
+def test_a_disk_that_fills_mid_run_is_named_and_the_finished_chunks_resume(tmp_path, capsys, monkeypatch):
+    """A disk that fills while a part is written had given "No space left on device; nothing already written
+    was changed": no file (a failed write names none), no word of the finished chunks, and the cut part's
+    temporary file left holding the space. The line now names the part and says how to go on; the cut file
+    goes, and the resume completes from the kept chunks."""
+    import builtins
+    import errno
+
+    study = _study(tmp_path)
+    opened = []
+
+    class Full:  # a file on a disk that fills halfway through the third part
+        def __init__(self, fh):
+            self.fh = fh
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def write(self, data):
+            self.fh.write(data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self.fh, name)
+
+    def full_on_the_third_part(path, mode="r", *a, **k):
+        fh = builtins.open(path, mode, *a, **k)
+        if str(path).endswith(".tmp"):
+            opened.append(path)
+            if len(opened) == 3:
+                return Full(fh)
+        return fh
+
+    monkeypatch.setattr(parts, "open", full_on_the_third_part, raising=False)
+    argv = ["study", str(study), "--out", str(tmp_path / "out"), "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    part = tmp_path / ".out.partial" / "parts" / "c0000-0000002.npz"
+    assert err == (f"jaxtraj: error: --out {tmp_path / 'out'}: No space left on device ({part}); nothing already "
+                   f"written was changed; 2 finished chunk(s) kept in {tmp_path / '.out.partial'}: free the space and "
+                   "add --resume to continue"), err
+    assert not Path(opened[2]).exists() and not part.exists()  # the cut file is gone with its space
+    monkeypatch.undo()
+    target, _ = run_study(str(study), out=tmp_path / "out", progress=False, resume=True)
+    assert _manifest(target)["parts"] == {"written": 4, "reused": 2, "recomputed": 0, "resumed": True}
+    run_study(str(study), out=tmp_path / "whole", progress=False)
+    _same(target, tmp_path / "whole")
+
+
 def test_a_run_that_cannot_fit_the_free_disk_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
     import collections
     import shutil
@@ -1003,6 +1055,22 @@ def test_every_file_is_flushed_before_its_rename(tmp_path, monkeypatch):
     monkeypatch.setattr(tables.os, "replace", lambda a, b: (calls.append(("replace", b)), replace(a, b)))
     tables.atomic_write_text(tmp_path / "t.md", "x")
     assert [c[0] for c in calls] == ["fsync", "replace"] and (tmp_path / "t.md").read_text() == "x"
+
+
+def test_a_table_write_on_a_full_disk_names_the_table_and_leaves_no_temporary_file(tmp_path, monkeypatch):
+    """A failed write or fsync names no file; the error names the table written, and its cut temporary goes."""
+    import errno
+
+    from jaxtraj import tables
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tables.os, "fsync", full)
+    with pytest.raises(OSError) as info:
+        tables.atomic_write_text(tmp_path / "t.md", "x" * 1000)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(tmp_path / "t.md")
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_resumed_split_sweep_gives_no_rate(tmp_path, monkeypatch, capsys):

@@ -360,9 +360,14 @@ def _kept(staging: Path) -> int:
 
 
 def _resume_hint(exc: BaseException, staging: Path) -> None:
-    """After an interrupt (or an error it caused) with finished chunks on disk: where they are, how to go on."""
-    if _interrupts.cause(exc) is not None and staging.is_dir() and (n := _kept(staging)):
+    """After an interrupt (or an error it caused) with finished chunks on disk: where they are, how to go on
+    (a line of its own). After a file error (a full disk) the same, as a note of the error (the CLI's one line)."""
+    if not staging.is_dir() or not (n := _kept(staging)):
+        return
+    if _interrupts.cause(exc) is not None:
         print(f"jaxtraj: {n} finished chunk(s) kept in {staging}; add --resume to continue", file=sys.stderr)
+    elif isinstance(exc, OSError):
+        exc.add_note(f"{n} finished chunk(s) kept in {staging}: free the space and add --resume to continue")
 
 
 def describe(kind: str | None = None) -> list[str]:
