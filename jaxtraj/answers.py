@@ -665,7 +665,7 @@ def _least_bad(tun, table) -> int:
 
     ev = {c: jnp.asarray(table[c].to_numpy(float)) for c in ("spectral_radius", "gain_margin", "phase_margin",
                                                              "peak_control")}
-    viol = np.asarray(jax.device_get(Tn._violations(tun, ev, 0.0)))
+    viol = np.asarray(jax.device_get(Tn.violations(tun, ev, 0.0)))
     excess = np.nan_to_num(np.maximum(viol, 0.0), nan=np.inf).sum(axis=0)
     code = table["status"].to_numpy()
     severity = np.select([code == _status.NONFINITE, code == _status.UNSTABLE], [2, 1], 0)

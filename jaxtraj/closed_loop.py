@@ -167,10 +167,14 @@ def _check_loop(Ad, gains, pid_opts, opts: LoopOptions):
     with status OK (an API review; docs/faults.md, case 126)."""
     _pid.check_gains(gains, pid_opts, opts.dt)
     n = opts.n_steps
-    # a whole number in any spelling (2500, 2500.0, np.int64, a concrete 0-d array) is a step count
-    whole = not isinstance(n, bool) and np.ndim(n) == 0 and np.isfinite(float(n)) and float(n) == int(float(n))
-    if not whole or float(n) < 1:
-        shown = n if isinstance(n, (int, float, bool)) else (float(n) if np.ndim(n) == 0 else np.asarray(n).tolist())
+    # a whole number in any spelling (2500, 2500.0, np.int64, a concrete 0-d array) is a step count; a string
+    # is not a number (float("2500") would have read it as one, and float("abc") failed in Python's words)
+    number = not isinstance(n, (bool, str, bytes)) and np.ndim(n) == 0 and np.issubdtype(np.asarray(n).dtype,
+                                                                                           np.number)
+    if not number or not np.isfinite(float(n)) or float(n) != int(float(n)) or float(n) < 1:
+        shown = n if not number or isinstance(n, (int, float)) else float(n)
+        if not isinstance(shown, (int, float, str, bytes)):
+            shown = np.asarray(shown).tolist()
         raise ValueError(f"n_steps = {shown!r}: must be a whole number >= 1")
     for name in ("settle_band", "noise", "load_noise", "load_step_time"):
         check_real(name, getattr(opts, name), lo=0.0)

@@ -85,7 +85,7 @@ from jaxtraj import pid as PID
 from jaxtraj import status as _status
 
 __all__ = ["PARAMS", "OBJECTIVES", "SIGNED", "objective_label", "MUS", "BACKOFF", "Tuning", "margins", "evaluate",
-           "start_kernel", "point_kernel", "seed_split", "to_x", "to_u", "margin_factor", "nearest_one"]
+           "violations", "start_kernel", "point_kernel", "seed_split", "to_x", "to_u", "margin_factor", "nearest_one"]
 
 
 class Param(NamedTuple):
@@ -257,7 +257,7 @@ def nearest_one(gms):
     return jnp.where(jnp.any(jnp.isnan(gms)), jnp.nan, worst)
 
 
-def _violations(tun: Tuning, ev: dict, backoff: float):
+def violations(tun: Tuning, ev: dict, backoff: float):
     """Normalised constraint violations (> 0: violated)."""
     gm_t = tun.min_gain_margin * (1.0 + backoff)
     pm_t = tun.min_phase_margin * (1.0 + backoff)
@@ -274,7 +274,7 @@ def _violations(tun: Tuning, ev: dict, backoff: float):
 
 def feasible(tun: Tuning, ev: dict):
     """Every constraint met exactly (no backoff) and every run OK."""
-    return jnp.all(_violations(tun, ev, 0.0) <= 0.0) & ev["runs_ok"] & (ev["spectral_radius"] < 1.0)
+    return jnp.all(violations(tun, ev, 0.0) <= 0.0) & ev["runs_ok"] & (ev["spectral_radius"] < 1.0)
 
 
 @functools.lru_cache(maxsize=64)
@@ -293,9 +293,9 @@ def start_kernel(tun: Tuning):
             # the penalty weight is traced: the rounds share one compiled descent
             def loss(x):
                 ev = evaluate(tun, v0, x, tun.train)
-                viol = jnp.maximum(_violations(tun, ev, tun.backoff), 0.0)
+                viol = jnp.maximum(violations(tun, ev, tun.backoff), 0.0)
                 pen = jnp.minimum(mu * jnp.sum(viol ** 2), 600.0)
-                exact = jnp.maximum(_violations(tun, ev, 0.0), 0.0)
+                exact = jnp.maximum(violations(tun, ev, 0.0), 0.0)
                 ok = jnp.all(exact <= 0.0) & ev["runs_ok"]
                 # the merit that keeps the best iterate: any feasible point beats any infeasible one
                 rank = jnp.where(ok, jnp.log(ev["objective"]), 1e3 + jnp.sum(exact))

@@ -185,6 +185,10 @@ def test_bad_gains_and_options(gains, opts, match):
     (PID.PIDOptions(), CL.LoopOptions(n_steps=0), "n_steps = 0: must be a whole number >= 1"),
     (PID.PIDOptions(), CL.LoopOptions(n_steps=2500.7), "n_steps = 2500.7: must be a whole number >= 1"),
     (PID.PIDOptions(), CL.LoopOptions(n_steps=jnp.asarray(-3)), r"n_steps = -3.0: must be a whole number >= 1"),
+    # a string had been read as a number ("2500") or failed in Python's words ("could not convert string")
+    (PID.PIDOptions(), CL.LoopOptions(n_steps="2500"), "n_steps = '2500': must be a whole number >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps="abc"), "n_steps = 'abc': must be a whole number >= 1"),
+    (PID.PIDOptions(), CL.LoopOptions(n_steps=[2500]), r"n_steps = \[2500\]: must be a whole number >= 1"),
     (PID.PIDOptions(), CL.LoopOptions(noise=-0.1), "noise = -0.1: must be a finite number >= 0"),
     (PID.PIDOptions(), CL.LoopOptions(diverge=0.0), "diverge = 0: must be a finite number > 0"),
 ])

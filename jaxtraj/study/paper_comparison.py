@@ -20,8 +20,8 @@ from jaxtraj import objective as O
 from jaxtraj import paper_values as PV
 from jaxtraj import profile
 
-__all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "ROWS", "COLUMN_UNITS", "agrees", "verdict",
-           "difference_pct", "relative_text", "best_at", "comparison"]
+__all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "OPT_FACTOR", "OPT_SHAPE", "ROWS", "COLUMN_UNITS",
+           "agrees", "verdict", "difference_pct", "relative_text", "best_at", "comparison"]
 
 #: default relative tolerance of a "reproduced" verdict (the paper rounds to two or three digits)
 TOLERANCE = 0.01
@@ -32,7 +32,7 @@ FORMULA_RTOL = 1e-6
 #: the largest split ratio: the acceleration and deceleration stages meet, the cruise has zero length
 NO_CRUISE_SPLIT = 0.5
 #: the closed form the optimum of the three-stage family takes (peak 144/25 |y3|/x3^2 at ramp shape 6/11)
-_OPT_FACTOR, _OPT_SHAPE = 144.0 / 25.0, 6.0 / 11.0
+OPT_FACTOR, OPT_SHAPE = 144.0 / 25.0, 6.0 / 11.0
 #: the rows of the table, in order (``values["rows"]`` maps each to its position)
 ROWS = ("before", "after", "best_shape_at_split", "optimum", "reduction", "symmetric_split", "best_shape_split",
         "min_cruise", "vmax_at_split", "vmax_for_value")
@@ -89,9 +89,9 @@ def _best_at(T, D, vmax, min_cruise, x64):
 
 def _optimum_text(T, D, opt_v, opt_s) -> str:
     """How the computed optimum compares with the family's closed form."""
-    closed = _OPT_FACTOR * abs(D) / T**2
+    closed = OPT_FACTOR * abs(D) / T**2
     rel = (opt_v - closed) / closed
-    ds = opt_s - _OPT_SHAPE
+    ds = opt_s - OPT_SHAPE
     if abs(rel) <= FORMULA_RTOL:
         return (f"numerically 144/25 y3/x3^2 = {closed:.6g} mm/s^2, relative difference {rel:.1e}, at shape "
                 f"6/11 + {ds:.1e}")

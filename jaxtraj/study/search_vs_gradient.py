@@ -407,7 +407,7 @@ def check(cfg: dict, source: str) -> None:
     # envelope: uncapped, the family's least peak is 144/25 |y3|/x3^2, so its duration is a closed form (the
     # run had stopped at its end on the grid's envelope error, naming a duration and no key of this file)
     amax = cfg["mintime"]["amax"]
-    shortest = math.sqrt(PC._OPT_FACTOR * abs(PV.DISTANCE) / amax)
+    shortest = math.sqrt(PC.OPT_FACTOR * abs(PV.DISTANCE) / amax)
     try:
         profile.check_move(shortest, PV.DISTANCE)
     except ValueError as exc:
