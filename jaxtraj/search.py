@@ -75,17 +75,24 @@ class Minimizer(NamedTuple):
     result: Callable
 
 
-def check_steps(steps) -> None:
-    """Raise ``ValueError`` unless concrete step lengths are positive, finite
-    and descending."""
+def check_steps(steps, dtype="float64") -> None:
+    """Raise ``ValueError`` unless concrete step lengths are finite, descending
+    and in [eps, 1], eps the resolution of ``dtype`` (the search's float type):
+    a relative step well below it cannot move a variable of the size of its
+    range, and a search of such steps had ended where it started, its every start
+    reported "converged" (``optimize --steps 1e-300``)."""
     if is_traced(steps):
         return
     arr = np.asarray(steps, dtype=float)
     if arr.ndim != 1 or arr.size == 0:
         raise ValueError(f"steps = {steps!r}: must be a non-empty list of step lengths")
+    eps = float(np.finfo(np.dtype(dtype)).eps)
     for i, v in enumerate(arr):
         if not np.isfinite(v) or v <= 0 or v > 1:
             raise ValueError(f"steps[{i}] = {v:g}: must be a finite step length in (0, 1] (relative to the range)")
+        if v < eps:
+            raise ValueError(f"steps[{i}] = {v:g}: below {np.dtype(dtype).name}'s resolution, where a step cannot "
+                             f"move a variable; must be in [{eps:.3g}, 1] (relative to the range)")
     if np.any(np.diff(arr) >= 0):
         raise ValueError(f"steps = {arr.tolist()}: must be strictly descending")
 

@@ -413,6 +413,7 @@ def test_optimize_json(capsys):
         (["optimize", "--min-cruise", "2"], "error: --min-cruise = 2: must be a finite number in [0, 1.96]"),
         (["optimize", "--distance", "0"], "error: --distance = 0: a zero move has nothing to optimise"),
         (["optimize", "--steps", "0.1", "0"], "error: --steps[1] = 0: must be a finite step length"),
+        (["optimize", "--steps", "0.1", "1e-300"], "error: --steps[1] = 1e-300: below float64's resolution"),
         (["optimize", "--starts", "0"], "--starts = 0: must be an integer in [1, 2**31 - 1]"),
         (["optimize", "--method", "grid", "--form", "knots"], "the grid covers the symmetric form only"),
         (["mintime", "--amax", "-3"], "error: --amax = -3"),

@@ -130,6 +130,9 @@ def test_search_vs_gradient_cross_key_checks(tmp_path):
     bad = base.replace("steps = [0.1, 0.01, 0.001]", "steps = [0.01, 0.1]")
     with pytest.raises(C.ConfigError, match=r"methods.steps = \[0.01, 0.1\]: must be strictly descending"):
         _load(tmp_path, bad)
+    bad = base.replace("steps = [0.1, 0.01, 0.001]", "steps = [0.1, 1e-300]")
+    with pytest.raises(C.ConfigError, match=r"methods.steps\[1\] = 1e-300: below float64's resolution"):
+        _load(tmp_path, bad)
     bad = base.replace('names = ["search", "adam", "lbfgs"]', 'names = ["search", "bfgs"]')
     with pytest.raises(C.ConfigError, match=r"methods.names\[1\] = 'bfgs': must be a non-empty list of distinct"):
         _load(tmp_path, bad)

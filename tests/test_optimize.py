@@ -68,10 +68,24 @@ def test_search_path_records_accepted_points():
     ((0.01, 0.1), r"must be strictly descending"),
     ((), r"must be a non-empty list"),
     ((math.nan,), r"steps\[0\] = nan"),
+    # below float64's resolution: the search had ended where it started, every start "converged"
+    ((0.1, 1e-300), r"steps\[1\] = 1e-300: below float64's resolution, where a step cannot move a variable; "
+                    r"must be in \[2.22e-16, 1\]"),
 ])
 def test_bad_steps(bad, match):
     with pytest.raises(ValueError, match=match):
         S.subsection_search(bad)
+
+
+def test_the_finest_step_is_the_search_dtypes_resolution():
+    """A step below float32's resolution is refused for a float32 search and kept for a float64 one, where it
+    still moves a variable the size of its range; eps itself is allowed."""
+    S.check_steps((0.1, 1e-8))
+    S.check_steps((0.1, float(np.finfo(np.float32).eps)), "float32")
+    with pytest.raises(ValueError, match=r"steps\[1\] = 1e-08: below float32's resolution.* \[1.19e-07, 1\]"):
+        S.check_steps((0.1, 1e-8), "float32")
+    # why: a shape of 0.75 (its range [0, 1]) stepped by 1e-8 of the range moves in float64, not in float32
+    assert np.float64(0.75) + 1e-8 != 0.75 and np.float32(0.75) + np.float32(1e-8) == np.float32(0.75)
 
 
 def test_starts_outside_the_box_are_errors():

@@ -390,7 +390,7 @@ def check(cfg: dict, source: str) -> None:
     from jaxtraj.search import check_steps
 
     try:
-        check_steps(axis_values(cfg["methods"]["steps"]))
+        check_steps(axis_values(cfg["methods"]["steps"]), cfg["precision"])
     except ValueError as exc:
         raise ConfigError(f"{source}: methods.{exc}") from None
     T, D = np.meshgrid(axis_values(cfg["instances"]["durations"]), axis_values(cfg["instances"]["distances"]))
