@@ -91,6 +91,8 @@ class Table(NamedTuple):
 
 
 def _folder(folder) -> Path:
+    if str(folder) == "":  # Path("") is the working folder: the error had named '.', which was never typed
+        raise ShowError("FOLDER = '': empty; must be a study's results folder (e.g. results/paper)")
     p = Path(folder)
     if not p.exists():
         raise ShowError(f"FOLDER = {str(folder)!r}: no such folder; must be a study's results folder "
@@ -265,7 +267,7 @@ def report(folder, table: str | None = None) -> dict:
     (the named one, or None) and ``folder`` (a Path).
     """
     p = _folder(folder)
-    manifest = read_manifest(p)
+    manifest = read_manifest(folder)
     tables, listed = find_tables(p, manifest)
     chosen = _table_named(tables, table, folder) if table is not None else None
     if chosen is not None and not any((p / f).is_file() for f in chosen.files):

@@ -169,6 +169,7 @@ def _bad(tmp_path, mine):
     (gone / "manifest.json").write_text(json.dumps({"study": "x", "tables": ["lost.csv", "lost.parquet"]}))
     return [
         ([tmp_path / "nope"], "no such folder"),
+        ([""], "FOLDER = '': empty; must be a study's results folder"),  # it had been named '.'
         ([tmp_path / "a_file"], "not a folder"),
         ([tmp_path / "empty"], "no manifest.json; must be a folder that `jaxtraj study` wrote"),
         ([ROOT / "results" / "bench"], "no manifest.json"),
