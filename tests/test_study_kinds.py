@@ -552,6 +552,42 @@ metrics = ["tracking.rms_error", "tracking.final_error", "montecarlo.measurement
     assert "The loops run 2100 steps of 0.001 s" in out.tables["sensitivity"][1][0]
 
 
+def test_a_sensitivity_to_what_sets_the_step_count_is_the_metrics_trend_at_its_own_counts(tmp_path):
+    """The step count, ceil((duration + settle) / dt), is piecewise constant in the duration and the settling
+    window: the derivative had been taken at the base point's count (a fixed horizon), and the differences
+    with it, so they agreed on an elasticity of -1.57 where the metric, each point at its own count, falls
+    with elasticity -1.24 (a study-files review). The references, from sweeps whose points each run their own
+    count: the least-squares slope of log rms_error against log duration over 21 points within +-2 % (8
+    counts), to 2 %; for the settling window, which moves the metric by its count alone, the slope of
+    rms_error against the window over 11 points half a step off the count's jumps (11 counts), to 2 %."""
+    at = '"move.duration" = 0.2\n"loop.settle" = 0.05\n"controller.kp" = 20.0\n'
+    p = _write(tmp_path, "s.toml", 'study = "sensitivity"\ntitle = "count"\n'
+               'wrt = ["move.duration", "loop.settle", "controller.kp"]\nmetrics = ["tracking.rms_error"]\n'
+               f'[at]\n{at}')
+    _, out = St.run_study(str(p), out=tmp_path / "sens", progress=False)
+    sens = out.tables["sensitivity"][0].set_index("parameter")
+
+    def swept(field, axis):
+        fixed = "".join(line + "\n" for line in at.splitlines() if not line.startswith(f'"{field}"'))
+        q = _write(tmp_path, f"{field}.toml", f'study = "sweep"\ntitle = "trend"\n[at]\n{fixed}[axes]\n'
+                   f'"{field}" = {axis}\n[outputs]\ntracking = {{ poles = false }}\n')
+        rows = St.run_study(str(q), out=tmp_path / field, progress=False)[1].tables["rows"][0]
+        return rows[field].to_numpy(), rows["tracking.rms_error"].to_numpy()
+
+    T, rms = swept("move.duration", "{start = 0.196, stop = 0.204, num = 21}")
+    trend = np.polyfit(np.log(T), np.log(rms), 1)[0]
+    assert sens.loc["move.duration", "elasticity"] == pytest.approx(trend, rel=0.02), trend
+    assert sens.loc["move.duration", "elasticity"] == pytest.approx(-1.24, abs=0.02)
+    window, rms = swept("loop.settle", [0.0495 + 0.001 * j for j in range(-5, 6)])
+    slope = np.polyfit(window, rms, 1)[0]
+    assert sens.loc["loop.settle", "derivative"] == pytest.approx(slope, rel=0.02), slope
+    for field in ("move.duration", "loop.settle"):
+        assert sens.loc[field, "elasticity"] == pytest.approx(sens.loc[field, "fd_elasticity"], rel=1e-4)
+        assert sens.loc[field, "count_derivative"] != 0  # the part the count adds
+    assert sens.loc["controller.kp", "count_derivative"] == 0
+    assert "taken along a horizon that grows with them" in out.tables["sensitivity"][1][0]
+
+
 def test_sensitivity_counts_the_seeds_left_out_of_its_means(tmp_path):
     """A Monte Carlo mean is over the OK seeds that settled; the seeds left out,
     flagged (not OK) or not settled (settling_time inf), are counted at every

@@ -45,10 +45,19 @@ How the derivatives are taken, and where they mean what they say:
   the same way. A loop runs ``n = ceil((duration + settle) / dt)`` steps, as
   ``simulate`` runs it, so the value at the base point is ``simulate``'s. The
   count is piecewise constant in the duration, the settling window and the
-  sample time, so the derivatives and the finite differences are taken at the
-  base point's count; the one-at-a-time points each run their own (one
-  compiled call runs the longest, and each point's metrics are over its own
-  steps: :func:`jaxtraj.closed_loop.track`'s ``n_active``).
+  sample time (:data:`COUNT_FIELDS`), so a derivative at the base point's
+  count alone is that of a fixed horizon: for a 0.2 s move it had given an
+  elasticity to the duration of -1.57 where the metric, each duration at its
+  own count, falls at -1.24. Their derivatives are taken along a horizon that
+  grows with them: the derivative at the base point's count plus
+  ``count_derivative``, the metric's change per step of horizon (half the
+  difference of the metric over one step more and one fewer, at the base
+  point) times d count / d parameter of the continuous count (1/dt, 1/dt and
+  -(duration + settle)/dt^2). The finite differences are taken at the base
+  point's count and get the same part added, so they check the rest. The
+  one-at-a-time points each run their own count (one compiled call runs the
+  longest, and each point's metrics are over its own steps:
+  :func:`jaxtraj.closed_loop.track`'s ``n_active``).
 * **Monte Carlo metrics** are means over the same seeds at every parameter
   value (common random numbers), so the derivative is that of the sample
   mean, and the finite differences are not swamped by noise. Seeds flagged
@@ -308,6 +317,23 @@ def _count_of(metric: str, kind: str) -> str:
     return f"{metric}.{kind}"
 
 
+#: the fields that set a loop's step count, ceil((duration + settle) / dt)
+COUNT_FIELDS = ("move.duration", "loop.settle", "loop.dt")
+
+
+def _loops(metrics) -> bool:
+    """Whether any metric runs a closed loop (and so depends on the step count)."""
+    return any(m.startswith(("tracking.", "montecarlo.")) or m == "ekf_advantage" for m in metrics)
+
+
+def _count_rates(names, duration, settle, dt, traced: bool = False) -> tuple | None:
+    """d count / d parameter of the continuous count (duration + settle) / dt, per parameter of ``names`` (0 for
+    those that do not set it); None where none does (``traced``: the values are arrays, the rates always given)."""
+    rate = {"move.duration": 1.0 / dt, "loop.settle": 1.0 / dt, "loop.dt": -(duration + settle) / dt**2}
+    rates = tuple(rate.get(n, 0.0) for n in names)
+    return rates if traced or any(n in rate for n in names) else None
+
+
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
     """``f(theta, n_active=None) -> (metrics, extra)`` for one point,
     ``theta`` the values of ``names``; the loops' metrics over their first
@@ -430,10 +456,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     n_base = int(own[0])
     steps = np.where([w[0] in ("low", "high") for w in what], own, n_base)
     _check_points(base, names, pts, what, metrics, cfg["title"], cfg["precision"])  # checked in parse too: a no-op for a parsed config
-    # one compiled call runs the longest horizon; points with fewer steps take their metrics over their own
-    masked = bool(np.any(steps != n_base))
-    st = B.static_of(base)._replace(n_steps=int(steps.max()))
     dt = float(base.loop.dt)
+    # d count / d parameter of the fields that set the step count, for the loops' metrics (module docstring)
+    dn = _count_rates(names, float(base.move.duration), float(base.loop.settle), dt) if _loops(metrics) else None
+    # one compiled call runs the longest horizon; points with fewer steps take their metrics over their own (and
+    # the count's part of a derivative needs one step beyond the base point's)
+    masked = bool(np.any(steps != n_base)) or dn is not None
+    st = B.static_of(base)._replace(n_steps=max(int(steps.max()), n_base + (dn is not None)))
     fixed = {k: jnp.asarray(v, jnp.int32 if k.startswith("seeds.") else dtype) for k, v in values.items()
              if k not in names}
     seeds = np.arange(base.seeds.first, base.seeds.first + base.seeds.count)
@@ -461,18 +490,37 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
 
     sampled = _sampled(metrics)
 
+    def count_part(th, n_active):
+        """The metrics' change per step of horizon (one step more and one fewer, central), times d count / d
+        parameter: the means' part ``(metrics, parameters)`` and each seed's ``(sampled, seeds, parameters)``."""
+        (up, e_up), (lo, e_lo) = f(th, n_active + 1), f(th, n_active - 1)
+        # from the point's own values (not closed over: the program's name holds what it closes over)
+        v = {**fixed, **{n: th[i] for i, n in enumerate(names)}}
+        rate = jnp.stack([jnp.asarray(r, th.dtype) for r in _count_rates(
+            names, v["move.duration"], v["loop.settle"], v["loop.dt"], traced=True)])
+        per_seed = ((e_up["samples"] - e_lo["samples"]) / 2)[..., None] * rate if sampled else None
+        return ((up - lo) / 2)[:, None] * rate, per_seed
+
     def jacobian(row, _):
         th, n_active = theta(row), row["n"] if masked else None
         if not sampled:
             J = jax.jacfwd(lambda t: f(t, n_active)[0])(th)
-            return {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
+            C = count_part(th, n_active)[0] if dn is not None else jnp.zeros_like(J)
+            return {f"{c}{j}_{i}": X[j, i] for c, X in (("d", J + C), ("c", C))
+                    for j in range(len(metrics)) for i in range(len(names))}
 
         def with_seeds(t):  # the means and each seed's value, differentiated in the same forward pass
             v, extra = f(t, n_active)
             return (v, extra["samples"]), (extra["samples"], extra["sample_ok"])
 
         (J, Js), (xs, ok) = jax.jacfwd(with_seeds, has_aux=True)(th)
-        out = {f"d{j}_{i}": J[j, i] for j in range(len(metrics)) for i in range(len(names))}
+        if dn is not None:
+            C, Cs = count_part(th, n_active)
+            J, Js = J + C, Js + Cs
+        else:
+            C = jnp.zeros_like(J)
+        out = {f"{c}{j}_{i}": X[j, i] for c, X in (("d", J), ("c", C))
+               for j in range(len(metrics)) for i in range(len(names))}
         for k in range(len(sampled)):
             for i in range(len(names)):
                 out[f"sdd{k}_{i}"], out[f"sde{k}_{i}"], out[f"sn{k}"] = _spread(Js[k, :, i], xs[k], ok[k], th[i])
@@ -508,6 +556,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     pj = _sweep.run(jacobian, {**{f"p{i}": base_theta[i:i + 1] for i in range(len(names))},
                                **({"n": np.array([n_base], np.int32)} if masked else {})}, **run).table
     J = np.array([[pj[f"d{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
+    # the count's part of each derivative (0 but for the fields that set the count, through a loop)
+    Cn = np.array([[pj[f"c{j}_{i}"].iloc[0] for i in range(len(names))] for j in range(len(metrics))], dtype=float)
     # per metric that is a mean over seeds and parameter: the 95 % Student-t half-widths of the derivative and
     # of the elasticity (NaN below two seeds in the mean)
     half = {}
@@ -541,7 +591,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             (lo_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == -1]
             (hi_k,) = [k for k, w in enumerate(what) if w[0] == "fd" and w[1][0] == i and w[1][1] == 1]
             step = what[hi_k][1][2]
-            fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step) if fd_ok[j] else math.nan
+            # the differences are at the base point's count: the count's part is added to them as to the derivative
+            fd = (vals[hi_k, j] - vals[lo_k, j]) / (2 * step) + Cn[j, i] if fd_ok[j] else math.nan
             if (m == "optimum.peak_acceleration" and n in no_derivative) or m in piecewise:
                 fd = math.nan
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -551,6 +602,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             recs.append({"parameter": n, "metric": m, "parameter_value": p, "value": y,
                          "derivative": float(J[j, i]) + 0.0, "fd_derivative": fd + 0.0, "elasticity": el + 0.0,
                          "fd_elasticity": fd_el + 0.0,
+                         **({"count_derivative": float(Cn[j, i]) + 0.0 if np.isfinite(J[j, i]) else math.nan}
+                            if dn is not None else {}),
                          "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
             if sampled:  # NaN where the derivative or the elasticity is; n/a (below) for a metric of no seeds
                 hd, he = half[j][i] if j in half else (math.nan, math.nan)
@@ -596,7 +649,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                        "out the constraint's multiplier; one_at_a_time shows how it moves); the others are exact.")
     out = StudyOutput()
     nonfinite = int((~np.isfinite(sens["derivative"])).sum())
-    loops = any(m.startswith(("tracking.", "montecarlo.")) or m == "ekf_advantage" for m in metrics)
+    loops = _loops(metrics)
     note = (f"Derivatives by forward-mode autodiff (jax.jacfwd) at the base point, {_count(names, 'parameter')} x "
             f"{_count(metrics, 'metric')}; elasticity = derivative x parameter / metric (NaN where the base value of "
             "the parameter or of the metric is 0); "
@@ -604,8 +657,14 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             "(absolute where the parameter is 0). ")
     if loops:
         note += (f"The loops run {n_base} steps of {dt:g} s, (duration + settle) / dt at the base point, as simulate "
-                 "runs them; the derivatives and the differences are at that count (it is piecewise constant in "
-                 "move.duration, loop.settle and loop.dt), the one-at-a-time points at their own. ")
+                 "runs them, and the one-at-a-time points their own. ")
+    if dn is not None:
+        counted = ", ".join(n for n, r in zip(names, dn) if r != 0)
+        note += (f"The count is piecewise constant in {counted}, so their derivatives are taken along a horizon "
+                 "that grows with them: the derivative at the base point's count plus count_derivative, the metric's "
+                 "change per step of horizon (half the difference of one step more and one fewer) times d count / "
+                 "d parameter (1/dt for move.duration and loop.settle, -(duration + settle)/dt^2 for loop.dt); "
+                 "fd_derivative adds the same part to its differences, which are at the base point's count. ")
     if "optimum.peak_acceleration" in metrics:
         note += ("Through the optimiser the optimum's split and shape are held fixed (envelope theorem; exact for "
                  "duration and distance, see jaxtraj/study/sensitivity.py). ")
