@@ -590,6 +590,10 @@ def check(specs: Specs, source: str = "", display: Callable[[str], str] | None =
                      f"{n('move.' + k)} = {v[0]:g}; a plan is the optimum of one move: give "
                      f"{n('move.' + k)} = {plan[k]:g} too (the move is not read from the plan), or use "
                      f"{n('move.plan')} = 'optimum' to track each move's own{where()}")
+        if m.family in ("three-stage", "trapezoid") and plan["split"] < _profile.min_ramp(working):
+            # as a split given in the file is refused (the plan's had run, every row flagged and NaN)
+            fail(f"{n('move.plan')} = {m.plan!r}: its split {plan['split']!r}: "
+                 f"{_profile.short_ramp_text(plan['split'], working)}")
 
 
 def read_plan(path: str, source: str = "", name: str = "move.plan") -> dict:

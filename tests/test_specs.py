@@ -294,6 +294,26 @@ def test_bad_plan_files_are_refused(tmp_path, capsys, plan_file, edit, needle):
     assert needle in err
 
 
+def test_a_plan_files_split_is_checked_as_a_given_split_is(tmp_path, capsys, plan_file):
+    """A split of 1e-300 given as move.split is refused; the same split in a plan file had run, every row
+    flagged and NaN, after --check passed (a study-files review)."""
+    _, data = plan_file
+    bad = tmp_path / "tiny.json"
+    bad.write_text(json.dumps({**data, "split": 1e-300}), encoding="utf-8")
+    needle = "its split 1e-300: a ramp of 1e-300 of the duration is rounded away against it"
+    msg = _message(lambda: S.make(move={"plan": str(bad), "duration": data["duration"], "distance": data["distance"]}))
+    assert f"move.plan = {str(bad)!r}: {needle}" in msg, msg
+    rc, out, err = _main(capsys, "simulate", "--plan", str(bad), "--duration", str(data["duration"]),
+                         "--distance", str(data["distance"]))
+    assert rc == 2 and out == "" and f"--plan = {str(bad)!r}: {needle}" in err, err
+    study = tmp_path / "s.toml"
+    study.write_text(f'study = "sweep"\ntitle = "t"\n[at]\n"move.duration" = {data["duration"]}\n'
+                     f'"move.distance" = {data["distance"]}\n"move.plan" = "{bad}"\n[axes]\n'
+                     '"controller.kp" = [20.0, 50.0]\n[outputs]\ntracking = {}\n')
+    rc, _, err = _main(capsys, "study", str(study), "--check")
+    assert rc == 2 and f"at.move.plan = {str(bad)!r}: {needle}" in err, err
+
+
 def test_plan_file_missing_or_not_json_or_with_family_or_split(tmp_path, capsys, plan_file):
     p, _ = plan_file
     assert "no such file" in _message(lambda: S.make(move={"plan": str(tmp_path / "none.json")}))

@@ -384,6 +384,24 @@ def test_a_refusal_names_what_the_file_has_and_what_is_allowed(tmp_path, capsys,
     assert rc == 2 and len(err.strip().splitlines()) == 1 and needle in err, err
 
 
+def test_a_row_that_tracks_its_optimum_says_when_the_optimum_columns_are_another(tmp_path):
+    """move.plan = 'optimum' tracks the subsection search's optimum (build.Optimum's defaults); a row's
+    optimum.* columns by Adam (here: by the search from fewer starts) had sat beside it with no word that the
+    loop tracked another plan (a study-files review). The rows' note says so, naming both; the tracked loop is simulate's of the search's optimum."""
+    text = ('study = "sweep"\ntitle = "two optima"\n[at]\n"move.duration" = 0.2\n"move.plan" = "optimum"\n'
+            '"loop.settle" = 0.05\n[axes]\n"move.distance" = [10.0, 12.0]\n[outputs]\n'
+            'optimum = { method = "search", starts = 2 }\ntracking = { poles = false }\n')
+    _, out = St.run_study(str(_write(tmp_path, "o.toml", text)), out=tmp_path / "o", progress=False)
+    rows, notes = out.tables["rows"][0], out.tables["rows"][1]
+    assert any("move.plan = 'optimum' tracks each move's optimum by the subsection search (symmetric form, 4 "
+               "starts, seed 0), not the one in the optimum.* columns (method search, symmetric form, 2 starts" in n
+               for n in notes), notes
+    base = S.replace(S.make(), {"move.duration": 0.2, "move.distance": 12.0, "move.plan": "optimum",
+                                "loop.settle": 0.05})
+    want, _ = B.run_one(base)
+    _close(rows["tracking.rms_error"].iloc[1], float(want.rms_error), 1e-12)
+
+
 def test_two_ramp_shapes_at_one_split_are_two_plans(tmp_path, capsys):
     """A plan is a (split, shape) pair: the montecarlo and pid_gains kinds had refused a repeated split whatever
     the shapes ("move.splits = 0.21: must be distinct values"). Two shapes at one split are two plans, named
@@ -1300,6 +1318,24 @@ def test_sensitivity_points_and_notes_say_what_they_are(tmp_path, capsys):
     # at 0 the step is absolute: no fd_step keeps it inside, so that advice is not given
     assert err.strip().endswith("move the base point (at.sensor.noise) away from the bound"), err
     assert "narrow" not in err
+    # a base of 0 without a [range]: base x (1 +- spread) had been a one-at-a-time row of 0 and a tornado bar of 0
+    zero = _write(tmp_path, "z.toml", 'study = "sensitivity"\nwrt = ["loop.load", "controller.kp"]\n'
+                                      'metrics = ["tracking.max_error"]\n')
+    rc, _, err = _main(capsys, "study", str(zero), "--check")
+    assert rc == 2 and err.strip().endswith("wrt loop.load: its base value is loop.load = 0, where base x (1 +- spread) "
+                                            "is no range for the one-at-a-time table; give range.loop.load = "
+                                            "[low, high]"), err
+    ranged = _write(tmp_path, "zr.toml", zero.read_text() + '[range]\n"loop.load" = [-1.0, 1.0]\n')
+    _, out = St.run_study(str(ranged), out=tmp_path / "zr", progress=False)
+    # no elasticity at a base of 0: the line gives the derivative, which it had hidden behind "= nan"
+    (line,) = [ln for ln in out.summary if "loop.load" in ln]
+    assert line.startswith("  d tracking.max_error / d loop.load = ") and "no elasticity at a base value of 0" in line
+    assert "nan" not in line.split(";")[0], line
+    # a spread that no parameter uses (every one has its [range]) had passed without a word
+    unused = _write(tmp_path, "u.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\nmetrics = ["tracking.rms_error"]\n'
+                                        'spread = 0.3\n[range]\n"controller.kp" = [30.0, 60.0]\n')
+    rc, _, err = _main(capsys, "study", str(unused), "--check")
+    assert rc == 2 and "spread = 0.3: has no effect, since [range] gives every parameter its low and high" in err, err
     pc = _write(tmp_path, "pc.toml", 'study = "sensitivity"\nwrt = ["controller.kp"]\n'
                                      'metrics = ["tracking.settling_time", "tracking.rms_error"]\n'
                                      '[at]\n"loop.settle" = 0.5\n"controller.kp" = 300.0\n"controller.ki" = 3000.0\n'

@@ -204,6 +204,15 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
             raise ConfigError(f"{source}: range.{k} = {v!r}: must hold the base value {k} = {b:g} "
                               f"(low <= {b:g} <= high)")
         ranges[k] = [float(v[0]), float(v[1])]
+    for k in wrt:
+        # base x (1 +- spread) of a base of 0 is no range: a one-at-a-time row of 0 and a tornado bar of 0, which
+        # said the metric does not depend on a parameter it does depend on (a study-files review)
+        if k not in ranges and S.get(base, k) == 0:
+            raise ConfigError(f"{source}: wrt {k}: its base value is {k} = 0, where base x (1 +- spread) is no range "
+                              f"for the one-at-a-time table; give range.{k} = [low, high]")
+    if "spread" in raw and len(ranges) == len(wrt):
+        raise ConfigError(f"{source}: spread = {raw['spread']!r}: has no effect, since [range] gives every parameter "
+                          "its low and high values; drop it or a [range] entry")
     cfg = {**common, "at": S.to_raw(base), "wrt": list(wrt), "metrics": list(metrics), "range": ranges}
     values = B.values_of(base)
     pts, what = _points(np.array([values[n] for n in wrt], dtype=float), wrt, cfg)
@@ -713,9 +722,13 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     for r in recs:
         ci = (f"95 % CI {r['elasticity_ci_lo']:.4g} to {r['elasticity_ci_hi']:.4g} over the seeds, "
               if np.isfinite(r.get("elasticity_ci_lo", math.nan)) else "")
-        out.summary.append(f"  d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} "
-                           f"({ci}finite differences {r['fd_elasticity']:.5g}); value {r['value']:.5g} "
-                           f"{r['metric_unit']}"
+        # no elasticity where the parameter's or the metric's base value is 0: the derivative then, which has one
+        what = ((f"d log {r['metric']} / d log {r['parameter']} = {r['elasticity']:.5g} ({ci}finite differences "
+                 f"{r['fd_elasticity']:.5g})") if np.isfinite(r["elasticity"]) or not np.isfinite(r["derivative"]) else
+                (f"d {r['metric']} / d {r['parameter']} = {r['derivative']:.5g} {r['metric_unit'] or '1'} per "
+                 f"{r['parameter_unit'] or '1'} (finite differences {r['fd_derivative']:.5g}; no elasticity at a "
+                 "base value of 0)"))
+        out.summary.append(f"  {what}; value {r['value']:.5g} {r['metric_unit']}"
                            + "".join(f"; {r[f'{kind}_seeds']} of {len(seeds)} seeds {kind}, out of the mean"
                                      for kind in COUNTS if r.get(f"{kind}_seeds", -1) > 0)
                            + (f" (the base point's loop is {_status.name(int(tstatus[0]))})"

@@ -458,6 +458,16 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
              "in this table (a run unstable by its poles but not yet past its bound, for what they are worth; a "
              "diverged run's and an infeasible optimum's are NaN); a flagged row is left out of the figures and the summary's extremes. "
              + (", ".join(f"{c}: {k} flagged" for c, k in flagged.items()) or "No row flagged.")]
+    opt, tracked = cfg["outputs"].get("optimum"), {"tracking", "montecarlo"} & set(cfg["outputs"])
+    plans = set(df["move.plan"]) if "move.plan" in df else {at.move.plan}
+    d = B.Optimum()
+    if opt and tracked and "optimum" in plans and \
+            (opt["method"], opt["form"], opt["starts"], opt["seed"]) != (d.method, d.form, d.starts, d.seed):
+        # a row's optimum.* columns and the plan its loop tracked are two optima (a study-files review)
+        notes.append(f"move.plan = 'optimum' tracks each move's optimum by the subsection search ({d.form} form, "
+                     f"{d.starts} starts, seed {d.seed}), not the one in the optimum.* columns (method "
+                     f"{opt['method']}, {opt['form']} form, {opt['starts']} starts, seed {opt['seed']}): their split "
+                     "and shape can differ.")
     out.tables["rows"] = (with_status_names(df), notes, units)
     notes_of = {
         "statistics": f"Per row of the sweep and per feedback path over {info['counts'].get('seeds')} seeds (common "
