@@ -338,9 +338,9 @@ def _loops(metrics) -> bool:
 def _count_rates(names, duration, settle, dt, traced: bool = False) -> tuple | None:
     """d count / d parameter of the continuous count (duration + settle) / dt, per parameter of ``names`` (0 for
     those that do not set it); None where none does (``traced``: the values are arrays, the rates always given)."""
-    rate = {"move.duration": 1.0 / dt, "loop.settle": 1.0 / dt, "loop.dt": -(duration + settle) / dt**2}
+    rate = dict(zip(COUNT_FIELDS, (1.0 / dt, 1.0 / dt, -(duration + settle) / dt**2)))
     rates = tuple(rate.get(n, 0.0) for n in names)
-    return rates if traced or any(n in rate for n in names) else None
+    return rates if traced or any(n in COUNT_FIELDS for n in names) else None
 
 
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
