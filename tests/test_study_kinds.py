@@ -1348,6 +1348,21 @@ def test_sensitivity_points_and_notes_say_what_they_are(tmp_path, capsys):
     assert "tracking.settling_time: piecewise constant in the parameters" in out.tables["sensitivity"][1][0]
 
 
+def test_the_summarys_extremes_are_at_axis_values_told_apart(tmp_path):
+    """Axis values 19.998 and 20.002 had both read "kp 20" in the summary's min and max (a study-files
+    review): each axis prints to as many digits as tell its values apart, 4 at least."""
+    from jaxtraj.study import sweep as SW
+
+    assert SW._distinct_digits(np.array([19.998, 20.002])) == 5 and SW._distinct_digits(np.array([1.0, 2.0])) == 4
+    assert SW._distinct_digits(np.array([0.1, 0.1 + 1e-15])) == 15  # 0.100000000000001
+    text = ('study = "sweep"\n[axes]\n"move.distance" = [119.998, 120.002]\n"move.duration" = [2.0, 3.0]\n'
+            '[outputs]\npeaks = {}\n')
+    _, out = St.run_study(str(_write(tmp_path, "d.toml", text)), out=tmp_path / "d", progress=False)
+    (acc,) = [ln for ln in out.summary if ln.strip().startswith("peaks.peak_acceleration:")]
+    assert "at (move.distance 119.998, move.duration 3), max" in acc, acc
+    assert acc.endswith("at (move.distance 120.002, move.duration 2)"), acc
+
+
 def test_a_sweeps_flagged_rows_are_left_out_of_its_figures_and_summary(tmp_path):
     """kp = 0 (no feedback): the loop is unstable by its poles (status 4), its
     run finite (rms 75 mm). Its numbers stay in the table, as the note says;

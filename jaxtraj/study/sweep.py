@@ -402,6 +402,16 @@ def _status_columns(df: pd.DataFrame) -> list:
 _DIAGNOSTIC = ("spectral_radius", "stable", "gain_margin", "phase_margin", "evaluations")
 
 
+def _distinct_digits(values: np.ndarray, least: int = 4) -> int:
+    """The fewest significant digits (at least ``least``, at most 17) at which the distinct ``values`` print
+    distinct."""
+    u = np.unique(values)
+    for d in range(least, 18):
+        if len({f"{x:.{d}g}" for x in u}) == len(u):
+            return d
+    return 17
+
+
 def _without_flagged(df: pd.DataFrame) -> pd.DataFrame:
     """The table as the figures and the summary see it: each output's metrics
     NaN on the rows its status flags (``tracking.status`` flags ``tracking.*``),
@@ -498,12 +508,14 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     out.counts = {**info["counts"], **{f"flagged.{c}": k for c, k in flagged.items()}}
     out.summary = [f"{len(df)} rows ({info['counts']['compiles']} compile(s) {t['compile']:.2f} s, run "
                    f"{t['run']:.2f} s); " + (", ".join(f"{c} flagged {k}" for c, k in flagged.items()) or "none flagged")]
+    # each axis's values to as many digits as tell them apart (19.998 and 20.002 had both read "20")
+    digits = {a: _distinct_digits(df[a].to_numpy(float)) for a in axes}
     for m in _figure_metrics(cfg, shown)[:4]:
         v = shown[m].to_numpy(float)
         if np.isfinite(v).any():
             i, j = int(np.nanargmin(v)), int(np.nanargmax(v))
-            at_i = ", ".join(f"{a} {df[a].iloc[i]:.4g}" for a in axes)
-            at_j = ", ".join(f"{a} {df[a].iloc[j]:.4g}" for a in axes)
+            at_i = ", ".join(f"{a} {df[a].iloc[i]:.{digits[a]}g}" for a in axes)
+            at_j = ", ".join(f"{a} {df[a].iloc[j]:.{digits[a]}g}" for a in axes)
             u = f" {units[m]}" if units.get(m) else ""  # a unitless metric: no blank unit
             out.summary.append(f"  {m}: min {v[i]:.5g}{u} at ({at_i}), max {v[j]:.5g}{u} at ({at_j})")
     return out
