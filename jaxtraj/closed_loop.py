@@ -171,10 +171,11 @@ def _check_loop(Ad, gains, pid_opts, opts: LoopOptions):
     # is not a number (float("2500") would have read it as one, and float("abc") failed in Python's words)
     number = not isinstance(n, (bool, str, bytes)) and np.ndim(n) == 0 and np.issubdtype(np.asarray(n).dtype,
                                                                                            np.number)
-    if not number or not np.isfinite(float(n)) or float(n) != int(float(n)) or float(n) < 1:
-        shown = n if not number or isinstance(n, (int, float)) else float(n)
-        if not isinstance(shown, (int, float, str, bytes)):
-            shown = np.asarray(shown).tolist()
+    if not number or not (np.isfinite(v := float(n)) and v == int(v) and v >= 1):
+        if number:  # as typed where it is a Python number, else its value (a 0-d array: -3.0)
+            shown = n if isinstance(n, (int, float)) else v
+        else:  # a string as typed, a sequence as a list
+            shown = n if isinstance(n, (str, bytes)) or np.ndim(n) == 0 else np.asarray(n).tolist()
         raise ValueError(f"n_steps = {shown!r}: must be a whole number >= 1")
     for name in ("settle_band", "noise", "load_noise", "load_step_time"):
         check_real(name, getattr(opts, name), lo=0.0)

@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from jaxtraj.parts import named
+
 __all__ = ["write_table", "to_markdown", "column_units", "with_metric_units", "with_status_names", "atomic_write_bytes",
            "atomic_write_text", "umask"]
 
@@ -48,8 +50,8 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        if isinstance(exc, OSError) and exc.filename is None:  # a failed write names no file: name the table's
-            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+        if isinstance(exc, OSError):  # a failed write names no file: name the table's
+            raise named(exc, path) from None
         raise
 
 

@@ -335,12 +335,11 @@ def _loops(metrics) -> bool:
     return any(m.startswith(("tracking.", "montecarlo.")) or m == "ekf_advantage" for m in metrics)
 
 
-def _count_rates(names, duration, settle, dt, traced: bool = False) -> tuple | None:
+def _count_rates(names, duration, settle, dt) -> tuple:
     """d count / d parameter of the continuous count (duration + settle) / dt, per parameter of ``names`` (0 for
-    those that do not set it); None where none does (``traced``: the values are arrays, the rates always given)."""
+    those that do not set it)."""
     rate = dict(zip(COUNT_FIELDS, (1.0 / dt, 1.0 / dt, -(duration + settle) / dt**2)))
-    rates = tuple(rate.get(n, 0.0) for n in names)
-    return rates if traced or any(n in COUNT_FIELDS for n in names) else None
+    return tuple(rate.get(n, 0.0) for n in names)
 
 
 def metric_function(st: B.Static, metrics: list[str], names: list[str], fixed: dict, seeds: np.ndarray):
@@ -466,12 +465,12 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     steps = np.where([w[0] in ("low", "high") for w in what], own, n_base)
     _check_points(base, names, pts, what, metrics, cfg["title"], cfg["precision"])  # checked in parse too: a no-op for a parsed config
     dt = float(base.loop.dt)
-    # d count / d parameter of the fields that set the step count, for the loops' metrics (module docstring)
-    dn = _count_rates(names, float(base.move.duration), float(base.loop.settle), dt) if _loops(metrics) else None
+    # the parameters that set the step count, for the loops' metrics: their derivatives get the count's part
+    counted = [n for n in names if n in COUNT_FIELDS] if _loops(metrics) else []
     # one compiled call runs the longest horizon; points with fewer steps take their metrics over their own (and
     # the count's part of a derivative needs one step beyond the base point's)
-    masked = bool(np.any(steps != n_base)) or dn is not None
-    st = B.static_of(base)._replace(n_steps=max(int(steps.max()), n_base + (dn is not None)))
+    masked = bool(np.any(steps != n_base)) or bool(counted)
+    st = B.static_of(base)._replace(n_steps=max(int(steps.max()), n_base + bool(counted)))
     fixed = {k: jnp.asarray(v, jnp.int32 if k.startswith("seeds.") else dtype) for k, v in values.items()
              if k not in names}
     seeds = np.arange(base.seeds.first, base.seeds.first + base.seeds.count)
@@ -506,7 +505,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         # from the point's own values (not closed over: the program's name holds what it closes over)
         v = {**fixed, **{n: th[i] for i, n in enumerate(names)}}
         rate = jnp.stack([jnp.asarray(r, th.dtype) for r in _count_rates(
-            names, v["move.duration"], v["loop.settle"], v["loop.dt"], traced=True)])
+            names, v["move.duration"], v["loop.settle"], v["loop.dt"])])
         per_seed = ((e_up["samples"] - e_lo["samples"]) / 2)[..., None] * rate if sampled else None
         return ((up - lo) / 2)[:, None] * rate, per_seed
 
@@ -514,7 +513,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
         th, n_active = theta(row), row["n"] if masked else None
         if not sampled:
             J = jax.jacfwd(lambda t: f(t, n_active)[0])(th)
-            C = count_part(th, n_active)[0] if dn is not None else jnp.zeros_like(J)
+            C = count_part(th, n_active)[0] if counted else jnp.zeros_like(J)
             return {f"{c}{j}_{i}": X[j, i] for c, X in (("d", J + C), ("c", C))
                     for j in range(len(metrics)) for i in range(len(names))}
 
@@ -523,7 +522,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
             return (v, extra["samples"]), (extra["samples"], extra["sample_ok"])
 
         (J, Js), (xs, ok) = jax.jacfwd(with_seeds, has_aux=True)(th)
-        if dn is not None:
+        if counted:
             C, Cs = count_part(th, n_active)
             J, Js = J + C, Js + Cs
         else:
@@ -612,7 +611,7 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
                          "derivative": float(J[j, i]) + 0.0, "fd_derivative": fd + 0.0, "elasticity": el + 0.0,
                          "fd_elasticity": fd_el + 0.0,
                          **({"count_derivative": float(Cn[j, i]) + 0.0 if np.isfinite(J[j, i]) else math.nan}
-                            if dn is not None else {}),
+                            if counted else {}),
                          "parameter_unit": BT.unit_of(n), "metric_unit": BT.unit_of(m)})
             if sampled:  # NaN where the derivative or the elasticity is; n/a (below) for a metric of no seeds
                 hd, he = half[j][i] if j in half else (math.nan, math.nan)
@@ -667,9 +666,8 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     if loops:
         note += (f"The loops run {n_base} steps of {dt:g} s, (duration + settle) / dt at the base point, as simulate "
                  "runs them, and the one-at-a-time points their own. ")
-    if dn is not None:
-        counted = ", ".join(n for n, r in zip(names, dn) if r != 0)
-        note += (f"The count is piecewise constant in {counted}, so their derivatives are taken along a horizon "
+    if counted:
+        note += (f"The count is piecewise constant in {', '.join(counted)}, so their derivatives are taken along a horizon "
                  "that grows with them: the derivative at the base point's count plus count_derivative, the metric's "
                  "change per step of horizon (half the difference of one step more and one fewer) times d count / "
                  "d parameter (1/dt for move.duration and loop.settle, -(duration + settle)/dt^2 for loop.dt); "
