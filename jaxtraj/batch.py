@@ -8,6 +8,13 @@ of steps when the duration or the sample time varies, the plant's state
 dimension, ...), builds one kernel per static part, and runs each group
 through :func:`jaxtraj.sweep.run` (or :func:`jaxtraj.montecarlo.run` for the
 Monte Carlo outputs), one compile per group. The table keeps the rows' order.
+
+Rows that differ only in their step count share a group where their counts
+lie within :data:`HORIZON_RATIO` of each other: the group's kernel runs the
+largest count, and each row's metrics are those of its own first steps
+(:data:`jaxtraj.build.N_ACTIVE`), as a run of its own count gives them. A
+sweep of 21 durations within +-2 % then compiles one loop, not eight; a
+row's padded steps cost at most ``HORIZON_RATIO - 1`` more of its run time.
 """
 
 from __future__ import annotations
@@ -19,11 +26,16 @@ import pandas as pd
 
 from jaxtraj import build as B
 from jaxtraj import montecarlo as MC
+from jaxtraj import noise as _noise
 from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj.config import ConfigError
 
 __all__ = ["cross", "check_rows", "check_size", "one_row", "steps_text", "output_columns", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
+
+#: the largest ratio of step counts that run in one compiled loop (the module docstring): compiling a loop takes
+#: seconds, and padding a row to a count at most this much longer costs it at most that share more steps
+HORIZON_RATIO = 1.25
 
 #: fields whose value changes the static part of a spec (see build.static_of)
 STATIC_FIELDS = ("move.duration", "loop.settle", "loop.dt", "plant.inductance", "plant.mode_freq", "move.vmax",
@@ -84,12 +96,15 @@ class BatchResult(NamedTuple):
     chunk_bytes: int = 0  # the memory estimate of one chunk's call (the largest group's)
 
 
-def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
-    """Row indices by static part; every distinct static combination checked."""
+def _groups(base: S.Specs, rows: dict, source: str, tracking: bool, seeded: bool = False):
+    """``{static part: (row indices, their own step counts or None)}``: every
+    distinct static combination checked; rows whose static parts differ only
+    in step counts within :data:`HORIZON_RATIO` of each other are one group
+    of the largest count, with each row's own (None: all the group's)."""
     n = len(next(iter(rows.values())))
     keys = [k for k in rows if k in STATIC_FIELDS]
     if not keys:
-        return {B.static_of(base): np.arange(n)}
+        return {B.static_of(base): (np.arange(n), None)}
     combos = np.stack([np.asarray(rows[k], float) for k in keys], axis=1)
     uniq, inverse = np.unique(combos, axis=0, return_inverse=True)
     out: dict = {}
@@ -100,6 +115,33 @@ def _groups(base: S.Specs, rows: dict, source: str, tracking: bool):
             st = st._replace(n_steps=0, noisy=False, inductance=False, mode=False)
         idx = np.nonzero(inverse.reshape(-1) == i)[0]
         out[st] = np.concatenate([out[st], idx]) if st in out else idx
+    return _share_horizons(out, seeded)
+
+
+def _share_horizons(by_static: dict, seeded: bool) -> dict:
+    """The groups of :func:`_groups`, counts within :data:`HORIZON_RATIO` merged
+    (from the shortest up, each band from its shortest count). Not where the
+    loop's noise is drawn before its scan (another PRNG implementation, or
+    ``jax_threefry_partitionable`` off: :func:`jaxtraj.noise.in_step`): its
+    first steps' numbers then depend on the run's length."""
+    in_step = _noise.in_step(B.seed_key(0, 0))
+    bands: dict = {}
+    for st in sorted(by_static, key=lambda st: st.n_steps):
+        rest = st._replace(n_steps=0)
+        shared = in_step or not (seeded or st.noisy)
+        if shared and rest in bands and st.n_steps <= bands[rest][-1][0] * HORIZON_RATIO:
+            bands[rest][-1][1].append(st)
+        else:
+            bands.setdefault(rest, []).append((st.n_steps, [st]))
+    out = {}
+    for band in (b for per_rest in bands.values() for _, b in per_rest):
+        if len(band) == 1:
+            out[band[0]] = (by_static[band[0]], None)
+            continue
+        idx = np.concatenate([by_static[st] for st in band])
+        own = np.concatenate([np.full(len(by_static[st]), st.n_steps) for st in band])
+        order = np.argsort(idx, kind="stable")
+        out[band[-1]] = (idx[order], own[order])
     return out
 
 
@@ -219,19 +261,21 @@ def run_seeds(base: S.Specs, rows: dict, paths: tuple[str, ...], *, precision: s
         B.seed_kernel(st, tuple(paths)), seeds, r,
         {k: v for k, v in fixed.items() if not k.startswith("seeds.")}, root=sd.root, chunk=chunk,
         precision=precision, progress=progress, desc=desc)
-    return _run_groups(base, rows, True, source, fixed_seeds, repeat=len(seeds))
+    return _run_groups(base, rows, True, source, fixed_seeds, repeat=len(seeds), seeded=True)
 
 
-def _run_groups(base, rows, tracking, source, go, repeat: int = 1) -> BatchResult:
+def _run_groups(base, rows, tracking, source, go, repeat: int = 1, seeded: bool = False) -> BatchResult:
     rows = {k: np.asarray(v) for k, v in rows.items()}
     n = len(next(iter(rows.values())))
-    groups = _groups(base, rows, source, tracking)
+    groups = _groups(base, rows, source, tracking, seeded)
     fixed = _fixed(base, rows)
     parts, compile_s, run_s, chunk, n_chunks, chunk_bytes = [], 0.0, 0.0, 0, 0, 0
-    for st, idx in groups.items():
+    for st, (idx, own) in groups.items():
         r = {k: v[idx] for k, v in rows.items()}
+        if own is not None:  # rows of several counts, each run for its own (build.N_ACTIVE)
+            r[B.N_ACTIVE] = own
         res = go(st, r, fixed)
-        t = res.table
+        t = res.table.drop(columns=[B.N_ACTIVE], errors="ignore")
         # the table's own row order within the group, then back to the batch's order
         t.insert(0, "_row", np.repeat(idx, repeat) if repeat > 1 else idx)
         parts.append(t)

@@ -46,7 +46,7 @@ from jaxtraj import profile as P
 from jaxtraj import specs as S
 from jaxtraj import status as _status
 
-__all__ = ["Static", "Optimum", "Outputs", "static_of", "values_of", "n_steps", "kernel", "seed_kernel",
+__all__ = ["Static", "Optimum", "Outputs", "static_of", "values_of", "n_steps", "kernel", "seed_kernel", "N_ACTIVE",
            "seed_key", "traced_values", "run_one", "trajectories", "plan_profile", "discrete_plant", "pid_parts", "feedback_path", "loop_options", "track",
            "TRACKING_METRICS", "ESTIMATION_METRICS", "OPTIMUM_METRICS", "PEAK_METRICS"]
 
@@ -354,6 +354,12 @@ def trajectories(specs: S.Specs, seeds, paths: tuple, dtype=None) -> dict:
                                                                jnp.asarray(seeds, jnp.int32)))
 
 
+#: a row column that is not a spec field: the row's own step count, where rows of several counts share one
+#: compiled kernel of ``st.n_steps`` steps (:func:`jaxtraj.batch.run`); the row's metrics are those of its first
+#: ``N_ACTIVE`` steps, as a run of that many steps gives them (:func:`jaxtraj.closed_loop.track`'s ``n_active``)
+N_ACTIVE = "loop.n_active"
+
+
 @functools.lru_cache(maxsize=256)
 def kernel(st: Static, outputs: Outputs):
     """``kernel(row, fixed) -> {column: scalar}`` for the deterministic outputs.
@@ -361,7 +367,9 @@ def kernel(st: Static, outputs: Outputs):
     Columns: ``peaks.*``, ``optimum.*``, ``tracking.*`` (the closed-loop
     metrics of the spec's feedback path on seed ``seeds.first``, and with
     ``poles``/``margins`` the spectral radius, stability flag and margins of
-    the loop with an exact sensor)."""
+    the loop with an exact sensor). A row with an :data:`N_ACTIVE` column
+    runs its loop for that many of ``st.n_steps`` steps (the kernel's program
+    differs by the row's keys, so its name need not say it)."""
 
     def k(row, fixed):
         v = {**fixed, **row}
@@ -380,7 +388,7 @@ def kernel(st: Static, outputs: Outputs):
         if outputs.tracking:
             # a noiseless loop draws nothing: random numbers are a large share of a step's cost
             key = seed_key(v["seeds.root"], v["seeds.first"]) if st.noisy else None
-            m, est = track(v, st, key, disc=disc)
+            m, est = track(v, st, key, disc=disc, n_active=v.get(N_ACTIVE))
             out.update({f"tracking.{n}": x for n, x in m._asdict().items()})
             out.update({f"tracking.{n}": x for n, x in est.items()})
         if outputs.tracking or outputs.poles or outputs.margins:
@@ -414,14 +422,15 @@ def kernel(st: Static, outputs: Outputs):
 def seed_kernel(st: Static, paths: tuple[str, ...]):
     """``kernel(key, row, fixed) -> {"{path}.{metric}": scalar}``: the closed
     loop of every feedback path in ``paths`` on the same noise (the key of
-    the row's seed), for :func:`jaxtraj.montecarlo.run`."""
+    the row's seed), for :func:`jaxtraj.montecarlo.run`; a row's
+    :data:`N_ACTIVE` column as in :func:`kernel`."""
 
     def k(key, row, fixed):
         v = {**fixed, **row}
         out = {}
         disc = discrete_plant(v, st, v["controller.kp"].dtype)
         for path in paths:
-            m, est = track(v, st, key, path, disc=disc)
+            m, est = track(v, st, key, path, disc=disc, n_active=v.get(N_ACTIVE))
             out.update({f"{path}.{n}": x for n, x in {**m._asdict(), **est}.items()})
         return out
 

@@ -311,6 +311,44 @@ tracking = {{ poles = false }}
     _figure_columns_cover(p, df)
 
 
+def test_rows_of_close_step_counts_share_one_loop_each_over_its_own_steps():
+    """Rows whose step counts lie within batch.HORIZON_RATIO of each other run in one compiled loop of the
+    longest count, each row's metrics over its own steps (build.N_ACTIVE): a sweep of durations within
+    +-2 % had compiled one loop per count (4 here). Each row equals run_one of its own count (a loop of
+    exactly that many steps) on the same noise, and so does each seed of a Monte Carlo output; a count
+    1.8x the others' has its own loop. Where the noise is drawn before the scan (threefry not
+    partitionable), a run's first numbers depend on its length, so each count keeps its own loop."""
+    import jax
+
+    base = S.make(move={"duration": 0.2, "split": 0.3}, loop={"settle": 0.05}, controller={"kp": 20.0},
+                  sensor={"noise": 0.001}, seeds={"count": 2, "first": 5})
+    T = np.r_[np.linspace(0.196, 0.204, 4), 0.4]
+    assert [B.n_steps(t, 0.05, 0.001) for t in T] == [246, 249, 252, 254, 450]
+
+    def own(t, seed=5):  # a loop of the row's own count, the encoder path on the seed's noise
+        return B.run_one(S.replace(base, {"move.duration": float(t), "seeds.first": seed}),
+                         paths=("encoder",))["encoder"][0]
+
+    res = BT.run(base, {"move.duration": T}, B.Outputs(tracking=True), progress=False)
+    assert res.compiles == 2 and B.N_ACTIVE not in res.table and res.table["move.duration"].tolist() == T.tolist()
+    for i, t in enumerate(T):
+        m = own(t)
+        assert int(res.table["tracking.status"][i]) == int(m.status) == 0
+        for k in METRICS:
+            _close(res.table[f"tracking.{k}"][i], getattr(m, k), 1e-12)
+    assert res.table["tracking.rms_error"].nunique() == len(T)
+    mc = BT.run_seeds(base, {"move.duration": T[[0, 3]]}, ("encoder",), progress=False)
+    assert mc.compiles == 1 and B.N_ACTIVE not in mc.table and mc.table["seed"].tolist() == [5, 6, 5, 6]
+    for i, (t, seed) in enumerate(zip(np.repeat(T[[0, 3]], 2), mc.table["seed"])):
+        m = own(t, int(seed))
+        for k in METRICS:
+            _close(mc.table[f"encoder.{k}"][i], getattr(m, k), 1e-12)
+    with jax.threefry_partitionable(False):
+        apart = BT.run(base, {"move.duration": T[[0, 3]]}, B.Outputs(tracking=True), progress=False)
+        assert apart.compiles == 2
+        _close(apart.table["tracking.rms_error"], [own(t).rms_error for t in T[[0, 3]]], 1e-12)
+
+
 # ---------------------------------------------------------------------------
 # 5. Monte Carlo statistics of a sweep: means over seeds of run_one
 
