@@ -13,7 +13,7 @@ Rows that differ only in their step count share a group where their counts
 lie within :data:`HORIZON_RATIO` of each other: the group's kernel runs the
 largest count, and each row's metrics are those of its own first steps
 (:data:`jaxtraj.build.N_ACTIVE`), as a run of its own count gives them. A
-sweep of 21 durations within +-2 % then compiles one loop, not eight; a
+sweep of durations within +-2 % then compiles one loop, not one per count; a
 row's padded steps cost at most ``HORIZON_RATIO - 1`` more of its run time.
 """
 
