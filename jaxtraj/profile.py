@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxtraj import status as _status
+from jaxtraj import trace_once as _trace_once
 from jaxtraj._checks import _fmt, check_order, check_real, is_traced
 
 __all__ = [
@@ -707,22 +708,27 @@ def _jumps(profile: Profile, order: int, scale=None) -> jax.Array:
     return jump | (jnp.abs(prev) > jnp.maximum(tol, prev_round))
 
 
+@_trace_once.once
 def peak_acceleration(profile: Profile) -> jax.Array:
     """Exact max |acceleration| over the move (``inf`` if the velocity jumps).
 
-    This is the objective of the subsection search (Section 3, eq. 18)."""
+    This is the objective of the subsection search (Section 3, eq. 18).
+    Traced once per program (:mod:`jaxtraj.trace_once`): a solver calls it
+    at several places."""
     _one_profile(profile, "peak_acceleration")
     acc = _segment_peak(profile, 2)
     return jnp.where(_jumps(profile, 1), jnp.inf, acc)
 
 
+@_trace_once.once
 def peaks(profile: Profile) -> Peaks:
     """Exact max |velocity|, |acceleration| and |jerk| over the move.
 
     Computed from each segment's critical points (closed form for the
     acceleration and jerk, bracketed bisection for the velocity) in normalised
     time. A peak is ``inf`` where the next-lower derivative jumps, including
-    the jumps from rest at the start and to rest at the end.
+    the jumps from rest at the start and to rest at the end. Traced once per
+    program, as :func:`peak_acceleration` is.
     """
     _one_profile(profile, "peaks")
     vel = _segment_peak(profile, 1)

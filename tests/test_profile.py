@@ -573,3 +573,32 @@ def test_a_traced_bad_input_gives_nan_peaks_never_zero():
     assert float(pk.acceleration[4]) == pytest.approx(1.5 * D0 / (T0**2 * 0.25), rel=1e-12)
     neg = jax.vmap(lambda T: P.peaks(P.three_stage_split(T, D0, 0.3, check=False)).acceleration)(jnp.array([-1.0, jnp.nan]))
     assert np.isnan(np.asarray(neg)).all()
+
+
+def test_peaks_in_a_jitted_program_are_traced_once_with_the_same_bits(monkeypatch):
+    """Inside a jit trace, peaks and peak_acceleration are nested jits (jaxtraj.trace_once): a program that
+    calls them at several places, under vmap and grad too, traces each once per shape, and its compiled
+    results are the bits of the same program traced call by call (XLA inlines the call). A solver calls
+    them at its start, its steps and its answer; the L-BFGS optimum's trace took 3.6 s, 0.9 s after."""
+    from jaxtraj import trace_once
+
+    rng = np.random.default_rng(3)
+    w, s = rng.uniform(0.01, 0.5, 64), rng.uniform(0.05, 0.95, 64)
+
+    def program(w, s):
+        def one(w, s):
+            acc = lambda w: P.peak_acceleration(P.three_stage_split(2.0, 120.0, w, s, check=False))  # noqa: E731
+            pk = P.peaks(P.three_stage_split(2.0, 120.0, w, s, check=False))
+            return pk.velocity, pk.acceleration, pk.jerk, acc(w), jax.grad(acc)(w), acc(0.5 * w)
+
+        return jax.vmap(one)(w, s)
+
+    nested = jax.jit(lambda *a: program(*a)).trace(w, s)
+    calls = [str(e.params["name"]) for e in nested.jaxpr.eqns if "jaxpr" in e.params and "name" in e.params]
+    assert "peaks" in calls and calls.count("peak_acceleration") >= 3, calls  # the grad adds its own
+    monkeypatch.setattr(trace_once, "under_jit", lambda: False)
+    plain = jax.jit(lambda *a: program(*a)).trace(w, s)
+    assert not [e for e in plain.jaxpr.eqns if e.params.get("name") in ("peaks", "peak_acceleration")]
+    for a, b in zip(nested.lower().compile()(w, s), plain.lower().compile()(w, s)):
+        assert np.isfinite(a).all()
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bit for bit

@@ -1,0 +1,63 @@
+"""Trace a kernel's building block once per program, not once per call.
+
+The subsection search, the gradient methods and the grid evaluate the move's
+exact peaks (:func:`jaxtraj.profile.peak_acceleration`, :func:`jaxtraj.profile.peaks`)
+at several places of one program: the start, each step's candidates, the
+line search's points, the answer's description. Each call traced the same
+unrolled closed-form code again, and under ``jvp``, ``vmap`` or ``grad``
+again; tracing was a fifth of the test suite's time (results/bench/README.md,
+"The test suite"). :func:`once` wraps such a block in a nested ``jax.jit``
+inside a jit trace: JAX traces it once per input shape (and once per
+transformation), and XLA inlines the call.
+
+Inlined is not always the same program. The peaks and the tuning's
+evaluation give the same bits nested or not (tests/test_profile.py; the
+`tuning` and `search_vs_gradient` quick studies, table for table), but the
+closed loop (:func:`jaxtraj.build.track`) nested in a sensitivity's program,
+whose fields are constants of the outer program, moved NEES values by 3.5e-12
+relative: a block is wrapped only where its bits were checked, and the
+committed results stand.
+
+Outside a jit trace the block runs as it did (op by op, eagerly or under an
+eager ``vmap`` or ``grad``): jitting those calls would change their last
+bits, and the committed results computed that way with them.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+
+__all__ = ["once", "under_jit"]
+
+
+def under_jit() -> bool:
+    """Whether a ``jax.jit`` trace is under way. JAX has no public test for
+    it; where its private one is missing (another JAX version) this is False
+    and :func:`once` traces each call, as plain code does: slower, the same
+    program."""
+    try:
+        from jax._src import core
+    except ImportError:  # pragma: no cover - a JAX without the module
+        return False
+    test = getattr(core, "unsafe_am_i_under_a_jit", None)
+    return bool(test()) if test is not None else False
+
+
+def once(fn=None, *, static_argnums: tuple = (), static_argnames: tuple = ()):
+    """``fn`` as a nested ``jax.jit`` inside a jit trace, and as itself
+    outside one (see the module docstring). Its arguments are arrays or
+    pytrees of arrays, but those of ``static_argnums`` and
+    ``static_argnames``, which are hashable (its static options). As a
+    decorator: ``@once`` or ``@once(static_argnums=(0,))``."""
+    if fn is None:
+        return functools.partial(once, static_argnums=static_argnums, static_argnames=static_argnames)
+    jitted = jax.jit(fn, static_argnums=static_argnums, static_argnames=static_argnames)
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        return jitted(*args, **kwargs) if under_jit() else fn(*args, **kwargs)
+
+    wrapper.traced_once = jitted  # for tests: the nested function a trace calls
+    return wrapper
