@@ -31,7 +31,8 @@ from jaxtraj import specs as S
 from jaxtraj import sweep as _sweep
 from jaxtraj.config import ConfigError
 
-__all__ = ["cross", "check_rows", "check_size", "one_row", "steps_text", "output_columns", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS"]
+__all__ = ["cross", "check_rows", "check_size", "one_row", "steps_text", "output_columns", "run", "run_seeds", "BatchResult", "UNITS", "unit_of", "STATIC_FIELDS",
+           "HORIZON_RATIO"]
 
 #: the largest ratio of step counts that run in one compiled loop (the module docstring): compiling a loop takes
 #: seconds, and padding a row to a count at most this much longer costs it at most that share more steps
