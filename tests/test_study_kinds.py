@@ -1179,6 +1179,13 @@ def test_quick_on_a_file_without_a_quick_table_is_refused(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     rc, out, err = _main(capsys, "study", str(p), "--check")
     assert rc == 0 and out.strip() == f"{p}: valid 'sweep' study", (out, err)
+    # an empty [quick] is no quick form either (it had run the full study under --quick): refused with or without
+    empty = _write(tmp_path, "empty.toml", p.read_text() + "[quick]\n")
+    for extra in (["--quick", "--check"], ["--check"], ["--quick", "--out", str(tmp_path / "out")]):
+        rc, out, err = _main(capsys, "study", str(empty), *extra)
+        assert rc == 2 and len(err.strip().splitlines()) == 1, err
+        assert f"{empty}: [quick] is empty, so the quick form would be the full study" in err, err
+    assert not (tmp_path / "out").exists()
 
 
 MC_FILE = ('study = "montecarlo"\n[move]\nsplits = [0.21]\nshapes = [0.5]\n{move}[loop]\nsettle = 0.1\n{loop}'

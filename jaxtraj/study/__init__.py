@@ -99,6 +99,10 @@ def load_study(name_or_path: str, quick: bool = False, seeds: int | None = None)
                                       "(jaxtraj study --describe)")
         hint = _config.did_you_mean(kind, REGISTRY)
         raise _config.ConfigError(f"{path}: study = {kind!r}{hint}: must be one of {kinds}")
+    if raw.get("quick") == {}:
+        # as a missing one: its quick form would be the whole study (and, without --quick, a table with no effect)
+        raise _config.ConfigError(f"{path}: [quick] is empty, so the quick form would be the full study; give it "
+                                  "smaller values (e.g. fewer seeds, points or starts), or remove it")
     if quick and "quick" not in raw:
         # its quick form would be the whole study, maybe hours where a quick check was asked for
         raise _config.ConfigError(f"{path}: --quick: the file has no [quick] table, so its quick form is the full "
