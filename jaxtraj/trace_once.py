@@ -10,13 +10,18 @@ again; tracing was a fifth of the test suite's time (results/bench/README.md,
 inside a jit trace: JAX traces it once per input shape (and once per
 transformation), and XLA inlines the call.
 
-Inlined is not always the same program. The peaks and the tuning's
-evaluation give the same bits nested or not (tests/test_profile.py; the
-`tuning` and `search_vs_gradient` quick studies, table for table), but the
-closed loop (:func:`jaxtraj.build.track`) nested in a sensitivity's program,
-whose fields are constants of the outer program, moved NEES values by 3.5e-12
-relative: a block is wrapped only where its bits were checked, and the
-committed results stand.
+Inlined is not always the same program. The peaks give the same bits
+nested or not (tests/test_profile.py; the committed tables of seven
+shipped studies regenerated in full, and of search_vs_gradient and tuning
+in their quick forms), but the closed loop (:func:`jaxtraj.build.track`)
+nested in a sensitivity's program, whose fields are constants of the outer
+program, moved NEES values by 3.5e-12 relative. The memory estimate of a
+traced program (:func:`jaxtraj.memory.estimate_jaxpr`) can move too: the
+tuning's evaluation nested in its L-BFGS descent gave the same bits and
+traced in half the time, but its estimate fell from 0.70 to 0.52 of XLA's
+figure (256 seeds), a weaker guard of the memory budget. So a block is
+wrapped only where its bits and its estimate were checked (the peaks: the
+estimates of the search, L-BFGS and grid optima within 5 %).
 
 Outside a jit trace the block runs as it did (op by op, eagerly or under an
 eager ``vmap`` or ``grad``): jitting those calls would change their last

@@ -80,7 +80,6 @@ import jax.numpy as jnp
 from jaxtraj import build as B
 from jaxtraj import closed_loop as CL
 from jaxtraj import compile_cache
-from jaxtraj import trace_once as _trace_once
 from jaxtraj import gradient as G
 from jaxtraj import pid as PID
 from jaxtraj import status as _status
@@ -204,7 +203,6 @@ def _values(tun: Tuning, v0: dict, x) -> dict:
     return {**v0, **{PARAMS[n].field: x[i] for i, n in enumerate(tun.names)}}
 
 
-@_trace_once.once(static_argnums=(0, 3, 4), static_argnames=("smooth",))
 def evaluate(tun: Tuning, v0: dict, x, seeds: tuple, smooth: bool = True) -> dict:
     """The objective and the constraint values at parameters ``x`` (in the
     order of ``tun.names``) over ``seeds``: worst case or mean over the
