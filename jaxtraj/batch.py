@@ -223,11 +223,16 @@ def check_size(n_rows: int, n_inputs: int, n_outputs: int | None, what: str, cou
 
 
 def check_rows(base: S.Specs, rows: dict, source: str = "", paths: tuple = (), precision: str = "float64",
-               optimum: bool = False) -> None:
+               optimum: bool = False, given: set | None = None) -> None:
     """Every row's checks across fields (:func:`jaxtraj.specs.check`, vectorised),
-    naming an axis ``axes.NAME`` and any other field ``at.NAME``."""
-    S.check(base, source, display=lambda d: f"axes.{d}" if d in rows else f"at.{d}", rows=rows, paths=paths,
-            precision=precision, optimum=optimum)
+    naming an axis ``axes.NAME`` and any other field ``at.NAME``; with
+    ``given`` (the fields the file's ``[at]`` sets), a field it does not set
+    ``the default NAME`` (an error had named ``at.move.duration = 2`` for a file
+    without it)."""
+    def display(d):
+        return f"axes.{d}" if d in rows else f"at.{d}" if given is None or d in given else f"the default {d}"
+
+    S.check(base, source, display=display, rows=rows, paths=paths, precision=precision, optimum=optimum)
 
 
 def _fixed(base: S.Specs, rows: dict) -> dict:

@@ -898,7 +898,7 @@ def test_study_check_and_describe(tmp_path, capsys):
      # margins = false: not a column, and the refusal says how to have it (it had advised the nearest name)
      "figures.metrics[0] = 'tracking.gain_margin': not a column of this sweep: the tracking output holds it with "
      "outputs.tracking = { margins = true }"),
-    (lambda t: t.replace('"move.distance" = 100.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below at.move.duration"),
+    (lambda t: t.replace('"move.distance" = 100.0', '"loop.dt" = 3.0'), "at.loop.dt = 3: must be below the default move.duration (2 s)"),
     (lambda t: t.replace('"move.distance" = 100.0', '"move.split" = 0.25'),
      "at.move.split and axes.move.split: a field is either fixed (at) or swept (axes), not both"),
     (lambda t: t.replace("[axes]", "[at.move]\nsplit = 0.25\n[axes]"),  # a nested table names it too
@@ -962,7 +962,13 @@ def test_bad_sweep_files_exit_2_one_line(tmp_path, capsys, edit, needle):
      'montecarlo = { paths = ["measurement", "ekf"] }', ("sensor.y",)),
     ('"filter.p0" = [[1.0, 0.0], [0.0, -1.0]]\n"seeds.count" = 2', '"controller.kp" = [50.0, 80.0]',
      'montecarlo = { paths = ["measurement", "ekf"] }', ("filter.p0", "positive definite")),
-], ids=["axis-dt-vs-duration", "axes-load-step-vs-horizon", "mc-paths-sensor-y-0", "mc-paths-p0-not-pd"])
+    # a field the file does not set is named as the default, not as a key of [at] (it had read "at.move.duration")
+    ('"move.split" = 0.3', '"move.distance" = [100.0, 1e7]', "peaks = {}",
+     ("the default move.duration = 2, axes.move.distance = 1e+07: outside the validity envelope",)),
+    ('"move.duration" = 2.0', '"move.distance" = [100.0, 1e7]', "peaks = {}",
+     ("at.move.duration = 2, axes.move.distance = 1e+07: outside the validity envelope",)),
+], ids=["axis-dt-vs-duration", "axes-load-step-vs-horizon", "mc-paths-sensor-y-0", "mc-paths-p0-not-pd",
+        "envelope-default-duration", "envelope-given-duration"])
 def test_rows_breaking_cross_field_checks_are_refused_by_check(tmp_path, capsys, at, axes, outputs, needles):
     p = _write(tmp_path, "rows.toml", f'study = "sweep"\n[at]\n{at}\n[axes]\n{axes}\n[outputs]\n{outputs}\n')
     rc, out, err = _main(capsys, "study", str(p), "--check")

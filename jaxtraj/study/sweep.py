@@ -172,7 +172,8 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
     # worked out from the base point; every row's below
     # (each axis's first value read off its spec: an axis of 10^9 points is never built here)
     first = {k: np.array([a.values[0] if a.values is not None else a.start], dtype=float) for k, a in axes.items()}
-    BT.check_rows(base, first, source, paths, common["precision"], optimum="optimum" in outputs)
+    BT.check_rows(base, first, source, paths, common["precision"], optimum="optimum" in outputs,
+                  given=set(S.given_fields(raw.get("at", {}), source)))
     # no field without an effect: the Monte Carlo paths read their own sensor, an optimum its caps
     S.check_needs(base, given, source, display=lambda d: f"axes.{d}" if d in axes else f"at.{d}", varied=set(axes),
                   paths=paths, optimum="optimum" in outputs)
@@ -182,7 +183,8 @@ def parse(raw: dict, source: str, quick: bool = False) -> dict:
                 step_axes=any(k in axes for k in _STEP_FIELDS))
     # every row's checks across fields, here, before anything compiles (and for --check)
     rows = BT.cross(SF.axis_arrays(axes), zipped)
-    BT.check_rows(base, rows, source, paths, common["precision"], optimum="optimum" in outputs)
+    BT.check_rows(base, rows, source, paths, common["precision"], optimum="optimum" in outputs,
+                  given=set(S.given_fields(raw.get("at", {}), source)))
     if paths:  # an estimation metric no path computes: every row NaN after the whole run (as sensitivity refuses)
         for i, m in enumerate(outputs["montecarlo"]["metrics"]):
             if m in FB.ESTIMATION_METRICS and not any(m in FB.DEFINED_METRICS[p] for p in paths):
