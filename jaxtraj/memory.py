@@ -35,8 +35,12 @@ the scratch of cumulative reductions, of LAPACK calls (``eig``, ``svd``,
 branches. It can still come out a little under: XLA's scheduler may reorder
 independent work so that more is live at once than in program order (the
 closed loop with margins of this repo, 8 rows: 0.89 of XLA's figure; 512 or
-4096 rows: 1.01). Use it to choose and to refuse, with the headroom of
-:data:`DEFAULT_SHARE`, not as an exact figure.
+4096 rows: 1.01). Programs with loops of solvers come out well under
+(measured in stop 41, against :func:`compiled_bytes`: 64 rows of the 16-start
+L-BFGS optimum 0.59, of the refined grid optimum 0.71; the tuning's L-BFGS
+descent through the closed loop with the EKF, 2 starts of 256 seeds, 0.70;
+the subsection search's 1.18). Use it to choose and to refuse, with the
+headroom of :data:`DEFAULT_SHARE`, not as an exact figure.
 
 Only the standard library, numpy and jax are imported.
 """
