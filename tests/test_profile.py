@@ -579,7 +579,7 @@ def test_peaks_in_a_jitted_program_are_traced_once_with_the_same_bits(monkeypatc
     """Inside a jit trace, peaks and peak_acceleration are nested jits (jaxtraj.trace_once): a program that
     calls them at several places, under vmap and grad too, traces each once per shape, and its compiled
     results are the bits of the same program traced call by call (XLA inlines the call). A solver calls
-    them at its start, its steps and its answer; the L-BFGS optimum's trace took 3.6 s, 0.9 s after."""
+    them at its start, its steps and its answer; the L-BFGS optimum's first trace took 3.6 s, 1.6 s after."""
     from jaxtraj import trace_once
 
     rng = np.random.default_rng(3)
