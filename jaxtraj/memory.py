@@ -37,7 +37,8 @@ independent work so that more is live at once than in program order (the
 closed loop with margins of this repo, 8 rows: 0.89 of XLA's figure; 512 or
 4096 rows: 1.01). Programs with loops of solvers come out well under
 (measured in stop 41, against :func:`compiled_bytes`: 64 rows of the 16-start
-L-BFGS optimum 0.59, of the refined grid optimum 0.71; the tuning's L-BFGS
+L-BFGS optimum 0.61 (0.59 before its peaks were traced once), of the refined
+grid optimum 0.71; the tuning's L-BFGS
 descent through the closed loop with the EKF, 2 starts of 256 seeds, 0.70;
 the subsection search's 1.18). Use it to choose and to refuse, with the
 headroom of :data:`DEFAULT_SHARE`, not as an exact figure.

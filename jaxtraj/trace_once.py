@@ -50,19 +50,14 @@ def under_jit() -> bool:
     return bool(test()) if test is not None else False
 
 
-def once(fn=None, *, static_argnums: tuple = (), static_argnames: tuple = ()):
-    """``fn`` as a nested ``jax.jit`` inside a jit trace, and as itself
-    outside one (see the module docstring). Its arguments are arrays or
-    pytrees of arrays, but those of ``static_argnums`` and
-    ``static_argnames``, which are hashable (its static options). As a
-    decorator: ``@once`` or ``@once(static_argnums=(0,))``."""
-    if fn is None:
-        return functools.partial(once, static_argnums=static_argnums, static_argnames=static_argnames)
-    jitted = jax.jit(fn, static_argnums=static_argnums, static_argnames=static_argnames)
+def once(fn):
+    """``fn`` (arrays or pytrees of arrays in, the same out; no static
+    arguments) as a nested ``jax.jit`` inside a jit trace, and as itself
+    outside one (see the module docstring)."""
+    jitted = jax.jit(fn)
 
     @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        return jitted(*args, **kwargs) if under_jit() else fn(*args, **kwargs)
+    def wrapper(*args):
+        return jitted(*args) if under_jit() else fn(*args)
 
-    wrapper.traced_once = jitted  # for tests: the nested function a trace calls
     return wrapper
