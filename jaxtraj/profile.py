@@ -546,8 +546,27 @@ def knots_of(profile: Profile) -> Knots:
 # exact peaks (segments unrolled too: their number is static and small)
 
 
-def _plist(coeffs: jax.Array, i: int) -> list:
-    return [coeffs[i, k] for k in range(coeffs.shape[1])]
+def _segments(profile: Profile) -> list:
+    """``(h, c)`` of every segment: its length and its coefficients as a
+    list of scalars (:func:`_pval`'s form).
+
+    The elements are taken by one split of each array, not one index per
+    element. The gradient of an index is a pad of its cotangent into zeros
+    the size of the whole array, and XLA fused the sum of a profile's 18
+    pads into one kernel that held them all at once: 64 rows of the
+    16-start Adam optimum took 4.9 MB, above what :mod:`jaxtraj.memory`
+    estimates (0.32 of it), and 1.1 MB by a split, whose gradient is one
+    concatenate (docs/faults.md, case 150)."""
+    breaks, coeffs = profile
+    m = coeffs.shape[1]
+    cs, bs = _scalars(coeffs), _scalars(breaks)
+    return [(bs[i + 1] - bs[i], cs[i * m:(i + 1) * m]) for i in range(coeffs.shape[0])]
+
+
+def _scalars(x: jax.Array) -> list:
+    """The elements of ``x`` (row-major) as scalars, by one split."""
+    flat = jnp.reshape(x, (-1,))
+    return [jnp.reshape(p, ()) for p in jnp.split(flat, flat.shape[0])]
 
 
 def _quadratic_roots(c0, c1, c2):
@@ -641,12 +660,9 @@ def _largest(vals: list) -> jax.Array:
 
 
 def _segment_peak(profile: Profile, order: int) -> jax.Array:
-    breaks, coeffs = profile
-    out = [jnp.zeros((), coeffs.dtype)]
-    for i in range(coeffs.shape[0]):
-        h = breaks[i + 1] - breaks[i]
+    out = [jnp.zeros((), profile.coeffs.dtype)]
+    for h, c in _segments(profile):
         live = h > 0
-        c = _plist(coeffs, i)
         d = c
         for _ in range(order):
             d = _pderiv(d)
@@ -661,13 +677,11 @@ def _ends(profile: Profile, order: int) -> list:
     """(live, start, end, rounding) of derivative ``order`` on every segment,
     in time units; ``rounding`` bounds what the coefficients' own rounding
     (eps of their largest, times the derivative's factors) makes of it."""
-    breaks, coeffs = profile
+    coeffs = profile.coeffs
     eps = jnp.finfo(coeffs.dtype).eps
     out = []
-    for i in range(coeffs.shape[0]):
-        h = breaks[i + 1] - breaks[i]
+    for i, (h, c) in enumerate(_segments(profile)):
         live = h > 0
-        c = _plist(coeffs, i)
         d = c
         for _ in range(order):
             d = _pderiv(d)

@@ -207,6 +207,23 @@ def test_estimate_bounds_compiled_closed_loop_kernel():
     assert 1.0 <= r <= 20, r
 
 
+def test_estimate_bounds_a_descent_through_the_exact_peaks():
+    """A vmapped descent on the exact peak acceleration, as the Adam and L-BFGS optima run one. While each
+    coefficient's gradient was a pad into zeros the size of the profile's coefficients, XLA summed a profile's
+    pads in one fused kernel that held them all at once, and its figure was 2.2x the estimate (ratio 0.46
+    here; the Adam optimum's program 0.32): a chunk the budget accepted could use twice its share
+    (docs/faults.md, case 150)."""
+    from jaxtraj import profile as P
+
+    def descent(x):
+        def peak(x):
+            return P.peaks(P.three_stage_split(2.0, 120.0, x[0], x[1], check=False)).acceleration
+
+        return jax.lax.fori_loop(0, 3, lambda i, x: x - 1e-5 * jax.grad(peak)(x), x)
+
+    assert 1.0 <= _ratio(jax.vmap(descent), jax.ShapeDtypeStruct((64, 2), jnp.float64)) <= 20
+
+
 def test_lowering_scratch_is_counted():
     # scratch XLA allocates that the jaxpr does not show
     assert _ratio(lambda x: jnp.cumsum(x, axis=1), jax.ShapeDtypeStruct((8, 1000), jnp.float64)) >= 1.0
