@@ -548,25 +548,34 @@ def knots_of(profile: Profile) -> Knots:
 
 def _segments(profile: Profile) -> list:
     """``(h, c)`` of every segment: its length and its coefficients as a
-    list of scalars (:func:`_pval`'s form).
-
-    The elements are taken by one split of each array, not one index per
-    element. The gradient of an index is a pad of its cotangent into zeros
-    the size of the whole array, and XLA fused the sum of a profile's 18
-    pads into one kernel that held them all at once: 64 rows of the
-    16-start Adam optimum took 4.9 MB, above what :mod:`jaxtraj.memory`
-    estimates (0.32 of it), and 1.1 MB by a split, whose gradient is one
-    concatenate (docs/faults.md, case 150)."""
+    list of scalars (:func:`_pval`'s form), by :func:`_scalars`."""
     breaks, coeffs = profile
     m = coeffs.shape[1]
     cs, bs = _scalars(coeffs), _scalars(breaks)
     return [(bs[i + 1] - bs[i], cs[i * m:(i + 1) * m]) for i in range(coeffs.shape[0])]
 
 
+@jax.custom_jvp
 def _scalars(x: jax.Array) -> list:
-    """The elements of ``x`` (row-major) as scalars, by one split."""
-    flat = jnp.reshape(x, (-1,))
-    return [jnp.reshape(p, ()) for p in jnp.split(flat, flat.shape[0])]
+    """The elements of ``x`` (row-major) as scalars, each by its index; their
+    tangents by one split of ``x``'s tangent.
+
+    Differentiated as indices, each element's gradient was a pad of its
+    cotangent into zeros the size of ``x``, and XLA summed a profile's pads
+    in one fused kernel that held them all at once: 64 rows of the 16-start
+    Adam optimum took 4.9 MB, above what :mod:`jaxtraj.memory` estimates
+    (0.32 of it). The transpose of a split is one concatenate. The values
+    stay indices: a split of the values had made the programs that only
+    evaluate the peaks (the search, the grid) larger by a seventh
+    (docs/faults.md, case 150)."""
+    return [x[idx] for idx in np.ndindex(*x.shape)]
+
+
+@_scalars.defjvp
+def _scalars_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    flat = jnp.reshape(t, (-1,))
+    return _scalars(x), [jnp.reshape(p, ()) for p in jnp.split(flat, flat.shape[0])]
 
 
 def _quadratic_roots(c0, c1, c2):
