@@ -35,12 +35,13 @@ the scratch of cumulative reductions, of LAPACK calls (``eig``, ``svd``,
 branches. It can still come out a little under: XLA's scheduler may reorder
 independent work so that more is live at once than in program order (the
 closed loop with margins of this repo, 8 rows: 0.89 of XLA's figure; 512 or
-4096 rows: 1.01). Programs with loops of solvers come out well under
-(measured in stop 41, against :func:`compiled_bytes`: 64 rows of the 16-start
-L-BFGS optimum 0.61 (0.59 before its peaks were traced once), of the refined
-grid optimum 0.71; the tuning's L-BFGS
-descent through the closed loop with the EKF, 2 starts of 256 seeds, 0.70;
-the subsection search's 1.18). Use it to choose and to refuse, with the
+4096 rows: 1.01). Against :func:`compiled_bytes` (stop 42, 64 rows of 16
+starts each): the subsection search's optimum 1.31, the Adam optimum 1.65
+and the L-BFGS one 1.56 (0.32 and 0.61 while the exact peaks' gradient was
+a pad per coefficient, ``profile._scalars``; docs/faults.md, case 150). Two
+solver programs still come out under: the refined grid's optimum (8 rows)
+0.82, and the tuning's L-BFGS descent through the closed loop with the EKF
+(2 starts of 256 seeds) 0.70. Use it to choose and to refuse, with the
 headroom of :data:`DEFAULT_SHARE`, not as an exact figure.
 
 Only the standard library, numpy and jax are imported.
