@@ -1,7 +1,8 @@
 r"""Gradient-based variant of the acceleration optimisation (not in the paper).
 
 The same objective as the subsection search (:mod:`jaxtraj.objective`),
-minimised by optax, Adam or L-BFGS (with optax's zoom line search).
+minimised by optax, Adam or L-BFGS (with optax's zoom line search, evaluated once
+per step: :mod:`jaxtraj.linesearch`).
 
 How the non-smooth parts are handled:
 
@@ -47,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from jaxtraj import linesearch
 from jaxtraj.objective import OptResult, _path_init, _path_push
 
 __all__ = ["minimize", "OPTIMIZERS"]
@@ -145,7 +147,7 @@ def minimize(
     if optimizer == "adam":
         opt = optax.adam(optax.exponential_decay(learning_rate, 1, decay))
     else:
-        opt = optax.lbfgs()
+        opt = optax.lbfgs(linesearch=linesearch.zoom())  # one evaluation per line-search step under vmap
         value_fn = lambda z: z_loss(z)[0]  # noqa: E731
     # L-BFGS in float64: the line search leaves the value and gradient of the
     # point it accepts in its state (optax.value_and_grad_from_state's idiom),

@@ -246,6 +246,90 @@ def test_float32_lbfgs_evaluates_at_its_own_point():
     assert float(r.value) == pytest.approx(min(ranks), rel=1e-6)
 
 
+
+# ---------------------------------------------------------------- the line search, one evaluation per step
+
+
+def _rosenbrock(x):
+    return jnp.sum(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2) + jnp.sin(3 * x[0])
+
+
+def _barrier(x):
+    # a weak barrier against a pull to x0 = 2: the minimiser lies just inside the log's domain (|x| < 1), and
+    # trial steps past the edge give NaN values
+    return -0.01 * jnp.log(1 - x @ x) + (x[0] - 2) ** 2 + 3 * x[1] ** 2
+
+
+def _kinked(x):
+    # the exact peak acceleration of the knots form: a max over segments, with a kink where the
+    # acceleration's and the deceleration's peaks tie
+    prob = O.make_problem(T0, D0)
+    return O.penalised(O.KNOTS, O.KNOTS.from_unit(0.5 * (1 - jnp.cos(x)), prob), prob)[0]
+
+
+def _lbfgs_run(linesearch, f, x0, n=30):
+    """n L-BFGS steps of optax's loop on f from x0: the iterates and each step's line-search count."""
+    import optax
+
+    opt = optax.lbfgs() if linesearch is None else optax.lbfgs(linesearch=linesearch)
+    vg = jax.value_and_grad(f)
+
+    def step(carry, _):
+        x, state = carry
+        v, g = vg(x)
+        upd, state = opt.update(g, state, x, value=v, grad=g, value_fn=f)
+        x = x + upd
+        return (x, state), (x, optax.tree_utils.tree_get(state, "num_linesearch_steps"))
+
+    return jax.lax.scan(step, (x0, opt.init(x0)), None, n)[1]
+
+
+@pytest.mark.parametrize("f, x0, rtol", [(_rosenbrock, [-1.2, 1.0, 0.3, -0.5], 0.0),
+                                         (_rosenbrock, [2.0, -1.0, 1.5, 0.1], 0.0),
+                                         (_barrier, [0.1, 0.5], 0.0), (_kinked, [0.4, 1.1, 2.0, 1.9], 1e-7)])
+def test_the_line_search_that_evaluates_once_makes_optaxs_decisions(f, x0, rtol):
+    """jaxtraj.linesearch.zoom makes the decisions of optax's zoom line search: on one start (no vmap, where
+    optax's cond runs one branch) 30 L-BFGS steps take the same line-search counts, and the same iterates
+    to the bit where the objective is smooth. The cases widen and zoom (Rosenbrock), try steps past a NaN
+    edge (the barrier: 8 trials in 30 steps) and descend onto a kink (the knots form's exact peak acceleration,
+    where line searches take up to 16 trials). On the
+    kink the programs round one iterate otherwise by one ulp (step 9, 1.4e-16 relative), which the descent's
+    conditioning grows to 5.4e-9 by step 30."""
+    from jaxtraj import linesearch
+
+    x0 = jnp.asarray(x0, jnp.float64)
+    own_x, own_n = jax.jit(lambda x: _lbfgs_run(None, f, x))(x0)
+    x, n = jax.jit(lambda x: _lbfgs_run(linesearch.zoom(), f, x))(x0)
+    assert int(own_n.sum()) > 30  # each case searches (more than one trial per step on the whole)
+    np.testing.assert_array_equal(np.asarray(n), np.asarray(own_n))
+    np.testing.assert_allclose(np.asarray(x), np.asarray(own_x), rtol=rtol, atol=0)
+
+
+def test_under_vmap_the_line_search_holds_the_objective_once_where_optaxs_holds_it_twice():
+    """optax's zoom line search evaluates in both branches of a cond, which vmap turns into a select that runs
+    both: its vmapped program traces the objective twice per line-search step. jaxtraj's traces it once (the
+    stand-in that finds the trial step is not the objective)."""
+    import optax
+
+    from jaxtraj import linesearch
+
+    for ls, want in ((None, 2), (linesearch.zoom(), 1)):
+        traced = []
+
+        def f(x):
+            traced.append(1)
+            return _rosenbrock(x)
+
+        opt = optax.lbfgs() if ls is None else optax.lbfgs(linesearch=ls)
+
+        def one(x):
+            v, g = jax.value_and_grad(_rosenbrock)(x)
+            return opt.update(g, opt.init(x), x, value=v, grad=g, value_fn=f)[0]
+
+        jax.make_jaxpr(jax.vmap(one))(jnp.ones((8, 4)))
+        assert len(traced) == want, ls
+
+
 # ---------------------------------------------------------------- the grid reference
 
 
