@@ -8,7 +8,7 @@ evaluates the objective's value and gradient at its own trial step. jaxtraj
 vmaps the descent over starts and rows, and a ``cond`` whose predicate is
 batched runs both branches and selects: every line-search step evaluated the
 objective twice, and the compiled program held the objective's forward and
-reverse pass twice more than it needs (the closed loop of the gains' tuning
+reverse pass once more than it needs (the closed loop of the gains' tuning
 among them).
 
 :func:`zoom` is the same search with the evaluation taken out of the branches:
@@ -16,17 +16,21 @@ among them).
 1. a first pass of optax's step with a stand-in for the objective gives the
    trial step length. Both branches choose it from the state alone, before
    they evaluate anything; the stand-in's value (-inf, a zero gradient)
-   satisfies both of the search's conditions, so that the step keeps the
-   trial length and does not fall back to its safe step. The stand-in's
+   satisfies both of the search's conditions wherever the value and slope
+   at the line's origin are finite (:mod:`jaxtraj.gradient` passes 0 and a
+   zero gradient where they are not), so that the step keeps the trial length and does
+   not fall back to its safe step. The stand-in's
    arithmetic is left out by XLA wherever it does not reach the length;
 2. the objective is evaluated once, at ``params + length * updates``, as
    optax forms the trial point;
 3. optax's step runs again, each branch reading that value and gradient.
 
-So the search is optax's, decision for decision. On one start (no vmap) the
-iterates are the same bits as optax's own search, which
-``tests/test_optimize.py`` checks; under vmap XLA fuses the program
-otherwise, which moves the last bits of a descent. It relies on optax's
+So the search is optax's, decision for decision. On one start (no vmap) it
+takes optax's line-search counts, and the same iterates to the bit where
+the objective is smooth; on a kink one iterate rounded one ulp otherwise
+(the same arithmetic in other fused kernels), which the descent then grows
+(``tests/test_optimize.py``). Under vmap XLA fuses the program otherwise
+again, which moves the last bits of a descent. It relies on optax's
 ``zoom_linesearch`` (``optax._src.linesearch``, the same pieces optax's
 ``scale_by_zoom_linesearch`` is made of), as it stands from optax 0.2.5 on
 (the tests run on the version ``constraints.txt`` pins).
