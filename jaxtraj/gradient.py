@@ -36,8 +36,10 @@ vmap it. ``evaluations`` counts value-and-gradient evaluations: the start's,
 then one per Adam step, or an L-BFGS step's line-search steps (the line search
 leaves the value and gradient of the point it accepts in optax's state, and
 the next step reads them there; in float32, where that point is a float64 one,
-the step evaluates them at its own point, one evaluation more). Ranking each new iterate by its merit takes
-one more forward evaluation per step, which is bookkeeping and not counted.
+the step evaluates them at its own point, one evaluation more). Adam, and L-BFGS in float32, rank each new
+iterate by its merit with one more forward evaluation per step, which is bookkeeping and not counted; L-BFGS
+in float64 reads the merit that its line search computed, beside the value, at the point it accepted
+(:func:`jaxtraj.linesearch.zoom`, ``merit=True``).
 """
 
 from __future__ import annotations
@@ -147,8 +149,8 @@ def minimize(
     if optimizer == "adam":
         opt = optax.adam(optax.exponential_decay(learning_rate, 1, decay))
     else:
-        opt = optax.lbfgs(linesearch=linesearch.zoom())  # one evaluation per line-search step under vmap
-        value_fn = lambda z: z_loss(z)[0]  # noqa: E731
+        # one evaluation per line-search step under vmap, which also gives the merit of the point it accepts
+        opt = optax.lbfgs(linesearch=linesearch.zoom(merit=True))
     # L-BFGS in float64: the line search leaves the value and gradient of the
     # point it accepts in its state (optax.value_and_grad_from_state's idiom),
     # and a step reads them there instead of evaluating them again. The
@@ -161,7 +163,7 @@ def minimize(
     reuse = optimizer == "lbfgs" and jnp.asarray(z0).dtype == jnp.float64
     if reuse:
         (v0, r0), g0 = vg(z0)
-        opt_state = optax.tree_utils.tree_set(opt.init(z0), value=v0, grad=g0)
+        opt_state = optax.tree_utils.tree_set(opt.init(z0), value=v0, grad=g0, merit=r0)
     else:
         (_, r0) = z_loss(z0)
         opt_state = opt.init(z0)
@@ -183,14 +185,20 @@ def minimize(
             extra = 0
         else:
             updates, new_opt = opt.update(grad, s.opt_state, s.z, value=jnp.where(finite, value, 0.0), grad=grad,
-                                          value_fn=value_fn)
+                                          value_fn=z_loss)
             extra = jnp.asarray(optax.tree_utils.tree_get(new_opt, "num_linesearch_steps"), jnp.int32)
         z_new = s.z + updates
         ok = finite & jnp.all(jnp.isfinite(z_new))
         z_new = jnp.where(ok, z_new, s.z)
         new_opt = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_opt, s.opt_state)
         x_new = to_x(_unit(z_new))
-        (v_new, r_new) = z_loss(z_new)  # ranks the new iterate (bookkeeping, not counted)
+        if reuse:
+            # the line search's value and merit at the point it accepted, which is z_new (a step not
+            # applied restored the state of s.z): read, not evaluated again
+            v_new = optax.tree_utils.tree_get(new_opt, "value")
+            r_new = optax.tree_utils.tree_get(new_opt, "merit")
+        else:
+            (v_new, r_new) = z_loss(z_new)  # ranks the new iterate (bookkeeping, not counted)
         better = ok & (r_new < s.best)
         # the line search's steps (L-BFGS: each a value and gradient), and the
         # step's own evaluation at s.z unless it read the line search's

@@ -305,6 +305,45 @@ def test_the_line_search_that_evaluates_once_makes_optaxs_decisions(f, x0, rtol)
     np.testing.assert_allclose(np.asarray(x), np.asarray(own_x), rtol=rtol, atol=0)
 
 
+
+@pytest.mark.parametrize("f", [_rosenbrock, _barrier, _kinked], ids=["rosenbrock", "barrier", "kinked"])
+def test_the_line_search_keeps_the_merit_of_the_point_it_accepts(f):
+    """zoom(merit=True) evaluates value_fn's (value, merit) once per trial and keeps the merit of the point it
+    accepts: after every L-BFGS step, vmapped over 8 starts, the state's value and merit are those of the new
+    iterate evaluated afresh (to 1e-12: the trial point may round one ulp otherwise). Searches also end on
+    their fallbacks (more of them with at most 2 trials per step): a merit always taken from the last trial
+    fails the barrier's and the kink's cases, one that never takes the safe point's the kink's."""
+    import optax
+
+    from jaxtraj import linesearch
+
+    m = lambda x: f(x) + 0.01 * jnp.sum(jnp.abs(x))  # noqa: E731  (a merit that is not the value)
+    value_fn = lambda x: (f(x), m(x))  # noqa: E731
+    x0 = jax.random.uniform(jax.random.key(3), (8, 2 if f is _barrier else 4), minval=-0.6, maxval=0.6)
+    if f is _kinked:
+        x0 = x0 + jnp.array([0.4, 1.1, 2.0, 1.9])
+    for steps in (20, 2):
+        opt = optax.lbfgs(linesearch=linesearch.zoom(max_linesearch_steps=steps, merit=True))
+
+        def run(x):
+            state = optax.tree_utils.tree_set(opt.init(x), value=f(x), grad=jax.grad(f)(x), merit=m(x))
+
+            def step(carry, _):
+                x, state = carry
+                v, g = optax.tree_utils.tree_get(state, "value"), optax.tree_utils.tree_get(state, "grad")
+                upd, state = opt.update(g, state, x, value=v, grad=g, value_fn=value_fn)
+                x = x + upd
+                return (x, state), (x, optax.tree_utils.tree_get(state, "value"),
+                                    optax.tree_utils.tree_get(state, "merit"))
+
+            return jax.lax.scan(step, (x, state), None, 15)[1]
+
+        xs, vs, ms = jax.jit(jax.vmap(run))(x0)
+        fresh_v, fresh_m = jax.vmap(jax.vmap(f))(xs), jax.vmap(jax.vmap(m))(xs)
+        np.testing.assert_allclose(np.asarray(vs), np.asarray(fresh_v), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(np.asarray(ms), np.asarray(fresh_m), rtol=1e-12, atol=0)
+
+
 def test_under_vmap_the_line_search_holds_the_objective_once_where_optaxs_holds_it_twice():
     """optax's zoom line search evaluates in both branches of a cond, which vmap turns into a select that runs
     both: its vmapped program traces the objective twice per line-search step. jaxtraj's traces it once (the
