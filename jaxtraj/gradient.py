@@ -39,7 +39,9 @@ the next step reads them there; in float32, where that point is a float64 one,
 the step evaluates them at its own point, one evaluation more). Adam, and L-BFGS in float32, rank each new
 iterate by its merit with one more forward evaluation per step, which is bookkeeping and not counted; L-BFGS
 in float64 reads the merit that its line search computed, beside the value, at the point it accepted
-(:func:`jaxtraj.linesearch.zoom`, ``merit=True``).
+(:func:`jaxtraj.linesearch.zoom`, ``merit=True``). That forward pass is fused with the gradient's, so the
+merit may differ from a forward pass alone at the returned point by an ulp or a few (270 of 1,000 random
+starts on the paper's case, up to 3.3e-16 relative).
 """
 
 from __future__ import annotations
