@@ -195,8 +195,9 @@ def minimize(
         new_opt = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_opt, s.opt_state)
         x_new = to_x(_unit(z_new))
         if reuse:
-            # the line search's value and merit at the point it accepted, which is z_new (a step not
-            # applied restored the state of s.z): read, not evaluated again
+            # the line search's value and merit at the point it accepted, z_new (the line search forms
+            # it in its own kernel, which may round it an ulp otherwise; a step not applied restored the
+            # state of s.z): read, not evaluated again
             v_new = optax.tree_utils.tree_get(new_opt, "value")
             r_new = optax.tree_utils.tree_get(new_opt, "merit")
         else:

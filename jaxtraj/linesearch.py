@@ -18,8 +18,8 @@ among them).
    they evaluate anything; the stand-in's value (-inf, a zero gradient)
    satisfies both of the search's conditions wherever the value and slope
    at the line's origin are finite (:mod:`jaxtraj.gradient` passes 0 and a
-   zero gradient where they are not), so that the step keeps the trial length and does
-   not fall back to its safe step. The stand-in's
+   zero gradient where they are not), so that the step keeps the trial
+   length and does not fall back to its safe step. The stand-in's
    arithmetic is left out by XLA wherever it does not reach the length;
 2. the objective is evaluated once, at ``params + length * updates``, as
    optax forms the trial point;
