@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from jaxtraj import bounds as B
 from jaxtraj import gradient as G
 from jaxtraj import grid as Gd
+from jaxtraj import linesearch as L
 from jaxtraj import objective as O
 from jaxtraj import optimize as Opt
 from jaxtraj import profile as P
@@ -264,7 +265,7 @@ def _kinked(x):
     # the exact peak acceleration of the knots form: a max over segments, with a kink where the
     # acceleration's and the deceleration's peaks tie
     prob = O.make_problem(T0, D0)
-    return O.penalised(O.KNOTS, O.KNOTS.from_unit(0.5 * (1 - jnp.cos(x)), prob), prob)[0]
+    return O.penalised(O.KNOTS, O.KNOTS.from_unit(G._unit(x), prob), prob)[0]
 
 
 def _lbfgs_run(linesearch, f, x0, n=30):
@@ -291,15 +292,13 @@ def test_the_line_search_that_evaluates_once_makes_optaxs_decisions(f, x0, rtol)
     """jaxtraj.linesearch.zoom makes the decisions of optax's zoom line search: on one start (no vmap, where
     optax's cond runs one branch) 30 L-BFGS steps take the same line-search counts, and the same iterates
     to the bit where the objective is smooth. The cases widen and zoom (Rosenbrock), try steps past a NaN
-    edge (the barrier: 8 trials in 30 steps) and descend onto a kink (the knots form's exact peak acceleration,
-    where line searches take up to 16 trials). On the
-    kink the programs round one iterate otherwise by one ulp (step 9, 1.4e-16 relative), which the descent's
-    conditioning grows to 5.4e-9 by step 30."""
-    from jaxtraj import linesearch
-
+    edge (the barrier: 8 of its trials in 30 steps) and descend onto a kink (the knots form's exact peak
+    acceleration, where line searches take up to 16 trials). On the kink the programs round one iterate
+    otherwise by one ulp (step 9, 1.4e-16 relative), which the descent's conditioning grows to 5.4e-9 by
+    step 30."""
     x0 = jnp.asarray(x0, jnp.float64)
     own_x, own_n = jax.jit(lambda x: _lbfgs_run(None, f, x))(x0)
-    x, n = jax.jit(lambda x: _lbfgs_run(linesearch.zoom(), f, x))(x0)
+    x, n = jax.jit(lambda x: _lbfgs_run(L.zoom(), f, x))(x0)
     assert int(own_n.sum()) > 30  # each case searches (more than one trial per step on the whole)
     np.testing.assert_array_equal(np.asarray(n), np.asarray(own_n))
     np.testing.assert_allclose(np.asarray(x), np.asarray(own_x), rtol=rtol, atol=0)
@@ -315,15 +314,13 @@ def test_the_line_search_keeps_the_merit_of_the_point_it_accepts(f):
     fails the barrier's and the kink's cases, one that never takes the safe point's the kink's."""
     import optax
 
-    from jaxtraj import linesearch
-
     m = lambda x: f(x) + 0.01 * jnp.sum(jnp.abs(x))  # noqa: E731  (a merit that is not the value)
     value_fn = lambda x: (f(x), m(x))  # noqa: E731
     x0 = jax.random.uniform(jax.random.key(3), (8, 2 if f is _barrier else 4), minval=-0.6, maxval=0.6)
     if f is _kinked:
         x0 = x0 + jnp.array([0.4, 1.1, 2.0, 1.9])
     for steps in (20, 2):
-        opt = optax.lbfgs(linesearch=linesearch.zoom(max_linesearch_steps=steps, merit=True))
+        opt = optax.lbfgs(linesearch=L.zoom(max_linesearch_steps=steps, merit=True))
 
         def run(x):
             state = optax.tree_utils.tree_set(opt.init(x), value=f(x), grad=jax.grad(f)(x), merit=m(x))
@@ -350,9 +347,7 @@ def test_under_vmap_the_line_search_holds_the_objective_once_where_optaxs_holds_
     stand-in that finds the trial step is not the objective)."""
     import optax
 
-    from jaxtraj import linesearch
-
-    for ls, want in ((None, 2), (linesearch.zoom(), 1)):
+    for ls, want in ((None, 2), (L.zoom(), 1)):
         traced = []
 
         def f(x):
