@@ -501,7 +501,10 @@ def run(cfg: dict, progress: bool = True) -> StudyOutput:
     def count_part(th, n_active):
         """The metrics' change per step of horizon (one step more and one fewer, central), times d count / d
         parameter: the means' part ``(metrics, parameters)`` and each seed's ``(sampled, seeds, parameters)``."""
-        (up, e_up), (lo, e_lo) = f(th, n_active + 1), f(th, n_active - 1)
+        # both horizons in one batched call: the program holds the metric function once here, not twice
+        (both, e_both) = jax.vmap(lambda n: f(th, n))(jnp.stack([n_active + 1, n_active - 1]))
+        (up, lo) = both
+        e_up, e_lo = jax.tree.map(lambda x: x[0], e_both), jax.tree.map(lambda x: x[1], e_both)
         # from the point's own values (not closed over: the program's name holds what it closes over)
         v = {**fixed, **{n: th[i] for i, n in enumerate(names)}}
         rate = jnp.stack([jnp.asarray(r, th.dtype) for r in _count_rates(
