@@ -350,7 +350,7 @@ def grid_optimum(prob, velocity: bool = False, jerk: bool = False):
     :data:`GRID_N` points per axis, :data:`GRID_REFINE` refinements), traced
     once per machine (:func:`jaxtraj.compile_cache.program`): ``optimize
     --method grid`` and the studies' paper comparison share the program, and
-    the comparison's two bisections call it about 80 times."""
+    the comparison's two root searches call it about 30 times."""
     return compile_cache.program(f"grid/{velocity}/{jerk}", _grid(velocity, jerk), prob, estimate=False)[0](prob)
 
 

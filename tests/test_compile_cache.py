@@ -321,7 +321,7 @@ def test_a_sensitivity_study_keeps_its_programs_named_by_all_they_close_over(mon
 
 
 def test_the_paper_comparisons_grids_are_computed_once_per_process(monkeypatch):
-    """The comparison's bisections ask for the same 84 refined grids at every run on the paper's case: a
+    """The comparison's root searches ask for the same 32 refined grids at every run on the paper's case: a
     grid already computed in this process is not computed again, and another cap, cruise or x64 setting
     is another grid."""
     from types import SimpleNamespace

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 
 import jax
 import pandas as pd
@@ -21,7 +22,7 @@ from jaxtraj import paper_values as PV
 from jaxtraj import profile
 
 __all__ = ["TOLERANCE", "GRID_N", "GRID_REFINE", "FORMULA_RTOL", "OPT_FACTOR", "OPT_SHAPE", "ROWS", "COLUMN_UNITS",
-           "agrees", "verdict", "difference_pct", "relative_text", "best_at", "comparison"]
+           "agrees", "verdict", "difference_pct", "relative_text", "best_at", "first_below", "comparison", "ROOT_WIDTH"]
 
 #: default relative tolerance of a "reproduced" verdict (the paper rounds to two or three digits)
 TOLERANCE = 0.01
@@ -79,12 +80,63 @@ def best_at(T, D, vmax=None, min_cruise=None):
 
 @functools.lru_cache(maxsize=1024)
 def _best_at(T, D, vmax, min_cruise, x64):
-    # kept per process: the comparison's two bisections are the same 84 grids at every run on the paper's
-    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes 0.14 to 0.37 s
+    # kept per process: the comparison's two root searches ask for the same grids at every run on the paper's
+    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes 0.2 to 0.5 s
     # here (its exact peak velocity and the searches along the cap); x64 in the key, as the grid's dtype follows it
     prob = O.make_problem(T, D, vmax=vmax, min_cruise=min_cruise)
     g = answers.grid_optimum(prob, velocity=vmax is not None)
     return float(g.value), float(g.x[0]), float(g.x[1])
+
+
+#: the bracket's width at which :func:`first_below` stops, relative to the one it starts with: that of the 40
+#: halvings the comparison's two searches had taken as bisections (stop 44 replaced them)
+ROOT_WIDTH = 2.0**-40
+
+
+def first_below(g, lo: float, hi: float, width: float = ROOT_WIDTH) -> float:
+    """A point ``x`` of ``[lo, hi]`` with ``g(x) <= 0`` within ``width * (hi - lo)`` of one with ``g > 0``,
+    for ``g(lo) > 0 >= g(hi)``: the end of a sign change's bracket that a bisection on ``g > 0`` returns.
+
+    Brent's method (Brent 1973, ch. 4; the steps of SciPy's ``brentq``): inverse quadratic or secant steps
+    where they shrink the bracket fast enough, bisection where they do not, so that it takes at most about
+    as many evaluations as the bisection and far fewer on a smooth ``g``. Each ``g`` here is a refined grid
+    (0.2 to 0.5 s under a velocity cap): on the paper's case the two searches take 12 and 17 grids where the
+    bisections took 40 each. Refused, naming the ends, where ``g`` does not change sign over the bracket.
+    """
+    xtol = width * (hi - lo)
+    x_pre, x_cur = float(lo), float(hi)
+    f_pre, f_cur = g(x_pre), g(x_cur)
+    if not (f_pre > 0 >= f_cur):
+        raise ValueError(f"first_below: g({x_pre!r}) = {f_pre!r} and g({x_cur!r}) = {f_cur!r}: g must be > 0 at "
+                         "the lower end and <= 0 at the upper one")
+    x_blk, f_blk, s_pre, s_cur = x_pre, f_pre, x_cur - x_pre, x_cur - x_pre
+    while True:
+        if (f_pre > 0) != (f_cur > 0):  # the sign change lies between x_pre and x_cur: a new bracket
+            x_blk, f_blk = x_pre, f_pre
+            s_pre = s_cur = x_cur - x_pre
+        if abs(f_blk) < abs(f_cur):  # x_cur the better end
+            x_pre, x_cur, x_blk = x_cur, x_blk, x_cur
+            f_pre, f_cur, f_blk = f_cur, f_blk, f_cur
+        delta = (xtol + 4 * sys.float_info.epsilon * abs(x_cur)) / 2
+        s_bis = (x_blk - x_cur) / 2
+        if f_cur == 0 or abs(s_bis) < delta:
+            return x_cur if f_cur <= 0 else x_blk  # the end of the bracket at or below zero
+        interpolated = False
+        if abs(s_pre) > delta and abs(f_cur) < abs(f_pre):
+            if x_pre == x_blk:  # secant
+                s_try = -f_cur * (x_cur - x_pre) / (f_cur - f_pre)
+            else:  # inverse quadratic
+                d_pre = (f_pre - f_cur) / (x_pre - x_cur)
+                d_blk = (f_blk - f_cur) / (x_blk - x_cur)
+                s_try = -f_cur * (f_blk * d_blk - f_pre * d_pre) / (d_blk * d_pre * (f_blk - f_pre))
+            interpolated = 2 * abs(s_try) < min(abs(s_pre), 3 * abs(s_bis) - delta)  # short enough to take
+        if interpolated:
+            s_pre, s_cur = s_cur, s_try
+        else:  # bisect
+            s_pre = s_cur = s_bis
+        x_pre, f_pre = x_cur, f_cur
+        x_cur += s_cur if abs(s_cur) > delta else math.copysign(delta, s_bis)
+        f_cur = g(x_cur)
 
 
 def _optimum_text(T, D, opt_v, opt_s) -> str:
@@ -142,27 +194,14 @@ def comparison(grid_row, tolerance: float = TOLERANCE, methods: dict | None = No
     # split ratio at which the symmetric ramp reaches the paper's value: 1.5 D / (T^2 w (1 - w)) = a
     k = 1.5 * abs(D) / (T**2 * a_paper1)
     w_sym = 0.5 * (1 - math.sqrt(1 - 4 * k)) if k <= 0.25 else math.nan
-    # ... and with the best ramp shape (bisection on the split cap)
-    lo, hi = 0.02, 0.5
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if best_at(T, D, min_cruise=(1 - 2 * mid) * T)[0] > a_paper1:
-            lo = mid
-        else:
-            hi = mid
-    w_best = hi
+    # ... and with the best ramp shape (the split cap at which the capped optimum falls to the paper's value)
+    w_best = first_below(lambda w: best_at(T, D, min_cruise=(1 - 2 * w) * T)[0] - a_paper1, 0.02, 0.5)
     s_best = best_at(T, D, min_cruise=(1 - 2 * w_best) * T)[2]  # the shape that reaches it there
     # velocity cap at the paper's optimised profile, and the cap whose optimum is the paper's value
     v1 = abs(D) / (T * (1 - w1))
     a_cap, w_cap, s_cap = best_at(T, D, vmax=v1)
-    lo, hi = abs(D) / T * 1.02, 2.0 * abs(D) / T
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if best_at(T, D, vmax=mid)[0] > a_paper1:
-            lo = mid
-        else:
-            hi = mid
-    v_cap, w_at_cap, s_at_cap = hi, *best_at(T, D, vmax=hi)[1:]
+    v_cap = first_below(lambda v: best_at(T, D, vmax=v)[0] - a_paper1, abs(D) / T * 1.02, 2.0 * abs(D) / T)
+    w_at_cap, s_at_cap = best_at(T, D, vmax=v_cap)[1:]
     red_paper, red = 100 * (1 - a_paper1 / a_paper0), 100 * (1 - opt_v / a0)
 
     def row(q, split, shape, paper, ours, note, unit="mm/s^2"):
