@@ -36,12 +36,14 @@ vmap it. ``evaluations`` counts value-and-gradient evaluations: the start's,
 then one per Adam step, or an L-BFGS step's line-search steps (the line search
 leaves the value and gradient of the point it accepts in optax's state, and
 the next step reads them there; in float32, where that point is a float64 one,
-the step evaluates them at its own point, one evaluation more). Adam, and L-BFGS in float32, rank each new
-iterate by its merit with one more forward evaluation per step, which is bookkeeping and not counted; L-BFGS
-in float64 reads the merit that its line search computed, beside the value, at the point it accepted
-(:func:`jaxtraj.linesearch.zoom`, ``merit=True``). That forward pass is fused with the gradient's, so the
-merit may differ from a forward pass alone at the returned point by an ulp or a few (270 of 1,000 random
-starts on the paper's case, up to 3.3e-16 relative).
+the step evaluates them at its own point, one evaluation more). Ranking each new iterate by its merit is
+bookkeeping and not counted. L-BFGS in float32 ranks it with one more forward evaluation per step; L-BFGS in
+float64 reads the merit that its line search computed, beside the value, at the point it accepted
+(:func:`jaxtraj.linesearch.zoom`, ``merit=True``); Adam ranks it one step later, from the merit that the next
+step's value-and-gradient computes at it (a run's last iterate takes one pass more of the loop, which ranks
+it and changes nothing else). Those forward passes are fused with the gradient's, so the merit may differ
+from a forward pass alone at the returned point by an ulp or a few (L-BFGS: 270 of 1,000 random starts on
+the paper's case, up to 3.3e-16 relative).
 """
 
 from __future__ import annotations
@@ -73,6 +75,8 @@ class _State(NamedTuple):
     done: jax.Array
     converged: jax.Array
     path: tuple
+    pending: jax.Array  # Adam: z is an iterate still to rank (by the next step's merit at it)
+    finishing: jax.Array  # Adam: the run has ended; this pass ranks its last iterate, then stops
 
 
 def _unit(z):
@@ -171,15 +175,32 @@ def minimize(
         opt_state = opt.init(z0)
 
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
-    state = _State(z0, opt_state, x0, r0, r0, i32(0), i32(1), i32(0), i32(0), jnp.asarray(False),
-                   jnp.asarray(False), _path_init(x0, r0, path_len))
+    no = jnp.asarray(False)
+    state = _State(z0, opt_state, x0, r0, r0, i32(0), i32(1), i32(0), i32(0), no, no,
+                   _path_init(x0, r0, path_len), no, no)
+    # Adam ranks each iterate one step later, from the merit that the next step's value-and-gradient computes
+    # at it: one forward pass fewer in every step (and in the compiled loop). Not L-BFGS in float32, whose
+    # convergence test needs the new iterate's value in the step that makes it
+    defer = optimizer == "adam"
+
+    def ranked(s: _State, rank_z) -> _State:
+        """``s`` with its pending iterate ``s.z``, of merit ``rank_z``, ranked (kept where it is the best; its
+        path row takes ``s.evals``, the count it came with)."""
+        x_z = to_x(_unit(s.z))
+        better = s.pending & (rank_z < s.best)
+        path = jax.tree.map(lambda a, b: jnp.where(better, a, b),
+                            _path_push(s.path, x_z, rank_z, s.evals, path_len), s.path)
+        return s._replace(best_x=jnp.where(better, x_z, s.best_x), best=jnp.where(better, rank_z, s.best),
+                          path=path, pending=no)
 
     def step(s: _State) -> _State:
         if not reuse:
-            (value, _), grad = vg(s.z)
+            (value, rank_z), grad = vg(s.z)
         else:
             value = optax.tree_utils.tree_get(s.opt_state, "value")
             grad = optax.tree_utils.tree_get(s.opt_state, "grad")
+        if defer:
+            s = ranked(s, rank_z)
         finite = jnp.isfinite(value) & jnp.all(jnp.isfinite(grad))
         grad = jnp.where(finite, grad, 0.0)
         if optimizer == "adam":
@@ -194,7 +215,9 @@ def minimize(
         z_new = jnp.where(ok, z_new, s.z)
         new_opt = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_opt, s.opt_state)
         x_new = to_x(_unit(z_new))
-        if reuse:
+        if defer:
+            r_new = None  # ranked by the next pass of the loop
+        elif reuse:
             # the line search's value and merit at the point it accepted, z_new (the line search forms
             # it in its own kernel, which may round it an ulp otherwise; a step not applied restored the
             # state of s.z): read, not evaluated again
@@ -202,7 +225,7 @@ def minimize(
             r_new = optax.tree_utils.tree_get(new_opt, "merit")
         else:
             (v_new, r_new) = z_loss(z_new)  # ranks the new iterate (bookkeeping, not counted)
-        better = ok & (r_new < s.best)
+        better = no if defer else ok & (r_new < s.best)
         # the line search's steps (L-BFGS: each a value and gradient), and the
         # step's own evaluation at s.z unless it read the line search's
         evals = s.evals + extra + (0 if reuse else 1)
@@ -215,11 +238,13 @@ def minimize(
                          (jnp.abs(v_new - value) <= tol * jnp.maximum(jnp.abs(value), 1e-300)))
         it = s.it + 1
         done = conv | (it >= max_iter) | (run_skipped >= max_skipped)
-        return _State(
+        # a run that ends on a new iterate takes one pass more, to rank it (counted nowhere)
+        finishing = done & ok if defer else no
+        new = _State(
             z_new,
             new_opt,
-            jnp.where(better, x_new, s.best_x),
-            jnp.where(better, r_new, s.best),
+            s.best_x if defer else jnp.where(better, x_new, s.best_x),
+            s.best if defer else jnp.where(better, r_new, s.best),
             s.start,
             it,
             evals,
@@ -227,9 +252,16 @@ def minimize(
             run_skipped,
             done,
             conv,
-            jax.tree.map(lambda a, b: jnp.where(better, a, b), _path_push(s.path, x_new, r_new, evals, path_len),
-                         s.path),
+            s.path if defer else jax.tree.map(lambda a, b: jnp.where(better, a, b),
+                                              _path_push(s.path, x_new, r_new, evals, path_len), s.path),
+            ok if defer else no,
+            finishing,
         )
+        if defer:
+            new = new._replace(done=done & ~finishing)
+            # the pass that ranks a finished run's last iterate changes nothing else
+            new = jax.tree.map(lambda a, b: jnp.where(s.finishing, a, b), s._replace(done=~no, finishing=no), new)
+        return new
 
     s = jax.lax.while_loop(lambda s: ~s.done, step, state)
     px, pf, pe, pn = s.path

@@ -341,6 +341,68 @@ def test_the_line_search_keeps_the_merit_of_the_point_it_accepts(f):
         np.testing.assert_allclose(np.asarray(ms), np.asarray(fresh_m), rtol=1e-12, atol=0)
 
 
+def _adam_by_hand(loss, u0, max_iter, tol, lr=0.3, decay=0.99):
+    """gradient.minimize's Adam as a plain loop, each new iterate ranked by a forward pass of its own: the best
+    point, its merit, the iterations and every improving iterate's merit, in order."""
+    import optax
+
+    def z_loss(z):
+        v, r = loss(G._unit(z))  # to_x is the identity here
+        return jnp.log(jnp.maximum(v, jnp.finfo(v.dtype).tiny)), r
+
+    z = G._from_unit_inv(jnp.asarray(u0))
+    opt = optax.adam(optax.exponential_decay(lr, 1, decay))
+    state = opt.init(z)
+    best_x, best = G._unit(z), z_loss(z)[1]
+    improving = [float(best)]
+    for it in range(1, max_iter + 1):
+        upd, state = opt.update(jax.grad(lambda z: z_loss(z)[0])(z), state, z)
+        z_new = z + upd
+        r = z_loss(z_new)[1]
+        if r < best:
+            best_x, best = G._unit(z_new), r
+            improving.append(float(r))
+        if float(jnp.max(jnp.abs(z_new - z))) < tol:
+            break
+        z = z_new
+    return np.asarray(best_x), float(best), it, improving
+
+
+@pytest.mark.parametrize("max_iter, tol", [(1, 1e-9), (6, 1e-9), (400, 1e-4)], ids=["one-step", "capped", "converged"])
+def test_adam_ranks_each_iterate_from_the_next_steps_pass_its_last_included(max_iter, tol):
+    """Adam ranks an iterate from the merit that the next step's value-and-gradient computes at it, and a run's
+    last iterate by one pass more of the loop. On a bowl every step improves, so the best point of a run cut
+    off by its cap is its last iterate (a run without that pass returns the one before it, or the start); the
+    best point, its merit, the iterations, the evaluations and the path agree with a plain loop that ranks each
+    iterate with a forward pass of its own (to 1e-12: the fused pass may round an ulp otherwise)."""
+    c = jnp.array([0.71, 0.23, 0.52])
+
+    def loss(x):
+        v = 1.0 + jnp.sum((x - c) ** 2 * jnp.array([1.0, 2.0, 3.0]))
+        return v, v * (1 + 0.1 * x[0])  # a merit that is not the value
+
+    u0 = jnp.array([0.05, 0.95, 0.1])
+    want_x, want, iters, improving = _adam_by_hand(loss, u0, max_iter, tol)
+    assert len(improving) > 1 and improving[-1] < improving[0]
+    if max_iter < 400:
+        assert iters == max_iter and len(improving) == max_iter + 1  # every iterate the best so far
+    else:
+        assert iters < max_iter  # stopped by its rule
+    run = jax.jit(jax.vmap(lambda u: G.minimize(loss, lambda u: u, u, "adam", max_iter, tol=tol, path_len=512)))
+    r = run(jnp.stack([u0, u0]))
+    for k in range(2):
+        assert int(r.iterations[k]) == iters and int(r.evaluations[k]) == iters + 1
+        assert bool(r.converged[k]) == (max_iter == 400)
+        np.testing.assert_allclose(np.asarray(r.x[k]), want_x, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(float(r.value[k]), want, rtol=1e-12, atol=0)
+        n = int(r.path_len[k])
+        np.testing.assert_allclose(np.asarray(r.path_value[k, :n]), improving[:n], rtol=1e-12, atol=0)
+        assert n == min(len(improving), 512)
+        # each path row's evaluation count is the one its iterate came with
+        if max_iter < 400:
+            np.testing.assert_array_equal(np.asarray(r.path_evals[k, :n]), np.arange(1, n + 1))
+
+
 def test_under_vmap_the_line_search_holds_the_objective_once_where_optaxs_holds_it_twice():
     """optax's zoom line search evaluates in both branches of a cond, which vmap turns into a select that runs
     both: its vmapped program traces the objective twice per line-search step. jaxtraj's traces it once (the
