@@ -100,7 +100,7 @@ def first_below(g, lo: float, hi: float, width: float = ROOT_WIDTH) -> float:
     Brent's method (Brent 1973, ch. 4; the steps of SciPy's ``brentq``): inverse quadratic or secant steps
     where they shrink the bracket fast enough, bisection where they do not, so that it takes at most about
     as many evaluations as the bisection and far fewer on a smooth ``g``. Each ``g`` here is a refined grid
-    (0.2 to 0.5 s under a velocity cap): on the paper's case the two searches take 12 and 17 grids where the
+    (0.2 to 0.5 s under a velocity cap): on the paper's case the two searches take 12 and 18 grids where the
     bisections took 40 each. Refused, naming the ends, where ``g`` does not change sign over the bracket.
     """
     xtol = width * (hi - lo)
