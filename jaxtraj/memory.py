@@ -38,9 +38,11 @@ closed loop with margins of this repo, 8 rows: 0.89 of XLA's figure; 512 or
 4096 rows: 1.01). Against :func:`compiled_bytes` (stop 42, 64 rows of 16
 starts each): the subsection search's optimum 1.31, the Adam optimum 1.65
 and the L-BFGS one 1.56 (0.32 and 0.61 while the exact peaks' gradient was
-a pad per coefficient, ``profile._scalars``; docs/faults.md, case 150; 1.92
+a pad per coefficient, ``profile._scalars``; docs/faults.md, case 150).
+Adam's is 1.75 since stop 44, where it ranks its iterates from the next
+step's pass (:func:`jaxtraj.gradient.minimize`); L-BFGS's 1.92
 since stop 43's line search, :mod:`jaxtraj.linesearch`, whose program takes
-2.11 MB where it took 2.77). Two solver programs came out under: the refined
+2.11 MB where it took 2.77. Two solver programs came out under: the refined
 grid's optimum (8 rows) 0.82, and the tuning's L-BFGS descent through the
 closed loop with the EKF (2 starts of 256 seeds) 0.70, measured before
 that line search. Use it to choose and to refuse, with the
