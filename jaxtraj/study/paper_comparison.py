@@ -81,7 +81,7 @@ def best_at(T, D, vmax=None, min_cruise=None):
 @functools.lru_cache(maxsize=1024)
 def _best_at(T, D, vmax, min_cruise, x64):
     # kept per process: the comparison's two root searches ask for the same grids at every run on the paper's
-    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes 0.2 to 0.5 s
+    # case (paper, split_sweep and search_vs_gradient each make one), and a capped grid takes 0.25 to 0.32 s
     # here (its exact peak velocity and the searches along the cap); x64 in the key, as the grid's dtype follows it
     prob = O.make_problem(T, D, vmax=vmax, min_cruise=min_cruise)
     g = answers.grid_optimum(prob, velocity=vmax is not None)
@@ -98,10 +98,11 @@ def first_below(g, lo: float, hi: float, width: float = ROOT_WIDTH) -> float:
     for ``g(lo) > 0 >= g(hi)``: the end of a sign change's bracket that a bisection on ``g > 0`` returns.
 
     Brent's method (Brent 1973, ch. 4; the steps of SciPy's ``brentq``): inverse quadratic or secant steps
-    where they shrink the bracket fast enough, bisection where they do not, so that it takes at most about
-    as many evaluations as the bisection and far fewer on a smooth ``g``. Each ``g`` here is a refined grid
-    (0.2 to 0.5 s under a velocity cap): on the paper's case the two searches take 12 and 18 grids where the
-    bisections took 40 each. Refused, naming the ends, where ``g`` does not change sign over the bracket.
+    where they shrink the bracket fast enough, bisection where they do not: far fewer evaluations than the
+    bisection on a smooth ``g``, about as many on a jump (42 against 40), more on a flat root (a triple root
+    took 104; tests/test_paper_comparison.py). Each ``g`` here is a refined grid (0.25 to 0.32 s under a
+    velocity cap): on the paper's case the two searches take 12 and 18 grids where the bisections took 40
+    each. Refused, naming the ends, where ``g`` does not change sign over the bracket.
     """
     xtol = width * (hi - lo)
     x_pre, x_cur = float(lo), float(hi)
